@@ -1,0 +1,64 @@
+"""The ``rig`` command line: one module per subcommand in :mod:`rig.subparsers`.
+
+Each subcommand module defines ``add_subparser(subparsers)`` which registers its
+parser and sets ``func`` (called with the parsed namespace, returns an exit code).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import pkgutil
+import sys
+from collections.abc import Sequence
+
+from rig import __version__, subparsers
+from rig.errors import RigError
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="rig",
+        description="CAN-bus HIL rig for automatic-transmission hydraulics (You & Hahn 2012).",
+    )
+    parser.add_argument("--version", action="version", version=f"rig {__version__}")
+    parser.add_argument(
+        "-v", "--verbose", action="count", default=0, help="more log output on stderr (-vv for debug)"
+    )
+    sub = parser.add_subparsers(title="subcommands", dest="subcommand", metavar="COMMAND")
+    sub.required = True
+    for info in sorted(pkgutil.iter_modules(subparsers.__path__), key=lambda m: m.name):
+        module = importlib.import_module(f"{subparsers.__name__}.{info.name}")
+        module.add_subparser(sub)
+    return parser
+
+
+def configure_logging(verbosity: int) -> None:
+    """Journal-friendly stderr logging: ``LEVEL name: message``, no timestamps."""
+    level = logging.WARNING - 10 * min(verbosity, 2) if verbosity else logging.INFO
+    logging.basicConfig(level=level, stream=sys.stderr, format="%(levelname)s %(name)s: %(message)s")
+    if verbosity < 2:
+        logging.getLogger("can").setLevel(logging.WARNING)
+        logging.getLogger("matplotlib").setLevel(logging.WARNING)
+        logging.getLogger("numba").setLevel(logging.WARNING)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    configure_logging(args.verbose)
+    try:
+        return int(args.func(args) or 0)
+    except RigError as exc:
+        print(f"rig {args.subcommand}: error: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        print(f"rig {args.subcommand}: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        return 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,1 @@
+"""One module per ``rig`` subcommand, each with ``add_subparser(subparsers)``."""
