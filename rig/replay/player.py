@@ -1,0 +1,95 @@
+"""Send a schedule of frames on a bus at their absolute deadlines."""
+
+from __future__ import annotations
+
+import threading
+import time
+from array import array
+from collections.abc import Callable, Iterable
+
+import can
+
+from rig.errors import BusError
+from rig.replay.timing import TimingReport
+
+#: Wake this long before a deadline and spin the rest: time.sleep overshoots by
+#: tens of microseconds on Linux, a short spin makes the send instant exact.
+SPIN_MARGIN = 0.0005
+#: Longest single sleep, so a stop request is seen promptly.
+MAX_SLEEP = 0.1
+#: The first frame is scheduled this long after playback starts.
+START_LEAD = 0.002
+
+
+def wait_until(
+    deadline: float,
+    clock: Callable[[], float] = time.perf_counter,
+    spin_margin: float = SPIN_MARGIN,
+    stop: threading.Event | None = None,
+) -> bool:
+    """Wait until ``clock() >= deadline``: sleep, then spin the last ``spin_margin``.
+
+    Returns ``False`` if ``stop`` was set before the deadline.
+    """
+    while True:
+        remaining = deadline - clock()
+        if remaining <= spin_margin:
+            break
+        if stop is not None and stop.is_set():
+            return False
+        time.sleep(min(remaining - spin_margin, MAX_SLEEP))
+    while clock() < deadline:
+        pass
+    return not (stop is not None and stop.is_set())
+
+
+class Replayer:
+    """Send scheduled frames on ``bus`` and measure each send's timing error.
+
+    :param bus: any python-can bus.
+    :param stop: set it (from a signal handler or another thread) to end early.
+    :param clock: monotonic clock in seconds.
+    """
+
+    def __init__(
+        self,
+        bus: can.BusABC,
+        *,
+        stop: threading.Event | None = None,
+        clock: Callable[[], float] = time.perf_counter,
+        spin_margin: float = SPIN_MARGIN,
+    ) -> None:
+        self.bus = bus
+        self.stop = stop if stop is not None else threading.Event()
+        self.clock = clock
+        self.spin_margin = spin_margin
+
+    def play(self, frames: Iterable[tuple[float, can.Message]]) -> TimingReport:
+        """Send ``(offset, message)`` pairs (see :func:`rig.replay.schedule`).
+
+        Deadlines are ``t0 + offset`` with one ``t0`` for the whole run; a frame
+        that is already late is sent at once and the next keeps its own deadline.
+        Raises :class:`~rig.errors.BusError` if a send fails.
+        """
+        offsets = array("d")
+        errors = array("d")
+        t0: float | None = None
+        completed = True
+        for offset, message in frames:
+            if t0 is None:
+                t0 = self.clock() + START_LEAD
+            deadline = t0 + offset
+            if not wait_until(deadline, self.clock, self.spin_margin, self.stop):
+                completed = False
+                break
+            sent_at = self.clock()
+            try:
+                self.bus.send(message)
+            except can.CanError as exc:
+                raise BusError(
+                    f"send failed after {len(errors)} replayed frames "
+                    f"(frame 0x{message.arbitration_id:X}): {exc}"
+                ) from exc
+            offsets.append(offset)
+            errors.append(sent_at - deadline)
+        return TimingReport.from_samples(offsets, errors, completed)
