@@ -1,0 +1,179 @@
+"""``HubBus``: the python-can interface (``rig_hub``) of the loopback hub.
+
+Any python-can tool works against the hub, e.g.
+``python -m can.logger -i rig_hub -c 127.0.0.1:PORT``; without a channel it
+connects to the hub that ``rig bus up`` started. A closed or reset connection
+raises :class:`can.CanOperationError` on the next ``send`` and, once the frames
+already received have been delivered, on ``recv``.
+"""
+
+from __future__ import annotations
+
+import select
+import socket
+import threading
+from collections import deque
+from typing import Any
+
+import can
+
+from rig.bus.protocol import (
+    CTRL_HELLO,
+    FLAG_CONTROL,
+    FLAG_ERROR,
+    FLAG_EXTENDED,
+    FLAG_OWN,
+    FLAG_REMOTE,
+    RECORD,
+    RECORD_SIZE,
+    control_record,
+    parse_address,
+)
+from rig.bus.state import read_recorded_bus
+
+INTERFACE_NAME = "rig_hub"
+
+_POLLRDHUP = getattr(select, "POLLRDHUP", 0)
+_RECV_BYTES = 256 * 1024
+
+
+class HubBus(can.BusABC):
+    """A client of the loopback hub (classic CAN frames, DLC 0..8)."""
+
+    def __init__(
+        self,
+        channel: str | None = None,
+        can_filters: can.typechecking.CanFilters | None = None,
+        receive_own_messages: bool = False,
+        host: str | None = None,
+        port: int | None = None,
+        connect_timeout: float = 2.0,
+        **kwargs: Any,
+    ) -> None:
+        host, port = _resolve_address(channel, host, port)
+        self.address = f"{host}:{port}"
+        try:
+            sock = socket.create_connection((host, port), timeout=connect_timeout)
+        except OSError as exc:
+            raise can.CanInitializationError(
+                f"cannot connect to the loopback hub at {self.address}: {exc} "
+                "(is it running? see `rig bus status`)"
+            ) from None
+        sock.settimeout(None)
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self._sock = sock
+        self._send_lock = threading.Lock()
+        self._recv_lock = threading.Lock()
+        self._rx: deque[can.Message] = deque()
+        self._rx_buffer = bytearray()
+        self._lost: str | None = None
+        self._rx_poll = select.poll()
+        self._rx_poll.register(sock, select.POLLIN | _POLLRDHUP)
+        self._tx_poll = select.poll()
+        self._tx_poll.register(sock, _POLLRDHUP)
+        self.channel = self.address
+        self.channel_info = f"loopback hub {self.address}"
+        sock.sendall(control_record(CTRL_HELLO, bytes([1 if receive_own_messages else 0])))
+        super().__init__(channel=self.address, can_filters=can_filters, **kwargs)
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        rx = self._rx
+        if rx:
+            return rx.popleft(), False
+        with self._recv_lock:
+            if rx:
+                return rx.popleft(), False
+            if self._lost:
+                raise can.CanOperationError(self._lost)
+            wait_ms = None if timeout is None else max(0, int(timeout * 1000))
+            while True:
+                if not self._rx_poll.poll(wait_ms):
+                    return None, False
+                try:
+                    data = self._sock.recv(_RECV_BYTES)
+                except OSError as exc:
+                    data = b""
+                    self._lost = f"lost the loopback hub at {self.address}: {exc}"
+                if not data:
+                    self._lost = self._lost or f"the loopback hub at {self.address} closed the connection"
+                    if rx:
+                        return rx.popleft(), False
+                    raise can.CanOperationError(self._lost)
+                self._feed(data)
+                if rx:
+                    return rx.popleft(), False
+                if wait_ms is not None:
+                    # Only control records arrived; do not wait a full timeout again.
+                    wait_ms = 0
+
+    def _feed(self, data: bytes) -> None:
+        buffer = self._rx_buffer
+        buffer += data
+        whole = len(buffer) - len(buffer) % RECORD_SIZE
+        if not whole:
+            return
+        append = self._rx.append
+        message = can.Message
+        for timestamp, arbitration_id, flags, dlc, payload in RECORD.iter_unpack(bytes(buffer[:whole])):
+            if flags & FLAG_CONTROL:
+                continue
+            append(
+                message(
+                    timestamp=timestamp,
+                    arbitration_id=arbitration_id,
+                    is_extended_id=bool(flags & FLAG_EXTENDED),
+                    is_remote_frame=bool(flags & FLAG_REMOTE),
+                    is_error_frame=bool(flags & FLAG_ERROR),
+                    is_rx=not flags & FLAG_OWN,
+                    dlc=dlc,
+                    data=payload[:dlc] if not flags & FLAG_REMOTE else None,
+                    check=False,
+                )
+            )
+        del buffer[:whole]
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if msg.is_fd or msg.dlc > 8:
+            raise can.CanOperationError("the loopback hub carries classic CAN frames only (DLC 0..8)")
+        flags = (
+            (FLAG_EXTENDED if msg.is_extended_id else 0)
+            | (FLAG_REMOTE if msg.is_remote_frame else 0)
+            | (FLAG_ERROR if msg.is_error_frame else 0)
+        )
+        record = RECORD.pack(0.0, msg.arbitration_id, flags, msg.dlc, bytes(msg.data))
+        with self._send_lock:
+            for _, events in self._tx_poll.poll(0):
+                if events & (_POLLRDHUP | select.POLLHUP | select.POLLERR):
+                    raise can.CanOperationError(f"the loopback hub at {self.address} closed the connection")
+            if timeout is not None and not select.select([], [self._sock], [], timeout)[1]:
+                raise can.CanOperationError(f"send to the loopback hub timed out after {timeout} s")
+            try:
+                self._sock.sendall(record)
+            except OSError as exc:
+                raise can.CanOperationError(f"lost the loopback hub at {self.address}: {exc}") from None
+
+    def shutdown(self) -> None:
+        if self._is_shutdown:
+            return
+        super().shutdown()
+        try:
+            self._sock.shutdown(socket.SHUT_RDWR)
+        except OSError:
+            pass
+        self._sock.close()
+
+
+def _resolve_address(channel: str | None, host: str | None, port: int | None) -> tuple[str, int]:
+    if channel:
+        try:
+            return parse_address(str(channel))
+        except ValueError as exc:
+            raise can.CanInitializationError(str(exc)) from None
+    if port:
+        return host or "127.0.0.1", int(port)
+    recorded = read_recorded_bus()
+    if recorded and recorded.get("interface") == INTERFACE_NAME:
+        return parse_address(str(recorded["channel"]))
+    raise can.CanInitializationError(
+        "rig_hub needs a channel HOST:PORT (or run `rig bus up` to start and record a hub)"
+    )

@@ -1,0 +1,60 @@
+"""Wire format of the loopback hub: fixed-size binary frame records.
+
+Every record is :data:`RECORD_SIZE` bytes, little endian::
+
+    f64 timestamp   set by the hub on arrival (seconds since the epoch)
+    u32 arbitration id
+    u8  flags        FLAG_* bits below
+    u8  dlc          0..8
+    2   padding
+    8   data         padded with zeros
+
+A record with :data:`FLAG_CONTROL` is not a CAN frame but a request between a
+client and the hub; its arbitration id holds the ``CTRL_*`` command.
+"""
+
+from __future__ import annotations
+
+import struct
+
+RECORD = struct.Struct("<dIBB2x8s")
+RECORD_SIZE = RECORD.size
+
+FLAG_EXTENDED = 0x01
+FLAG_REMOTE = 0x02
+FLAG_ERROR = 0x04
+#: Set by the hub on the copy of a frame it echoes back to its sender.
+FLAG_OWN = 0x08
+FLAG_CONTROL = 0x80
+
+#: Client -> hub, first record of a connection; ``data[0]`` bit 0: echo own frames.
+CTRL_HELLO = 1
+#: Client -> hub: request statistics. Hub -> client: ``data`` holds the length
+#: (u64) of the JSON document that follows the record.
+CTRL_STATS = 2
+
+#: Byte offsets inside a record, for in-place edits by the hub.
+OFFSET_FLAGS = 12
+OFFSET_DLC = 13
+
+LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1")
+
+
+def control_record(command: int, payload: bytes = b"") -> bytes:
+    """A control record carrying up to 8 bytes of ``payload``."""
+    return RECORD.pack(0.0, command, FLAG_CONTROL, len(payload), payload)
+
+
+def parse_address(channel: str) -> tuple[str, int]:
+    """``"127.0.0.1:PORT"`` (or ``"[::1]:PORT"``) -> ``(host, port)``."""
+    host, sep, port_text = channel.rpartition(":")
+    if not sep or not port_text.isdigit():
+        raise ValueError(f"hub channel {channel!r} is not HOST:PORT (e.g. 127.0.0.1:29536)")
+    port = int(port_text)
+    if not 0 < port < 65536:
+        raise ValueError(f"hub channel {channel!r}: port out of range")
+    return host.strip("[]") or "127.0.0.1", port
+
+
+def is_loopback(host: str) -> bool:
+    return host in LOOPBACK_HOSTS or host.startswith("127.")
