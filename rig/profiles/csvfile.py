@@ -1,0 +1,86 @@
+"""A user's duty trajectory from CSV (columns ``t,pcsv_duty,sol_duty``), resampled to 10 ms."""
+
+from __future__ import annotations
+
+import csv
+import math
+from pathlib import Path
+
+import numpy as np
+
+from rig.errors import ProfileError
+from rig.profiles.profile import DT, DUTY_MAX, DUTY_MIN
+
+COLUMNS = ("t", "pcsv_duty", "sol_duty")
+
+
+def read_trajectory(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Read ``t, pcsv_duty, sol_duty`` from a CSV file with a header line.
+
+    Other columns are ignored (a ``rig simulate`` output reads back as is);
+    blank lines and lines starting with ``#`` are skipped.  ``t`` must
+    increase strictly and duties must lie in 0-100 %.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ProfileError(f"{path}: cannot read: {exc}") from None
+    rows = (
+        (number, row)
+        for number, row in enumerate(csv.reader(text.splitlines()), start=1)
+        if row and "".join(row).strip() and not row[0].lstrip().startswith("#")
+    )
+    header_line, header = next(rows, (0, None))
+    if header is None:
+        raise ProfileError(f"{path}: empty file, expected a header '{','.join(COLUMNS)}'")
+    names = [name.strip().lower() for name in header]
+    missing = [column for column in COLUMNS if column not in names]
+    if missing:
+        raise ProfileError(
+            f"{path}:{header_line}: header lacks column(s) {', '.join(missing)} "
+            f"(expected '{','.join(COLUMNS)}')"
+        )
+    index = [names.index(column) for column in COLUMNS]
+    data: list[tuple[float, float, float]] = []
+    for number, row in rows:
+        if len(row) != len(names):
+            raise ProfileError(f"{path}:{number}: expected {len(names)} fields, got {len(row)}")
+        values = tuple(_number(path, number, column, row[i]) for column, i in zip(COLUMNS, index))
+        for column, value in zip(COLUMNS[1:], values[1:]):
+            if not DUTY_MIN <= value <= DUTY_MAX:
+                raise ProfileError(f"{path}:{number}: {column} {value:g} is outside 0-100 %")
+        if data and values[0] <= data[-1][0]:
+            raise ProfileError(
+                f"{path}:{number}: t {values[0]:g} does not increase (previous {data[-1][0]:g})"
+            )
+        data.append(values)
+    if len(data) < 2:
+        raise ProfileError(f"{path}: needs at least 2 data rows, found {len(data)}")
+    t, pcsv, sol = (np.array(column) for column in zip(*data))
+    return t, pcsv, sol
+
+
+def _number(path: Path, line: int, column: str, text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not math.isfinite(value):
+        raise ProfileError(f"{path}:{line}: {column} {text.strip()!r} is not a finite number")
+    return value
+
+
+def resample(
+    t: np.ndarray, values: np.ndarray, n: int, interp: str
+) -> np.ndarray:
+    """``values(t)`` on ``n`` samples of the 10 ms grid from ``t[0]``: ``linear`` or ``hold`` (zero order)."""
+    grid = t[0] + DT * np.arange(n)
+    if interp == "linear":
+        return np.interp(grid, t, values)
+    return values[np.searchsorted(t, grid + 1e-9, side="right") - 1]
+
+
+def span_samples(t: np.ndarray) -> int:
+    """Number of 10 ms samples from ``t[0]`` to ``t[-1]`` inclusive."""
+    return int(math.floor((t[-1] - t[0]) / DT + 1e-6)) + 1

@@ -1,0 +1,60 @@
+"""The paper's seven data sets as named presets (two training sets, validations 1-5).
+
+Defaults: PCSV works over 10-30 % (line pressure about 8 -> 5 bar). SOL works
+over 20-100 %: from the negative-pressure region (clutch disengaged, about
+-1.5 bar) through the kiss point near 50 % to saturation, where P_eff is
+capped by the line pressure. MPC sets hold SOL at 100 %, APC sets hold PCSV
+at 10 % (maximum supply). Random presets have fixed seeds so that every
+campaign records the same excitation; validation seeds differ from the
+training seeds.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from types import MappingProxyType
+from typing import Any
+
+PCSV_RANGE = (10.0, 30.0)
+SOL_RANGE = (20.0, 100.0)
+PCSV_HOLD = 10.0
+SOL_HOLD = 100.0
+
+
+@dataclass(frozen=True)
+class Preset:
+    """A named profile: a type with fixed options, a duration and a seed."""
+
+    name: str
+    kind: str
+    description: str
+    type: str
+    options: MappingProxyType = field(default_factory=lambda: MappingProxyType({}))
+    duration: float | None = None
+    seed: int | None = None
+
+
+def _preset(name: str, kind: str, description: str, type_: str, duration: float | None,
+            seed: int | None = None, **options: Any) -> Preset:
+    return Preset(name, kind, description, type_, MappingProxyType(options), duration, seed)
+
+
+PRESETS: dict[str, Preset] = {
+    p.name: p
+    for p in (
+        _preset("mpc-id", "mpc", "MPC training: 50-sine multisine (<= 10 Hz) on PCSV 10-30 %, SOL 100 %, 120 s",
+                "multisine", 120.0, seed=1, pcsv_range=PCSV_RANGE, sol=SOL_HOLD),
+        _preset("apc-id", "apc", "APC training: 50-sine multisine (<= 10 Hz) on SOL 20-100 %, PCSV 10 %, 120 s",
+                "multisine", 120.0, seed=2, sol_range=SOL_RANGE, pcsv=PCSV_HOLD),
+        _preset("mpc-slow", "mpc", "validation 1: slow PCSV ramp 10 -> 30 -> 10 %, SOL 100 %, 20 s",
+                "ramp", 20.0, pcsv_range=PCSV_RANGE, sol=SOL_HOLD),
+        _preset("mpc-step", "mpc", "validation 2: PCSV steps 10/15/20/25/30 % up and down, 2.5 s each, SOL 100 %",
+                "step", None, pcsv_range=PCSV_RANGE, sol=SOL_HOLD, levels=5, period=2.5),
+        _preset("apc-slow", "apc", "validation 3: slow SOL ramp 20 -> 100 -> 20 %, PCSV 10 %, 20 s",
+                "ramp", 20.0, sol_range=SOL_RANGE, pcsv=PCSV_HOLD),
+        _preset("apc-step", "apc", "validation 4: SOL steps 20/40/60/80/100 % up and down, 2.5 s each, PCSV 10 %",
+                "step", None, sol_range=SOL_RANGE, pcsv=PCSV_HOLD, levels=5, period=2.5),
+        _preset("combined", "combined", "validation 5: independent multisines on PCSV 10-30 % and SOL 20-100 %, 30 s",
+                "multisine", 30.0, seed=5, pcsv_range=PCSV_RANGE, sol_range=SOL_RANGE),
+    )
+}
