@@ -46,8 +46,8 @@ def add_profile_arguments(parser: argparse.ArgumentParser) -> None:
     )
     group = parser.add_argument_group(
         "profile options",
-        "Duties in %%. Without any range PCSV varies over 10-30 %% and SOL holds 100 %%; "
-        "an input without a range holds its constant (default PCSV 10 %%, SOL 100 %%). "
+        "Duties in %. Without any range PCSV varies over 10-30 % and SOL holds 100 %; "
+        "an input without a range holds its constant (default PCSV 10 %, SOL 100 %). "
         "Options given with a preset override the preset's.",
     )
     group.add_argument("--duration", type=float, metavar="S", help="length in seconds")
