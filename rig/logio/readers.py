@@ -1,0 +1,107 @@
+"""Read CAN log files into :class:`can.Message` objects (python-can's readers)."""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Iterator
+from pathlib import Path
+
+import can
+
+from rig.errors import LogFormatError
+
+READ_SUFFIXES = (".log", ".asc", ".blf", ".csv", ".mf4")
+
+#: ``candump -l`` / python-can ``.log`` line: ``(1436509053.249713) vcan0 123#0011223344556677``.
+_CANDUMP_LOG = re.compile(r"^\(\d+(\.\d+)?\)\s+\S+\s+[0-9A-Fa-f]+#")
+#: Plain ``candump`` output, with or without ``-t a|z|d`` timestamps:
+#: ``(1436509053.249713)  vcan0  123   [8]  00 11 22 33 44 55 66 77`` or ``vcan0  1F334455   [2]  remote request``.
+_CANDUMP_PLAIN = re.compile(
+    r"^\s*(?:\((?P<ts>\d+(?:\.\d+)?)\)\s+)?(?P<channel>\S+)\s+(?P<id>[0-9A-Fa-f]{1,8})\s+"
+    r"\[(?P<dlc>\d)\]\s*(?P<data>(?:[0-9A-Fa-f]{2}(?:\s+|$))*|remote request)\s*$"
+)
+
+
+def read_frames(path: str | Path) -> Iterator[can.Message]:
+    """Iterate the frames of a ``.log`` (candump ``-l`` or plain candump), ``.asc``, ``.blf``,
+    ``.csv`` or ``.mf4`` log.
+
+    A missing, unreadable, truncated or unknown-suffix file raises
+    :class:`~rig.errors.LogFormatError` naming the file (when opened, or while iterating).
+    """
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix not in READ_SUFFIXES:
+        raise LogFormatError(f"{path}: unknown log format {suffix or '(no suffix)'!r}; expected one of {', '.join(READ_SUFFIXES)}")
+    if not path.is_file():
+        raise LogFormatError(f"{path}: no such log file")
+    if suffix in (".log", ".asc", ".csv"):
+        first = _first_line(path)
+        if suffix == ".log" and first and not _CANDUMP_LOG.match(first):
+            if not _CANDUMP_PLAIN.match(first):
+                raise LogFormatError(f"{path}: line 1 is neither candump -l nor candump output: {first[:60]!r}")
+            return _read_plain_candump(path)
+        if suffix == ".asc" and first and not first.lower().startswith(("date", "base", "//")):
+            raise LogFormatError(f"{path}: not a Vector ASC log (line 1: {first[:60]!r})")
+        if suffix == ".csv" and first and not first.startswith("timestamp,arbitration_id"):
+            raise LogFormatError(f"{path}: not a python-can CSV log (line 1: {first[:60]!r})")
+    try:
+        reader = can.LogReader(path)
+    except Exception as exc:  # each python-can reader fails in its own way (struct.error, BLFParseError ...)
+        raise LogFormatError(f"{path}: unreadable {suffix} log: {_reason(exc)}") from None
+    return _guarded(path, reader)
+
+
+def _guarded(path: Path, reader: Iterator[can.Message]) -> Iterator[can.Message]:
+    count = 0
+    try:
+        for message in reader:
+            count += 1
+            yield message
+    except Exception as exc:  # a parser error anywhere means the file is corrupt or truncated
+        raise LogFormatError(f"{path}: corrupt or truncated after {count} frames: {_reason(exc)}") from None
+    finally:
+        stop = getattr(reader, "stop", None)
+        if stop is not None:
+            stop()
+
+
+def _read_plain_candump(path: Path) -> Iterator[can.Message]:
+    with path.open(encoding="ascii", errors="replace") as file:
+        for number, line in enumerate(file, start=1):
+            if not line.strip():
+                continue
+            match = _CANDUMP_PLAIN.match(line)
+            if match is None:
+                raise LogFormatError(f"{path}: line {number} is not candump output: {line.strip()[:60]!r}")
+            remote = match["data"] == "remote request"
+            data = b"" if remote else bytes.fromhex(match["data"])
+            dlc = int(match["dlc"])
+            if not remote and len(data) != dlc:
+                raise LogFormatError(f"{path}: line {number}: [{dlc}] but {len(data)} data bytes (truncated?)")
+            yield can.Message(
+                timestamp=float(match["ts"]) if match["ts"] else 0.0,
+                arbitration_id=int(match["id"], 16),
+                is_extended_id=len(match["id"]) > 3,
+                is_remote_frame=remote,
+                dlc=dlc,
+                data=data,
+                channel=match["channel"],
+            )
+
+
+def _first_line(path: Path) -> str:
+    try:
+        with path.open("rb") as file:
+            for raw in file:
+                line = raw.decode("ascii", errors="replace").strip()
+                if line:
+                    return line
+    except OSError as exc:
+        raise LogFormatError(f"{path}: cannot read: {exc.strerror}") from None
+    return ""
+
+
+def _reason(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return f"{type(exc).__name__}: {text[0]}" if text else type(exc).__name__

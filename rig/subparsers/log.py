@@ -1,0 +1,135 @@
+"""``rig log``: record every frame on the bus to a log file, with a sidecar JSON."""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import can
+
+import rig
+from rig.bus import add_bus_arguments, describe_bus, open_bus, supervise
+from rig.errors import BusError, ConfigError, LogFormatError
+from rig.logio import WRITE_SUFFIXES, Recorder, write_sidecar
+from rig.logio.e2e import E2EGapCounter
+
+
+def add_subparser(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "log",
+        help="record every frame on the bus (.log candump, .asc, .blf, .csv, .mf4)",
+        description="Record every frame on the bus with its timestamp until SIGTERM/SIGINT, then flush, "
+        "write the sidecar <FILE>.json and report frames recorded and E2E counter gaps. The file is "
+        "flushed at least every second, so after a SIGKILL it is readable up to the last flush.",
+    )
+    parser.add_argument("-o", "--output", required=True, type=Path, metavar="FILE",
+                        help=f"log file; the format follows the suffix ({' '.join(WRITE_SUFFIXES)})")
+    parser.add_argument("--file-size", type=int, default=0, metavar="BYTES",
+                        help="rotate to a new file when this size is reached (.log .asc .blf .csv)")
+    parser.add_argument("--meta", metavar="JSON_FILE_OR_STRING",
+                        help="experiment, profile and plant metadata (a JSON object) for the sidecar")
+    parser.add_argument("--dbc", type=Path, default=rig.DBC_PATH,
+                        help="CAN matrix whose hash goes into the sidecar and decodes E2E counters")
+    parser.add_argument("--ready-file", type=Path,
+                        help="also write this file once the bus is open (for scripts waiting on the logger)")
+    parser.add_argument("--flush-interval", type=float, default=0.5, metavar="S",
+                        help="flush the file at least this often (default 0.5 s, at most 1 s)")
+    add_bus_arguments(parser)
+    parser.set_defaults(func=run)
+
+
+def load_meta(text: str | None) -> dict[str, Any]:
+    """``--meta``: a JSON file or a JSON object given inline."""
+    if not text:
+        return {}
+    candidate = Path(text)
+    source = "--meta"
+    if not text.lstrip().startswith("{") and candidate.is_file():
+        source = str(candidate)
+        try:
+            text = candidate.read_text()
+        except OSError as exc:
+            raise ConfigError(f"{candidate}: cannot read: {exc.strerror}") from None
+    try:
+        meta = json.loads(text)
+    except ValueError as exc:
+        raise ConfigError(f"{source}: not valid JSON ({exc}) and not a readable file") from None
+    if not isinstance(meta, dict):
+        raise ConfigError(f"{source}: must be a JSON object")
+    return meta
+
+
+def _dbc_info(path: Path) -> dict[str, Any] | None:
+    try:
+        data = path.read_bytes()
+    except OSError:
+        return None
+    return {"path": str(path), "sha256": hashlib.sha256(data).hexdigest()}
+
+
+def run(args: argparse.Namespace) -> int:
+    if not 0 < args.flush_interval <= 1.0:
+        raise ConfigError("--flush-interval must be in (0, 1] seconds")
+    if args.file_size < 0:
+        raise ConfigError("--file-size must be >= 0")
+    meta = load_meta(args.meta)
+    output: Path = args.output
+    if not output.parent.is_dir():
+        raise LogFormatError(f"{output}: directory {output.parent} does not exist")
+    gaps = E2EGapCounter.for_dbc(args.dbc)
+    recorder = Recorder(output, file_size=args.file_size, flush_interval=args.flush_interval,
+                        frame_hook=gaps.observe if gaps is not None else None)
+    stop = threading.Event()
+    for signum in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(signum, lambda *_: stop.set())
+    bus_description = "?"
+    started = time.time()
+
+    def session(bus: can.BusABC) -> None:
+        nonlocal bus_description
+        bus_description = describe_bus(bus)
+        print(f"rig log: ready: recording {bus_description} to {output}", file=sys.stderr, flush=True)
+        if args.ready_file is not None:
+            args.ready_file.write_text(f"{bus_description}\n")
+        recorder.record(bus, stop)
+
+    failure: Exception | None = None
+    try:
+        supervise(lambda: open_bus(args), session, reconnect=False, stop=stop)
+    except (BusError, LogFormatError) as exc:
+        failure = exc
+    if not isinstance(failure, LogFormatError):
+        try:
+            recorder.close()
+        except LogFormatError as exc:
+            failure = exc
+    sidecar = {
+        **meta,
+        "log": str(output),
+        "files": recorder.files,
+        "format": output.suffix.lower(),
+        "bus": bus_description,
+        "dbc": _dbc_info(args.dbc),
+        "rig_version": rig.__version__,
+        "started": started,
+        "stopped": time.time(),
+        "frames_recorded": recorder.frames,
+        "e2e": gaps.summary() if gaps is not None else {"checked": False},
+        "error": str(failure) if failure else None,
+    }
+    try:
+        write_sidecar(output, sidecar)
+    except OSError as exc:
+        print(f"rig log: cannot write the sidecar of {output}: {exc.strerror}", file=sys.stderr)
+    gap_text = f", {gaps.total_gaps} E2E counter gaps" if gaps is not None else ", E2E counters not checked"
+    print(f"rig log: {recorder.frames} frames recorded to {output}{gap_text}", flush=True)
+    if failure is not None:
+        raise failure
+    return 0
