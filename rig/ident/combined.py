@@ -1,0 +1,122 @@
+"""The modular model of the paper's Fig. 6: the APC prediction limited by the MPC prediction.
+
+The MPC model maps PCSV duty to the effective pressure at SOL 100 % (the saturation
+level the supply sets); the APC model maps SOL duty to the effective pressure at
+PCSV 10 % (maximum supply). Combined: ``P_eff = min(APC(sol), MPC(pcsv))``.
+
+The saturation level is not measured while the clutch is below it, so the MPC part
+always runs free (from its steady state at the first PCSV duty). In one-step mode
+the APC part is fed the measured pressure; in free run it is fed the combined
+output, which is what the clutch actually saw.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from rig.errors import ConfigError
+from rig.ident.delays import DelayModel, as_inputs
+
+#: Input columns of a combined model.
+INPUTS = ("pcsv_duty", "sol_duty")
+WARMUP_STEPS = 300
+
+
+class CombinedPredictor:
+    """Single-step inference for the combined model; inputs are ``(pcsv_duty, sol_duty)``."""
+
+    def __init__(self, model: CombinedModel) -> None:
+        self._mpc = model.mpc.predictor()
+        self._apc = model.apc.predictor()
+        self._mpc_model = model.mpc
+        self._level = 0.0
+        self._sim: float | None = None
+        self._count = 0
+        self.n0 = model.n0
+
+    @property
+    def ready(self) -> bool:
+        return self._count >= self.n0
+
+    def reset(self) -> None:
+        self._mpc.reset()
+        self._apc.reset()
+        self._sim = None
+        self._count = 0
+
+    def _warm_up(self, pcsv: float) -> None:
+        """Start the MPC delay line at its steady state for ``pcsv``."""
+        level = self._mpc_model.norm.y_mean
+        for _ in range(WARMUP_STEPS):
+            self._mpc.push((pcsv,), level)
+            level = self._mpc.simulate_next()
+        self._level = level
+
+    def push(self, u_k, y_k: float) -> None:
+        pcsv, sol = float(u_k[0]), float(u_k[1])
+        if self._count == 0:
+            self._warm_up(pcsv)
+        self._mpc.push((pcsv,), self._level)
+        self._level = self._mpc.simulate_next()
+        self._apc.push((sol,), y_k, self._sim)
+        self._sim = None
+        self._count += 1
+
+    def predict_next(self) -> float:
+        """One-step-ahead: APC from measured pressures, limited by the MPC level."""
+        return min(self._apc.predict_next(), self._level)
+
+    def simulate_next(self) -> float:
+        """Free run: APC from the combined model's own past outputs, limited by the MPC level."""
+        y = min(self._apc.simulate_next(), self._level)
+        self._sim = y
+        return y
+
+
+class CombinedModel:
+    """MPC and APC models run together on inputs ``(pcsv_duty, sol_duty)``."""
+
+    kind = "combined"
+
+    def __init__(self, mpc: DelayModel, apc: DelayModel, meta: dict | None = None) -> None:
+        for name, part in (("MPC", mpc), ("APC", apc)):
+            if part.structure.n_u != 1:
+                raise ConfigError(f"combined model: the {name} part must have one input, has {part.structure.n_u}")
+        if abs(mpc.dt - apc.dt) > 1e-12:
+            raise ConfigError(f"combined model: MPC and APC sample times differ ({mpc.dt} s vs {apc.dt} s)")
+        self.mpc, self.apc = mpc, apc
+        self.meta = dict(meta or {})
+
+    @property
+    def dt(self) -> float:
+        return self.mpc.dt
+
+    @property
+    def n0(self) -> int:
+        return max(self.mpc.n0, self.apc.n0)
+
+    def predictor(self) -> CombinedPredictor:
+        return CombinedPredictor(self)
+
+    def _run(self, u: np.ndarray, y: np.ndarray, free_run: bool) -> np.ndarray:
+        u = as_inputs(u, 2)
+        y = np.asarray(y, dtype=float).reshape(-1)
+        n0 = self.n0
+        if len(y) < (n0 if free_run else len(u)):
+            raise ConfigError(f"combined model: need {'%d initial' % n0 if free_run else len(u)} outputs, got {len(y)}")
+        p = self.predictor()
+        out = np.empty(len(u))
+        out[:n0] = y[:n0]
+        for k in range(len(u) - 1):
+            p.push(u[k], out[k] if free_run else y[k])
+            if k + 1 >= n0:
+                out[k + 1] = p.simulate_next() if free_run else p.predict_next()
+        return out
+
+    def predict(self, u: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """One-step-ahead prediction of P_eff; ``u`` columns are PCSV and SOL duty."""
+        return self._run(u, y, free_run=False)
+
+    def simulate(self, u: np.ndarray, y_init: np.ndarray) -> np.ndarray:
+        """Free-run simulation of P_eff from the first ``n0`` values of ``y_init``."""
+        return self._run(u, y_init, free_run=True)

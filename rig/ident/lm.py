@@ -1,0 +1,270 @@
+"""Levenberg-Marquardt in torch (float64) and the NARX residuals with analytic Jacobians.
+
+Two problems are provided:
+
+* :class:`OneStepProblem`: series-parallel (one-step-ahead) residuals, as the paper trained.
+* :class:`SimulationProblem`: parallel (free-run) residuals on windows of the record, each
+  started from measured outputs; the Jacobian is propagated through the recurrence by
+  forward sensitivities, exactly (no truncation).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Callable, Protocol
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from rig.ident.delays import DelayStructure, input_taps, output_lags
+from rig.ident.narx import split_theta
+
+DTYPE = torch.float64
+
+
+class Problem(Protocol):
+    n_params: int
+
+    def residuals(self, theta: torch.Tensor, jac: bool = True) -> tuple[torch.Tensor, torch.Tensor | None]:
+        ...
+
+
+def _forward(theta: torch.Tensor, hidden: int, x: torch.Tensor):
+    W1, b1, w2, b2 = split_theta(theta, hidden, x.shape[-1])
+    s = torch.sigmoid(x @ W1.T + b1)
+    return s, s @ w2 + b2, W1, w2
+
+
+def _direct_jacobian(x: torch.Tensor, s: torch.Tensor, w2: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """d yhat / d theta holding the regressor fixed, and ``ds = w2 * sigmoid'``."""
+    ds = s * (1.0 - s) * w2
+    dW1 = (ds[:, :, None] * x[:, None, :]).reshape(x.shape[0], -1)
+    ones = torch.ones(x.shape[0], 1, dtype=x.dtype)
+    return torch.cat([dW1, ds, s, ones], dim=1), ds
+
+
+class OneStepProblem:
+    """One-step-ahead residuals ``yhat[k] - y[k]`` on normalised regressors."""
+
+    def __init__(self, x: np.ndarray, target: np.ndarray, hidden: int) -> None:
+        self.x = torch.as_tensor(x, dtype=DTYPE)
+        self.t = torch.as_tensor(target, dtype=DTYPE)
+        self.hidden = hidden
+        self.n_params = hidden * self.x.shape[1] + 2 * hidden + 1
+
+    def residuals(self, theta: torch.Tensor, jac: bool = True):
+        s, yhat, _, w2 = _forward(theta, self.hidden, self.x)
+        r = yhat - self.t
+        if not jac:
+            return r, None
+        J, _ = _direct_jacobian(self.x, s, w2)
+        return r, J
+
+
+def windows(n: int, n0: int, horizon: int, stride: int | None = None) -> np.ndarray:
+    """Start indices of simulation windows of ``horizon`` samples covering ``n0 .. n``."""
+    horizon = min(horizon, n - n0)
+    stride = stride or max(1, horizon // 2)
+    starts = list(range(n0, n - horizon + 1, stride))
+    if starts[-1] != n - horizon:
+        starts.append(n - horizon)
+    return np.asarray(starts)
+
+
+class SimulationProblem:
+    """Free-run residuals on windows; each window starts from measured outputs.
+
+    ``limits`` (normalised) clip the simulated output inside the recurrence, which
+    lets a model reproduce hard saturations such as an overflowing tank or a sensor limit.
+    """
+
+    def __init__(
+        self,
+        z: np.ndarray,
+        y_n: np.ndarray,
+        structure: DelayStructure,
+        hidden: int,
+        horizon: int,
+        stride: int | None = None,
+        limits: tuple[float, float] | None = None,
+    ) -> None:
+        s = structure
+        self.structure, self.hidden = s, hidden
+        xu = input_taps(z, s)  # row i is for sample k = n0 + i
+        yl = output_lags(y_n, s)
+        starts = windows(len(y_n), s.n0, horizon, stride)
+        self.horizon = h = min(horizon, len(y_n) - s.n0)
+        idx = (starts - s.n0)[:, None] + np.arange(h)[None, :]
+        self.xu = torch.as_tensor(xu[idx].transpose(1, 0, 2).copy(), dtype=DTYPE)  # (L, B, nu*taps)
+        self.y0 = torch.as_tensor(yl[starts - s.n0], dtype=DTYPE)  # (B, na), newest first
+        self.t = torch.as_tensor(y_n[starts[:, None] + np.arange(h)[None, :]].T.copy(), dtype=DTYPE)  # (L, B)
+        self.limits = limits
+        self.n_params = hidden * s.d + 2 * hidden + 1
+
+    @property
+    def n_windows(self) -> int:
+        return self.y0.shape[0]
+
+    def residuals(self, theta: torch.Tensor, jac: bool = True):
+        s, H = self.structure, self.hidden
+        na, P = s.na, self.n_params
+        W1, b1, w2, b2 = split_theta(theta, H, s.d)
+        W1y, W1u = W1[:, :na], W1[:, na:]
+        W1yT = W1y.T.contiguous()
+        L, B = self.t.shape
+        # Simulated outputs in reversed time: row na + L - 1 - k holds y[k], so the lags
+        # y[k-1] .. y[k-na] of step k are the contiguous rows L - k .. L - k + na - 1.
+        yb = torch.empty(L + na, B, dtype=DTYPE)
+        yb[L:] = self.y0.T
+        a_u = torch.addmm(b1, self.xu.reshape(L * B, -1), W1u.T).reshape(L, B, H)
+        sg_all = torch.empty(L, B, H, dtype=DTYPE)
+        b2v = b2.expand(B)
+        clip = self.limits is not None
+        lo, hi = self.limits if clip else (0.0, 0.0)
+        for k in range(L):
+            c = L - k
+            torch.sigmoid(torch.addmm(a_u[k], yb[c : c + na].T, W1yT), out=sg_all[k])
+            torch.addmv(b2v, sg_all[k], w2, out=yb[c - 1])
+            if clip:
+                yb[c - 1].clamp_(lo, hi)
+        out = yb[:L].flip(0)  # (L, B)
+        r = (out - self.t).reshape(-1)
+        if not jac:
+            return r, None
+        # Direct derivatives, holding the (simulated) regressor fixed, for all steps at once.
+        ylags = yb.unfold(0, na, 1)[1 : L + 1].flip(0)  # (L, B, na), newest lag first
+        x = torch.cat([ylags, self.xu], dim=2)
+        ds = sg_all * (1.0 - sg_all) * w2
+        ones = torch.ones(L, B, 1, dtype=DTYPE)
+        direct = torch.cat([(ds[..., :, None] * x[..., None, :]).reshape(L, B, -1), ds, sg_all, ones], dim=2)
+        coupling = ds @ W1y  # (L, B, na): d y[k] / d y[k-i]
+        if clip:
+            inside = ((out > lo) & (out < hi)).to(DTYPE)[..., None]
+            direct = direct * inside
+            coupling = coupling * inside
+        # Forward sensitivities S[k] = direct[k] + sum_i coupling[k, i] S[k-i] form a banded
+        # unit lower-triangular system M S = direct per window, solved in one call.
+        M = torch.eye(L, dtype=DTYPE).repeat(B, 1, 1)
+        for i in range(1, min(na, L - 1) + 1):
+            torch.diagonal(M, offset=-i, dim1=1, dim2=2).copy_(-coupling[i:, :, i - 1].T)
+        S = torch.linalg.solve_triangular(M, direct.transpose(0, 1), upper=False, unitriangular=True)
+        J = S.transpose(0, 1).reshape(-1, P)
+        return r, J
+
+
+class Regularised:
+    """Adds weight decay ``l2 * |theta|^2`` (relative to the mean squared residual) to a problem."""
+
+    def __init__(self, problem: Problem, l2: float) -> None:
+        self.problem, self.l2 = problem, l2
+        self.n_params = problem.n_params
+
+    def residuals(self, theta: torch.Tensor, jac: bool = True):
+        r, J = self.problem.residuals(theta, jac)
+        scale = math.sqrt(self.l2 * r.numel())
+        r = torch.cat([r, scale * theta])
+        if J is not None:
+            J = torch.cat([J, scale * torch.eye(theta.numel(), dtype=DTYPE)])
+        return r, J
+
+
+@dataclass
+class LMResult:
+    theta: torch.Tensor
+    cost: float  # 0.5 * mean squared residual at theta
+    val: float  # validation criterion at theta (nan without validation)
+    n_iter: int
+    reason: str
+    history: list[tuple[float, float]] = field(default_factory=list)
+
+
+def levenberg_marquardt(
+    problem: Problem,
+    theta0: torch.Tensor,
+    *,
+    max_iter: int = 200,
+    tol_grad: float = 1e-9,
+    tol_step: float = 1e-9,
+    tol_cost: float = 1e-12,
+    tau: float = 1e-3,
+    validate: Callable[[torch.Tensor], float] | None = None,
+    patience: int = 10,
+    progress: bool = False,
+    desc: str = "LM",
+) -> LMResult:
+    """Minimise ``0.5 * mean(r^2)`` with Nielsen's damping update.
+
+    Stops on the gradient infinity-norm, the relative step, a stalled cost, or
+    ``patience`` accepted steps without a better validation value (the best
+    validated parameters are returned).
+    """
+    theta = theta0.clone().to(DTYPE)
+    r, J = problem.residuals(theta)
+    m = r.numel()
+    cost = 0.5 * float(r @ r) / m
+    A, g = (J.T @ J) / m, (J.T @ r) / m
+    mu = tau * float(A.diagonal().max())
+    nu = 2.0
+    best_theta, best_val = theta.clone(), (validate(theta) if validate else math.nan)
+    since_best, history, reason = 0, [(cost, best_val)], "max_iter"
+    eye = torch.eye(theta.numel(), dtype=DTYPE)
+    bar = tqdm(total=max_iter, desc=desc, disable=not progress, leave=False, dynamic_ncols=True)
+    it = 0
+    try:
+        for it in range(1, max_iter + 1):
+            bar.update(1)
+            if float(g.abs().max()) <= tol_grad:
+                reason = "gradient"
+                break
+            try:
+                chol = torch.linalg.cholesky(A + mu * eye)
+                step = -torch.cholesky_solve(g[:, None], chol).squeeze(1)
+            except RuntimeError:
+                mu *= nu
+                nu *= 2.0
+                continue
+            if float(step.norm()) <= tol_step * (float(theta.norm()) + tol_step):
+                reason = "step"
+                break
+            trial = theta + step
+            r_new, _ = problem.residuals(trial, jac=False)
+            cost_new = 0.5 * float(r_new @ r_new) / m
+            predicted = 0.5 * float(step @ (mu * step - g))
+            rho = (cost - cost_new) / predicted if predicted > 0 else -1.0
+            if not math.isfinite(cost_new) or rho <= 0:
+                mu *= nu
+                nu *= 2.0
+                if mu > 1e16:
+                    reason = "damping"
+                    break
+                continue
+            improvement = cost - cost_new
+            theta = trial
+            r, J = problem.residuals(theta)
+            cost = 0.5 * float(r @ r) / m
+            A, g = (J.T @ J) / m, (J.T @ r) / m
+            mu *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+            nu = 2.0
+            val = validate(theta) if validate else math.nan
+            history.append((cost, val))
+            bar.set_postfix(cost=f"{cost:.3g}", val=f"{val:.3g}", mu=f"{mu:.1e}")
+            if validate:
+                if val < best_val:
+                    best_theta, best_val, since_best = theta.clone(), val, 0
+                else:
+                    since_best += 1
+                    if since_best >= patience:
+                        reason = "validation"
+                        break
+            else:
+                best_theta = theta
+            if improvement <= tol_cost * max(cost, 1e-30):
+                reason = "cost"
+                break
+    finally:
+        bar.close()
+    final = best_theta if validate else theta
+    r, _ = problem.residuals(final, jac=False)
+    return LMResult(final, 0.5 * float(r @ r) / m, best_val, it, reason, history)

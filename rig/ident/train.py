@@ -1,0 +1,185 @@
+"""Training of NARX models: restarts, hidden-size selection, one-step and simulation-error LM."""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import math
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import torch
+
+from rig.errors import ConfigError
+from rig.ident.delays import DelayStructure, Normalisation, check_pair, regressors
+from rig.ident.lm import DTYPE, OneStepProblem, Regularised, SimulationProblem, levenberg_marquardt
+from rig.ident.narx import NarxModel, n_params
+
+log = logging.getLogger(__name__)
+
+MODES = ("one_step", "simulation")
+
+
+@dataclass
+class TrainConfig:
+    """How to train a NARX model; the defaults follow the paper where it says anything."""
+
+    na: int = 10
+    nb: int = 9
+    nk: int = 1
+    hidden: tuple[int, ...] = (4, 8)
+    restarts: int = 3
+    mode: str = "one_step"
+    max_iter: int = 150
+    sim_max_iter: int = 60
+    horizons: tuple[int, ...] = (100,)
+    patience: int = 8
+    l2: float = 0.0
+    val_fraction: float = 0.2
+    output_limits: tuple[float, float] | None = None
+    seed: int = 0
+    progress: bool = True
+    extra: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ConfigError(f"training mode must be one of {', '.join(MODES)}, got {self.mode!r}")
+        if not self.hidden or min(self.hidden) < 1:
+            raise ConfigError(f"hidden sizes must be positive integers, got {self.hidden}")
+        if self.restarts < 1:
+            raise ConfigError(f"restarts must be >= 1, got {self.restarts}")
+        if not 0.0 <= self.val_fraction < 0.9:
+            raise ConfigError(f"val_fraction must be in [0, 0.9), got {self.val_fraction}")
+
+
+def data_hash(*arrays: np.ndarray) -> str:
+    """sha256 over the float64 bytes of the training arrays."""
+    h = hashlib.sha256()
+    for a in arrays:
+        h.update(np.ascontiguousarray(a, dtype=np.float64).tobytes())
+    return h.hexdigest()
+
+
+def _init_theta(rng: np.random.Generator, hidden: int, d: int) -> torch.Tensor:
+    W1 = rng.normal(0.0, 1.0 / math.sqrt(d), (hidden, d))
+    b1 = rng.normal(0.0, 0.5, hidden)
+    w2 = rng.normal(0.0, 1.0 / math.sqrt(hidden), hidden)
+    return torch.as_tensor(np.concatenate([W1.reshape(-1), b1, w2, [0.0]]), dtype=DTYPE)
+
+
+def _split(u: np.ndarray, y: np.ndarray, fraction: float, n0: int):
+    n = len(y)
+    n_val = int(round(n * fraction))
+    if n_val == 0:
+        return (u, y), None
+    if n - n_val <= 3 * n0 or n_val <= 3 * n0:
+        raise ConfigError(f"{n} samples are too few to hold out {fraction:.0%} for validation")
+    return (u[: n - n_val], y[: n - n_val]), (u[n - n_val :], y[n - n_val :])
+
+
+def train_narx(
+    u: np.ndarray,
+    y: np.ndarray,
+    config: TrainConfig | None = None,
+    *,
+    u_val: np.ndarray | None = None,
+    y_val: np.ndarray | None = None,
+    dt: float = 0.01,
+) -> NarxModel:
+    """Train a NARX model on ``u`` (N, n_u) -> ``y`` (N,).
+
+    Validation data select the hidden size and restart and stop LM early; without
+    it the last ``val_fraction`` of the record is held out (0 selects on training
+    error). In ``simulation`` mode every candidate is first trained one-step-ahead,
+    then refined by LM on free-run windows of increasing ``horizons``.
+    """
+    cfg = config or TrainConfig()
+    u2 = np.asarray(u, dtype=float)
+    u2 = u2[:, None] if u2.ndim == 1 else u2
+    structure = DelayStructure(cfg.na, cfg.nb, cfg.nk, u2.shape[1])
+    u2, y = check_pair(u2, y, structure)
+    if u_val is not None and y_val is not None:
+        train, val = (u2, y), check_pair(u_val, y_val, structure)
+    else:
+        train, val = _split(u2, y, cfg.val_fraction, structure.n0)
+    norm = Normalisation.fit(*train)
+    limits_n = None
+    if cfg.output_limits is not None:
+        lo, hi = cfg.output_limits
+        limits_n = (float(norm.y(lo)), float(norm.y(hi)))
+
+    def prepare(pair):
+        z, yn = norm.u(pair[0]), norm.y(pair[1])
+        return z, yn, regressors(z, yn, structure), yn[structure.n0 :]
+
+    z_t, yn_t, x_t, tgt_t = prepare(train)
+    prepared_val = prepare(val) if val is not None else None
+
+    def one_step_val(hidden):
+        if prepared_val is None:
+            return None
+        p = OneStepProblem(prepared_val[2], prepared_val[3], hidden)
+        return lambda th: float(p.residuals(th, jac=False)[0].square().mean().sqrt())
+
+    def sim_val(hidden):
+        if prepared_val is None:
+            return None
+        zv, ynv = prepared_val[0], prepared_val[1]
+        p = SimulationProblem(zv, ynv, structure, hidden, len(ynv), limits=limits_n)
+        return lambda th: float(p.residuals(th, jac=False)[0].square().mean().sqrt())
+
+    rng = np.random.default_rng(cfg.seed)
+    best = None  # (criterion, hidden, theta, info)
+    candidates = []
+    for hidden in cfg.hidden:
+        one_problem = OneStepProblem(x_t, tgt_t, hidden)
+        sim_problems = [SimulationProblem(z_t, yn_t, structure, hidden, h, limits=limits_n) for h in cfg.horizons]
+        v_one, v_sim = one_step_val(hidden), sim_val(hidden)
+        full_sim = SimulationProblem(z_t, yn_t, structure, hidden, len(yn_t), limits=limits_n)
+        for restart in range(cfg.restarts):
+            theta0 = _init_theta(rng, hidden, structure.d)
+            res = levenberg_marquardt(
+                _regularise(one_problem, cfg.l2), theta0, max_iter=cfg.max_iter, validate=v_one, patience=cfg.patience,
+                progress=cfg.progress, desc=f"LM one-step H={hidden} #{restart + 1}",
+            )
+            theta, info = res.theta, {"one_step": _lm_info(res)}
+            if cfg.mode == "simulation":
+                for h, problem in zip(cfg.horizons, sim_problems):
+                    res = levenberg_marquardt(
+                        _regularise(problem, cfg.l2), theta, max_iter=cfg.sim_max_iter, validate=v_sim, patience=cfg.patience,
+                        progress=cfg.progress, desc=f"LM free-run L={problem.horizon} H={hidden} #{restart + 1}",
+                    )
+                    theta = res.theta
+                    info[f"simulation_{h}"] = _lm_info(res)
+                crit_fn = v_sim or (lambda th: float(full_sim.residuals(th, jac=False)[0].square().mean().sqrt()))
+            else:
+                crit_fn = v_one or (lambda th: float(one_problem.residuals(th, jac=False)[0].square().mean().sqrt()))
+            crit = crit_fn(theta)
+            if not math.isfinite(crit):
+                crit = math.inf
+            candidates.append({"hidden": hidden, "restart": restart, "criterion": crit * norm.y_std})
+            log.debug("H=%d restart %d: criterion %.4g", hidden, restart, crit * norm.y_std)
+            if best is None or crit < best[0]:
+                best = (crit, hidden, theta, info)
+    crit, hidden, theta, info = best
+    meta = {
+        "mode": cfg.mode,
+        "selection": "validation" if val is not None else "training",
+        "criterion_rmse": crit * norm.y_std,
+        "candidates": candidates,
+        "lm": info,
+        "train_sha256": data_hash(u2, y),
+        "n_train": int(len(y)),
+        "config": {k: v for k, v in asdict(cfg).items() if k not in ("progress", "extra")},
+        "n_params": n_params(hidden, structure.d),
+    }
+    return NarxModel.from_theta(theta.numpy(), hidden, structure, norm, dt, cfg.output_limits, meta)
+
+
+def _regularise(problem, l2: float):
+    return Regularised(problem, l2) if l2 > 0 else problem
+
+
+def _lm_info(res) -> dict:
+    return {"iterations": res.n_iter, "stop": res.reason, "cost": res.cost,
+            "val_rmse_normalised": None if math.isnan(res.val) else res.val}
