@@ -1,0 +1,203 @@
+"""Identification engine on arrays: Jacobians, LM, NARX, baselines, metrics, filtering, predictor."""
+
+import numpy as np
+import pytest
+import torch
+
+from rig.errors import ConfigError
+from rig.ident import (
+    DelayStructure,
+    TrainConfig,
+    error_metrics,
+    fit_arx,
+    fit_hammerstein,
+    lowpass,
+    rms_reduction,
+    train_narx,
+)
+from rig.ident.delays import regressors
+from rig.ident.lm import OneStepProblem, Regularised, SimulationProblem, levenberg_marquardt
+from rig.ident.narx import split_theta
+
+
+def _nonlinear_system(u: np.ndarray) -> np.ndarray:
+    y = np.zeros(len(u))
+    for k in range(2, len(u)):
+        y[k] = 0.6 * y[k - 1] - 0.1 * y[k - 2] + np.tanh(2.0 * u[k - 1]) + 0.3 * u[k - 2] ** 2
+    return y
+
+
+@pytest.fixture(scope="module")
+def data():
+    rng = np.random.default_rng(1)
+    u, uv = rng.uniform(-1, 1, 1500), rng.uniform(-1, 1, 600)
+    y = _nonlinear_system(u) + 0.01 * rng.normal(size=len(u))
+    return u, y, uv, _nonlinear_system(uv)
+
+
+def _reference_rollout(problem: SimulationProblem, theta: torch.Tensor, limits):
+    """Plain autograd-friendly free run, to check the analytic sensitivities against."""
+    s = problem.structure
+    W1, b1, w2, b2 = split_theta(theta, problem.hidden, s.d)
+    yh, outs = problem.y0, []
+    for k in range(problem.t.shape[0]):
+        yk = torch.sigmoid(torch.cat([yh, problem.xu[k]], 1) @ W1.T + b1) @ w2 + b2
+        if limits is not None:
+            yk = yk.clamp(*limits)
+        outs.append(yk)
+        yh = torch.cat([yk[:, None], yh[:, :-1]], 1)
+    return (torch.stack(outs) - problem.t).reshape(-1)
+
+
+@pytest.mark.parametrize("limits", [None, (-0.3, 0.4)])
+def test_simulation_jacobian_matches_autograd(limits):
+    rng = np.random.default_rng(0)
+    s = DelayStructure(3, 2, 1, 2)
+    z, y = rng.normal(size=(120, 2)), rng.normal(size=120)
+    problem = SimulationProblem(z, y, s, hidden=4, horizon=30, limits=limits)
+    theta = torch.tensor(rng.normal(size=problem.n_params) * 0.7)
+    r, J = problem.residuals(theta)
+    reference = _reference_rollout(problem, theta, limits)
+    J_ref = torch.func.jacrev(lambda t: _reference_rollout(problem, t, limits))(theta)
+    assert problem.n_windows > 1
+    assert torch.allclose(r, reference, atol=1e-12)
+    assert torch.allclose(J, J_ref, atol=1e-10)
+
+
+def test_one_step_jacobian_matches_autograd():
+    rng = np.random.default_rng(2)
+    s = DelayStructure(2, 3, 1, 1)
+    z, y = rng.normal(size=(80, 1)), rng.normal(size=80)
+    problem = Regularised(OneStepProblem(regressors(z, y, s), y[s.n0 :], hidden=3), l2=1e-3)
+    theta = torch.tensor(rng.normal(size=problem.n_params))
+    _, J = problem.residuals(theta)
+    J_ref = torch.func.jacrev(lambda t: problem.residuals(t, jac=False)[0])(theta)
+    assert torch.allclose(J, J_ref, atol=1e-12)
+
+
+def test_lm_recovers_a_teacher_network():
+    rng = np.random.default_rng(3)
+    s = DelayStructure(2, 1, 1, 1)
+    z, y = rng.normal(size=(400, 1)), rng.normal(size=400)
+    x = regressors(z, y, s)
+    teacher = torch.tensor(rng.normal(size=3 * s.d + 2 * 3 + 1))
+    target = OneStepProblem(x, np.zeros(len(x)), 3).residuals(teacher, jac=False)[0].numpy()
+    problem = OneStepProblem(x, target, 3)
+    best = min(
+        (levenberg_marquardt(problem, torch.tensor(rng.normal(size=problem.n_params) * 0.5), max_iter=300)
+         for _ in range(3)),
+        key=lambda res: res.cost,
+    )
+    assert best.cost < 1e-12
+    assert best.reason in ("gradient", "step", "cost")
+
+
+def test_narx_beats_baselines_and_simulation_training_helps(data):
+    u, y, uv, yv = data
+    cfg = dict(na=2, nb=1, hidden=(4,), restarts=2, progress=False, seed=0)
+    one = train_narx(u, y, TrainConfig(mode="one_step", **cfg))
+    sim = train_narx(u, y, TrainConfig(mode="simulation", horizons=(40,), sim_max_iter=30, **cfg))
+    arx, ham = fit_arx(u, y, 2, 1), fit_hammerstein(u, y, 2, 1)
+    e = {name: error_metrics(yv, m.simulate(uv, yv), m.n0)["rmse"]
+         for name, m in (("one", one), ("sim", sim), ("arx", arx), ("ham", ham))}
+    assert e["one"] < 0.5 * e["ham"] < 0.5 * e["arx"]
+    # Simulation training starts from the one-step solutions and keeps the best free run on
+    # the held-out tail, so it can only improve on the one-step model there.
+    held_out = slice(int(0.8 * len(y)), None)
+    one_free_run = error_metrics(y[held_out], one.simulate(u[held_out], y[held_out]), one.n0)["rmse"]
+    assert sim.meta["criterion_rmse"] <= one_free_run + 1e-9
+    assert e["sim"] < 1.5 * e["one"]
+    assert sim.meta["mode"] == "simulation" and len(sim.meta["train_sha256"]) == 64
+    assert one.predict(uv, yv)[: one.n0].tolist() == yv[: one.n0].tolist()
+
+
+def test_arx_recovers_a_linear_system():
+    rng = np.random.default_rng(4)
+    u = rng.normal(size=(500, 2))
+    y = np.zeros(500)
+    for k in range(2, 500):
+        y[k] = 1.2 * y[k - 1] - 0.5 * y[k - 2] + 0.7 * u[k - 1, 0] - 0.2 * u[k - 2, 1] + 0.3
+    m = fit_arx(u, y, na=2, nb=1)
+    assert error_metrics(y, m.simulate(u, y), m.n0)["rmse"] < 1e-9
+    h = fit_hammerstein(u, y, na=2, nb=1)
+    assert error_metrics(y, h.simulate(u, y), h.n0)["rmse"] < 1e-6
+
+
+def test_hammerstein_captures_a_static_nonlinearity():
+    rng = np.random.default_rng(5)
+    u = rng.uniform(-2, 2, 2000)
+    g = np.clip(u, -0.5, 1.0)  # a saturating actuator ahead of linear dynamics
+    y = np.zeros(len(u))
+    for k in range(2, len(u)):
+        y[k] = 1.1 * y[k - 1] - 0.3 * y[k - 2] + g[k - 1] + 0.5 * g[k - 2]
+    arx, ham = fit_arx(u, y, 2, 1), fit_hammerstein(u, y, 2, 1, n_knots=8)
+    e_arx = error_metrics(y, arx.simulate(u, y), 2)["rmse"]
+    e_ham = error_metrics(y, ham.simulate(u, y), 2)["rmse"]
+    assert e_ham < 0.1 * e_arx
+
+
+def test_predictor_matches_batch_paths(data):
+    u, y, uv, yv = data
+    m = train_narx(u, y, TrainConfig(na=3, nb=2, hidden=(3,), restarts=1, max_iter=20, progress=False))
+    one, sim = m.predict(uv, yv), m.simulate(uv, yv)
+    p = m.predictor()
+    got_one, got_sim = [], []
+    for k in range(len(uv) - 1):
+        p.push(uv[k], yv[k])
+        if p.ready:
+            got_one.append(p.predict_next())
+            got_sim.append(p.simulate_next())
+    assert np.allclose(got_one, one[m.n0 :], atol=1e-12)
+    assert np.allclose(got_sim, sim[m.n0 :], atol=1e-12)
+    p.reset()
+    assert not p.ready
+
+
+def test_output_limits_clip_simulation(data):
+    u, y, uv, yv = data
+    m = fit_arx(u, y, 2, 1, output_limits=(-0.5, 0.8))
+    sim = m.simulate(uv, yv)
+    assert sim[m.n0 :].max() <= 0.8 and sim[m.n0 :].min() >= -0.5
+
+
+def test_metrics_by_hand():
+    y = np.array([0.0, 1.0, 2.0, 3.0])
+    yhat = np.array([0.0, 1.0, 2.0, 5.0])
+    m = error_metrics(y, yhat)
+    assert m["rmse"] == pytest.approx(1.0)
+    assert m["max_abs"] == pytest.approx(2.0)
+    assert m["fit_percent"] == pytest.approx(100 * (1 - 2 / np.sqrt(5)))
+    assert error_metrics(y, y)["fit_percent"] == 100.0
+    assert error_metrics(y, yhat, start=1)["rmse"] == pytest.approx(np.sqrt(4 / 3))
+    assert rms_reduction(0.36, 1.0) == pytest.approx(64.0)
+    with pytest.raises(ConfigError):
+        error_metrics(y, yhat[:3])
+
+
+def test_lowpass_is_zero_phase():
+    dt = 0.01
+    t = np.arange(0, 20, dt)
+    slow, fast = np.sin(2 * np.pi * 1.0 * t), np.sin(2 * np.pi * 30.0 * t)
+    out = lowpass(slow + fast, dt)
+    inner = slice(200, -200)
+    assert np.max(np.abs(out[inner] - slow[inner])) < 0.02  # no lag, fast part gone
+    with pytest.raises(ConfigError, match="cut-off"):
+        lowpass(slow, dt=0.1)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [(dict(na=0, nb=1), "na"), (dict(na=2, nb=-1), "nb"), (dict(na=2, nb=1, nk=0), "nk")],
+)
+def test_bad_structure_is_a_clear_error(kwargs, match):
+    with pytest.raises(ConfigError, match=match):
+        DelayStructure(**kwargs)
+
+
+def test_bad_training_input_is_a_clear_error():
+    with pytest.raises(ConfigError, match="mode"):
+        TrainConfig(mode="adam")
+    with pytest.raises(ConfigError, match="too few"):
+        train_narx(np.zeros(5), np.zeros(5), TrainConfig(na=3, nb=3, progress=False))
+    with pytest.raises(ConfigError, match="NaN"):
+        train_narx(np.full(100, np.nan), np.zeros(100), TrainConfig(na=2, nb=1, progress=False))
