@@ -19,7 +19,9 @@ import os
 import signal
 import socket
 import struct
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -199,6 +201,54 @@ async def serve(
         for client in list(hub.clients):
             client.transport.close()
     log.info("loopback hub stopped: %s", json.dumps(hub.stats()))
+
+
+class HubProcess:
+    """A hub in a child process, for tests and benchmarks: ``with HubProcess() as hub: hub.channel``.
+
+    ``stop()`` ends it with SIGTERM, ``kill()`` with SIGKILL; leaving the
+    ``with`` block always reaps it. Its log is kept in ``log_lines()``.
+    """
+
+    def __init__(self, port: int = 0, max_queue_frames: int = DEFAULT_MAX_QUEUE_FRAMES, timeout: float = 15.0) -> None:
+        self._dir = tempfile.TemporaryDirectory(prefix="rig-hub-")
+        ready = Path(self._dir.name) / "ready"
+        self._log = Path(self._dir.name) / "hub.log"
+        with self._log.open("wb") as log_file:
+            self.process = subprocess.Popen(
+                [sys.executable, "-m", "rig.bus.hub", "--port", str(port), "--ready-file", str(ready),
+                 "--max-queue-frames", str(max_queue_frames)],
+                stdin=subprocess.DEVNULL, stdout=log_file, stderr=log_file,
+            )
+        deadline = time.monotonic() + timeout
+        while not ready.exists():
+            if self.process.poll() is not None or time.monotonic() > deadline:
+                self.kill()
+                raise RuntimeError(f"hub did not start: {self.log_text()}")
+            time.sleep(0.01)
+        info = json.loads(ready.read_text())
+        self.host, self.port, self.pid = info["host"], info["port"], info["pid"]
+        self.channel = f"{self.host}:{self.port}"
+
+    def log_text(self) -> str:
+        return self._log.read_text(errors="replace")
+
+    def stop(self) -> int:
+        if self.process.poll() is None:
+            self.process.terminate()
+        return self.process.wait(10)
+
+    def kill(self) -> int:
+        if self.process.poll() is None:
+            self.process.kill()
+        return self.process.wait(10)
+
+    def __enter__(self) -> HubProcess:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.kill()
+        self._dir.cleanup()
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -99,5 +99,9 @@ def describe_bus(bus: can.BusABC) -> str:
     )
     if interface == INTERFACE_NAME:
         return f"loopback hub {bus.channel_info}"
-    channel = getattr(bus, "channel", None) or getattr(bus, "channel_id", None) or bus.channel_info
+    channel = getattr(bus, "channel_id", None)  # virtual
+    if channel is None:
+        channel = getattr(bus, "channel", None)
+    if not isinstance(channel, (str, int)):
+        channel = bus.channel_info
     return f"{interface} {channel}"

@@ -116,7 +116,7 @@ def bus_down() -> str | None:
     description = describe_record(recorded)
     if recorded["interface"] == INTERFACE_NAME:
         pid = recorded.get("pid")
-        if isinstance(pid, int) and _is_hub_process(pid):
+        if isinstance(pid, int) and pid > 1 and _is_hub_process(pid):
             _terminate(pid)
     elif recorded["interface"] == "socketcan" and recorded.get("created"):
         socketcan.delete_vcan(str(recorded["channel"]))
@@ -168,6 +168,8 @@ def _read_exactly(sock: socket.socket, size: int) -> bytes:
 
 
 def _pid_alive(pid: int) -> bool:
+    if pid <= 1:  # 0 and -1 would address process groups
+        return False
     try:
         if os.waitpid(pid, os.WNOHANG) != (0, 0):
             return False  # our own child, now reaped
@@ -191,6 +193,8 @@ def _is_hub_process(pid: int) -> bool:
 
 
 def _terminate(pid: int, timeout: float = 5.0) -> None:
+    if pid <= 1:
+        raise ValueError(f"refusing to signal pid {pid}")
     try:
         os.kill(pid, signal.SIGTERM)
     except ProcessLookupError:
