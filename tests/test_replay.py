@@ -117,3 +117,77 @@ def test_send_failure_is_a_bus_error(virtual_pair):
     tx.shutdown()
     with pytest.raises(BusError, match="send failed after 0 replayed frames"):
         Replayer(tx).play(schedule([frames([0.0])]))
+
+
+# -- the command line, in-process over the virtual bus -------------------------------------
+
+
+def write_candump(path, messages):
+    with can.Logger(str(path)) as writer:
+        for msg in messages:
+            writer(msg)
+    return path
+
+
+def rig_replay(*argv):
+    from rig.cli import main
+
+    return main(["replay", *map(str, argv)])
+
+
+@pytest.fixture
+def listener():
+    channel = f"replay-cli-{id(object())}"
+    bus = can.Bus(interface="virtual", channel=channel)
+    try:
+        yield channel, bus
+    finally:
+        bus.shutdown()
+
+
+@pytest.mark.parametrize("suffix", [".log", ".asc", ".blf", ".csv"])
+def test_cli_replays_every_format_rig_log_writes(tmp_path, listener, suffix):
+    channel, rx = listener
+    log = frames([1.0 + i * 0.001 for i in range(20)], ids=[0x100, 0x200] * 10)
+    path = write_candump(tmp_path / f"run{suffix}", log)
+    assert rig_replay(path, "-i", "virtual", "-c", channel, "--speed", "5") == 0
+    got = drain(rx)
+    assert [(m.arbitration_id, bytes(m.data)) for m in got] == [(m.arbitration_id, bytes(m.data)) for m in log]
+
+
+def test_cli_only_loop_and_skip_gaps(tmp_path, listener, caplog):
+    from rig.codec import Codec
+
+    codec = Codec()
+    cmd_id, pressure_id = codec.frame_id("HIL_DutyCmd"), codec.frame_id("TCU_Pressure")
+    times = [0.0, 0.001, 0.01, 0.011, 30.0, 30.001]
+    log = frames(times, ids=[cmd_id, pressure_id] * 3)
+    path = write_candump(tmp_path / "run.log", log)
+    caplog.set_level("INFO", logger="rig.replay")
+    code = rig_replay(path, "-i", "virtual", "-c", listener[0], "--only", "HIL_DutyCmd", "--loop", "2",
+                      "--skip-gaps", "0.05")
+    assert code == 0
+    got = drain(listener[1])
+    assert [m.arbitration_id for m in got] == [cmd_id] * 6
+    assert [bytes(m.data) for m in got] == [bytes(log[i].data) for i in (0, 2, 4)] * 2
+    assert "replayed 6 frames over" in caplog.text and "drift" in caplog.text
+
+
+def test_cli_unknown_message_and_bad_file_are_one_line_errors(tmp_path, capsys):
+    path = write_candump(tmp_path / "run.log", frames([0.0, 0.1]))
+    assert rig_replay(path, "-i", "virtual", "-c", "x", "--only", "NoSuchMsg") == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("rig replay: error: --only: no message 'NoSuchMsg'") and "\n" not in err
+    garbage = tmp_path / "bad.log"
+    garbage.write_text("this is not a candump log\n")
+    assert rig_replay(garbage, "-i", "virtual", "-c", "x") == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"rig replay: error: {garbage}") and "\n" not in err
+    assert rig_replay(tmp_path / "missing.blf", "-i", "virtual", "-c", "x") == 2
+    assert "no such log file" in capsys.readouterr().err
+
+
+def test_cli_no_matching_frames_is_an_error(tmp_path, capsys):
+    path = write_candump(tmp_path / "run.log", frames([0.0, 0.1], ids=[0x7FF, 0x7FF]))
+    assert rig_replay(path, "-i", "virtual", "-c", "x", "--only", "HIL_DutyCmd") == 2
+    assert "no frames matching --only HIL_DutyCmd to replay" in capsys.readouterr().err

@@ -1,0 +1,227 @@
+"""The observer core: one-step prediction and free-run estimate per TCU step.
+
+:class:`Observer` is fed every frame seen on the bus (live) or read from a log
+(offline) and returns, for every valid ``TCU_Pressure``, an :class:`Estimate`
+holding the ``OBS_Pressure`` signals. Both the daemon and ``rig observe --log``
+run exactly this code, so a replayed log gives the live observer the same
+predictions as the offline run.
+
+Step alignment, as the TCU applies commands: the input of step ``k`` is the last
+valid ``HIL_DutyCmd`` received before ``TCU_Pressure`` with ``Step_Tick`` ``k``,
+and its ``P_Eff`` is the output of that step. The model is pushed ``(u_k, y_k)``
+and predicts ``y_{k+1}``.
+
+Input checks follow the TCU's E2E receiver policy (:mod:`rig.tcu.core`): a bad
+CRC, DLC or range, or a repeated counter, is counted and the frame ignored. A
+skipped counter means frames were lost in between; the frame itself is intact,
+so it is used, and the loss is handled where it matters: a missing step (a
+``Step_Tick`` jump) re-initialises the delay lines, and validity stays cleared
+until they are refilled. No valid command for ``stale_after`` seconds, or a
+``TCU_Pressure`` flagging command timeout or failsafe, is treated the same way:
+the inputs the plant ran on are then not the commanded ones.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Protocol
+
+import can
+
+from rig.codec import Codec, CounterCheck
+from rig.errors import E2EError
+from rig.observer.stats import ObserverStats
+
+COMMAND = "HIL_DutyCmd"
+PRESSURE = "TCU_Pressure"
+#: Seconds without a valid ``HIL_DutyCmd`` after which commands are stale.
+STALE_AFTER = 0.050
+#: ``(u, y)`` steps kept since the last re-initialisation, to warm up swapped models.
+HISTORY = 256
+#: ``OBS_Pressure`` pressures are 16-bit signed at 0.001 bar.
+PRESSURE_LIMIT = 32.767
+
+
+class StepPredictor(Protocol):
+    """Single-step inference with its own delay lines (:class:`rig.ident.delays.DelayPredictor`)."""
+
+    @property
+    def ready(self) -> bool:
+        """True once the delay lines are full."""
+
+    def reset(self) -> None:
+        """Empty the delay lines."""
+
+    def push(self, u_k: Sequence[float], y_k: float) -> None:
+        """Append step ``k``: inputs ``(pcsv_duty, sol_duty)`` and measured output."""
+
+    def predict_next(self) -> float:
+        """One-step-ahead ``y_{k+1}`` from measured outputs."""
+
+    def simulate_next(self) -> float:
+        """Free-run ``y_{k+1}`` from the model's own past outputs."""
+
+
+class StepModel(Protocol):
+    """Anything that makes a :class:`StepPredictor` (the identifier's models)."""
+
+    def predictor(self) -> StepPredictor: ...
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """The observer's answer to one ``TCU_Pressure`` frame (step ``step_tick``).
+
+    ``p_eff_pred`` is the one-step-ahead prediction for the next step,
+    ``p_eff_sim`` the free-run (virtual-sensor) estimate for this step, and
+    ``residual`` this step's measurement minus the prediction made for it one step
+    earlier; each is ``0.0`` when its flag is cleared (``residual`` is valid
+    exactly when ``sim_valid`` is).
+    """
+
+    step_tick: int
+    timestamp: float
+    p_eff: float
+    pred_valid: bool
+    p_eff_pred: float
+    sim_valid: bool
+    p_eff_sim: float
+    residual: float
+
+    def signals(self) -> dict[str, float | int]:
+        """The ``OBS_Pressure`` signal values (pressures clamped to the DBC range)."""
+        return {
+            "Pred_Valid": int(self.pred_valid),
+            "Sim_Valid": int(self.sim_valid),
+            "P_Eff_Pred": _clamp(self.p_eff_pred),
+            "P_Eff_Sim": _clamp(self.p_eff_sim),
+            "Residual": _clamp(self.residual),
+        }
+
+
+def _clamp(bar: float) -> float:
+    return min(max(bar, -PRESSURE_LIMIT), PRESSURE_LIMIT)
+
+
+def _finite(value: float) -> float | None:
+    """A diverged model (NaN or inf) gives no estimate rather than a wrong one."""
+    return value if math.isfinite(value) else None
+
+
+class Observer:
+    """Feed it bus frames; it answers every valid ``TCU_Pressure`` with an :class:`Estimate`.
+
+    :param model: the combined MPC+APC model (anything with ``predictor()``).
+    :param codec: the rig's codec (decodes and checks E2E protection).
+    :param stale_after: command timeout in seconds, on frame timestamps.
+    """
+
+    def __init__(self, model: StepModel, codec: Codec | None = None, stale_after: float = STALE_AFTER) -> None:
+        self.codec = codec or Codec()
+        self.stale_after = stale_after
+        self.stats = ObserverStats()
+        self.command_id = self.codec.frame_id(COMMAND)
+        self.pressure_id = self.codec.frame_id(PRESSURE)
+        #: The frame ids the observer uses; everything else can be dropped unread.
+        self.input_ids = frozenset((self.command_id, self.pressure_id))
+        tick = self.codec.db.get_message_by_name(PRESSURE).get_signal_by_name("Step_Tick")
+        self._tick_modulus = 1 << tick.length
+        self._counters = CounterCheck()
+        self._model = model
+        self._predictor = model.predictor()
+        self._history: deque[tuple[tuple[float, float], float]] = deque(maxlen=HISTORY)
+        self._command: tuple[float, float] | None = None
+        self._command_at = float("-inf")
+        self._stale = True
+        self._last_tick: int | None = None
+        self._pred: float | None = None  # prediction for the coming step
+        self._sim: float | None = None  # free-run estimate for the coming step
+
+    @property
+    def model(self) -> StepModel:
+        return self._model
+
+    def feed(self, msg: can.Message) -> Estimate | None:
+        """Check and use one frame; returns the estimate if it was a valid ``TCU_Pressure``."""
+        arbitration_id = msg.arbitration_id
+        if arbitration_id not in self.input_ids or msg.is_extended_id or msg.is_error_frame:
+            return None
+        if arbitration_id == self.command_id and msg.timestamp - self._command_at > self.stale_after:
+            # Like the TCU: after a command timeout the next valid frame re-synchronises.
+            self._counters.reset(COMMAND)
+        try:
+            if msg.is_remote_frame:
+                raise E2EError("dlc", "remote frame")
+            frame = self.codec.decode(msg)
+            verdict = self._counters.check(frame)
+        except E2EError as exc:
+            self.stats.rejected[exc.reason] += 1
+            return None
+        if verdict == "repeated":
+            self.stats.rejected["counter"] += 1
+            return None
+        if verdict == "skipped":
+            self.stats.counter_skips += 1
+        self.stats.processed += 1
+        signals = frame.signals
+        if arbitration_id == self.command_id:
+            self._command = (float(signals["PCSV_Duty"]), float(signals["SOL_Duty"]))
+            self._command_at = msg.timestamp
+            return None
+        failsafe = bool(signals.get("Cmd_Timeout", 0)) or bool(signals.get("Failsafe_Active", 0))
+        return self.on_pressure(int(signals["Step_Tick"]), float(signals["P_Eff"]), msg.timestamp, failsafe)
+
+    def on_pressure(self, tick: int, p_eff: float, timestamp: float, failsafe: bool = False) -> Estimate:
+        """Advance one step on a decoded, checked ``TCU_Pressure``."""
+        self.stats.estimates += 1
+        if self._last_tick is not None and tick != (self._last_tick + 1) % self._tick_modulus:
+            self.stats.gaps += 1
+            self._reinitialise()
+        self._last_tick = tick
+        stale = failsafe or self._command is None or timestamp - self._command_at > self.stale_after
+        if stale:
+            if not self._stale:
+                self.stats.stale += 1
+                self._reinitialise()
+            self._stale = True
+            return Estimate(tick, timestamp, p_eff, False, 0.0, False, 0.0, 0.0)
+        self._stale = False
+        sim, pred = self._sim, self._pred
+        u = self._command
+        self._history.append((u, p_eff))
+        self._step(u, p_eff)
+        return Estimate(
+            step_tick=tick,
+            timestamp=timestamp,
+            p_eff=p_eff,
+            pred_valid=self._pred is not None,
+            p_eff_pred=self._pred if self._pred is not None else 0.0,
+            sim_valid=sim is not None,
+            p_eff_sim=sim if sim is not None else 0.0,
+            residual=p_eff - pred if pred is not None else 0.0,
+        )
+
+    def swap_model(self, model: StepModel) -> None:
+        """Use ``model`` from the next step on, warmed up on the steps seen since the last gap."""
+        predictor = model.predictor()
+        self._model, self._predictor = model, predictor
+        self._pred = self._sim = None
+        for u, y in self._history:
+            self._step(u, y)
+
+    def _step(self, u: tuple[float, float], y: float) -> None:
+        predictor = self._predictor
+        predictor.push(u, y)
+        if predictor.ready:
+            self._pred = _finite(predictor.predict_next())
+            self._sim = _finite(predictor.simulate_next())
+        else:
+            self._pred = self._sim = None
+
+    def _reinitialise(self) -> None:
+        self._predictor.reset()
+        self._history.clear()
+        self._pred = self._sim = None

@@ -1,0 +1,192 @@
+"""The live observer on the bus: ``OBS_Pressure`` per ``TCU_Pressure``, ``OBS_Status`` every second.
+
+One thread receives and processes inline: the bus filters on the two input ids,
+so other traffic never reaches Python-level decoding, and one step of the
+observer costs well under a millisecond. Latency is measured from ``recv``
+returning the ``TCU_Pressure`` to ``send`` of its ``OBS_Pressure`` returning.
+An exception while handling a frame is caught, counted and logged; it never
+ends the loop. Bus loss reconnects with back-off (:func:`rig.bus.recovery.supervise`).
+SIGHUP reloads the models on a helper thread and swaps them in between two
+frames, or keeps the old ones if the new files are bad.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import socket
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import can
+
+from rig.codec import Codec
+from rig.errors import RigError
+from rig.observer.core import Estimate, Observer, StepModel
+
+log = logging.getLogger("rig.observer")
+
+OBS_PRESSURE = "OBS_Pressure"
+OBS_STATUS = "OBS_Status"
+#: Seconds between two ``OBS_Status`` frames.
+STATUS_PERIOD = 1.0
+#: ``OBS_Status`` latency percentiles are over this many recent frames (10 s at 100 Hz).
+STATUS_WINDOW = 1000
+#: Handler errors logged with a traceback; later ones only every ``ERROR_LOG_EVERY``.
+ERROR_LOG_FIRST = 5
+ERROR_LOG_EVERY = 1000
+
+
+def sd_notify(state: str) -> None:
+    """Tell systemd (``Type=notify``) about ``state``; a no-op outside systemd."""
+    address = os.environ.get("NOTIFY_SOCKET")
+    if not address:
+        return
+    if address.startswith("@"):
+        address = "\0" + address[1:]
+    try:
+        with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC) as sock:
+            sock.connect(address)
+            sock.sendall(state.encode())
+    except OSError as exc:
+        log.debug("sd_notify(%s): %s", state, exc)
+
+
+class ObserverDaemon:
+    """Runs an :class:`Observer` on a bus until :meth:`stop` is called.
+
+    :param open_bus: opens the bus (called again after a bus loss).
+    :param load_model: loads the combined model; raises :class:`RigError` on a bad file.
+    :param models_dir: passed to ``load_model``.
+    """
+
+    def __init__(
+        self,
+        open_bus: Callable[[], can.BusABC],
+        load_model: Callable[[Path], StepModel],
+        models_dir: Path,
+        codec: Codec | None = None,
+        status_period: float = STATUS_PERIOD,
+    ) -> None:
+        self.codec = codec or Codec()
+        self.open_bus = open_bus
+        self.load_model = load_model
+        self.models_dir = models_dir
+        self.status_period = status_period
+        self.observer = Observer(load_model(models_dir), self.codec)
+        self.stats = self.observer.stats
+        self.reloads = 0
+        self.failed_reloads = 0
+        self._stop = threading.Event()
+        self._reload_requested = threading.Event()
+        self._reload_thread: threading.Thread | None = None
+        self._loaded: list[StepModel] = []  # a freshly loaded model, waiting to be swapped in
+
+    # -- control, safe from signal handlers and other threads ---------------------
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def request_reload(self) -> None:
+        self._reload_requested.set()
+
+    # -- running ------------------------------------------------------------------
+
+    def run(self) -> None:
+        """Serve until stopped, reconnecting after bus loss."""
+        from rig.bus import supervise
+
+        sd_notify("READY=1\nSTATUS=observing")
+        try:
+            supervise(self.open_bus, self._session, reconnect=True, stop=self._stop, logger=log)
+        finally:
+            sd_notify("STOPPING=1")
+            if self._reload_thread is not None:
+                self._reload_thread.join()
+        log.info("stopped: %s", self.stats.summary())
+
+    def _session(self, bus: can.BusABC) -> None:
+        from rig.bus import describe_bus
+
+        observer = self.observer
+        bus.set_filters([{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in sorted(observer.input_ids)])
+        log.info("observing on %s", describe_bus(bus))
+        clock = time.perf_counter
+        record = self.stats.latency.record
+        next_status = clock() + self.status_period
+        while not self._stop.is_set():
+            msg = bus.recv(timeout=max(0.0, min(next_status - clock(), 0.1)))
+            if msg is not None:
+                arrived = clock()
+                try:
+                    estimate = observer.feed(msg)
+                    if estimate is not None:
+                        self._publish(bus, estimate)
+                        record(clock() - arrived)
+                except can.CanError:
+                    raise
+                except Exception:  # a bug must not end the observer: count, log, go on
+                    self._count_error(msg)
+            if self._loaded:
+                observer.swap_model(self._loaded.pop())
+            if self._reload_requested.is_set():
+                self._start_reload()
+            now = clock()
+            if now >= next_status:
+                self._send_status(bus)
+                next_status += self.status_period
+                if next_status <= now:  # fell behind (suspended): no burst of late statuses
+                    next_status = now + self.status_period
+
+    def _publish(self, bus: can.BusABC, estimate: Estimate) -> None:
+        bus.send(self.codec.encode(OBS_PRESSURE, estimate.signals()))
+
+    def _send_status(self, bus: can.BusABC) -> None:
+        s = self.stats
+        p50, p99 = s.latency.percentiles(STATUS_WINDOW)
+        bus.send(
+            self.codec.encode(
+                OBS_STATUS,
+                {
+                    # The DBC wraps the counts and saturates the latencies (Overflow attribute).
+                    "Frames_Processed": s.processed,
+                    "Frames_Rejected": s.rejected_total,
+                    "Gaps": s.gaps,
+                    "Latency_P50": p50 * 1e3,
+                    "Latency_P99": p99 * 1e3,
+                },
+            )
+        )
+
+    def _count_error(self, msg: can.Message) -> None:
+        self.stats.errors += 1
+        n = self.stats.errors
+        if n <= ERROR_LOG_FIRST or n % ERROR_LOG_EVERY == 0:
+            log.exception("error handling frame 0x%X (%d so far)", msg.arbitration_id, n)
+
+    # -- reload -------------------------------------------------------------------
+
+    def _start_reload(self) -> None:
+        if self._reload_thread is not None and self._reload_thread.is_alive():
+            return  # the running reload picks up the newest files anyway
+        self._reload_requested.clear()
+        self._reload_thread = threading.Thread(target=self._reload, name="model-reload", daemon=True)
+        self._reload_thread.start()
+
+    def _reload(self) -> None:
+        sd_notify("RELOADING=1")
+        try:
+            model = self.load_model(self.models_dir)
+        except RigError as exc:
+            self.failed_reloads += 1
+            log.error("reload failed, keeping the current models: %s", exc)
+        except Exception:
+            self.failed_reloads += 1
+            log.exception("reload failed, keeping the current models")
+        else:
+            self._loaded.append(model)
+            self.reloads += 1
+            log.info("reloaded the models from %s", self.models_dir)
+        sd_notify("READY=1")

@@ -1,0 +1,66 @@
+"""The offline observer report: ``metrics.json`` in the identifier's shape, and a figure."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from rig.logio import read_sidecar
+from rig.observer.offline import MODEL_NAME, OfflineRun
+
+
+def dataset_name(log_path: str | Path) -> str:
+    """The preset recorded in the log's sidecar, else the log's file name without suffix."""
+    path = Path(log_path)
+    try:
+        preset = read_sidecar(path).get("experiment", {}).get("preset")
+    except AttributeError:
+        preset = None
+    return preset if isinstance(preset, str) and preset else path.stem
+
+
+def write_report(run: OfflineRun, out_dir: Path) -> Path:
+    """Write ``out_dir/metrics.json`` (``{dataset: {"rnn": {mode: metrics}}}``) and
+    ``out_dir/<dataset>_observer.png``; returns the metrics path."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    dataset = dataset_name(run.source)
+    metrics_path = out_dir / "metrics.json"
+    metrics = {dataset: {MODEL_NAME: run.metrics()}}
+    metrics_path.write_text(json.dumps(metrics, indent=2, sort_keys=True) + "\n")
+    plot_run(run, out_dir / f"{dataset}_observer.png", title=dataset)
+    return metrics_path
+
+
+def plot_run(run: OfflineRun, path: Path, title: str) -> Path:
+    """Measurement with the one-step prediction and the free-run estimate, and their errors."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    t = run.timestamp - run.timestamp[0]
+    valid = run.sim_valid
+    one_step = np.where(valid, run.one_step_prediction(), np.nan)
+    free_run = np.where(valid, run.p_eff_sim, np.nan)
+    fig, (ax_p, ax_e) = plt.subplots(2, 1, figsize=(10, 6), sharex=True, height_ratios=(2, 1))
+    ax_p.plot(t, run.p_eff, color="black", lw=1.0, label="measured P_eff")
+    ax_p.plot(t, one_step, color="tab:blue", lw=0.8, label="one-step prediction")
+    ax_p.plot(t, free_run, color="tab:orange", lw=0.8, label="free-run estimate")
+    ax_p.set_ylabel("pressure (bar)")
+    ax_p.legend(loc="best", fontsize=8)
+    ax_p.set_title(f"observer on {title}")
+    ax_e.plot(t, np.where(valid, run.residual, np.nan), color="tab:blue", lw=0.8, label="one-step error")
+    ax_e.plot(t, run.p_eff - free_run, color="tab:orange", lw=0.8, label="free-run error")
+    invalid = ~valid
+    if invalid.any():
+        ax_e.fill_between(t, 0, 1, where=invalid, color="0.85", transform=ax_e.get_xaxis_transform(),
+                          label="not valid")
+    ax_e.set_xlabel("time (s)")
+    ax_e.set_ylabel("error (bar)")
+    ax_e.legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -1,0 +1,168 @@
+"""rig.observer core: alignment with the identifier's models, gaps, stale commands, E2E rejects."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from rig.codec import Codec
+from rig.ident import CombinedModel, DelayStructure, NarxModel, Normalisation
+from rig.observer import Observer, observe_frames
+
+STEP = 0.01
+
+
+def narx(seed: int, na: int, nb: int, y_mean: float) -> NarxModel:
+    """A small random NARX part with one input (the identifier's own model class)."""
+    rng = np.random.default_rng(seed)
+    structure = DelayStructure(na, nb, 1, 1)
+    hidden = 3
+    norm = Normalisation(np.array([50.0]), np.array([20.0]), y_mean, 2.0)
+    return NarxModel(structure, norm, STEP, rng.normal(0, 0.3, (hidden, structure.d)),
+                     rng.normal(0, 0.1, hidden), rng.normal(0, 0.5, hidden), 0.0)
+
+
+@pytest.fixture(scope="module")
+def model() -> CombinedModel:
+    return CombinedModel(narx(1, 3, 2, 7.0), narx(2, 2, 1, 3.0))
+
+
+@pytest.fixture
+def codec() -> Codec:
+    return Codec()
+
+
+def signals(n: int, seed: int = 0):
+    """Inputs and output on the DBC's resolution (0.01 %, 0.001 bar), as decoded from the bus."""
+    rng = np.random.default_rng(seed)
+    pcsv = np.clip(20 + 5 * np.sin(np.arange(n) / 7) + rng.normal(0, 1, n), 10, 30)
+    sol = np.clip(60 + 30 * np.sin(np.arange(n) / 11), 0, 100)
+    y = 3 + 2 * np.sin(np.arange(n) / 9) + rng.normal(0, 0.05, n)
+    return np.round(np.column_stack([pcsv, sol]), 2), np.round(y, 3)
+
+
+def traffic(codec: Codec, u, y, ticks=None, t0: float = 100.0, skip_commands=(), failsafe=()):
+    """Command then pressure per step, timestamped as on the bus."""
+    ticks = range(len(y)) if ticks is None else ticks
+    out = []
+    for k, tick in enumerate(ticks):
+        t = t0 + k * STEP
+        if k not in skip_commands:
+            cmd = codec.encode("HIL_DutyCmd", {"PCSV_Duty": u[k, 0], "SOL_Duty": u[k, 1], "Cmd_Tick": tick % 65536})
+            cmd.timestamp = t
+            out.append(cmd)
+        p = codec.encode("TCU_Pressure", {"P_Eff": y[k], "P_Line": 6.0, "Step_Tick": tick % 65536,
+                                          "Cmd_Timeout": int(k in failsafe), "Failsafe_Active": int(k in failsafe)})
+        p.timestamp = t + 0.0004
+        out.append(p)
+    return out
+
+
+def run(model, codec, frames):
+    observer = Observer(model, codec)
+    return observer, [e for e in map(observer.feed, frames) if e is not None]
+
+
+def test_estimates_match_the_identifiers_batch_prediction_and_simulation(model, codec):
+    u, y = signals(200)
+    observer, est = run(model, codec, traffic(codec, u, y))
+    assert len(est) == 200 and observer.stats.processed == 400
+    y_q = np.array([e.p_eff for e in est])
+    n0 = model.n0
+    one_step = model.predict(u, y_q)
+    free_run = model.simulate(u, y_q)
+    pred_valid = np.array([e.pred_valid for e in est])
+    assert not pred_valid[: n0 - 1].any() and pred_valid[n0 - 1 :].all()
+    for k in range(n0, 200):
+        assert est[k].sim_valid
+        assert est[k - 1].p_eff_pred == pytest.approx(one_step[k], abs=1e-9)
+        assert est[k].p_eff_sim == pytest.approx(free_run[k], abs=1e-9)
+        assert est[k].residual == pytest.approx(y_q[k] - one_step[k], abs=1e-9)
+    assert not any(e.sim_valid for e in est[:n0])
+
+
+def test_step_tick_gap_reinitialises_and_refills(model, codec):
+    u, y = signals(120)
+    ticks = list(range(60)) + list(range(65, 125))  # five steps missing
+    observer, est = run(model, codec, traffic(codec, u, y, ticks))
+    assert observer.stats.gaps == 1
+    n0 = model.n0
+    after = est[60:]
+    assert not any(e.pred_valid for e in after[: n0 - 1]) and not any(e.sim_valid for e in after[:n0])
+    assert all(e.sim_valid for e in after[n0:])
+    # After the gap the observer is exactly a fresh one started on the second segment.
+    _, fresh = run(model, Codec(), traffic(Codec(), u[60:], y[60:], ticks[60:]))
+    assert [e.p_eff_sim for e in after] == pytest.approx([e.p_eff_sim for e in fresh], abs=1e-9)
+
+
+def test_step_tick_wrap_is_not_a_gap(model, codec):
+    u, y = signals(40)
+    observer, est = run(model, codec, traffic(codec, u, y, [65520 + k for k in range(40)]))
+    assert observer.stats.gaps == 0
+    assert est[-1].sim_valid and est[-1].step_tick == (65520 + 39) % 65536
+
+
+def test_stale_commands_invalidate_until_refilled(model, codec):
+    u, y = signals(150)
+    silent = set(range(50, 57))  # 70 ms without HIL_DutyCmd
+    observer, est = run(model, codec, traffic(codec, u, y, skip_commands=silent))
+    assert observer.stats.stale == 1 and observer.stats.gaps == 0
+    stale = [k for k, e in enumerate(est) if not e.pred_valid and k > 40]
+    # Pressures 50..53 come within 50 ms of the last command (step 49); 54..56 do not.
+    assert stale[:3] == [54, 55, 56]
+    n0 = model.n0
+    assert all(not est[k].sim_valid for k in range(54, 57 + n0))
+    assert all(est[k].sim_valid for k in range(57 + n0, 150))
+
+
+def test_failsafe_flag_is_treated_as_stale(model, codec):
+    u, y = signals(80)
+    observer, est = run(model, codec, traffic(codec, u, y, failsafe={30}))
+    assert observer.stats.stale == 1
+    assert not est[30].pred_valid and not est[30].sim_valid
+    assert est[31 + model.n0].sim_valid
+
+
+def test_bad_crc_and_repeated_counter_are_counted_and_ignored(model, codec):
+    u, y = signals(60)
+    frames = traffic(codec, u, y)
+    reference = [e for e in map(Observer(model, Codec()).feed, list(frames)) if e is not None]
+    bad = frames[40].__class__(arbitration_id=frames[40].arbitration_id, data=bytearray(frames[40].data),
+                               is_extended_id=False, timestamp=frames[40].timestamp)
+    bad.data[3] ^= 0xFF  # corrupt a command's SOL duty: CRC fails
+    repeated = frames[41].__class__(arbitration_id=frames[41].arbitration_id, data=bytes(frames[41].data),
+                                    is_extended_id=False, timestamp=frames[41].timestamp + 0.0001)
+    noisy = frames[:40] + [bad] + frames[40:42] + [repeated] + frames[42:]
+    foreign = codec.encode("TCU_Status", {"Plant_Time": 1.0})
+    foreign.timestamp = frames[10].timestamp
+    noisy.insert(10, foreign)
+    observer, est = run(model, codec, noisy)
+    assert observer.stats.rejected == {"crc": 1, "counter": 1}
+    assert observer.stats.processed == 120
+    assert [e.p_eff_sim for e in est] == pytest.approx([e.p_eff_sim for e in reference], abs=1e-12)
+
+
+def test_swap_model_keeps_validity_and_matches_the_new_model(model, codec):
+    other = CombinedModel(narx(3, 3, 2, 7.0), narx(4, 3, 2, 3.0))
+    u, y = signals(100)
+    frames = traffic(codec, u, y)
+    observer = Observer(model, codec)
+    est = [e for e in map(observer.feed, frames[:100]) if e is not None]  # 50 steps
+    observer.swap_model(other)
+    est += [e for e in map(observer.feed, frames[100:]) if e is not None]
+    assert all(e.pred_valid and e.sim_valid for e in est[model.n0 + 1 :])
+    y_q = np.array([e.p_eff for e in est])
+    one_step = other.predict(u, y_q)
+    for k in range(51, 100):
+        assert est[k - 1].p_eff_pred == pytest.approx(one_step[k], abs=1e-9)
+
+
+def test_offline_run_metrics_have_the_identifiers_shape(model, codec):
+    u, y = signals(300)
+    result = observe_frames(traffic(codec, u, y), model, codec)
+    metrics = result.metrics()
+    assert set(metrics) == {"one_step", "free_run"}
+    for values in metrics.values():
+        assert set(values) == {"rmse", "max_abs", "p99_abs", "fit_percent"}
+        assert values["rmse"] > 0 and values["max_abs"] >= values["p99_abs"]
+    assert result.frames == 600 and result.frames_per_second > 0
