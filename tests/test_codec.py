@@ -243,3 +243,19 @@ def test_bad_dbc_is_a_config_error(tmp_path):
     broken.write_text("\n".join(line for line in text.splitlines() if not line.startswith('BA_ "E2E_DataIDList" BO_ 512')))
     with pytest.raises(ConfigError, match="message TCU_Pressure: E2E_DataIDList must list 16 byte values"):
         Codec(broken)
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    frame_id=st.sampled_from([0x100, 0x200, 0x210, 0x300, 0x301, 0x310, 0x7FF, 0]),
+    data=st.binary(min_size=0, max_size=8), extended=st.booleans(), remote=st.booleans(),
+)
+def test_decode_of_any_frame_returns_a_frame_or_raises_e2e_error(frame_id, data, extended, remote):
+    msg = can.Message(arbitration_id=frame_id, data=None if remote else data, is_extended_id=extended,
+                      is_remote_frame=remote, dlc=len(data))
+    try:
+        frame = CODEC.decode(msg)
+    except E2EError as exc:
+        assert exc.reason in {"unknown", "dlc", "crc", "range"}
+    else:
+        assert frame.frame_id == frame_id and len(data) == 8
