@@ -5,19 +5,32 @@
 - :func:`describe_bus`: ``"socketcan vcan0"`` or ``"loopback hub 127.0.0.1:PORT"`` for reports.
 - :func:`supervise`: the one lost-connection policy (reconnect with back-off, or exit non-zero).
 - :class:`HubBus` (python-can interface ``rig_hub``) and :mod:`rig.bus.hub` (the hub server).
+
+Names are imported lazily, so the hub process starts without loading python-can.
 """
 
-from rig.bus.hub_client import INTERFACE_NAME as HUB_INTERFACE
-from rig.bus.hub_client import HubBus
-from rig.bus.opener import add_bus_arguments, describe_bus, open_bus, resolve_bus_config
-from rig.bus.recovery import supervise
+from __future__ import annotations
 
-__all__ = [
-    "HUB_INTERFACE",
-    "HubBus",
-    "add_bus_arguments",
-    "describe_bus",
-    "open_bus",
-    "resolve_bus_config",
-    "supervise",
-]
+import importlib
+from typing import Any
+
+from rig.bus.protocol import INTERFACE_NAME as HUB_INTERFACE
+
+_EXPORTS = {
+    "HubBus": "rig.bus.hub_client",
+    "add_bus_arguments": "rig.bus.opener",
+    "describe_bus": "rig.bus.opener",
+    "open_bus": "rig.bus.opener",
+    "resolve_bus_config": "rig.bus.opener",
+    "supervise": "rig.bus.recovery",
+}
+
+__all__ = ["HUB_INTERFACE", *_EXPORTS]
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _EXPORTS:
+        raise AttributeError(f"module 'rig.bus' has no attribute {name!r}")
+    value = getattr(importlib.import_module(_EXPORTS[name]), name)
+    globals()[name] = value
+    return value

@@ -1,7 +1,7 @@
 """The loopback hub: a cross-process CAN bus on 127.0.0.1 for machines without SocketCAN.
 
-Every client is a TCP connection carrying :mod:`rig.bus.protocol` records. The
-hub stamps each frame with its arrival time and relays it, in order, to every
+Every client is a TCP connection carrying :mod:`rig.bus.protocol` records; it
+joins the bus with its hello record. The hub stamps each frame with its arrival time and relays it, in order, to every
 *other* client, like a real bus (and back to its sender only when that client
 asked for ``receive_own_messages``). A client whose send queue exceeds
 ``max_queue_frames`` is disconnected with a logged error, never silently
@@ -51,6 +51,7 @@ class Hub:
 
     def __init__(self, max_queue_frames: int = DEFAULT_MAX_QUEUE_FRAMES) -> None:
         self.max_queue_bytes = max_queue_frames * RECORD_SIZE
+        #: Clients on the bus: connections that sent their hello (a statistics query never does).
         self.clients: list[_Client] = []
         self.started = time.time()
         self.frames_relayed = 0
@@ -107,6 +108,9 @@ class Hub:
         _, command, _, _, payload = RECORD.unpack(record)
         if command == CTRL_HELLO:
             client.receive_own = bool(payload[0] & 1)
+            if client not in self.clients:
+                self.clients.append(client)
+                log.info("client %s joined the bus (%d clients)", client.peer, len(self.clients))
         elif command == CTRL_STATS:
             document = json.dumps(self.stats()).encode()
             client.transport.write(
@@ -132,9 +136,7 @@ class _Client(asyncio.Protocol):
         if sock is not None:
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         self.peer = "%s:%s" % transport.get_extra_info("peername")[:2]
-        self.hub.clients.append(self)
         self.hub.connections_total += 1
-        log.info("client %s connected (%d clients)", self.peer, len(self.hub.clients))
 
     def data_received(self, data: bytes) -> None:
         buffer = self._buffer
@@ -157,19 +159,19 @@ class _Client(asyncio.Protocol):
                 self.peer,
                 queued // RECORD_SIZE,
             )
+            sock = self.transport.get_extra_info("socket")
+            if sock is not None:  # reset, not close: the client sees "connection reset", not a hub shutdown
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
             self.transport.abort()
 
     def connection_lost(self, exc: Exception | None) -> None:
-        if self in self.hub.clients:
-            self.hub.clients.remove(self)
         if self._buffer:
             self.hub.malformed += 1
-        log.info(
-            "client %s disconnected%s (%d clients)",
-            self.peer,
-            f": {exc}" if exc else "",
-            len(self.hub.clients),
-        )
+        if self in self.hub.clients:
+            self.hub.clients.remove(self)
+            log.info(
+                "client %s left%s (%d clients)", self.peer, f": {exc}" if exc else "", len(self.hub.clients)
+            )
 
 
 async def serve(

@@ -24,14 +24,13 @@ from rig.bus.protocol import (
     FLAG_EXTENDED,
     FLAG_OWN,
     FLAG_REMOTE,
+    INTERFACE_NAME,
     RECORD,
     RECORD_SIZE,
     control_record,
     parse_address,
 )
 from rig.bus.state import read_recorded_bus
-
-INTERFACE_NAME = "rig_hub"
 
 _POLLRDHUP = getattr(select, "POLLRDHUP", 0)
 _RECV_BYTES = 256 * 1024

@@ -17,6 +17,9 @@ from __future__ import annotations
 
 import struct
 
+#: The python-can interface name of :class:`rig.bus.hub_client.HubBus`.
+INTERFACE_NAME = "rig_hub"
+
 RECORD = struct.Struct("<dIBB2x8s")
 RECORD_SIZE = RECORD.size
 

@@ -15,8 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from rig.bus import socketcan
-from rig.bus.hub_client import INTERFACE_NAME
-from rig.bus.protocol import CTRL_STATS, RECORD, RECORD_SIZE, control_record, parse_address
+from rig.bus.protocol import CTRL_STATS, INTERFACE_NAME, RECORD, RECORD_SIZE, control_record, parse_address
 from rig.bus.state import (
     HUB_LOG_FILE,
     HUB_PID_FILE,
@@ -153,7 +152,6 @@ def hub_stats(channel: str, timeout: float = 2.0) -> dict[str, Any]:
             stats = json.loads(_read_exactly(sock, length))
     except (OSError, ValueError) as exc:
         raise BusError(f"no loopback hub answers at {channel}: {exc}") from None
-    stats["clients"] = max(0, int(stats["clients"]) - 1)  # not counting this query
     return stats
 
 

@@ -1,0 +1,184 @@
+"""The loopback hub across processes: relay order, no loss, no echo, lost connections, loopback only."""
+
+from __future__ import annotations
+
+import json
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import can
+import pytest
+
+from rig.bus import HubBus, describe_bus
+from rig.bus.hub import HubProcess
+from rig.bus.protocol import CTRL_HELLO, control_record
+from rig.bus.service import hub_stats
+
+pytestmark = pytest.mark.slow
+
+RECEIVER = r"""
+import json, sys, can
+bus = can.Bus(interface="rig_hub", channel=sys.argv[1])
+print("connected", flush=True)
+expected = int(sys.argv[2])
+seqs = []
+while len(seqs) < expected:
+    msg = bus.recv(20.0)
+    if msg is None:
+        break
+    seqs.append(int.from_bytes(msg.data[:4], "little"))
+bus.shutdown()
+print(json.dumps({"count": len(seqs), "in_order": seqs == list(range(expected))}))
+"""
+
+SENDER = r"""
+import sys, can
+bus = can.Bus(interface="rig_hub", channel=sys.argv[1])
+for seq in range(int(sys.argv[2])):
+    bus.send(can.Message(arbitration_id=0x7FF & seq, is_extended_id=False, data=seq.to_bytes(4, "little") + b"\xAA" * 4))
+bus.shutdown()
+"""
+
+
+@pytest.fixture
+def hub() -> Iterator[HubProcess]:
+    with HubProcess() as process:
+        yield process
+
+
+def wait_for(condition, what: str, timeout: float = 20.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not condition():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(0.02)
+
+
+def frame(seq: int) -> can.Message:
+    return can.Message(arbitration_id=0x123, is_extended_id=False, data=seq.to_bytes(4, "little"))
+
+
+def test_frames_relayed_in_order_without_loss_to_other_processes(hub: HubProcess) -> None:
+    count = 20_000
+    receivers = [
+        subprocess.Popen([sys.executable, "-c", RECEIVER, hub.channel, str(count)], stdout=subprocess.PIPE, text=True)
+        for _ in range(3)
+    ]
+    try:
+        for receiver in receivers:
+            assert receiver.stdout.readline().strip() == "connected"
+        wait_for(lambda: hub_stats(hub.channel)["clients"] == 3, "3 receivers")
+        subprocess.run([sys.executable, "-c", SENDER, hub.channel, str(count)], check=True, timeout=60)
+        results = [json.loads(receiver.communicate(timeout=60)[0].splitlines()[-1]) for receiver in receivers]
+    finally:
+        for receiver in receivers:
+            receiver.kill()
+            receiver.wait()
+    assert results == [{"count": count, "in_order": True}] * 3
+    stats = hub_stats(hub.channel)
+    assert stats["frames_relayed"] == count and stats["slow_client_disconnects"] == 0
+
+
+def test_no_echo_to_the_sender_unless_receive_own_messages(hub: HubProcess) -> None:
+    with HubBus(hub.channel) as a, HubBus(hub.channel) as b, HubBus(hub.channel, receive_own_messages=True) as c:
+        wait_for(lambda: hub_stats(hub.channel)["clients"] == 3, "3 clients")
+        a.send(frame(1))
+        assert b.recv(5).data[:1] == b"\x01"
+        b.send(frame(2))
+        # An echo of frame 1 would reach a before frame 2 (the hub relays in arrival order).
+        assert a.recv(5).data[:1] == b"\x02"
+        seen = [c.recv(5), c.recv(5)]
+        assert [m.data[0] for m in seen] == [1, 2] and all(m.is_rx for m in seen)
+        c.send(frame(3))
+        own = c.recv(5)
+        assert own.data[0] == 3 and not own.is_rx
+        assert b.recv(5).data[0] == 3 and a.recv(5).data[0] == 3
+        assert describe_bus(a) == f"loopback hub {hub.channel}"
+
+
+def test_hub_timestamps_are_strictly_increasing(hub: HubProcess) -> None:
+    with HubBus(hub.channel) as a, HubBus(hub.channel) as b:
+        wait_for(lambda: hub_stats(hub.channel)["clients"] == 2, "2 clients")
+        for seq in range(500):
+            a.send(frame(seq))
+        stamps = [b.recv(5).timestamp for _ in range(500)]
+    assert all(later > earlier for earlier, later in zip(stamps, stamps[1:]))
+    assert abs(stamps[-1] - time.time()) < 60
+
+
+def test_hub_killed_clients_get_errors_on_recv_and_send(hub: HubProcess) -> None:
+    receiver, sender = HubBus(hub.channel), HubBus(hub.channel)
+    try:
+        wait_for(lambda: hub_stats(hub.channel)["clients"] == 2, "2 clients")
+        sender.send(frame(7))
+        wait_for(lambda: hub_stats(hub.channel)["frames_relayed"] == 1, "the frame relayed")
+        hub.kill()
+        # The frame relayed before the hub died is delivered first, then the loss is reported.
+        assert receiver.recv(5).data[0] == 7
+        with pytest.raises(can.CanOperationError, match="closed the connection"):
+            receiver.recv(5)
+        with pytest.raises(can.CanOperationError, match="closed the connection|lost"):
+            sender.send(frame(8))
+    finally:
+        receiver.shutdown()
+        sender.shutdown()
+
+
+def test_slow_client_is_disconnected_not_starved() -> None:
+    with HubProcess(max_queue_frames=1000) as hub:
+        slow = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        slow.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+        slow.connect((hub.host, hub.port))
+        slow.sendall(control_record(CTRL_HELLO, b"\x00"))  # ... and never reads
+        try:
+            wait_for(lambda: hub_stats(hub.channel)["clients"] == 1, "the slow client")
+            with HubBus(hub.channel) as sender:
+                for seq in range(300_000):
+                    sender.send(frame(seq))
+                    if seq % 10_000 == 0 and hub_stats(hub.channel)["slow_client_disconnects"]:
+                        break
+            wait_for(lambda: hub_stats(hub.channel)["slow_client_disconnects"] == 1, "the slow client dropped")
+            assert "cannot keep up" in hub.log_text()
+            slow.settimeout(10)
+            with pytest.raises(ConnectionResetError):
+                while slow.recv(65536):
+                    pass
+        finally:
+            slow.close()
+
+
+def test_python_can_logger_records_from_the_hub(hub: HubProcess, tmp_path: Path) -> None:
+    out = tmp_path / "canlogger.log"
+    logger = subprocess.Popen(
+        [sys.executable, "-m", "can.logger", "-i", "rig_hub", "-c", hub.channel, "-f", str(out)],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )
+    try:
+        wait_for(out.exists, "can.logger to open its file", timeout=60)
+        with HubBus(hub.channel) as sender:
+            for seq in range(100):
+                sender.send(frame(seq))
+        wait_for(lambda: hub_stats(hub.channel)["frames_relayed"] == 100, "the frames")
+        time.sleep(1.0)  # can.logger drops what it has not received when interrupted
+    finally:
+        logger.send_signal(2)
+        logger.wait(20)
+    lines = out.read_text().splitlines()
+    assert len(lines) == 100 and lines[0].endswith("123#00000000 R")
+
+
+def test_hub_listens_on_loopback_only(hub: HubProcess) -> None:
+    listening = []
+    for line in Path("/proc/net/tcp").read_text().splitlines()[1:]:
+        local, state = line.split()[1], line.split()[3]
+        address, port = local.split(":")
+        if state == "0A" and int(port, 16) == hub.port:
+            listening.append(socket.inet_ntoa(bytes.fromhex(address)[::-1]))
+    assert listening == ["127.0.0.1"]
+    refused = subprocess.run([sys.executable, "-m", "rig.bus.hub", "--host", "0.0.0.0"],
+                             capture_output=True, text=True, timeout=30)
+    assert refused.returncode == 2 and "loopback only" in refused.stderr
