@@ -1,8 +1,11 @@
 """The experiment sender: a profile as ``HIL_DutyCmd`` frames, one per 10 ms step.
 
-``lockstep`` sends step ``k`` and waits for the ``TCU_Pressure`` answer carrying
-``Step_Tick == k`` before sending step ``k + 1``, so an experiment runs as fast as
-the bus and the TCU allow and is deterministic. ``realtime`` sends step ``k`` at
+``lockstep`` waits for the ``TCU_Pressure`` answer carrying ``Step_Tick == k`` to
+every step ``k``, in order, so an experiment runs as fast as the bus and the TCU
+allow and is deterministic. With ``window=1`` step ``k + 1`` is sent only after
+the answer to ``k``; a larger window keeps that many commands in flight, which
+changes nothing the TCU computes (one step per command, in order) but hides the
+bus round trip. ``realtime`` sends step ``k`` at
 ``start + k * 10 ms`` on the monotonic clock (drift-free) and counts the answers
 it sees. ``Cmd_Tick`` is the step index (modulo the signal's range).
 """
@@ -19,9 +22,13 @@ from tqdm import tqdm
 from rig.codec import Codec
 from rig.errors import BusError, E2EError, ExperimentError
 from rig.tcu.clock import DeadlineSchedule, JitterStats, JitterSummary
-from rig.tcu.core import COMMAND, PRESSURE, STEP_S, signal_modulus
+from rig.tcu.core import CMD_STATS, COMMAND, PRESSURE, STATUS, STEP_S, signal_modulus
 
 CLOCKS = ("lockstep", "realtime")
+#: Lockstep: commands sent ahead of their answers. The TCU still advances exactly one
+#: step per command in order, so the experiment is the same as with a window of 1; a
+#: window only hides the bus round trip.
+DEFAULT_WINDOW = 8
 
 
 @dataclass
@@ -64,6 +71,7 @@ class Exciter:
         self.bus = bus
         self.codec = codec or Codec()
         self.pressure_id = self.codec.frame_id(PRESSURE)
+        self.tcu_ids = {self.codec.frame_id(name) for name in (PRESSURE, STATUS, CMD_STATS)}
         self.tick_modulus = signal_modulus(self.codec, COMMAND, "Cmd_Tick")
 
     def run(
@@ -71,26 +79,46 @@ class Exciter:
         profile,
         clock: str = "lockstep",
         timeout_s: float = 1.0,
+        window: int = DEFAULT_WINDOW,
         progress: bool | None = None,
         should_stop: Callable[[], bool] | None = None,
     ) -> ExciteResult:
         """Send every step of ``profile``; raise :class:`ExperimentError` on a missing answer.
 
+        ``window``: lockstep only, the most commands sent ahead of their answers.
         ``progress``: show a tqdm bar on stderr (``None``: only on a terminal).
         ``should_stop``: polled every step; when it returns true the run raises
         :class:`KeyboardInterrupt`.
         """
         if clock not in CLOCKS:
             raise ValueError(f"clock must be one of {CLOCKS}, not {clock!r}")
+        if window < 1:
+            raise ValueError(f"window must be at least 1, not {window}")
         steps = len(profile.t)
         disable = None if progress is None else not progress
         bar = tqdm(total=steps, desc=profile.name, unit="step", disable=disable, mininterval=0.5)
         try:
             if clock == "lockstep":
-                return self._lockstep(profile, timeout_s, bar, should_stop)
+                return self._lockstep(profile, timeout_s, window, bar, should_stop)
             return self._realtime(profile, bar, should_stop)
         finally:
             bar.close()
+
+    def drain(self) -> int:
+        """Discard the frames already received; returns how many."""
+        count = 0
+        while self._recv(0.0) is not None:
+            count += 1
+        return count
+
+    def wait_for_tcu(self, timeout_s: float) -> None:
+        """Block until a frame from the TCU (status or pressure) arrives on the bus."""
+        deadline = time.monotonic() + timeout_s
+        while (remaining := deadline - time.monotonic()) > 0:
+            msg = self._recv(remaining)
+            if msg is not None and msg.arbitration_id in self.tcu_ids and not msg.is_extended_id:
+                return
+        raise ExperimentError(f"no frame from the TCU on the bus within {timeout_s:g} s")
 
     # -- frames ---------------------------------------------------------------------
 
@@ -122,22 +150,27 @@ class Exciter:
 
     # -- clocks ---------------------------------------------------------------------
 
-    def _lockstep(self, profile, timeout_s: float, bar: tqdm, should_stop) -> ExciteResult:
+    def _lockstep(self, profile, timeout_s: float, window: int, bar: tqdm, should_stop) -> ExciteResult:
         steps = len(profile.t)
-        answers = bad = 0
+        modulus = self.tick_modulus
+        answers = bad = sent = 0
         start = time.perf_counter()
-        for k in range(steps):
+        progress_at = time.monotonic()
+        while answers < steps:
             if should_stop is not None and should_stop():
                 raise KeyboardInterrupt
-            self._send_step(profile, k)
-            expected = k % self.tick_modulus
-            deadline = time.monotonic() + timeout_s
+            while sent < steps and sent - answers < window:
+                self._send_step(profile, sent)
+                sent += 1
+            expected = answers % modulus
+            in_flight = {(answers + i) % modulus for i in range(1, sent - answers)}
+            deadline = progress_at + timeout_s
             while True:
                 remaining = deadline - time.monotonic()
                 msg = self._recv(remaining) if remaining > 0 else None
                 if msg is None:
                     raise ExperimentError(
-                        f"{profile.name}: no {PRESSURE} answer to step {k} within {timeout_s:g} s: "
+                        f"{profile.name}: no {PRESSURE} answer to step {answers} within {timeout_s:g} s: "
                         "is rig tcu running with --clock lockstep?"
                     )
                 try:
@@ -146,8 +179,14 @@ class Exciter:
                     bad += 1
                     continue
                 if tick == expected:
-                    answers += 1
                     break
+                if tick in in_flight:
+                    raise ExperimentError(
+                        f"{profile.name}: the TCU answered step {answers + (tick - expected) % modulus} "
+                        f"but not step {answers}: it rejected that command (see its TCU_CmdStats)"
+                    )
+            answers += 1
+            progress_at = time.monotonic()
             bar.update()
         return ExciteResult(profile.name, "lockstep", steps, answers, bad, time.perf_counter() - start)
 

@@ -77,7 +77,16 @@ class TcuRunner:
             jitter=self.jitter.summary() if self.clock == "realtime" else None,
         )
 
+    def announce(self) -> None:
+        """Send the power-up ``TCU_Status`` and ``TCU_CmdStats`` (plant time 0).
+
+        Seeing them tells a host that the TCU is on the bus and receiving (a hub
+        relays a client's frames only once it has joined).
+        """
+        self._send(self.core.status_frames(0.0, 0))
+
     def run(self) -> TcuSummary:
+        """Run until :meth:`stop`; raises :class:`BusError` when the bus is lost."""
         if self.clock == "lockstep":
             self._run_lockstep()
         else:

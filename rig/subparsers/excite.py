@@ -1,0 +1,50 @@
+"""``rig excite``: send a profile or preset as HIL_DutyCmd frames."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from rig.bus import add_bus_arguments, describe_bus, open_bus
+from rig.campaign.supervisor import sigterm_as_interrupt
+from rig.errors import ConfigError
+from rig.excite import CLOCKS, DEFAULT_WINDOW, Exciter
+from rig.profiles import add_profile_arguments, profile_from_args
+
+
+def add_subparser(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "excite",
+        help="send a profile or preset to the TCU as HIL_DutyCmd frames",
+        description=(
+            "Send a profile as one HIL_DutyCmd per 10 ms step (Cmd_Tick = step index). lockstep: wait "
+            "for the TCU_Pressure answer to each step (rig tcu --clock lockstep); realtime: send on a "
+            "drift-free 10 ms schedule. Writes nothing but frames; a progress bar on stderr."
+        ),
+    )
+    add_profile_arguments(parser)
+    add_bus_arguments(parser)
+    parser.add_argument("--clock", choices=CLOCKS, default="lockstep",
+                        help="lockstep (wait for each answer) or realtime (default: %(default)s)")
+    parser.add_argument("--timeout", type=float, default=1.0, metavar="S",
+                        help="lockstep: longest wait for one TCU_Pressure answer (default: %(default)s s)")
+    parser.add_argument("--window", type=int, default=DEFAULT_WINDOW, metavar="N",
+                        help="lockstep: commands sent ahead of their answers; the TCU still steps once per "
+                        "command in order, so results do not depend on it (default: %(default)s)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.timeout <= 0:
+        raise ConfigError(f"--timeout {args.timeout}: must be positive")
+    if args.window < 1:
+        raise ConfigError(f"--window {args.window}: must be at least 1")
+    profile = profile_from_args(args)
+    with sigterm_as_interrupt(), open_bus(args) as bus:
+        print(f"rig excite: {profile.name}, {len(profile.t)} steps on {describe_bus(bus)}, clock {args.clock}",
+              file=sys.stderr, flush=True)
+        result = Exciter(bus).run(profile, clock=args.clock, timeout_s=args.timeout, window=args.window,
+                                  progress=False if args.no_progress else None)
+    print(f"rig excite: {result}", file=sys.stderr)
+    return 0

@@ -1,0 +1,74 @@
+"""``rig tcu``: the emulated TCU as a process on the bus."""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+
+from rig.bus import add_bus_arguments, describe_bus, open_bus
+from rig.errors import ConfigError
+from rig.plant import Plant, load_params
+from rig.tcu import CLOCKS, TcuConfig, TcuCore, TcuRunner
+
+
+def add_subparser(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "tcu",
+        help="run the emulated TCU (plant + E2E checks + failsafe) on the bus",
+        description=(
+            "Receive HIL_DutyCmd, run the plant and send TCU_Pressure every 10 ms step and "
+            "TCU_Status + TCU_CmdStats every 100 ms. Prints a ready line on stdout when "
+            "listening and a summary on stderr at exit. SIGTERM/SIGINT stop it cleanly."
+        ),
+    )
+    add_bus_arguments(parser)
+    parser.add_argument(
+        "--clock",
+        choices=CLOCKS,
+        default="realtime",
+        help="realtime: a 10 ms schedule on the monotonic clock; lockstep: one step per valid "
+        "command, answered at once (default: %(default)s)",
+    )
+    parser.add_argument("--plant-params", metavar="FILE", help="plant parameter file (TOML); default: shipped")
+    parser.add_argument("--oil-temp", type=float, default=40.0, metavar="C", help="oil temperature (default: 40)")
+    parser.add_argument("--seed", type=int, default=None, metavar="N", help="seed of the sensor noise")
+    parser.add_argument("--no-noise", action="store_true", help="noise-free plant")
+    parser.add_argument("--failsafe-pcsv", type=float, default=10.0, metavar="PCT",
+                        help="PCSV duty on command timeout (default: 10)")
+    parser.add_argument("--failsafe-sol", type=float, default=0.0, metavar="PCT",
+                        help="SOL duty on command timeout (default: 0)")
+    parser.add_argument("--timeout-ms", type=float, default=50.0, metavar="MS",
+                        help="command timeout before failsafe, realtime (default: 50)")
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    for option in ("failsafe_pcsv", "failsafe_sol"):
+        value = getattr(args, option)
+        if not 0.0 <= value <= 100.0:
+            raise ConfigError(f"--{option.replace('_', '-')} {value}: a duty must be within 0..100 %")
+    if args.timeout_ms <= 0:
+        raise ConfigError(f"--timeout-ms {args.timeout_ms}: must be positive")
+    params = load_params(args.plant_params)
+    plant = Plant(params, oil_temp_c=args.oil_temp, seed=args.seed, noise=not args.no_noise)
+    config = TcuConfig(
+        clock=args.clock,
+        failsafe_pcsv=args.failsafe_pcsv,
+        failsafe_sol=args.failsafe_sol,
+        timeout_s=args.timeout_ms / 1e3,
+        oil_temp_c=args.oil_temp,
+    )
+    core = TcuCore(plant, config)
+    with open_bus(args) as bus:
+        runner = TcuRunner(bus, core)
+        previous = {sig: signal.signal(sig, lambda *_: runner.stop()) for sig in (signal.SIGTERM, signal.SIGINT)}
+        try:
+            runner.announce()
+            print(f"rig tcu: ready on {describe_bus(bus)} (clock {args.clock})", flush=True)
+            runner.run()
+        finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+            print(runner.summary(), file=sys.stderr, flush=True)
+    return 0
