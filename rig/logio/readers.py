@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+import struct
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -45,8 +46,11 @@ def read_frames(path: str | Path) -> Iterator[can.Message]:
             raise LogFormatError(f"{path}: not a Vector ASC log (line 1: {first[:60]!r})")
         if suffix == ".csv" and first and not first.startswith("timestamp,arbitration_id"):
             raise LogFormatError(f"{path}: not a python-can CSV log (line 1: {first[:60]!r})")
+    if suffix == ".blf":
+        _check_blf_objects(path)
     try:
-        reader = can.LogReader(path)
+        # ASC: absolute timestamps (from the header's date), like every other format.
+        reader = can.LogReader(path, **({"relative_timestamp": False} if suffix == ".asc" else {}))
     except Exception as exc:  # each python-can reader fails in its own way (struct.error, BLFParseError ...)
         raise LogFormatError(f"{path}: unreadable {suffix} log: {_reason(exc)}") from None
     return _guarded(path, reader)
@@ -88,6 +92,39 @@ def _read_plain_candump(path: Path) -> Iterator[can.Message]:
                 data=data,
                 channel=match["channel"],
             )
+
+
+_BLF_FILE_START = struct.Struct("<4sI")  # "LOGG", header size
+_BLF_OBJECT = struct.Struct("<4sHHII")  # "LOBJ", header size, header version, object size, object type
+
+
+def _check_blf_objects(path: Path) -> None:
+    """Walk the object headers of a BLF file: python-can's reader yields a truncated
+    last container without complaint, so a cut file is caught here."""
+    try:
+        with path.open("rb") as file:
+            size = file.seek(0, 2)
+            file.seek(0)
+            start = file.read(_BLF_FILE_START.size)
+            if len(start) < _BLF_FILE_START.size or _BLF_FILE_START.unpack(start)[0] != b"LOGG":
+                raise LogFormatError(f"{path}: not a BLF file (no LOGG header)")
+            position = _BLF_FILE_START.unpack(start)[1]
+            while position < size:
+                file.seek(position)
+                header = file.read(_BLF_OBJECT.size)
+                if len(header) < _BLF_OBJECT.size:
+                    raise LogFormatError(f"{path}: truncated BLF object header at byte {position}")
+                signature, _, _, object_size, _ = _BLF_OBJECT.unpack(header)
+                if signature != b"LOBJ" or object_size < _BLF_OBJECT.size:
+                    raise LogFormatError(f"{path}: corrupt BLF object at byte {position}")
+                if position + object_size > size:
+                    raise LogFormatError(
+                        f"{path}: truncated: the BLF object at byte {position} needs {object_size} bytes, "
+                        f"the file ends {size - position} bytes later"
+                    )
+                position += object_size + object_size % 4
+    except OSError as exc:
+        raise LogFormatError(f"{path}: cannot read: {exc.strerror}") from None
 
 
 def _first_line(path: Path) -> str:

@@ -1,0 +1,156 @@
+"""rig.logio: every format round-trips, plain candump logs read, bad files fail with one LogFormatError."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import can
+import pytest
+
+from rig.errors import LogFormatError
+from rig.logio import RotatingLogWriter, flush_writer, open_writer, read_frames, read_sidecar, write_sidecar
+
+FORMATS = (".log", ".asc", ".blf", ".csv", ".mf4")
+
+
+def frames(count: int = 50) -> list[can.Message]:
+    return [
+        can.Message(timestamp=1_700_000_000.0 + 0.001 * k, arbitration_id=0x100 + k % 8, is_extended_id=False,
+                    data=bytes([k % 256, 1, 2, 3, 4, 5, 6, 7]))
+        for k in range(count)
+    ]
+
+
+def write(path: Path, messages: list[can.Message]) -> None:
+    writer = open_writer(path)
+    for message in messages:
+        writer.on_message_received(message)
+    writer.stop()
+
+
+@pytest.mark.parametrize("suffix", FORMATS)
+def test_round_trip(tmp_path: Path, suffix: str) -> None:
+    path = tmp_path / f"run{suffix}"
+    sent = frames()
+    write(path, sent)
+    got = list(read_frames(path))
+    assert [(m.arbitration_id, bytes(m.data)) for m in got] == [(m.arbitration_id, bytes(m.data)) for m in sent]
+    assert got[-1].timestamp == pytest.approx(sent[-1].timestamp, abs=1e-3)
+
+
+@pytest.mark.parametrize("suffix", (".log", ".asc", ".blf", ".csv"))
+def test_flushed_file_is_readable_while_the_writer_is_open(tmp_path: Path, suffix: str) -> None:
+    """What a SIGKILL leaves behind: everything up to the last flush, in whole records."""
+    path = tmp_path / f"open{suffix}"
+    writer = open_writer(path)
+    for message in frames(300):
+        writer.on_message_received(message)
+    flush_writer(writer)
+    for message in frames(7):  # written after the flush, not yet on disk
+        writer.on_message_received(message)
+    assert len(list(read_frames(path))) == 300
+    writer.stop()
+
+
+def test_rotation_keeps_every_frame(tmp_path: Path) -> None:
+    path = tmp_path / "rot.log"
+    writer = RotatingLogWriter(path, max_bytes=2000)
+    sent = frames(400)
+    for message in sent:
+        writer.on_message_received(message)
+    writer.stop()
+    assert len(writer.rotated_files) > 3
+    got = [m for name in [*writer.rotated_files, str(path)] for m in read_frames(name)]
+    assert [m.data[0] for m in got] == [m.data[0] for m in sent]
+
+
+def test_rotation_refuses_mf4(tmp_path: Path) -> None:
+    with pytest.raises(LogFormatError, match="rotation"):
+        RotatingLogWriter(tmp_path / "x.mf4", max_bytes=1000)
+
+
+def test_plain_candump_logs(tmp_path: Path) -> None:
+    path = tmp_path / "candump.log"
+    path.write_text(
+        " (1436509052.249713)  vcan0  123   [8]  11 22 33 44 55 66 77 88\n"
+        " (1436509052.449847)  vcan0  1F334455   [2]  AA BB\n"
+        " (1436509052.650004)  vcan0  200   [4]  remote request\n"
+        "\n"
+    )
+    got = list(read_frames(path))
+    assert [(m.arbitration_id, m.is_extended_id, m.dlc, bytes(m.data)) for m in got] == [
+        (0x123, False, 8, bytes.fromhex("1122334455667788")),
+        (0x1F334455, True, 2, b"\xaa\xbb"),
+        (0x200, False, 4, b""),
+    ]
+    assert got[2].is_remote_frame and got[0].timestamp == pytest.approx(1436509052.249713)
+    untimed = tmp_path / "untimed.log"
+    untimed.write_text("  vcan0  123   [2]  01 02\n")
+    assert bytes(next(read_frames(untimed)).data) == b"\x01\x02"
+
+
+def test_candump_l_format_with_direction(tmp_path: Path) -> None:
+    path = tmp_path / "dash_l.log"
+    path.write_text("(1436509052.249713) vcan0 123#1122 R\n(1436509052.249800) can1 12345678#R T\n")
+    got = list(read_frames(path))
+    assert got[0].is_rx and bytes(got[0].data) == b"\x11\x22"
+    assert got[1].is_extended_id and got[1].is_remote_frame and not got[1].is_rx
+
+
+def error_of(path: Path) -> str:
+    with pytest.raises(LogFormatError) as info:
+        list(read_frames(path))
+    message = str(info.value)
+    assert str(path) in message and "\n" not in message
+    return message
+
+
+def test_unknown_suffix_and_missing_file(tmp_path: Path) -> None:
+    assert "unknown log format '.trc'" in error_of(tmp_path / "x.trc")
+    assert "no such log file" in error_of(tmp_path / "missing.log")
+
+
+@pytest.mark.parametrize(
+    ("name", "content"),
+    [
+        ("garbage.log", b"this is not a log\n"),
+        ("cut.log", b"(1436509052.249713) vcan0 123#1122\n(1436509052.3) vcan0 12"),
+        ("cut_plain.log", b" (1.0)  vcan0  123   [8]  11 22 33\n"),
+        ("garbage.blf", b"\x00" * 200),
+        ("garbage.asc", b"hello\nworld\n"),
+        ("garbage.csv", b"a,b,c\n1,2,3\n"),
+        ("garbage.mf4", b"MDF     garbage" * 10),
+        ("binary.log", bytes(range(256))),
+    ],
+)
+def test_bad_files_fail_with_one_line(tmp_path: Path, name: str, content: bytes) -> None:
+    path = tmp_path / name
+    path.write_bytes(content)
+    error_of(path)
+
+
+def test_truncated_blf(tmp_path: Path) -> None:
+    path = tmp_path / "whole.blf"
+    write(path, frames(3000))
+    data = path.read_bytes()
+    cut = tmp_path / "cut.blf"
+    cut.write_bytes(data[: len(data) - 100])
+    error_of(cut)
+
+
+def test_sidecar_round_trip(tmp_path: Path) -> None:
+    log = tmp_path / "run.log"
+    assert read_sidecar(log) == {}
+    path = write_sidecar(log, {"bus": "loopback hub 127.0.0.1:1", "frames_recorded": 3})
+    assert path == tmp_path / "run.log.json"
+    assert read_sidecar(log) == {"bus": "loopback hub 127.0.0.1:1", "frames_recorded": 3}
+    path.write_text("{broken")
+    with pytest.raises(LogFormatError, match="run.log.json"):
+        read_sidecar(log)
+
+
+def test_open_writer_errors(tmp_path: Path) -> None:
+    with pytest.raises(LogFormatError, match="cannot write '.txt'"):
+        open_writer(tmp_path / "x.txt")
+    with pytest.raises(LogFormatError, match="cannot create"):
+        open_writer(tmp_path / "no" / "dir.log")
