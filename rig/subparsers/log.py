@@ -97,7 +97,9 @@ def run(args: argparse.Namespace) -> int:
         bus_description = describe_bus(bus)
         print(f"rig log: ready: recording {bus_description} to {output}", file=sys.stderr, flush=True)
         if args.ready_file is not None:
-            args.ready_file.write_text(f"{bus_description}\n")
+            partial = args.ready_file.with_name(args.ready_file.name + ".tmp")
+            partial.write_text(f"{bus_description}\n")
+            partial.replace(args.ready_file)
         recorder.record(bus, stop)
 
     failure: Exception | None = None
