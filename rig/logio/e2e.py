@@ -21,6 +21,7 @@ class E2EGapCounter:
     def __init__(self, codec: Any, counter_check: Any) -> None:
         self._codec = codec
         self._check = counter_check
+        self._ids = frozenset(codec.frame_id(name) for name in codec.message_names)
         self.checked: Counter[str] = Counter()
         self.gaps: Counter[str] = Counter()
         self.missing: Counter[str] = Counter()
@@ -43,6 +44,8 @@ class E2EGapCounter:
         return sum(self.gaps.values())
 
     def observe(self, msg: can.Message) -> None:
+        if msg.arbitration_id not in self._ids or msg.is_extended_id:
+            return
         try:
             frame = self._codec.decode(msg)
         except E2EError as exc:
