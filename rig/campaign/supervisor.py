@@ -146,6 +146,7 @@ class Supervisor:
         log.info("started %s (pid %d)", name, child.pid)
         log.debug("%s: %s", name, " ".join(argv))
         child.wait_ready(self.ready_timeout)
+        log.info("%s is ready", name)
         return child
 
     def start_rig(self, name: str, rig_args: Sequence[str], **kwargs) -> ChildProcess:

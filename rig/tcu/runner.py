@@ -2,8 +2,11 @@
 
 ``realtime``: a receive thread keeps the newest valid command; the main thread
 steps the plant on absolute 10 ms deadlines and applies the failsafe duties when
-no valid command came for the timeout. ``lockstep``: one thread; every valid
-command advances the plant exactly one step and is answered at once.
+no valid command came for the timeout. The plant runs from power-up, settled at
+PCSV 10 %, SOL 0 %. ``lockstep``: one thread; every valid command advances the
+plant exactly one step and is answered at once (``Step_Tick`` = the command's
+``Cmd_Tick``). The plant is settled at the first command's duties, so a lockstep
+experiment reproduces ``rig simulate`` of the same profile and seed.
 """
 
 from __future__ import annotations
@@ -117,8 +120,13 @@ class TcuRunner:
             if msg is None:
                 continue
             command = core.receive(msg, time.monotonic())
-            if command is not None:
-                self._send(core.step(command, step_tick=command.tick).frames)
+            if command is None:
+                continue
+            if core.steps == 0:
+                # settled at the first command, as `rig simulate` starts: a lockstep run
+                # reproduces the offline simulation with the same seed
+                core.plant.reset(command.pcsv_duty, command.sol_duty)
+            self._send(core.step(command, step_tick=command.tick).frames)
 
     # -- realtime -------------------------------------------------------------------
 

@@ -1,0 +1,99 @@
+"""``rig campaign`` end to end: bus bring-up, logs with metadata, and no process left behind."""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from rig.bus.hub import HubProcess
+from rig.campaign import Supervisor
+from rig.logio import read_sidecar
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture
+def isolated(tmp_path, monkeypatch):
+    monkeypatch.setenv("RIG_STATE_DIR", str(tmp_path / "state"))
+    for name in ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_BITRATE", "CAN_CONFIG"):
+        monkeypatch.delenv(name, raising=False)
+    return tmp_path
+
+
+def started_pids(lines: list[str]) -> dict[str, int]:
+    return {m[1]: int(m[2]) for line in lines if (m := re.search(r"started (.+) \(pid (\d+)\)", line))}
+
+
+def assert_gone(pid: int) -> None:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return
+    state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    assert state == "Z", f"process {pid} is still running (state {state})"
+
+
+def test_campaign_brings_up_the_bus_and_writes_logs(isolated):
+    out = isolated / "out"
+    done = subprocess.run(
+        [sys.executable, "-m", "rig", "campaign", "-o", str(out), "--presets", "mpc-slow", "apc-slow",
+         "--no-progress", "--seed", "5"],
+        capture_output=True, text=True, timeout=300,
+    )
+    assert done.returncode == 0, done.stderr
+    assert "brought up loopback hub" in done.stderr and "took down loopback hub" in done.stderr
+    assert not (isolated / "state" / "bus.json").exists()
+    for index, preset in enumerate(("mpc-slow", "apc-slow")):
+        log = out / f"{preset}.log"
+        assert log.stat().st_size > 0
+        meta = read_sidecar(log)
+        assert meta["experiment"]["preset"] == preset
+        assert meta["experiment"]["profile"]["kind"] == preset.split("-")[0]
+        assert meta["tcu"]["seed"] == 5 + index
+        assert meta["plant"]
+        assert re.search(rf"^{preset}\s+2000\s", done.stdout, re.M)
+    hub_pid = int(re.search(r"brought up loopback hub \S+ \(pid (\d+)\)", done.stderr)[1])
+    for pid in (hub_pid, *started_pids(done.stderr.splitlines()).values()):
+        assert_gone(pid)
+
+
+@pytest.fixture
+def running_campaign(isolated):
+    """A long campaign (mpc-id) on a private hub, returned once its TCU is ready."""
+    with HubProcess() as hub, Supervisor(ready_timeout=120.0, stop_timeout=60.0) as sup:
+        campaign = sup.start(
+            "rig campaign",
+            [sys.executable, "-m", "rig", "campaign", "-o", str(isolated / "out"), "--presets", "mpc-id",
+             "-i", "rig_hub", "-c", hub.channel, "--no-progress"],
+            ready=r"rig tcu \(mpc-id\) is ready",
+            stop_signal=signal.SIGINT,  # what Ctrl-C sends
+        )
+        yield sup, campaign
+
+
+def test_campaign_ctrl_c_leaves_no_process(running_campaign):
+    sup, campaign = running_campaign
+    children = started_pids(campaign.output())
+    assert {"rig log (mpc-id)", "rig tcu (mpc-id)"} <= children.keys()
+    assert sup.stop(campaign) == 130
+    assert "interrupted" in campaign.last_words()
+    for pid in children.values():
+        assert_gone(pid)
+
+
+def test_campaign_fails_clearly_when_the_tcu_dies(running_campaign):
+    sup, campaign = running_campaign
+    children = started_pids(campaign.output())
+    os.kill(children["rig tcu (mpc-id)"], signal.SIGKILL)
+    assert campaign.popen.wait(120) == 1
+    message = campaign.last_words()
+    assert "experiment mpc-id" in message and "rig tcu (mpc-id) exited with code -9" in message
+    assert not any("Traceback" in line for line in campaign.output())
+    for pid in children.values():
+        assert_gone(pid)
