@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import can
 import numpy as np
 import pytest
 
@@ -41,10 +42,16 @@ def signals(n: int, seed: int = 0):
     return np.round(np.column_stack([pcsv, sol]), 2), np.round(y, 3)
 
 
+def status(codec: Codec, lockstep: bool, t: float):
+    msg = codec.encode("TCU_Status", {"Clock_Mode": int(lockstep)})
+    msg.timestamp = t
+    return msg
+
+
 def traffic(codec: Codec, u, y, ticks=None, t0: float = 100.0, skip_commands=(), failsafe=()):
-    """Command then pressure per step, timestamped as on the bus."""
+    """A realtime TCU: its power-up status, then command and pressure per step, timestamped as on the bus."""
     ticks = range(len(y)) if ticks is None else ticks
-    out = []
+    out = [status(codec, False, t0 - 0.005)]
     for k, tick in enumerate(ticks):
         t = t0 + k * STEP
         if k not in skip_commands:
@@ -66,7 +73,7 @@ def run(model, codec, frames):
 def test_estimates_match_the_identifiers_batch_prediction_and_simulation(model, codec):
     u, y = signals(200)
     observer, est = run(model, codec, traffic(codec, u, y))
-    assert len(est) == 200 and observer.stats.processed == 400
+    assert len(est) == 200 and observer.stats.processed == 401
     y_q = np.array([e.p_eff for e in est])
     n0 = model.n0
     one_step = model.predict(u, y_q)
@@ -127,18 +134,20 @@ def test_bad_crc_and_repeated_counter_are_counted_and_ignored(model, codec):
     u, y = signals(60)
     frames = traffic(codec, u, y)
     reference = [e for e in map(Observer(model, Codec()).feed, list(frames)) if e is not None]
-    bad = frames[40].__class__(arbitration_id=frames[40].arbitration_id, data=bytearray(frames[40].data),
-                               is_extended_id=False, timestamp=frames[40].timestamp)
+    command, pressure = frames[41], frames[42]  # step 20
+    assert command.arbitration_id == codec.frame_id("HIL_DutyCmd")
+    bad = can.Message(arbitration_id=command.arbitration_id, data=bytearray(command.data), is_extended_id=False,
+                      timestamp=command.timestamp)
     bad.data[3] ^= 0xFF  # corrupt a command's SOL duty: CRC fails
-    repeated = frames[41].__class__(arbitration_id=frames[41].arbitration_id, data=bytes(frames[41].data),
-                                    is_extended_id=False, timestamp=frames[41].timestamp + 0.0001)
-    noisy = frames[:40] + [bad] + frames[40:42] + [repeated] + frames[42:]
-    foreign = codec.encode("TCU_Status", {"Plant_Time": 1.0})
+    repeated = can.Message(arbitration_id=pressure.arbitration_id, data=bytes(pressure.data), is_extended_id=False,
+                           timestamp=pressure.timestamp + 0.0001)
+    noisy = frames[:41] + [bad] + frames[41:43] + [repeated] + frames[43:]
+    foreign = codec.encode("TCU_CmdStats", {"Cmd_Accepted": 1})
     foreign.timestamp = frames[10].timestamp
-    noisy.insert(10, foreign)
+    noisy.insert(10, foreign)  # not an input: ignored, not counted
     observer, est = run(model, codec, noisy)
     assert observer.stats.rejected == {"crc": 1, "counter": 1}
-    assert observer.stats.processed == 120
+    assert observer.stats.processed == 121
     assert [e.p_eff_sim for e in est] == pytest.approx([e.p_eff_sim for e in reference], abs=1e-12)
 
 
@@ -165,4 +174,45 @@ def test_offline_run_metrics_have_the_identifiers_shape(model, codec):
     for values in metrics.values():
         assert set(values) == {"rmse", "max_abs", "p99_abs", "fit_percent"}
         assert values["rmse"] > 0 and values["max_abs"] >= values["p99_abs"]
-    assert result.frames == 600 and result.frames_per_second > 0
+    assert result.frames == 601 and result.frames_per_second > 0
+
+
+def test_lockstep_pairs_each_step_with_the_command_of_its_tick(model, codec):
+    """Commands run eight steps ahead of their answers, as `rig excite` sends them in lockstep."""
+    u, y = signals(120)
+    window = 8
+    out = [status(codec, True, 99.0)]
+    t = 100.0
+    for k in range(120 + window):
+        if k < 120:
+            cmd = codec.encode("HIL_DutyCmd", {"PCSV_Duty": u[k, 0], "SOL_Duty": u[k, 1], "Cmd_Tick": k})
+            cmd.timestamp = t
+            out.append(cmd)
+        if k >= window:
+            j = k - window
+            p = codec.encode("TCU_Pressure", {"P_Eff": y[j], "Step_Tick": j})
+            p.timestamp = t + 0.0001
+            out.append(p)
+        t += 0.0005  # much faster than real time: no command timeout applies in lockstep
+    _, est = run(model, codec, out)
+    assert len(est) == 120
+    one_step = model.predict(u, y)
+    assert all(e.sim_valid for e in est[model.n0 :])
+    for k in range(model.n0, 120):
+        assert est[k - 1].p_eff_pred == pytest.approx(one_step[k], abs=1e-9)
+
+
+def test_lockstep_step_without_its_command_invalidates(model, codec):
+    u, y = signals(60)
+    frames = traffic(codec, u, y, skip_commands={30})
+    frames[0] = status(codec, True, 99.0)
+    observer, est = run(model, codec, frames)
+    assert observer.stats.stale == 1
+    assert not est[30].pred_valid and est[30 + model.n0 + 1].sim_valid
+
+
+def test_no_estimate_is_valid_before_the_tcu_clock_mode_is_known(model, codec):
+    u, y = signals(40)
+    observer, est = run(model, codec, traffic(codec, u, y)[1:])
+    assert not any(e.pred_valid or e.sim_valid for e in est)
+    assert observer.lockstep is None

@@ -6,19 +6,22 @@ holding the ``OBS_Pressure`` signals. Both the daemon and ``rig observe --log``
 run exactly this code, so a replayed log gives the live observer the same
 predictions as the offline run.
 
-Step alignment, as the TCU applies commands: the input of step ``k`` is the last
-valid ``HIL_DutyCmd`` received before ``TCU_Pressure`` with ``Step_Tick`` ``k``,
-and its ``P_Eff`` is the output of that step. The model is pushed ``(u_k, y_k)``
-and predicts ``y_{k+1}``.
+Step alignment follows the TCU (:mod:`rig.tcu.runner`), whose clock mode the
+observer learns from ``TCU_Status.Clock_Mode`` (estimates stay invalid until the
+first one): in lockstep, step ``k`` ran on the command with ``Cmd_Tick == k``
+(commands may be in flight ahead of their answers); in realtime, on the last
+valid ``HIL_DutyCmd`` received before ``TCU_Pressure`` ``k``. The model is
+pushed ``(u_k, y_k)``, ``y_k`` the step's ``P_Eff``, and predicts ``y_{k+1}``.
 
 Input checks follow the TCU's E2E receiver policy (:mod:`rig.tcu.core`): a bad
 CRC, DLC or range, or a repeated counter, is counted and the frame ignored. A
 skipped counter means frames were lost in between; the frame itself is intact,
 so it is used, and the loss is handled where it matters: a missing step (a
 ``Step_Tick`` jump) re-initialises the delay lines, and validity stays cleared
-until they are refilled. No valid command for ``stale_after`` seconds, or a
-``TCU_Pressure`` flagging command timeout or failsafe, is treated the same way:
-the inputs the plant ran on are then not the commanded ones.
+until they are refilled. Stale commands are treated the same way: in realtime no
+valid command for ``stale_after`` seconds (frame timestamps), in lockstep no
+command for the step's tick, and in both a ``TCU_Pressure`` flagging command
+timeout or failsafe, since the plant then ran on inputs the observer does not know.
 """
 
 from __future__ import annotations
@@ -37,10 +40,13 @@ from rig.observer.stats import ObserverStats
 
 COMMAND = "HIL_DutyCmd"
 PRESSURE = "TCU_Pressure"
+STATUS = "TCU_Status"
 #: Seconds without a valid ``HIL_DutyCmd`` after which commands are stale.
 STALE_AFTER = 0.050
 #: ``(u, y)`` steps kept since the last re-initialisation, to warm up swapped models.
 HISTORY = 256
+#: Lockstep: valid commands kept by tick, waiting for their ``TCU_Pressure`` answer.
+PENDING_COMMANDS = 256
 #: ``OBS_Pressure`` pressures are 16-bit signed at 0.001 bar.
 PRESSURE_LIMIT = 32.767
 
@@ -125,16 +131,20 @@ class Observer:
         self.stats = ObserverStats()
         self.command_id = self.codec.frame_id(COMMAND)
         self.pressure_id = self.codec.frame_id(PRESSURE)
+        self.status_id = self.codec.frame_id(STATUS)
         #: The frame ids the observer uses; everything else can be dropped unread.
-        self.input_ids = frozenset((self.command_id, self.pressure_id))
+        self.input_ids = frozenset((self.command_id, self.pressure_id, self.status_id))
         tick = self.codec.db.get_message_by_name(PRESSURE).get_signal_by_name("Step_Tick")
         self._tick_modulus = 1 << tick.length
         self._counters = CounterCheck()
         self._model = model
         self._predictor = model.predictor()
         self._history: deque[tuple[tuple[float, float], float]] = deque(maxlen=HISTORY)
+        self.lockstep: bool | None = None  # the TCU's clock mode, once a TCU_Status told it
         self._command: tuple[float, float] | None = None
         self._command_at = float("-inf")
+        self._by_tick: dict[int, tuple[float, float]] = {}
+        self._tick_order: deque[int] = deque()
         self._stale = True
         self._last_tick: int | None = None
         self._pred: float | None = None  # prediction for the coming step
@@ -153,8 +163,6 @@ class Observer:
             # Like the TCU: after a command timeout the next valid frame re-synchronises.
             self._counters.reset(COMMAND)
         try:
-            if msg.is_remote_frame:
-                raise E2EError("dlc", "remote frame")
             frame = self.codec.decode(msg)
             verdict = self._counters.check(frame)
         except E2EError as exc:
@@ -168,11 +176,36 @@ class Observer:
         self.stats.processed += 1
         signals = frame.signals
         if arbitration_id == self.command_id:
-            self._command = (float(signals["PCSV_Duty"]), float(signals["SOL_Duty"]))
-            self._command_at = msg.timestamp
+            self._on_command(int(signals["Cmd_Tick"]), float(signals["PCSV_Duty"]), float(signals["SOL_Duty"]),
+                             msg.timestamp)
             return None
-        failsafe = bool(signals.get("Cmd_Timeout", 0)) or bool(signals.get("Failsafe_Active", 0))
+        if arbitration_id == self.status_id:
+            lockstep = bool(signals["Clock_Mode"])
+            if self.lockstep is not None and lockstep != self.lockstep:
+                self._reinitialise()  # the TCU restarted with the other clock
+            self.lockstep = lockstep
+            return None
+        failsafe = bool(signals["Cmd_Timeout"]) or bool(signals["Failsafe_Active"])
         return self.on_pressure(int(signals["Step_Tick"]), float(signals["P_Eff"]), msg.timestamp, failsafe)
+
+    def _on_command(self, tick: int, pcsv: float, sol: float, timestamp: float) -> None:
+        u = (pcsv, sol)
+        self._command, self._command_at = u, timestamp
+        if tick not in self._by_tick:
+            self._tick_order.append(tick)
+            if len(self._tick_order) > PENDING_COMMANDS:
+                self._by_tick.pop(self._tick_order.popleft(), None)
+        self._by_tick[tick] = u
+
+    def _input_for(self, tick: int, timestamp: float) -> tuple[float, float] | None:
+        """The duties the TCU ran step ``tick`` on, or ``None`` if they are unknown."""
+        if self.lockstep is None:
+            return None
+        if self.lockstep:
+            return self._by_tick.get(tick)
+        if self._command is None or timestamp - self._command_at > self.stale_after:
+            return None
+        return self._command
 
     def on_pressure(self, tick: int, p_eff: float, timestamp: float, failsafe: bool = False) -> Estimate:
         """Advance one step on a decoded, checked ``TCU_Pressure``."""
@@ -181,8 +214,8 @@ class Observer:
             self.stats.gaps += 1
             self._reinitialise()
         self._last_tick = tick
-        stale = failsafe or self._command is None or timestamp - self._command_at > self.stale_after
-        if stale:
+        u = None if failsafe else self._input_for(tick, timestamp)
+        if u is None:
             if not self._stale:
                 self.stats.stale += 1
                 self._reinitialise()
@@ -190,7 +223,6 @@ class Observer:
             return Estimate(tick, timestamp, p_eff, False, 0.0, False, 0.0, 0.0)
         self._stale = False
         sim, pred = self._sim, self._pred
-        u = self._command
         self._history.append((u, p_eff))
         self._step(u, p_eff)
         return Estimate(

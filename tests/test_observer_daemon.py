@@ -1,0 +1,324 @@
+"""``rig observe`` as a separate process over the loopback hub, and replay into it."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+from rig.bus.hub import HubProcess
+from rig.codec import Codec
+from rig.ident import CombinedModel, DelayStructure, NarxModel, Normalisation, save_model
+from rig.observer import load_observer_model, observe_frames
+
+pytestmark = pytest.mark.slow
+STEP = 0.01
+
+
+def narx(seed: int, na: int, nb: int, y_mean: float) -> NarxModel:
+    rng = np.random.default_rng(seed)
+    structure = DelayStructure(na, nb, 1, 1)
+    norm = Normalisation(np.array([50.0]), np.array([20.0]), y_mean, 2.0)
+    return NarxModel(structure, norm, STEP, rng.normal(0, 0.3, (3, structure.d)),
+                     rng.normal(0, 0.1, 3), rng.normal(0, 0.5, 3), 0.0)
+
+
+def combined(seed: int) -> CombinedModel:
+    return CombinedModel(narx(seed, 4, 3, 7.0), narx(seed + 1, 3, 2, 3.0))
+
+
+@pytest.fixture
+def hub():
+    with HubProcess() as running:
+        yield running
+
+
+@pytest.fixture
+def models_dir(tmp_path):
+    directory = tmp_path / "models"
+    save_model(combined(1), directory / "combined.npz")
+    return directory
+
+
+class Daemon:
+    """A ``rig observe`` child process; stderr goes to a file we can poll."""
+
+    def __init__(self, channel: str, models: Path, workdir: Path) -> None:
+        self.stderr_path = workdir / "observe.stderr"
+        with self.stderr_path.open("wb") as err:
+            self.process = subprocess.Popen(
+                [sys.executable, "-m", "rig", "observe", "-i", "rig_hub", "-c", channel, "--models", str(models)],
+                stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err,
+            )
+        self.wait_for("observing on")
+
+    def text(self) -> str:
+        return self.stderr_path.read_text(errors="replace")
+
+    def wait_for(self, needle: str, timeout: float = 60.0, count: int = 1) -> str:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            text = self.text()
+            if text.count(needle) >= count:
+                return text
+            if self.process.poll() is not None:
+                break
+            time.sleep(0.05)
+        raise AssertionError(f"no {needle!r} from rig observe (rc {self.process.poll()}):\n{self.text()}")
+
+    def close(self) -> None:
+        if self.process.poll() is None:
+            self.process.kill()
+        self.process.wait(10)
+
+
+@pytest.fixture
+def daemon(hub, models_dir, tmp_path):
+    running = Daemon(hub.channel, models_dir, tmp_path)
+    try:
+        yield running
+    finally:
+        running.close()
+
+
+def plant_like(n: int, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    k = np.arange(n)
+    pcsv = np.round(np.clip(20 + 8 * np.sin(k / 37) + rng.normal(0, 1, n), 10, 30), 2)
+    sol = np.round(np.clip(60 + 35 * np.sin(k / 23), 0, 100), 2)
+    y = np.round(3 + 2.5 * np.sin(k / 29) + rng.normal(0, 0.05, n), 3)
+    return pcsv, sol, y
+
+
+class Rig:
+    """The test's bus client: sends steps lockstep-style and records everything the hub delivers."""
+
+    def __init__(self, channel: str) -> None:
+        self.codec = Codec()
+        self.bus = can.Bus(interface="rig_hub", channel=channel, receive_own_messages=True)
+        self.obs_id = self.codec.frame_id("OBS_Pressure")
+        self.status_id = self.codec.frame_id("OBS_Status")
+        self.seen: list[can.Message] = []
+
+    def power_up(self) -> None:
+        """Announce a lockstep TCU, as `rig tcu --clock lockstep` does when it starts."""
+        self.bus.send(self.codec.encode("TCU_Status", {"Clock_Mode": 1}))
+
+    def step(self, tick: int, pcsv: float, sol: float, p_eff: float, timeout: float = 5.0) -> can.Message:
+        self.bus.send(self.codec.encode("HIL_DutyCmd", {"PCSV_Duty": pcsv, "SOL_Duty": sol, "Cmd_Tick": tick}))
+        self.bus.send(self.codec.encode("TCU_Pressure", {"P_Eff": p_eff, "P_Line": 6.0, "Step_Tick": tick}))
+        return self.wait_for(self.obs_id, timeout)
+
+    def wait_for(self, frame_id: int, timeout: float) -> can.Message:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            msg = self.bus.recv(timeout=0.1)
+            if msg is not None:
+                self.seen.append(msg)
+                if msg.arbitration_id == frame_id:
+                    return msg
+        raise AssertionError(f"no frame 0x{frame_id:X} within {timeout} s")
+
+    def inputs(self) -> list[can.Message]:
+        return [m for m in self.seen if m.arbitration_id not in (self.obs_id, self.status_id)]
+
+    def close(self) -> None:
+        self.bus.shutdown()
+
+
+@pytest.fixture
+def rig_client(hub):
+    client = Rig(hub.channel)
+    client.power_up()
+    try:
+        yield client
+    finally:
+        client.close()
+
+
+def decoded(codec: Codec, frames: list[can.Message], name: str) -> list[dict]:
+    frame_id = codec.frame_id(name)
+    return [codec.decode(m).signals for m in frames if m.arbitration_id == frame_id]
+
+
+def on_the_wire(codec: Codec, estimates) -> list[dict]:
+    """The offline estimates as they would be decoded from OBS_Pressure frames."""
+    return [codec.decode(codec.encode("OBS_Pressure", e.signals())).signals for e in estimates]
+
+
+def _estimate(run, i: int):
+    from rig.observer import Estimate
+
+    return Estimate(int(run.step_tick[i]), float(run.timestamp[i]), float(run.p_eff[i]), bool(run.pred_valid[i]),
+                    float(run.p_eff_pred[i]), bool(run.sim_valid[i]), float(run.p_eff_sim[i]),
+                    float(run.residual[i]))
+
+
+def wire(run) -> list[dict]:
+    return on_the_wire(Codec(), [_estimate(run, i) for i in range(len(run.p_eff))])
+
+
+def test_daemon_publishes_offline_predictions_counts_rejects_and_reports_status(daemon, rig_client, models_dir):
+    bad = rig_client.codec.encode("TCU_Pressure", {"P_Eff": 1.0, "Step_Tick": 0}, counter=9)
+    bad.data[4] ^= 0x55  # CRC fails
+    rig_client.bus.send(bad)
+    rig_client.bus.send(can.Message(arbitration_id=rig_client.codec.frame_id("HIL_DutyCmd"), data=b"\x00\x01",
+                                    is_extended_id=False))  # DLC 2
+    pcsv, sol, y = plant_like(150)
+    obs = [rig_client.step(k, pcsv[k], sol[k], y[k]) for k in range(150)]
+    live = decoded(rig_client.codec, obs, "OBS_Pressure")
+    assert sum(s["Pred_Valid"] and s["Sim_Valid"] for s in live) > 100
+    offline = observe_frames(rig_client.inputs(), load_observer_model(models_dir))
+    assert offline.stats.rejected == {"crc": 1, "dlc": 1}
+    assert live == wire(offline)
+    status = rig_client.codec.decode(rig_client.wait_for(rig_client.status_id, timeout=3.0)).signals
+    assert status["Frames_Processed"] == 301 and status["Frames_Rejected"] == 2 and status["Gaps"] == 0
+    assert status["Latency_P99"] > 0
+
+
+def test_sighup_reloads_good_models_keeps_old_ones_on_a_bad_file_and_sigterm_stops(daemon, rig_client,
+                                                                                   models_dir):
+    pcsv, sol, y = plant_like(120)
+    for k in range(40):
+        rig_client.step(k, pcsv[k], sol[k], y[k])
+    save_model(combined(7), models_dir / "combined.npz")
+    daemon.process.send_signal(signal.SIGHUP)
+    daemon.wait_for("reloaded the models")
+    after_good = [rig_client.step(k, pcsv[k], sol[k], y[k]) for k in range(40, 80)]
+    (models_dir / "combined.npz").write_bytes(b"not a model at all")
+    daemon.process.send_signal(signal.SIGHUP)
+    text = daemon.wait_for("reload failed, keeping the current models")
+    assert "combined.npz" in text.split("reload failed", 1)[1].splitlines()[0]
+    after_bad = [rig_client.step(k, pcsv[k], sol[k], y[k]) for k in range(80, 120)]
+    # Both swaps are seamless (the new model is warmed up on the history), and the bad
+    # file changed nothing: one-step predictions are those of the model loaded first.
+    live = decoded(rig_client.codec, after_good + after_bad, "OBS_Pressure")
+    assert all(s["Pred_Valid"] and s["Sim_Valid"] for s in live)
+    reference = wire(observe_frames(rig_client.inputs(), combined(7)))[80:]
+    assert [(s["P_Eff_Pred"], s["Residual"]) for s in live[40:]] == \
+        [(s["P_Eff_Pred"], s["Residual"]) for s in reference]
+    daemon.process.send_signal(signal.SIGTERM)
+    assert daemon.process.wait(15) == 0
+    text = daemon.text()
+    assert "stopped: frames processed 241" in text and "Traceback" not in text
+
+
+def test_bad_models_dir_is_a_one_line_error(tmp_path, hub):
+    proc = subprocess.run([sys.executable, "-m", "rig", "observe", "-i", "rig_hub", "-c", hub.channel,
+                           "--models", str(tmp_path)], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines() == [
+        f"rig observe: error: {tmp_path}: no combined.npz, nor mpc.npz and apc.npz (train them with `rig identify`)"
+    ]
+
+
+def test_bus_loss_reconnects(tmp_path, models_dir):
+    hub = HubProcess()
+    try:
+        running = Daemon(hub.channel, models_dir, tmp_path)
+        try:
+            hub.kill()
+            running.wait_for("bus lost")
+            running.wait_for("retrying in")
+            restarted = HubProcess(port=hub.port)
+            try:
+                running.wait_for("observing on", count=2, timeout=30)
+                client = Rig(restarted.channel)
+                try:
+                    # The hub may register the daemon's new connection a moment after it
+                    # logs; an unanswered step is retried (a repeated tick is only a gap).
+                    answered = False
+                    for attempt in range(10):
+                        try:
+                            client.power_up()
+                            client.step(attempt, 20.0, 50.0, 3.0, timeout=1.0)
+                            answered = True
+                            break
+                        except AssertionError:
+                            continue
+                    assert answered
+                finally:
+                    client.close()
+            finally:
+                restarted.kill()
+        finally:
+            running.close()
+    finally:
+        hub.kill()
+
+
+def test_replaying_a_campaign_log_into_the_live_observer_gives_the_offline_predictions(tmp_path, hub, models_dir):
+    campaign = subprocess.run(
+        [sys.executable, "-m", "rig", "campaign", "-o", str(tmp_path / "campaign"), "--presets", "combined",
+         "-i", "rig_hub", "-c", hub.channel, "--no-progress"],
+        capture_output=True, text=True, timeout=300,
+    )
+    assert campaign.returncode == 0, campaign.stderr
+    log = tmp_path / "campaign" / "combined.log"
+    offline = observe_log_cli(log, models_dir, tmp_path / "report")
+    running = Daemon(hub.channel, models_dir, tmp_path)
+    listener = Rig(hub.channel)
+    try:
+        # Probe until the daemon answers, so both clients are surely on the hub. Counter 14 and
+        # tick 65000 make the replay's first frame a counter skip and a gap: a fresh start.
+        answered = False
+        for attempt in range(20):
+            # A fresh counter each time: a repeated one would be rejected, not answered.
+            probe = listener.codec.encode("TCU_Pressure", {"P_Eff": 0.0, "Step_Tick": 65000 + attempt},
+                                          counter=(14 + attempt) % 16)
+            listener.bus.send(probe)
+            try:
+                listener.wait_for(listener.obs_id, timeout=1.0)
+                answered = True
+                break
+            except AssertionError:
+                continue
+        assert answered, running.text()
+        time.sleep(0.5)  # answers to earlier probes still on their way are drained below
+        while listener.bus.recv(timeout=0.1) is not None:
+            pass
+        listener.seen.clear()
+        replay = subprocess.run([sys.executable, "-m", "rig", "replay", str(log), "-i", "rig_hub", "-c", hub.channel],
+                                capture_output=True, text=True, timeout=300)
+        assert replay.returncode == 0, replay.stderr
+        from rig.logio import read_frames
+
+        assert f"replayed {sum(1 for _ in read_frames(log))} frames over" in replay.stderr
+        expected = len(offline.p_eff)
+        live = []
+        deadline = time.monotonic() + 30
+        while len(live) < expected and time.monotonic() < deadline:
+            msg = listener.bus.recv(timeout=0.2)
+            if msg is not None and msg.arbitration_id == listener.obs_id:
+                live.append(listener.codec.decode(msg).signals)
+        running.process.send_signal(signal.SIGTERM)
+        assert running.process.wait(15) == 0
+    finally:
+        listener.close()
+        running.close()
+    assert len(live) == expected == 3000, running.text()
+    assert live == wire(offline)
+
+
+def observe_log_cli(log: Path, models: Path, report: Path):
+    """``rig observe --log`` as a user runs it, and the same run in-process for its estimates."""
+    from rig.observer import observe_log
+
+    proc = subprocess.run([sys.executable, "-m", "rig", "observe", "--log", str(log), "--models", str(models),
+                           "--report", str(report)], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    import json
+
+    metrics = json.loads((report / "metrics.json").read_text())
+    assert set(metrics) == {"combined"} and set(metrics["combined"]["rnn"]) == {"one_step", "free_run"}
+    assert (report / "combined_observer.png").stat().st_size > 0
+    run = observe_log(log, load_observer_model(models))
+    assert metrics["combined"]["rnn"] == run.metrics()
+    return run
