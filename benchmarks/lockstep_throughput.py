@@ -5,25 +5,31 @@ Starts a private loopback hub, ``rig tcu --clock lockstep`` and (unless
 :class:`rig.excite.Exciter` from this process for each ``--window`` and prints
 one line per run. ``--window 1`` is strict ping-pong: one command, one answer.
 
-    .venv/bin/python benchmarks/lockstep_throughput.py --duration 60 --window 1 8
+    .venv/bin/python benchmarks/lockstep_throughput.py --duration 60 --window 1 8 [--rt-priority 50]
 """
 
 from __future__ import annotations
 
 import argparse
 import os
-import re
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 from rig.bus import open_bus
+from rig.bus.hub import HubProcess
 from rig.campaign import Supervisor
 from rig.excite import Exciter
 from rig.profiles import build_profile
+from rig.tcu.clock import use_realtime_priority
 
 BAR = 20.0
+
+
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a process, from /proc/PID/stat."""
+    fields = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def main() -> int:
@@ -32,31 +38,35 @@ def main() -> int:
     parser.add_argument("--duration", type=float, default=60.0, help="simulated seconds per run (default: 60)")
     parser.add_argument("--window", type=int, nargs="+", default=[1, 8], help="lockstep windows to run")
     parser.add_argument("--no-logger", action="store_true", help="run without rig log on the bus")
+    parser.add_argument("--rt-priority", type=int, default=0, metavar="N",
+                        help="run rig tcu and this sender under SCHED_FIFO N (default: normal scheduling)")
     args = parser.parse_args()
     profile = build_profile(args.profile, duration=args.duration)
-    with tempfile.TemporaryDirectory(prefix="rig-bench-") as tmp:
-        os.environ["RIG_STATE_DIR"] = tmp  # a private bus, not the user's `rig bus up`
-        with Supervisor() as sup:
-            hub = sup.start("hub", [sys.executable, "-m", "rig.bus.hub", "--port", "0"],
-                            ready=r"listening on \S+:\d+")
-            address = re.search(r"listening on (\S+:\d+)", hub.ready_line).group(1)
-            bus_args = ["-i", "rig_hub", "-c", address]
-            if not args.no_logger:
-                sup.start_rig("rig log", ["log", *bus_args, "-o", str(Path(tmp) / "bench.log")])
-            sup.start_rig("rig tcu", ["tcu", *bus_args, "--clock", "lockstep", "--seed", "1"])
-            with open_bus(None, interface="rig_hub", channel=address) as bus:
-                exciter = Exciter(bus)
-                print(f"profile {profile.name}, {len(profile.t)} steps ({profile.duration:.0f} s simulated), "
-                      f"logger {'off' if args.no_logger else 'on'}, load average {os.getloadavg()[0]:.2f}, "
-                      f"{os.cpu_count()} CPUs")
-                print(f"{'window':>6} {'wall s':>8} {'us/step':>8} {'speed':>8}  bar {BAR:.0f}x")
-                for window in args.window:
-                    started = time.perf_counter()
-                    result = exciter.run(profile, clock="lockstep", window=window, progress=False)
-                    wall = time.perf_counter() - started
-                    verdict = "ok" if result.speed >= BAR else "BELOW BAR"
-                    print(f"{window:>6} {wall:>8.2f} {1e6 * wall / result.steps:>8.0f} "
-                          f"{result.speed:>7.1f}x  {verdict}", flush=True)
+    if args.rt_priority:
+        problem = use_realtime_priority(args.rt_priority)
+        if problem:
+            print(f"warning: {problem}")
+    with tempfile.TemporaryDirectory(prefix="rig-bench-") as tmp, HubProcess() as hub, Supervisor() as sup:
+        bus_args = ["-i", "rig_hub", "-c", hub.channel]
+        if not args.no_logger:
+            sup.start_rig("rig log", ["log", *bus_args, "-o", str(Path(tmp) / "bench.log")])
+        with open_bus(None, interface="rig_hub", channel=hub.channel) as bus:
+            tcu = sup.start_rig("rig tcu", ["tcu", *bus_args, "--clock", "lockstep", "--seed", "1",
+                                             "--rt-priority", str(args.rt_priority)])
+            exciter = Exciter(bus)
+            exciter.wait_for_tcu(30.0)
+            scheduling = f"SCHED_FIFO {args.rt_priority}" if args.rt_priority else "normal scheduling"
+            print(f"profile {profile.name}, {len(profile.t)} steps ({profile.duration:.0f} s simulated), "
+                  f"logger {'off' if args.no_logger else 'on'}, {scheduling}, "
+                  f"load average {os.getloadavg()[0]:.2f}, {os.cpu_count()} CPUs")
+            print(f"{'window':>6} {'wall s':>8} {'us/step':>8} {'tcu cpu us/step':>16} {'speed':>8}  bar {BAR:.0f}x")
+            for window in args.window:
+                cpu0, started = cpu_seconds(tcu.pid), time.perf_counter()
+                result = exciter.run(profile, clock="lockstep", window=window, progress=False)
+                wall, cpu = time.perf_counter() - started, cpu_seconds(tcu.pid) - cpu0
+                verdict = "ok" if result.speed >= BAR else "BELOW BAR"
+                print(f"{window:>6} {wall:>8.2f} {1e6 * wall / result.steps:>8.0f} {1e6 * cpu / result.steps:>16.0f} "
+                      f"{result.speed:>7.1f}x  {verdict}", flush=True)
     return 0
 
 

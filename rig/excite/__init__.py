@@ -28,7 +28,7 @@ CLOCKS = ("lockstep", "realtime")
 #: Lockstep: commands sent ahead of their answers. The TCU still advances exactly one
 #: step per command in order, so the experiment is the same as with a window of 1; a
 #: window only hides the bus round trip.
-DEFAULT_WINDOW = 8
+DEFAULT_WINDOW = 32
 
 
 @dataclass

@@ -10,7 +10,7 @@ from rig.bus import add_bus_arguments
 from rig.campaign import CAMPAIGN_PRESETS, CampaignConfig, bus_args_from_namespace, run_campaign
 from rig.campaign.supervisor import sigterm_as_interrupt
 from rig.errors import ConfigError
-from rig.excite import CLOCKS
+from rig.excite import CLOCKS, DEFAULT_WINDOW
 
 
 def add_subparser(subparsers: argparse._SubParsersAction) -> None:
@@ -31,6 +31,8 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
                         help="log format by suffix: .log .asc .blf .csv .mf4 (default: %(default)s)")
     parser.add_argument("--timeout", type=float, default=1.0, metavar="S",
                         help="lockstep: longest wait for one TCU_Pressure answer (default: %(default)s s)")
+    parser.add_argument("--window", type=int, default=DEFAULT_WINDOW, metavar="N",
+                        help="lockstep: commands sent ahead of their answers (default: %(default)s)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     add_bus_arguments(parser)
     tcu = parser.add_argument_group("tcu options", "passed to every rig tcu")
@@ -42,6 +44,7 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     tcu.add_argument("--failsafe-pcsv", type=float, metavar="PCT", help="PCSV duty on command timeout")
     tcu.add_argument("--failsafe-sol", type=float, metavar="PCT", help="SOL duty on command timeout")
     tcu.add_argument("--timeout-ms", type=float, metavar="MS", help="command timeout before failsafe")
+    tcu.add_argument("--rt-priority", type=int, metavar="N", help="run rig tcu under SCHED_FIFO at priority N")
     parser.set_defaults(func=run)
 
 
@@ -49,8 +52,10 @@ def run(args: argparse.Namespace) -> int:
     suffix = args.format if args.format.startswith(".") else f".{args.format}"
     if args.timeout <= 0:
         raise ConfigError(f"--timeout {args.timeout}: must be positive")
+    if args.window < 1:
+        raise ConfigError(f"--window {args.window}: must be at least 1")
     tcu_args: list[str] = []
-    for option in ("failsafe_pcsv", "failsafe_sol", "timeout_ms"):
+    for option in ("failsafe_pcsv", "failsafe_sol", "timeout_ms", "rt_priority"):
         value = getattr(args, option)
         if value is not None:
             tcu_args += [f"--{option.replace('_', '-')}", str(value)]
@@ -66,6 +71,7 @@ def run(args: argparse.Namespace) -> int:
         noise=not args.no_noise,
         tcu_args=tcu_args,
         answer_timeout_s=args.timeout,
+        window=args.window,
         progress=False if args.no_progress else None,
     )
     with sigterm_as_interrupt():

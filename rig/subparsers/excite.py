@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
 
 from rig.bus import add_bus_arguments, describe_bus, open_bus
@@ -10,6 +11,9 @@ from rig.campaign.supervisor import sigterm_as_interrupt
 from rig.errors import ConfigError
 from rig.excite import CLOCKS, DEFAULT_WINDOW, Exciter
 from rig.profiles import add_profile_arguments, profile_from_args
+from rig.tcu.clock import use_realtime_priority
+
+log = logging.getLogger("rig.excite")
 
 
 def add_subparser(subparsers: argparse._SubParsersAction) -> None:
@@ -31,6 +35,9 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--window", type=int, default=DEFAULT_WINDOW, metavar="N",
                         help="lockstep: commands sent ahead of their answers; the TCU still steps once per "
                         "command in order, so results do not depend on it (default: %(default)s)")
+    parser.add_argument("--rt-priority", type=int, default=0, metavar="N",
+                        help="realtime: send under SCHED_FIFO at priority N (1-99; needs CAP_SYS_NICE) "
+                        "for a low send jitter on a busy machine (default: 0, normal scheduling)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(func=run)
 
@@ -41,6 +48,10 @@ def run(args: argparse.Namespace) -> int:
     if args.window < 1:
         raise ConfigError(f"--window {args.window}: must be at least 1")
     profile = profile_from_args(args)
+    if args.rt_priority:
+        problem = use_realtime_priority(args.rt_priority)
+        if problem is not None:
+            log.warning("%s; running with normal scheduling", problem)
     with sigterm_as_interrupt(), open_bus(args) as bus:
         print(f"rig excite: {profile.name}, {len(profile.t)} steps on {describe_bus(bus)}, clock {args.clock}",
               file=sys.stderr, flush=True)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import logging
 import signal
 import sys
 
@@ -10,6 +11,9 @@ from rig.bus import add_bus_arguments, describe_bus, open_bus
 from rig.errors import ConfigError
 from rig.plant import Plant, load_params
 from rig.tcu import CLOCKS, TcuConfig, TcuCore, TcuRunner
+from rig.tcu.clock import use_realtime_priority
+
+log = logging.getLogger("rig.tcu")
 
 
 def add_subparser(subparsers: argparse._SubParsersAction) -> None:
@@ -40,6 +44,9 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
                         help="SOL duty on command timeout (default: 0)")
     parser.add_argument("--timeout-ms", type=float, default=50.0, metavar="MS",
                         help="command timeout before failsafe, realtime (default: 50)")
+    parser.add_argument("--rt-priority", type=int, default=0, metavar="N",
+                        help="run the TCU under SCHED_FIFO at priority N (1-99; needs CAP_SYS_NICE), "
+                        "for a low step jitter on a busy machine (default: 0, normal scheduling)")
     parser.set_defaults(func=run)
 
 
@@ -60,6 +67,10 @@ def run(args: argparse.Namespace) -> int:
         oil_temp_c=args.oil_temp,
     )
     core = TcuCore(plant, config)
+    if args.rt_priority:
+        problem = use_realtime_priority(args.rt_priority)
+        if problem is not None:
+            log.warning("%s; running with normal scheduling", problem)
     with open_bus(args) as bus:
         runner = TcuRunner(bus, core)
         previous = {sig: signal.signal(sig, lambda *_: runner.stop()) for sig in (signal.SIGTERM, signal.SIGINT)}

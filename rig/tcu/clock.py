@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import collections
 import math
+import os
 import time
 from dataclasses import dataclass
 
@@ -133,3 +134,21 @@ class DeadlineSchedule:
             deadline = self.deadline()
         self.index += 1
         return now - deadline, skipped
+
+
+def use_realtime_priority(priority: int) -> str | None:
+    """Switch the calling thread (and threads it starts later) to ``SCHED_FIFO`` at ``priority``.
+
+    Returns ``None`` on success, else why it was not possible (the caller warns and
+    carries on with normal scheduling). Needs ``CAP_SYS_NICE`` or an ``rtprio`` limit.
+    """
+    if not hasattr(os, "sched_setscheduler"):
+        return "SCHED_FIFO is not available on this platform"
+    low, high = os.sched_get_priority_min(os.SCHED_FIFO), os.sched_get_priority_max(os.SCHED_FIFO)
+    if not low <= priority <= high:
+        return f"SCHED_FIFO priority must be within {low}..{high}, not {priority}"
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except OSError as exc:
+        return f"cannot switch to SCHED_FIFO priority {priority}: {exc.strerror} (needs CAP_SYS_NICE or rtprio)"
+    return None
