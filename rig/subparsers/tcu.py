@@ -22,8 +22,12 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
         help="run the emulated TCU (plant + E2E checks + failsafe) on the bus",
         description=(
             "Receive HIL_DutyCmd, run the plant and send TCU_Pressure every 10 ms step and "
-            "TCU_Status + TCU_CmdStats every 100 ms. Prints a ready line on stdout when "
-            "listening and a summary on stderr at exit. SIGTERM/SIGINT stop it cleanly."
+            "TCU_Status + TCU_CmdStats every 100 ms. Commands with a bad CRC, wrong DLC, out-of-range "
+            "duty or repeated counter are rejected and counted by reason; a skipped counter is counted "
+            "in Rej_Counter but the command is applied (it is authentic and the newest). After a "
+            "command timeout the counter re-synchronises. Prints a ready line on stdout when "
+            "listening and a summary on stderr at exit. SIGTERM/SIGINT stop it cleanly; a lost bus "
+            "ends it with exit code 3."
         ),
     )
     add_bus_arguments(parser)
