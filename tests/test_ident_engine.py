@@ -16,6 +16,7 @@ from rig.ident import (
     train_narx,
 )
 from rig.ident.delays import regressors
+from rig.ident import lm
 from rig.ident.lm import OneStepProblem, Regularised, SimulationProblem, levenberg_marquardt
 from rig.ident.narx import split_theta
 
@@ -42,15 +43,15 @@ def _reference_rollout(problem: SimulationProblem, theta: torch.Tensor, limits):
     yh, outs = problem.y0, []
     for k in range(problem.t.shape[0]):
         yk = torch.sigmoid(torch.cat([yh, problem.xu[k]], 1) @ W1.T + b1) @ w2 + b2
-        if limits is not None:
-            yk = yk.clamp(*limits)
-        outs.append(yk)
+        outs.append(yk.clamp(*limits) if limits is not None else yk)
         yh = torch.cat([yk[:, None], yh[:, :-1]], 1)
     return (torch.stack(outs) - problem.t).reshape(-1)
 
 
+@pytest.mark.parametrize("path", ["solve", "recurse"])
 @pytest.mark.parametrize("limits", [None, (-0.3, 0.4)])
-def test_simulation_jacobian_matches_autograd(limits):
+def test_simulation_jacobian_matches_autograd(limits, path, monkeypatch):
+    monkeypatch.setattr(lm, "STEP_OVERHEAD_S", 1.0 if path == "solve" else 0.0)
     rng = np.random.default_rng(0)
     s = DelayStructure(3, 2, 1, 2)
     z, y = rng.normal(size=(120, 2)), rng.normal(size=120)

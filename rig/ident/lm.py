@@ -22,6 +22,8 @@ from rig.ident.delays import DelayStructure, input_taps, output_lags
 from rig.ident.narx import split_theta
 
 DTYPE = torch.float64
+#: Rough per-step cost of a Python-level recursion step in torch (s), to pick the cheaper path.
+STEP_OVERHEAD_S = 40e-6
 
 
 class Problem(Protocol):
@@ -76,8 +78,9 @@ def windows(n: int, n0: int, horizon: int, stride: int | None = None) -> np.ndar
 class SimulationProblem:
     """Free-run residuals on windows; each window starts from measured outputs.
 
-    ``limits`` (normalised) clip the simulated output inside the recurrence, which
-    lets a model reproduce hard saturations such as an overflowing tank or a sensor limit.
+    ``limits`` (normalised) are a sensor's range: the reported output is clipped to
+    them while the model's own delay line carries the unclipped value, so the model
+    keeps track of the state it cannot see while the sensor is saturated.
     """
 
     def __init__(
@@ -127,10 +130,8 @@ class SimulationProblem:
             c = L - k
             torch.sigmoid(torch.addmm(a_u[k], yb[c : c + na].T, W1yT), out=sg_all[k])
             torch.addmv(b2v, sg_all[k], w2, out=yb[c - 1])
-            if clip:
-                yb[c - 1].clamp_(lo, hi)
-        out = yb[:L].flip(0)  # (L, B)
-        r = (out - self.t).reshape(-1)
+        out = yb[:L].flip(0)  # (L, B), the model's (unlimited) output
+        r = ((out.clamp(lo, hi) if clip else out) - self.t).reshape(-1)
         if not jac:
             return r, None
         # Direct derivatives, holding the (simulated) regressor fixed, for all steps at once.
@@ -140,18 +141,34 @@ class SimulationProblem:
         ones = torch.ones(L, B, 1, dtype=DTYPE)
         direct = torch.cat([(ds[..., :, None] * x[..., None, :]).reshape(L, B, -1), ds, sg_all, ones], dim=2)
         coupling = ds @ W1y  # (L, B, na): d y[k] / d y[k-i]
-        if clip:
-            inside = ((out > lo) & (out < hi)).to(DTYPE)[..., None]
-            direct = direct * inside
-            coupling = coupling * inside
-        # Forward sensitivities S[k] = direct[k] + sum_i coupling[k, i] S[k-i] form a banded
-        # unit lower-triangular system M S = direct per window, solved in one call.
-        M = torch.eye(L, dtype=DTYPE).repeat(B, 1, 1)
-        for i in range(1, min(na, L - 1) + 1):
-            torch.diagonal(M, offset=-i, dim1=1, dim2=2).copy_(-coupling[i:, :, i - 1].T)
-        S = torch.linalg.solve_triangular(M, direct.transpose(0, 1), upper=False, unitriangular=True)
+        # Forward sensitivities S[k] = direct[k] + sum_i coupling[k, i] S[k-i]: a banded unit
+        # lower-triangular system per window. Few long windows: one triangular solve; many
+        # windows: the recursion itself (its cost grows with L, the solve's with L^2).
+        if B * L * P * 1e-9 < STEP_OVERHEAD_S:
+            S = self._solve(direct, coupling)
+        else:
+            S = self._recurse(direct, coupling)
+        if clip:  # a limited output does not move; the recursion inside carries on
+            S = S * ((out > lo) & (out < hi)).T.to(DTYPE)[..., None]
         J = S.transpose(0, 1).reshape(-1, P)
         return r, J
+
+    def _solve(self, direct: torch.Tensor, coupling: torch.Tensor) -> torch.Tensor:
+        L, B, _ = direct.shape
+        M = torch.eye(L, dtype=DTYPE).repeat(B, 1, 1)
+        for i in range(1, min(self.structure.na, L - 1) + 1):
+            torch.diagonal(M, offset=-i, dim1=1, dim2=2).copy_(-coupling[i:, :, i - 1].T)
+        return torch.linalg.solve_triangular(M, direct.transpose(0, 1), upper=False, unitriangular=True)
+
+    def _recurse(self, direct: torch.Tensor, coupling: torch.Tensor) -> torch.Tensor:
+        L, B, P = direct.shape
+        na = self.structure.na
+        sb = torch.zeros(B, L + na, P, dtype=DTYPE)  # reversed time, as the outputs
+        for k in range(L):
+            c = L - k
+            torch.baddbmm(direct[k][:, None, :], coupling[k][:, None, :], sb[:, c : c + na],
+                          out=sb[:, c - 1 : c].view(B, 1, P))
+        return sb[:, :L].flip(1)
 
 
 class Regularised:

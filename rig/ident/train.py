@@ -94,6 +94,16 @@ def train_narx(
     then refined by LM on free-run windows of increasing ``horizons``.
     """
     cfg = config or TrainConfig()
+    threads = torch.get_num_threads()
+    # Small dense problems: one thread is faster, and never spin-waits on a busy machine.
+    torch.set_num_threads(1)
+    try:
+        return _train(u, y, cfg, u_val, y_val, dt)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _train(u, y, cfg: TrainConfig, u_val, y_val, dt: float) -> NarxModel:
     u2 = np.asarray(u, dtype=float)
     u2 = u2[:, None] if u2.ndim == 1 else u2
     structure = DelayStructure(cfg.na, cfg.nb, cfg.nk, u2.shape[1])

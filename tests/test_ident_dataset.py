@@ -1,0 +1,125 @@
+"""Logs to aligned arrays: decoding, pairing, kinds from sidecar or content, clear errors."""
+
+import numpy as np
+import pytest
+
+from rig.codec import Codec
+from rig.errors import LogFormatError
+from rig.ident.dataset import classify, read_csv_columns, read_log
+from rig.logio import open_writer, write_sidecar
+
+CODEC = Codec()
+
+
+def write_log(path, pcsv, sol, p_eff, p_line=None, meta=None, skip_steps=(), corrupt=(), tick0=0, lag=0):
+    """A lockstep-style log: per step a HIL_DutyCmd, then its TCU_Pressure (``lag`` steps later)."""
+    p_line = p_eff + 0.2 if p_line is None else p_line
+    writer = open_writer(path)
+    t = 100.0
+    n = len(pcsv)
+    for k in range(n + lag):
+        if k < n:
+            msg = CODEC.encode("HIL_DutyCmd", {"PCSV_Duty": pcsv[k], "SOL_Duty": sol[k],
+                                               "Cmd_Tick": (tick0 + k) % 65536})
+            msg.timestamp = t + 0.01 * k
+            writer.on_message_received(msg)
+        j = k - lag
+        if 0 <= j < n and j not in skip_steps:
+            msg = CODEC.encode("TCU_Pressure", {"P_Eff": p_eff[j], "P_Line": p_line[j],
+                                                "Step_Tick": (tick0 + j) % 65536})
+            msg.timestamp = t + 0.01 * k + 0.004
+            if j in corrupt:
+                msg.data[0] ^= 0xFF
+            writer.on_message_received(msg)
+    writer.stop()
+    if meta is not None:
+        write_sidecar(path, meta)
+    return path
+
+
+@pytest.fixture
+def signals():
+    rng = np.random.default_rng(0)
+    n = 400
+    sol = np.round(rng.uniform(20, 100, n), 2)
+    return np.full(n, 10.0), sol, np.round(np.sin(np.arange(n) / 20) * 3 + 2, 3)
+
+
+@pytest.mark.parametrize("suffix", [".log", ".asc", ".blf", ".csv"])
+def test_read_log_aligns_and_filters(tmp_path, signals, suffix):
+    pcsv, sol, p = signals
+    path = write_log(tmp_path / f"exp{suffix}", pcsv, sol, p, tick0=65400,
+                     meta={"experiment": {"preset": "apc-step", "profile": {"kind": "apc"}}})
+    rec = read_log(path)
+    assert rec.name == "apc-step" and rec.kind == "apc" and rec.n == len(p)
+    assert np.allclose(rec.sol_duty, sol) and np.allclose(rec.pcsv_duty, pcsv)
+    assert np.allclose(rec.p_eff_raw, p, atol=1e-3)
+    assert np.max(np.abs(rec.p_eff - p)) < 0.05  # 10 Hz zero-phase low-pass of a 0.16 Hz sine
+    assert rec.meta["aligned_by"] == "tick"
+    assert np.allclose(rec.inputs(), sol[:, None]) and rec.inputs("combined").shape == (len(p), 2)
+
+
+def test_kind_from_content_without_sidecar(tmp_path, signals):
+    pcsv, sol, p = signals
+    rec = read_log(write_log(tmp_path / "a.log", pcsv, sol, p))
+    assert rec.kind == "apc" and rec.name == "a" and not rec.is_training
+    rec = read_log(write_log(tmp_path / "m.log", np.linspace(10, 30, len(p)), np.full(len(p), 100.0), p))
+    assert rec.kind == "mpc"
+    assert classify(np.array([10.0, 20.0]), np.array([50.0, 60.0])) == "combined"
+
+
+def test_bad_frames_are_skipped_but_counted(tmp_path, signals):
+    pcsv, sol, p = signals
+    path = write_log(tmp_path / "c.log", pcsv, sol, p, corrupt={0, 1, 2})
+    rec = read_log(path)  # the corrupt leading steps are dropped
+    assert rec.n == len(p) - 3 and rec.meta["e2e_rejected"] == 3
+
+
+def test_gap_is_an_error(tmp_path, signals):
+    pcsv, sol, p = signals
+    path = write_log(tmp_path / "g.log", pcsv, sol, p, skip_steps={200, 201})
+    with pytest.raises(LogFormatError, match=r"g\.log: gaps in TCU_Pressure: 2 missing steps, first after step 199"):
+        read_log(path)
+
+
+def test_missing_messages_and_too_short(tmp_path, signals):
+    pcsv, sol, p = signals
+    path = tmp_path / "cmd_only.log"
+    writer = open_writer(path)
+    writer.on_message_received(CODEC.encode("HIL_DutyCmd", {"PCSV_Duty": 10, "SOL_Duty": 50, "Cmd_Tick": 0}))
+    writer.stop()
+    with pytest.raises(LogFormatError, match="cmd_only.log: no valid TCU_Pressure"):
+        read_log(path)
+    short = write_log(tmp_path / "short.log", pcsv[:50], sol[:50], p[:50])
+    with pytest.raises(LogFormatError, match="short.log: only 50 aligned steps"):
+        read_log(short)
+    with pytest.raises(LogFormatError, match="nothere.log"):
+        read_log(tmp_path / "nothere.log")
+
+
+def test_realtime_log_pairs_by_time(tmp_path, signals):
+    pcsv, sol, p = signals
+    # Realtime: the TCU's own step count differs from the command ticks.
+    path = tmp_path / "rt.log"
+    writer = open_writer(path)
+    for k in range(len(p)):
+        cmd = CODEC.encode("HIL_DutyCmd", {"PCSV_Duty": pcsv[k], "SOL_Duty": sol[k], "Cmd_Tick": k})
+        cmd.timestamp = 10.0 + 0.01 * k
+        writer.on_message_received(cmd)
+        pr = CODEC.encode("TCU_Pressure", {"P_Eff": p[k], "P_Line": p[k], "Step_Tick": 5000 + k})
+        pr.timestamp = 10.0 + 0.01 * k + 0.005
+        writer.on_message_received(pr)
+    writer.stop()
+    rec = read_log(path)
+    assert rec.meta["aligned_by"] == "time" and np.allclose(rec.sol_duty, sol)
+
+
+def test_csv_columns(tmp_path):
+    path = tmp_path / "d.csv"
+    path.write_text("a,b,y\n" + "".join(f"{i},{2 * i},{3 * i}\n" for i in range(30)) + "1,,\n")
+    u, y = read_csv_columns(path, ["a", "b"], "y")
+    assert u.shape == (30, 2) and y[-1] == 87
+    from rig.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="no column 'z'"):
+        read_csv_columns(path, ["z"], "y")
