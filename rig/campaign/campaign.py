@@ -157,11 +157,15 @@ def run_experiment(
     seed = None if config.seed is None else config.seed + index
     log_path = Path(config.out_dir) / f"{preset}{config.suffix}"
     meta = experiment_meta(config, profile, seed, index)
-    logger = supervisor.start_rig(
-        f"rig log ({preset})", ["log", *config.bus_args, "-o", str(log_path), "--meta", json.dumps(meta)]
-    )
     exciter.drain()  # nothing left over from the previous experiment
-    tcu = supervisor.start_rig(f"rig tcu ({preset})", tcu_argv(config, seed))
+    # both start in parallel; the logger is ready before the TCU's power-up status is awaited
+    logger = supervisor.start_rig(
+        f"rig log ({preset})", ["log", *config.bus_args, "-o", str(log_path), "--meta", json.dumps(meta)],
+        wait=False,
+    )
+    tcu = supervisor.start_rig(f"rig tcu ({preset})", tcu_argv(config, seed), wait=False)
+    supervisor.wait_ready(logger)
+    supervisor.wait_ready(tcu)
     try:
         exciter.wait_for_tcu(TCU_JOIN_TIMEOUT_S)
         result = exciter.run(

@@ -139,15 +139,22 @@ class Supervisor:
         self.children: list[ChildProcess] = []
 
     def start(self, name: str, argv: Sequence[str], ready: str | None = r"\bready\b", env: dict | None = None,
-              stop_signal: int = signal.SIGTERM) -> ChildProcess:
-        """Start ``argv`` and wait for an output line matching ``ready`` (a regex; ``None``: no wait)."""
+              stop_signal: int = signal.SIGTERM, wait: bool = True) -> ChildProcess:
+        """Start ``argv`` and wait for an output line matching ``ready`` (a regex; ``None``: no wait).
+
+        ``wait=False`` returns at once; call :meth:`wait_ready` later (to start several in parallel).
+        """
         child = ChildProcess(name, argv, ready, env, stop_signal)
         self.children.append(child)
         log.info("started %s (pid %d)", name, child.pid)
         log.debug("%s: %s", name, " ".join(argv))
-        child.wait_ready(self.ready_timeout)
-        log.info("%s is ready", name)
+        if wait:
+            self.wait_ready(child)
         return child
+
+    def wait_ready(self, child: ChildProcess) -> None:
+        child.wait_ready(self.ready_timeout)
+        log.info("%s is ready", child.name)
 
     def start_rig(self, name: str, rig_args: Sequence[str], **kwargs) -> ChildProcess:
         """Start ``python -m rig RIG_ARGS`` with this interpreter."""
