@@ -310,7 +310,7 @@ class Plant:
             if self._noise_pos >= len(self._noise_buf):
                 self._noise_buf = self._rng.standard_normal((1024, 2)) * self._noise_rms
                 self._noise_pos = 0
-            n_l, n_e = self._noise_buf[self._noise_pos]
+            n_l, n_e = self._noise_buf[self._noise_pos].tolist()
             self._noise_pos += 1
             return y_l / BAR + n_l, y_e / BAR + n_e
         return y_l / BAR, y_e / BAR
