@@ -1,0 +1,156 @@
+"""The identification campaign: train MPC and APC models, baselines, combine, evaluate, save.
+
+Training records are the ``mpc-id`` and ``apc-id`` experiments (or, for logs
+without presets, the first record of each kind); every record, training ones
+included, is evaluated one-step-ahead and in free run for the RNN, ARX and
+Hammerstein families. Metrics are keyed ``{dataset: {model: {mode: {...}}}}``.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from rig.errors import ConfigError
+from rig.ident.baselines import fit_arx, fit_hammerstein
+from rig.ident.combined import CombinedModel
+from rig.ident.dataset import Record, record_from_arrays
+from rig.ident.metrics import error_metrics
+from rig.ident.modelfile import save_model
+from rig.ident.train import TrainConfig, train_narx
+
+log = logging.getLogger(__name__)
+
+FAMILIES = ("rnn", "arx", "hammerstein")
+MODES = ("one_step", "free_run")
+#: Paper defaults for the delays (Sec. 4): MPC 9 input / 10 output, APC 8 / 9.
+PAPER_DELAYS = {"mpc": (10, 9), "apc": (9, 8)}
+#: The seven presets, in the paper's figure order (Figs. 9-15).
+PAPER_ORDER = ("mpc-id", "mpc-slow", "mpc-step", "apc-id", "apc-slow", "apc-step", "combined")
+#: Campaign seeds for offline simulation: experiment i uses seed + i.
+CAMPAIGN_ORDER = ("mpc-id", "apc-id", "mpc-slow", "mpc-step", "apc-slow", "apc-step", "combined")
+
+
+def default_config(kind: str, **overrides) -> TrainConfig:
+    """Training settings tuned on the default plant (see docs/benchmarks.md)."""
+    na, nb = PAPER_DELAYS[kind]
+    base = TrainConfig(na=na, nb=nb, nk=1, hidden=(6,), restarts=1, mode="simulation", max_iter=40,
+                       sim_max_iter=30, horizons=(50, 200, 1000), patience=8, val_fraction=0.2)
+    return replace(base, **overrides)
+
+
+@dataclass
+class Identified:
+    """Everything one campaign produced."""
+
+    models: dict[str, dict[str, object]]  # kind -> family -> model
+    combined: dict[str, CombinedModel]  # family -> combined model
+    metrics: dict[str, dict[str, dict[str, dict[str, float]]]]
+    records: list[Record]
+    seconds: dict[str, float] = field(default_factory=dict)
+    predictions: dict[str, dict[str, dict[str, np.ndarray]]] = field(default_factory=dict)
+
+
+def training_records(records: list[Record]) -> dict[str, Record]:
+    """The MPC and APC training records; a clear error if either is missing or ambiguous."""
+    chosen: dict[str, Record] = {}
+    for kind in ("mpc", "apc"):
+        of_kind = [r for r in records if r.kind == kind]
+        named = [r for r in of_kind if r.is_training]
+        if len(named) > 1:
+            raise ConfigError(f"more than one {kind.upper()} training log: {', '.join(r.source for r in named)}")
+        pick = named[0] if named else (of_kind[0] if of_kind else None)
+        if pick is None:
+            hold = "SOL at 100 %" if kind == "mpc" else "PCSV at 10 %"
+            raise ConfigError(f"no {kind.upper()} training log (preset {kind}-id, or a log with {hold})")
+        chosen[kind] = pick
+    return chosen
+
+
+def identify(records: list[Record], configs: dict[str, TrainConfig] | None = None,
+             baselines: bool = True) -> Identified:
+    """Train on the training records, evaluate on all of them."""
+    configs = configs or {kind: default_config(kind) for kind in ("mpc", "apc")}
+    train = training_records(records)
+    models: dict[str, dict[str, object]] = {}
+    seconds: dict[str, float] = {}
+    for kind in ("mpc", "apc"):
+        rec, cfg = train[kind], configs[kind]
+        u, y = rec.inputs(kind), rec.p_eff
+        log.info("training the %s RNN on %s (%d steps, %s)", kind.upper(), rec.name, rec.n, cfg.mode)
+        t0 = time.perf_counter()
+        rnn = train_narx(u, y, cfg, dt=rec.dt)
+        seconds[kind] = time.perf_counter() - t0
+        rnn.meta["trained_on"] = rec.name
+        found: dict[str, object] = {"rnn": rnn}
+        if baselines:
+            found["arx"] = fit_arx(u, y, cfg.na, cfg.nb, cfg.nk, dt=rec.dt)
+            found["hammerstein"] = fit_hammerstein(u, y, cfg.na, cfg.nb, cfg.nk, dt=rec.dt)
+            for family in ("arx", "hammerstein"):
+                found[family].meta["trained_on"] = rec.name
+        models[kind] = found
+    combined = {family: CombinedModel(models["mpc"][family], models["apc"][family]) for family in models["mpc"]}
+    result = Identified(models, combined, {}, records, seconds)
+    evaluate(result)
+    return result
+
+
+def model_for(result: Identified, record: Record, family: str):
+    return result.combined[family] if record.kind == "combined" else result.models[record.kind][family]
+
+
+def evaluate(result: Identified) -> None:
+    """Fill ``result.metrics`` and ``result.predictions`` for every record, family and mode."""
+    for rec in result.records:
+        y = rec.p_eff
+        per_model, preds = {}, {}
+        for family in result.models["mpc"]:
+            model = model_for(result, rec, family)
+            u = rec.inputs()
+            one = model.predict(u, y)
+            free = model.simulate(u, y)
+            start = model.n0
+            per_model[family] = {"one_step": error_metrics(y, one, start), "free_run": error_metrics(y, free, start)}
+            preds[family] = {"one_step": one, "free_run": free}
+        name = rec.name
+        if name in result.metrics:
+            raise ConfigError(f"two logs give the data set name {name!r}: rename one")
+        result.metrics[name] = per_model
+        result.predictions[name] = preds
+
+
+def save(result: Identified, models_dir: Path) -> list[Path]:
+    """``mpc.npz``, ``apc.npz``, ``combined.npz`` (RNN) and ``baselines/*.npz``; metrics in each header."""
+    models_dir = Path(models_dir)
+    written = []
+    for kind in ("mpc", "apc"):
+        for family, model in result.models[kind].items():
+            model.meta["metrics"] = {
+                r.name: result.metrics[r.name][family] for r in result.records if r.kind == kind
+            }
+            model.meta["train_seconds"] = result.seconds.get(kind) if family == "rnn" else None
+            path = models_dir / (f"{kind}.npz" if family == "rnn" else f"baselines/{kind}_{family}.npz")
+            written.append(save_model(model, path))
+    rnn = result.combined["rnn"]
+    rnn.meta["metrics"] = {r.name: result.metrics[r.name]["rnn"] for r in result.records if r.kind == "combined"}
+    written.append(save_model(rnn, models_dir / "combined.npz"))
+    return written
+
+
+def simulate_campaign(seed: int = 0, noise: bool = True, presets=CAMPAIGN_ORDER,
+                      cutoff_hz: float | None = 10.0) -> list[Record]:
+    """The seven presets run offline through :func:`rig.plant.simulate` (experiment i: seed + i)."""
+    from rig.plant import simulate
+    from rig.profiles import PRESETS, build_profile
+
+    records = []
+    for i, name in enumerate(presets):
+        profile = build_profile(name)
+        sim = simulate(profile, seed=None if seed is None else seed + i, noise=noise)
+        records.append(record_from_arrays(name, sim.pcsv_duty, sim.sol_duty, sim.p_eff, sim.p_line,
+                                          kind=PRESETS[name].kind, cutoff_hz=cutoff_hz))
+    return records

@@ -1,0 +1,128 @@
+"""The identification report: ``metrics.json``, ``report.md`` and figures like the paper's Figs. 9-15."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from rig import __version__  # noqa: E402
+from rig.ident.metrics import rms_reduction  # noqa: E402
+from rig.ident.pipeline import PAPER_ORDER, Identified, model_for  # noqa: E402
+
+#: The paper's figure number, title and reported one-step error for each data set (Sec. 5).
+PAPER = {
+    "mpc-id": (9, "Training result for MPC RNN model", "mostly within 0.2 bar"),
+    "mpc-slow": (10, "Steady-state prediction performance of MPC RNN model", "0.2-0.3 bar"),
+    "mpc-step": (11, "Step response prediction performance of MPC RNN model", "0.2-0.3 bar"),
+    "apc-id": (12, "Training result for APC RNN model", "about 0.3-0.4 bar"),
+    "apc-slow": (13, "Steady-state prediction performance of APC RNN model", "0.2-0.3 bar"),
+    "apc-step": (14, "Step response prediction performance of APC RNN model", "0.2-0.3 bar"),
+    "combined": (15, "Prediction performance of combined MPC-APC RNN models", "mostly within 0.3 bar"),
+}
+LABELS = {"rnn": "RNN", "arx": "ARX", "hammerstein": "Hammerstein"}
+
+
+def write_metrics(metrics: dict, path: Path) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(metrics, indent=2, sort_keys=True) + "\n")
+    return path
+
+
+def _order(names) -> list[str]:
+    known = [n for n in PAPER_ORDER if n in names]
+    return known + sorted(n for n in names if n not in known)
+
+
+def figure(result: Identified, name: str, path: Path) -> Path:
+    """(a) measured P_eff with the RNN's one-step and free-run predictions, (b) their errors."""
+    rec = next(r for r in result.records if r.name == name)
+    preds = result.predictions[name]["rnn"]
+    t = np.arange(rec.n) * rec.dt
+    n0 = model_for(result, rec, "rnn").n0
+    fig, (ax_a, ax_b) = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+    ax_a.plot(t, rec.p_eff, color="k", lw=1.2, label="measured (10 Hz low-pass)")
+    ax_a.plot(t, preds["one_step"], color="tab:blue", lw=0.9, ls="--", label="RNN one-step-ahead")
+    ax_a.plot(t, preds["free_run"], color="tab:red", lw=0.9, label="RNN free run")
+    ax_a.set_ylabel("effective pressure (bar)")
+    number, title, _ = PAPER.get(name, (None, name, None))
+    ax_a.set_title(f"(a) {name}" + (f": like the paper's Fig. {number}, {title}" if number else ""), fontsize=9)
+    ax_a.legend(fontsize=8, loc="best")
+    ax_a.grid(alpha=0.3)
+    sl = slice(n0, None)
+    ax_b.plot(t[sl], (preds["one_step"] - rec.p_eff)[sl], color="tab:blue", lw=0.8, label="one-step error")
+    ax_b.plot(t[sl], (preds["free_run"] - rec.p_eff)[sl], color="tab:red", lw=0.8, alpha=0.8, label="free-run error")
+    for level in (-0.3, 0.3):
+        ax_b.axhline(level, color="gray", lw=0.6, ls=":")
+    ax_b.set_ylabel("error (bar)")
+    ax_b.set_xlabel("time (s)")
+    ax_b.set_title("(b) prediction error (dotted: the paper's 0.3 bar)", fontsize=9)
+    ax_b.legend(fontsize=8, loc="best")
+    ax_b.grid(alpha=0.3)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _fmt(x: float) -> str:
+    return f"{x:.3f}" if abs(x) < 1e4 else f"{x:.3g}"
+
+
+def write_report(result: Identified, out_dir: Path, title: str = "Identification report") -> Path:
+    """``metrics.json``, one figure per data set and ``report.md`` in ``out_dir``."""
+    out_dir = Path(out_dir)
+    write_metrics(result.metrics, out_dir / "metrics.json")
+    names = _order(result.metrics)
+    lines = [f"# {title}", "", f"rig {__version__}. Pressures low-passed at 10 Hz (zero-phase) before training "
+             "and evaluation, as in the paper. Errors in bar; one-step = series-parallel prediction from measured "
+             "pressures (the paper's metric), free run = pure simulation from the inputs (the paper's limitation 1).",
+             ""]
+    lines += ["## Models", "", "| model | delays (output/input) | hidden | training | seconds |", "|---|---|---|---|---|"]
+    for kind in ("mpc", "apc"):
+        m = result.models[kind]["rnn"]
+        s = m.structure
+        lines.append(f"| {kind.upper()} RNN | {s.na} / {s.nb} | {m.hidden} | {m.meta.get('mode')} LM on "
+                     f"{m.meta.get('trained_on')} | {result.seconds.get(kind, float('nan')):.1f} |")
+    lines += ["", "## The paper's table beside ours (RNN)", "",
+              "| data set | paper (one-step) | one-step p99 / max | free-run RMSE / max / fit % |",
+              "|---|---|---|---|"]
+    for name in names:
+        paper = PAPER.get(name, (None, None, "-"))[2]
+        one, free = result.metrics[name]["rnn"]["one_step"], result.metrics[name]["rnn"]["free_run"]
+        lines.append(f"| {name} | {paper} | {_fmt(one['p99_abs'])} / {_fmt(one['max_abs'])} | "
+                     f"{_fmt(free['rmse'])} / {_fmt(free['max_abs'])} / {free['fit_percent']:.1f} |")
+    families = [f for f in ("rnn", "arx", "hammerstein") if f in result.models["mpc"]]
+    lines += ["", "## All models", "", "| data set | model | mode | RMSE | max | p99 | fit % |",
+              "|---|---|---|---|---|---|---|"]
+    for name in names:
+        for family in families:
+            for mode, m in result.metrics[name][family].items():
+                lines.append(f"| {name} | {LABELS[family]} | {mode} | {_fmt(m['rmse'])} | {_fmt(m['max_abs'])} | "
+                             f"{_fmt(m['p99_abs'])} | {m['fit_percent']:.1f} |")
+    if len(families) == 3:
+        apc_val = [n for n in names if n.startswith("apc") and n != "apc-id"] or [
+            r.name for r in result.records if r.kind == "apc" and not r.is_training]
+        lines += ["", "## RMS reduction of the RNN against the baselines (APC validations)", "",
+                  "The paper's earlier result (Hahn et al. 2003, APC): 64 % against a linear model, 18 % against "
+                  "Hammerstein.", "", "| data set | mode | vs ARX | vs Hammerstein |", "|---|---|---|---|"]
+        for name in apc_val:
+            for mode in ("one_step", "free_run"):
+                r = {f: result.metrics[name][f][mode]["rmse"] for f in families}
+                lines.append(f"| {name} | {mode} | {rms_reduction(r['rnn'], r['arx']):.1f} % | "
+                             f"{rms_reduction(r['rnn'], r['hammerstein']):.1f} % |")
+    lines += ["", "## Figures", ""]
+    for name in names:
+        number = PAPER.get(name, (None,))[0]
+        file = f"fig{number:02d}_{name}.png" if number else f"fig_{name}.png"
+        figure(result, name, out_dir / file)
+        lines += [f"![{name}]({file})", ""]
+    path = out_dir / "report.md"
+    path.write_text("\n".join(lines) + "\n")
+    return path
