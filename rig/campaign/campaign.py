@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -29,8 +28,6 @@ from rig.logio import read_frames
 from rig.plant import load_params
 from rig.profiles import PRESETS, build_profile
 from rig.tcu.core import COMMAND, PRESSURE, signal_modulus
-
-log = logging.getLogger(__name__)
 
 #: The seven presets in campaign order: identification first, then validation.
 CAMPAIGN_PRESETS = ("mpc-id", "apc-id", "mpc-slow", "mpc-step", "apc-slow", "apc-step", "combined")

@@ -11,7 +11,6 @@ experiment reproduces ``rig simulate`` of the same profile and seed.
 
 from __future__ import annotations
 
-import logging
 import threading
 import time
 from dataclasses import dataclass
@@ -21,8 +20,6 @@ import can
 from rig.errors import BusError
 from rig.tcu.clock import DeadlineSchedule, JitterStats, JitterSummary
 from rig.tcu.core import STEP_S, Command, CommandStats, TcuCore
-
-log = logging.getLogger(__name__)
 
 CLOCKS = ("realtime", "lockstep")
 #: How often blocking receives wake up to notice a stop request (s).

@@ -1,0 +1,105 @@
+"""The experiment sender against an in-process TCU on python-can's virtual bus (no processes)."""
+
+from __future__ import annotations
+
+import threading
+import uuid
+
+import can
+import numpy as np
+import pytest
+
+from rig.errors import ExperimentError
+from rig.excite import Exciter
+from rig.profiles import build_profile
+from rig.tcu import TcuConfig, TcuCore, TcuRunner
+
+
+class RecordingPlant:
+    """Test double: records the duties of every step."""
+
+    def __init__(self) -> None:
+        self.applied: list[tuple[float, float]] = []
+
+    def step(self, pcsv: float, sol: float) -> tuple[float, float]:
+        self.applied.append((pcsv, sol))
+        return 5.0, 1.0
+
+    def reset(self, pcsv: float, sol: float) -> None:
+        self.applied.clear()
+
+
+class DroppingBus(can.BusABC):
+    """Wraps a bus and silently drops the n-th frame sent (a lost frame on the wire)."""
+
+    def __init__(self, inner: can.BusABC, drop: int) -> None:
+        self.inner, self.drop, self.sent = inner, drop, 0
+        super().__init__(channel=inner.channel_info)
+
+    def send(self, msg, timeout=None):
+        self.sent += 1
+        if self.sent != self.drop:
+            self.inner.send(msg, timeout)
+
+    def _recv_internal(self, timeout):
+        return self.inner.recv(timeout), False
+
+    def shutdown(self):
+        self.inner.shutdown()
+        super().shutdown()
+
+
+@pytest.fixture
+def tcu():
+    """A lockstep TCU runner in a thread on a private virtual channel."""
+    channel = f"excite-{uuid.uuid4()}"
+    bus = can.Bus(interface="virtual", channel=channel)
+    runner = TcuRunner(bus, TcuCore(RecordingPlant(), TcuConfig(clock="lockstep")))
+    thread = threading.Thread(target=runner.run, daemon=True)
+    thread.start()
+    try:
+        yield channel, runner
+    finally:
+        runner.stop()
+        thread.join(5)
+        bus.shutdown()
+
+
+@pytest.mark.parametrize("window", [1, 5, 32])
+def test_lockstep_every_step_answered_in_order(tcu, window):
+    channel, runner = tcu
+    profile = build_profile("multisine", duration=2.0, seed=1, n_sines=5, sol_range=(20, 100))
+    with can.Bus(interface="virtual", channel=channel) as bus:
+        result = Exciter(bus).run(profile, clock="lockstep", window=window, progress=False)
+    assert (result.steps, result.answers, result.bad_answers) == (200, 200, 0)
+    applied = np.array(runner.core.plant.applied)
+    np.testing.assert_allclose(applied[:, 0], profile.pcsv_duty, atol=0.006)
+    np.testing.assert_allclose(applied[:, 1], profile.sol_duty, atol=0.006)
+
+
+def test_lockstep_names_the_lost_step(tcu):
+    channel, _ = tcu
+    profile = build_profile("const", duration=1.0)
+    with DroppingBus(can.Bus(interface="virtual", channel=channel), drop=6) as bus:
+        with pytest.raises(ExperimentError, match="answered step 6 but not step 5"):
+            Exciter(bus).run(profile, clock="lockstep", window=4, progress=False)
+
+
+def test_lockstep_timeout_without_tcu():
+    with can.Bus(interface="virtual", channel=f"nobody-{uuid.uuid4()}") as bus:
+        with pytest.raises(ExperimentError, match=r"no TCU_Pressure answer to step 0 within 0.2 s: is rig tcu "
+                                                  r"running with --clock lockstep\?"):
+            Exciter(bus).run(build_profile("const", duration=1.0), timeout_s=0.2, progress=False)
+
+
+def test_realtime_sends_every_step_with_its_tick():
+    channel = f"rt-{uuid.uuid4()}"
+    with can.Bus(interface="virtual", channel=channel) as listener, \
+            can.Bus(interface="virtual", channel=channel) as bus:
+        exciter = Exciter(bus)
+        result = exciter.run(build_profile("const", duration=0.2), clock="realtime", progress=False)
+        ticks = []
+        while (msg := listener.recv(0)) is not None:
+            ticks.append(exciter.codec.decode(msg).signals["Cmd_Tick"])
+    assert result.steps == 20 and result.send_jitter.steps == 20
+    assert ticks == list(range(20))
