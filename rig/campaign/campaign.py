@@ -14,7 +14,7 @@ import argparse
 import json
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -57,6 +57,8 @@ class CampaignConfig:
     answer_timeout_s: float = 1.0
     window: int = DEFAULT_WINDOW
     progress: bool | None = None
+    #: Preset name -> duration (s) overriding the preset's own (short smoke runs).
+    durations: Mapping[str, float] = field(default_factory=dict)
 
 
 @dataclass
@@ -150,7 +152,7 @@ def run_experiment(
     config: CampaignConfig,
 ) -> ExperimentRecord:
     """Run one preset: logger and TCU up, profile sent, both stopped, log checked."""
-    profile = build_profile(preset)
+    profile = build_profile(preset, duration=config.durations.get(preset))
     seed = None if config.seed is None else config.seed + index
     log_path = Path(config.out_dir) / f"{preset}{config.suffix}"
     meta = experiment_meta(config, profile, seed, index)
