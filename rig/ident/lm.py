@@ -171,6 +171,23 @@ class SimulationProblem:
         return sb[:, :L].flip(1)
 
 
+class Stacked:
+    """Several problems on the same weights, each weighted by ``weight`` times its mean square."""
+
+    def __init__(self, parts: list[tuple[Problem, float]]) -> None:
+        self.parts = parts
+        self.n_params = parts[0][0].n_params
+
+    def residuals(self, theta: torch.Tensor, jac: bool = True):
+        rs, js = [], []
+        for problem, weight in self.parts:
+            r, J = problem.residuals(theta, jac)
+            scale = math.sqrt(weight / r.numel())
+            rs.append(scale * r)
+            js.append(None if J is None else scale * J)
+        return torch.cat(rs), (torch.cat(js) if jac else None)
+
+
 class Regularised:
     """Adds weight decay ``l2 * |theta|^2`` (relative to the mean squared residual) to a problem."""
 

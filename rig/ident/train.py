@@ -12,7 +12,7 @@ import torch
 
 from rig.errors import ConfigError
 from rig.ident.delays import DelayStructure, Normalisation, check_pair, regressors
-from rig.ident.lm import DTYPE, OneStepProblem, Regularised, SimulationProblem, levenberg_marquardt
+from rig.ident.lm import DTYPE, OneStepProblem, Regularised, SimulationProblem, Stacked, levenberg_marquardt
 from rig.ident.narx import NarxModel, n_params
 
 log = logging.getLogger(__name__)
@@ -35,6 +35,7 @@ class TrainConfig:
     horizons: tuple[int, ...] = (100,)
     patience: int = 8
     l2: float = 0.0
+    one_step_weight: float = 0.0
     val_fraction: float = 0.2
     output_limits: tuple[float, float] | None = None
     seed: int = 0
@@ -155,9 +156,11 @@ def _train(u, y, cfg: TrainConfig, u_val, y_val, dt: float) -> NarxModel:
             theta, info = res.theta, {"one_step": _lm_info(res)}
             if cfg.mode == "simulation":
                 for h, problem in zip(cfg.horizons, sim_problems):
+                    if cfg.one_step_weight > 0:  # keep the one-step predictions good as well
+                        problem = Stacked([(problem, 1.0), (one_problem, cfg.one_step_weight)])
                     res = levenberg_marquardt(
                         _regularise(problem, cfg.l2), theta, max_iter=cfg.sim_max_iter, validate=v_sim, patience=cfg.patience,
-                        progress=cfg.progress, desc=f"LM free-run L={problem.horizon} H={hidden} #{restart + 1}",
+                        progress=cfg.progress, desc=f"LM free-run L={h} H={hidden} #{restart + 1}",
                     )
                     theta = res.theta
                     info[f"simulation_{h}"] = _lm_info(res)

@@ -1,0 +1,100 @@
+"""``rig identify`` end to end on small synthetic logs and on a CSV."""
+
+import json
+
+import numpy as np
+import pytest
+from test_ident_dataset import write_log
+
+from rig.cli import main
+from rig.ident import CombinedModel, load_model
+
+FAST = ["--mode", "one_step", "--hidden", "2", "--restarts", "1", "--no-progress",
+        "--mpc-delays", "3", "2", "--apc-delays", "3", "2"]
+
+
+def _toy(pcsv, sol):
+    """A toy cascade: a supply level set by PCSV limits a lagged, saturating SOL response."""
+    level = 8.0 - 0.12 * (pcsv - 10.0)
+    target = np.clip((sol - 50.0) * 0.2, -1.5, None)
+    p = np.zeros(len(sol))
+    for k in range(1, len(sol)):
+        p[k] = min(0.8 * p[k - 1] + 0.2 * target[k - 1], level[k - 1])
+    return np.round(p, 3)
+
+
+@pytest.fixture(scope="module")
+def logs(tmp_path_factory):
+    d = tmp_path_factory.mktemp("logs")
+    rng = np.random.default_rng(0)
+    n = 600
+
+    def smooth(lo, hi):
+        x = np.convolve(rng.uniform(lo, hi, n + 20), np.ones(20) / 20, mode="valid")[:n]
+        return np.round(x, 2)
+
+    sets = {
+        "mpc-id": (smooth(10, 30), np.full(n, 100.0), "mpc"),
+        "apc-id": (np.full(n, 10.0), smooth(20, 100), "apc"),
+        "apc-step": (np.full(n, 10.0), np.repeat([30.0, 70.0, 90.0, 50.0], n // 4), "apc"),
+        "combined": (smooth(10, 30), smooth(20, 100), "combined"),
+    }
+    paths = {}
+    for name, (pcsv, sol, kind) in sets.items():
+        paths[name] = write_log(d / f"{name}.log", pcsv, sol, _toy(pcsv, sol),
+                                meta={"experiment": {"preset": name, "profile": {"kind": kind}}})
+    return paths
+
+
+def test_identify_logs_writes_models_metrics_and_report(tmp_path, logs, capsys):
+    out, report = tmp_path / "models", tmp_path / "report"
+    code = main(["identify", *map(str, logs.values()), "-o", str(out), "--report", str(report), *FAST])
+    assert code == 0
+    for name in ("mpc.npz", "apc.npz", "combined.npz", "baselines/apc_arx.npz", "baselines/mpc_hammerstein.npz"):
+        assert (out / name).is_file(), name
+    combined = load_model(out / "combined.npz")
+    assert isinstance(combined, CombinedModel) and combined.apc.structure.na == 3
+    metrics = json.loads((report / "metrics.json").read_text())
+    assert set(metrics) == {"mpc-id", "apc-id", "apc-step", "combined"}
+    for per_model in metrics.values():
+        assert set(per_model) == {"rnn", "arx", "hammerstein"}
+        for modes in per_model.values():
+            assert set(modes) == {"one_step", "free_run"}
+            assert set(modes["free_run"]) == {"rmse", "max_abs", "p99_abs", "fit_percent"}
+    assert metrics["apc-id"]["rnn"]["one_step"]["fit_percent"] > 90
+    text = (report / "report.md").read_text()
+    assert "paper" in text and "RMS reduction" in text and "fig14_apc-step.png" in text
+    assert (report / "fig15_combined.png").stat().st_size > 10_000
+    assert "apc-step" in capsys.readouterr().out
+
+
+def test_identify_needs_both_training_logs(tmp_path, logs, capsys):
+    code = main(["identify", str(logs["mpc-id"]), str(logs["combined"]), "-o", str(tmp_path), *FAST])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and "no APC training log" in err and len(err.splitlines()) == 1
+
+
+def test_identify_bad_log_names_the_file(tmp_path, logs, capsys):
+    bad = tmp_path / "broken.log"
+    bad.write_text("this is not a candump log\n")
+    code = main(["identify", str(logs["mpc-id"]), str(bad), "-o", str(tmp_path / "m"), *FAST])
+    assert code == 2 and "broken.log" in capsys.readouterr().err
+
+
+def test_identify_csv(tmp_path, capsys):
+    rng = np.random.default_rng(1)
+    u = rng.uniform(0, 5, 400)
+    y = np.zeros(400)
+    for k in range(1, 400):
+        y[k] = 0.9 * y[k - 1] + 0.1 * np.sqrt(u[k - 1])
+    path = tmp_path / "d.csv"
+    path.write_text("u,y\n" + "".join(f"{a:.5f},{b:.5f}\n" for a, b in zip(u, y)))
+    code = main(["identify", "--csv", str(path), "--u", "u", "--y", "y", "--dt", "4", "--val-csv", str(path),
+                 "-o", str(tmp_path / "out"), "--hidden", "2", "--restarts", "1", "--mode", "one_step",
+                 "--no-progress"])
+    assert code == 0
+    metrics = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    assert metrics["val"]["rnn"]["one_step"]["fit_percent"] > 90
+    assert load_model(tmp_path / "out" / "model.npz").dt == 4.0
+    code = main(["identify", "--csv", str(path), "--u", "nope", "--y", "y", "--dt", "4", "-o", str(tmp_path)])
+    assert code == 2 and "no column 'nope'" in capsys.readouterr().err
