@@ -1,0 +1,107 @@
+"""rig export: the step table's alignment rules, and the CLI."""
+
+from __future__ import annotations
+
+import csv
+import subprocess
+import sys
+
+import can
+import numpy as np
+import pytest
+
+from rig.codec import Codec
+from rig.export import step_table
+
+
+def _write(path, frames):
+    with can.Logger(str(path)) as writer:
+        for msg in frames:
+            writer.on_message_received(msg)
+
+
+def _at(msg: can.Message, t: float) -> can.Message:
+    msg.timestamp = t
+    return msg
+
+
+def lockstep_frames(codec: Codec, steps: int, answer_lag: int = 3):
+    """Commands sent ahead of their answers and observer answers lagging by ``answer_lag`` steps,
+    as a windowed lockstep run with a live observer records them; the tick wraps at 2**16."""
+    frames, t = [], 0.0
+    first = 65536 - steps // 2  # the ticks wrap half way
+    for k in range(steps):
+        tick = (first + k) % 65536
+        t += 1e-4
+        frames.append(_at(codec.encode("HIL_DutyCmd", {"PCSV_Duty": 10 + k % 20, "SOL_Duty": 100, "Cmd_Tick": tick}), t))
+        t += 1e-4
+        frames.append(_at(codec.encode("TCU_Pressure", {"P_Eff": 0.01 * k, "P_Line": 8.0, "Step_Tick": tick}), t))
+        if k >= answer_lag:
+            t += 1e-4
+            j = k - answer_lag
+            frames.append(_at(codec.encode("OBS_Pressure", {"Pred_Valid": 1, "Sim_Valid": 1,
+                                                            "P_Eff_Pred": 0.01 * j + 0.005, "P_Eff_Sim": 0.01 * j,
+                                                            "Residual": -0.001 * j}), t))
+        if k == steps // 3:
+            t += 1e-4
+            frames.append(_at(codec.encode("TCU_Status", {"Plant_Time": 1.5, "Oil_Temp": 40}), t))
+    return frames
+
+
+def test_lockstep_rows_commands_by_tick_answers_by_order_status_carried(tmp_path):
+    codec = Codec()
+    steps = 60
+    frames = lockstep_frames(codec, steps)
+    bad = codec.encode("TCU_Pressure", {"P_Eff": 1.0, "P_Line": 8.0, "Step_Tick": 5})
+    bad.data[0] ^= 0xFF  # CRC broken: counted, not a row
+    frames.insert(10, _at(bad, frames[9].timestamp))
+    frames.append(_at(can.Message(arbitration_id=0x7FF, data=b"\x01", is_extended_id=False), 1.0))
+    path = tmp_path / "run.log"
+    _write(path, frames)
+
+    table = step_table(path)
+    assert len(table) == steps and table.aligned_by == "tick" and table.rejected == 1
+    assert np.array_equal(np.diff(table.step), np.ones(steps - 1))  # unwrapped across 65535 -> 0
+    np.testing.assert_allclose(table.column("TCU_Pressure", "P_Eff"), 0.01 * np.arange(steps), atol=1e-9)
+    np.testing.assert_allclose(table.column("HIL_DutyCmd", "PCSV_Duty"), 10 + np.arange(steps) % 20)
+    sim = table.column("OBS_Pressure", "P_Eff_Sim")
+    np.testing.assert_allclose(sim[: steps - 3], 0.01 * np.arange(steps - 3), atol=1e-9)
+    assert np.isnan(sim[steps - 3 :]).all()  # never answered
+    status = table.column("TCU_Status", "Plant_Time")
+    assert np.isnan(status[: steps // 3 + 1]).all() and (status[steps // 3 + 1 :] == 1.5).all()
+
+
+def test_realtime_rows_take_the_latest_command(tmp_path):
+    codec = Codec()
+    frames = []
+    for k in range(20):  # one command every second step, its own tick sequence
+        if k % 2 == 0:
+            frames.append(_at(codec.encode("HIL_DutyCmd", {"PCSV_Duty": 10 + k, "SOL_Duty": 50, "Cmd_Tick": 1000 + k}),
+                              0.01 * k))
+        frames.append(_at(codec.encode("TCU_Pressure", {"P_Eff": 1.0, "P_Line": 8.0, "Step_Tick": k}),
+                          0.01 * k + 0.005))
+    path = tmp_path / "rt.log"
+    _write(path, frames)
+    table = step_table(path)
+    assert table.aligned_by == "time"
+    np.testing.assert_allclose(table.column("HIL_DutyCmd", "PCSV_Duty"), [10 + k - k % 2 for k in range(20)])
+
+
+def test_cli_writes_the_table_and_errors_are_one_line(tmp_path):
+    codec = Codec()
+    path = tmp_path / "run.log"
+    _write(path, lockstep_frames(codec, 30))
+    out = tmp_path / "run.csv"
+    done = subprocess.run([sys.executable, "-m", "rig", "export", str(path), "-o", str(out)],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    rows = list(csv.DictReader(out.open()))
+    assert len(rows) == 30 and float(rows[4]["TCU_Pressure.P_Eff"]) == pytest.approx(0.04)
+    assert rows[-1]["OBS_Pressure.P_Eff_Sim"] == ""
+
+    empty = tmp_path / "empty.log"
+    empty.write_text("")
+    done = subprocess.run([sys.executable, "-m", "rig", "export", str(empty), "-o", str(out)],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode != 0 and "Traceback" not in done.stderr
+    assert done.stderr.strip().count("\n") == 0 and str(empty) in done.stderr
