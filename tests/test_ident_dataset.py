@@ -52,11 +52,12 @@ def test_read_log_aligns_and_filters(tmp_path, signals, suffix):
                      meta={"experiment": {"preset": "apc-step", "profile": {"kind": "apc"}}})
     rec = read_log(path)
     assert rec.name == "apc-step" and rec.kind == "apc" and rec.n == len(p)
-    assert np.allclose(rec.sol_duty, sol) and np.allclose(rec.pcsv_duty, pcsv)
+    assert np.allclose(rec.pcsv_duty, pcsv)
+    assert np.allclose(read_log(path, cutoff_hz=None).sol_duty, sol)
     assert np.allclose(rec.p_eff_raw, p, atol=1e-3)
     assert np.max(np.abs(rec.p_eff - p)) < 0.05  # 10 Hz zero-phase low-pass of a 0.16 Hz sine
     assert rec.meta["aligned_by"] == "tick"
-    assert np.allclose(rec.inputs(), sol[:, None]) and rec.inputs("combined").shape == (len(p), 2)
+    assert np.allclose(rec.inputs(), rec.sol_duty[:, None]) and rec.inputs("combined").shape == (len(p), 2)
 
 
 def test_kind_from_content_without_sidecar(tmp_path, signals):
@@ -110,7 +111,7 @@ def test_realtime_log_pairs_by_time(tmp_path, signals):
         pr.timestamp = 10.0 + 0.01 * k + 0.005
         writer.on_message_received(pr)
     writer.stop()
-    rec = read_log(path)
+    rec = read_log(path, cutoff_hz=None)
     assert rec.meta["aligned_by"] == "time" and np.allclose(rec.sol_duty, sol)
 
 

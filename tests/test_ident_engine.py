@@ -43,7 +43,9 @@ def _reference_rollout(problem: SimulationProblem, theta: torch.Tensor, limits):
     yh, outs = problem.y0, []
     for k in range(problem.t.shape[0]):
         yk = torch.sigmoid(torch.cat([yh, problem.xu[k]], 1) @ W1.T + b1) @ w2 + b2
-        outs.append(yk.clamp(*limits) if limits is not None else yk)
+        if limits is not None:
+            yk = yk.clamp(*limits)
+        outs.append(yk)
         yh = torch.cat([yk[:, None], yh[:, :-1]], 1)
     return (torch.stack(outs) - problem.t).reshape(-1)
 

@@ -5,9 +5,10 @@ skipped). ``TCU_Pressure`` frames define the grid by their ``Step_Tick``; each s
 is paired with the ``HIL_DutyCmd`` the TCU applied: the one whose ``Cmd_Tick``
 equals the step (lockstep logs), otherwise the last command received before the
 pressure frame (realtime logs). Leading and trailing steps without a command are
-dropped; a missing step inside the record is a gap and an error. The pressures
-are low-passed at 10 Hz, zero-phase, as the paper did; the commanded duties are
-exact and stay as recorded.
+dropped; a missing step inside the record is a gap and an error. All the data,
+duties and pressures, are low-passed at 10 Hz, zero-phase, as the paper did:
+a duty step then has the bandwidth of the 10 Hz training excitation, instead
+of an edge no training record contains.
 """
 
 from __future__ import annotations
@@ -39,7 +40,7 @@ SOL_MPC, PCSV_APC, HOLD_TOLERANCE = 100.0, 10.0, 0.5
 
 @dataclass
 class Record:
-    """One experiment on the step grid: inputs (%) and filtered pressures (bar)."""
+    """One experiment on the step grid: filtered duties (%) and pressures (bar), and the raw P_eff."""
 
     name: str
     kind: str
@@ -167,9 +168,9 @@ def _record(stem: str, source: str, pcsv, sol, p_eff, p_line, meta: dict, cutoff
         log.warning("%s: sidecar says %s, content looks like %s; using the sidecar", source, kind, content_kind)
     filt = (lambda x: lowpass(x, STEP_S, cutoff_hz)) if cutoff_hz else (lambda x: x)
     info = {"preset": preset, "n": len(p_eff), "cutoff_hz": cutoff_hz, **(extra or {})}
-    return Record(preset or stem, kind or content_kind, source, np.asarray(pcsv, float), np.asarray(sol, float),
-                  filt(np.asarray(p_eff, float)), filt(np.asarray(p_line, float)), np.asarray(p_eff, float),
-                  STEP_S, info)
+    return Record(preset or stem, kind or content_kind, source, filt(np.asarray(pcsv, float)),
+                  filt(np.asarray(sol, float)), filt(np.asarray(p_eff, float)), filt(np.asarray(p_line, float)),
+                  np.asarray(p_eff, float), STEP_S, info)
 
 
 def record_from_arrays(name: str, pcsv, sol, p_eff, p_line=None, kind: str | None = None,

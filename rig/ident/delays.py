@@ -231,10 +231,10 @@ class DelayPredictor:
         return self._out(self._f(self._x_meas))
 
     def simulate_next(self) -> float:
-        """Free-run prediction of y[k+1]; its unlimited value feeds the simulated delay line."""
-        yn = self._f(self._x_sim)
-        self._pending = yn
-        return self._out(yn)
+        """Free-run prediction of y[k+1], fed back into the simulated delay line."""
+        y = self._out(self._f(self._x_sim))
+        self._pending = (y - self._y_mean) / self._y_std
+        return y
 
 
 class DelayModel:

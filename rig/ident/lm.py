@@ -78,9 +78,9 @@ def windows(n: int, n0: int, horizon: int, stride: int | None = None) -> np.ndar
 class SimulationProblem:
     """Free-run residuals on windows; each window starts from measured outputs.
 
-    ``limits`` (normalised) are a sensor's range: the reported output is clipped to
-    them while the model's own delay line carries the unclipped value, so the model
-    keeps track of the state it cannot see while the sensor is saturated.
+    ``limits`` (normalised) clip the simulated output inside the recurrence, so a
+    model can reproduce hard saturations (an overflowing tank, a pressure at its
+    supply limit).
     """
 
     def __init__(
@@ -130,8 +130,10 @@ class SimulationProblem:
             c = L - k
             torch.sigmoid(torch.addmm(a_u[k], yb[c : c + na].T, W1yT), out=sg_all[k])
             torch.addmv(b2v, sg_all[k], w2, out=yb[c - 1])
-        out = yb[:L].flip(0)  # (L, B), the model's (unlimited) output
-        r = ((out.clamp(lo, hi) if clip else out) - self.t).reshape(-1)
+            if clip:
+                yb[c - 1].clamp_(lo, hi)
+        out = yb[:L].flip(0)  # (L, B)
+        r = (out - self.t).reshape(-1)
         if not jac:
             return r, None
         # Direct derivatives, holding the (simulated) regressor fixed, for all steps at once.
@@ -141,6 +143,10 @@ class SimulationProblem:
         ones = torch.ones(L, B, 1, dtype=DTYPE)
         direct = torch.cat([(ds[..., :, None] * x[..., None, :]).reshape(L, B, -1), ds, sg_all, ones], dim=2)
         coupling = ds @ W1y  # (L, B, na): d y[k] / d y[k-i]
+        if clip:  # a limited output does not move with the weights nor with its past
+            inside = ((out > lo) & (out < hi)).to(DTYPE)[..., None]
+            direct = direct * inside
+            coupling = coupling * inside
         # Forward sensitivities S[k] = direct[k] + sum_i coupling[k, i] S[k-i]: a banded unit
         # lower-triangular system per window. Few long windows: one triangular solve; many
         # windows: the recursion itself (its cost grows with L, the solve's with L^2).
@@ -148,8 +154,6 @@ class SimulationProblem:
             S = self._solve(direct, coupling)
         else:
             S = self._recurse(direct, coupling)
-        if clip:  # a limited output does not move; the recursion inside carries on
-            S = S * ((out > lo) & (out < hi)).T.to(DTYPE)[..., None]
         J = S.transpose(0, 1).reshape(-1, P)
         return r, J
 

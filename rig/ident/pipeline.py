@@ -32,14 +32,18 @@ PAPER_DELAYS = {"mpc": (10, 9), "apc": (9, 8)}
 #: The seven presets, in the paper's figure order (Figs. 9-15).
 PAPER_ORDER = ("mpc-id", "mpc-slow", "mpc-step", "apc-id", "apc-slow", "apc-step", "combined")
 #: Campaign seeds for offline simulation: experiment i uses seed + i.
+#: Free runs are limited to the training pressure range widened by this share of its span
+#: (every model, baselines too): the pressure cannot leave what supply and tank allow.
+LIMIT_MARGIN = 0.05
 CAMPAIGN_ORDER = ("mpc-id", "apc-id", "mpc-slow", "mpc-step", "apc-slow", "apc-step", "combined")
 
 
 def default_config(kind: str, **overrides) -> TrainConfig:
     """Training settings tuned on the default plant (see docs/benchmarks.md)."""
     na, nb = PAPER_DELAYS[kind]
-    base = TrainConfig(na=na, nb=nb, nk=1, hidden=(6,), restarts=1, mode="simulation", max_iter=40,
-                       sim_max_iter=30, horizons=(50, 200, 1000), patience=8, val_fraction=0.2)
+    base = TrainConfig(na=na, nb=nb, nk=1, hidden=(6,), restarts=2, mode="simulation", max_iter=40,
+                       sim_max_iter=30, horizons=(50, 200, 1000), patience=8, val_fraction=0.2,
+                       one_step_weight=0.1)
     return replace(base, **overrides)
 
 
@@ -53,6 +57,12 @@ class Identified:
     records: list[Record]
     seconds: dict[str, float] = field(default_factory=dict)
     predictions: dict[str, dict[str, dict[str, np.ndarray]]] = field(default_factory=dict)
+
+
+def training_range(y: np.ndarray, margin: float = LIMIT_MARGIN) -> tuple[float, float]:
+    """The pressure range seen in training, widened by ``margin`` of its span on each side."""
+    lo, hi = float(np.min(y)), float(np.max(y))
+    return lo - margin * (hi - lo), hi + margin * (hi - lo)
 
 
 def training_records(records: list[Record]) -> dict[str, Record]:
@@ -81,15 +91,19 @@ def identify(records: list[Record], configs: dict[str, TrainConfig] | None = Non
     for kind in ("mpc", "apc"):
         rec, cfg = train[kind], configs[kind]
         u, y = rec.inputs(kind), rec.p_eff
+        if cfg.output_limits is None:
+            cfg = replace(cfg, output_limits=training_range(y))
         log.info("training the %s RNN on %s (%d steps, %s)", kind.upper(), rec.name, rec.n, cfg.mode)
         t0 = time.perf_counter()
         rnn = train_narx(u, y, cfg, dt=rec.dt)
         seconds[kind] = time.perf_counter() - t0
         rnn.meta["trained_on"] = rec.name
+        rnn.meta["lowpass_hz"] = rec.meta.get("cutoff_hz")  # applied to duties and pressures
         found: dict[str, object] = {"rnn": rnn}
         if baselines:
-            found["arx"] = fit_arx(u, y, cfg.na, cfg.nb, cfg.nk, dt=rec.dt)
-            found["hammerstein"] = fit_hammerstein(u, y, cfg.na, cfg.nb, cfg.nk, dt=rec.dt)
+            found["arx"] = fit_arx(u, y, cfg.na, cfg.nb, cfg.nk, dt=rec.dt, output_limits=cfg.output_limits)
+            found["hammerstein"] = fit_hammerstein(u, y, cfg.na, cfg.nb, cfg.nk, dt=rec.dt,
+                                                   output_limits=cfg.output_limits)
             for family in ("arx", "hammerstein"):
                 found[family].meta["trained_on"] = rec.name
         models[kind] = found
