@@ -6,6 +6,7 @@ import json
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -15,7 +16,7 @@ import pytest
 
 from rig.bus import HubBus, describe_bus
 from rig.bus.hub import HubProcess
-from rig.bus.protocol import CTRL_HELLO, control_record
+from rig.bus.protocol import CTRL_HELLO, RECORD_SIZE, control_record
 from rig.bus.service import hub_stats
 
 pytestmark = pytest.mark.slow
@@ -71,7 +72,6 @@ def test_frames_relayed_in_order_without_loss_to_other_processes(hub: HubProcess
     try:
         for receiver in receivers:
             assert receiver.stdout.readline().strip() == "connected"
-        wait_for(lambda: hub_stats(hub.channel)["clients"] == 3, "3 receivers")
         subprocess.run([sys.executable, "-c", SENDER, hub.channel, str(count)], check=True, timeout=60)
         results = [json.loads(receiver.communicate(timeout=60)[0].splitlines()[-1]) for receiver in receivers]
     finally:
@@ -85,7 +85,6 @@ def test_frames_relayed_in_order_without_loss_to_other_processes(hub: HubProcess
 
 def test_no_echo_to_the_sender_unless_receive_own_messages(hub: HubProcess) -> None:
     with HubBus(hub.channel) as a, HubBus(hub.channel) as b, HubBus(hub.channel, receive_own_messages=True) as c:
-        wait_for(lambda: hub_stats(hub.channel)["clients"] == 3, "3 clients")
         a.send(frame(1))
         assert b.recv(5).data[:1] == b"\x01"
         b.send(frame(2))
@@ -100,9 +99,41 @@ def test_no_echo_to_the_sender_unless_receive_own_messages(hub: HubProcess) -> N
         assert describe_bus(a) == f"loopback hub {hub.channel}"
 
 
+def test_a_client_receives_every_frame_sent_once_it_is_constructed(hub: HubProcess) -> None:
+    # HubBus returns only after the hub acknowledged its hello: no frame sent later can miss it
+    with HubBus(hub.channel) as sender:
+        for seq in range(50):
+            with HubBus(hub.channel) as late:
+                assert hub_stats(hub.channel)["clients"] == 2
+                sender.send(frame(seq))
+                received = late.recv(5)
+                assert received is not None and received.data[0] == seq
+
+
+def test_a_hub_that_does_not_acknowledge_is_an_initialization_error() -> None:
+    silent = socket.create_server(("127.0.0.1", 0))  # the kernel accepts; nobody ever answers
+    closing = socket.create_server(("127.0.0.1", 0))
+
+    def read_hello_and_close() -> None:
+        connection = closing.accept()[0]
+        connection.recv(RECORD_SIZE)
+        connection.close()
+
+    closer = threading.Thread(target=read_hello_and_close, daemon=True)
+    closer.start()
+    try:
+        with pytest.raises(can.CanInitializationError, match=r"did not acknowledge joining within 0.2 s"):
+            HubBus("127.0.0.1:%d" % silent.getsockname()[1], connect_timeout=0.2)
+        with pytest.raises(can.CanInitializationError, match="closed the connection before acknowledging"):
+            HubBus("127.0.0.1:%d" % closing.getsockname()[1], connect_timeout=5)
+    finally:
+        closer.join(5)
+        silent.close()
+        closing.close()
+
+
 def test_hub_timestamps_are_strictly_increasing(hub: HubProcess) -> None:
     with HubBus(hub.channel) as a, HubBus(hub.channel) as b:
-        wait_for(lambda: hub_stats(hub.channel)["clients"] == 2, "2 clients")
         for seq in range(500):
             a.send(frame(seq))
         stamps = [b.recv(5).timestamp for _ in range(500)]
@@ -113,7 +144,6 @@ def test_hub_timestamps_are_strictly_increasing(hub: HubProcess) -> None:
 def test_hub_killed_clients_get_errors_on_recv_and_send(hub: HubProcess) -> None:
     receiver, sender = HubBus(hub.channel), HubBus(hub.channel)
     try:
-        wait_for(lambda: hub_stats(hub.channel)["clients"] == 2, "2 clients")
         sender.send(frame(7))
         wait_for(lambda: hub_stats(hub.channel)["frames_relayed"] == 1, "the frame relayed")
         hub.kill()

@@ -93,7 +93,6 @@ def sequence(path: Path) -> list[int]:
 def settle(hub: HubProcess, total: int) -> None:
     """Wait until a witness client received the last frame: the hub has handed every frame to the kernel."""
     with HubBus(hub.channel) as witness:
-        wait_for(lambda: hub_stats(hub.channel)["clients"] >= 2, "the witness")
         with HubBus(hub.channel) as marker:
             marker.send(can.Message(arbitration_id=0x7FF, is_extended_id=False, data=total.to_bytes(4, "little")))
         message = witness.recv(30)

@@ -1,7 +1,7 @@
 """The loopback hub: a cross-process CAN bus on 127.0.0.1 for machines without SocketCAN.
 
 Every client is a TCP connection carrying :mod:`rig.bus.protocol` records; it
-joins the bus with its hello record. The hub stamps each frame with its arrival time and relays it, in order, to every
+joins the bus with its hello record, which the hub acknowledges. The hub stamps each frame with its arrival time and relays it, in order, to every
 *other* client, like a real bus (and back to its sender only when that client
 asked for ``receive_own_messages``). A client whose send queue exceeds
 ``max_queue_frames`` is disconnected with a logged error, never silently
@@ -34,6 +34,7 @@ from rig.bus.protocol import (
     OFFSET_FLAGS,
     RECORD,
     RECORD_SIZE,
+    control_record,
     is_loopback,
 )
 
@@ -111,6 +112,7 @@ class Hub:
             if client not in self.clients:
                 self.clients.append(client)
                 log.info("client %s joined the bus (%d clients)", client.peer, len(self.clients))
+            client.transport.write(control_record(CTRL_HELLO))
         elif command == CTRL_STATS:
             document = json.dumps(self.stats()).encode()
             client.transport.write(

@@ -2,7 +2,9 @@
 
 Any python-can tool works against the hub, e.g.
 ``python -m can.logger -i rig_hub -c 127.0.0.1:PORT``; without a channel it
-connects to the hub that ``rig bus up`` started. A closed or reset connection
+connects to the hub that ``rig bus up`` started. The constructor returns once the
+hub has acknowledged the client's hello, so every frame sent on the bus after
+that reaches it. A closed or reset connection
 raises :class:`can.CanOperationError` on the next ``send`` and, once the frames
 already received have been delivered, on ``recv``.
 """
@@ -12,6 +14,7 @@ from __future__ import annotations
 import select
 import socket
 import threading
+import time
 from collections import deque
 from typing import Any
 
@@ -37,7 +40,11 @@ _RECV_BYTES = 256 * 1024
 
 
 class HubBus(can.BusABC):
-    """A client of the loopback hub (classic CAN frames, DLC 0..8)."""
+    """A client of the loopback hub (classic CAN frames, DLC 0..8).
+
+    ``connect_timeout``: seconds to connect and to be acknowledged by the hub;
+    either failure raises :class:`can.CanInitializationError`.
+    """
 
     def __init__(
         self,
@@ -46,7 +53,7 @@ class HubBus(can.BusABC):
         receive_own_messages: bool = False,
         host: str | None = None,
         port: int | None = None,
-        connect_timeout: float = 2.0,
+        connect_timeout: float = 5.0,
         **kwargs: Any,
     ) -> None:
         host, port = _resolve_address(channel, host, port)
@@ -72,8 +79,34 @@ class HubBus(can.BusABC):
         self._tx_poll.register(sock, _POLLRDHUP)
         self.channel = self.address
         self.channel_info = f"loopback hub {self.address}"
-        sock.sendall(control_record(CTRL_HELLO, bytes([1 if receive_own_messages else 0])))
+        self._joined = False
+        try:
+            self._join(receive_own_messages, connect_timeout)
+        except BaseException:
+            sock.close()
+            raise
         super().__init__(channel=self.address, can_filters=can_filters, **kwargs)
+
+    def _join(self, receive_own_messages: bool, timeout: float) -> None:
+        """Send the hello and wait for the hub's acknowledgement: from then on no frame misses us."""
+        deadline = time.monotonic() + timeout
+        try:
+            self._sock.sendall(control_record(CTRL_HELLO, bytes([1 if receive_own_messages else 0])))
+            while not self._joined:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0 or not self._rx_poll.poll(int(remaining * 1000) + 1):
+                    raise can.CanInitializationError(
+                        f"the loopback hub at {self.address} did not acknowledge joining within {timeout:g} s "
+                        "(is it a rig hub of this version? restart it with `rig bus down` and `rig bus up`)"
+                    )
+                data = self._sock.recv(_RECV_BYTES)
+                if not data:
+                    raise can.CanInitializationError(
+                        f"the loopback hub at {self.address} closed the connection before acknowledging joining"
+                    )
+                self._feed(data)
+        except OSError as exc:
+            raise can.CanInitializationError(f"lost the loopback hub at {self.address} while joining: {exc}") from None
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         rx = self._rx
@@ -115,6 +148,7 @@ class HubBus(can.BusABC):
         message = can.Message
         for timestamp, arbitration_id, flags, dlc, payload in RECORD.iter_unpack(bytes(buffer[:whole])):
             if flags & FLAG_CONTROL:
+                self._joined = self._joined or arbitration_id == CTRL_HELLO
                 continue
             append(
                 message(

@@ -31,6 +31,8 @@ FLAG_OWN = 0x08
 FLAG_CONTROL = 0x80
 
 #: Client -> hub, first record of a connection; ``data[0]`` bit 0: echo own frames.
+#: Hub -> client, the acknowledgement: the client is on the bus, and every frame
+#: relayed from then on reaches it (the record precedes those frames in the stream).
 CTRL_HELLO = 1
 #: Client -> hub: request statistics. Hub -> client: ``data`` holds the length
 #: (u64) of the JSON document that follows the record.

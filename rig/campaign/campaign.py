@@ -31,8 +31,6 @@ from rig.tcu.core import COMMAND, PRESSURE, signal_modulus
 
 #: The seven presets in campaign order: identification first, then validation.
 CAMPAIGN_PRESETS = ("mpc-id", "apc-id", "mpc-slow", "mpc-step", "apc-slow", "apc-step", "combined")
-#: Longest wait for the TCU's power-up status on the bus after its ready line (s).
-TCU_JOIN_TIMEOUT_S = 10.0
 #: Time for the last frames to reach the logger before it is stopped (s).
 SETTLE_S = 0.3
 
@@ -157,7 +155,7 @@ def run_experiment(
     log_path = Path(config.out_dir) / f"{preset}{config.suffix}"
     meta = experiment_meta(config, profile, seed, index)
     exciter.drain()  # nothing left over from the previous experiment
-    # both start in parallel; the logger is ready before the TCU's power-up status is awaited
+    # both start in parallel; a ready line comes once the process is on the bus and receiving
     logger = supervisor.start_rig(
         f"rig log ({preset})", ["log", *config.bus_args, "-o", str(log_path), "--meta", json.dumps(meta)],
         wait=False,
@@ -166,7 +164,6 @@ def run_experiment(
     supervisor.wait_ready(logger)
     supervisor.wait_ready(tcu)
     try:
-        exciter.wait_for_tcu(TCU_JOIN_TIMEOUT_S)
         result = exciter.run(
             profile,
             clock=config.clock,

@@ -80,8 +80,8 @@ class TcuRunner:
     def announce(self) -> None:
         """Send the power-up ``TCU_Status`` and ``TCU_CmdStats`` (plant time 0).
 
-        Seeing them tells a host that the TCU is on the bus and receiving (a hub
-        relays a client's frames only once it has joined).
+        Seeing them tells a host that the TCU is on the bus and receiving: it sends
+        them once its bus is open.
         """
         self._send(self.core.status_frames(0.0, 0))
 
