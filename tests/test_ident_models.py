@@ -1,0 +1,55 @@
+"""The shipped models in models/ against freshly simulated validation experiments.
+
+The models come from ``rig identify --simulate -o models`` (seed 0); here the five
+validation presets are simulated again with other noise seeds. Issue 4's bars that
+the models meet are asserted as such; for the combined free run, whose bars (fit
+>= 90 %, max <= 0.5 bar) are not met (measured: fit 89.3 %, max 1.25 bar, see
+docs/benchmarks.md), the test guards the measured level against regressions.
+"""
+
+import pytest
+
+from rig import MODELS_DIR
+from rig.ident import CombinedModel, load_model
+from rig.ident.metrics import rms_reduction
+from rig.ident.pipeline import Identified, evaluate, simulate_campaign
+
+VALIDATIONS = ("mpc-slow", "mpc-step", "apc-slow", "apc-step", "combined")
+
+
+@pytest.fixture(scope="module")
+def metrics():
+    models = {
+        kind: {
+            "rnn": load_model(MODELS_DIR / f"{kind}.npz"),
+            "arx": load_model(MODELS_DIR / "baselines" / f"{kind}_arx.npz"),
+            "hammerstein": load_model(MODELS_DIR / "baselines" / f"{kind}_hammerstein.npz"),
+        }
+        for kind in ("mpc", "apc")
+    }
+    shipped = load_model(MODELS_DIR / "combined.npz")
+    assert isinstance(shipped, CombinedModel)
+    combined = {f: CombinedModel(models["mpc"][f], models["apc"][f]) for f in models["mpc"]}
+    combined["rnn"] = shipped
+    result = Identified(models, combined, {}, simulate_campaign(seed=1000, presets=VALIDATIONS))
+    evaluate(result)
+    return result.metrics
+
+
+@pytest.mark.parametrize("name", VALIDATIONS[:4])
+def test_one_step_p99_within_0_2_bar(metrics, name):
+    assert metrics[name]["rnn"]["one_step"]["p99_abs"] <= 0.2
+
+
+@pytest.mark.parametrize("name", ["apc-slow", "apc-step"])
+def test_free_run_rms_reduction_against_baselines(metrics, name):
+    m = {f: metrics[name][f]["free_run"]["rmse"] for f in ("rnn", "arx", "hammerstein")}
+    assert rms_reduction(m["rnn"], m["arx"]) >= 64.0
+    assert rms_reduction(m["rnn"], m["hammerstein"]) >= 18.0
+
+
+def test_combined_free_run_holds_its_measured_level(metrics):
+    free = metrics["combined"]["rnn"]["free_run"]
+    assert free["fit_percent"] >= 85.0
+    assert free["max_abs"] <= 1.6
+    assert metrics["combined"]["rnn"]["one_step"]["p99_abs"] <= 0.3
