@@ -2,7 +2,7 @@
 # /init of the vcan-vm-test initramfs (busybox sh, PID 1).
 # Loads the modules, mounts the host's root read-only and the writable output
 # share over virtio-9p, creates vcan0, then chroots into the host root and runs
-# scripts/vm/guest-test.sh there. Always ends with a VCAN-VM-RESULT line on the
+# the test script (rig.test=, scripts/vm/guest-test.sh) there. Always ends with a VCAN-VM-RESULT line on the
 # console and powers off.
 /bin/busybox --install -s /bin
 export PATH=/bin
@@ -23,9 +23,12 @@ for arg in $(cat /proc/cmdline); do
     rig.root=*) RIG_ROOT=${arg#rig.root=} ;;
     rig.venv=*) RIG_VENV=${arg#rig.venv=} ;;
     rig.out=*) RIG_OUT=${arg#rig.out=} ;;
+    rig.test=*) RIG_TEST=${arg#rig.test=} ;;
+    rig.deadline=*) RIG_DEADLINE=${arg#rig.deadline=} ;;
     esac
 done
-[ -n "$RIG_ROOT" ] && [ -n "$RIG_VENV" ] && [ -n "$RIG_OUT" ] || result "FAIL rig.root, rig.venv or rig.out missing on the kernel command line"
+[ -n "$RIG_ROOT" ] && [ -n "$RIG_VENV" ] && [ -n "$RIG_OUT" ] && [ -n "$RIG_TEST" ] \
+    || result "FAIL rig.root, rig.venv, rig.out or rig.test missing on the kernel command line"
 
 while read -r ko; do
     insmod "/lib/modules/$ko" || result "FAIL insmod $ko"
@@ -46,6 +49,11 @@ mount -t devtmpfs devtmpfs $NEW/dev
 mkdir -p $NEW/dev/shm $NEW/dev/pts
 mount -t tmpfs tmpfs $NEW/dev/shm
 mount -t devpts devpts $NEW/dev/pts
+# What udev would add: bash's process substitution needs /dev/fd.
+ln -sf /proc/self/fd $NEW/dev/fd
+ln -sf /proc/self/fd/0 $NEW/dev/stdin
+ln -sf /proc/self/fd/1 $NEW/dev/stdout
+ln -sf /proc/self/fd/2 $NEW/dev/stderr
 mount -t tmpfs tmpfs $NEW/run
 # Scratch space; the project itself may live under /tmp (CI clones anywhere).
 case "$RIG_ROOT/" in
@@ -61,8 +69,8 @@ done
 echo "guest: modules loaded, 9p mounted, vcan0 and vcan1 up at $(cut -d' ' -f1 /proc/uptime) s"
 
 chroot $NEW /usr/bin/env -i PATH=/usr/local/bin:/usr/bin:/bin:/usr/sbin:/sbin \
-    HOME="$SCRATCH/home" TMPDIR="$SCRATCH" RIG_ROOT="$RIG_ROOT" RIG_VENV="$RIG_VENV" RIG_OUT="$RIG_OUT" \
-    /bin/bash "$RIG_ROOT/scripts/vm/guest-test.sh" </dev/console >/dev/console 2>&1
+    HOME="$SCRATCH/home" TMPDIR="$SCRATCH" RIG_ROOT="$RIG_ROOT" RIG_VENV="$RIG_VENV" RIG_OUT="$RIG_OUT" RIG_DEADLINE="${RIG_DEADLINE:-270}" \
+    /bin/bash "$RIG_TEST" </dev/console >/dev/console 2>&1
 rc=$?
 if [ -f "$NEW$RIG_OUT/result" ]; then
     result "$(cat "$NEW$RIG_OUT/result")"

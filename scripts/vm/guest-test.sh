@@ -10,11 +10,15 @@
 #   2. rig identify and rig observe --log on the candump file, rig replay of the
 #      candump file onto vcan0, canplayer of the rig log onto vcan1, each
 #      recorded by candump;
-#   3. comparisons in awk, no Python.
+# and the comparisons are awk, no Python. Everything ends by $RIG_DEADLINE
+# (seconds of guest uptime), so a slow step is a FAIL with a reason, not a kill.
 set -uo pipefail
 export PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 MPLBACKEND=Agg
-export MPLCONFIGDIR=$TMPDIR/mpl NUMBA_CACHE_DIR=$TMPDIR/numba
+export MPLCONFIGDIR=$TMPDIR/mpl NUMBA_CACHE_DIR=$TMPDIR/numba NUMBA_CPU_NAME=generic
 mkdir -p "$HOME" "$MPLCONFIGDIR" "$NUMBA_CACHE_DIR"
+# The host compiled the plant kernel into .vm/numba for a generic x86-64 (as
+# NUMBA_CPU_NAME here); numba needs its cache directory writable, hence the copy.
+[ -d "$RIG_ROOT/.vm/numba" ] && cp -a "$RIG_ROOT/.vm/numba/." "$NUMBA_CACHE_DIR/"
 # python-can imports asammdf (and with it pandas and sympy) on every `import can`
 # when it is installed: ~50 s per process under emulation. MF4 is not exercised
 # here, so hide that optional package from the guest's Python processes.
@@ -31,13 +35,14 @@ CHECKS=$O/checks.txt
 
 # --- what the rig steps run (one place to change flags) -----------------------
 BUS=(-i socketcan -c vcan0)
-PRESET=(mpc-slow --duration 3)              # rig excite: a short preset
+# Two short experiments: rig identify needs an MPC log (SOL at 100 %) and an APC
+# log (PCSV at 10 %), each recorded by its own `candump -l`.
+MPC_PRESET=(mpc-slow --duration 3)
+APC_PRESET=(apc-slow --duration 3)
 TCU_ARGS=(--clock lockstep)
-EXCITE_ARGS=(--clock lockstep)
-IDENTIFY_ARGS=()
+EXCITE_ARGS=(--clock lockstep --timeout 10 --no-progress)  # answers are slow under emulation
+IDENTIFY_ARGS=(--mode one_step --hidden 2 --no-progress)    # a small network: training is emulated too
 REQUIRED="tcu log excite observe identify replay"
-READY_TIMEOUT=150                           # s for a daemon to open its CAN socket
-STEP_TIMEOUT=150                            # s for any one rig command
 
 uptime_s() { cut -d' ' -f1 /proc/uptime; }
 log() { echo "guest [$(uptime_s) s]: $*"; }
@@ -45,8 +50,12 @@ pass() { echo "ok   $1${2:+: $2}" >>"$CHECKS"; log "ok   $1${2:+: $2}"; }
 failed() { echo "FAIL $1: $2" >>"$CHECKS"; log "FAIL $1: $2"; }
 now() { date +%s.%N; }
 since() { awk -v a="$1" -v b="$(now)" 'BEGIN {printf "%.1f", b - a}'; }
-# Last line of a command's output, for a one-line reason.
-tail1() { tail -n "${2:-1}" "$1" 2>/dev/null | tr '\n' ' ' | cut -c1-300; }
+# Whole seconds left before the deadline (at least 1, so `timeout` still runs).
+left() { local up; up=$(uptime_s); up=${up%.*}; echo $((RIG_DEADLINE - up > 1 ? RIG_DEADLINE - up : 1)); }
+# The last lines of an output file, joined, for a one-line reason.
+tail1() { tail -n "${2:-1}" "$1" 2>/dev/null | tr '\n' ' ' | cut -c1-400; }
+# Why a command ended with exit status $1 (124 is timeout's).
+why() { if [ "$1" = 124 ]; then echo "still running at the deadline (killed)"; else echo "exit $1"; fi; }
 
 finish() {
     local fails total
@@ -62,11 +71,34 @@ finish() {
     exit 0
 }
 
+# One experiment: `candump -l` into $O/candump-$1/ while `rig excite` sends the
+# preset given after the name; sets $dumpfile. Returns non-zero if excite failed.
+experiment() {
+    local name=$1 t pid excite_rc
+    shift
+    mkdir -p "$O/candump-$name"
+    (cd "$O/candump-$name" && exec "$CANUTILS/candump" -l vcan0) >"$O/candump-$name.out" 2>&1 &
+    pid=$!
+    sleep 0.3
+    t=$(now)
+    timeout "$(left)" "$RIG" excite "${BUS[@]}" "$@" "${EXCITE_ARGS[@]}" >"$O/rig-excite-$name.out" 2>&1
+    excite_rc=$?
+    sleep 0.5    # the last answers and observer outputs
+    stop "$pid"
+    dumpfile=$(ls "$O/candump-$name"/candump-*.log 2>/dev/null | head -n1)
+    if [ "$excite_rc" = 0 ]; then
+        pass "excite-$name" "rig excite $* ${EXCITE_ARGS[*]} in $(since "$t") s: $(tail1 "$O/rig-excite-$name.out")"
+    else
+        failed "excite-$name" "rig excite $*: $(why $excite_rc): $(tail1 "$O/rig-excite-$name.out" 2)"
+        return 1
+    fi
+}
+
 # Wait until process $1 holds a socket (python-can binds its CAN socket in the
-# bus constructor). Prints "ready", "exited" or "timeout".
+# bus constructor). Prints "ready", "exited" or "timeout" (the deadline).
 wait_socket() {
-    local pid=$1 deadline=$(($(date +%s) + READY_TIMEOUT))
-    while [ "$(date +%s)" -lt "$deadline" ]; do
+    local pid=$1
+    while [ "$(left)" -gt 1 ]; do
         kill -0 "$pid" 2>/dev/null || { echo exited; return; }
         ls -l "/proc/$pid/fd" 2>/dev/null | grep -q 'socket:' && { echo ready; return; }
         sleep 0.2
@@ -74,7 +106,7 @@ wait_socket() {
     echo timeout
 }
 
-# Stop a daemon with SIGTERM; its exit status goes to $rc.
+# Stop a background process with SIGTERM and reap it; its exit status goes to $rc.
 stop() {
     kill -TERM "$1" 2>/dev/null
     wait "$1"
@@ -82,10 +114,11 @@ stop() {
 }
 
 # "ID#DATA" of every frame of a candump-format log, in order.
-frames_of() { awk '{print $3}' "$1"; }
+frames_of() { awk '$1 ~ /^\(/ {print $3}' "$1"; }
+# Timestamps of a candump-format log, in order.
+times_of() { awk '$1 ~ /^\(/ {print substr($1, 2, length($1) - 2)}' "$1"; }
 # Frames of one CAN id (hex, as candump prints it) in a candump-format log.
 count_id() { awk -v id="$2" '{split($3, f, "#"); if (f[1] == id) n++} END {print n + 0}' "$1"; }
-
 # Frame id of a DBC message, in candump's spelling (3 hex digits).
 dbc_id() {
     local dbc
@@ -94,6 +127,7 @@ dbc_id() {
     awk -v name="$1:" '$1 == "BO_" && $3 == name {printf "%03X\n", $2; found = 1} END {exit !found}' "$dbc"
 }
 
+SUBCOMMANDS=""
 have() { case " $SUBCOMMANDS " in *" $1 "*) return 0 ;; esac; return 1; }
 # Record a FAIL for a step whose subcommand is missing; returns 1 then.
 need() {
@@ -104,7 +138,7 @@ need() {
     done
 }
 
-log "chroot into the host root, venv $RIG_VENV"
+log "chroot into the host root, venv $RIG_VENV, deadline at ${RIG_DEADLINE} s"
 
 # --- wave 1: interpreter, python-can probe, rig --help, the bus daemons ----------
 t=$(now)
@@ -127,18 +161,19 @@ print(f"python-can {can.__version__} socketcan: sent and received 123#0011223344
       f"(import can {t1 - t0:.1f} s, roundtrip {time.perf_counter() - t1:.2f} s)")
 EOF
 probe=$!
-"$RIG" --help >"$O/rig-help.txt" 2>&1 &
+timeout "$(left)" "$RIG" --help >"$O/rig-help.txt" 2>&1 &
 help=$!
 
+# The whole session, for the comparison with rig log.
 mkdir -p "$O/candump"
 (cd "$O/candump" && exec "$CANUTILS/candump" -l vcan0) >"$O/candump.out" 2>&1 &
 dump=$!
-"$RIG" log "${BUS[@]}" "$O/rig.log" >"$O/rig-log.out" 2>&1 &
-logger=$!
+"$RIG" log "${BUS[@]}" -o "$O/rig.log" >"$O/rig-log.out" 2>&1 &
+pid_log=$!
 "$RIG" tcu "${BUS[@]}" "${TCU_ARGS[@]}" >"$O/rig-tcu.out" 2>&1 &
-tcu=$!
+pid_tcu=$!
 "$RIG" observe "${BUS[@]}" >"$O/rig-observe.out" 2>&1 &
-observer=$!
+pid_observe=$!
 
 "$CANUTILS/candump" -n 1 -L vcan1 >"$O/candump-probe.log" 2>&1 &
 probe_dump=$!
@@ -151,51 +186,62 @@ else
     failed can-utils "candump did not see cansend's frame: $(tail1 "$O/candump-probe.log")"
 fi
 
-if wait "$help"; then
+wait "$help"
+rc=$?
+if [ "$rc" = 0 ]; then
     # argparse lists the subcommands as indented "name  help" lines.
     SUBCOMMANDS=$(awk '/^subcommands:/ {on = 1; next} on && /^    [a-z]/ {print $1}' "$O/rig-help.txt" | paste -sd ' ' -)
     pass rig-help "subcommands: $SUBCOMMANDS (rig --help $(since "$t_wave1") s)"
 else
-    SUBCOMMANDS=""
-    failed rig-help "rig --help failed: $(tail1 "$O/rig-help.txt" 3)"
+    failed rig-help "rig --help: $(why $rc): $(tail1 "$O/rig-help.txt" 3)"
 fi
 for cmd in $REQUIRED; do
-    have "$cmd" || failed "rig-$cmd" "rig has no '$cmd' subcommand yet"
+    have "$cmd" || failed "rig-$cmd" "rig has no '$cmd' subcommand"
 done
 
-if wait "$probe"; then
+wait "$probe"
+rc=$?
+if [ "$rc" = 0 ]; then
     pass python-can-socketcan "$(tail1 "$O/python-can-probe.txt"), process $(since "$t_wave1") s"
 else
-    failed python-can-socketcan "$(tail1 "$O/python-can-probe.txt")"
+    failed python-can-socketcan "$(why $rc): $(tail1 "$O/python-can-probe.txt")"
 fi
 
-daemons_up=1
 running=""
+declare -A ready
 for name in log tcu observe; do
-    case $name in log) pid=$logger ;; tcu) pid=$tcu ;; observe) pid=$observer ;; esac
-    have "$name" || { daemons_up=0; continue; }
+    pid_var=pid_$name
+    pid=${!pid_var}
+    ready[$name]=0
+    have "$name" || continue
     case $(wait_socket "$pid") in
-    ready) log "rig $name listening on vcan0 after $(since "$t_wave1") s"; running+=" $name" ;;
-    exited) wait "$pid"; failed "rig-$name" "exited with $? before opening vcan0: $(tail1 "$O/rig-$name.out" 2)"; daemons_up=0 ;;
-    timeout) failed "rig-$name" "did not open vcan0 within ${READY_TIMEOUT} s: $(tail1 "$O/rig-$name.out" 2)"; daemons_up=0; running+=" $name" ;;
+    ready)
+        log "rig $name listening on vcan0 after $(since "$t_wave1") s"
+        ready[$name]=1
+        running+=" $name" ;;
+    exited)
+        wait "$pid"
+        failed "rig-$name" "exited ($?) before opening vcan0: $(tail1 "$O/rig-$name.out" 2)" ;;
+    timeout)
+        failed "rig-$name" "had not opened vcan0 by the deadline: $(tail1 "$O/rig-$name.out" 2)"
+        running+=" $name" ;;
     esac
 done
 
-if need excite excite tcu log observe && [ "$daemons_up" = 1 ]; then
-    t=$(now)
-    if timeout "$STEP_TIMEOUT" "$RIG" excite "${BUS[@]}" "${PRESET[@]}" "${EXCITE_ARGS[@]}" >"$O/rig-excite.out" 2>&1; then
-        pass excite "rig excite ${PRESET[*]} ${EXCITE_ARGS[*]} in $(since "$t") s: $(tail1 "$O/rig-excite.out")"
-    else
-        failed excite "rig excite failed: $(tail1 "$O/rig-excite.out" 2)"
-    fi
-    sleep 0.5    # the last answers and observer outputs
+excited=0
+if need excite excite tcu log && [ "${ready[tcu]}" = 1 ] && [ "${ready[log]}" = 1 ]; then
+    experiment mpc "${MPC_PRESET[@]}" && mpc_log=$dumpfile \
+        && experiment apc "${APC_PRESET[@]}" && apc_log=$dumpfile && excited=1
+elif have excite; then
+    failed excite "not run: rig tcu and rig log are not both listening on vcan0"
 fi
 
 for name in $running; do
-    case $name in log) pid=$logger ;; tcu) pid=$tcu ;; observe) pid=$observer ;; esac
+    pid_var=pid_$name
+    pid=${!pid_var}
     if ! kill -0 "$pid" 2>/dev/null; then
         wait "$pid"
-        failed "rig-$name" "exited early with $?: $(tail1 "$O/rig-$name.out" 2)"
+        failed "rig-$name" "exited ($?) before it was stopped: $(tail1 "$O/rig-$name.out" 2)"
         continue
     fi
     stop "$pid"
@@ -205,44 +251,83 @@ for name in $running; do
         failed "rig-$name" "exit $rc on SIGTERM: $(tail1 "$O/rig-$name.out" 2)"
     fi
 done
-kill -TERM "$dump" 2>/dev/null
-wait "$dump"
-dumpfile=$(ls "$O"/candump/candump-*.log 2>/dev/null | head -n1)
+stop "$dump"
+session_log=$(ls "$O"/candump/candump-*.log 2>/dev/null | head -n1)
 log "wave 1 done after $(since "$t_wave1") s"
 
-if [ -z "$dumpfile" ] || [ ! -s "$dumpfile" ] || [ ! -s "$O/rig.log" ]; then
-    failed logs "no frames recorded (candump: ${dumpfile:-no file}, rig log: $O/rig.log)"
+if [ "$excited" = 0 ] || [ ! -s "$session_log" ] || [ ! -s "$O/rig.log" ]; then
+    failed logs "no experiments recorded (rig excite did not run through), so nothing to compare, identify, observe or replay"
     finish
 fi
 
-# --- the two recordings of the same bus: frames and timestamps ---------------
-n_dump=$(wc -l <"$dumpfile")
-n_rig=$(grep -c '^(' "$O/rig.log")
-if cmp -s <(frames_of "$dumpfile") <(frames_of "$O/rig.log"); then
-    pass logs-frames "candump -l and rig log recorded the same $n_dump frames in the same order"
-else
-    failed logs-frames "candump -l has $n_dump frames, rig log $n_rig; first difference: $(diff <(frames_of "$dumpfile") <(frames_of "$O/rig.log") | head -n3 | tr '\n' ' ')"
+# --- wave 2: the candump files into rig, the rig log into canplayer -----------
+# Started first: the comparisons of wave 1's recordings run while they start.
+t_wave2=$(now)
+if need identify identify; then
+    timeout "$(left)" "$RIG" identify "$mpc_log" "$apc_log" -o "$O/models" "${IDENTIFY_ARGS[@]}" >"$O/rig-identify.out" 2>&1 &
+    pid_identify=$!
 fi
-# Both take the kernel's receive timestamp (SO_TIMESTAMP / SO_TIMESTAMPNS), in µs.
-dt=$(paste -d' ' <(awk '{print substr($1, 2, length($1) - 2)}' "$dumpfile") \
-                 <(grep '^(' "$O/rig.log" | awk '{print substr($1, 2, length($1) - 2)}') \
-     | awk 'NF == 2 {d = $1 - $2; if (d < 0) d = -d; if (d > m) m = d; n++} END {printf "%d %.1f", n, m * 1e6}')
-if [ "${dt% *}" = "$n_dump" ] && awk -v us="${dt#* }" 'BEGIN {exit !(us <= 1.0)}'; then
-    pass logs-timestamps "max |t_candump - t_rig| = ${dt#* } µs over ${dt% *} frames"
+if need observe-log observe; then
+    timeout "$(left)" "$RIG" observe --log "$mpc_log" --report "$O/observe-report" >"$O/rig-observe-log.out" 2>&1 &
+    pid_observe_log=$!
+fi
+if need replay replay; then
+    "$CANUTILS/candump" -L vcan0 >"$O/replayed.log" &
+    replay_dump=$!
+    timeout "$(left)" "$RIG" replay "$mpc_log" "${BUS[@]}" >"$O/rig-replay.out" 2>&1 &
+    pid_replay=$!
+fi
+"$CANUTILS/candump" -L vcan1 >"$O/canplayer.log" &
+player_dump=$!
+sleep 0.3
+t_player=$(now)
+# Original timing, idle gaps (daemon start-up, between experiments) cut to 1 s.
+"$CANUTILS/canplayer" -I "$O/rig.log" -s 1 vcan1=vcan0 >"$O/canplayer.out" 2>&1 &
+pid_player=$!
+
+# While those start, compare what wave 1 recorded.
+# Both record the kernel's receive timestamp of each frame (SO_TIMESTAMP /
+# SO_TIMESTAMPNS), so every frame must appear in both with the same timestamp, to
+# the 1 µs of the candump format. Frames sent from the two vCPUs at nearly the
+# same time can reach two sockets in a different order, so frames are paired by
+# content (ID#DATA, E2E counter included) and then time, not by line.
+n_dump=$(frames_of "$session_log" | wc -l)
+n_rig=$(frames_of "$O/rig.log" | wc -l)
+# "ID#DATA µs" per frame, timestamps as integer µs (exact in awk's doubles).
+keyed() { awk '$1 ~ /^\(/ {t = substr($1, 2, length($1) - 2); sub(/\./, "", t); print $3, t}' "$1" | LC_ALL=C sort -k1,1 -k2,2n; }
+read -r n_paired n_mismatch n_unpaired max_dt first_diff < <(paste -d' ' <(keyed "$session_log") <(keyed "$O/rig.log") | awk '
+    NF != 4 {unpaired++; next}
+    $1 != $3 {mismatch++; if (first == "") first = $1 "/" $3; next}
+    {d = $2 - $4; if (d < 0) d = -d; if (d > m) m = d; n++}
+    END {printf "%d %d %d %d %s\n", n, mismatch, unpaired, m, first == "" ? "-" : first}')
+reordered=$(diff <(frames_of "$session_log") <(frames_of "$O/rig.log") | grep -c '^<')
+if [ "$n_dump" = "$n_rig" ] && [ "$n_mismatch" = 0 ] && [ "$n_unpaired" = 0 ]; then
+    pass logs-frames "candump -l and rig log recorded the same $n_dump frames ($reordered reached the two sockets in another order)"
 else
-    failed logs-timestamps "max |t_candump - t_rig| = ${dt#* } µs over ${dt% *} paired frames (candump $n_dump, rig $n_rig)"
+    failed logs-frames "candump -l has $n_dump frames, rig log $n_rig; $n_mismatch differ (first $first_diff), $n_unpaired unpaired"
+fi
+if [ "$n_paired" = "$n_dump" ] && [ "$max_dt" -le 1 ]; then
+    pass logs-timestamps "same timestamps: max |t_candump - t_rig| = $max_dt µs over $n_paired frames"
+else
+    failed logs-timestamps "max |t_candump - t_rig| = $max_dt µs over $n_paired paired frames (of $n_dump)"
+fi
+n_reported=$(sed -n 's/^rig log: \([0-9]*\) frames recorded.*/\1/p' "$O/rig-log.out" | tail -n1)
+if [ "$n_reported" = "$n_rig" ]; then
+    pass logs-count "rig log reported ${n_reported} frames, its file holds ${n_rig}"
+else
+    failed logs-count "rig log reported '${n_reported}' frames, its file holds ${n_rig}"
 fi
 
 if id_cmd=$(dbc_id HIL_DutyCmd) && id_p=$(dbc_id TCU_Pressure) && id_obs=$(dbc_id OBS_Pressure); then
-    n_cmd=$(count_id "$dumpfile" "$id_cmd")
-    n_p=$(count_id "$dumpfile" "$id_p")
-    n_obs=$(count_id "$dumpfile" "$id_obs")
+    n_cmd=$(count_id "$session_log" "$id_cmd")
+    n_p=$(count_id "$session_log" "$id_p")
+    n_obs=$(count_id "$session_log" "$id_obs")
     if [ "$n_cmd" -gt 0 ] && [ "$n_p" = "$n_cmd" ]; then
         pass lockstep "$n_cmd HIL_DutyCmd answered by $n_p TCU_Pressure"
     else
         failed lockstep "$n_cmd HIL_DutyCmd but $n_p TCU_Pressure"
     fi
-    if [ "$n_p" -gt 0 ] && [ "$n_obs" = "$n_p" ]; then
+    if [ "${ready[observe]}" = 1 ] && [ "$n_p" -gt 0 ] && [ "$n_obs" = "$n_p" ]; then
         pass observer-live "one OBS_Pressure per TCU_Pressure ($n_obs)"
     else
         failed observer-live "$n_p TCU_Pressure but $n_obs OBS_Pressure"
@@ -251,66 +336,48 @@ else
     failed dbc "no dbc/*.dbc naming HIL_DutyCmd, TCU_Pressure and OBS_Pressure"
 fi
 
-# --- wave 2: the candump file into rig, the rig log into canplayer -------------
-t_wave2=$(now)
-pids=()
-if need identify identify; then
-    timeout "$STEP_TIMEOUT" "$RIG" identify "$dumpfile" -o "$O/models" "${IDENTIFY_ARGS[@]}" >"$O/rig-identify.out" 2>&1 &
-    identify=$!
-fi
-if need observe-log observe; then
-    timeout "$STEP_TIMEOUT" "$RIG" observe --log "$dumpfile" --report "$O/observe-report" >"$O/rig-observe-log.out" 2>&1 &
-    observe_log=$!
-fi
-if need replay replay; then
-    "$CANUTILS/candump" -L vcan0 >"$O/replayed.log" &
-    replay_dump=$!
-    timeout "$STEP_TIMEOUT" "$RIG" replay "$dumpfile" "${BUS[@]}" >"$O/rig-replay.out" 2>&1 &
-    replay=$!
-fi
-"$CANUTILS/candump" -L vcan1 >"$O/canplayer.log" &
-player_dump=$!
-sleep 0.3
-t=$(now)
-if "$CANUTILS/canplayer" -I "$O/rig.log" vcan1=vcan0 >"$O/canplayer.out" 2>&1; then
-    sleep 0.2
-    kill -TERM "$player_dump"; wait "$player_dump"
-    if cmp -s <(frames_of "$O/rig.log") <(frames_of "$O/canplayer.log"); then
-        pass canplayer "canplayer played the rig log ($n_rig frames) in $(since "$t") s; candump saw them all"
-    else
-        failed canplayer "canplayer sent $(wc -l <"$O/canplayer.log") of $n_rig frames of the rig log: $(tail1 "$O/canplayer.out")"
-    fi
+wait "$pid_player"
+rc=$?
+t_player=$(since "$t_player")
+sleep 0.2
+stop "$player_dump"
+if [ "$rc" != 0 ]; then
+    failed canplayer "canplayer rejected the rig log (exit $rc): $(tail1 "$O/canplayer.out" 2)"
+elif cmp -s <(frames_of "$O/rig.log") <(frames_of "$O/canplayer.log"); then
+    pass canplayer "canplayer -I rig.log -s 1 put all $n_rig frames on vcan1 in $t_player s (recorded by candump)"
 else
-    kill -TERM "$player_dump"; wait "$player_dump"
-    failed canplayer "canplayer rejected the rig log: $(tail1 "$O/canplayer.out" 2)"
+    failed canplayer "canplayer sent $(frames_of "$O/canplayer.log" | wc -l) of the $n_rig frames of the rig log"
 fi
 
-if [ -n "${replay:-}" ]; then
-    if wait "$replay"; then
-        sleep 0.2
-        kill -TERM "$replay_dump"; wait "$replay_dump"
-        if cmp -s <(frames_of "$dumpfile") <(frames_of "$O/replayed.log"); then
-            pass replay "rig replay of the candump file put all $n_dump frames on vcan0: $(tail1 "$O/rig-replay.out")"
-        else
-            failed replay "rig replay sent $(wc -l <"$O/replayed.log") of $n_dump frames: $(tail1 "$O/rig-replay.out" 2)"
-        fi
+if [ -n "${pid_replay:-}" ]; then
+    wait "$pid_replay"
+    rc=$?
+    sleep 0.2
+    stop "$replay_dump"
+    if [ "$rc" != 0 ]; then
+        failed replay "rig replay of the MPC candump file: $(why $rc): $(tail1 "$O/rig-replay.out" 2)"
+    elif cmp -s <(frames_of "$mpc_log") <(frames_of "$O/replayed.log"); then
+        pass replay "rig replay of the MPC candump file put all $(frames_of "$mpc_log" | wc -l) frames on vcan0: $(tail1 "$O/rig-replay.out")"
     else
-        kill -TERM "$replay_dump"; wait "$replay_dump"
-        failed replay "rig replay of the candump file failed: $(tail1 "$O/rig-replay.out" 2)"
+        failed replay "rig replay sent $(frames_of "$O/replayed.log" | wc -l) of the $(frames_of "$mpc_log" | wc -l) frames of the MPC candump file: $(tail1 "$O/rig-replay.out" 2)"
     fi
 fi
-if [ -n "${observe_log:-}" ]; then
-    if wait "$observe_log" && [ -s "$O/observe-report/metrics.json" ]; then
-        pass observe-log "rig observe --log on the candump file wrote metrics.json: $(tail1 "$O/rig-observe-log.out")"
+if [ -n "${pid_observe_log:-}" ]; then
+    wait "$pid_observe_log"
+    rc=$?
+    if [ "$rc" = 0 ] && [ -s "$O/observe-report/metrics.json" ]; then
+        pass observe-log "rig observe --log on the MPC candump file wrote metrics.json: $(tail1 "$O/rig-observe-log.out")"
     else
-        failed observe-log "rig observe --log on the candump file: $(tail1 "$O/rig-observe-log.out" 2)"
+        failed observe-log "rig observe --log on the MPC candump file: $(why $rc): $(tail1 "$O/rig-observe-log.out" 2)"
     fi
 fi
-if [ -n "${identify:-}" ]; then
-    if wait "$identify" && [ -n "$(ls -A "$O/models" 2>/dev/null)" ]; then
-        pass identify "rig identify on the candump file wrote $(ls "$O/models" | paste -sd ' ' -): $(tail1 "$O/rig-identify.out")"
+if [ -n "${pid_identify:-}" ]; then
+    wait "$pid_identify"
+    rc=$?
+    if [ "$rc" = 0 ] && [ -n "$(ls -A "$O/models" 2>/dev/null)" ]; then
+        pass identify "rig identify on the two candump files wrote $(ls "$O/models" | paste -sd ' ' -): $(tail1 "$O/rig-identify.out")"
     else
-        failed identify "rig identify on the candump file: $(tail1 "$O/rig-identify.out" 2)"
+        failed identify "rig identify on the two candump files: $(why $rc): $(tail1 "$O/rig-identify.out" 2)"
     fi
 fi
 log "wave 2 done after $(since "$t_wave2") s"
