@@ -202,6 +202,10 @@ def read_csv_columns(path: str | Path, u_cols: list[str], y_col: str) -> tuple[n
                     raise ConfigError(f"{path}: line {line}: not a number in {cells}") from None
     except OSError as exc:
         raise ConfigError(f"{path}: cannot read: {exc.strerror}") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: not a CSV text file (not UTF-8)") from None
+    except csv.Error as exc:
+        raise ConfigError(f"{path}: not a valid CSV: {exc}") from None
     if len(rows) < MIN_STEPS // 10:
         raise ConfigError(f"{path}: only {len(rows)} complete rows")
     data = np.array(rows)
