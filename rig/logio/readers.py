@@ -61,7 +61,13 @@ def _guarded(path: Path, reader: Iterator[can.Message]) -> Iterator[can.Message]
     try:
         for message in reader:
             count += 1
+            if not message.is_remote_frame and not message.is_error_frame and len(message.data) != message.dlc:
+                # python-can's text readers take a line cut short for a frame with fewer bytes
+                raise LogFormatError(f"{path}: frame {count} (0x{message.arbitration_id:X}) has DLC "
+                                     f"{message.dlc} but {len(message.data)} data bytes: truncated or corrupt")
             yield message
+    except LogFormatError:
+        raise
     except Exception as exc:  # a parser error anywhere means the file is corrupt or truncated
         raise LogFormatError(f"{path}: corrupt or truncated after {count} frames: {_reason(exc)}") from None
     finally:
