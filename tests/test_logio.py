@@ -2,13 +2,23 @@
 
 from __future__ import annotations
 
+import threading
+import time
 from pathlib import Path
 
 import can
 import pytest
 
 from rig.errors import LogFormatError
-from rig.logio import RotatingLogWriter, flush_writer, open_writer, read_frames, read_sidecar, write_sidecar
+from rig.logio import (
+    Recorder,
+    RotatingLogWriter,
+    flush_writer,
+    open_writer,
+    read_frames,
+    read_sidecar,
+    write_sidecar,
+)
 
 FORMATS = (".log", ".asc", ".blf", ".csv", ".mf4")
 
@@ -154,3 +164,37 @@ def test_open_writer_errors(tmp_path: Path) -> None:
         open_writer(tmp_path / "x.txt")
     with pytest.raises(LogFormatError, match="cannot create"):
         open_writer(tmp_path / "no" / "dir.log")
+
+
+class EndlessBus(can.BusABC):
+    """A bus busier than any recorder: a frame, stamped now, on every receive."""
+
+    def __init__(self, limit: int) -> None:
+        self.limit = limit
+        self.sent = 0
+        super().__init__(channel="endless")
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        if self.sent >= self.limit:
+            raise can.CanOperationError(f"still receiving after {self.limit} frames: the stop was ignored")
+        self.sent += 1
+        return can.Message(timestamp=time.time(), arbitration_id=0x123, is_extended_id=False,
+                           data=self.sent.to_bytes(4, "little")), False
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        raise NotImplementedError
+
+
+def test_a_stop_ends_the_recording_while_frames_keep_coming(tmp_path: Path) -> None:
+    path = tmp_path / "busy.log"
+    recorder = Recorder(path)
+    stop = threading.Event()
+    with EndlessBus(limit=2_000_000) as bus:
+        stopper = threading.Timer(0.3, stop.set)
+        stopper.start()
+        recorder.record(bus, stop)
+        stopper.join()
+    recorder.close()
+    recorded = list(read_frames(path))
+    assert 0 < len(recorded) == recorder.frames
+    assert [int.from_bytes(m.data[:4], "little") for m in recorded] == list(range(1, len(recorded) + 1))

@@ -8,6 +8,10 @@ truncates the file back to its last good flush and raises
 :class:`~rig.errors.LogFormatError`; a lost bus ends the recording with the
 queue drained and flushed, then re-raises the :class:`can.CanError`.
 
+A stop records every frame that reached the bus before it, then ends, even
+while frames keep coming (compared by timestamp: SocketCAN, python-can's
+virtual bus and the loopback hub stamp frames on the epoch clock).
+
 ``.mf4`` is written by python-can only when closed, so it is recorded into a
 candump journal ``<file>.mf4.journal.log`` (crash safe) and converted at close.
 """
@@ -89,7 +93,10 @@ class Recorder:
                 message = bus.recv(0.1)
                 if message is not None:
                     put(message)
-            while (message := bus.recv(0)) is not None:  # what already arrived belongs to the log
+            # What reached the bus before the stop belongs to the log, however far behind we are;
+            # what comes later does not, or a bus busier than we can record would never let us stop.
+            stopped_at = time.time()
+            while (message := bus.recv(0)) is not None and message.timestamp <= stopped_at:
                 put(message)
         except can.CanError as exc:
             self._bus_error = exc

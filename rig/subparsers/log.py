@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import gc
 import hashlib
 import json
 import signal
@@ -86,6 +87,7 @@ def run(args: argparse.Namespace) -> int:
     gaps = E2EGapCounter.for_dbc(args.dbc)
     recorder = Recorder(output, file_size=args.file_size, flush_interval=args.flush_interval,
                         frame_hook=gaps.observe if gaps is not None else None)
+    gc.freeze()  # the loaded modules live until exit: never walk them again (collector pauses, slow exit)
     stop = threading.Event()
     for signum in (signal.SIGTERM, signal.SIGINT):
         signal.signal(signum, lambda *_: stop.set())

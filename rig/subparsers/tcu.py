@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import gc
 import logging
 import signal
 import sys
@@ -71,6 +72,10 @@ def run(args: argparse.Namespace) -> int:
         oil_temp_c=args.oil_temp,
     )
     core = TcuCore(plant, config)
+    # Everything loaded so far lives until exit: keep the collector from walking it again, in the
+    # step loop (pauses) and at interpreter exit (0.5-2 s of CPU for python-can's, asammdf's and
+    # numba's modules, which made a stopped TCU miss its supervisor's deadline on a busy machine).
+    gc.freeze()
     if args.rt_priority:
         problem = use_realtime_priority(args.rt_priority)
         if problem is not None:
