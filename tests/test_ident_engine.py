@@ -204,3 +204,23 @@ def test_bad_training_input_is_a_clear_error():
         train_narx(np.zeros(5), np.zeros(5), TrainConfig(na=3, nb=3, progress=False))
     with pytest.raises(ConfigError, match="NaN"):
         train_narx(np.full(100, np.nan), np.zeros(100), TrainConfig(na=2, nb=1, progress=False))
+
+
+def test_diverging_free_run_stays_finite_without_warnings():
+    """An unstable model without output limits: the free run is held at the divergence
+    bound, so there is no overflow warning and the metrics are finite and show the failure."""
+    import warnings
+
+    from rig.ident import ArxModel, Normalisation
+    from rig.ident.delays import DIVERGENCE_BOUND
+
+    norm = Normalisation(np.zeros(1), np.ones(1), 0.0, 1.0)
+    unstable = ArxModel(DelayStructure(1, 0, 1, 1), norm, 0.01, np.array([1.5, 0.1]), 0.0)
+    u, y = np.ones(5000), np.sin(np.arange(5000) * 0.01)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        sim = unstable.simulate(u, y)
+        m = error_metrics(y, sim, unstable.n0)
+    assert np.all(np.isfinite(sim)) and np.abs(sim).max() == pytest.approx(DIVERGENCE_BOUND)
+    assert all(np.isfinite(v) for v in m.values())
+    assert m["max_abs"] > 0.99 * DIVERGENCE_BOUND and m["fit_percent"] < -1e3

@@ -18,6 +18,10 @@ import numpy as np
 
 from rig.errors import ConfigError
 
+#: A free run without output limits is held within this many training standard deviations
+#: of the training mean: a diverged model then reports huge but finite errors, not overflow.
+DIVERGENCE_BOUND = 1e3
+
 
 @dataclass(frozen=True)
 class DelayStructure:
@@ -167,7 +171,10 @@ class DelayPredictor:
         self._u_mean, self._u_std = norm.u_mean.copy(), norm.u_std.copy()
         self._y_mean, self._y_std = norm.y_mean, norm.y_std
         self._map = input_map
-        self._lo, self._hi = limits if limits is not None else (-np.inf, np.inf)
+        if limits is None:
+            half = DIVERGENCE_BOUND * norm.y_std
+            limits = (norm.y_mean - half, norm.y_mean + half)
+        self._lo, self._hi = limits
         # Input history of depth nk + nb per channel; taps are its last nb + 1 rows.
         self._uhist = np.zeros((s.nk + s.nb, s.n_u))
         self._x_meas = np.zeros(s.d)
