@@ -86,9 +86,10 @@ class ChildProcess:
         return list(self._tail)
 
     def last_words(self) -> str:
-        """The child's last non-empty output line, for one-line error messages."""
-        lines = [line for line in self.output() if line.strip()]
-        return lines[-1].strip() if lines else "no output"
+        """The child's last error line, else its last non-empty output line, for one-line error messages."""
+        lines = [line.strip() for line in self.output() if line.strip()]
+        errors = [line for line in lines if " error: " in line or line.startswith("error: ")]
+        return (errors or lines or ["no output"])[-1]
 
     def wait_ready(self, timeout: float) -> str:
         """Block until the ready line; raise :class:`ExperimentError` if the child dies or times out."""
