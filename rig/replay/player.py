@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
+import gc
+import sys
 import threading
 import time
 from array import array
@@ -13,12 +17,30 @@ from rig.errors import BusError
 from rig.replay.timing import TimingReport
 
 #: Wake this long before a deadline and spin the rest: time.sleep overshoots by
-#: tens of microseconds on Linux, a short spin makes the send instant exact.
-SPIN_MARGIN = 0.0005
+#: tens of microseconds on Linux, a short spin makes the send instant exact. The
+#: spin is kept short so the scheduler still treats the player as a sleeper on a
+#: busy machine (a long spin gets it preempted, which costs far more).
+SPIN_MARGIN = 0.0002
+#: Timer slack asked for the playing thread (Linux default 50 us), in nanoseconds.
+TIMER_SLACK_NS = 1000
 #: Longest single sleep, so a stop request is seen promptly.
 MAX_SLEEP = 0.1
 #: The first frame is scheduled this long after playback starts.
 START_LEAD = 0.002
+
+
+def reduce_timer_slack(nanoseconds: int = TIMER_SLACK_NS) -> bool:
+    """Ask Linux to wake this thread's sleeps within ``nanoseconds`` (``prctl(PR_SET_TIMERSLACK)``).
+
+    Returns ``False`` where that is not available; playback then just spins longer.
+    """
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True)
+        return libc.prctl(29, ctypes.c_ulong(nanoseconds), 0, 0, 0) == 0  # 29: PR_SET_TIMERSLACK
+    except (OSError, AttributeError):
+        return False
 
 
 def wait_until(
@@ -71,6 +93,10 @@ class Replayer:
         that is already late is sent at once and the next keeps its own deadline.
         Raises :class:`~rig.errors.BusError` if a send fails.
         """
+        reduce_timer_slack()
+        # Keep collector pauses out of the schedule: what exists now is never scanned again.
+        gc.collect()
+        gc.freeze()
         offsets = array("d")
         errors = array("d")
         t0: float | None = None
