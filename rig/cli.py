@@ -2,6 +2,9 @@
 
 Each subcommand module defines ``add_subparser(subparsers)`` which registers its
 parser and sets ``func`` (called with the parsed namespace, returns an exit code).
+A subcommand is named like its module. Only the module of the subcommand being
+run is imported, and the modules import their heavy dependencies in ``func``, so
+a process pays for what it uses (``rig tcu`` never loads torch or matplotlib).
 """
 
 from __future__ import annotations
@@ -17,7 +20,21 @@ from rig import __version__, subparsers
 from rig.errors import RigError
 
 
-def build_parser() -> argparse.ArgumentParser:
+def subcommand_names() -> list[str]:
+    return sorted(info.name for info in pkgutil.iter_modules(subparsers.__path__))
+
+
+def invoked_subcommand(argv: Sequence[str]) -> str | None:
+    """The subcommand ``argv`` runs, if it names one after ``rig``'s own ``-v`` flags."""
+    for word in argv:
+        if word == "--verbose" or (len(word) > 1 and word[0] == "-" and set(word[1:]) == {"v"}):
+            continue
+        return word if word in subcommand_names() else None
+    return None
+
+
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The ``rig`` parser with every subcommand, or with just ``only`` (the one being run)."""
     parser = argparse.ArgumentParser(
         prog="rig",
         description="CAN-bus HIL rig for automatic-transmission hydraulics (You & Hahn 2012).",
@@ -28,9 +45,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(title="subcommands", dest="subcommand", metavar="COMMAND")
     sub.required = True
-    for info in sorted(pkgutil.iter_modules(subparsers.__path__), key=lambda m: m.name):
-        module = importlib.import_module(f"{subparsers.__name__}.{info.name}")
-        module.add_subparser(sub)
+    for name in [only] if only else subcommand_names():
+        importlib.import_module(f"{subparsers.__name__}.{name}").add_subparser(sub)
     return parser
 
 
@@ -45,7 +61,8 @@ def configure_logging(verbosity: int) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(only=invoked_subcommand(argv))
     args = parser.parse_args(argv)
     configure_logging(args.verbose)
     try:

@@ -4,30 +4,37 @@
   groups (stop signal, then ``SIGKILL``) on every exit path.
 - :func:`run_campaign` / :func:`run_experiment`: presets through ``rig log``,
   ``rig tcu`` and :class:`rig.excite.Exciter`, one checked log per experiment.
+
+Names are imported lazily: the supervisor needs neither python-can nor the plant.
 """
 
-from rig.campaign.campaign import (
-    CAMPAIGN_PRESETS,
-    CampaignConfig,
-    ExperimentRecord,
-    bus_args_from_namespace,
-    check_log,
-    namespace_from_bus_args,
-    run_campaign,
-    run_experiment,
-)
-from rig.campaign.supervisor import ChildProcess, Supervisor, sigterm_as_interrupt
+from __future__ import annotations
 
-__all__ = [
-    "CAMPAIGN_PRESETS",
-    "CampaignConfig",
-    "ChildProcess",
-    "ExperimentRecord",
-    "Supervisor",
-    "bus_args_from_namespace",
-    "check_log",
-    "namespace_from_bus_args",
-    "run_campaign",
-    "run_experiment",
-    "sigterm_as_interrupt",
-]
+import importlib
+from typing import Any
+
+#: The seven presets in campaign order: identification first, then validation.
+CAMPAIGN_PRESETS = ("mpc-id", "apc-id", "mpc-slow", "mpc-step", "apc-slow", "apc-step", "combined")
+
+_EXPORTS = {
+    "CampaignConfig": "rig.campaign.campaign",
+    "ExperimentRecord": "rig.campaign.campaign",
+    "bus_args_from_namespace": "rig.campaign.campaign",
+    "check_log": "rig.campaign.campaign",
+    "namespace_from_bus_args": "rig.campaign.campaign",
+    "run_campaign": "rig.campaign.campaign",
+    "run_experiment": "rig.campaign.campaign",
+    "ChildProcess": "rig.campaign.supervisor",
+    "Supervisor": "rig.campaign.supervisor",
+    "sigterm_as_interrupt": "rig.campaign.supervisor",
+}
+
+__all__ = ["CAMPAIGN_PRESETS", *_EXPORTS]
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _EXPORTS:
+        raise AttributeError(f"module 'rig.campaign' has no attribute {name!r}")
+    value = getattr(importlib.import_module(_EXPORTS[name]), name)
+    globals()[name] = value
+    return value

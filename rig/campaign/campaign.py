@@ -20,6 +20,7 @@ from pathlib import Path
 
 from rig.bus import add_bus_arguments, describe_bus, open_bus, resolve_bus_config
 from rig.bus.service import bus_down, bus_up, describe_record
+from rig.campaign import CAMPAIGN_PRESETS
 from rig.campaign.supervisor import Supervisor
 from rig.codec import Codec
 from rig.errors import BusError, ConfigError, E2EError, ExperimentError
@@ -29,8 +30,6 @@ from rig.plant import load_params
 from rig.profiles import PRESETS, build_profile
 from rig.tcu.core import COMMAND, PRESSURE, signal_modulus
 
-#: The seven presets in campaign order: identification first, then validation.
-CAMPAIGN_PRESETS = ("mpc-id", "apc-id", "mpc-slow", "mpc-step", "apc-slow", "apc-step", "combined")
 #: Time for the last frames to reach the logger before it is stopped (s).
 SETTLE_S = 0.3
 

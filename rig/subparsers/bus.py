@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from rig.bus import HUB_INTERFACE, resolve_bus_config, service, socketcan
+from rig.bus import HUB_INTERFACE, service, socketcan
 from rig.errors import BusError
 
 
@@ -51,6 +51,8 @@ def _down(args: argparse.Namespace) -> int:
 
 
 def _status(args: argparse.Namespace) -> int:
+    from rig.bus import resolve_bus_config  # python-can's configuration; `up` and `down` run without it
+
     try:
         config, source = resolve_bus_config()
     except BusError as exc:

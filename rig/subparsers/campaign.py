@@ -7,8 +7,7 @@ import sys
 from pathlib import Path
 
 from rig.bus import add_bus_arguments
-from rig.campaign import CAMPAIGN_PRESETS, CampaignConfig, bus_args_from_namespace, run_campaign
-from rig.campaign.supervisor import sigterm_as_interrupt
+from rig.campaign import CAMPAIGN_PRESETS
 from rig.errors import ConfigError
 from rig.excite import CLOCKS, DEFAULT_WINDOW
 
@@ -49,6 +48,8 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from rig.campaign import CampaignConfig, bus_args_from_namespace, run_campaign, sigterm_as_interrupt
+
     suffix = args.format if args.format.startswith(".") else f".{args.format}"
     if args.timeout <= 0:
         raise ConfigError(f"--timeout {args.timeout}: must be positive")

@@ -6,12 +6,10 @@ import argparse
 import logging
 import sys
 
-from rig.bus import add_bus_arguments, describe_bus, open_bus
-from rig.campaign.supervisor import sigterm_as_interrupt
+from rig.bus import add_bus_arguments
 from rig.errors import ConfigError
-from rig.excite import CLOCKS, DEFAULT_WINDOW, Exciter
+from rig.excite import CLOCKS, DEFAULT_WINDOW
 from rig.profiles import add_profile_arguments, profile_from_args
-from rig.tcu.clock import use_realtime_priority
 
 log = logging.getLogger("rig.excite")
 
@@ -43,6 +41,11 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from rig.bus import describe_bus, open_bus
+    from rig.campaign import sigterm_as_interrupt
+    from rig.excite import Exciter
+    from rig.tcu.clock import use_realtime_priority
+
     if args.timeout <= 0:
         raise ConfigError(f"--timeout {args.timeout}: must be positive")
     if args.window < 1:

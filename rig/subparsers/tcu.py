@@ -8,11 +8,9 @@ import logging
 import signal
 import sys
 
-from rig.bus import add_bus_arguments, describe_bus, open_bus
+from rig.bus import add_bus_arguments
 from rig.errors import ConfigError
-from rig.plant import Plant, load_params
-from rig.tcu import CLOCKS, TcuConfig, TcuCore, TcuRunner
-from rig.tcu.clock import use_realtime_priority
+from rig.tcu.clock import CLOCKS
 
 log = logging.getLogger("rig.tcu")
 
@@ -56,6 +54,11 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from rig.bus import describe_bus, open_bus
+    from rig.plant import Plant, load_params
+    from rig.tcu import TcuConfig, TcuCore, TcuRunner
+    from rig.tcu.clock import use_realtime_priority
+
     for option in ("failsafe_pcsv", "failsafe_sol"):
         value = getattr(args, option)
         if not 0.0 <= value <= 100.0:

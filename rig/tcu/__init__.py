@@ -3,23 +3,36 @@
 ``rig tcu`` is a separate process on the bus. It receives ``HIL_DutyCmd``, runs
 :class:`rig.plant.Plant` and sends ``TCU_Pressure`` every 10 ms step and
 ``TCU_Status`` plus ``TCU_CmdStats`` every 100 ms of plant time.
+
+Names are imported lazily, so ``rig tcu --help`` starts without the codec.
 """
 
-from rig.tcu.clock import DeadlineSchedule, JitterStats, JitterSummary
-from rig.tcu.core import STATUS_EVERY, STEP_S, Command, CommandStats, TcuConfig, TcuCore
-from rig.tcu.runner import CLOCKS, TcuRunner, TcuSummary
+from __future__ import annotations
 
-__all__ = [
-    "CLOCKS",
-    "STATUS_EVERY",
-    "STEP_S",
-    "Command",
-    "CommandStats",
-    "DeadlineSchedule",
-    "JitterStats",
-    "JitterSummary",
-    "TcuConfig",
-    "TcuCore",
-    "TcuRunner",
-    "TcuSummary",
-]
+import importlib
+from typing import Any
+
+_EXPORTS = {
+    "CLOCKS": "rig.tcu.clock",
+    "DeadlineSchedule": "rig.tcu.clock",
+    "JitterStats": "rig.tcu.clock",
+    "JitterSummary": "rig.tcu.clock",
+    "STATUS_EVERY": "rig.tcu.core",
+    "STEP_S": "rig.tcu.core",
+    "Command": "rig.tcu.core",
+    "CommandStats": "rig.tcu.core",
+    "TcuConfig": "rig.tcu.core",
+    "TcuCore": "rig.tcu.core",
+    "TcuRunner": "rig.tcu.runner",
+    "TcuSummary": "rig.tcu.runner",
+}
+
+__all__ = list(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _EXPORTS:
+        raise AttributeError(f"module 'rig.tcu' has no attribute {name!r}")
+    value = getattr(importlib.import_module(_EXPORTS[name]), name)
+    globals()[name] = value
+    return value

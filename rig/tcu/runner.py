@@ -18,10 +18,9 @@ from dataclasses import dataclass
 import can
 
 from rig.errors import BusError
-from rig.tcu.clock import DeadlineSchedule, JitterStats, JitterSummary
+from rig.tcu.clock import CLOCKS, DeadlineSchedule, JitterStats, JitterSummary
 from rig.tcu.core import STEP_S, Command, CommandStats, TcuCore
 
-CLOCKS = ("realtime", "lockstep")
 #: How often blocking receives wake up to notice a stop request (s).
 POLL_S = 0.1
 

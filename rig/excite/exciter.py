@@ -1,0 +1,212 @@
+"""The experiment sender :class:`Exciter` (see :mod:`rig.excite`)."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import can
+from tqdm import tqdm
+
+from rig.codec import Codec
+from rig.errors import BusError, E2EError, ExperimentError
+from rig.excite import CLOCKS, DEFAULT_WINDOW
+from rig.tcu.clock import DeadlineSchedule, JitterStats, JitterSummary
+from rig.tcu.core import CMD_STATS, COMMAND, PRESSURE, STATUS, STEP_S, signal_modulus
+
+
+@dataclass
+class ExciteResult:
+    """What one experiment sent and got back."""
+
+    name: str
+    clock: str
+    steps: int
+    answers: int
+    bad_answers: int
+    wall_s: float
+    send_jitter: JitterSummary | None = None
+
+    @property
+    def simulated_s(self) -> float:
+        return self.steps * STEP_S
+
+    @property
+    def speed(self) -> float:
+        """Simulated seconds per wall second."""
+        return self.simulated_s / self.wall_s if self.wall_s > 0 else float("inf")
+
+    def __str__(self) -> str:
+        text = (
+            f"{self.name}: {self.steps} steps ({self.simulated_s:.2f} s) in {self.wall_s:.2f} s wall "
+            f"({self.speed:.1f}x real time, {self.clock}), {self.answers} TCU_Pressure answers"
+        )
+        if self.bad_answers:
+            text += f", {self.bad_answers} answers failed their E2E check"
+        if self.send_jitter is not None:
+            text += f"; send {self.send_jitter}"
+        return text
+
+
+class Exciter:
+    """Sends profiles on ``bus``; one instance keeps one E2E counter sequence."""
+
+    def __init__(self, bus: can.BusABC, codec: Codec | None = None) -> None:
+        self.bus = bus
+        self.codec = codec or Codec()
+        self.pressure_id = self.codec.frame_id(PRESSURE)
+        self.tcu_ids = {self.codec.frame_id(name) for name in (PRESSURE, STATUS, CMD_STATS)}
+        self.tick_modulus = signal_modulus(self.codec, COMMAND, "Cmd_Tick")
+
+    def run(
+        self,
+        profile,
+        clock: str = "lockstep",
+        timeout_s: float = 1.0,
+        window: int = DEFAULT_WINDOW,
+        progress: bool | None = None,
+        should_stop: Callable[[], bool] | None = None,
+    ) -> ExciteResult:
+        """Send every step of ``profile``; raise :class:`ExperimentError` on a missing answer.
+
+        ``window``: lockstep only, the most commands sent ahead of their answers.
+        ``progress``: show a tqdm bar on stderr (``None``: only on a terminal).
+        ``should_stop``: polled every step; when it returns true the run raises
+        :class:`KeyboardInterrupt`.
+        """
+        if clock not in CLOCKS:
+            raise ValueError(f"clock must be one of {CLOCKS}, not {clock!r}")
+        if window < 1:
+            raise ValueError(f"window must be at least 1, not {window}")
+        steps = len(profile.t)
+        disable = None if progress is None else not progress
+        bar = tqdm(total=steps, desc=profile.name, unit="step", disable=disable, mininterval=0.5)
+        try:
+            if clock == "lockstep":
+                return self._lockstep(profile, timeout_s, window, bar, should_stop)
+            return self._realtime(profile, bar, should_stop)
+        finally:
+            bar.close()
+
+    def drain(self) -> int:
+        """Discard the frames already received; returns how many."""
+        count = 0
+        while self._recv(0.0) is not None:
+            count += 1
+        return count
+
+    def wait_for_tcu(self, timeout_s: float) -> None:
+        """Block until a frame from the TCU (status or pressure) arrives on the bus."""
+        deadline = time.monotonic() + timeout_s
+        while (remaining := deadline - time.monotonic()) > 0:
+            msg = self._recv(remaining)
+            if msg is not None and msg.arbitration_id in self.tcu_ids and not msg.is_extended_id:
+                return
+        raise ExperimentError(f"no frame from the TCU on the bus within {timeout_s:g} s")
+
+    # -- frames ---------------------------------------------------------------------
+
+    def _send_step(self, profile, k: int) -> None:
+        msg = self.codec.encode(
+            COMMAND,
+            {
+                "PCSV_Duty": float(profile.pcsv_duty[k]),
+                "SOL_Duty": float(profile.sol_duty[k]),
+                "Cmd_Tick": k % self.tick_modulus,
+            },
+        )
+        try:
+            self.bus.send(msg)
+        except (can.CanError, OSError) as exc:
+            raise BusError(f"bus lost while sending {COMMAND} step {k}: {exc}") from exc
+
+    def _recv(self, timeout: float) -> can.Message | None:
+        try:
+            return self.bus.recv(timeout)
+        except (can.CanError, OSError) as exc:
+            raise BusError(f"bus lost while receiving: {exc}") from exc
+
+    def _answer_tick(self, msg: can.Message) -> int | None:
+        """``Step_Tick`` of a valid ``TCU_Pressure`` frame, ``None`` for any other frame."""
+        if msg.arbitration_id != self.pressure_id or msg.is_extended_id:
+            return None
+        return int(self.codec.decode(msg).signals["Step_Tick"])
+
+    # -- clocks ---------------------------------------------------------------------
+
+    def _lockstep(self, profile, timeout_s: float, window: int, bar: tqdm, should_stop) -> ExciteResult:
+        steps = len(profile.t)
+        modulus = self.tick_modulus
+        answers = bad = sent = 0
+        start = time.perf_counter()
+        progress_at = time.monotonic()
+        while answers < steps:
+            if should_stop is not None and should_stop():
+                raise KeyboardInterrupt
+            while sent < steps and sent - answers < window:
+                self._send_step(profile, sent)
+                sent += 1
+            expected = answers % modulus
+            in_flight = {(answers + i) % modulus for i in range(1, sent - answers)}
+            deadline = progress_at + timeout_s
+            while True:
+                remaining = deadline - time.monotonic()
+                msg = self._recv(remaining) if remaining > 0 else None
+                if msg is None:
+                    raise ExperimentError(
+                        f"{profile.name}: no {PRESSURE} answer to step {answers} within {timeout_s:g} s: "
+                        "is rig tcu running with --clock lockstep?"
+                    )
+                try:
+                    tick = self._answer_tick(msg)
+                except E2EError:
+                    bad += 1
+                    continue
+                if tick == expected:
+                    break
+                if tick in in_flight:
+                    raise ExperimentError(
+                        f"{profile.name}: the TCU answered step {answers + (tick - expected) % modulus} "
+                        f"but not step {answers}: it rejected that command (see its TCU_CmdStats)"
+                    )
+            answers += 1
+            progress_at = time.monotonic()
+            bar.update()
+        return ExciteResult(profile.name, "lockstep", steps, answers, bad, time.perf_counter() - start)
+
+    def _realtime(self, profile, bar: tqdm, should_stop) -> ExciteResult:
+        steps = len(profile.t)
+        answers = bad = 0
+        jitter = JitterStats(STEP_S)
+        schedule = DeadlineSchedule(STEP_S, max_catch_up=steps)
+        start = time.perf_counter()
+
+        def drain() -> None:
+            nonlocal answers, bad
+            while (msg := self._recv(0.0)) is not None:
+                try:
+                    if self._answer_tick(msg) is not None:
+                        answers += 1
+                except E2EError:
+                    bad += 1
+
+        for k in range(steps):
+            if should_stop is not None and should_stop():
+                raise KeyboardInterrupt
+            lateness, _ = schedule.wait()
+            jitter.add(lateness)
+            self._send_step(profile, k)
+            bar.update()
+            drain()
+        # the answers to the last steps are still on their way
+        settle = time.monotonic() + 5 * STEP_S
+        while (remaining := settle - time.monotonic()) > 0:
+            if (msg := self._recv(remaining)) is not None:
+                try:
+                    if self._answer_tick(msg) is not None:
+                        answers += 1
+                except E2EError:
+                    bad += 1
+        return ExciteResult(profile.name, "realtime", steps, answers, bad, time.perf_counter() - start,
+                            jitter.summary())

@@ -1,0 +1,66 @@
+"""rig.cli: a command imports only its own subcommand module, and that imports its heavy modules when run."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from rig.cli import build_parser, invoked_subcommand, subcommand_names
+
+HEAVY = ("torch", "matplotlib", "numba", "scipy", "cantools", "tqdm", "rig.plant", "rig.codec")
+
+PROBE = r"""
+import json, sys
+from rig.cli import build_parser, invoked_subcommand
+watched, argv = sys.argv[1].split(","), sys.argv[2:]
+build_parser(only=invoked_subcommand(argv)).parse_args(argv)
+print(json.dumps(sorted(name for name in watched if name in sys.modules)))
+"""
+
+
+def loaded_when_parsing(argv: list[str], watched: tuple[str, ...]) -> list[str]:
+    """Which of ``watched`` a fresh interpreter has loaded after parsing ``rig ARGV``."""
+    done = subprocess.run([sys.executable, "-c", PROBE, ",".join(watched), *argv],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    return json.loads(done.stdout)
+
+
+def test_every_module_is_a_subcommand_of_its_name(capsys: pytest.CaptureFixture[str]) -> None:
+    assert {"bus", "campaign", "excite", "log", "tcu"} <= set(subcommand_names())
+    for name in subcommand_names():
+        with pytest.raises(SystemExit) as exited:
+            build_parser(only=name).parse_args([name, "--help"])
+        assert exited.value.code == 0
+        assert capsys.readouterr().out.startswith(f"usage: rig {name} ")
+
+
+@pytest.mark.parametrize(
+    ("argv", "expected"),
+    [
+        (["tcu", "--clock", "lockstep"], "tcu"),
+        (["-v", "log", "-o", "x.log"], "log"),
+        (["-vv", "--verbose", "bus", "status"], "bus"),
+        (["--help"], None),
+        (["--version"], None),
+        (["tcuu"], None),
+        ([], None),
+    ],
+)
+def test_invoked_subcommand(argv: list[str], expected: str | None) -> None:
+    assert invoked_subcommand(argv) == expected
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [["tcu"], ["log", "-o", "x.log"], ["excite", "const"], ["campaign", "-o", "out"], ["bus", "status"]],
+)
+def test_parsing_a_bus_command_loads_none_of_the_heavy_modules(argv: list[str]) -> None:
+    assert loaded_when_parsing(argv, HEAVY) == []
+
+
+def test_bus_up_and_down_parse_without_python_can() -> None:
+    assert loaded_when_parsing(["bus", "up"], ("can", *HEAVY)) == []
