@@ -111,7 +111,16 @@ def write_report(result: Identified, out_dir: Path, title: str = "Identification
             r.name for r in result.records if r.kind == "apc" and not r.is_training]
         lines += ["", "## RMS reduction of the RNN against the baselines (APC validations)", "",
                   "The paper's earlier result (Hahn et al. 2003, APC): 64 % against a linear model, 18 % against "
-                  "Hammerstein.", "", "| data set | mode | vs ARX | vs Hammerstein |", "|---|---|---|---|"]
+                  "Hammerstein.", "",
+                  "**The free-run rows are the meaningful comparison.** One step ahead, the comparison with ARX "
+                  "says little on these data: the 10 Hz low-pass is zero-phase (forwards and backwards), so each "
+                  "filtered sample already contains information from the samples after it, and at 10 ms steps "
+                  "(5 samples per period of the 10 Hz cut-off) the next filtered sample is almost a linear "
+                  "extrapolation of the last ones. A least-squares ARX model learns that extrapolation from its "
+                  "output lags and predicts one step with a tiny error without modelling the valve at all; the "
+                  "same model fails as soon as it runs from the inputs alone (free run), which is what a virtual "
+                  "sensor must do. The one-step rows are kept, unedited, for completeness.", "",
+                  "| data set | mode | vs ARX | vs Hammerstein |", "|---|---|---|---|"]
         for name in apc_val:
             for mode in ("one_step", "free_run"):
                 r = {f: result.metrics[name][f][mode]["rmse"] for f in families}
