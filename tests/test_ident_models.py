@@ -2,8 +2,10 @@
 
 The models come from ``rig identify --simulate -o models`` (seed 0); here the five
 validation presets are simulated again with other noise seeds. Issue 4's bars that
-the models meet are asserted as such; for the combined free run, whose bars (fit
->= 90 %, max <= 0.5 bar) are not met (measured: fit 89.3 %, max 1.25 bar, see
+the models meet are asserted as such (one-step p99 <= 0.2 bar on all five
+validations); for the combined free run, whose bars (fit >= 90 %, max <= 0.5 bar)
+are not met (measured: fit 88.9 %, max 1.37 bar; even the true plant's own MPC and
+APC responses combined by the paper's rule reach only 94 % and 1.44 bar, see
 docs/benchmarks.md), the test guards the measured level against regressions.
 """
 
@@ -36,7 +38,7 @@ def metrics():
     return result.metrics
 
 
-@pytest.mark.parametrize("name", VALIDATIONS[:4])
+@pytest.mark.parametrize("name", VALIDATIONS)
 def test_one_step_p99_within_0_2_bar(metrics, name):
     assert metrics[name]["rnn"]["one_step"]["p99_abs"] <= 0.2
 
@@ -52,4 +54,3 @@ def test_combined_free_run_holds_its_measured_level(metrics):
     free = metrics["combined"]["rnn"]["free_run"]
     assert free["fit_percent"] >= 85.0
     assert free["max_abs"] <= 1.6
-    assert metrics["combined"]["rnn"]["one_step"]["p99_abs"] <= 0.3

@@ -38,12 +38,22 @@ LIMIT_MARGIN = 0.05
 CAMPAIGN_ORDER = ("mpc-id", "apc-id", "mpc-slow", "mpc-step", "apc-slow", "apc-step", "combined")
 
 
+#: Weight of the one-step objective stacked with the free-run one. APC 0.5: one-step p99 on
+#: validation 5 went 0.242 / 0.202 / 0.181 / 0.127 bar for 0.1 / 0.3 / 0.5 / 1.0, while 1.0 biased
+#: the APC validations (p99 0.39-0.42 bar); free runs barely moved (docs/benchmarks.md).
+ONE_STEP_WEIGHT = {"mpc": 0.1, "apc": 0.5}
+
+
 def default_config(kind: str, **overrides) -> TrainConfig:
-    """Training settings tuned on the default plant (see docs/benchmarks.md)."""
+    """Training settings tuned on the default plant (see docs/benchmarks.md).
+
+    One restart: on the default campaign further restarts never won (APC: free-run held-out
+    RMSE 4.9-6.0 bar against 0.31; MPC: within 1.5 %) and doubled the training time.
+    """
     na, nb = PAPER_DELAYS[kind]
-    base = TrainConfig(na=na, nb=nb, nk=1, hidden=(6,), restarts=2, mode="simulation", max_iter=40,
+    base = TrainConfig(na=na, nb=nb, nk=1, hidden=(6,), restarts=1, mode="simulation", max_iter=40,
                        sim_max_iter=30, horizons=(50, 200, 1000), patience=8, val_fraction=0.2,
-                       one_step_weight=0.1)
+                       one_step_weight=ONE_STEP_WEIGHT[kind])
     return replace(base, **overrides)
 
 
@@ -94,9 +104,10 @@ def identify(records: list[Record], configs: dict[str, TrainConfig] | None = Non
         if cfg.output_limits is None:
             cfg = replace(cfg, output_limits=training_range(y))
         log.info("training the %s RNN on %s (%d steps, %s)", kind.upper(), rec.name, rec.n, cfg.mode)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         rnn = train_narx(u, y, cfg, dt=rec.dt)
         seconds[kind] = time.perf_counter() - t0
+        seconds[f"{kind}_cpu"] = time.process_time() - c0
         rnn.meta["trained_on"] = rec.name
         rnn.meta["lowpass_hz"] = rec.meta.get("cutoff_hz")  # applied to duties and pressures
         found: dict[str, object] = {"rnn": rnn}

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import time
 from pathlib import Path
 
@@ -92,8 +93,10 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     result = identify(records, configs, baselines=not args.no_baselines)
     written = save(result, args.output)
-    print(f"rig identify: trained MPC ({result.seconds['mpc']:.1f} s) and APC ({result.seconds['apc']:.1f} s) "
-          f"RNNs, {time.perf_counter() - t0:.1f} s in all; wrote {', '.join(str(p) for p in written[-3:])}")
+    sec = result.seconds
+    print(f"rig identify: trained MPC ({sec['mpc']:.1f} s, CPU {sec['mpc_cpu']:.1f} s) and APC ({sec['apc']:.1f} s, "
+          f"CPU {sec['apc_cpu']:.1f} s) RNNs, {time.perf_counter() - t0:.1f} s in all (load average "
+          f"{os.getloadavg()[0]:.1f}); wrote {', '.join(str(p) for p in written[-3:])}")
     _print_summary(result.metrics)
     if args.report:
         from rig.ident.report import write_report
