@@ -5,6 +5,9 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
+
+from rig.codec import Unwrapper
 from rig.logio import read_sidecar
 from rig.observer.offline import MODEL_NAME, OfflineRun
 
@@ -32,15 +35,21 @@ def write_report(run: OfflineRun, out_dir: Path) -> Path:
     return metrics_path
 
 
+def plant_time(step_tick: np.ndarray, step: float = 0.01) -> np.ndarray:
+    """Seconds of plant time from the wrapping 16-bit ``Step_Tick`` (lockstep logs run faster than real time)."""
+    ticks = Unwrapper(16)
+    steps = np.array([ticks.unwrap(int(t)) for t in step_tick], dtype=float)
+    return (steps - steps[0]) * step if steps.size else steps
+
+
 def plot_run(run: OfflineRun, path: Path, title: str) -> Path:
     """Measurement with the one-step prediction and the free-run estimate, and their errors."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import numpy as np
 
-    t = run.timestamp - run.timestamp[0]
+    t = plant_time(run.step_tick)
     valid = run.sim_valid
     one_step = np.where(valid, run.one_step_prediction(), np.nan)
     free_run = np.where(valid, run.p_eff_sim, np.nan)
@@ -57,7 +66,7 @@ def plot_run(run: OfflineRun, path: Path, title: str) -> Path:
     if invalid.any():
         ax_e.fill_between(t, 0, 1, where=invalid, color="0.85", transform=ax_e.get_xaxis_transform(),
                           label="not valid")
-    ax_e.set_xlabel("time (s)")
+    ax_e.set_xlabel("plant time (s, from Step_Tick)")
     ax_e.set_ylabel("error (bar)")
     ax_e.legend(loc="best", fontsize=8)
     fig.tight_layout()
