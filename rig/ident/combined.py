@@ -4,10 +4,10 @@ The MPC model maps PCSV duty to the effective pressure at SOL 100 % (the saturat
 level the supply sets); the APC model maps SOL duty to the effective pressure at
 PCSV 10 % (maximum supply). Combined: ``P_eff = min(APC(sol), MPC(pcsv))``.
 
-The saturation level is not measured while the clutch is below it, so the MPC part
-always runs free (from its steady state at the first PCSV duty). In one-step mode
-the APC part is fed the measured pressure; in free run it is fed the combined
-output, which is what the clutch actually saw.
+The saturation level is measured only while the clutch sits at it: in one-step
+mode the MPC part is fed the measured pressure while it is the limiting branch,
+and runs on its own predictions otherwise; the APC part is fed the measured
+pressure. In free run both are fed the combined model's own outputs.
 """
 
 from __future__ import annotations
@@ -19,17 +19,28 @@ from rig.ident.delays import DelayModel, as_inputs
 
 #: Input columns of a combined model.
 INPUTS = ("pcsv_duty", "sol_duty")
-WARMUP_STEPS = 300
+#: The MPC part's warm-up runs until its level moves less than this per step (bar), at most MAX steps.
+WARMUP_TOLERANCE = 1e-5
+WARMUP_MAX_STEPS = 5000
 
 
 class CombinedPredictor:
-    """Single-step inference for the combined model; inputs are ``(pcsv_duty, sol_duty)``."""
+    """Single-step inference for the combined model; inputs are ``(pcsv_duty, sol_duty)``.
+
+    One-step mode feeds the MPC part the measured pressure while the MPC level is
+    the limiting branch (the clutch at its supply-set saturation, where the
+    measurement *is* the MPC output), and its own prediction otherwise; the free
+    run feeds it only its own outputs. Both start from the MPC part's steady state
+    for the first PCSV duty, reached from the first measured pressure.
+    """
 
     def __init__(self, model: CombinedModel) -> None:
         self._mpc = model.mpc.predictor()
         self._apc = model.apc.predictor()
         self._mpc_model = model.mpc
-        self._level = 0.0
+        self._level_one = 0.0  # MPC level for the one-step prediction
+        self._level_sim = 0.0  # MPC level for the free run
+        self._mpc_limits = False  # the last one-step prediction was the MPC level
         self._sim: float | None = None
         self._count = 0
         self.n0 = model.n0
@@ -42,33 +53,42 @@ class CombinedPredictor:
         self._mpc.reset()
         self._apc.reset()
         self._sim = None
+        self._mpc_limits = False
         self._count = 0
 
-    def _warm_up(self, pcsv: float) -> None:
-        """Start the MPC delay line at its steady state for ``pcsv``."""
-        level = self._mpc_model.norm.y_mean
-        for _ in range(WARMUP_STEPS):
-            self._mpc.push((pcsv,), level)
-            level = self._mpc.simulate_next()
-        self._level = level
+    def _warm_up(self, pcsv: float, start: float) -> None:
+        """Run the MPC part free at ``pcsv`` from ``start`` until its level settles."""
+        norm = self._mpc_model.norm
+        if not abs(start - norm.y_mean) <= 3 * norm.y_std:  # a disengaged clutch says nothing of the supply
+            start = norm.y_mean
+        level = start
+        for _ in range(WARMUP_MAX_STEPS):
+            self._mpc.push((pcsv,), level, level)
+            previous, level = level, self._mpc.simulate_next()
+            if abs(level - previous) < WARMUP_TOLERANCE:
+                break
+        self._level_one = self._level_sim = level
 
     def push(self, u_k, y_k: float) -> None:
         pcsv, sol = float(u_k[0]), float(u_k[1])
         if self._count == 0:
-            self._warm_up(pcsv)
-        self._mpc.push((pcsv,), self._level)
-        self._level = self._mpc.simulate_next()
+            self._warm_up(pcsv, y_k)
+        self._mpc.push((pcsv,), y_k if self._mpc_limits else self._level_one, self._level_sim)
+        self._level_one = self._mpc.predict_next()
+        self._level_sim = self._mpc.simulate_next()
         self._apc.push((sol,), y_k, self._sim)
         self._sim = None
         self._count += 1
 
     def predict_next(self) -> float:
         """One-step-ahead: APC from measured pressures, limited by the MPC level."""
-        return min(self._apc.predict_next(), self._level)
+        apc = self._apc.predict_next()
+        self._mpc_limits = self._level_one < apc
+        return min(apc, self._level_one)
 
     def simulate_next(self) -> float:
         """Free run: APC from the combined model's own past outputs, limited by the MPC level."""
-        y = min(self._apc.simulate_next(), self._level)
+        y = min(self._apc.simulate_next(), self._level_sim)
         self._sim = y
         return y
 
