@@ -40,7 +40,6 @@ class CombinedPredictor:
         self._mpc_model = model.mpc
         self._level_one = 0.0  # MPC level for the one-step prediction
         self._level_sim = 0.0  # MPC level for the free run
-        self._mpc_limits = False  # the last one-step prediction was the MPC level
         self._sim: float | None = None
         self._count = 0
         self.n0 = model.n0
@@ -53,15 +52,25 @@ class CombinedPredictor:
         self._mpc.reset()
         self._apc.reset()
         self._sim = None
-        self._mpc_limits = False
         self._count = 0
+
+    def _at_supply_level(self, y_k: float) -> bool:
+        """Whether the clutch pressure measured at this step is the MPC output (the limiting branch)."""
+        if self._apc.ready:
+            return self._level_one < self._apc.predict_next()
+        return self._in_mpc_range(y_k)  # filling up: a pressure in the MPC range is the supply level
+
+    def _in_mpc_range(self, y: float) -> bool:
+        """Within the range of pressures the MPC part was trained on (its output limits, else 5 sigma)."""
+        limits = self._mpc_model.output_limits
+        if limits is None:
+            norm = self._mpc_model.norm
+            limits = (norm.y_mean - 5 * norm.y_std, norm.y_mean + 5 * norm.y_std)
+        return limits[0] <= y <= limits[1]
 
     def _warm_up(self, pcsv: float, start: float) -> None:
         """Run the MPC part free at ``pcsv`` from ``start`` until its level settles."""
-        norm = self._mpc_model.norm
-        if not abs(start - norm.y_mean) <= 3 * norm.y_std:  # a disengaged clutch says nothing of the supply
-            start = norm.y_mean
-        level = start
+        level = start if self._in_mpc_range(start) else self._mpc_model.norm.y_mean
         for _ in range(WARMUP_MAX_STEPS):
             self._mpc.push((pcsv,), level, level)
             previous, level = level, self._mpc.simulate_next()
@@ -73,7 +82,8 @@ class CombinedPredictor:
         pcsv, sol = float(u_k[0]), float(u_k[1])
         if self._count == 0:
             self._warm_up(pcsv, y_k)
-        self._mpc.push((pcsv,), y_k if self._mpc_limits else self._level_one, self._level_sim)
+        limiting = self._at_supply_level(y_k)
+        self._mpc.push((pcsv,), y_k if limiting else self._level_one, self._level_sim)
         self._level_one = self._mpc.predict_next()
         self._level_sim = self._mpc.simulate_next()
         self._apc.push((sol,), y_k, self._sim)
@@ -82,9 +92,7 @@ class CombinedPredictor:
 
     def predict_next(self) -> float:
         """One-step-ahead: APC from measured pressures, limited by the MPC level."""
-        apc = self._apc.predict_next()
-        self._mpc_limits = self._level_one < apc
-        return min(apc, self._level_one)
+        return min(self._apc.predict_next(), self._level_one)
 
     def simulate_next(self) -> float:
         """Free run: APC from the combined model's own past outputs, limited by the MPC level."""
