@@ -33,7 +33,7 @@ VALIDATION_PRESETS = ("mpc-slow", "mpc-step", "apc-slow", "apc-step", "combined"
 #: ``--quick``: shorter experiments and one small network per model, for a smoke run.
 QUICK_DURATIONS = {"mpc-id": 40.0, "apc-id": 40.0, "mpc-slow": 8.0, "mpc-step": 8.0,
                    "apc-slow": 8.0, "apc-step": 8.0, "combined": 10.0}
-QUICK_TRAINING = {"hidden": (6,), "restarts": 1, "max_iter": 20, "sim_max_iter": 10, "horizons": (50, 200)}
+QUICK_TRAINING = {"hidden": (6,), "restarts": 1, "max_iter": 10, "sim_max_iter": 20, "horizons": (50, 200, 1000)}
 #: Longest wait for the observer's ready line (s): it loads torch and the models.
 OBSERVER_READY_S = 60.0
 
