@@ -17,8 +17,10 @@ export PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 MPLBACKEND=Agg
 export MPLCONFIGDIR=$TMPDIR/mpl NUMBA_CACHE_DIR=$TMPDIR/numba NUMBA_CPU_NAME=generic
 mkdir -p "$HOME" "$MPLCONFIGDIR" "$NUMBA_CACHE_DIR"
 # The host compiled the plant kernel into .vm/numba for a generic x86-64 (as
-# NUMBA_CPU_NAME here); numba needs its cache directory writable, hence the copy.
+# NUMBA_CPU_NAME here) and built matplotlib's font cache into .vm/mpl; both need
+# their directory writable, hence the copies.
 [ -d "$RIG_ROOT/.vm/numba" ] && cp -a "$RIG_ROOT/.vm/numba/." "$NUMBA_CACHE_DIR/"
+[ -d "$RIG_ROOT/.vm/mpl" ] && cp -a "$RIG_ROOT/.vm/mpl/." "$MPLCONFIGDIR/"
 # python-can imports asammdf (and with it pandas and sympy) on every `import can`
 # when it is installed: ~50 s per process under emulation. MF4 is not exercised
 # here, so hide that optional package from the guest's Python processes.
@@ -115,8 +117,11 @@ stop() {
 
 # "ID#DATA" of every frame of a candump-format log, in order.
 frames_of() { awk '$1 ~ /^\(/ {print $3}' "$1"; }
-# Timestamps of a candump-format log, in order.
-times_of() { awk '$1 ~ /^\(/ {print substr($1, 2, length($1) - 2)}' "$1"; }
+# Frames (ID#DATA) of a candump-format log, sorted: the multiset to compare.
+sorted_frames() { frames_of "$1" | LC_ALL=C sort; }
+# "ID#DATA µs" per frame, sorted by frame then time; timestamps as integer µs
+# (exact in awk's doubles).
+keyed() { awk '$1 ~ /^\(/ {t = substr($1, 2, length($1) - 2); sub(/\./, "", t); print $3, t}' "$1" | LC_ALL=C sort -k1,1 -k2,2n; }
 # Frames of one CAN id (hex, as candump prints it) in a candump-format log.
 count_id() { awk -v id="$2" '{split($3, f, "#"); if (f[1] == id) n++} END {print n + 0}' "$1"; }
 # Frame id of a DBC message, in candump's spelling (3 hex digits).
@@ -236,7 +241,9 @@ elif have excite; then
     failed excite "not run: rig tcu and rig log are not both listening on vcan0"
 fi
 
-for name in $running; do
+# Producers first, the logger last, so that it records every frame candump sees.
+for name in observe tcu log; do
+    case " $running " in *" $name "*) ;; *) continue ;; esac
     pid_var=pid_$name
     pid=${!pid_var}
     if ! kill -0 "$pid" 2>/dev/null; then
@@ -293,23 +300,21 @@ pid_player=$!
 # content (ID#DATA, E2E counter included) and then time, not by line.
 n_dump=$(frames_of "$session_log" | wc -l)
 n_rig=$(frames_of "$O/rig.log" | wc -l)
-# "ID#DATA µs" per frame, timestamps as integer µs (exact in awk's doubles).
-keyed() { awk '$1 ~ /^\(/ {t = substr($1, 2, length($1) - 2); sub(/\./, "", t); print $3, t}' "$1" | LC_ALL=C sort -k1,1 -k2,2n; }
-read -r n_paired n_mismatch n_unpaired max_dt first_diff < <(paste -d' ' <(keyed "$session_log") <(keyed "$O/rig.log") | awk '
-    NF != 4 {unpaired++; next}
-    $1 != $3 {mismatch++; if (first == "") first = $1 "/" $3; next}
-    {d = $2 - $4; if (d < 0) d = -d; if (d > m) m = d; n++}
-    END {printf "%d %d %d %d %s\n", n, mismatch, unpaired, m, first == "" ? "-" : first}')
+only_dump=$(LC_ALL=C comm -23 <(sorted_frames "$session_log") <(sorted_frames "$O/rig.log") | wc -l)
+only_rig=$(LC_ALL=C comm -13 <(sorted_frames "$session_log") <(sorted_frames "$O/rig.log") | wc -l)
 reordered=$(diff <(frames_of "$session_log") <(frames_of "$O/rig.log") | grep -c '^<')
-if [ "$n_dump" = "$n_rig" ] && [ "$n_mismatch" = 0 ] && [ "$n_unpaired" = 0 ]; then
+if [ "$only_dump" = 0 ] && [ "$only_rig" = 0 ]; then
     pass logs-frames "candump -l and rig log recorded the same $n_dump frames ($reordered reached the two sockets in another order)"
+    read -r n_paired max_dt < <(paste -d' ' <(keyed "$session_log") <(keyed "$O/rig.log") \
+        | awk '{d = $2 - $4; if (d < 0) d = -d; if (d > m) m = d; n++} END {printf "%d %d\n", n, m}')
+    if [ "$max_dt" -le 1 ]; then
+        pass logs-timestamps "same timestamps: max |t_candump - t_rig| = $max_dt µs over $n_paired frames"
+    else
+        failed logs-timestamps "max |t_candump - t_rig| = $max_dt µs over $n_paired frames"
+    fi
 else
-    failed logs-frames "candump -l has $n_dump frames, rig log $n_rig; $n_mismatch differ (first $first_diff), $n_unpaired unpaired"
-fi
-if [ "$n_paired" = "$n_dump" ] && [ "$max_dt" -le 1 ]; then
-    pass logs-timestamps "same timestamps: max |t_candump - t_rig| = $max_dt µs over $n_paired frames"
-else
-    failed logs-timestamps "max |t_candump - t_rig| = $max_dt µs over $n_paired paired frames (of $n_dump)"
+    failed logs-frames "candump -l has $n_dump frames, rig log $n_rig: $only_dump only in candump (first $(LC_ALL=C comm -23 <(sorted_frames "$session_log") <(sorted_frames "$O/rig.log") | head -n1)), $only_rig only in rig log"
+    failed logs-timestamps "not compared: the frames differ"
 fi
 n_reported=$(sed -n 's/^rig log: \([0-9]*\) frames recorded.*/\1/p' "$O/rig-log.out" | tail -n1)
 if [ "$n_reported" = "$n_rig" ]; then
@@ -356,7 +361,7 @@ if [ -n "${pid_replay:-}" ]; then
     stop "$replay_dump"
     if [ "$rc" != 0 ]; then
         failed replay "rig replay of the MPC candump file: $(why $rc): $(tail1 "$O/rig-replay.out" 2)"
-    elif cmp -s <(frames_of "$mpc_log") <(frames_of "$O/replayed.log"); then
+    elif cmp -s <(sorted_frames "$mpc_log") <(sorted_frames "$O/replayed.log"); then
         pass replay "rig replay of the MPC candump file put all $(frames_of "$mpc_log" | wc -l) frames on vcan0: $(tail1 "$O/rig-replay.out")"
     else
         failed replay "rig replay sent $(frames_of "$O/replayed.log" | wc -l) of the $(frames_of "$mpc_log" | wc -l) frames of the MPC candump file: $(tail1 "$O/rig-replay.out" 2)"
