@@ -11,10 +11,8 @@ Names are imported lazily, so the hub process starts without loading python-can.
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
-
 from rig.bus.protocol import INTERFACE_NAME as HUB_INTERFACE
+from rig.lazy import lazy_exports
 
 _EXPORTS = {
     "HubBus": "rig.bus.hub_client",
@@ -28,9 +26,4 @@ _EXPORTS = {
 __all__ = ["HUB_INTERFACE", *_EXPORTS]
 
 
-def __getattr__(name: str) -> Any:
-    if name not in _EXPORTS:
-        raise AttributeError(f"module 'rig.bus' has no attribute {name!r}")
-    value = getattr(importlib.import_module(_EXPORTS[name]), name)
-    globals()[name] = value
-    return value
+__getattr__ = lazy_exports(__name__, globals(), _EXPORTS)

@@ -10,8 +10,7 @@ Names are imported lazily: the supervisor needs neither python-can nor the plant
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from rig.lazy import lazy_exports
 
 #: The seven presets in campaign order: identification first, then validation.
 CAMPAIGN_PRESETS = ("mpc-id", "apc-id", "mpc-slow", "mpc-step", "apc-slow", "apc-step", "combined")
@@ -32,9 +31,4 @@ _EXPORTS = {
 __all__ = ["CAMPAIGN_PRESETS", *_EXPORTS]
 
 
-def __getattr__(name: str) -> Any:
-    if name not in _EXPORTS:
-        raise AttributeError(f"module 'rig.campaign' has no attribute {name!r}")
-    value = getattr(importlib.import_module(_EXPORTS[name]), name)
-    globals()[name] = value
-    return value
+__getattr__ = lazy_exports(__name__, globals(), _EXPORTS)

@@ -15,8 +15,7 @@ read :data:`CLOCKS` and :data:`DEFAULT_WINDOW` without python-can and the codec.
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from rig.lazy import lazy_exports
 
 CLOCKS = ("lockstep", "realtime")
 #: Lockstep: commands sent ahead of their answers. The TCU still advances exactly one
@@ -29,9 +28,4 @@ _EXPORTS = {"Exciter": "rig.excite.exciter", "ExciteResult": "rig.excite.exciter
 __all__ = ["CLOCKS", "DEFAULT_WINDOW", *_EXPORTS]
 
 
-def __getattr__(name: str) -> Any:
-    if name not in _EXPORTS:
-        raise AttributeError(f"module 'rig.excite' has no attribute {name!r}")
-    value = getattr(importlib.import_module(_EXPORTS[name]), name)
-    globals()[name] = value
-    return value
+__getattr__ = lazy_exports(__name__, globals(), _EXPORTS)

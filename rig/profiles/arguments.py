@@ -16,26 +16,25 @@ _OPTIONS = (
 )
 
 
-def _duty_spec(text: str) -> float | tuple[float, float]:
-    """``D`` (constant duty, %) or ``LO:HI`` (range)."""
+def _value_or_range(text: str, expected: str) -> float | tuple[float, float]:
+    """``V`` or ``LO:HI``."""
     try:
         if ":" in text:
             lo, hi = text.split(":")
             return float(lo), float(hi)
         return float(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a duty D or a range LO:HI in %, got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}") from None
+
+
+def _duty_spec(text: str) -> float | tuple[float, float]:
+    """``D`` (constant duty, %) or ``LO:HI`` (range)."""
+    return _value_or_range(text, "a duty D or a range LO:HI in %")
 
 
 def _band_spec(text: str) -> float | tuple[float, float]:
     """``HI`` or ``LO:HI`` in Hz."""
-    try:
-        if ":" in text:
-            lo, hi = text.split(":")
-            return float(lo), float(hi)
-        return float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected HI or LO:HI in Hz, got {text!r}") from None
+    return _value_or_range(text, "HI or LO:HI in Hz")
 
 
 def add_profile_arguments(parser: argparse.ArgumentParser) -> None:

@@ -9,8 +9,7 @@ Names are imported lazily, so ``rig tcu --help`` starts without the codec.
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from rig.lazy import lazy_exports
 
 _EXPORTS = {
     "CLOCKS": "rig.tcu.clock",
@@ -30,9 +29,4 @@ _EXPORTS = {
 __all__ = list(_EXPORTS)
 
 
-def __getattr__(name: str) -> Any:
-    if name not in _EXPORTS:
-        raise AttributeError(f"module 'rig.tcu' has no attribute {name!r}")
-    value = getattr(importlib.import_module(_EXPORTS[name]), name)
-    globals()[name] = value
-    return value
+__getattr__ = lazy_exports(__name__, globals(), _EXPORTS)
