@@ -58,6 +58,7 @@ def configure_logging(verbosity: int) -> None:
         logging.getLogger("can").setLevel(logging.WARNING)
         logging.getLogger("matplotlib").setLevel(logging.WARNING)
         logging.getLogger("numba").setLevel(logging.WARNING)
+        logging.getLogger("numexpr").setLevel(logging.WARNING)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
