@@ -124,3 +124,29 @@ def test_csv_columns(tmp_path):
 
     with pytest.raises(ConfigError, match="no column 'z'"):
         read_csv_columns(path, ["z"], "y")
+
+
+def test_failsafe_steps_inside_a_realtime_log_use_the_failsafe_duties(tmp_path, signals):
+    """A sender that stalls past the TCU's timeout: those steps ran on the failsafe duties
+    (from the sidecar's TCU options, else the TCU's defaults); leading failsafe steps are trimmed."""
+    pcsv, sol, p = signals
+    path = tmp_path / "rt.log"
+    writer = open_writer(path)
+    stall = range(150, 160)
+    for k in range(-5, len(p)):  # five power-up steps in failsafe before the first command
+        if k >= 0 and k not in stall:
+            cmd = CODEC.encode("HIL_DutyCmd", {"PCSV_Duty": pcsv[k], "SOL_Duty": sol[k], "Cmd_Tick": k})
+            cmd.timestamp = 10.0 + 0.01 * k
+            writer.on_message_received(cmd)
+        failsafe = k < 0 or k in stall
+        pr = CODEC.encode("TCU_Pressure", {"P_Eff": p[max(k, 0)], "P_Line": 8.0, "Step_Tick": 5000 + k,
+                                           "Failsafe_Active": int(failsafe), "Cmd_Timeout": int(failsafe)})
+        pr.timestamp = 10.0 + 0.01 * k + 0.005
+        writer.on_message_received(pr)
+    writer.stop()
+    write_sidecar(path, {"tcu": {"options": ["--failsafe-pcsv", "12.5"]}})
+    rec = read_log(path, cutoff_hz=None)
+    assert rec.n == len(p)
+    assert np.allclose(rec.pcsv_duty[list(stall)], 12.5) and np.allclose(rec.sol_duty[list(stall)], 0.0)
+    keep = [k for k in range(len(p)) if k not in stall]
+    assert np.allclose(rec.sol_duty[keep], sol[keep])

@@ -122,6 +122,8 @@ def read_log(path: str | Path, codec: Codec | None = None, cutoff_hz: float | No
         raise LogFormatError(f"{path}: no valid {' and no '.join(missing)} frames"
                              + (f" ({bad} frames failed their E2E check)" if bad else ""))
     ticks = sorted(steps)
+    meta = read_sidecar(path)
+    failsafe_u = failsafe_duties(meta)
     by_tick = dict(zip(cmd_ticks, cmd_values))
     lockstep = sum(t in by_tick for t in ticks) >= 0.9 * len(ticks)
     paired = []
@@ -138,11 +140,13 @@ def read_log(path: str | Path, codec: Codec | None = None, cutoff_hz: float | No
     if first is None:
         raise LogFormatError(f"{path}: no TCU_Pressure step matches a HIL_DutyCmd (no command was applied)")
     last = max(i for i, p in enumerate(paired) if p[1] is not None)
-    paired = paired[first : last + 1]
+    # Inside the experiment, a failsafe step ran on the TCU's failsafe duties: that was its input.
+    paired = [(tick, failsafe_u if steps[tick][3] else u, p_eff, p_line)
+              for tick, u, p_eff, p_line in paired[first : last + 1]]
     unpaired = [p[0] for p in paired if p[1] is None]
     if unpaired:
-        raise LogFormatError(f"{path}: {len(unpaired)} steps without an applied command (failsafe or lost "
-                             f"HIL_DutyCmd), first at step {unpaired[0]}")
+        raise LogFormatError(f"{path}: {len(unpaired)} steps without an applied command (lost HIL_DutyCmd), "
+                             f"first at step {unpaired[0]}")
     tick_arr = np.array([p[0] for p in paired])
     jumps = np.flatnonzero(np.diff(tick_arr) != 1)
     if len(jumps):
@@ -156,9 +160,24 @@ def read_log(path: str | Path, codec: Codec | None = None, cutoff_hz: float | No
     u = np.array([p[1] for p in paired])
     p_eff = np.array([p[2] for p in paired])
     p_line = np.array([p[3] for p in paired])
-    meta = read_sidecar(path)
+    in_failsafe = sum(steps[p[0]][3] for p in paired)
+    if in_failsafe:
+        log.warning("%s: %d steps ran on the TCU's failsafe duties (PCSV %g %%, SOL %g %%): used as their input",
+                    path, in_failsafe, *failsafe_u)
     return _record(path.stem, str(path), u[:, 0], u[:, 1], p_eff, p_line, meta, cutoff_hz,
                    extra={"e2e_rejected": bad, "aligned_by": "tick" if lockstep else "time"})
+
+
+def failsafe_duties(meta: dict) -> tuple[float, float]:
+    """The (PCSV, SOL) duties the TCU applied in failsafe: its defaults, or the options in the sidecar."""
+    from rig.tcu.core import TcuConfig
+
+    duties = {"--failsafe-pcsv": TcuConfig.failsafe_pcsv, "--failsafe-sol": TcuConfig.failsafe_sol}
+    options = list((meta.get("tcu") or {}).get("options") or [])
+    for flag, value in zip(options, options[1:]):
+        if flag in duties:
+            duties[flag] = float(value)
+    return duties["--failsafe-pcsv"], duties["--failsafe-sol"]
 
 
 def _record(stem: str, source: str, pcsv, sol, p_eff, p_line, meta: dict, cutoff_hz, extra=None) -> Record:
