@@ -59,8 +59,25 @@ tail1() { tail -n "${2:-1}" "$1" 2>/dev/null | tr '\n' ' ' | cut -c1-400; }
 # Why a command ended with exit status $1 (124 is timeout's).
 why() { if [ "$1" = 124 ]; then echo "still running at the deadline (killed)"; else echo "exit $1"; fi; }
 
+# Lowest MemAvailable (MiB) seen, sampled every 2 s with builtins only, so that
+# a run slowed by page-cache eviction (re-reads over 9p) shows in the log.
+sample_memory() {
+    local key value unit low=999999
+    while :; do
+        while read -r key value unit; do
+            [ "$key" = MemAvailable: ] && { [ $((value / 1024)) -lt "$low" ] && low=$((value / 1024)); break; }
+        done </proc/meminfo
+        echo "$low" >"$TMPDIR/mem-low"
+        sleep 2
+    done
+}
+sample_memory &
+sampler=$!
+
 finish() {
     local fails total
+    kill "$sampler" 2>/dev/null
+    log "memory: lowest MemAvailable $(cat "$TMPDIR/mem-low" 2>/dev/null) MiB of $(awk '/^MemTotal/ {print int($2 / 1024)}' /proc/meminfo) MiB; $(awk '/^(pgsteal_kswapd|pgsteal_direct|pgmajfault) / {printf "%s %s ", $1, $2}' /proc/vmstat)"
     fails=$(grep -c '^FAIL' "$CHECKS")
     total=$(wc -l <"$CHECKS")
     if [ "$fails" = 0 ]; then
@@ -213,12 +230,13 @@ else
 fi
 
 running=""
-declare -A ready
-for name in log tcu observe; do
-    pid_var=pid_$name
+declare -A ready=([log]=0 [tcu]=0 [observe]=0) awaited=()
+# Wait for daemon $1 to open vcan0; records a FAIL if it exits or misses the deadline.
+await_daemon() {
+    local name=$1 pid_var=pid_$1 pid
     pid=${!pid_var}
-    ready[$name]=0
-    have "$name" || continue
+    have "$name" && [ -z "${awaited[$name]:-}" ] || return 1
+    awaited[$name]=1
     case $(wait_socket "$pid") in
     ready)
         log "rig $name listening on vcan0 after $(since "$t_wave1") s"
@@ -226,20 +244,42 @@ for name in log tcu observe; do
         running+=" $name" ;;
     exited)
         wait "$pid"
-        failed "rig-$name" "exited ($?) before opening vcan0: $(tail1 "$O/rig-$name.out" 2)" ;;
+        failed "rig-$name" "exited ($?) before opening vcan0: $(tail1 "$O/rig-$name.out" 2)"
+        return 1 ;;
     timeout)
         failed "rig-$name" "had not opened vcan0 by the deadline: $(tail1 "$O/rig-$name.out" 2)"
-        running+=" $name" ;;
+        running+=" $name"
+        return 1 ;;
     esac
-done
+}
 
+# The MPC experiment starts as soon as the TCU and the logger listen; the
+# observer (the slowest to start) must listen through the whole APC experiment.
+# Wave 2's offline steps start as soon as their candump files are complete.
 excited=0
+await_daemon log
+await_daemon tcu
 if need excite excite tcu log && [ "${ready[tcu]}" = 1 ] && [ "${ready[log]}" = 1 ]; then
-    experiment mpc "${MPC_PRESET[@]}" && mpc_log=$dumpfile \
-        && experiment apc "${APC_PRESET[@]}" && apc_log=$dumpfile && excited=1
-elif have excite; then
-    failed excite "not run: rig tcu and rig log are not both listening on vcan0"
+    if experiment mpc "${MPC_PRESET[@]}"; then
+        mpc_log=$dumpfile
+        if need observe-log observe; then
+            timeout "$(left)" "$RIG" observe --log "$mpc_log" >"$O/rig-observe-log.out" 2>&1 &
+            pid_observe_log=$!
+        fi
+        await_daemon observe
+        if experiment apc "${APC_PRESET[@]}"; then
+            apc_log=$dumpfile
+            excited=1
+            if need identify identify; then
+                timeout "$(left)" "$RIG" identify "$mpc_log" "$apc_log" -o "$O/models" "${IDENTIFY_ARGS[@]}" >"$O/rig-identify.out" 2>&1 &
+                pid_identify=$!
+            fi
+        fi
+    fi
+else
+    have excite && failed excite "not run: rig tcu and rig log are not both listening on vcan0"
 fi
+await_daemon observe    # reported even when no experiment ran
 
 # Producers first, the logger last, so that it records every frame candump sees.
 for name in observe tcu log; do
@@ -268,16 +308,9 @@ if [ "$excited" = 0 ] || [ ! -s "$session_log" ] || [ ! -s "$O/rig.log" ]; then
 fi
 
 # --- wave 2: the candump files into rig, the rig log into canplayer -----------
-# Started first: the comparisons of wave 1's recordings run while they start.
+# rig identify and rig observe --log already run; the comparisons of wave 1's
+# recordings run while replay and canplayer play.
 t_wave2=$(now)
-if need identify identify; then
-    timeout "$(left)" "$RIG" identify "$mpc_log" "$apc_log" -o "$O/models" "${IDENTIFY_ARGS[@]}" >"$O/rig-identify.out" 2>&1 &
-    pid_identify=$!
-fi
-if need observe-log observe; then
-    timeout "$(left)" "$RIG" observe --log "$mpc_log" --report "$O/observe-report" >"$O/rig-observe-log.out" 2>&1 &
-    pid_observe_log=$!
-fi
 if need replay replay; then
     "$CANUTILS/candump" -L vcan0 >"$O/replayed.log" &
     replay_dump=$!
@@ -332,10 +365,13 @@ if id_cmd=$(dbc_id HIL_DutyCmd) && id_p=$(dbc_id TCU_Pressure) && id_obs=$(dbc_i
     else
         failed lockstep "$n_cmd HIL_DutyCmd but $n_p TCU_Pressure"
     fi
-    if [ "${ready[observe]}" = 1 ] && [ "$n_p" -gt 0 ] && [ "$n_obs" = "$n_p" ]; then
-        pass observer-live "one OBS_Pressure per TCU_Pressure ($n_obs)"
+    # The observer listened through the whole APC experiment.
+    n_p_apc=$(count_id "$apc_log" "$id_p")
+    n_obs_apc=$(count_id "$apc_log" "$id_obs")
+    if [ "${ready[observe]}" = 1 ] && [ "$n_p_apc" -gt 0 ] && [ "$n_obs_apc" = "$n_p_apc" ]; then
+        pass observer-live "one OBS_Pressure per TCU_Pressure in the APC experiment ($n_obs_apc; $n_obs in the session)"
     else
-        failed observer-live "$n_p TCU_Pressure but $n_obs OBS_Pressure"
+        failed observer-live "$n_p_apc TCU_Pressure but $n_obs_apc OBS_Pressure in the APC experiment"
     fi
 else
     failed dbc "no dbc/*.dbc naming HIL_DutyCmd, TCU_Pressure and OBS_Pressure"
@@ -370,8 +406,8 @@ fi
 if [ -n "${pid_observe_log:-}" ]; then
     wait "$pid_observe_log"
     rc=$?
-    if [ "$rc" = 0 ] && [ -s "$O/observe-report/metrics.json" ]; then
-        pass observe-log "rig observe --log on the MPC candump file wrote metrics.json: $(tail1 "$O/rig-observe-log.out")"
+    if [ "$rc" = 0 ] && grep -q 'rmse' "$O/rig-observe-log.out"; then
+        pass observe-log "rig observe --log on the MPC candump file: $(grep -h 'frames in\|free_run' "$O/rig-observe-log.out" | sed 's/^INFO rig.observer: //' | tr '\n' ' ')"
     else
         failed observe-log "rig observe --log on the MPC candump file: $(why $rc): $(tail1 "$O/rig-observe-log.out" 2)"
     fi
