@@ -212,3 +212,25 @@ def test_hub_listens_on_loopback_only(hub: HubProcess) -> None:
     refused = subprocess.run([sys.executable, "-m", "rig.bus.hub", "--host", "0.0.0.0"],
                              capture_output=True, text=True, timeout=30)
     assert refused.returncode == 2 and "loopback only" in refused.stderr
+
+
+def test_closing_a_client_with_unread_frames_loses_none_of_what_it_sent(hub):
+    """Closing a socket with unread incoming data resets the connection, which would discard the
+    frames sent last that the hub had not read yet: HubBus.shutdown drains to the hub's EOF first."""
+    rx = HubBus(channel=hub.channel)
+    try:
+        received = 0
+        for _ in range(5):
+            tx, other = HubBus(channel=hub.channel), HubBus(channel=hub.channel)
+            for _ in range(50):  # frames tx never reads
+                other.send(can.Message(arbitration_id=0x300, data=bytes(8), is_extended_id=False))
+            time.sleep(0.05)
+            for i in range(10):
+                tx.send(can.Message(arbitration_id=0x123, data=bytes([i]) * 8, is_extended_id=False))
+            tx.shutdown()
+            other.shutdown()
+            while (msg := rx.recv(0.5)) is not None:
+                received += msg.arbitration_id == 0x123
+        assert received == 50
+    finally:
+        rx.shutdown()

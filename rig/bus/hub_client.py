@@ -37,6 +37,8 @@ from rig.bus.state import read_recorded_bus
 
 _POLLRDHUP = getattr(select, "POLLRDHUP", 0)
 _RECV_BYTES = 256 * 1024
+#: Longest wait at shutdown for the hub to take every frame sent (s).
+SHUTDOWN_DRAIN_S = 1.0
 
 
 class HubBus(can.BusABC):
@@ -189,11 +191,20 @@ class HubBus(can.BusABC):
         if self._is_shutdown:
             return
         super().shutdown()
+        sock = self._sock
         try:
-            self._sock.shutdown(socket.SHUT_RDWR)
+            # Half-close and read to the hub's end-of-file before closing: closing a socket with
+            # unread incoming data resets the connection, and the reset discards the frames this
+            # client sent last that the hub had not read yet.
+            sock.shutdown(socket.SHUT_WR)
+            deadline = time.monotonic() + SHUTDOWN_DRAIN_S
+            while (left := deadline - time.monotonic()) > 0:
+                sock.settimeout(left)
+                if not sock.recv(_RECV_BYTES):
+                    break
         except OSError:
             pass
-        self._sock.close()
+        sock.close()
 
 
 def _resolve_address(channel: str | None, host: str | None, port: int | None) -> tuple[str, int]:
