@@ -44,7 +44,7 @@ def lockstep_frames(codec: Codec, steps: int, answer_lag: int = 3):
                                                             "Residual": -0.001 * j}), t))
         if k == steps // 3:
             t += 1e-4
-            frames.append(_at(codec.encode("TCU_Status", {"Plant_Time": 1.5, "Oil_Temp": 40}), t))
+            frames.append(_at(codec.encode("TCU_Status", {"Plant_Time": 1.5, "Oil_Temp": 40, "Clock_Mode": 1}), t))
     return frames
 
 
@@ -105,3 +105,20 @@ def test_cli_writes_the_table_and_errors_are_one_line(tmp_path):
                           capture_output=True, text=True, timeout=120)
     assert done.returncode != 0 and "Traceback" not in done.stderr
     assert done.stderr.strip().count("\n") == 0 and str(empty) in done.stderr
+
+
+def test_the_tcus_clock_mode_decides_the_pairing(tmp_path):
+    """A realtime log whose host and TCU ticks happen to coincide still pairs by time when
+    TCU_Status says realtime (the tick heuristic alone would pair it by tick)."""
+    codec = Codec()
+    frames = [_at(codec.encode("TCU_Status", {"Plant_Time": 0.0, "Oil_Temp": 40, "Clock_Mode": 0}), 0.0)]
+    for k in range(20):
+        frames.append(_at(codec.encode("TCU_Pressure", {"P_Eff": 1.0, "P_Line": 8.0, "Step_Tick": k}), 0.01 * k + 0.001))
+        frames.append(_at(codec.encode("HIL_DutyCmd", {"PCSV_Duty": 10 + k, "SOL_Duty": 50, "Cmd_Tick": k}),
+                          0.01 * k + 0.005))  # arrives after the TCU's step k: applied from step k+1
+    path = tmp_path / "rt.log"
+    _write(path, frames)
+    table = step_table(path)
+    assert table.aligned_by == "time"
+    duty = table.column("HIL_DutyCmd", "PCSV_Duty")
+    assert np.isnan(duty[0]) and np.allclose(duty[1:], 10 + np.arange(19))

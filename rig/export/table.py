@@ -3,9 +3,10 @@
 Alignment rules (the same a reader of a real TCU trace would apply):
 
 - ``TCU_Pressure`` defines the rows; ``Step_Tick`` is unwrapped into ``step``.
-- ``HIL_DutyCmd``: the command applied in that step. In lockstep logs (most
-  ``Cmd_Tick`` values equal a ``Step_Tick``) matched by tick; otherwise the
-  latest command received before the step's ``TCU_Pressure``.
+- ``HIL_DutyCmd``: the command applied in that step. In lockstep logs (as
+  ``TCU_Status.Clock_Mode`` says; without status frames, when most ``Cmd_Tick``
+  values equal a ``Step_Tick``) matched by tick; otherwise the latest command
+  received before the step's ``TCU_Pressure``.
 - ``OBS_Pressure``: the observer's answer to that step, i.e. each
   ``OBS_Pressure`` belongs to the oldest ``TCU_Pressure`` not yet answered.
 - Every other message (status, statistics): its latest frame at or before the
@@ -32,8 +33,19 @@ from rig.logio import read_frames
 PRESSURE = "TCU_Pressure"
 COMMAND = "HIL_DutyCmd"
 ANSWER = "OBS_Pressure"
-#: Lockstep when at least this share of steps has a command with the same tick.
+STATUS = "TCU_Status"
+#: Without TCU_Status frames: lockstep when at least this share of steps has a command with the same tick.
 LOCKSTEP_SHARE = 0.9
+
+
+def pairs_by_tick(step_ticks: list[int], command_ticks: set[int], clock_modes: list[int]) -> bool:
+    """Whether a log's commands pair with its steps by tick (lockstep) rather than by time (realtime).
+
+    ``clock_modes``: the ``TCU_Status.Clock_Mode`` values seen (1 lockstep, 0 realtime).
+    """
+    if clock_modes:
+        return bool(clock_modes[-1])
+    return sum(tick in command_ticks for tick in step_ticks) >= LOCKSTEP_SHARE * len(step_ticks)
 
 
 @dataclass
@@ -64,6 +76,7 @@ def step_table(path: str | Path, codec: Codec | None = None) -> StepTable:
     unanswered: deque[int] = deque()
     step_unwrap, cmd_unwrap = Unwrapper(16), Unwrapper(16)
     names: dict[str, list[str]] = {}
+    clock_modes: list[int] = []
     rejected = 0
     for msg in read_frames(path):
         try:
@@ -83,11 +96,13 @@ def step_table(path: str | Path, codec: Codec | None = None) -> StepTable:
                 answers[unanswered.popleft()] = frame.signals
         else:
             latest[frame.name] = frame.signals
+            if frame.name == STATUS:
+                clock_modes.append(int(frame.signals["Clock_Mode"]))
     if not rows:
         raise LogFormatError(f"{path}: no valid {PRESSURE} frames to align on"
                              + (f" ({rejected} frames failed their E2E check)" if rejected else ""))
     by_tick = {tick: signals for tick, _, signals in commands}
-    lockstep = sum(tick in by_tick for tick, _, _ in rows) >= LOCKSTEP_SHARE * len(rows)
+    lockstep = pairs_by_tick([tick for tick, _, _ in rows], set(by_tick), clock_modes)
     command_times = [t for _, t, _ in commands]
 
     def command_for(tick: int, t: float) -> dict | None:

@@ -23,6 +23,7 @@ import numpy as np
 
 from rig.codec import Codec, Unwrapper
 from rig.errors import ConfigError, E2EError, LogFormatError
+from rig.export import pairs_by_tick
 from rig.ident.filtering import PAPER_CUTOFF_HZ, lowpass
 from rig.logio import read_frames, read_sidecar
 from rig.profiles import PRESETS
@@ -95,13 +96,14 @@ def read_log(path: str | Path, codec: Codec | None = None, cutoff_hz: float | No
     """Decode, align and filter one log; :class:`LogFormatError` names the file and what is wrong."""
     path = Path(path)
     codec = codec or Codec()
-    cmd_id, p_id = codec.frame_id(COMMAND), codec.frame_id(PRESSURE)
+    cmd_id, p_id, status_id = codec.frame_id(COMMAND), codec.frame_id(PRESSURE), codec.frame_id("TCU_Status")
+    clock_modes: list[int] = []
     cmd_ticks, cmd_times, cmd_values = [], [], []
     steps: dict[int, tuple[float, float, float, bool]] = {}
     unwrap_cmd, unwrap_step = Unwrapper(16), Unwrapper(16)
     bad = 0
     for msg in read_frames(path):
-        if msg.arbitration_id not in (cmd_id, p_id) or msg.is_extended_id:
+        if msg.arbitration_id not in (cmd_id, p_id, status_id) or msg.is_extended_id:
             continue
         try:
             frame = codec.decode(msg)
@@ -109,7 +111,9 @@ def read_log(path: str | Path, codec: Codec | None = None, cutoff_hz: float | No
             bad += 1
             continue
         s = frame.signals
-        if frame.name == COMMAND:
+        if frame.name == "TCU_Status":
+            clock_modes.append(int(s["Clock_Mode"]))
+        elif frame.name == COMMAND:
             cmd_ticks.append(unwrap_cmd.unwrap(s["Cmd_Tick"]))
             cmd_times.append(frame.timestamp)
             cmd_values.append((float(s["PCSV_Duty"]), float(s["SOL_Duty"])))
@@ -125,7 +129,7 @@ def read_log(path: str | Path, codec: Codec | None = None, cutoff_hz: float | No
     meta = read_sidecar(path)
     failsafe_u = failsafe_duties(meta)
     by_tick = dict(zip(cmd_ticks, cmd_values))
-    lockstep = sum(t in by_tick for t in ticks) >= 0.9 * len(ticks)
+    lockstep = pairs_by_tick(ticks, set(by_tick), clock_modes)
     paired = []
     for tick in ticks:
         t, p_eff, p_line, failsafe = steps[tick]
