@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import os
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -34,6 +36,9 @@ VALIDATION_PRESETS = ("mpc-slow", "mpc-step", "apc-slow", "apc-step", "combined"
 QUICK_DURATIONS = {"mpc-id": 40.0, "apc-id": 40.0, "mpc-slow": 8.0, "mpc-step": 8.0,
                    "apc-slow": 8.0, "apc-step": 8.0, "combined": 10.0}
 QUICK_TRAINING = {"hidden": (6,), "restarts": 1, "max_iter": 10, "sim_max_iter": 20, "horizons": (50, 200, 1000)}
+#: ``--clock realtime``: the TCU and the sender run under SCHED_FIFO at this priority where
+#: allowed (root or CAP_SYS_NICE), so a busy machine does not push the TCU into failsafe.
+REALTIME_PRIORITY = 50
 #: Longest wait for the observer's ready line (s): it loads torch and the models.
 OBSERVER_READY_S = 60.0
 
@@ -85,6 +90,24 @@ class Stage:
         return False
 
 
+@contextlib.contextmanager
+def realtime_sender(clock: str, say: Callable[[str], None]) -> Iterator[None]:
+    """Realtime experiments: the sender (this thread) under SCHED_FIFO while they run, where allowed."""
+    if clock != "realtime":
+        yield
+        return
+    from rig.tcu.clock import use_realtime_priority
+
+    problem = use_realtime_priority(REALTIME_PRIORITY)
+    if problem is not None:
+        say(f"      realtime: {problem}; the sender runs with normal scheduling")
+    try:
+        yield
+    finally:
+        if problem is None:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+
 def _say(line: str) -> None:
     print(f"rig demo: {line}", file=sys.stderr, flush=True)
 
@@ -98,14 +121,16 @@ def run_demo(config: DemoConfig, say: Callable[[str], None] = _say) -> DemoResul
     result = DemoResult(clock=config.clock)
     durations = QUICK_DURATIONS if config.quick else {}
     started_bus = None
+    tcu_args = ["--rt-priority", str(REALTIME_PRIORITY)] if config.clock == "realtime" else []
 
     def campaign(presets: Sequence[str]) -> list[ExperimentRecord]:
-        return run_campaign(
-            CampaignConfig(out_dir=logs_dir, clock=config.clock, presets=presets, bus_args=config.bus_args,
-                           seed=config.seed + (0 if presets[0] in ID_PRESETS else len(ID_PRESETS)),
-                           progress=config.progress, durations=durations),
-            report=lambda line: say("      " + line.removeprefix("rig campaign: ")),
-        )
+        with realtime_sender(config.clock, say):
+            return run_campaign(
+                CampaignConfig(out_dir=logs_dir, clock=config.clock, presets=presets, bus_args=config.bus_args,
+                               seed=config.seed + (0 if presets[0] in ID_PRESETS else len(ID_PRESETS)),
+                               progress=config.progress, durations=durations, tcu_args=tcu_args),
+                report=lambda line: say("      " + line.removeprefix("rig campaign: ")),
+            )
 
     try:
         with Stage("bus", result, say):
