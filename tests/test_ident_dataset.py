@@ -5,7 +5,7 @@ import pytest
 
 from rig.codec import Codec
 from rig.errors import LogFormatError
-from rig.ident.dataset import classify, read_csv_columns, read_log
+from rig.ident.dataset import REALTIME_SETTLE_STEPS, classify, read_csv_columns, read_log
 from rig.logio import open_writer, write_sidecar
 
 CODEC = Codec()
@@ -112,7 +112,8 @@ def test_realtime_log_pairs_by_time(tmp_path, signals):
         writer.on_message_received(pr)
     writer.stop()
     rec = read_log(path, cutoff_hz=None)
-    assert rec.meta["aligned_by"] == "time" and np.allclose(rec.sol_duty, sol)
+    settle = REALTIME_SETTLE_STEPS  # the plant's start-up after the first command is left out
+    assert rec.meta["aligned_by"] == "time" and np.allclose(rec.sol_duty, sol[settle:])
 
 
 def test_csv_columns(tmp_path):
@@ -146,7 +147,9 @@ def test_failsafe_steps_inside_a_realtime_log_use_the_failsafe_duties(tmp_path, 
     writer.stop()
     write_sidecar(path, {"tcu": {"options": ["--failsafe-pcsv", "12.5"]}})
     rec = read_log(path, cutoff_hz=None)
-    assert rec.n == len(p)
-    assert np.allclose(rec.pcsv_duty[list(stall)], 12.5) and np.allclose(rec.sol_duty[list(stall)], 0.0)
-    keep = [k for k in range(len(p)) if k not in stall]
-    assert np.allclose(rec.sol_duty[keep], sol[keep])
+    settle = REALTIME_SETTLE_STEPS
+    assert rec.n == len(p) - settle
+    at = [k - settle for k in stall]
+    assert np.allclose(rec.pcsv_duty[at], 12.5) and np.allclose(rec.sol_duty[at], 0.0)
+    keep = [k for k in range(settle, len(p)) if k not in stall]
+    assert np.allclose(rec.sol_duty[[k - settle for k in keep]], sol[keep])

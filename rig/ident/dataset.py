@@ -34,6 +34,8 @@ STEP_S = 0.01
 COMMAND, PRESSURE = "HIL_DutyCmd", "TCU_Pressure"
 #: Fewest aligned steps a log must have (1 s at 10 ms).
 MIN_STEPS = 100
+#: Realtime logs: steps after the first command left out as the plant's start-up (1 s).
+REALTIME_SETTLE_STEPS = 100
 KINDS = ("mpc", "apc", "combined")
 #: Content rules: MPC experiments hold SOL at 100 %, APC experiments hold PCSV at 10 %.
 SOL_MPC, PCSV_APC, HOLD_TOLERANCE = 100.0, 10.0, 0.5
@@ -144,6 +146,10 @@ def read_log(path: str | Path, codec: Codec | None = None, cutoff_hz: float | No
     if first is None:
         raise LogFormatError(f"{path}: no TCU_Pressure step matches a HIL_DutyCmd (no command was applied)")
     last = max(i for i, p in enumerate(paired) if p[1] is not None)
+    if not lockstep:
+        # A realtime TCU idles in failsafe until the first command; the plant's response to
+        # leaving it is start-up, not the experiment (lockstep TCUs start settled instead).
+        first += REALTIME_SETTLE_STEPS
     # Inside the experiment, a failsafe step ran on the TCU's failsafe duties: that was its input.
     paired = [(tick, failsafe_u if steps[tick][3] else u, p_eff, p_line)
               for tick, u, p_eff, p_line in paired[first : last + 1]]
