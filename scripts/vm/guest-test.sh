@@ -6,11 +6,12 @@
 #
 # Each Python start costs seconds under emulation, so the processes run in waves:
 #   1. candump -l, rig log, rig tcu, rig observe on vcan0 (plus the python-can
-#      probe on vcan1 and `rig --help`), then rig excite once the daemons listen;
-#   2. rig identify and rig observe --log on the candump file, rig replay of the
-#      candump file onto vcan0, canplayer of the rig log onto vcan1, each
-#      recorded by candump;
-# and the comparisons are awk, no Python. Everything ends by $RIG_DEADLINE
+#      probe on vcan1 and `rig --help`), then two short rig excite experiments
+#      (MPC, APC), each recorded by its own candump -l as well;
+#   2. rig replay of the MPC candump file onto vcan0 and canplayer of the rig log
+#      onto vcan1, each recorded by candump;
+# and the comparisons are awk, no Python. rig identify and rig observe --log read
+# the candump files on the host afterwards (scripts/vcan-vm-test). Everything ends by $RIG_DEADLINE
 # (seconds of guest uptime), so a slow step is a FAIL with a reason, not a kill.
 set -uo pipefail
 export PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 MPLBACKEND=Agg
@@ -43,7 +44,6 @@ MPC_PRESET=(mpc-slow --duration 3)
 APC_PRESET=(apc-slow --duration 3)
 TCU_ARGS=(--clock lockstep)
 EXCITE_ARGS=(--clock lockstep --timeout 10 --no-progress)  # answers are slow under emulation
-IDENTIFY_ARGS=(--mode one_step --hidden 2 --no-progress)    # a small network: training is emulated too
 REQUIRED="tcu log excite observe identify replay"
 
 uptime_s() { cut -d' ' -f1 /proc/uptime; }
@@ -167,7 +167,9 @@ t=$(now)
 if "$PY" -c pass; then pass python-start "bare interpreter $(since "$t") s"; else failed python-start "$PY does not run"; finish; fi
 
 t_wave1=$(now)
-"$PY" - >"$O/python-can-probe.txt" 2>&1 <<'EOF' &
+# The probe and `rig --help` are off the critical path: niced, so that the
+# daemons (the observer above all) get the CPU first.
+nice -n 10 "$PY" - >"$O/python-can-probe.txt" 2>&1 <<'EOF' &
 import time
 t0 = time.perf_counter()
 import can
@@ -183,7 +185,7 @@ print(f"python-can {can.__version__} socketcan: sent and received 123#0011223344
       f"(import can {t1 - t0:.1f} s, roundtrip {time.perf_counter() - t1:.2f} s)")
 EOF
 probe=$!
-timeout "$(left)" "$RIG" --help >"$O/rig-help.txt" 2>&1 &
+timeout "$(left)" nice -n 10 "$RIG" --help >"$O/rig-help.txt" 2>&1 &
 help=$!
 
 # The whole session, for the comparison with rig log.
@@ -255,25 +257,16 @@ await_daemon() {
 
 # The MPC experiment starts as soon as the TCU and the logger listen; the
 # observer (the slowest to start) must listen through the whole APC experiment.
-# Wave 2's offline steps start as soon as their candump files are complete.
 excited=0
 await_daemon log
 await_daemon tcu
 if need excite excite tcu log && [ "${ready[tcu]}" = 1 ] && [ "${ready[log]}" = 1 ]; then
     if experiment mpc "${MPC_PRESET[@]}"; then
         mpc_log=$dumpfile
-        if need observe-log observe; then
-            timeout "$(left)" "$RIG" observe --log "$mpc_log" >"$O/rig-observe-log.out" 2>&1 &
-            pid_observe_log=$!
-        fi
         await_daemon observe
         if experiment apc "${APC_PRESET[@]}"; then
             apc_log=$dumpfile
             excited=1
-            if need identify identify; then
-                timeout "$(left)" "$RIG" identify "$mpc_log" "$apc_log" -o "$O/models" "${IDENTIFY_ARGS[@]}" >"$O/rig-identify.out" 2>&1 &
-                pid_identify=$!
-            fi
         fi
     fi
 else
@@ -307,9 +300,9 @@ if [ "$excited" = 0 ] || [ ! -s "$session_log" ] || [ ! -s "$O/rig.log" ]; then
     finish
 fi
 
-# --- wave 2: the candump files into rig, the rig log into canplayer -----------
-# rig identify and rig observe --log already run; the comparisons of wave 1's
-# recordings run while replay and canplayer play.
+# --- wave 2: the MPC candump file into rig replay, the rig log into canplayer --
+# (rig identify and rig observe --log, which touch no bus, read the candump files
+# on the host afterwards.) The comparisons of wave 1's recordings run meanwhile.
 t_wave2=$(now)
 if need replay replay; then
     "$CANUTILS/candump" -L vcan0 >"$O/replayed.log" &
@@ -321,7 +314,8 @@ fi
 player_dump=$!
 sleep 0.3
 t_player=$(now)
-# Original timing, idle gaps (daemon start-up, between experiments) cut to 1 s.
+# Original timing, idle gaps cut to 1 s. (Faster, with -t -g 1, candump on the
+# emulated CPU falls behind and its socket drops frames.)
 "$CANUTILS/canplayer" -I "$O/rig.log" -s 1 vcan1=vcan0 >"$O/canplayer.out" 2>&1 &
 pid_player=$!
 
@@ -401,24 +395,6 @@ if [ -n "${pid_replay:-}" ]; then
         pass replay "rig replay of the MPC candump file put all $(frames_of "$mpc_log" | wc -l) frames on vcan0: $(tail1 "$O/rig-replay.out")"
     else
         failed replay "rig replay sent $(frames_of "$O/replayed.log" | wc -l) of the $(frames_of "$mpc_log" | wc -l) frames of the MPC candump file: $(tail1 "$O/rig-replay.out" 2)"
-    fi
-fi
-if [ -n "${pid_observe_log:-}" ]; then
-    wait "$pid_observe_log"
-    rc=$?
-    if [ "$rc" = 0 ] && grep -q 'rmse' "$O/rig-observe-log.out"; then
-        pass observe-log "rig observe --log on the MPC candump file: $(grep -h 'frames in\|free_run' "$O/rig-observe-log.out" | sed 's/^INFO rig.observer: //' | tr '\n' ' ')"
-    else
-        failed observe-log "rig observe --log on the MPC candump file: $(why $rc): $(tail1 "$O/rig-observe-log.out" 2)"
-    fi
-fi
-if [ -n "${pid_identify:-}" ]; then
-    wait "$pid_identify"
-    rc=$?
-    if [ "$rc" = 0 ] && [ -n "$(ls -A "$O/models" 2>/dev/null)" ]; then
-        pass identify "rig identify on the two candump files wrote $(ls "$O/models" | paste -sd ' ' -): $(tail1 "$O/rig-identify.out")"
-    else
-        failed identify "rig identify on the two candump files: $(why $rc): $(tail1 "$O/rig-identify.out" 2)"
     fi
 fi
 log "wave 2 done after $(since "$t_wave2") s"
