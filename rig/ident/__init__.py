@@ -1,31 +1,32 @@
 """System identification: the paper's NARX networks trained by Levenberg-Marquardt,
-ARX and Hammerstein baselines, the combined MPC-APC model, metrics and model files."""
+ARX and Hammerstein baselines, the combined MPC-APC model, metrics and model files.
 
-from rig.ident.baselines import ArxModel, HammersteinModel, fit_arx, fit_hammerstein
-from rig.ident.combined import CombinedModel
-from rig.ident.delays import DelayModel, DelayPredictor, DelayStructure, Normalisation
-from rig.ident.filtering import lowpass
-from rig.ident.metrics import error_metrics, rms_reduction
-from rig.ident.modelfile import load_model, save_model
-from rig.ident.narx import NarxModel
-from rig.ident.train import TrainConfig, train_narx
+Names are imported lazily: loading and running a model (the observer) needs numpy
+only, training loads torch and filtering scipy.signal when they are used.
+"""
 
-__all__ = [
-    "ArxModel",
-    "CombinedModel",
-    "DelayModel",
-    "DelayPredictor",
-    "DelayStructure",
-    "HammersteinModel",
-    "NarxModel",
-    "Normalisation",
-    "TrainConfig",
-    "error_metrics",
-    "fit_arx",
-    "fit_hammerstein",
-    "load_model",
-    "lowpass",
-    "rms_reduction",
-    "save_model",
-    "train_narx",
-]
+from rig.lazy import lazy_exports
+
+_EXPORTS = {
+    "ArxModel": "rig.ident.baselines",
+    "HammersteinModel": "rig.ident.baselines",
+    "fit_arx": "rig.ident.baselines",
+    "fit_hammerstein": "rig.ident.baselines",
+    "CombinedModel": "rig.ident.combined",
+    "DelayModel": "rig.ident.delays",
+    "DelayPredictor": "rig.ident.delays",
+    "DelayStructure": "rig.ident.delays",
+    "Normalisation": "rig.ident.delays",
+    "lowpass": "rig.ident.filtering",
+    "error_metrics": "rig.ident.metrics",
+    "rms_reduction": "rig.ident.metrics",
+    "load_model": "rig.ident.modelfile",
+    "save_model": "rig.ident.modelfile",
+    "NarxModel": "rig.ident.narx",
+    "TrainConfig": "rig.ident.train",
+    "train_narx": "rig.ident.train",
+}
+
+__all__ = list(_EXPORTS)
+
+__getattr__ = lazy_exports(__name__, globals(), _EXPORTS)

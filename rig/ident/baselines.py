@@ -5,8 +5,15 @@ from __future__ import annotations
 import numpy as np
 
 from rig.errors import ConfigError
-from rig.ident.delays import DelayModel, DelayStructure, Normalisation, as_inputs, check_pair, regressors
-from rig.ident.train import data_hash
+from rig.ident.delays import (
+    DelayModel,
+    DelayStructure,
+    Normalisation,
+    as_inputs,
+    check_pair,
+    data_hash,
+    regressors,
+)
 
 
 class ArxModel(DelayModel):

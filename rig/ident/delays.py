@@ -11,6 +11,7 @@ and lives in normalised units (zero mean, unit standard deviation per signal).
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass
 from typing import Callable
 
@@ -22,6 +23,14 @@ from rig.errors import ConfigError
 #: of the training mean: a diverged model then reports huge but finite errors, not overflow.
 DIVERGENCE_BOUND = 1e3
 
+
+
+def data_hash(*arrays: np.ndarray) -> str:
+    """sha256 over the float64 bytes of the training arrays."""
+    h = hashlib.sha256()
+    for a in arrays:
+        h.update(np.ascontiguousarray(a, dtype=np.float64).tobytes())
+    return h.hexdigest()
 
 @dataclass(frozen=True)
 class DelayStructure:

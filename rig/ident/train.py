@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import logging
 import math
 from dataclasses import asdict, dataclass, field
@@ -11,7 +10,7 @@ import numpy as np
 import torch
 
 from rig.errors import ConfigError
-from rig.ident.delays import DelayStructure, Normalisation, check_pair, regressors
+from rig.ident.delays import DelayStructure, Normalisation, check_pair, data_hash, regressors
 from rig.ident.lm import DTYPE, OneStepProblem, Regularised, SimulationProblem, Stacked, levenberg_marquardt
 from rig.ident.narx import NarxModel, n_params
 
@@ -51,14 +50,6 @@ class TrainConfig:
             raise ConfigError(f"restarts must be >= 1, got {self.restarts}")
         if not 0.0 <= self.val_fraction < 0.9:
             raise ConfigError(f"val_fraction must be in [0, 0.9), got {self.val_fraction}")
-
-
-def data_hash(*arrays: np.ndarray) -> str:
-    """sha256 over the float64 bytes of the training arrays."""
-    h = hashlib.sha256()
-    for a in arrays:
-        h.update(np.ascontiguousarray(a, dtype=np.float64).tobytes())
-    return h.hexdigest()
 
 
 def _init_theta(rng: np.random.Generator, hidden: int, d: int) -> torch.Tensor:
