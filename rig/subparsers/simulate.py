@@ -5,10 +5,13 @@ from __future__ import annotations
 import argparse
 import logging
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from rig.errors import ConfigError
-from rig.plant import SimResult, load_params, simulate
 from rig.profiles import add_profile_arguments, profile_from_args
+
+if TYPE_CHECKING:
+    from rig.plant import SimResult
 
 log = logging.getLogger("rig.simulate")
 
@@ -36,6 +39,8 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from rig.plant import load_params, simulate
+
     profile = profile_from_args(args)
     params = load_params(args.plant_params)
     result = simulate(profile, params=params, oil_temp_c=args.oil_temp, seed=args.seed,
