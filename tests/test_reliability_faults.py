@@ -9,14 +9,12 @@ a ``measured:`` line (``pytest -s``) and stated in docs/reliability.md.
 
 from __future__ import annotations
 
-import importlib.util
 import os
 import re
 import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import can
 import pytest
@@ -29,14 +27,11 @@ from rig.campaign import Supervisor
 from rig.codec import Codec
 from rig.logio import read_frames, read_sidecar
 
+from benchmark_scripts import load_benchmark
+
 pytestmark = pytest.mark.slow
 
-ROOT = Path(__file__).resolve().parent.parent
-if "rig_benchmark_flood" not in sys.modules:  # benchmarks/ is scripts, not a package
-    _spec = importlib.util.spec_from_file_location("rig_benchmark_flood", ROOT / "benchmarks" / "flood.py")
-    sys.modules[_spec.name] = importlib.util.module_from_spec(_spec)
-    _spec.loader.exec_module(sys.modules[_spec.name])
-flood = sys.modules["rig_benchmark_flood"]
+flood = load_benchmark("flood")
 
 
 def wait_until(condition, what: str, timeout: float, poll: float = 0.05):

@@ -8,21 +8,15 @@ the flood in order).
 
 from __future__ import annotations
 
-import importlib.util
 import re
-import sys
-from pathlib import Path
 
 import pytest
 
+from benchmark_scripts import load_benchmark
+
 pytestmark = pytest.mark.slow
 
-ROOT = Path(__file__).resolve().parent.parent
-if "rig_benchmark_flood" not in sys.modules:  # benchmarks/ is scripts, not a package
-    _spec = importlib.util.spec_from_file_location("rig_benchmark_flood", ROOT / "benchmarks" / "flood.py")
-    sys.modules[_spec.name] = importlib.util.module_from_spec(_spec)
-    _spec.loader.exec_module(sys.modules[_spec.name])
-flood = sys.modules["rig_benchmark_flood"]
+flood = load_benchmark("flood")
 
 FRAMES = 100_000
 

@@ -11,7 +11,6 @@ one case per command as a separate process.
 
 from __future__ import annotations
 
-import importlib.util
 import io
 import json
 import logging
@@ -39,12 +38,9 @@ from rig.plant import simulate
 from rig.plant.params import DEFAULT_PARAMS_PATH
 from rig.profiles import build_profile
 
-ROOT = Path(__file__).resolve().parent.parent
-if "rig_benchmark_flood" not in sys.modules:  # benchmarks/ is scripts, not a package
-    _spec = importlib.util.spec_from_file_location("rig_benchmark_flood", ROOT / "benchmarks" / "flood.py")
-    sys.modules[_spec.name] = importlib.util.module_from_spec(_spec)
-    _spec.loader.exec_module(sys.modules[_spec.name])
-flood = sys.modules["rig_benchmark_flood"]
+from benchmark_scripts import load_benchmark
+
+flood = load_benchmark("flood")
 
 #: Longest a command may take on a bad input before the case fails (s).
 CASE_TIMEOUT = 30
