@@ -18,14 +18,6 @@ from rig.logio import read_sidecar
 pytestmark = pytest.mark.slow
 
 
-@pytest.fixture
-def isolated(tmp_path, monkeypatch):
-    monkeypatch.setenv("RIG_STATE_DIR", str(tmp_path / "state"))
-    for name in ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_BITRATE", "CAN_CONFIG"):
-        monkeypatch.delenv(name, raising=False)
-    return tmp_path
-
-
 def started_pids(lines: list[str]) -> dict[str, int]:
     return {m[1]: int(m[2]) for line in lines if (m := re.search(r"started (.+) \(pid (\d+)\)", line))}
 

@@ -19,7 +19,7 @@ import time
 import can
 import pytest
 from test_campaign import assert_gone, started_pids
-from test_rig_multiprocess import STATUS_ID, hub, hub_args, isolated, supervisor, wait_for  # noqa: F401 - fixtures
+from test_rig_multiprocess import STATUS_ID, hub, hub_args, supervisor, wait_for  # noqa: F401 - fixtures
 
 from rig.bus import open_bus
 from rig.bus.hub import HubProcess

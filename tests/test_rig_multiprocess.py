@@ -37,15 +37,6 @@ COMMAND_ID, PRESSURE_ID, STATUS_ID, CMD_STATS_ID = 0x100, 0x200, 0x300, 0x301
 
 
 @pytest.fixture
-def isolated(tmp_path, monkeypatch):
-    """No user bus configuration leaks in: a private rig state directory, no CAN_* variables."""
-    monkeypatch.setenv("RIG_STATE_DIR", str(tmp_path / "state"))
-    for name in ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_BITRATE", "CAN_CONFIG"):
-        monkeypatch.delenv(name, raising=False)
-    return tmp_path
-
-
-@pytest.fixture
 def hub(isolated):
     with HubProcess() as process:
         yield process
