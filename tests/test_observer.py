@@ -216,3 +216,33 @@ def test_no_estimate_is_valid_before_the_tcu_clock_mode_is_known(model, codec):
     observer, est = run(model, codec, traffic(codec, u, y)[1:])
     assert not any(e.pred_valid or e.sim_valid for e in est)
     assert observer.lockstep is None
+
+
+class Prefiltered:
+    """A model with a header ``prefilter``, as the identifier writes for low-passed training data."""
+
+    def __init__(self, model, prefilter: dict) -> None:
+        self.model, self.prefilter = model, prefilter
+
+    def predictor(self):
+        return self.model.predictor()
+
+
+def test_a_prefiltered_model_gets_its_low_pass_run_causally_on_live_data(model, codec):
+    from scipy import signal
+
+    from rig.ident.filtering import butter_sos, prefilter_header
+
+    u, y = signals(200)
+    _, est = run(Prefiltered(model, prefilter_header(STEP, 10.0)), codec, traffic(codec, u, y))
+    sos = butter_sos(STEP)
+    raw = np.column_stack([u, [e.p_eff for e in est]])
+    filtered = signal.sosfilt(sos, raw, axis=0, zi=signal.sosfilt_zi(sos)[:, :, None] * raw[0][None, None, :])[0]
+    u_f, y_f = filtered[:, :2], filtered[:, 2]
+    one_step, free_run = model.predict(u_f, y_f), model.simulate(u_f, y_f)
+    assert [e.p_eff_model for e in est] == pytest.approx(list(y_f), abs=1e-9)
+    assert not np.allclose(y_f, raw[:, 2], atol=1e-3)  # the filter did act
+    for k in range(model.n0, 200):
+        assert est[k - 1].p_eff_pred == pytest.approx(one_step[k], abs=1e-9)
+        assert est[k].p_eff_sim == pytest.approx(free_run[k], abs=1e-9)
+        assert est[k].residual == pytest.approx(y_f[k] - one_step[k], abs=1e-9)

@@ -156,7 +156,8 @@ def on_the_wire(codec: Codec, estimates) -> list[dict]:
 def _estimate(run, i: int):
     from rig.observer import Estimate
 
-    return Estimate(int(run.step_tick[i]), float(run.timestamp[i]), float(run.p_eff[i]), bool(run.pred_valid[i]),
+    return Estimate(int(run.step_tick[i]), float(run.timestamp[i]), float(run.p_eff[i]), float(run.p_eff_model[i]),
+                    bool(run.pred_valid[i]),
                     float(run.p_eff_pred[i]), bool(run.sim_valid[i]), float(run.p_eff_sim[i]),
                     float(run.residual[i]))
 

@@ -19,7 +19,7 @@ class LiveObserverRun:
     p_eff: np.ndarray  # measured (TCU_Pressure)
     p_eff_pred: np.ndarray  # one-step prediction published for the next step (NaN where invalid)
     p_eff_sim: np.ndarray  # free-run estimate for this step (NaN where invalid)
-    residual: np.ndarray  # measurement minus the previous step's prediction (NaN where invalid)
+    residual: np.ndarray  # low-passed measurement minus the previous step's prediction (NaN where invalid)
     latency_p50_ms: np.ndarray  # as the OBS_Status frames reported them
     latency_p99_ms: np.ndarray
     answered: int  # steps that got an OBS_Pressure answer
@@ -28,15 +28,26 @@ class LiveObserverRun:
     def valid_fraction(self) -> float:
         return float(np.isfinite(self.residual).mean()) if self.residual.size else 0.0
 
+    @property
+    def p_eff_model(self) -> np.ndarray:
+        """The measurement as the model saw it (low-passed like its training data), where valid.
+
+        The observer publishes the residual against it, so it is the previous
+        step's prediction plus this step's residual.
+        """
+        previous = np.concatenate([[np.nan], self.p_eff_pred[:-1]])
+        return previous + self.residual
+
     def metrics(self) -> dict[str, dict[str, float]]:
-        """One-step (from the published residuals) and free-run errors over the valid steps."""
+        """One-step and free-run errors over the valid steps, against :attr:`p_eff_model`."""
+        y = self.p_eff_model
         out = {}
-        valid = np.isfinite(self.residual)
+        valid = np.isfinite(y)
         if valid.any():
-            out["one_step"] = error_metrics(self.p_eff[valid], self.p_eff[valid] - self.residual[valid])
-        valid = np.isfinite(self.p_eff_sim)
+            out["one_step"] = error_metrics(y[valid], y[valid] - self.residual[valid])
+        valid &= np.isfinite(self.p_eff_sim)
         if valid.any():
-            out["free_run"] = error_metrics(self.p_eff[valid], self.p_eff_sim[valid])
+            out["free_run"] = error_metrics(y[valid], self.p_eff_sim[valid])
         return out
 
 

@@ -26,7 +26,8 @@ def plot_live(run: LiveObserverRun, path: Path) -> Path:
     """Measured pressure with the live observer's estimates over it, and its residual below."""
     t = np.arange(run.p_eff.size) * STEP_S
     fig, (top, bottom) = plt.subplots(2, 1, figsize=(9, 5.5), sharex=True, height_ratios=(3, 1.4))
-    top.plot(t, run.p_eff, color="0.3", lw=1.0, label="measured P_eff (TCU_Pressure)")
+    top.plot(t, run.p_eff, color="0.65", lw=0.8, label="measured P_eff (TCU_Pressure)")
+    top.plot(t, run.p_eff_model, color="black", lw=1.0, label="measured, low-passed as the model's training data")
     top.plot(t[1:], run.p_eff_pred[:-1], color="tab:red", lw=0.9, label="one-step prediction (OBS_Pressure)")
     top.plot(t, run.p_eff_sim, color="tab:blue", lw=0.9, ls="--", label="free-run estimate (OBS_Pressure)")
     top.set_ylabel("pressure (bar)")
@@ -67,8 +68,11 @@ def write_demo_report(result: DemoResult, out: Path) -> Path:
     lines += ["", "## The live observer", "",
               "`rig observe` ran as its own process on the bus with the models identified above and answered "
               "every `TCU_Pressure` with an `OBS_Pressure`. Errors below are computed from the frames it "
-              "published, as recorded in the logs (raw sensor signal, not low-passed; one-step from the "
-              "published residuals, free run from the published virtual-sensor estimate). Latency is the "
+              "published, as recorded in the logs. The models were trained on data low-passed at 10 Hz "
+              "(zero-phase, offline); live, the observer runs the same Butterworth causally on the duties "
+              "and the pressure, so its estimates and residuals are of the low-passed pressure, and the "
+              "errors are against the measurement low-passed that way (one-step from the published "
+              "residuals, free run from the published virtual-sensor estimate). Latency is the "
               "observer's own measurement from `TCU_Pressure` arrival to `OBS_Pressure` sent, the largest "
               "value its `OBS_Status` frames reported during the experiment.", "",
               f"Observer summary at stop: {result.observer_summary or '-'}", "",

@@ -19,6 +19,7 @@ from rig.errors import ConfigError
 from rig.ident.baselines import fit_arx, fit_hammerstein
 from rig.ident.combined import CombinedModel
 from rig.ident.dataset import Record, record_from_arrays
+from rig.ident.filtering import prefilter_header
 from rig.ident.metrics import error_metrics
 from rig.ident.modelfile import save_model
 from rig.ident.train import TrainConfig, train_narx
@@ -109,7 +110,7 @@ def identify(records: list[Record], configs: dict[str, TrainConfig] | None = Non
         seconds[kind] = time.perf_counter() - t0
         seconds[f"{kind}_cpu"] = time.process_time() - c0
         rnn.meta["trained_on"] = rec.name
-        rnn.meta["lowpass_hz"] = rec.meta.get("cutoff_hz")  # applied to duties and pressures
+        rnn.meta["prefilter"] = prefilter_header(rec.dt, rec.meta.get("cutoff_hz"))  # on duties and pressures
         found: dict[str, object] = {"rnn": rnn}
         if baselines:
             found["arx"] = fit_arx(u, y, cfg.na, cfg.nb, cfg.nk, dt=rec.dt, output_limits=cfg.output_limits)

@@ -13,6 +13,12 @@ first one): in lockstep, step ``k`` ran on the command with ``Cmd_Tick == k``
 valid ``HIL_DutyCmd`` received before ``TCU_Pressure`` ``k``. The model is
 pushed ``(u_k, y_k)``, ``y_k`` the step's ``P_Eff``, and predicts ``y_{k+1}``.
 
+The model was trained on data low-passed at 10 Hz (zero-phase, offline; the
+``prefilter`` of its header), so duties and pressure pass the same Butterworth
+causally (:class:`rig.ident.filtering.CausalLowpass`) before they reach it: the
+estimates and the residual are of the low-passed pressure, the signal the model
+predicts.
+
 Input checks follow the TCU's E2E receiver policy (:mod:`rig.tcu.core`): a bad
 CRC, DLC or range, or a repeated counter, is counted and the frame ignored. A
 skipped counter means frames were lost in between; the frame itself is intact,
@@ -36,6 +42,7 @@ import can
 
 from rig.codec import Codec, CounterCheck
 from rig.errors import E2EError
+from rig.ident.filtering import CausalLowpass
 from rig.observer.stats import ObserverStats
 
 COMMAND = "HIL_DutyCmd"
@@ -76,21 +83,28 @@ class StepModel(Protocol):
 
     def predictor(self) -> StepPredictor: ...
 
+    @property
+    def prefilter(self) -> dict | None:
+        """The low-pass its training data went through (a model header's ``prefilter``), if any."""
+
 
 @dataclass(frozen=True)
 class Estimate:
     """The observer's answer to one ``TCU_Pressure`` frame (step ``step_tick``).
 
-    ``p_eff_pred`` is the one-step-ahead prediction for the next step,
-    ``p_eff_sim`` the free-run (virtual-sensor) estimate for this step, and
-    ``residual`` this step's measurement minus the prediction made for it one step
-    earlier; each is ``0.0`` when its flag is cleared (``residual`` is valid
-    exactly when ``sim_valid`` is).
+    ``p_eff`` is the measurement and ``p_eff_model`` the same low-passed as the
+    model's training data (equal when it had no prefilter). ``p_eff_pred`` is the
+    one-step-ahead prediction for the next step, ``p_eff_sim`` the free-run
+    (virtual-sensor) estimate for this step, and ``residual`` this step's
+    ``p_eff_model`` minus the prediction made for it one step earlier; each is
+    ``0.0`` when its flag is cleared (``residual`` is valid exactly when
+    ``sim_valid`` is).
     """
 
     step_tick: int
     timestamp: float
     p_eff: float
+    p_eff_model: float
     pred_valid: bool
     p_eff_pred: float
     sim_valid: bool
@@ -139,6 +153,7 @@ class Observer:
         self._counters = CounterCheck()
         self._model = model
         self._predictor = model.predictor()
+        self._prefilter = _causal_prefilter(model)
         self._history: deque[tuple[tuple[float, float], float]] = deque(maxlen=HISTORY)
         self.lockstep: bool | None = None  # the TCU's clock mode, once a TCU_Status told it
         self._command: tuple[float, float] | None = None
@@ -220,31 +235,37 @@ class Observer:
                 self.stats.stale += 1
                 self._reinitialise()
             self._stale = True
-            return Estimate(tick, timestamp, p_eff, False, 0.0, False, 0.0, 0.0)
+            return Estimate(tick, timestamp, p_eff, p_eff, False, 0.0, False, 0.0, 0.0)
         self._stale = False
         sim, pred = self._sim, self._pred
         self._history.append((u, p_eff))
-        self._step(u, p_eff)
+        y = self._step(u, p_eff)
         return Estimate(
             step_tick=tick,
             timestamp=timestamp,
             p_eff=p_eff,
+            p_eff_model=y,
             pred_valid=self._pred is not None,
             p_eff_pred=self._pred if self._pred is not None else 0.0,
             sim_valid=sim is not None,
             p_eff_sim=sim if sim is not None else 0.0,
-            residual=p_eff - pred if pred is not None else 0.0,
+            residual=y - pred if pred is not None else 0.0,
         )
 
     def swap_model(self, model: StepModel) -> None:
         """Use ``model`` from the next step on, warmed up on the steps seen since the last gap."""
         predictor = model.predictor()
         self._model, self._predictor = model, predictor
+        self._prefilter = _causal_prefilter(model)
         self._pred = self._sim = None
         for u, y in self._history:
             self._step(u, y)
 
-    def _step(self, u: tuple[float, float], y: float) -> None:
+    def _step(self, u: tuple[float, float], y: float) -> float:
+        """Push one step into the model; returns the measurement as the model saw it."""
+        if self._prefilter is not None:
+            pcsv, sol, y = self._prefilter.step((u[0], u[1], y))
+            u = (pcsv, sol)
         predictor = self._predictor
         predictor.push(u, y)
         if predictor.ready:
@@ -252,8 +273,17 @@ class Observer:
             self._sim = _finite(predictor.simulate_next())
         else:
             self._pred = self._sim = None
+        return y
 
     def _reinitialise(self) -> None:
         self._predictor.reset()
+        if self._prefilter is not None:
+            self._prefilter.reset()
         self._history.clear()
         self._pred = self._sim = None
+
+
+def _causal_prefilter(model: StepModel) -> CausalLowpass | None:
+    """The model's training low-pass, run causally on duties and pressure; ``None`` without one."""
+    prefilter = getattr(model, "prefilter", None)
+    return CausalLowpass.from_header(prefilter, channels=3) if prefilter else None

@@ -28,6 +28,7 @@ class OfflineRun:
     step_tick: np.ndarray
     timestamp: np.ndarray
     p_eff: np.ndarray
+    p_eff_model: np.ndarray
     pred_valid: np.ndarray
     p_eff_pred: np.ndarray
     sim_valid: np.ndarray
@@ -48,6 +49,7 @@ class OfflineRun:
             step_tick=column("step_tick", np.int64),
             timestamp=column("timestamp"),
             p_eff=column("p_eff"),
+            p_eff_model=column("p_eff_model"),
             pred_valid=column("pred_valid", bool),
             p_eff_pred=column("p_eff_pred"),
             sim_valid=column("sim_valid", bool),
@@ -63,19 +65,20 @@ class OfflineRun:
         return self.frames / self.seconds if self.seconds > 0 else float("inf")
 
     def one_step_prediction(self) -> np.ndarray:
-        """The prediction made one step earlier for each step (``p_eff - residual``)."""
-        return self.p_eff - self.residual
+        """The prediction made one step earlier for each step (``p_eff_model - residual``)."""
+        return self.p_eff_model - self.residual
 
     def metrics(self) -> dict[str, dict[str, float]]:
         """``{mode: {rmse, max_abs, p99_abs, fit_percent}}`` over the valid steps.
 
         A step counts when its free-run estimate is valid, which is exactly when
-        the one-step prediction made for it was valid too.
+        the one-step prediction made for it was valid too. Errors are against the
+        measurement low-passed as the model's training data (``p_eff_model``).
         """
         valid = self.sim_valid
         if not valid.any():
             raise LogFormatError(f"{self.source}: the observer never became valid (no complete delay lines)")
-        y = self.p_eff[valid]
+        y = self.p_eff_model[valid]
         return {
             "one_step": error_metrics(y, self.one_step_prediction()[valid]),
             "free_run": error_metrics(y, self.p_eff_sim[valid]),
