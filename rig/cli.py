@@ -17,6 +17,7 @@ import sys
 from collections.abc import Sequence
 
 from rig import __version__, subparsers
+from rig.campaign.supervisor import die_with_supervisor
 from rig.errors import RigError
 
 
@@ -66,6 +67,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser(only=invoked_subcommand(argv))
     args = parser.parse_args(argv)
     configure_logging(args.verbose)
+    die_with_supervisor()
     try:
         return int(args.func(args) or 0)
     except RigError as exc:

@@ -7,6 +7,7 @@ import re
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -89,3 +90,26 @@ def test_campaign_fails_clearly_when_the_tcu_dies(running_campaign):
     assert not any("Traceback" in line for line in campaign.output())
     for pid in children.values():
         assert_gone(pid)
+
+
+def test_campaign_killed_outright_takes_its_children_and_keeps_the_log(running_campaign, isolated):
+    """SIGKILL gives the campaign no exit path: its children get SIGTERM from the kernel instead."""
+    _, campaign = running_campaign
+    children = started_pids(campaign.output())
+    os.kill(campaign.pid, signal.SIGKILL)
+    assert campaign.popen.wait(30) == -signal.SIGKILL
+    deadline = time.monotonic() + 30.0
+    while time.monotonic() < deadline and any(alive(pid) for pid in children.values()):
+        time.sleep(0.1)
+    for pid in children.values():
+        assert_gone(pid)
+    logs = list((isolated / "out").glob("mpc-id*.log"))
+    assert logs and logs[0].stat().st_size > 0, "the logger lost what it had recorded"
+
+
+def alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"

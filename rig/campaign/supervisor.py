@@ -4,12 +4,17 @@ Every child runs in its own session (its own process group), so a Ctrl-C on the
 terminal reaches only the supervisor, which then stops the children in order:
 the stop signal first, then ``SIGKILL`` for the group after a grace period.
 Use :class:`Supervisor` as a context manager so that happens on any exit path.
+If the supervisor itself is killed (``SIGKILL``, no exit path at all), Linux
+sends each rig child ``SIGTERM``: the child asks for it at start-up
+(:func:`die_with_supervisor`, ``prctl(PR_SET_PDEATHSIG)``), so it stops cleanly
+and keeps what it recorded.
 """
 
 from __future__ import annotations
 
 import collections
 import contextlib
+import ctypes
 import logging
 import os
 import re
@@ -26,6 +31,31 @@ log = logging.getLogger(__name__)
 
 #: Lines of each child's output kept for error messages.
 TAIL_LINES = 40
+#: Each child's environment names its supervisor's pid, so the child can follow it.
+SUPERVISOR_PID_ENV = "RIG_SUPERVISOR_PID"
+#: ``prctl`` option: the signal the kernel sends when the parent dies (linux/prctl.h).
+PR_SET_PDEATHSIG = 1
+
+
+def die_with_supervisor() -> bool:
+    """In a supervised child on Linux: get ``SIGTERM`` when the supervisor dies. Returns whether it applies.
+
+    Only a direct child of the supervisor named in the environment asks (a stale
+    value inherited further down is ignored). If the supervisor died before the
+    request took effect, the child stops at once.
+    """
+    supervisor = os.environ.get(SUPERVISOR_PID_ENV)
+    if not sys.platform.startswith("linux") or not supervisor or not supervisor.isdigit():
+        return False
+    if os.getppid() != int(supervisor):
+        return False
+    libc = ctypes.CDLL(None, use_errno=True)
+    if libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0) != 0:
+        log.debug("prctl(PR_SET_PDEATHSIG) failed: errno %d", ctypes.get_errno())
+        return False
+    if os.getppid() != int(supervisor):  # it died in between
+        os.kill(os.getpid(), signal.SIGTERM)
+    return True
 
 
 class ChildProcess:
@@ -50,7 +80,7 @@ class ChildProcess:
             stderr=subprocess.PIPE,
             text=True,
             bufsize=1,
-            env=env,
+            env={**(os.environ if env is None else env), SUPERVISOR_PID_ENV: str(os.getpid())},
             start_new_session=True,
         )
         self._readers = [
