@@ -12,8 +12,9 @@ from __future__ import annotations
 
 from rig.lazy import lazy_exports
 
-#: The seven presets in campaign order: identification first, then validation.
-CAMPAIGN_PRESETS = ("mpc-id", "apc-id", "mpc-slow", "mpc-step", "apc-slow", "apc-step", "combined")
+#: The campaign's presets in order: identification first (the paper's two, and combined-id for
+#: the coupled combined model), then the paper's five validations.
+CAMPAIGN_PRESETS = ("mpc-id", "apc-id", "combined-id", "mpc-slow", "mpc-step", "apc-slow", "apc-step", "combined")
 
 _EXPORTS = {
     "CampaignConfig": "rig.campaign.campaign",

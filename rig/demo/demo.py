@@ -30,10 +30,10 @@ STAGES = (
     "evaluation",
     "report",
 )
-ID_PRESETS = ("mpc-id", "apc-id")
+ID_PRESETS = ("mpc-id", "apc-id", "combined-id")
 VALIDATION_PRESETS = ("mpc-slow", "mpc-step", "apc-slow", "apc-step", "combined")
 #: ``--quick``: shorter experiments and one small network per model, for a smoke run.
-QUICK_DURATIONS = {"mpc-id": 40.0, "apc-id": 40.0, "mpc-slow": 8.0, "mpc-step": 8.0,
+QUICK_DURATIONS = {"mpc-id": 40.0, "apc-id": 40.0, "combined-id": 40.0, "mpc-slow": 8.0, "mpc-step": 8.0,
                    "apc-slow": 8.0, "apc-step": 8.0, "combined": 10.0}
 QUICK_TRAINING = {"hidden": (6,), "restarts": 1, "max_iter": 10, "sim_max_iter": 20, "horizons": (50, 200, 1000)}
 #: ``--clock realtime``: the TCU and the sender run under SCHED_FIFO at this priority where

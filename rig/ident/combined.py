@@ -1,8 +1,17 @@
-"""The modular model of the paper's Fig. 6: the APC prediction limited by the MPC prediction.
+"""The combined MPC-APC model: the paper's Fig. 6 min-rule, and a coupled extension.
 
 The MPC model maps PCSV duty to the effective pressure at SOL 100 % (the saturation
 level the supply sets); the APC model maps SOL duty to the effective pressure at
-PCSV 10 % (maximum supply). Combined: ``P_eff = min(APC(sol), MPC(pcsv))``.
+PCSV 10 % (maximum supply). The paper combines them as
+``P_eff = min(APC(sol), MPC(pcsv))`` (:class:`MinRulePredictor`).
+
+That rule cannot know that the clutch fills more slowly, and its reducing valve
+comes off its stop later, when the supply is lower than at PCSV 10 %: fed the
+plant's exact MPC and APC responses it still errs by up to 1.4 bar on validation 5.
+A combined model may therefore carry a *coupled* part, a NARX network on both
+duties ``(pcsv_duty, sol_duty)`` trained on an experiment in which both vary
+(preset ``combined-id``); when present it is the combined model's prediction, and
+:attr:`CombinedModel.min_rule` still gives the paper's combination of the parts.
 
 The saturation level is measured only while the clutch sits at it: in one-step
 mode the MPC part is fed the measured pressure while it is the limiting branch,
@@ -24,8 +33,8 @@ WARMUP_TOLERANCE = 1e-5
 WARMUP_MAX_STEPS = 5000
 
 
-class CombinedPredictor:
-    """Single-step inference for the combined model; inputs are ``(pcsv_duty, sol_duty)``.
+class MinRulePredictor:
+    """Single-step inference for the paper's min-rule; inputs are ``(pcsv_duty, sol_duty)``.
 
     One-step mode feeds the MPC part the measured pressure while the MPC level is
     the limiting branch (the clutch at its supply-set saturation, where the
@@ -102,17 +111,28 @@ class CombinedPredictor:
 
 
 class CombinedModel:
-    """MPC and APC models run together on inputs ``(pcsv_duty, sol_duty)``."""
+    """MPC and APC models, and optionally a coupled two-input part, on inputs ``(pcsv_duty, sol_duty)``.
+
+    Without ``coupled`` the model is the paper's min-rule; with it, predictions come
+    from the coupled part and :attr:`min_rule` is the paper's combination.
+    """
 
     kind = "combined"
 
-    def __init__(self, mpc: DelayModel, apc: DelayModel, meta: dict | None = None) -> None:
+    def __init__(self, mpc: DelayModel, apc: DelayModel, meta: dict | None = None,
+                 coupled: DelayModel | None = None) -> None:
         for name, part in (("MPC", mpc), ("APC", apc)):
             if part.structure.n_u != 1:
                 raise ConfigError(f"combined model: the {name} part must have one input, has {part.structure.n_u}")
         if abs(mpc.dt - apc.dt) > 1e-12:
             raise ConfigError(f"combined model: MPC and APC sample times differ ({mpc.dt} s vs {apc.dt} s)")
-        self.mpc, self.apc = mpc, apc
+        if coupled is not None:
+            if coupled.structure.n_u != len(INPUTS):
+                raise ConfigError(f"combined model: the coupled part must have {len(INPUTS)} inputs "
+                                  f"({', '.join(INPUTS)}), has {coupled.structure.n_u}")
+            if abs(coupled.dt - mpc.dt) > 1e-12:
+                raise ConfigError(f"combined model: coupled and MPC sample times differ ({coupled.dt} s vs {mpc.dt} s)")
+        self.mpc, self.apc, self.coupled = mpc, apc, coupled
         self.meta = dict(meta or {})
 
     @property
@@ -121,10 +141,28 @@ class CombinedModel:
 
     @property
     def n0(self) -> int:
+        if self.coupled is not None:
+            return self.coupled.n0
         return max(self.mpc.n0, self.apc.n0)
 
-    def predictor(self) -> CombinedPredictor:
-        return CombinedPredictor(self)
+    @property
+    def prefilter(self) -> dict | None:
+        """The low-pass its training data went through (its parts' ``prefilter`` header), if any."""
+        return (self.coupled or self.mpc).meta.get("prefilter")
+
+    @property
+    def structure_name(self) -> str:
+        """``coupled`` or ``min-rule``: what :meth:`predict` and :meth:`simulate` run."""
+        return "min-rule" if self.coupled is None else "coupled"
+
+    @property
+    def min_rule(self) -> CombinedModel:
+        """The paper's Fig. 6 combination of the MPC and APC parts (this model if it has no coupled part)."""
+        return self if self.coupled is None else CombinedModel(self.mpc, self.apc)
+
+    def predictor(self):
+        """Single-step inference (the observer's ``StepPredictor``): the coupled part's, else the min-rule's."""
+        return MinRulePredictor(self) if self.coupled is None else self.coupled.predictor()
 
     def _run(self, u: np.ndarray, y: np.ndarray, free_run: bool) -> np.ndarray:
         u = as_inputs(u, 2)
@@ -143,8 +181,12 @@ class CombinedModel:
 
     def predict(self, u: np.ndarray, y: np.ndarray) -> np.ndarray:
         """One-step-ahead prediction of P_eff; ``u`` columns are PCSV and SOL duty."""
+        if self.coupled is not None:
+            return self.coupled.predict(as_inputs(u, len(INPUTS)), y)
         return self._run(u, y, free_run=False)
 
     def simulate(self, u: np.ndarray, y_init: np.ndarray) -> np.ndarray:
         """Free-run simulation of P_eff from the first ``n0`` values of ``y_init``."""
+        if self.coupled is not None:
+            return self.coupled.simulate(as_inputs(u, len(INPUTS)), y_init)
         return self._run(u, y_init, free_run=True)

@@ -4,8 +4,8 @@ The archive holds the weight arrays and ``header``, a uint8 array of UTF-8 JSON:
 format tag and version, model kind, delays, normalisation, sample time, output
 limits, the sha256 of the training data, metrics, rig version, and a sha256 over
 the weight arrays. It is read with ``numpy.load(allow_pickle=False)``, so a file
-can carry numbers only. A combined model stores its two parts under ``mpc.`` and
-``apc.`` prefixes.
+can carry numbers only. A combined model stores its parts under ``mpc.``, ``apc.``
+and (when it has one) ``coupled.`` prefixes.
 """
 
 from __future__ import annotations
@@ -66,7 +66,9 @@ def save_model(model: DelayModel | CombinedModel, path: str | os.PathLike) -> Pa
     path = Path(path)
     if isinstance(model, CombinedModel):
         arrays, parts = {}, {}
-        for name, part in (("mpc", model.mpc), ("apc", model.apc)):
+        for name, part in (("mpc", model.mpc), ("apc", model.apc), ("coupled", model.coupled)):
+            if part is None:
+                continue
             arrays.update({f"{name}.{k}": v for k, v in _arrays(part).items()})
             parts[name] = _header(part)
         header = {"kind": "combined", "parts": parts, "meta": model.meta}
@@ -118,11 +120,14 @@ def load_model(path: str | os.PathLike) -> DelayModel | CombinedModel:
     try:
         if header.get("kind") == "combined":
             parts = header["parts"]
-            mpc, apc = (
+            mpc, apc, coupled = (
                 _build(parts[name], {k.split(".", 1)[1]: v for k, v in arrays.items() if k.startswith(name + ".")})
-                for name in ("mpc", "apc")
+                if name in parts else None
+                for name in ("mpc", "apc", "coupled")
             )
-            return CombinedModel(mpc, apc, meta=header.get("meta") or {})
+            if mpc is None or apc is None:
+                raise ModelFileError("combined model lacks its " + ("MPC" if mpc is None else "APC") + " part")
+            return CombinedModel(mpc, apc, meta=header.get("meta") or {}, coupled=coupled)
         return _build(header, arrays)
     except ModelFileError as exc:
         raise ModelFileError(f"{path}: {exc}") from None

@@ -1,9 +1,12 @@
 """The identification campaign: train MPC and APC models, baselines, combine, evaluate, save.
 
 Training records are the ``mpc-id`` and ``apc-id`` experiments (or, for logs
-without presets, the first record of each kind); every record, training ones
-included, is evaluated one-step-ahead and in free run for the RNN, ARX and
-Hammerstein families. Metrics are keyed ``{dataset: {model: {mode: {...}}}}``.
+without presets, the first record of each kind), and, when present, the
+``combined-id`` experiment for the coupled part of the combined RNN model (never a
+validation record). Every record, training ones included, is evaluated one-step-ahead
+and in free run for the RNN, ARX and Hammerstein families; the combined RNN's
+records are also evaluated with the paper's Fig. 6 min-rule of its MPC and APC
+parts. Metrics are keyed ``{dataset: {model: {mode: {...}}}}``.
 """
 
 from __future__ import annotations
@@ -32,17 +35,24 @@ MODES = ("one_step", "free_run")
 PAPER_DELAYS = {"mpc": (10, 9), "apc": (9, 8)}
 #: The seven presets, in the paper's figure order (Figs. 9-15).
 PAPER_ORDER = ("mpc-id", "mpc-slow", "mpc-step", "apc-id", "apc-slow", "apc-step", "combined")
-#: Campaign seeds for offline simulation: experiment i uses seed + i.
 #: Free runs are limited to the training pressure range widened by this share of its span
 #: (every model, baselines too): the pressure cannot leave what supply and tank allow.
 LIMIT_MARGIN = 0.05
-CAMPAIGN_ORDER = ("mpc-id", "apc-id", "mpc-slow", "mpc-step", "apc-slow", "apc-step", "combined")
+#: Campaign order for offline simulation (experiment i uses seed + i): training sets first.
+CAMPAIGN_ORDER = ("mpc-id", "apc-id", "combined-id", "mpc-slow", "mpc-step", "apc-slow", "apc-step", "combined")
+#: The coupled combined model's training preset (both duties varying), beyond the paper.
+COUPLED_TRAINING = "combined-id"
 
 
 #: Weight of the one-step objective stacked with the free-run one. APC 0.5: one-step p99 on
 #: validation 5 went 0.242 / 0.202 / 0.181 / 0.127 bar for 0.1 / 0.3 / 0.5 / 1.0, while 1.0 biased
 #: the APC validations (p99 0.39-0.42 bar); free runs barely moved (docs/benchmarks.md).
-ONE_STEP_WEIGHT = {"mpc": 0.1, "apc": 0.5}
+ONE_STEP_WEIGHT = {"mpc": 0.1, "apc": 0.5, "combined": 0.5}
+#: The coupled part (inputs PCSV and SOL duty): the APC delays, 10 hidden units, and only 3
+#: one-step LM iterations before the free-run stages: a fully one-step-trained network on the
+#: zero-phase filtered data runs away in free run (held-out fit below -100 %) and the
+#: validation-stopped free-run stages then never leave it.
+COUPLED = {"delays": (9, 8), "hidden": (10,), "max_iter": 3}
 
 
 def default_config(kind: str, **overrides) -> TrainConfig:
@@ -51,8 +61,11 @@ def default_config(kind: str, **overrides) -> TrainConfig:
     One restart: on the default campaign further restarts never won (APC: free-run held-out
     RMSE 4.9-6.0 bar against 0.31; MPC: within 1.5 %) and doubled the training time.
     """
-    na, nb = PAPER_DELAYS[kind]
-    base = TrainConfig(na=na, nb=nb, nk=1, hidden=(6,), restarts=1, mode="simulation", max_iter=40,
+    if kind not in ONE_STEP_WEIGHT:
+        raise ConfigError(f"no training defaults for model kind {kind!r} (kinds: {', '.join(ONE_STEP_WEIGHT)})")
+    na, nb = COUPLED["delays"] if kind == "combined" else PAPER_DELAYS[kind]
+    hidden, max_iter = (COUPLED["hidden"], COUPLED["max_iter"]) if kind == "combined" else ((6,), 40)
+    base = TrainConfig(na=na, nb=nb, nk=1, hidden=hidden, restarts=1, mode="simulation", max_iter=max_iter,
                        sim_max_iter=30, horizons=(50, 200, 1000), patience=8, val_fraction=0.2,
                        one_step_weight=ONE_STEP_WEIGHT[kind])
     return replace(base, **overrides)
@@ -68,6 +81,10 @@ class Identified:
     records: list[Record]
     seconds: dict[str, float] = field(default_factory=dict)
     predictions: dict[str, dict[str, dict[str, np.ndarray]]] = field(default_factory=dict)
+    #: The paper's Fig. 6 min-rule of the RNN parts on the combined records, when the
+    #: combined RNN has a coupled part: ``{dataset: {mode: metrics}}`` and the predictions.
+    min_rule_metrics: dict[str, dict[str, dict[str, float]]] = field(default_factory=dict)
+    min_rule_predictions: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)
 
 
 def training_range(y: np.ndarray, margin: float = LIMIT_MARGIN) -> tuple[float, float]:
@@ -77,7 +94,12 @@ def training_range(y: np.ndarray, margin: float = LIMIT_MARGIN) -> tuple[float, 
 
 
 def training_records(records: list[Record]) -> dict[str, Record]:
-    """The MPC and APC training records; a clear error if either is missing or ambiguous."""
+    """The MPC and APC training records, and the coupled model's (key ``combined``) if there is one.
+
+    A clear error if the MPC or APC record is missing, or any is ambiguous. The coupled
+    model trains only on a record named as a training set (``combined-id``), never on a
+    combined validation.
+    """
     chosen: dict[str, Record] = {}
     for kind in ("mpc", "apc"):
         of_kind = [r for r in records if r.kind == kind]
@@ -89,6 +111,11 @@ def training_records(records: list[Record]) -> dict[str, Record]:
             hold = "SOL at 100 %" if kind == "mpc" else "PCSV at 10 %"
             raise ConfigError(f"no {kind.upper()} training log (preset {kind}-id, or a log with {hold})")
         chosen[kind] = pick
+    coupled = [r for r in records if r.kind == "combined" and r.is_training]
+    if len(coupled) > 1:
+        raise ConfigError(f"more than one combined training log: {', '.join(r.source for r in coupled)}")
+    if coupled:
+        chosen["combined"] = coupled[0]
     return chosen
 
 
@@ -119,7 +146,24 @@ def identify(records: list[Record], configs: dict[str, TrainConfig] | None = Non
             for family in ("arx", "hammerstein"):
                 found[family].meta["trained_on"] = rec.name
         models[kind] = found
-    combined = {family: CombinedModel(models["mpc"][family], models["apc"][family]) for family in models["mpc"]}
+    coupled = None
+    if "combined" in train:
+        rec = train["combined"]
+        cfg = configs.get("combined") or default_config("combined", seed=configs["apc"].seed,
+                                                        progress=configs["apc"].progress)
+        u, y = rec.inputs("combined"), rec.p_eff
+        if cfg.output_limits is None:
+            cfg = replace(cfg, output_limits=training_range(y))
+        log.info("training the coupled RNN on %s (%d steps, %s)", rec.name, rec.n, cfg.mode)
+        t0, c0 = time.perf_counter(), time.process_time()
+        coupled = train_narx(u, y, cfg, dt=rec.dt)
+        seconds["combined"] = time.perf_counter() - t0
+        seconds["combined_cpu"] = time.process_time() - c0
+        coupled.meta["trained_on"] = rec.name
+        coupled.meta["prefilter"] = prefilter_header(rec.dt, rec.meta.get("cutoff_hz"))
+    combined = {family: CombinedModel(models["mpc"][family], models["apc"][family],
+                                      coupled=coupled if family == "rnn" else None)
+                for family in models["mpc"]}
     result = Identified(models, combined, {}, records, seconds)
     evaluate(result)
     return result
@@ -147,6 +191,13 @@ def evaluate(result: Identified) -> None:
             raise ConfigError(f"two logs give the data set name {name!r}: rename one")
         result.metrics[name] = per_model
         result.predictions[name] = preds
+        rnn = result.combined["rnn"]
+        if rec.kind == "combined" and rnn.coupled is not None:
+            paper = rnn.min_rule
+            one, free = paper.predict(u, y), paper.simulate(u, y)
+            result.min_rule_metrics[name] = {"one_step": error_metrics(y, one, paper.n0),
+                                             "free_run": error_metrics(y, free, paper.n0)}
+            result.min_rule_predictions[name] = {"one_step": one, "free_run": free}
 
 
 def save(result: Identified, models_dir: Path) -> list[Path]:
@@ -163,13 +214,17 @@ def save(result: Identified, models_dir: Path) -> list[Path]:
             written.append(save_model(model, path))
     rnn = result.combined["rnn"]
     rnn.meta["metrics"] = {r.name: result.metrics[r.name]["rnn"] for r in result.records if r.kind == "combined"}
+    if rnn.coupled is not None:
+        rnn.meta["structure"] = rnn.structure_name
+        rnn.meta["min_rule_metrics"] = result.min_rule_metrics
+        rnn.coupled.meta["train_seconds"] = result.seconds.get("combined")
     written.append(save_model(rnn, models_dir / "combined.npz"))
     return written
 
 
 def simulate_campaign(seed: int = 0, noise: bool = True, presets=CAMPAIGN_ORDER,
                       cutoff_hz: float | None = 10.0) -> list[Record]:
-    """The seven presets run offline through :func:`rig.plant.simulate` (experiment i: seed + i)."""
+    """The campaign's presets run offline through :func:`rig.plant.simulate` (experiment i: seed + i)."""
     from rig.plant import simulate
     from rig.profiles import PRESETS, build_profile
 

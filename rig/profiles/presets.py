@@ -1,4 +1,5 @@
-"""The paper's seven data sets as named presets (two training sets, validations 1-5).
+"""The paper's seven data sets as named presets (two training sets, validations 1-5),
+and ``combined-id``, a third training set beyond the paper for the coupled combined model.
 
 Defaults: PCSV works over 10-30 % (line pressure about 8 -> 5 bar). SOL works
 over 20-100 %: from the negative-pressure region (clutch disengaged, about
@@ -46,6 +47,9 @@ PRESETS: dict[str, Preset] = {
                 "multisine", 120.0, seed=1, pcsv_range=PCSV_RANGE, sol=SOL_HOLD),
         _preset("apc-id", "apc", "APC training: 50-sine multisine (<= 10 Hz) on SOL 20-100 %, PCSV 10 %, 120 s",
                 "multisine", 120.0, seed=2, sol_range=SOL_RANGE, pcsv=PCSV_HOLD),
+        _preset("combined-id", "combined", "coupled-model training (beyond the paper): independent 50-sine "
+                "multisines (<= 10 Hz) on PCSV 10-30 % and SOL 20-100 %, 120 s",
+                "multisine", 120.0, seed=6, pcsv_range=PCSV_RANGE, sol_range=SOL_RANGE),
         _preset("mpc-slow", "mpc", "validation 1: slow PCSV ramp 10 -> 30 -> 10 %, SOL 100 %, 20 s",
                 "ramp", 20.0, pcsv_range=PCSV_RANGE, sol=SOL_HOLD),
         _preset("mpc-step", "mpc", "validation 2: PCSV steps 10/15/20/25/30 % up and down, 2.5 s each, SOL 100 %",
