@@ -1,12 +1,19 @@
-"""The combined model's one-step prediction uses the measured pressure while the MPC level limits."""
+"""The combined model: the paper's min-rule (one-step uses the measured pressure while the MPC level limits)
+and the coupled part on both duties that is the combined prediction when present."""
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from rig import MODELS_DIR
-from rig.ident import error_metrics, load_model
-from rig.ident.pipeline import simulate_campaign
+from rig.errors import ConfigError
+from rig.ident import CombinedModel, DelayStructure, NarxModel, Normalisation, error_metrics, load_model, save_model
+from rig.ident.combined import MinRulePredictor
+from rig.ident.dataset import record_from_arrays
+from rig.ident.pipeline import default_config, identify, save, simulate_campaign, training_records
+from rig.ident.report import write_report
+from rig.profiles import PRESETS
 
 
 @pytest.fixture(scope="module")
@@ -31,3 +38,116 @@ def test_predictor_starts_at_the_measured_level(combined):
     for _ in range(combined.n0 + 1):
         p.push((10.0, 100.0), 7.40)
     assert p.predict_next() == pytest.approx(7.40, abs=0.15)
+
+
+def _narx(seed: int, na: int, nb: int, n_u: int, y_mean: float) -> NarxModel:
+    rng = np.random.default_rng(seed)
+    structure = DelayStructure(na, nb, 1, n_u)
+    norm = Normalisation(np.full(n_u, 40.0), np.full(n_u, 20.0), y_mean, 2.0)
+    return NarxModel(structure, norm, 0.01, rng.normal(0, 0.3, (3, structure.d)), rng.normal(0, 0.1, 3),
+                     rng.normal(0, 0.5, 3), 0.0, output_limits=(-2.0, 9.0), meta={"prefilter": {"sos": [[1, 0, 0, 1, 0, 0]]}})
+
+
+@pytest.fixture(scope="module")
+def coupled_model():
+    return CombinedModel(_narx(1, 4, 3, 1, 7.0), _narx(2, 3, 2, 1, 3.0), coupled=_narx(3, 3, 2, 2, 3.0))
+
+
+def _duties(n=300, seed=0):
+    rng = np.random.default_rng(seed)
+    smooth = lambda lo, hi: np.convolve(rng.uniform(lo, hi, n + 9), np.ones(10) / 10, mode="valid")  # noqa: E731
+    return np.column_stack([smooth(10, 30), smooth(20, 100)])
+
+
+def test_coupled_part_is_the_combined_prediction(coupled_model):
+    u = _duties()
+    y = np.sin(np.arange(len(u)) / 20.0) * 3.0 + 2.0
+    assert coupled_model.n0 == coupled_model.coupled.n0
+    np.testing.assert_array_equal(coupled_model.predict(u, y), coupled_model.coupled.predict(u, y))
+    np.testing.assert_array_equal(coupled_model.simulate(u, y), coupled_model.coupled.simulate(u, y))
+    assert coupled_model.prefilter == coupled_model.coupled.meta["prefilter"]
+    assert coupled_model.structure_name == "coupled"
+
+
+def test_predictor_steps_match_the_batch_runs(coupled_model):
+    """The observer's per-step path (push / predict_next / simulate_next) gives the batch results."""
+    u = _duties(seed=1)
+    y = np.cos(np.arange(len(u)) / 15.0) * 2.0 + 3.0
+    one, free = coupled_model.predict(u, y), coupled_model.simulate(u, y)
+    p_one, p_free = coupled_model.predictor(), coupled_model.predictor()
+    n0 = coupled_model.n0
+    sim = y[:n0].tolist()
+    for k in range(len(u) - 1):
+        p_one.push(u[k], y[k])
+        p_free.push(u[k], sim[k])
+        if k + 1 >= n0:
+            assert p_one.ready
+            assert p_one.predict_next() == pytest.approx(one[k + 1], abs=1e-9)
+            sim.append(p_free.simulate_next())
+    np.testing.assert_allclose(sim, free, atol=1e-9)
+
+
+def test_min_rule_is_the_papers_combination(coupled_model):
+    paper = coupled_model.min_rule
+    assert paper.coupled is None and paper.mpc is coupled_model.mpc and paper.apc is coupled_model.apc
+    assert paper.min_rule is paper and paper.structure_name == "min-rule"
+    assert isinstance(paper.predictor(), MinRulePredictor)
+    u = _duties(seed=2)
+    y = np.linspace(-1.0, 7.0, len(u))
+    direct = CombinedModel(coupled_model.mpc, coupled_model.apc)
+    np.testing.assert_array_equal(paper.simulate(u, y), direct.simulate(u, y))
+    np.testing.assert_array_equal(paper.predict(u, y), direct.predict(u, y))
+    assert not np.allclose(paper.simulate(u, y), coupled_model.simulate(u, y))
+
+
+def test_coupled_model_file_round_trip(tmp_path, coupled_model):
+    path = save_model(coupled_model, tmp_path / "combined.npz")
+    loaded = load_model(path)
+    assert isinstance(loaded, CombinedModel) and loaded.coupled is not None
+    u = _duties(seed=3)
+    y = np.linspace(-1.0, 6.0, len(u))
+    np.testing.assert_array_equal(loaded.simulate(u, y), coupled_model.simulate(u, y))
+    np.testing.assert_array_equal(loaded.min_rule.predict(u, y), coupled_model.min_rule.predict(u, y))
+    paper = load_model(save_model(coupled_model.min_rule, tmp_path / "paper.npz"))
+    assert paper.coupled is None
+
+
+def test_coupled_part_needs_both_duties():
+    with pytest.raises(ConfigError, match="coupled part must have 2 inputs"):
+        CombinedModel(_narx(1, 4, 3, 1, 7.0), _narx(2, 3, 2, 1, 3.0), coupled=_narx(3, 3, 2, 1, 3.0))
+
+
+def test_coupled_training_record_is_never_a_validation():
+    n = 300
+    u = _duties(n)
+    y = np.linspace(0.0, 5.0, n)
+    rec = lambda name, kind, p, s: record_from_arrays(name, p, s, y, kind=kind, cutoff_hz=None)  # noqa: E731
+    mpc = rec("mpc-id", "mpc", u[:, 0], np.full(n, 100.0))
+    apc = rec("apc-id", "apc", np.full(n, 10.0), u[:, 1])
+    validation = rec("combined", "combined", u[:, 0], u[:, 1])
+    assert set(training_records([mpc, apc, validation])) == {"mpc", "apc"}
+    chosen = training_records([mpc, apc, validation, rec("combined-id", "combined", u[:, 0], u[:, 1])])
+    assert chosen["combined"].name == "combined-id"
+    assert PRESETS["combined-id"].seed != PRESETS["combined"].seed
+
+
+def test_identify_trains_the_coupled_part_and_reports_the_min_rule(tmp_path):
+    n = 500
+    rng = np.random.default_rng(4)
+    smooth = lambda lo, hi: np.convolve(rng.uniform(lo, hi, n + 19), np.ones(20) / 20, mode="valid")  # noqa: E731
+    toy = lambda p, s: np.minimum(np.clip((s - 50.0) * 0.2, -1.5, None), 8.0 - 0.12 * (p - 10.0))  # noqa: E731
+    sets = {"mpc-id": (smooth(10, 30), np.full(n, 100.0), "mpc"), "apc-id": (np.full(n, 10.0), smooth(20, 100), "apc"),
+            "combined-id": (smooth(10, 30), smooth(20, 100), "combined"),
+            "combined": (smooth(10, 30), smooth(20, 100), "combined")}
+    records = [record_from_arrays(name, p, s, toy(p, s), kind=kind, cutoff_hz=None) for name, (p, s, kind) in sets.items()]
+    fast = {"na": 2, "nb": 1, "hidden": (2,), "mode": "one_step", "max_iter": 5, "progress": False}
+    configs = {kind: default_config(kind, **fast) for kind in ("mpc", "apc", "combined")}
+    result = identify(records, configs, baselines=False)
+    rnn = result.combined["rnn"]
+    assert rnn.coupled is not None and rnn.coupled.meta["trained_on"] == "combined-id"
+    assert set(result.min_rule_metrics) == {"combined-id", "combined"}
+    assert "combined" in result.seconds
+    save(result, tmp_path / "models")
+    assert load_model(tmp_path / "models" / "combined.npz").coupled is not None
+    text = write_report(result, tmp_path / "report").read_text()
+    assert "Fig. 6 min-rule" in text and "coupled RNN" in text

@@ -187,7 +187,8 @@ def test_preset_options_override():
 
 def test_every_type_and_preset_is_known():
     assert set(TYPES) == {"const", "ramp", "step", "sine", "multisine", "csv"}
-    assert set(PRESETS) == {"mpc-id", "apc-id", "mpc-slow", "mpc-step", "apc-slow", "apc-step", "combined"}
+    assert set(PRESETS) == {"mpc-id", "apc-id", "combined-id", "mpc-slow", "mpc-step", "apc-slow", "apc-step",
+                            "combined"}
 
 
 @pytest.mark.parametrize(

@@ -49,6 +49,9 @@ def figure(result: Identified, name: str, path: Path) -> Path:
     ax_a.plot(t, rec.p_eff, color="k", lw=1.2, label="measured (10 Hz low-pass)")
     ax_a.plot(t, preds["one_step"], color="tab:blue", lw=0.9, ls="--", label="RNN one-step-ahead")
     ax_a.plot(t, preds["free_run"], color="tab:red", lw=0.9, label="RNN free run")
+    paper = result.min_rule_predictions.get(name)
+    if paper is not None:
+        ax_a.plot(t, paper["free_run"], color="tab:green", lw=0.8, alpha=0.8, label="Fig. 6 min-rule free run")
     ax_a.set_ylabel("effective pressure (bar)")
     number, title, _ = PAPER.get(name, (None, name, None))
     ax_a.set_title(f"(a) {name}" + (f": like the paper's Fig. {number}, {title}" if number else ""), fontsize=9)
@@ -57,6 +60,9 @@ def figure(result: Identified, name: str, path: Path) -> Path:
     sl = slice(n0, None)
     ax_b.plot(t[sl], (preds["one_step"] - rec.p_eff)[sl], color="tab:blue", lw=0.8, label="one-step error")
     ax_b.plot(t[sl], (preds["free_run"] - rec.p_eff)[sl], color="tab:red", lw=0.8, alpha=0.8, label="free-run error")
+    if paper is not None:
+        ax_b.plot(t[sl], (paper["free_run"] - rec.p_eff)[sl], color="tab:green", lw=0.7, alpha=0.7,
+                  label="Fig. 6 min-rule free-run error")
     for level in (-0.3, 0.3):
         ax_b.axhline(level, color="gray", lw=0.6, ls=":")
     ax_b.set_ylabel("error (bar)")
@@ -85,11 +91,20 @@ def write_report(result: Identified, out_dir: Path, title: str = "Identification
              "pressures (the paper's metric), free run = pure simulation from the inputs (the paper's limitation 1).",
              ""]
     lines += ["## Models", "", "| model | delays (output/input) | hidden | training | seconds |", "|---|---|---|---|---|"]
-    for kind in ("mpc", "apc"):
-        m = result.models[kind]["rnn"]
+    coupled = result.combined["rnn"].coupled
+    parts = [(kind.upper() + " RNN", result.models[kind]["rnn"], kind) for kind in ("mpc", "apc")]
+    if coupled is not None:
+        parts.append(("coupled RNN (PCSV, SOL)", coupled, "combined"))
+    for label, m, key in parts:
         s = m.structure
-        lines.append(f"| {kind.upper()} RNN | {s.na} / {s.nb} | {m.hidden} | {m.meta.get('mode')} LM on "
-                     f"{m.meta.get('trained_on')} | {result.seconds.get(kind, float('nan')):.1f} |")
+        lines.append(f"| {label} | {s.na} / {s.nb} | {m.hidden} | {m.meta.get('mode')} LM on "
+                     f"{m.meta.get('trained_on')} | {result.seconds.get(key, float('nan')):.1f} |")
+    if coupled is not None:
+        lines += ["", "The combined RNN is the coupled network on both duties, trained on combined-id (both duties "
+                  "varying, beyond the paper). The paper's Fig. 6 combination, min(APC(SOL), MPC(PCSV)) of the MPC "
+                  "and APC RNNs, is reported beside it below: it cannot know that the clutch fills more slowly and "
+                  "its reducing valve leaves its stop later when the supply is below the PCSV 10 % level the APC "
+                  "model was trained at."]
     lines += ["", "## The paper's table beside ours (RNN)", "",
               "| data set | paper (one-step) | one-step p99 / max | free-run RMSE / max / fit % |",
               "|---|---|---|---|"]
@@ -98,6 +113,15 @@ def write_report(result: Identified, out_dir: Path, title: str = "Identification
         one, free = result.metrics[name]["rnn"]["one_step"], result.metrics[name]["rnn"]["free_run"]
         lines.append(f"| {name} | {paper} | {_fmt(one['p99_abs'])} / {_fmt(one['max_abs'])} | "
                      f"{_fmt(free['rmse'])} / {_fmt(free['max_abs'])} / {free['fit_percent']:.1f} |")
+    if result.min_rule_metrics:
+        lines += ["", "## The paper's Fig. 6 min-rule beside the coupled combined model (RNN)", "",
+                  "| data set | model | one-step p99 / max | free-run RMSE / max / fit % |", "|---|---|---|---|"]
+        for name in _order(result.min_rule_metrics):
+            rows = (("coupled RNN", result.metrics[name]["rnn"]), ("Fig. 6 min-rule", result.min_rule_metrics[name]))
+            for label, m in rows:
+                one, free = m["one_step"], m["free_run"]
+                lines.append(f"| {name} | {label} | {_fmt(one['p99_abs'])} / {_fmt(one['max_abs'])} | "
+                             f"{_fmt(free['rmse'])} / {_fmt(free['max_abs'])} / {free['fit_percent']:.1f} |")
     families = [f for f in ("rnn", "arx", "hammerstein") if f in result.models["mpc"]]
     lines += ["", "## All models", "", "| data set | model | mode | RMSE | max | p99 | fit % |",
               "|---|---|---|---|---|---|---|"]
