@@ -33,9 +33,10 @@ def test_one_step_at_saturation_follows_the_measurement(combined, preset):
 
 
 def test_predictor_starts_at_the_measured_level(combined):
-    """The first prediction after the delay lines fill is near the measured steady pressure."""
-    p = combined.predictor()
-    for _ in range(combined.n0 + 1):
+    """The min-rule's first prediction after the delay lines fill is near the measured steady pressure."""
+    paper = combined.min_rule
+    p = paper.predictor()
+    for _ in range(paper.n0 + 1):
         p.push((10.0, 100.0), 7.40)
     assert p.predict_next() == pytest.approx(7.40, abs=0.15)
 
