@@ -177,6 +177,23 @@ def test_metrics_by_hand():
         error_metrics(y, yhat[:3])
 
 
+def test_init_replaces_the_random_start(data):
+    u, y, uv, yv = data
+    base = dict(na=2, nb=2, nk=1, hidden=(4,), restarts=1, progress=False, val_fraction=0.0)
+    teacher = train_narx(u, y, TrainConfig(mode="one_step", max_iter=30, **base))
+    calls = []
+
+    def init(norm, structure, hidden, rng):
+        calls.append((structure.d, hidden))
+        return teacher.theta
+
+    copy = train_narx(u, y, TrainConfig(mode="one_step", max_iter=0, **base), init=init)
+    assert calls == [(teacher.structure.d, 4)]
+    np.testing.assert_allclose(copy.simulate(uv, yv), teacher.simulate(uv, yv), atol=1e-9)
+    with pytest.raises(ConfigError, match="init gave"):
+        train_narx(u, y, TrainConfig(mode="one_step", max_iter=0, **base), init=lambda *a: np.zeros(3))
+
+
 def test_lowpass_is_zero_phase():
     dt = 0.01
     t = np.arange(0, 20, dt)

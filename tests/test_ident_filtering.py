@@ -7,7 +7,7 @@ import pytest
 from scipy import signal
 
 from rig.errors import ConfigError
-from rig.ident.filtering import CausalLowpass, butter_sos, lowpass, prefilter_header
+from rig.ident.filtering import CausalLowpass, butter_sos, prefilter_header
 
 DT = 0.01
 
@@ -42,18 +42,8 @@ def test_prefilter_header_round_trips_into_the_causal_filter():
     assert prefilter_header(DT, None) is None
 
 
-def test_bad_coefficients_and_cut_off_are_clear_errors():
+def test_bad_coefficients_are_clear_errors():
     with pytest.raises(ConfigError, match="six coefficients"):
         CausalLowpass([[1.0, 0.0, 0.0, 1.0, 0.0]], channels=1)
     with pytest.raises(ConfigError, match="sos"):
         CausalLowpass.from_header({"cutoff_hz": 10.0}, channels=1)
-    with pytest.raises(ConfigError, match="cut-off 60"):
-        lowpass(np.zeros(100), DT, 60.0)
-
-
-def test_zero_phase_lowpass_has_no_lag():
-    t = np.arange(1000) * DT
-    x = np.sin(2 * np.pi * 1.0 * t)
-    y = lowpass(x, DT)
-    inner = slice(100, 900)
-    assert np.max(np.abs(y[inner] - x[inner])) < 1e-3

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -17,6 +18,10 @@ from rig.ident.narx import NarxModel, n_params
 log = logging.getLogger(__name__)
 
 MODES = ("one_step", "simulation")
+
+#: Starting parameters for a candidate: ``init(norm, structure, hidden, rng) -> theta``, the flat
+#: vector ``[W1 (hidden x d), b1, w2, b2]`` of :meth:`NarxModel.from_theta` in normalised units.
+Initialiser = Callable[[Normalisation, DelayStructure, int, np.random.Generator], np.ndarray]
 
 
 @dataclass
@@ -77,25 +82,27 @@ def train_narx(
     u_val: np.ndarray | None = None,
     y_val: np.ndarray | None = None,
     dt: float = 0.01,
+    init: Initialiser | None = None,
 ) -> NarxModel:
     """Train a NARX model on ``u`` (N, n_u) -> ``y`` (N,).
 
     Validation data select the hidden size and restart and stop LM early; without
     it the last ``val_fraction`` of the record is held out (0 selects on training
     error). In ``simulation`` mode every candidate is first trained one-step-ahead,
-    then refined by LM on free-run windows of increasing ``horizons``.
+    then refined by LM on free-run windows of increasing ``horizons``. ``init`` replaces
+    the random start of every candidate (for example a smaller model's network, to warm start).
     """
     cfg = config or TrainConfig()
     threads = torch.get_num_threads()
     # Small dense problems: one thread is faster, and never spin-waits on a busy machine.
     torch.set_num_threads(1)
     try:
-        return _train(u, y, cfg, u_val, y_val, dt)
+        return _train(u, y, cfg, u_val, y_val, dt, init)
     finally:
         torch.set_num_threads(threads)
 
 
-def _train(u, y, cfg: TrainConfig, u_val, y_val, dt: float) -> NarxModel:
+def _train(u, y, cfg: TrainConfig, u_val, y_val, dt: float, init: Initialiser | None) -> NarxModel:
     u2 = np.asarray(u, dtype=float)
     u2 = u2[:, None] if u2.ndim == 1 else u2
     structure = DelayStructure(cfg.na, cfg.nb, cfg.nk, u2.shape[1])
@@ -139,7 +146,13 @@ def _train(u, y, cfg: TrainConfig, u_val, y_val, dt: float) -> NarxModel:
         v_one, v_sim = one_step_val(hidden), sim_val(hidden)
         full_sim = SimulationProblem(z_t, yn_t, structure, hidden, len(yn_t), limits=limits_n)
         for restart in range(cfg.restarts):
-            theta0 = _init_theta(rng, hidden, structure.d)
+            if init is None:
+                theta0 = _init_theta(rng, hidden, structure.d)
+            else:
+                theta0 = torch.as_tensor(np.asarray(init(norm, structure, hidden, rng), dtype=float), dtype=DTYPE)
+                if theta0.shape != (n_params(hidden, structure.d),):
+                    raise ConfigError(f"init gave {tuple(theta0.shape)} parameters, a {hidden}-unit network on "
+                                      f"{structure.d} regressors has {n_params(hidden, structure.d)}")
             res = levenberg_marquardt(
                 _regularise(one_problem, cfg.l2), theta0, max_iter=cfg.max_iter, validate=v_one, patience=cfg.patience,
                 progress=cfg.progress, desc=f"LM one-step H={hidden} #{restart + 1}",
