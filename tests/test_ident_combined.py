@@ -60,14 +60,46 @@ def _duties(n=300, seed=0):
     return np.column_stack([smooth(10, 30), smooth(20, 100)])
 
 
-def test_coupled_part_is_the_combined_prediction(coupled_model):
+def _coupled_alone(model, u, y, free_run):
+    """The coupled part's own run from the combined model's first ``n0`` outputs."""
+    p, out = model.coupled.predictor(), np.array(y, dtype=float)
+    for k in range(len(u) - 1):
+        p.push(u[k], out[k] if free_run else y[k])
+        if k + 1 >= model.n0:
+            out[k + 1] = p.simulate_next() if free_run else p.predict_next()
+    return out
+
+
+def test_coupled_part_is_the_combined_prediction_while_both_duties_move(coupled_model):
     u = _duties()
     y = np.sin(np.arange(len(u)) / 20.0) * 3.0 + 2.0
-    assert coupled_model.n0 == coupled_model.coupled.n0
-    np.testing.assert_array_equal(coupled_model.predict(u, y), coupled_model.coupled.predict(u, y))
-    np.testing.assert_array_equal(coupled_model.simulate(u, y), coupled_model.coupled.simulate(u, y))
+    assert coupled_model.n0 == max(coupled_model.mpc.n0, coupled_model.apc.n0, coupled_model.coupled.n0)
+    np.testing.assert_allclose(coupled_model.predict(u, y), _coupled_alone(coupled_model, u, y, False), atol=1e-12)
+    np.testing.assert_allclose(coupled_model.simulate(u, y), _coupled_alone(coupled_model, u, y, True), atol=1e-12)
     assert coupled_model.prefilter == coupled_model.coupled.meta["prefilter"]
     assert coupled_model.structure_name == "coupled"
+
+
+@pytest.mark.parametrize("column, hold", [(1, 100.0), (0, 10.0)])  # an MPC set, an APC set
+def test_min_rule_predicts_while_a_duty_is_held(coupled_model, column, hold):
+    """Where the MPC and APC parts were identified (SOL 100 % or PCSV 10 %), the paper's rule predicts."""
+    u = _duties(seed=4)
+    u[:, column] = hold
+    y = np.linspace(-1.0, 7.0, len(u))
+    paper = coupled_model.min_rule
+    np.testing.assert_array_equal(coupled_model.predict(u, y), paper.predict(u, y))
+    np.testing.assert_array_equal(coupled_model.simulate(u, y), paper.simulate(u, y))
+
+
+def test_the_coupled_part_takes_over_when_the_held_duty_moves(coupled_model):
+    u = _duties(seed=5)
+    u[:150, 1] = 100.0  # SOL held up to step 149, then moving
+    y = np.linspace(-1.0, 7.0, len(u))
+    one = coupled_model.predict(u, y)
+    paper, alone = coupled_model.min_rule.predict(u, y), _coupled_alone(coupled_model, u, y, False)
+    np.testing.assert_array_equal(one[:151], paper[:151])
+    np.testing.assert_allclose(one[151:], alone[151:], atol=1e-12)
+    assert not np.allclose(one[151:], paper[151:])
 
 
 def test_predictor_steps_match_the_batch_runs(coupled_model):

@@ -10,8 +10,12 @@ comes off its stop later, when the supply is lower than at PCSV 10 %: fed the
 plant's exact MPC and APC responses it still errs by up to 1.4 bar on validation 5.
 A combined model may therefore carry a *coupled* part, a NARX network on both
 duties ``(pcsv_duty, sol_duty)`` trained on an experiment in which both vary
-(preset ``combined-id``); when present it is the combined model's prediction, and
-:attr:`CombinedModel.min_rule` still gives the paper's combination of the parts.
+(preset ``combined-id``). When present it is the combined model's prediction
+wherever both duties move; while one duty has been held at its MPC or APC value
+(SOL 100 % or PCSV 10 %) over the whole input delay line, the operating region the
+MPC and APC parts were identified on, the min-rule predicts instead
+(:class:`CoupledPredictor`). :attr:`CombinedModel.min_rule` is the paper's
+combination alone.
 
 The saturation level is measured only while the clutch sits at it: in one-step
 mode the MPC part is fed the measured pressure while it is the limiting branch,
@@ -25,12 +29,15 @@ import numpy as np
 
 from rig.errors import ConfigError
 from rig.ident.delays import DelayModel, as_inputs
+from rig.profiles.presets import PCSV_HOLD, SOL_HOLD
 
 #: Input columns of a combined model.
 INPUTS = ("pcsv_duty", "sol_duty")
 #: The MPC part's warm-up runs until its level moves less than this per step (bar), at most MAX steps.
 WARMUP_TOLERANCE = 1e-5
 WARMUP_MAX_STEPS = 5000
+#: A duty within this of its hold value (%) counts as held (the identifier's classification tolerance).
+HOLD_TOLERANCE = 0.5
 
 
 class MinRulePredictor:
@@ -69,17 +76,27 @@ class MinRulePredictor:
             return self._level_one < self._apc.predict_next()
         return self._in_mpc_range(y_k)  # filling up: a pressure in the MPC range is the supply level
 
-    def _in_mpc_range(self, y: float) -> bool:
-        """Within the range of pressures the MPC part was trained on (its output limits, else 5 sigma)."""
+    def _mpc_limits(self) -> tuple[float, float]:
+        """The range of pressures the MPC part was trained on (its output limits, else 5 sigma)."""
         limits = self._mpc_model.output_limits
         if limits is None:
             norm = self._mpc_model.norm
             limits = (norm.y_mean - 5 * norm.y_std, norm.y_mean + 5 * norm.y_std)
-        return limits[0] <= y <= limits[1]
+        return limits
+
+    def _in_mpc_range(self, y: float) -> bool:
+        lo, hi = self._mpc_limits()
+        return lo <= y <= hi
 
     def _warm_up(self, pcsv: float, start: float) -> None:
-        """Run the MPC part free at ``pcsv`` from ``start`` until its level settles."""
-        level = start if self._in_mpc_range(start) else self._mpc_model.norm.y_mean
+        """Run the MPC part free at ``pcsv`` from ``start`` until its level settles.
+
+        A start outside the MPC range (the clutch not at its supply level) begins at the top of
+        that range: the MPC network can have a second, spurious fixed point below the true level
+        (the default model at PCSV 10 %: 6.19 bar from its mean, 7.37 bar from above, measured
+        7.40), and a level too high only lets the APC part's own prediction through.
+        """
+        level = start if self._in_mpc_range(start) else self._mpc_limits()[1]
         for _ in range(WARMUP_MAX_STEPS):
             self._mpc.push((pcsv,), level, level)
             previous, level = level, self._mpc.simulate_next()
@@ -87,7 +104,8 @@ class MinRulePredictor:
                 break
         self._level_one = self._level_sim = level
 
-    def push(self, u_k, y_k: float) -> None:
+    def push(self, u_k, y_k: float, y_sim_k: float | None = None) -> None:
+        """Append step k; ``y_sim_k`` overrides the free-run output fed back (default: the last one)."""
         pcsv, sol = float(u_k[0]), float(u_k[1])
         if self._count == 0:
             self._warm_up(pcsv, y_k)
@@ -95,7 +113,7 @@ class MinRulePredictor:
         self._mpc.push((pcsv,), y_k if limiting else self._level_one, self._level_sim)
         self._level_one = self._mpc.predict_next()
         self._level_sim = self._mpc.simulate_next()
-        self._apc.push((sol,), y_k, self._sim)
+        self._apc.push((sol,), y_k, self._sim if y_sim_k is None else y_sim_k)
         self._sim = None
         self._count += 1
 
@@ -110,11 +128,62 @@ class MinRulePredictor:
         return y
 
 
+class CoupledPredictor:
+    """Single-step inference for a combined model with a coupled part; inputs ``(pcsv_duty, sol_duty)``.
+
+    The coupled part predicts while both duties move. Once SOL has been held at 100 % (the
+    MPC's region) or PCSV at 10 % (the APC's) over the whole input delay line of every part,
+    the min-rule of the parts identified there predicts, until the duty leaves its hold.
+    Both run on every step and are fed the same free-run output, so either can take over.
+    """
+
+    def __init__(self, model: CombinedModel) -> None:
+        self._coupled = model.coupled.predictor()
+        self._min_rule = MinRulePredictor(model)
+        self.n0 = model.n0
+        #: Steps a duty must be held before the min-rule predicts: the longest input delay line.
+        self.hold_steps = max(p.structure.nk + p.structure.nb for p in (model.mpc, model.apc, model.coupled))
+        self._held = 0  # consecutive steps with a duty at its hold value
+        self._sim: float | None = None
+
+    @property
+    def ready(self) -> bool:
+        return self._coupled.ready and self._min_rule.ready
+
+    @property
+    def on_min_rule(self) -> bool:
+        """Whether the next prediction is the min-rule's (a duty held at its MPC or APC value)."""
+        return self._held >= self.hold_steps
+
+    def reset(self) -> None:
+        self._coupled.reset()
+        self._min_rule.reset()
+        self._held = 0
+        self._sim = None
+
+    def push(self, u_k, y_k: float) -> None:
+        pcsv, sol = float(u_k[0]), float(u_k[1])
+        held = abs(sol - SOL_HOLD) <= HOLD_TOLERANCE or abs(pcsv - PCSV_HOLD) <= HOLD_TOLERANCE
+        self._held = self._held + 1 if held else 0
+        self._coupled.push((pcsv, sol), y_k, self._sim)
+        self._min_rule.push((pcsv, sol), y_k, self._sim)
+        self._sim = None
+
+    def predict_next(self) -> float:
+        return self._min_rule.predict_next() if self.on_min_rule else self._coupled.predict_next()
+
+    def simulate_next(self) -> float:
+        coupled, paper = self._coupled.simulate_next(), self._min_rule.simulate_next()
+        self._sim = paper if self.on_min_rule else coupled
+        return self._sim
+
+
 class CombinedModel:
     """MPC and APC models, and optionally a coupled two-input part, on inputs ``(pcsv_duty, sol_duty)``.
 
     Without ``coupled`` the model is the paper's min-rule; with it, predictions come
-    from the coupled part and :attr:`min_rule` is the paper's combination.
+    from :class:`CoupledPredictor` (the coupled part, and the min-rule while a duty is held
+    at its MPC or APC value) and :attr:`min_rule` is the paper's combination.
     """
 
     kind = "combined"
@@ -141,9 +210,8 @@ class CombinedModel:
 
     @property
     def n0(self) -> int:
-        if self.coupled is not None:
-            return self.coupled.n0
-        return max(self.mpc.n0, self.apc.n0)
+        parts = (self.mpc, self.apc) if self.coupled is None else (self.mpc, self.apc, self.coupled)
+        return max(part.n0 for part in parts)
 
     @property
     def prefilter(self) -> dict | None:
@@ -161,8 +229,8 @@ class CombinedModel:
         return self if self.coupled is None else CombinedModel(self.mpc, self.apc)
 
     def predictor(self):
-        """Single-step inference (the observer's ``StepPredictor``): the coupled part's, else the min-rule's."""
-        return MinRulePredictor(self) if self.coupled is None else self.coupled.predictor()
+        """Single-step inference (the observer's ``StepPredictor``)."""
+        return MinRulePredictor(self) if self.coupled is None else CoupledPredictor(self)
 
     def _run(self, u: np.ndarray, y: np.ndarray, free_run: bool) -> np.ndarray:
         u = as_inputs(u, 2)
@@ -181,12 +249,8 @@ class CombinedModel:
 
     def predict(self, u: np.ndarray, y: np.ndarray) -> np.ndarray:
         """One-step-ahead prediction of P_eff; ``u`` columns are PCSV and SOL duty."""
-        if self.coupled is not None:
-            return self.coupled.predict(as_inputs(u, len(INPUTS)), y)
         return self._run(u, y, free_run=False)
 
     def simulate(self, u: np.ndarray, y_init: np.ndarray) -> np.ndarray:
         """Free-run simulation of P_eff from the first ``n0`` values of ``y_init``."""
-        if self.coupled is not None:
-            return self.coupled.simulate(as_inputs(u, len(INPUTS)), y_init)
         return self._run(u, y_init, free_run=True)
