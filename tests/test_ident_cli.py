@@ -38,6 +38,7 @@ def logs(tmp_path_factory):
         "apc-id": (np.full(n, 10.0), smooth(20, 100), "apc"),
         "apc-step": (np.full(n, 10.0), np.repeat([30.0, 70.0, 90.0, 50.0], n // 4), "apc"),
         "combined": (smooth(10, 30), smooth(20, 100), "combined"),
+        "combined-id": (smooth(10, 30), smooth(20, 100), "combined"),
     }
     paths = {}
     for name, (pcsv, sol, kind) in sets.items():
@@ -48,7 +49,8 @@ def logs(tmp_path_factory):
 
 def test_identify_logs_writes_models_metrics_and_report(tmp_path, logs, capsys):
     out, report = tmp_path / "models", tmp_path / "report"
-    code = main(["identify", *map(str, logs.values()), "-o", str(out), "--report", str(report), *FAST])
+    training = [str(path) for name, path in logs.items() if name != "combined-id"]
+    code = main(["identify", *training, "-o", str(out), "--report", str(report), *FAST])
     assert code == 0
     for name in ("mpc.npz", "apc.npz", "combined.npz", "baselines/apc_arx.npz", "baselines/mpc_hammerstein.npz"):
         assert (out / name).is_file(), name
@@ -66,6 +68,14 @@ def test_identify_logs_writes_models_metrics_and_report(tmp_path, logs, capsys):
     assert "paper" in text and "RMS reduction" in text and "fig14_apc-step.png" in text
     assert (report / "fig15_combined.png").stat().st_size > 10_000
     assert "apc-step" in capsys.readouterr().out
+
+
+def test_identify_trains_and_times_the_coupled_part(tmp_path, logs, capsys):
+    code = main(["identify", *map(str, logs.values()), "-o", str(tmp_path), "--no-baselines", *FAST])
+    assert code == 0
+    assert load_model(tmp_path / "combined.npz").coupled is not None
+    out = capsys.readouterr().out
+    assert "MPC (" in out and "APC (" in out and "coupled (" in out
 
 
 def test_identify_needs_both_training_logs(tmp_path, logs, capsys):

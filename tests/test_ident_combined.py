@@ -11,7 +11,7 @@ from rig.errors import ConfigError
 from rig.ident import CombinedModel, DelayStructure, NarxModel, Normalisation, error_metrics, load_model, save_model
 from rig.ident.combined import MinRulePredictor
 from rig.ident.dataset import record_from_arrays
-from rig.ident.pipeline import default_config, identify, save, simulate_campaign, training_records
+from rig.ident.pipeline import apc_warm_start, default_config, identify, save, simulate_campaign, training_records
 from rig.ident.report import write_report
 from rig.profiles import PRESETS
 
@@ -24,21 +24,24 @@ def combined():
 @pytest.mark.parametrize("preset", ["mpc-slow", "apc-slow"])
 def test_one_step_at_saturation_follows_the_measurement(combined, preset):
     """On an MPC set (SOL 100 %) and an APC set the clutch sits at the supply-set level for long
-    stretches: the combined one-step prediction must track it (measured p99: mpc-slow 0.05, apc-slow
-    0.24-0.26 bar against 1.2 bar before), not drift with the MPC part's free run."""
+    stretches: the combined one-step prediction must track it (measured p99: mpc-slow 0.06, apc-slow
+    0.10 bar; 1.2 bar when the MPC part drifted free, 0.21 bar for the coupled part alone), not drift
+    with the MPC part's free run."""
     (record,) = simulate_campaign(seed=321, presets=(preset,))
     y = record.p_eff
     one = combined.predict(record.inputs("combined"), y)
     assert error_metrics(y, one, combined.n0)["p99_abs"] <= 0.3
 
 
-def test_predictor_starts_at_the_measured_level(combined):
-    """The min-rule's first prediction after the delay lines fill is near the measured steady pressure."""
-    paper = combined.min_rule
-    p = paper.predictor()
-    for _ in range(paper.n0 + 1):
+@pytest.mark.parametrize("rule", [False, True])
+def test_predictor_starts_at_the_measured_level(combined, rule):
+    """The first prediction after the delay lines fill is near the measured steady pressure at the
+    corner PCSV 10 % / SOL 100 % (measured: 7.37 bar for 7.40; the coupled part alone gave 7.19)."""
+    model = combined.min_rule if rule else combined
+    p = model.predictor()
+    for _ in range(model.n0 + 1):
         p.push((10.0, 100.0), 7.40)
-    assert p.predict_next() == pytest.approx(7.40, abs=0.15)
+    assert p.predict_next() == pytest.approx(7.40, abs=0.1)
 
 
 def _narx(seed: int, na: int, nb: int, n_u: int, y_mean: float) -> NarxModel:
@@ -145,6 +148,19 @@ def test_coupled_model_file_round_trip(tmp_path, coupled_model):
     assert paper.coupled is None
 
 
+def test_apc_warm_start_is_the_apc_network_at_any_pcsv_duty(coupled_model):
+    apc = coupled_model.apc
+    structure = DelayStructure(apc.structure.na, apc.structure.nb, 1, 2)
+    norm = Normalisation(np.array([20.0, 55.0]), np.array([6.0, 25.0]), 4.0, 3.0)
+    theta = apc_warm_start(apc)(norm, structure, apc.hidden + 2, np.random.default_rng(0))
+    start = NarxModel.from_theta(theta, apc.hidden + 2, structure, norm, apc.dt)
+    u = _duties(seed=6)
+    y = np.sin(np.arange(len(u)) / 10.0) * 3.0 + 2.0
+    np.testing.assert_allclose(start.predict(u, y), apc.predict(u[:, 1:], y), atol=1e-9)
+    with pytest.raises(ConfigError, match="cannot start from"):
+        apc_warm_start(apc)(norm, structure, apc.hidden - 1, np.random.default_rng(0))
+
+
 def test_coupled_part_needs_both_duties():
     with pytest.raises(ConfigError, match="coupled part must have 2 inputs"):
         CombinedModel(_narx(1, 4, 3, 1, 7.0), _narx(2, 3, 2, 1, 3.0), coupled=_narx(3, 3, 2, 1, 3.0))
@@ -178,7 +194,9 @@ def test_identify_trains_the_coupled_part_and_reports_the_min_rule(tmp_path):
     result = identify(records, configs, baselines=False)
     rnn = result.combined["rnn"]
     assert rnn.coupled is not None and rnn.coupled.meta["trained_on"] == "combined-id"
-    assert set(result.min_rule_metrics) == {"combined-id", "combined"}
+    assert set(result.min_rule_metrics) == set(result.combined_metrics) == set(sets)
+    assert result.combined_metrics["combined"] == result.metrics["combined"]["rnn"]
+    assert set(result.min_rule_predictions) == {"combined-id", "combined"}
     assert "combined" in result.seconds
     save(result, tmp_path / "models")
     assert load_model(tmp_path / "models" / "combined.npz").coupled is not None

@@ -36,6 +36,8 @@ VALIDATION_PRESETS = ("mpc-slow", "mpc-step", "apc-slow", "apc-step", "combined"
 QUICK_DURATIONS = {"mpc-id": 40.0, "apc-id": 40.0, "combined-id": 40.0, "mpc-slow": 8.0, "mpc-step": 8.0,
                    "apc-slow": 8.0, "apc-step": 8.0, "combined": 10.0}
 QUICK_TRAINING = {"hidden": (6,), "restarts": 1, "max_iter": 10, "sim_max_iter": 20, "horizons": (50, 200, 1000)}
+#: The coupled part keeps its own short one-step stage (see rig.ident.pipeline.COUPLED).
+QUICK_TRAINING_COUPLED = {**QUICK_TRAINING, "max_iter": 3}
 #: ``--clock realtime``: the TCU and the sender run under SCHED_FIFO at this priority where
 #: allowed (root or CAP_SYS_NICE), so a busy machine does not push the TCU into failsafe.
 REALTIME_PRIORITY = 50
@@ -152,9 +154,9 @@ def run_demo(config: DemoConfig, say: Callable[[str], None] = _say) -> DemoResul
 
         with Stage("identification", result, say):
             records = [read_log(rec.log_path) for rec in result.experiments]
-            overrides = dict(QUICK_TRAINING) if config.quick else {}
+            quick = {"mpc": QUICK_TRAINING, "apc": QUICK_TRAINING, "combined": QUICK_TRAINING_COUPLED}
             configs = {kind: default_config(kind, seed=config.seed, progress=config.progress is not False,
-                                            **overrides) for kind in ("mpc", "apc")}
+                                            **(quick[kind] if config.quick else {})) for kind in quick}
             identified = identify(records, configs)
             for path in save(identified, models_dir):
                 say(f"      wrote {path}")

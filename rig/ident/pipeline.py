@@ -4,9 +4,10 @@ Training records are the ``mpc-id`` and ``apc-id`` experiments (or, for logs
 without presets, the first record of each kind), and, when present, the
 ``combined-id`` experiment for the coupled part of the combined RNN model (never a
 validation record). Every record, training ones included, is evaluated one-step-ahead
-and in free run for the RNN, ARX and Hammerstein families; the combined RNN's
-records are also evaluated with the paper's Fig. 6 min-rule of its MPC and APC
-parts. Metrics are keyed ``{dataset: {model: {mode: {...}}}}``.
+and in free run for the RNN, ARX and Hammerstein families. When the combined RNN
+has a coupled part, it and the paper's Fig. 6 min-rule of its MPC and APC parts
+are also evaluated on every record (the observer runs the combined model on every
+experiment). Metrics are keyed ``{dataset: {model: {mode: {...}}}}``.
 """
 
 from __future__ import annotations
@@ -23,9 +24,11 @@ from rig.ident.baselines import fit_arx, fit_hammerstein
 from rig.ident.combined import CombinedModel
 from rig.ident.dataset import Record, record_from_arrays
 from rig.ident.filtering import prefilter_header
+from rig.ident.delays import DelayStructure, Normalisation
 from rig.ident.metrics import error_metrics
 from rig.ident.modelfile import save_model
-from rig.ident.train import TrainConfig, train_narx
+from rig.ident.narx import NarxModel
+from rig.ident.train import Initialiser, TrainConfig, train_narx
 
 log = logging.getLogger(__name__)
 
@@ -48,11 +51,12 @@ COUPLED_TRAINING = "combined-id"
 #: validation 5 went 0.242 / 0.202 / 0.181 / 0.127 bar for 0.1 / 0.3 / 0.5 / 1.0, while 1.0 biased
 #: the APC validations (p99 0.39-0.42 bar); free runs barely moved (docs/benchmarks.md).
 ONE_STEP_WEIGHT = {"mpc": 0.1, "apc": 0.5, "combined": 0.5}
-#: The coupled part (inputs PCSV and SOL duty): the APC delays, 10 hidden units, and only 3
+#: The coupled part (inputs PCSV and SOL duty): the APC delays, 8 hidden units, and only 3
 #: one-step LM iterations before the free-run stages: a fully one-step-trained network on the
 #: zero-phase filtered data runs away in free run (held-out fit below -100 %) and the
-#: validation-stopped free-run stages then never leave it.
-COUPLED = {"delays": (9, 8), "hidden": (10,), "max_iter": 3}
+#: validation-stopped free-run stages then never leave it. It starts from the trained APC
+#: network (:func:`apc_warm_start`).
+COUPLED = {"delays": (9, 8), "hidden": (8,), "max_iter": 3}
 
 
 def default_config(kind: str, **overrides) -> TrainConfig:
@@ -64,11 +68,47 @@ def default_config(kind: str, **overrides) -> TrainConfig:
     if kind not in ONE_STEP_WEIGHT:
         raise ConfigError(f"no training defaults for model kind {kind!r} (kinds: {', '.join(ONE_STEP_WEIGHT)})")
     na, nb = COUPLED["delays"] if kind == "combined" else PAPER_DELAYS[kind]
-    hidden, max_iter = (COUPLED["hidden"], COUPLED["max_iter"]) if kind == "combined" else ((6,), 40)
+    hidden, max_iter = (6,), 40
+    if kind == "combined":  # its short one-step stage only precedes the free-run stages
+        hidden = COUPLED["hidden"]
+        max_iter = max_iter if overrides.get("mode") == "one_step" else COUPLED["max_iter"]
     base = TrainConfig(na=na, nb=nb, nk=1, hidden=hidden, restarts=1, mode="simulation", max_iter=max_iter,
                        sim_max_iter=30, horizons=(50, 200, 1000), patience=8, val_fraction=0.2,
                        one_step_weight=ONE_STEP_WEIGHT[kind])
     return replace(base, **overrides)
+
+
+def apc_warm_start(apc: NarxModel) -> Initialiser:
+    """Start the coupled part from the APC network: the same function of SOL duty at any PCSV duty.
+
+    The APC weights are re-expressed in the coupled part's normalisation; the PCSV taps, the delays
+    the APC lacks and the output weights of further hidden units start at zero (their input weights
+    small and random), so training begins at the APC's fit and only has to learn the coupling.
+    """
+    s0, n0 = apc.structure, apc.norm
+
+    def init(norm: Normalisation, structure: DelayStructure, hidden: int, rng: np.random.Generator) -> np.ndarray:
+        if hidden < apc.hidden:
+            raise ConfigError(f"coupled part: {hidden} hidden units cannot start from the {apc.hidden}-unit APC network")
+        na, taps = structure.na, structure.n_taps
+        lags, lag_taps = min(na, s0.na), min(taps, s0.n_taps)
+        # x0 = a x + c per regressor: the APC's normalised lags and SOL taps from the coupled part's.
+        a_y, c_y = norm.y_std / n0.y_std, (norm.y_mean - n0.y_mean) / n0.y_std
+        a_u, c_u = norm.u_std[1] / n0.u_std[0], (norm.u_mean[1] - n0.u_mean[0]) / n0.u_std[0]
+        W1 = rng.normal(0.0, 0.01, (hidden, structure.d))
+        b1 = rng.normal(0.0, 0.5, hidden)
+        w2 = np.zeros(hidden)
+        h = apc.hidden
+        W1[:h] = 0.0
+        W1[:h, :lags] = apc.W1[:, :lags] * a_y
+        sol = na + taps  # the coupled regressor: [lags, PCSV taps, SOL taps]
+        W1[:h, sol : sol + lag_taps] = apc.W1[:, s0.na : s0.na + lag_taps] * a_u
+        b1[:h] = apc.b1 + apc.W1[:, :lags].sum(axis=1) * c_y + apc.W1[:, s0.na : s0.na + lag_taps].sum(axis=1) * c_u
+        w2[:h] = apc.w2 * n0.y_std / norm.y_std
+        b2 = (n0.y_std * apc.b2 + n0.y_mean - norm.y_mean) / norm.y_std
+        return np.concatenate([W1.reshape(-1), b1, w2, [b2]])
+
+    return init
 
 
 @dataclass
@@ -81,8 +121,10 @@ class Identified:
     records: list[Record]
     seconds: dict[str, float] = field(default_factory=dict)
     predictions: dict[str, dict[str, dict[str, np.ndarray]]] = field(default_factory=dict)
-    #: The paper's Fig. 6 min-rule of the RNN parts on the combined records, when the
-    #: combined RNN has a coupled part: ``{dataset: {mode: metrics}}`` and the predictions.
+    #: When the combined RNN has a coupled part: the combined RNN (what the observer runs) and the
+    #: paper's Fig. 6 min-rule of its MPC and APC parts on every record, inputs PCSV and SOL duty,
+    #: ``{dataset: {mode: metrics}}``; and the min-rule's predictions on the combined records.
+    combined_metrics: dict[str, dict[str, dict[str, float]]] = field(default_factory=dict)
     min_rule_metrics: dict[str, dict[str, dict[str, float]]] = field(default_factory=dict)
     min_rule_predictions: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)
 
@@ -156,7 +198,9 @@ def identify(records: list[Record], configs: dict[str, TrainConfig] | None = Non
             cfg = replace(cfg, output_limits=training_range(y))
         log.info("training the coupled RNN on %s (%d steps, %s)", rec.name, rec.n, cfg.mode)
         t0, c0 = time.perf_counter(), time.process_time()
-        coupled = train_narx(u, y, cfg, dt=rec.dt)
+        apc = models["apc"]["rnn"]
+        warm = isinstance(apc, NarxModel) and min(cfg.hidden) >= apc.hidden
+        coupled = train_narx(u, y, cfg, dt=rec.dt, init=apc_warm_start(apc) if warm else None)
         seconds["combined"] = time.perf_counter() - t0
         seconds["combined_cpu"] = time.process_time() - c0
         coupled.meta["trained_on"] = rec.name
@@ -192,12 +236,19 @@ def evaluate(result: Identified) -> None:
         result.metrics[name] = per_model
         result.predictions[name] = preds
         rnn = result.combined["rnn"]
-        if rec.kind == "combined" and rnn.coupled is not None:
+        if rnn.coupled is not None:
+            u = rec.inputs("combined")
+            if rec.kind == "combined":
+                result.combined_metrics[name] = per_model["rnn"]
+            else:
+                result.combined_metrics[name] = {"one_step": error_metrics(y, rnn.predict(u, y), rnn.n0),
+                                                 "free_run": error_metrics(y, rnn.simulate(u, y), rnn.n0)}
             paper = rnn.min_rule
             one, free = paper.predict(u, y), paper.simulate(u, y)
             result.min_rule_metrics[name] = {"one_step": error_metrics(y, one, paper.n0),
                                              "free_run": error_metrics(y, free, paper.n0)}
-            result.min_rule_predictions[name] = {"one_step": one, "free_run": free}
+            if rec.kind == "combined":  # the combined records' figures show it
+                result.min_rule_predictions[name] = {"one_step": one, "free_run": free}
 
 
 def save(result: Identified, models_dir: Path) -> list[Path]:
@@ -216,6 +267,7 @@ def save(result: Identified, models_dir: Path) -> list[Path]:
     rnn.meta["metrics"] = {r.name: result.metrics[r.name]["rnn"] for r in result.records if r.kind == "combined"}
     if rnn.coupled is not None:
         rnn.meta["structure"] = rnn.structure_name
+        rnn.meta["combined_metrics"] = result.combined_metrics
         rnn.meta["min_rule_metrics"] = result.min_rule_metrics
         rnn.coupled.meta["train_seconds"] = result.seconds.get("combined")
     written.append(save_model(rnn, models_dir / "combined.npz"))

@@ -101,10 +101,12 @@ def write_report(result: Identified, out_dir: Path, title: str = "Identification
                      f"{m.meta.get('trained_on')} | {result.seconds.get(key, float('nan')):.1f} |")
     if coupled is not None:
         lines += ["", "The combined RNN is the coupled network on both duties, trained on combined-id (both duties "
-                  "varying, beyond the paper). The paper's Fig. 6 combination, min(APC(SOL), MPC(PCSV)) of the MPC "
-                  "and APC RNNs, is reported beside it below: it cannot know that the clutch fills more slowly and "
-                  "its reducing valve leaves its stop later when the supply is below the PCSV 10 % level the APC "
-                  "model was trained at."]
+                  "varying, beyond the paper) from the APC network as a start, wherever both duties move; while "
+                  "SOL has been held at 100 % or PCSV at 10 % over the whole input delay line (where the MPC and "
+                  "APC RNNs were identified) the paper's Fig. 6 combination, min(APC(SOL), MPC(PCSV)), predicts. "
+                  "The min-rule alone is reported beside it below: it cannot know that the clutch fills more "
+                  "slowly and its reducing valve leaves its stop later when the supply is below the PCSV 10 % "
+                  "level the APC model was trained at."]
     lines += ["", "## The paper's table beside ours (RNN)", "",
               "| data set | paper (one-step) | one-step p99 / max | free-run RMSE / max / fit % |",
               "|---|---|---|---|"]
@@ -114,10 +116,11 @@ def write_report(result: Identified, out_dir: Path, title: str = "Identification
         lines.append(f"| {name} | {paper} | {_fmt(one['p99_abs'])} / {_fmt(one['max_abs'])} | "
                      f"{_fmt(free['rmse'])} / {_fmt(free['max_abs'])} / {free['fit_percent']:.1f} |")
     if result.min_rule_metrics:
-        lines += ["", "## The paper's Fig. 6 min-rule beside the coupled combined model (RNN)", "",
+        lines += ["", "## The paper's Fig. 6 min-rule beside the combined RNN (coupled part)", "",
+                  "Both on every data set with inputs PCSV and SOL duty, as the observer runs the combined model.", "",
                   "| data set | model | one-step p99 / max | free-run RMSE / max / fit % |", "|---|---|---|---|"]
         for name in _order(result.min_rule_metrics):
-            rows = (("coupled RNN", result.metrics[name]["rnn"]), ("Fig. 6 min-rule", result.min_rule_metrics[name]))
+            rows = (("combined RNN", result.combined_metrics[name]), ("Fig. 6 min-rule", result.min_rule_metrics[name]))
             for label, m in rows:
                 one, free = m["one_step"], m["free_run"]
                 lines.append(f"| {name} | {label} | {_fmt(one['p99_abs'])} / {_fmt(one['max_abs'])} | "

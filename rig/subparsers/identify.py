@@ -22,14 +22,15 @@ def add_subparser(subparsers) -> None:
             "pressures at 10 Hz (zero-phase), train the paper's NARX networks for MPC and APC plus ARX and "
             "Hammerstein baselines, and write models (mpc.npz, apc.npz, combined.npz, baselines/) and, with "
             "--report, metrics.json, report.md and figures. Logs are assigned to MPC or APC by their preset "
-            "metadata or content (MPC: SOL at 100 %%; APC: PCSV at 10 %%); mpc-id/apc-id train, the rest validate."
+            "metadata or content (MPC: SOL at 100 %%; APC: PCSV at 10 %%); mpc-id/apc-id train, and combined-id, "
+            "if given, trains the combined model's coupled part; the rest validate."
         ),
     )
     p.add_argument("logs", nargs="*", type=Path, metavar="LOG", help="logs (.log .asc .blf .csv .mf4, candump)")
     p.add_argument("-o", "--output", type=Path, required=True, metavar="MODELS_DIR", help="directory for the models")
     p.add_argument("--report", type=Path, metavar="DIR", help="write metrics.json, report.md and figures here")
     p.add_argument("--simulate", action="store_true",
-                   help="instead of logs: run the seven presets offline through the plant (rig.plant.simulate)")
+                   help="instead of logs: run the campaign's presets offline through the plant (rig.plant.simulate)")
     p.add_argument("--seed", type=int, default=0, help="training seed; with --simulate also the plant noise seed")
     src = p.add_argument_group("plain CSV (public benchmarks)")
     src.add_argument("--csv", type=Path, metavar="FILE", help="train one NARX on columns of this CSV")
@@ -88,15 +89,17 @@ def run(args: argparse.Namespace) -> int:
         if delays:
             extra.update(na=delays[0], nb=delays[1])
         configs[kind] = default_config(kind, **extra)
+    configs["combined"] = default_config("combined", **_overrides(args))  # the coupled part (combined-id)
     for rec in records:
         log.info("%s: %s, %d steps (%s)", rec.name, rec.kind, rec.n, rec.source)
     t0 = time.perf_counter()
     result = identify(records, configs, baselines=not args.no_baselines)
     written = save(result, args.output)
     sec = result.seconds
-    print(f"rig identify: trained MPC ({sec['mpc']:.1f} s, CPU {sec['mpc_cpu']:.1f} s) and APC ({sec['apc']:.1f} s, "
-          f"CPU {sec['apc_cpu']:.1f} s) RNNs, {time.perf_counter() - t0:.1f} s in all (load average "
-          f"{os.getloadavg()[0]:.1f}); wrote {', '.join(str(p) for p in written[-3:])}")
+    parts = [f"{name} ({sec[kind]:.1f} s, CPU {sec[kind + '_cpu']:.1f} s)"
+             for kind, name in (("mpc", "MPC"), ("apc", "APC"), ("combined", "coupled")) if kind in sec]
+    print(f"rig identify: trained {', '.join(parts[:-1])} and {parts[-1]} RNNs, {time.perf_counter() - t0:.1f} s "
+          f"in all (load average {os.getloadavg()[0]:.1f}); wrote {', '.join(str(p) for p in written[-3:])}")
     _print_summary(result.metrics)
     if args.report:
         from rig.ident.report import write_report
