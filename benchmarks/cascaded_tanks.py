@@ -20,13 +20,21 @@ all with the sensor's 10 V limit inside the recurrence.
 from __future__ import annotations
 
 import argparse
+import itertools
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from rig.ident import NarxModel, TrainConfig, error_metrics, fit_arx, fit_hammerstein, train_narx
+from rig.ident import (
+    NarxModel,
+    TrainConfig,
+    error_metrics,
+    fit_arx,
+    fit_hammerstein,
+    train_narx,
+)
 from rig.ident.delays import DelayStructure, Normalisation, regressors
 from rig.ident.lm import OneStepProblem, SimulationProblem, levenberg_marquardt
 from rig.ident.train import _init_theta
@@ -113,7 +121,7 @@ def cross_validate(ue: np.ndarray, ye: np.ndarray, args, dt: float, folds: int =
     edges = np.linspace(0, n, folds + 1).astype(int)
     med, single = [], []
     torch.set_num_threads(1)
-    for i, (a, b) in enumerate(zip(edges[:-1], edges[1:])):
+    for i, (a, b) in enumerate(itertools.pairwise(edges)):
         train = [(ue[lo:hi], ye[lo:hi]) for lo, hi in ((0, a), (b, n)) if hi - lo > INIT]
         lower = float(min(y.min() for _, y in train)) - 1.0
         runs = [free_run(train_segments(train, recipe_config(args, args.seed + 1000 * i + j, lower), dt),
@@ -122,9 +130,12 @@ def cross_validate(ue: np.ndarray, ye: np.ndarray, args, dt: float, folds: int =
         med.append(error_metrics(ye[a:b], np.median(runs, axis=0), INIT)["rmse"])
         print(f"fold {i + 1} (Est[{a}:{b}] held out): median of {args.members} {med[-1]:.3f} V, "
               f"members {min(single[-args.members:]):.3f}-{max(single[-args.members:]):.3f} V", flush=True)
-    rms = lambda v: float(np.sqrt(np.mean(np.square(v))))
-    print(f"Est {folds}-fold CV, na={args.na} nb={args.nb} H={args.hidden}: median ensemble {rms(med):.3f} V, "
-          f"single networks {rms(single):.3f} V (RMS over folds)")
+    print(f"Est {folds}-fold CV, na={args.na} nb={args.nb} H={args.hidden}: median ensemble {_rms(med):.3f} V, "
+          f"single networks {_rms(single):.3f} V (RMS over folds)")
+
+
+def _rms(values: list[float]) -> float:
+    return float(np.sqrt(np.mean(np.square(values))))
 
 
 def main() -> None:
@@ -145,8 +156,8 @@ def main() -> None:
         cross_validate(ue, ye, args, ts)
         return
     limits = (float(ye.min()) - 1.0, UPPER)
-    common = dict(na=args.na, nb=args.nb, nk=1, hidden=(args.hidden,), restarts=args.restarts,
-                  val_fraction=0.0, output_limits=limits, seed=args.seed, progress=True)
+    common = {"na": args.na, "nb": args.nb, "nk": 1, "hidden": (args.hidden,), "restarts": args.restarts,
+              "val_fraction": 0.0, "output_limits": limits, "seed": args.seed, "progress": True}
     rows = []
 
     def report(name, model, seconds):

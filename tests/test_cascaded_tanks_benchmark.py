@@ -6,7 +6,6 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-
 from benchmark_scripts import load_benchmark
 
 ct = load_benchmark("cascaded_tanks")
