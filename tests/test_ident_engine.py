@@ -177,6 +177,18 @@ def test_metrics_by_hand():
         error_metrics(y, yhat[:3])
 
 
+def test_weight_decay_is_relative_to_the_mean_square_also_on_stacked_problems():
+    rng = np.random.default_rng(5)
+    s = DelayStructure(2, 1, 1, 1)
+    z, y = rng.normal(size=(300, 1)), rng.normal(size=300)
+    problem = OneStepProblem(regressors(z, y, s), y[s.n0 :], 3)
+    theta = torch.tensor(rng.normal(size=problem.n_params))
+    n = problem.residuals(theta, jac=False)[0].numel()
+    plain = Regularised(problem, 1e-2).residuals(theta, jac=False)[0].square().sum() / n
+    stacked = Regularised(lm.Stacked([(problem, 1.0)]), 1e-2).residuals(theta, jac=False)[0].square().sum()
+    assert float(stacked) == pytest.approx(float(plain), rel=1e-12)
+
+
 def test_init_replaces_the_random_start(data):
     u, y, uv, yv = data
     base = dict(na=2, nb=2, nk=1, hidden=(4,), restarts=1, progress=False, val_fraction=0.0)

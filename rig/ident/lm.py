@@ -178,6 +178,10 @@ class SimulationProblem:
 class Stacked:
     """Several problems on the same weights, each weighted by ``weight`` times its mean square."""
 
+    #: Its residuals are already mean-normalised: their sum of squares is the weighted mean square,
+    #: as if there were one sample (weight decay on top must not scale with the residual count).
+    samples = 1
+
     def __init__(self, parts: list[tuple[Problem, float]]) -> None:
         self.parts = parts
         self.n_params = parts[0][0].n_params
@@ -201,7 +205,7 @@ class Regularised:
 
     def residuals(self, theta: torch.Tensor, jac: bool = True):
         r, J = self.problem.residuals(theta, jac)
-        scale = math.sqrt(self.l2 * r.numel())
+        scale = math.sqrt(self.l2 * getattr(self.problem, "samples", r.numel()))
         r = torch.cat([r, scale * theta])
         if J is not None:
             J = torch.cat([J, scale * torch.eye(theta.numel(), dtype=DTYPE)])
