@@ -60,13 +60,14 @@ def read_live_run(path: Path) -> LiveObserverRun:
         return table.columns.get(f"{message}.{signal}", nan)
 
     pred_valid, sim_valid = col("Pred_Valid") == 1, col("Sim_Valid") == 1
+    measured = col("Latency_P99", "OBS_Status") > 0  # 0: no TCU_Pressure answered yet (NaN: no status)
     return LiveObserverRun(
         name=Path(path).stem,
         p_eff=table.column("TCU_Pressure", "P_Eff"),
         p_eff_pred=np.where(pred_valid, col("P_Eff_Pred"), np.nan),
         p_eff_sim=np.where(sim_valid, col("P_Eff_Sim"), np.nan),
         residual=np.where(sim_valid, col("Residual"), np.nan),
-        latency_p50_ms=col("Latency_P50", "OBS_Status")[np.isfinite(col("Latency_P50", "OBS_Status"))],
-        latency_p99_ms=col("Latency_P99", "OBS_Status")[np.isfinite(col("Latency_P99", "OBS_Status"))],
+        latency_p50_ms=col("Latency_P50", "OBS_Status")[measured],
+        latency_p99_ms=col("Latency_P99", "OBS_Status")[measured],
         answered=int(np.isfinite(col("Pred_Valid")).sum()),
     )
