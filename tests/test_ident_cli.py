@@ -52,20 +52,21 @@ def test_identify_logs_writes_models_metrics_and_report(tmp_path, logs, capsys):
     training = [str(path) for name, path in logs.items() if name != "combined-id"]
     code = main(["identify", *training, "-o", str(out), "--report", str(report), *FAST])
     assert code == 0
-    for name in ("mpc.npz", "apc.npz", "combined.npz", "baselines/apc_arx.npz", "baselines/mpc_hammerstein.npz"):
+    for name in ("mpc.npz", "apc.npz", "combined.npz", "baselines/apc_arx.npz", "baselines/mpc_hammerstein.npz",
+                 "baselines/apc_arx_oe.npz", "baselines/mpc_hammerstein_oe.npz"):
         assert (out / name).is_file(), name
     combined = load_model(out / "combined.npz")
     assert isinstance(combined, CombinedModel) and combined.apc.structure.na == 3
     metrics = json.loads((report / "metrics.json").read_text())
     assert set(metrics) == {"mpc-id", "apc-id", "apc-step", "combined"}
     for per_model in metrics.values():
-        assert set(per_model) == {"rnn", "arx", "hammerstein"}
+        assert set(per_model) == {"rnn", "arx", "hammerstein", "arx_oe", "hammerstein_oe"}
         for modes in per_model.values():
             assert set(modes) == {"one_step", "free_run"}
             assert set(modes["free_run"]) == {"rmse", "max_abs", "p99_abs", "fit_percent"}
     assert metrics["apc-id"]["rnn"]["one_step"]["fit_percent"] > 90
     text = (report / "report.md").read_text()
-    assert "paper" in text and "RMS reduction" in text and "fig14_apc-step.png" in text
+    assert "paper" in text and "RMS reduction" in text and "vs ARX-OE" in text and "fig14_apc-step.png" in text
     assert (report / "fig15_combined.png").stat().st_size > 10_000
     assert "apc-step" in capsys.readouterr().out
 
@@ -105,6 +106,7 @@ def test_identify_csv(tmp_path, capsys):
     assert code == 0
     metrics = json.loads((tmp_path / "out" / "metrics.json").read_text())
     assert metrics["val"]["rnn"]["one_step"]["fit_percent"] > 90
+    assert metrics["val"]["arx_oe"]["free_run"]["fit_percent"] > 80  # linear OE simulates the sqrt system roughly
     assert load_model(tmp_path / "out" / "model.npz").dt == 4.0
     code = main(["identify", "--csv", str(path), "--u", "nope", "--y", "y", "--dt", "4", "-o", str(tmp_path)])
     assert code == 2 and "no column 'nope'" in capsys.readouterr().err

@@ -126,6 +126,25 @@ def test_arx_recovers_a_linear_system():
     assert error_metrics(y, h.simulate(u, y), h.n0)["rmse"] < 1e-6
 
 
+def test_output_error_refit_simulates_where_least_squares_arx_diverges():
+    """A slow, smooth system sampled fast: least-squares ARX extrapolates well one step
+    ahead and is unstable in simulation; the output-error refit simulates it."""
+    from scipy import signal as sps
+
+    from rig.ident.baselines import refit_output_error
+
+    rng = np.random.default_rng(7)
+    u = sps.lfilter(*sps.butter(2, 0.05), rng.uniform(-1, 1, 3000))
+    y = sps.lfilter([0.0, 0.02, 0.01], [1.0, -1.8, 0.83], u) + 0.002 * rng.normal(size=3000)
+    arx = fit_arx(u, y, 4, 3)
+    oe = refit_output_error(arx, u, y)
+    assert isinstance(oe, type(arx)) and oe.meta["fit"] == "output error"
+    e = {name: error_metrics(y, m.simulate(u, y), m.n0)["fit_percent"] for name, m in (("arx", arx), ("oe", oe))}
+    assert e["oe"] > 95 and e["oe"] > e["arx"]
+    ham = refit_output_error(fit_hammerstein(u, y, 4, 3), u, y)
+    np.testing.assert_array_equal(ham.knots, fit_hammerstein(u, y, 4, 3).knots)
+
+
 def test_hammerstein_captures_a_static_nonlinearity():
     rng = np.random.default_rng(5)
     u = rng.uniform(-2, 2, 2000)

@@ -17,7 +17,7 @@ import pytest
 from rig import MODELS_DIR
 from rig.ident import CombinedModel, load_model
 from rig.ident.metrics import rms_reduction
-from rig.ident.pipeline import Identified, evaluate, simulate_campaign
+from rig.ident.pipeline import FAMILIES, Identified, evaluate, simulate_campaign
 
 VALIDATIONS = ("mpc-slow", "mpc-step", "apc-slow", "apc-step", "combined")
 
@@ -27,8 +27,7 @@ def identified():
     models = {
         kind: {
             "rnn": load_model(MODELS_DIR / f"{kind}.npz"),
-            "arx": load_model(MODELS_DIR / "baselines" / f"{kind}_arx.npz"),
-            "hammerstein": load_model(MODELS_DIR / "baselines" / f"{kind}_hammerstein.npz"),
+            **{f: load_model(MODELS_DIR / "baselines" / f"{kind}_{f}.npz") for f in FAMILIES[1:]},
         }
         for kind in ("mpc", "apc")
     }
@@ -56,6 +55,16 @@ def test_free_run_rms_reduction_against_baselines(metrics, name):
     m = {f: metrics[name][f]["free_run"]["rmse"] for f in ("rnn", "arx", "hammerstein")}
     assert rms_reduction(m["rnn"], m["arx"]) >= 64.0
     assert rms_reduction(m["rnn"], m["hammerstein"]) >= 18.0
+
+
+@pytest.mark.parametrize("name", ["apc-slow", "apc-step"])
+def test_free_run_rms_reduction_against_output_error_baselines(metrics, name):
+    """The least-squares baselines diverge in free run; the paper's 64 % / 18 % also hold against
+    the same structures refitted on free-run error, which do simulate."""
+    m = {f: metrics[name][f]["free_run"]["rmse"] for f in ("rnn", "arx_oe", "hammerstein_oe")}
+    assert m["arx_oe"] < 2.0 and m["hammerstein_oe"] < 2.0  # they simulate (diverged ones sit at ~6.6 bar)
+    assert rms_reduction(m["rnn"], m["arx_oe"]) >= 64.0
+    assert rms_reduction(m["rnn"], m["hammerstein_oe"]) >= 18.0
 
 
 def test_combined_free_run_holds_its_measured_level(metrics):

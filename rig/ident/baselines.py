@@ -1,4 +1,11 @@
-"""Baselines on the same data and delays: linear ARX and Hammerstein, both by least squares."""
+"""Baselines on the same data and delays: linear ARX and Hammerstein, by least squares and by output error.
+
+Least squares fits the one-step (equation) error; on smooth 10 ms data that gives
+near-perfect one-step predictions from models whose free run is unstable. The
+output-error (OE) fits refit the same linear part on the free-run error instead,
+so the free-run comparison with the networks is against a linear model that
+simulates.
+"""
 
 from __future__ import annotations
 
@@ -12,8 +19,12 @@ from rig.ident.delays import (
     as_inputs,
     check_pair,
     data_hash,
+    input_taps,
     regressors,
 )
+
+#: Evaluations of the free-run error the output-error fit may spend.
+OE_MAX_EVALUATIONS = 4000
 
 
 class ArxModel(DelayModel):
@@ -110,3 +121,41 @@ def fit_hammerstein(u: np.ndarray, y: np.ndarray, na: int, nb: int, nk: int = 1,
     theta, c = _lstsq(regressors(model.input_map(z), yn, s), yn[s.n0 :])
     meta = {"train_sha256": data_hash(u, y), "n_train": int(len(y)), "n_knots": n_knots}
     return HammersteinModel(s, norm, dt, theta, c, knots, gains, output_limits, meta)
+
+
+def _free_run_n(theta: np.ndarray, c: float, v_taps: np.ndarray, y0: np.ndarray, s: DelayStructure) -> np.ndarray:
+    """Normalised free run of the linear part from outputs ``y0`` (the first ``n0``): rows n0 .. N-1."""
+    from scipy import signal
+
+    a = np.r_[1.0, -theta[: s.na]]
+    zi = signal.lfiltic([1.0], a, y0[::-1][: s.na])
+    return signal.lfilter([1.0], a, v_taps @ theta[s.na :] + c, zi=zi)[0]
+
+
+def refit_output_error(model: ArxModel, u: np.ndarray, y: np.ndarray) -> ArxModel:
+    """The model's linear part refitted on free-run error (scipy ``least_squares``, LM).
+
+    It starts from the least-squares FIR part (no output feedback), which is stable,
+    not from the ARX coefficients, whose free run may diverge. A Hammerstein model
+    keeps its static input map. Returns a new model of the same class.
+    """
+    from scipy import optimize
+
+    s, norm = model.structure, model.norm
+    u, y = check_pair(as_inputs(u, s.n_u), y, s)
+    yn = norm.y(y)
+    taps = input_taps(model.input_map(norm.u(u)), s)
+    fir, c0 = _lstsq(taps, yn[s.n0 :])
+    start = np.concatenate([np.zeros(s.na), fir, [c0]])
+
+    def residuals(p: np.ndarray) -> np.ndarray:
+        with np.errstate(over="ignore", invalid="ignore"):
+            r = _free_run_n(p[:-1], p[-1], taps, yn[: s.n0], s) - yn[s.n0 :]
+        return np.nan_to_num(r, nan=1e6, posinf=1e6, neginf=-1e6)
+
+    sol = optimize.least_squares(residuals, start, method="lm", max_nfev=OE_MAX_EVALUATIONS)
+    meta = {**model.meta, "fit": "output error", "oe_evaluations": int(sol.nfev), "oe_status": int(sol.status)}
+    if isinstance(model, HammersteinModel):
+        return HammersteinModel(s, norm, model.dt, sol.x[:-1], sol.x[-1], model.knots, model.gains,
+                                model.output_limits, meta)
+    return ArxModel(s, norm, model.dt, sol.x[:-1], sol.x[-1], model.output_limits, meta)

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from rig.errors import ConfigError
-from rig.ident.baselines import fit_arx, fit_hammerstein
+from rig.ident.baselines import fit_arx, fit_hammerstein, refit_output_error
 from rig.ident.combined import CombinedModel
 from rig.ident.dataset import Record, record_from_arrays
 from rig.ident.filtering import prefilter_header
@@ -32,7 +32,8 @@ from rig.ident.train import Initialiser, TrainConfig, train_narx
 
 log = logging.getLogger(__name__)
 
-FAMILIES = ("rnn", "arx", "hammerstein")
+#: ``arx`` and ``hammerstein`` by least squares (the issue's baselines), ``*_oe`` refitted on free-run error.
+FAMILIES = ("rnn", "arx", "hammerstein", "arx_oe", "hammerstein_oe")
 MODES = ("one_step", "free_run")
 #: Paper defaults for the delays (Sec. 4): MPC 9 input / 10 output, APC 8 / 9.
 PAPER_DELAYS = {"mpc": (10, 9), "apc": (9, 8)}
@@ -186,6 +187,8 @@ def identify(records: list[Record], configs: dict[str, TrainConfig] | None = Non
             found["hammerstein"] = fit_hammerstein(u, y, cfg.na, cfg.nb, cfg.nk, dt=rec.dt,
                                                    output_limits=cfg.output_limits)
             for family in ("arx", "hammerstein"):
+                found[f"{family}_oe"] = refit_output_error(found[family], u, y)
+            for family in FAMILIES[1:]:
                 found[family].meta["trained_on"] = rec.name
         models[kind] = found
     coupled = None

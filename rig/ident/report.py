@@ -25,7 +25,7 @@ PAPER = {
     "apc-step": (14, "Step response prediction performance of APC RNN model", "0.2-0.3 bar"),
     "combined": (15, "Prediction performance of combined MPC-APC RNN models", "mostly within 0.3 bar"),
 }
-LABELS = {"rnn": "RNN", "arx": "ARX", "hammerstein": "Hammerstein"}
+LABELS = {"rnn": "RNN", "arx": "ARX", "hammerstein": "Hammerstein", "arx_oe": "ARX-OE", "hammerstein_oe": "Hammerstein-OE"}
 
 
 def write_metrics(metrics: dict, path: Path) -> Path:
@@ -125,7 +125,7 @@ def write_report(result: Identified, out_dir: Path, title: str = "Identification
                 one, free = m["one_step"], m["free_run"]
                 lines.append(f"| {name} | {label} | {_fmt(one['p99_abs'])} / {_fmt(one['max_abs'])} | "
                              f"{_fmt(free['rmse'])} / {_fmt(free['max_abs'])} / {free['fit_percent']:.1f} |")
-    families = [f for f in ("rnn", "arx", "hammerstein") if f in result.models["mpc"]]
+    families = [f for f in LABELS if f in result.models["mpc"]]
     lines += ["", "## All models", "", "| data set | model | mode | RMSE | max | p99 | fit % |",
               "|---|---|---|---|---|---|---|"]
     for name in names:
@@ -133,7 +133,7 @@ def write_report(result: Identified, out_dir: Path, title: str = "Identification
             for mode, m in result.metrics[name][family].items():
                 lines.append(f"| {name} | {LABELS[family]} | {mode} | {_fmt(m['rmse'])} | {_fmt(m['max_abs'])} | "
                              f"{_fmt(m['p99_abs'])} | {m['fit_percent']:.1f} |")
-    if len(families) == 3:
+    if len(families) == len(LABELS):
         apc_val = [n for n in names if n.startswith("apc") and n != "apc-id"] or [
             r.name for r in result.records if r.kind == "apc" and not r.is_training]
         lines += ["", "## RMS reduction of the RNN against the baselines (APC validations)", "",
@@ -147,12 +147,18 @@ def write_report(result: Identified, out_dir: Path, title: str = "Identification
                   "output lags and predicts one step with a tiny error without modelling the valve at all; the "
                   "same model fails as soon as it runs from the inputs alone (free run), which is what a virtual "
                   "sensor must do. The one-step rows are kept, unedited, for completeness.", "",
-                  "| data set | mode | vs ARX | vs Hammerstein |", "|---|---|---|---|"]
+                  "In free run the least-squares ARX and Hammerstein models themselves diverge to the output "
+                  "limits on the APC sets, so a reduction against them only says they are unstable in "
+                  "simulation. ARX-OE and Hammerstein-OE are the same structures with the linear part refitted "
+                  "on the free-run (output) error, starting from the stable least-squares FIR part: linear "
+                  "models that do simulate, and the fair free-run baselines.", "",
+                  "| data set | mode | vs ARX | vs Hammerstein | vs ARX-OE | vs Hammerstein-OE |",
+                  "|---|---|---|---|---|---|"]
         for name in apc_val:
             for mode in ("one_step", "free_run"):
                 r = {f: result.metrics[name][f][mode]["rmse"] for f in families}
-                lines.append(f"| {name} | {mode} | {rms_reduction(r['rnn'], r['arx']):.1f} % | "
-                             f"{rms_reduction(r['rnn'], r['hammerstein']):.1f} % |")
+                lines.append(f"| {name} | {mode} | " + " | ".join(
+                    f"{rms_reduction(r['rnn'], r[f]):.1f} %" for f in families[1:]) + " |")
     lines += ["", "## Figures", ""]
     for name in names:
         number = PAPER.get(name, (None,))[0]

@@ -98,8 +98,10 @@ def run(args: argparse.Namespace) -> int:
     sec = result.seconds
     parts = [f"{name} ({sec[kind]:.1f} s, CPU {sec[kind + '_cpu']:.1f} s)"
              for kind, name in (("mpc", "MPC"), ("apc", "APC"), ("combined", "coupled")) if kind in sec]
-    print(f"rig identify: trained {', '.join(parts[:-1])} and {parts[-1]} RNNs, {time.perf_counter() - t0:.1f} s "
-          f"in all (load average {os.getloadavg()[0]:.1f}); wrote {', '.join(str(p) for p in written[-3:])}")
+    training = sum(sec[kind] for kind in ("mpc", "apc", "combined") if kind in sec)
+    print(f"rig identify: trained {', '.join(parts[:-1])} and {parts[-1]} RNNs: {training:.1f} s of training, "
+          f"{time.perf_counter() - t0:.1f} s with baselines and evaluation (load average {os.getloadavg()[0]:.1f}); "
+          f"wrote {len(written)} model files to {args.output}")
     _print_summary(result.metrics)
     if args.report:
         from rig.ident.report import write_report
@@ -110,16 +112,17 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _print_summary(metrics: dict) -> None:
-    print(f"{'data set':<10} {'model':<12} {'one-step p99':>12} {'free-run RMSE':>14} {'max':>7} {'fit %':>7}")
+    print(f"{'data set':<11} {'model':<14} {'one-step p99':>12} {'free-run RMSE':>14} {'max':>7} {'fit %':>7}")
     for name, per_model in metrics.items():
         for family, modes in per_model.items():
             one, free = modes["one_step"], modes["free_run"]
-            print(f"{name:<10} {family:<12} {one['p99_abs']:12.3f} {free['rmse']:14.3f} {free['max_abs']:7.3f} "
+            print(f"{name:<11} {family:<14} {one['p99_abs']:12.3f} {free['rmse']:14.3f} {free['max_abs']:7.3f} "
                   f"{free['fit_percent']:7.1f}")
 
 
 def _run_csv(args) -> int:
     from rig.ident import TrainConfig, error_metrics, fit_arx, fit_hammerstein, save_model, train_narx
+    from rig.ident.baselines import refit_output_error
     from rig.ident.dataset import read_csv_columns
     from rig.ident.report import write_metrics
 
@@ -148,6 +151,8 @@ def _run_csv(args) -> int:
     if not args.no_baselines:
         models["arx"] = fit_arx(u, y, na, nb, 1, args.dt, output_limits=limits)
         models["hammerstein"] = fit_hammerstein(u, y, na, nb, 1, args.dt, output_limits=limits)
+        for family in ("arx", "hammerstein"):
+            models[f"{family}_oe"] = refit_output_error(models[family], u, y)
     metrics = {}
     for name, (su, sy) in sets.items():
         metrics[name] = {}
