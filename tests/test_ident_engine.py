@@ -208,6 +208,20 @@ def test_weight_decay_is_relative_to_the_mean_square_also_on_stacked_problems():
     assert float(stacked) == pytest.approx(float(plain), rel=1e-12)
 
 
+def test_settling_check_rejects_a_network_that_oscillates_at_held_inputs():
+    from rig.ident.delays import Normalisation
+    from rig.ident.train import _settles
+
+    s = DelayStructure(1, 0, 1, 1)
+    norm = Normalisation(np.array([0.0]), np.array([1.0]), 0.0, 1.0)
+    u, y = np.linspace(-1, 1, 200)[:, None], np.linspace(-1, 1, 200)
+    # y[k+1] = 4 sigmoid(g y[k] + u[k]) - 2: slope g at the fixed point; |g| > 1 with g < 0 oscillates.
+    oscillating = np.array([-20.0, 0.5, 0.0, 4.0, -2.0])
+    settling = np.array([0.1, 0.5, 0.0, 4.0, -2.0])
+    assert not _settles(oscillating, 1, s, norm, u, y, 0.01, None)
+    assert _settles(settling, 1, s, norm, u, y, 0.01, None)
+
+
 def test_init_replaces_the_random_start(data):
     u, y, uv, yv = data
     base = dict(na=2, nb=2, nk=1, hidden=(4,), restarts=1, progress=False, val_fraction=0.0)

@@ -58,13 +58,19 @@ ONE_STEP_WEIGHT = {"mpc": 0.1, "apc": 0.5, "combined": 0.5}
 #: validation-stopped free-run stages then never leave it. It starts from the trained APC
 #: network (:func:`apc_warm_start`).
 COUPLED = {"delays": (9, 8), "hidden": (8,), "max_iter": 3}
+#: MPC and APC: up to this many seeded restarts, stopping at the first whose held-out free-run
+#: fit reaches ACCEPT_FIT_PERCENT. At campaign seed 0 the first restart is accepted; at training
+#: seeds 1 and 2 the first APC network ran away in free run (held-out RMSE 4.7 bar against 0.31).
+RESTARTS = 3
+ACCEPT_FIT_PERCENT = 50.0
 
 
 def default_config(kind: str, **overrides) -> TrainConfig:
     """Training settings tuned on the default plant (see docs/benchmarks.md).
 
-    One restart: on the default campaign further restarts never won (APC: free-run held-out
-    RMSE 4.9-6.0 bar against 0.31; MPC: within 1.5 %) and doubled the training time.
+    Restarts stop at the first network that simulates (:data:`ACCEPT_FIT_PERCENT`): further
+    restarts of a good one never won on the default campaign (MPC within 1.5 %) and each one
+    costs as much again. The coupled part has one start, the trained APC network.
     """
     if kind not in ONE_STEP_WEIGHT:
         raise ConfigError(f"no training defaults for model kind {kind!r} (kinds: {', '.join(ONE_STEP_WEIGHT)})")
@@ -73,7 +79,8 @@ def default_config(kind: str, **overrides) -> TrainConfig:
     if kind == "combined":  # its short one-step stage only precedes the free-run stages
         hidden = COUPLED["hidden"]
         max_iter = max_iter if overrides.get("mode") == "one_step" else COUPLED["max_iter"]
-    base = TrainConfig(na=na, nb=nb, nk=1, hidden=hidden, restarts=1, mode="simulation", max_iter=max_iter,
+    base = TrainConfig(na=na, nb=nb, nk=1, hidden=hidden, restarts=1 if kind == "combined" else RESTARTS,
+                       accept_fit_percent=ACCEPT_FIT_PERCENT, mode="simulation", max_iter=max_iter,
                        sim_max_iter=30, horizons=(50, 200, 1000), patience=8, val_fraction=0.2,
                        one_step_weight=ONE_STEP_WEIGHT[kind])
     return replace(base, **overrides)

@@ -33,6 +33,8 @@ class TrainConfig:
     nk: int = 1
     hidden: tuple[int, ...] = (4, 8)
     restarts: int = 3
+    #: Skip a hidden size's remaining restarts once a candidate's criterion fit reaches this (percent).
+    accept_fit_percent: float | None = None
     mode: str = "one_step"
     max_iter: int = 150
     sim_max_iter: int = 60
@@ -137,6 +139,9 @@ def _train(u, y, cfg: TrainConfig, u_val, y_val, dt: float, init: Initialiser | 
         p = SimulationProblem(zv, ynv, structure, hidden, len(ynv), limits=limits_n)
         return lambda th: float(p.residuals(th, jac=False)[0].square().mean().sqrt())
 
+    # The criterion's data (held-out, else training) set the scale of its fit percentage.
+    reference = prepared_val[1] if prepared_val is not None else yn_t
+    spread = float(np.std(reference[structure.n0 :])) or 1.0
     rng = np.random.default_rng(cfg.seed)
     best = None  # (criterion, hidden, theta, info)
     candidates = []
@@ -174,10 +179,18 @@ def _train(u, y, cfg: TrainConfig, u_val, y_val, dt: float, init: Initialiser | 
             crit = crit_fn(theta)
             if not math.isfinite(crit):
                 crit = math.inf
-            candidates.append({"hidden": hidden, "restart": restart, "criterion": crit * norm.y_std})
-            log.debug("H=%d restart %d: criterion %.4g", hidden, restart, crit * norm.y_std)
+            if cfg.mode == "simulation" and not _settles(theta.numpy(), hidden, structure, norm, u2, y, dt,
+                                                        cfg.output_limits):
+                log.info("H=%d restart %d: its free run does not settle at held inputs; rejected", hidden, restart)
+                crit = math.inf
+            fit = 100.0 * (1.0 - crit / spread)
+            candidates.append({"hidden": hidden, "restart": restart, "criterion": crit * norm.y_std,
+                               "criterion_fit_percent": fit})
+            log.debug("H=%d restart %d: criterion %.4g (fit %.1f %%)", hidden, restart, crit * norm.y_std, fit)
             if best is None or crit < best[0]:
                 best = (crit, hidden, theta, info)
+            if cfg.accept_fit_percent is not None and fit >= cfg.accept_fit_percent:
+                break
     crit, hidden, theta, info = best
     meta = {
         "mode": cfg.mode,
@@ -191,6 +204,35 @@ def _train(u, y, cfg: TrainConfig, u_val, y_val, dt: float, init: Initialiser | 
         "n_params": n_params(hidden, structure.d),
     }
     return NarxModel.from_theta(theta.numpy(), hidden, structure, norm, dt, cfg.output_limits, meta)
+
+
+#: Held inputs the settling check tries per input (quantiles of the training inputs), and steps.
+SETTLE_LEVELS = 7
+SETTLE_STEPS = 400
+
+
+def _settles(theta: np.ndarray, hidden: int, structure: DelayStructure, norm: Normalisation, u: np.ndarray,
+             y: np.ndarray, dt: float, limits: tuple[float, float] | None) -> bool:
+    """Whether the network's free run settles at held inputs, from the lowest and the highest output.
+
+    A network can fit its training record in free run and still run away, or oscillate, where the
+    record only passed through: at steady duties. Each held input (every input at the same quantile
+    of its training values) is run from both ends of the output range; the last 20 steps must move
+    less than 1 % of that range and stay off the output limits.
+    """
+    model = NarxModel.from_theta(theta, hidden, structure, norm, dt, limits)
+    lo, hi = float(np.min(y)), float(np.max(y))
+    span = hi - lo or 1.0
+    for q in np.linspace(0.0, 1.0, SETTLE_LEVELS):
+        held = np.tile(np.quantile(u, q, axis=0), (SETTLE_STEPS, 1))
+        for start in (lo, hi):
+            run = model.simulate(held, np.full(structure.n0, start))
+            tail = run[-20:]
+            if not np.all(np.isfinite(tail)) or np.ptp(tail) > 0.01 * span:
+                return False
+            if limits is not None and (np.min(tail) <= limits[0] + 1e-9 or np.max(tail) >= limits[1] - 1e-9):
+                return False
+    return True
 
 
 def _regularise(problem, l2: float):
