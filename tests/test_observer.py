@@ -246,3 +246,15 @@ def test_a_prefiltered_model_gets_its_low_pass_run_causally_on_live_data(model, 
         assert est[k - 1].p_eff_pred == pytest.approx(one_step[k], abs=1e-9)
         assert est[k].p_eff_sim == pytest.approx(free_run[k], abs=1e-9)
         assert est[k].residual == pytest.approx(y_f[k] - one_step[k], abs=1e-9)
+
+
+def test_a_model_file_with_a_bad_prefilter_is_refused_at_load(tmp_path):
+    from rig.errors import ModelFileError
+    from rig.ident import save_model
+    from rig.observer import load_observer_model
+
+    bad = CombinedModel(narx(1, 3, 2, 7.0), narx(2, 2, 1, 3.0))
+    bad.mpc.meta["prefilter"] = {"kind": "butterworth", "sos": [[1.0, 2.0, 3.0]]}
+    save_model(bad, tmp_path / "combined.npz")
+    with pytest.raises(ModelFileError, match=r"combined\.npz: prefilter: 'sos' must be rows of six"):
+        load_observer_model(tmp_path)

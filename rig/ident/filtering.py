@@ -69,9 +69,11 @@ class CausalLowpass:
 
     @classmethod
     def from_header(cls, prefilter: dict, channels: int) -> CausalLowpass:
+        if not isinstance(prefilter, dict) or "sos" not in prefilter:
+            raise ConfigError("prefilter: not a filter description with 'sos' coefficients")
         try:
             return cls(prefilter["sos"], channels)
-        except (KeyError, TypeError, ValueError) as exc:
+        except (TypeError, ValueError) as exc:
             raise ConfigError(f"prefilter: bad 'sos' coefficients ({exc})") from None
 
     def reset(self) -> None:

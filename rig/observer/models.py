@@ -4,8 +4,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from rig.errors import ModelFileError
+from rig.errors import ConfigError, ModelFileError
 from rig.ident import CombinedModel, load_model
+from rig.ident.filtering import CausalLowpass
 
 #: In a models directory: the combined model, or else its two parts.
 COMBINED_FILE = "combined.npz"
@@ -17,8 +18,9 @@ def load_observer_model(models: Path) -> CombinedModel:
 
     A directory must hold ``combined.npz``, or ``mpc.npz`` and ``apc.npz``,
     which are combined as in the paper's Fig. 6. Raises
-    :class:`~rig.errors.ModelFileError` naming what is missing or bad; loading
-    never executes code from the file (:func:`rig.ident.load_model`).
+    :class:`~rig.errors.ModelFileError` naming what is missing or bad (its
+    ``prefilter`` too, so a reload never swaps in a model the observer cannot
+    run); loading never executes code from the file (:func:`rig.ident.load_model`).
     """
     models = Path(models)
     if models.is_dir():
@@ -43,4 +45,9 @@ def load_observer_model(models: Path) -> CombinedModel:
             f"{where}: a {getattr(model, 'kind', type(model).__name__)} model, the observer needs "
             "the combined MPC+APC model (inputs PCSV and SOL duty)"
         )
+    if model.prefilter is not None:
+        try:
+            CausalLowpass.from_header(model.prefilter, channels=3)
+        except ConfigError as exc:
+            raise ModelFileError(f"{where}: {exc}") from None
     return model
