@@ -285,5 +285,4 @@ class Observer:
 
 def _causal_prefilter(model: StepModel) -> CausalLowpass | None:
     """The model's training low-pass, run causally on duties and pressure; ``None`` without one."""
-    prefilter = getattr(model, "prefilter", None)
-    return CausalLowpass.from_header(prefilter, channels=3) if prefilter else None
+    return CausalLowpass.from_header(model.prefilter, channels=3) if model.prefilter else None
