@@ -29,15 +29,13 @@ import numpy as np
 
 from rig.errors import ConfigError
 from rig.ident.delays import DelayModel, as_inputs
-from rig.profiles.presets import PCSV_HOLD, SOL_HOLD
+from rig.profiles.presets import HOLD_TOLERANCE, PCSV_HOLD, SOL_HOLD
 
 #: Input columns of a combined model.
 INPUTS = ("pcsv_duty", "sol_duty")
 #: The MPC part's warm-up runs until its level moves less than this per step (bar), at most MAX steps.
 WARMUP_TOLERANCE = 1e-5
 WARMUP_MAX_STEPS = 5000
-#: A duty within this of its hold value (%) counts as held (the identifier's classification tolerance).
-HOLD_TOLERANCE = 0.5
 
 
 class MinRulePredictor:

@@ -27,6 +27,7 @@ from rig.export import pairs_by_tick
 from rig.ident.filtering import PAPER_CUTOFF_HZ, lowpass
 from rig.logio import read_frames, read_sidecar
 from rig.profiles import PRESETS
+from rig.profiles.presets import HOLD_TOLERANCE, PCSV_HOLD, SOL_HOLD
 
 log = logging.getLogger(__name__)
 
@@ -37,8 +38,6 @@ MIN_STEPS = 100
 #: Realtime logs: steps after the first command left out as the plant's start-up (1 s).
 REALTIME_SETTLE_STEPS = 100
 KINDS = ("mpc", "apc", "combined")
-#: Content rules: MPC experiments hold SOL at 100 %, APC experiments hold PCSV at 10 %.
-SOL_MPC, PCSV_APC, HOLD_TOLERANCE = 100.0, 10.0, 0.5
 
 
 @dataclass
@@ -76,9 +75,9 @@ class Record:
 
 def classify(pcsv: np.ndarray, sol: np.ndarray) -> str:
     """``mpc`` if SOL is held at 100 %, ``apc`` if PCSV is held at 10 %, else ``combined``."""
-    if np.all(np.abs(sol - SOL_MPC) <= HOLD_TOLERANCE):
+    if np.all(np.abs(sol - SOL_HOLD) <= HOLD_TOLERANCE):
         return "mpc"
-    if np.all(np.abs(pcsv - PCSV_APC) <= HOLD_TOLERANCE):
+    if np.all(np.abs(pcsv - PCSV_HOLD) <= HOLD_TOLERANCE):
         return "apc"
     return "combined"
 

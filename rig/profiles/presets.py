@@ -20,6 +20,8 @@ PCSV_RANGE = (10.0, 30.0)
 SOL_RANGE = (20.0, 100.0)
 PCSV_HOLD = 10.0
 SOL_HOLD = 100.0
+#: A duty within this of its hold value (%) counts as held (MPC: SOL, APC: PCSV).
+HOLD_TOLERANCE = 0.5
 
 
 @dataclass(frozen=True)
