@@ -6,6 +6,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -323,3 +324,37 @@ def observe_log_cli(log: Path, models: Path, report: Path):
     run = observe_log(log, load_observer_model(models))
     assert metrics["combined"]["rnn"] == run.metrics()
     return run
+
+
+def test_an_exception_while_handling_a_frame_is_counted_and_the_daemon_goes_on(hub, rig_client, models_dir):
+    from rig.observer import ObserverDaemon
+
+    daemon = ObserverDaemon(lambda: can.Bus(interface="rig_hub", channel=hub.channel), load_observer_model,
+                            models_dir)
+    feed, calls = daemon.observer.feed, []
+
+    def failing_once(msg):
+        calls.append(msg)
+        if len(calls) == 9:  # a bug hit by one frame, in the middle of the run
+            raise RuntimeError("bug in a listener")
+        return feed(msg)
+
+    daemon.observer.feed = failing_once
+    thread = threading.Thread(target=daemon.run, daemon=True)
+    thread.start()
+    try:
+        time.sleep(0.5)  # the daemon's bus session is up
+        pcsv, sol, y = plant_like(30)
+        rig_client.power_up()
+        answered = []
+        for k in range(30):
+            try:
+                answered.append(rig_client.step(k, pcsv[k], sol[k], y[k], timeout=2.0))
+            except AssertionError:  # the frame the bug hit gets no answer
+                pass
+        assert daemon.stats.errors == 1
+        assert len(answered) == 29 and thread.is_alive()
+    finally:
+        daemon.stop()
+        thread.join(10)
+    assert not thread.is_alive()
