@@ -39,11 +39,22 @@ from rig.ident.delays import DelayStructure, Normalisation, regressors
 from rig.ident.lm import OneStepProblem, SimulationProblem, levenberg_marquardt
 from rig.ident.train import _init_theta
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "datasets" / "cascaded-tanks" / "dataBenchmark.csv"
+DATA = (
+    Path(__file__).resolve().parents[2]
+    / "shared"
+    / "datasets"
+    / "cascaded-tanks"
+    / "dataBenchmark.csv"
+)
 INIT = 50
 UPPER = 10.0  # the level sensor saturates at 10 V
-PUBLISHED = {"best linear approximation": 0.76, "PNLSS": 0.45, "NLSS2": 0.34,
-             "continuous-time SUBNET": 0.31, "well-posed neural state space": 0.25}
+PUBLISHED = {
+    "best linear approximation": 0.76,
+    "PNLSS": 0.45,
+    "NLSS2": 0.34,
+    "continuous-time SUBNET": 0.31,
+    "well-posed neural state space": 0.25,
+}
 
 
 def load(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
@@ -74,15 +85,30 @@ class MedianEnsemble:
 
 
 def recipe_config(args, seed: int, lower: float) -> TrainConfig:
-    return TrainConfig(na=args.na, nb=args.nb, nk=1, hidden=(args.hidden,), restarts=1, mode="simulation",
-                       horizons=(50, 200, 1000), sim_max_iter=100, val_fraction=0.0,
-                       output_limits=(lower, UPPER), seed=seed, progress=False)
+    return TrainConfig(
+        na=args.na,
+        nb=args.nb,
+        nk=1,
+        hidden=(args.hidden,),
+        restarts=1,
+        mode="simulation",
+        horizons=(50, 200, 1000),
+        sim_max_iter=100,
+        val_fraction=0.0,
+        output_limits=(lower, UPPER),
+        seed=seed,
+        progress=False,
+    )
 
 
 def train_ensemble(u: np.ndarray, y: np.ndarray, args, dt: float) -> MedianEnsemble:
     lower = float(y.min()) - 1.0
-    return MedianEnsemble([train_narx(u, y, recipe_config(args, args.seed + i, lower), dt=dt)
-                           for i in range(args.members)])
+    return MedianEnsemble(
+        [
+            train_narx(u, y, recipe_config(args, args.seed + i, lower), dt=dt)
+            for i in range(args.members)
+        ]
+    )
 
 
 class _Segments:
@@ -96,21 +122,30 @@ class _Segments:
         return torch.cat([r for r, _ in out]), (torch.cat([J for _, J in out]) if jac else None)
 
 
-def train_segments(segments: list[tuple[np.ndarray, np.ndarray]], cfg: TrainConfig, dt: float) -> NarxModel:
+def train_segments(
+    segments: list[tuple[np.ndarray, np.ndarray]], cfg: TrainConfig, dt: float
+) -> NarxModel:
     """``train_narx``'s simulation mode for one restart, on several record segments at once.
 
     On a single segment this gives the same network as ``train_narx`` with the same config.
     """
     s = DelayStructure(cfg.na, cfg.nb, cfg.nk, 1)
-    norm = Normalisation.fit(np.concatenate([u for u, _ in segments])[:, None], np.concatenate([y for _, y in segments]))
+    norm = Normalisation.fit(
+        np.concatenate([u for u, _ in segments])[:, None], np.concatenate([y for _, y in segments])
+    )
     lim = tuple(float(norm.y(v)) for v in cfg.output_limits)
     zy = [(norm.u(u[:, None]), norm.y(y)) for u, y in segments]
-    one = OneStepProblem(np.vstack([regressors(z, yn, s) for z, yn in zy]),
-                         np.concatenate([yn[s.n0 :] for _, yn in zy]), cfg.hidden[0])
+    one = OneStepProblem(
+        np.vstack([regressors(z, yn, s) for z, yn in zy]),
+        np.concatenate([yn[s.n0 :] for _, yn in zy]),
+        cfg.hidden[0],
+    )
     theta = _init_theta(np.random.default_rng(cfg.seed), cfg.hidden[0], s.d)
     theta = levenberg_marquardt(one, theta, max_iter=cfg.max_iter).theta
     for h in cfg.horizons:
-        problem = _Segments([SimulationProblem(z, yn, s, cfg.hidden[0], h, limits=lim) for z, yn in zy])
+        problem = _Segments(
+            [SimulationProblem(z, yn, s, cfg.hidden[0], h, limits=lim) for z, yn in zy]
+        )
         theta = levenberg_marquardt(problem, theta, max_iter=cfg.sim_max_iter).theta
     return NarxModel.from_theta(theta.numpy(), cfg.hidden[0], s, norm, dt, cfg.output_limits)
 
@@ -124,14 +159,25 @@ def cross_validate(ue: np.ndarray, ye: np.ndarray, args, dt: float, folds: int =
     for i, (a, b) in enumerate(itertools.pairwise(edges)):
         train = [(ue[lo:hi], ye[lo:hi]) for lo, hi in ((0, a), (b, n)) if hi - lo > INIT]
         lower = float(min(y.min() for _, y in train)) - 1.0
-        runs = [free_run(train_segments(train, recipe_config(args, args.seed + 1000 * i + j, lower), dt),
-                         ue[a:b], ye[a:b]) for j in range(args.members)]
+        runs = [
+            free_run(
+                train_segments(train, recipe_config(args, args.seed + 1000 * i + j, lower), dt),
+                ue[a:b],
+                ye[a:b],
+            )
+            for j in range(args.members)
+        ]
         single += [error_metrics(ye[a:b], r, INIT)["rmse"] for r in runs]
         med.append(error_metrics(ye[a:b], np.median(runs, axis=0), INIT)["rmse"])
-        print(f"fold {i + 1} (Est[{a}:{b}] held out): median of {args.members} {med[-1]:.3f} V, "
-              f"members {min(single[-args.members:]):.3f}-{max(single[-args.members:]):.3f} V", flush=True)
-    print(f"Est {folds}-fold CV, na={args.na} nb={args.nb} H={args.hidden}: median ensemble {_rms(med):.3f} V, "
-          f"single networks {_rms(single):.3f} V (RMS over folds)")
+        print(
+            f"fold {i + 1} (Est[{a}:{b}] held out): median of {args.members} {med[-1]:.3f} V, "
+            f"members {min(single[-args.members :]):.3f}-{max(single[-args.members :]):.3f} V",
+            flush=True,
+        )
+    print(
+        f"Est {folds}-fold CV, na={args.na} nb={args.nb} H={args.hidden}: median ensemble {_rms(med):.3f} V, "
+        f"single networks {_rms(single):.3f} V (RMS over folds)"
+    )
 
 
 def _rms(values: list[float]) -> float:
@@ -147,7 +193,11 @@ def main() -> None:
     ap.add_argument("--restarts", type=int, default=3, help="restarts of the single-network rows")
     ap.add_argument("--members", type=int, default=8, help="networks in the median ensemble")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--cv", action="store_true", help="print the Est-only cross-validation instead (never reads Val)")
+    ap.add_argument(
+        "--cv",
+        action="store_true",
+        help="print the Est-only cross-validation instead (never reads Val)",
+    )
     args = ap.parse_args()
 
     ue, ye, uv, yv, ts = load(args.csv)
@@ -156,8 +206,17 @@ def main() -> None:
         cross_validate(ue, ye, args, ts)
         return
     limits = (float(ye.min()) - 1.0, UPPER)
-    common = {"na": args.na, "nb": args.nb, "nk": 1, "hidden": (args.hidden,), "restarts": args.restarts,
-              "val_fraction": 0.0, "output_limits": limits, "seed": args.seed, "progress": True}
+    common = {
+        "na": args.na,
+        "nb": args.nb,
+        "nk": 1,
+        "hidden": (args.hidden,),
+        "restarts": args.restarts,
+        "val_fraction": 0.0,
+        "output_limits": limits,
+        "seed": args.seed,
+        "progress": True,
+    }
     rows = []
 
     def report(name, model, seconds):
@@ -170,23 +229,42 @@ def main() -> None:
     one = train_narx(ue, ye, TrainConfig(mode="one_step", **common), dt=ts)
     report("NARX, one-step LM (paper's recipe)", one, time.perf_counter() - t)
     t = time.perf_counter()
-    sim = train_narx(ue, ye, TrainConfig(mode="simulation", horizons=(50, 200, 1000), sim_max_iter=100, **common),
-                     dt=ts)
+    sim = train_narx(
+        ue,
+        ye,
+        TrainConfig(mode="simulation", horizons=(50, 200, 1000), sim_max_iter=100, **common),
+        dt=ts,
+    )
     report(f"NARX, simulation-error LM (best of {args.restarts})", sim, time.perf_counter() - t)
     t = time.perf_counter()
     ensemble = train_ensemble(ue, ye, args, ts)
-    report(f"NARX, simulation-error LM, median of {args.members} (recipe)", ensemble, time.perf_counter() - t)
-    for name, fit in (("ARX (least squares)", fit_arx), ("Hammerstein (least squares)", fit_hammerstein)):
+    report(
+        f"NARX, simulation-error LM, median of {args.members} (recipe)",
+        ensemble,
+        time.perf_counter() - t,
+    )
+    for name, fit in (
+        ("ARX (least squares)", fit_arx),
+        ("Hammerstein (least squares)", fit_hammerstein),
+    ):
         t = time.perf_counter()
         model = fit(ue, ye, args.na, args.nb, dt=ts, output_limits=limits)
         report(name, model, time.perf_counter() - t)
 
-    print(f"Cascaded Tanks, na={args.na} nb={args.nb} nk=1, {args.hidden} sigmoid units, seed {args.seed}")
-    print("| model | free-run test RMSE (V) | test fit % | one-step test RMSE (V) | free-run Est RMSE (V) | train s |")
+    print(
+        f"Cascaded Tanks, na={args.na} nb={args.nb} nk=1, {args.hidden} sigmoid units, seed {args.seed}"
+    )
+    print(
+        "| model | free-run test RMSE (V) | test fit % | one-step test RMSE (V) | free-run Est RMSE (V) | train s |"
+    )
     print("|---|---|---|---|---|---|")
     for name, rmse, fit, one_rmse, train_rmse, seconds in rows:
-        print(f"| {name} | {rmse:.3f} | {fit:.1f} | {one_rmse:.3f} | {train_rmse:.3f} | {seconds:.1f} |")
-    print("published free-run test RMSE (V): " + ", ".join(f"{k} {v}" for k, v in PUBLISHED.items()))
+        print(
+            f"| {name} | {rmse:.3f} | {fit:.1f} | {one_rmse:.3f} | {train_rmse:.3f} | {seconds:.1f} |"
+        )
+    print(
+        "published free-run test RMSE (V): " + ", ".join(f"{k} {v}" for k, v in PUBLISHED.items())
+    )
     best = rows[2][1]
     print(f"bar <= 0.45 V: {'met' if best <= 0.45 else 'NOT met'} ({best:.3f} V, the recipe)")
 

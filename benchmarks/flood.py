@@ -61,8 +61,15 @@ def paper_order_model(seed: int = 0) -> CombinedModel:
         structure = DelayStructure(na, nb, 1, 1)
         norm = Normalisation(np.array([u_mean]), np.array([20.0]), y_mean, 2.0)
         hidden = 4
-        return NarxModel(structure, norm, 0.01, rng.normal(0, 0.3, (hidden, structure.d)),
-                         rng.normal(0, 0.1, hidden), rng.normal(0, 0.5, hidden), 0.0)
+        return NarxModel(
+            structure,
+            norm,
+            0.01,
+            rng.normal(0, 0.3, (hidden, structure.d)),
+            rng.normal(0, 0.1, hidden),
+            rng.normal(0, 0.5, hidden),
+            0.0,
+        )
 
     return CombinedModel(part(10, 9, 20.0, 7.0), part(9, 8, 50.0, 3.0))
 
@@ -131,29 +138,47 @@ def build_flood(n: int, seed: int, codec: Codec, last_counter: int | None = None
         if roll < 0.25:  # a foreign node: any id, any DLC
             kind = "foreign"
             dlc = rng.randint(0, 8)
-            frames.append(can.Message(arbitration_id=rng.choice(foreign_ids), data=payload(dlc),
-                                      is_extended_id=False))
+            frames.append(
+                can.Message(
+                    arbitration_id=rng.choice(foreign_ids), data=payload(dlc), is_extended_id=False
+                )
+            )
         elif roll < 0.30:
             kind = "extended"  # 29-bit ids, some equal to a matrix id: not the matrix's frames
             dlc = rng.randint(0, 8)
             frame_id = rng.choice([*matrix.values(), rng.getrandbits(29)])
-            frames.append(can.Message(arbitration_id=frame_id, data=payload(dlc), is_extended_id=True))
+            frames.append(
+                can.Message(arbitration_id=frame_id, data=payload(dlc), is_extended_id=True)
+            )
         elif roll < 0.31:
             kind = "error"
-            frames.append(can.Message(arbitration_id=rng.getrandbits(11), is_error_frame=True, dlc=8,
-                                      data=payload(8), is_extended_id=False))
+            frames.append(
+                can.Message(
+                    arbitration_id=rng.getrandbits(11),
+                    is_error_frame=True,
+                    dlc=8,
+                    data=payload(8),
+                    is_extended_id=False,
+                )
+            )
         else:
             name = rng.choice(sorted(matrix))
             frame_id = matrix[name]
             roll = rng.random()
             if roll < 0.25:
                 kind = "short"  # the matrix id with a DLC below 8
-                msg = can.Message(arbitration_id=frame_id, data=payload(rng.randint(0, 7)), is_extended_id=False)
+                msg = can.Message(
+                    arbitration_id=frame_id, data=payload(rng.randint(0, 7)), is_extended_id=False
+                )
                 reason = "dlc"
             elif roll < 0.30:
                 kind = "remote"
-                msg = can.Message(arbitration_id=frame_id, is_remote_frame=True, dlc=rng.randint(0, 8),
-                                  is_extended_id=False)
+                msg = can.Message(
+                    arbitration_id=frame_id,
+                    is_remote_frame=True,
+                    dlc=rng.randint(0, 8),
+                    is_extended_id=False,
+                )
                 reason = "dlc"
             elif roll < 0.65 or name != COMMAND:
                 kind = "bad_crc"  # random payload, its CRC made wrong for sure
@@ -164,16 +189,29 @@ def build_flood(n: int, seed: int, codec: Codec, last_counter: int | None = None
                 reason = "crc"
             elif roll < 0.75:
                 kind = "range"  # protected, but a duty above 100 %
-                msg = codec.encode(COMMAND, {"PCSV_Duty": rng.uniform(100.5, 655.0), "SOL_Duty": rng.uniform(0, 100),
-                                             "Cmd_Tick": rng.randrange(PROBE_TICK)},
-                                   counter=rng.randrange(16), check_range=False)
+                msg = codec.encode(
+                    COMMAND,
+                    {
+                        "PCSV_Duty": rng.uniform(100.5, 655.0),
+                        "SOL_Duty": rng.uniform(0, 100),
+                        "Cmd_Tick": rng.randrange(PROBE_TICK),
+                    },
+                    counter=rng.randrange(16),
+                    check_range=False,
+                )
                 reason = "range"
             else:
                 kind = "random_counter"  # a valid command with a random E2E counter
                 counter = rng.randrange(16)
-                msg = codec.encode(COMMAND, {"PCSV_Duty": round(rng.uniform(10, 30), 2),
-                                             "SOL_Duty": round(rng.uniform(0, 100), 2),
-                                             "Cmd_Tick": rng.randrange(PROBE_TICK)}, counter=counter)
+                msg = codec.encode(
+                    COMMAND,
+                    {
+                        "PCSV_Duty": round(rng.uniform(10, 30), 2),
+                        "SOL_Duty": round(rng.uniform(0, 100), 2),
+                        "Cmd_Tick": rng.randrange(PROBE_TICK),
+                    },
+                    counter=counter,
+                )
                 verdict = counters.check(counter)
                 if verdict == "repeated":
                     tcu["Rej_Counter"] += 1
@@ -285,8 +323,13 @@ class _Probe:
 
     def send(self) -> int:
         tick = self.tick
-        self.bus.send(self.codec.encode(COMMAND, {"PCSV_Duty": 20.0, "SOL_Duty": 50.0, "Cmd_Tick": tick},
-                                        counter=self.counter))
+        self.bus.send(
+            self.codec.encode(
+                COMMAND,
+                {"PCSV_Duty": 20.0, "SOL_Duty": 50.0, "Cmd_Tick": tick},
+                counter=self.counter,
+            )
+        )
         self.counter = (self.counter + 1) % 16
         self.tick += 1
         self.sent += 1
@@ -320,13 +363,15 @@ class _Probe:
                 return False
             try:
                 return int(self.codec.decode(msg).signals["Step_Tick"]) == tick
-            except Exception:  # noqa: BLE001 - a flood frame relayed back is not an answer
+            except Exception:
                 return False
+
         return check
 
 
-def run_flood(workdir: Path, n: int = 100_000, seed: int = 1, timeout: float = 120.0,
-              report=lambda line: None) -> FloodResult:
+def run_flood(
+    workdir: Path, n: int = 100_000, seed: int = 1, timeout: float = 120.0, report=lambda line: None
+) -> FloodResult:
     """Start hub, logger, observer and lockstep TCU, flood them, probe them, stop them; return what was seen."""
     codec = Codec()
     log_path = workdir / "flood.log"
@@ -334,14 +379,20 @@ def run_flood(workdir: Path, n: int = 100_000, seed: int = 1, timeout: float = 1
     with HubProcess() as hub, Supervisor(ready_timeout=90.0, stop_timeout=30.0) as sup:
         bus_args = ["-i", "rig_hub", "-c", hub.channel]
         # The logger joins first: every frame the hub relays from now on is on the bus while it listens.
-        logger = sup.start_rig("rig log", ["log", *bus_args, "-o", str(log_path)], ready=r"rig log: ready")
-        observer = sup.start_rig("rig observe", ["observe", *bus_args, "--models", str(models)],
-                                 ready=r"observing on")
+        logger = sup.start_rig(
+            "rig log", ["log", *bus_args, "-o", str(log_path)], ready=r"rig log: ready"
+        )
+        observer = sup.start_rig(
+            "rig observe", ["observe", *bus_args, "--models", str(models)], ready=r"observing on"
+        )
         _wait(lambda: hub_stats(hub.channel)["clients"] >= 2, "the observer on the hub", 30)
         with HubBus(hub.channel) as bus:
             _wait(lambda: hub_stats(hub.channel)["clients"] >= 3, "the flood sender on the hub", 30)
-            tcu = sup.start_rig("rig tcu", ["tcu", *bus_args, "--clock", "lockstep", "--timeout-ms", "600000"],
-                                ready=r"rig tcu: ready")
+            tcu = sup.start_rig(
+                "rig tcu",
+                ["tcu", *bus_args, "--clock", "lockstep", "--timeout-ms", "600000"],
+                ready=r"rig tcu: ready",
+            )
             status_id = codec.frame_id(STATUS)
             probe = _Probe(bus, codec, None)
             probe.pump(30, lambda m: m.arbitration_id == status_id)  # the TCU's power-up status
@@ -360,7 +411,9 @@ def run_flood(workdir: Path, n: int = 100_000, seed: int = 1, timeout: float = 1
             # The TCU handles frames in order: its answer to this probe means the flood is behind it.
             # Every valid TCU_Pressure gets one OBS_Pressure: the observer is through once all came.
             # The logger is through once its file holds every frame relayed so far.
-            probe.counter = (plan.last_counter + 1) % 16 if plan.last_counter is not None else probe.counter
+            probe.counter = (
+                (plan.last_counter + 1) % 16 if plan.last_counter is not None else probe.counter
+            )
             answered = probe.answered(probe.send())
             answers_expected = probe.sent + plan.answers
             done: dict[str, float] = {}
@@ -402,27 +455,55 @@ def run_flood(workdir: Path, n: int = 100_000, seed: int = 1, timeout: float = 1
             tcu_code = sup.stop(tcu)
             tcu_summary = next((line for line in tcu.output() if "commands accepted" in line), "")
             observer_code = sup.stop(observer)
-            observer_summary = next((line for line in observer.output() if "stopped: frames processed" in line), "")
+            observer_summary = next(
+                (line for line in observer.output() if "stopped: frames processed" in line), ""
+            )
             # A last marker through the hub: every frame before it has reached the logger's socket.
             bus.send(can.Message(arbitration_id=0x7FF, data=b"END", is_extended_id=False))
-        relayed = _wait(lambda: (s := hub_stats(hub.channel))["clients"] == 1 and s["frames_relayed"],
-                        "the other clients to leave", 30)
-        _wait(lambda: _lines(log_path) >= relayed, "the logger to write the last frame", timeout, poll=0.05)
+        relayed = _wait(
+            lambda: (s := hub_stats(hub.channel))["clients"] == 1 and s["frames_relayed"],
+            "the other clients to leave",
+            30,
+        )
+        _wait(
+            lambda: _lines(log_path) >= relayed,
+            "the logger to write the last frame",
+            timeout,
+            poll=0.05,
+        )
         logger_code = sup.stop(logger)
         said = re.search(r"(\d+) frames recorded", "\n".join(logger.output()))
     logged = list(read_frames(log_path))
-    observer_inputs = sum(1 for m in logged if m.arbitration_id in (codec.frame_id(COMMAND), codec.frame_id(PRESSURE),
-                                                                     codec.frame_id(STATUS))
-                          and not m.is_extended_id and not m.is_error_frame)
+    observer_inputs = sum(
+        1
+        for m in logged
+        if m.arbitration_id
+        in (codec.frame_id(COMMAND), codec.frame_id(PRESSURE), codec.frame_id(STATUS))
+        and not m.is_extended_id
+        and not m.is_error_frame
+    )
     in_order = _is_subsequence([frame_key(m) for m in frames], (frame_key(m) for m in logged))
     return FloodResult(
-        plan=plan, send_s=send_s, hub_relayed=relayed, done_s=done, probes=probe.sent,
-        obs_pressure_frames=obs_pressure_frames, obs_pressure_expected=obs_pressure_expected,
-        cmd_stats={k: int(v) for k, v in cmd_stats.items()}, cmd_stats_expected=expected_on_bus,
-        obs_status=obs_status, tcu_summary=tcu_summary, tcu_code=tcu_code, observer_summary=observer_summary,
-        observer_code=observer_code, observer_counts=_parse_counts(observer_summary),
-        observer_inputs_logged=observer_inputs, logger_code=logger_code,
-        logger_said=int(said[1]) if said else -1, frames_in_log=len(logged), flood_in_log_in_order=in_order,
+        plan=plan,
+        send_s=send_s,
+        hub_relayed=relayed,
+        done_s=done,
+        probes=probe.sent,
+        obs_pressure_frames=obs_pressure_frames,
+        obs_pressure_expected=obs_pressure_expected,
+        cmd_stats={k: int(v) for k, v in cmd_stats.items()},
+        cmd_stats_expected=expected_on_bus,
+        obs_status=obs_status,
+        tcu_summary=tcu_summary,
+        tcu_code=tcu_code,
+        observer_summary=observer_summary,
+        observer_code=observer_code,
+        observer_counts=_parse_counts(observer_summary),
+        observer_inputs_logged=observer_inputs,
+        logger_code=logger_code,
+        logger_said=int(said[1]) if said else -1,
+        frames_in_log=len(logged),
+        flood_in_log_in_order=in_order,
         daemons_alive_after_flood=alive,
     )
 
@@ -442,18 +523,35 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="rig-flood-") as tmp:
         result = run_flood(Path(tmp), args.frames, args.seed, report=print)
     plan = result.plan
-    print(f"flood: {len(plan.frames)} frames sent in {result.send_s:.2f} s = {result.rate:,.0f} frames/s "
-          f"({result.rate / 8000:.1f}x a saturated 1 Mbit/s bus)")
+    print(
+        f"flood: {len(plan.frames)} frames sent in {result.send_s:.2f} s = {result.rate:,.0f} frames/s "
+        f"({result.rate / 8000:.1f}x a saturated 1 Mbit/s bus)"
+    )
     print(f"{'daemon':<12} {'through the flood after':>24}  counted")
-    print(f"{'rig tcu':<12} {result.done_s['rig tcu']:>22.2f} s  TCU_CmdStats {result.cmd_stats} "
-          f"(expected {result.cmd_stats_expected}); {result.tcu_summary}")
-    print(f"{'rig observe':<12} {result.done_s['rig observe']:>22.2f} s  {result.observer_counts} "
-          f"(rejects expected {plan.observer}, counter at most); OBS_Status {result.obs_status}")
-    print(f"{'rig log':<12} {result.done_s['rig log']:>22.2f} s  {result.frames_in_log} frames in the log, "
-          f"{result.hub_relayed} relayed by the hub, flood in order: {result.flood_in_log_in_order}")
-    print(json.dumps({"alive_after_flood": result.daemons_alive_after_flood,
-                      "exit_codes": {"tcu": result.tcu_code, "observe": result.observer_code,
-                                     "log": result.logger_code}}))
+    print(
+        f"{'rig tcu':<12} {result.done_s['rig tcu']:>22.2f} s  TCU_CmdStats {result.cmd_stats} "
+        f"(expected {result.cmd_stats_expected}); {result.tcu_summary}"
+    )
+    print(
+        f"{'rig observe':<12} {result.done_s['rig observe']:>22.2f} s  {result.observer_counts} "
+        f"(rejects expected {plan.observer}, counter at most); OBS_Status {result.obs_status}"
+    )
+    print(
+        f"{'rig log':<12} {result.done_s['rig log']:>22.2f} s  {result.frames_in_log} frames in the log, "
+        f"{result.hub_relayed} relayed by the hub, flood in order: {result.flood_in_log_in_order}"
+    )
+    print(
+        json.dumps(
+            {
+                "alive_after_flood": result.daemons_alive_after_flood,
+                "exit_codes": {
+                    "tcu": result.tcu_code,
+                    "observe": result.observer_code,
+                    "log": result.logger_code,
+                },
+            }
+        )
+    )
     return 0
 
 

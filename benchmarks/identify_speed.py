@@ -29,7 +29,9 @@ def test_system(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     rng = np.random.default_rng(seed)
     t = np.arange(n) * 0.01
     freqs = rng.uniform(0.05, 10.0, 50)
-    u = sum(rng.uniform(0.2, 1.0) * np.sin(2 * np.pi * f * t + rng.uniform(0, 2 * np.pi)) for f in freqs)
+    u = sum(
+        rng.uniform(0.2, 1.0) * np.sin(2 * np.pi * f * t + rng.uniform(0, 2 * np.pi)) for f in freqs
+    )
     u = 60 + 40 * u / np.abs(u).max()
     g = np.clip((u - 50.0) / 40.0, -0.2, 1.0) * 8.0
     y = np.zeros(n)
@@ -60,7 +62,9 @@ class Recorder:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--hidden", type=int, default=8)
-    ap.add_argument("--budget", type=float, default=60.0, help="seconds each of SciPy and Adam may run")
+    ap.add_argument(
+        "--budget", type=float, default=60.0, help="seconds each of SciPy and Adam may run"
+    )
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
     torch.set_num_threads(1)
@@ -73,7 +77,9 @@ def main() -> None:
     problem = OneStepProblem(x, target_y, args.hidden)
     theta0 = _init_theta(np.random.default_rng(args.seed), args.hidden, s.d)
     m = len(target_y)
-    print(f"problem: {m} one-step residuals, {problem.n_params} weights (H={args.hidden}, na=9, nb=8), torch threads 1")
+    print(
+        f"problem: {m} one-step residuals, {problem.n_params} weights (H={args.hidden}, na=9, nb=8), torch threads 1"
+    )
 
     # Our LM with the settings training uses; its final loss (+0.1 %) is the target.
     rec_lm = Recorder()
@@ -109,7 +115,16 @@ def main() -> None:
         return problem.residuals(torch.as_tensor(th, dtype=DTYPE))[1].numpy()
 
     try:
-        least_squares(fun, theta0.numpy(), jac=jac, method="lm", xtol=1e-12, ftol=1e-12, gtol=1e-12, max_nfev=100_000)
+        least_squares(
+            fun,
+            theta0.numpy(),
+            jac=jac,
+            method="lm",
+            xtol=1e-12,
+            ftol=1e-12,
+            gtol=1e-12,
+            max_nfev=100_000,
+        )
     except StopIteration:
         pass
 
@@ -130,8 +145,10 @@ def main() -> None:
         hit = f"{rec.hit:8.2f} s" if rec.hit is not None else f"not in {args.budget:.0f} s"
         return f"| {name} | {hit} | {rec.evals} | {rec.best:.4g} |"
 
-    print(f"target loss (normalised MSE): {target:.4g}  (our LM's final {loss_lm:.4g} + 0.1 %, "
-          f"{res.n_iter} iterations, {t_lm:.2f} s, stop: {res.reason})")
+    print(
+        f"target loss (normalised MSE): {target:.4g}  (our LM's final {loss_lm:.4g} + 0.1 %, "
+        f"{res.n_iter} iterations, {t_lm:.2f} s, stop: {res.reason})"
+    )
     print("| method | time to target | evaluations | best loss |")
     print("|---|---|---|---|")
     print(show("rig LM (torch, analytic Jacobian)", rec_lm))

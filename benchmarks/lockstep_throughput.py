@@ -34,39 +34,74 @@ def cpu_seconds(pid: int) -> float:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--profile", default="multisine", help="profile or preset (default: multisine)")
-    parser.add_argument("--duration", type=float, default=60.0, help="simulated seconds per run (default: 60)")
-    parser.add_argument("--window", type=int, nargs="+", default=[1, 8], help="lockstep windows to run")
+    parser.add_argument(
+        "--profile", default="multisine", help="profile or preset (default: multisine)"
+    )
+    parser.add_argument(
+        "--duration", type=float, default=60.0, help="simulated seconds per run (default: 60)"
+    )
+    parser.add_argument(
+        "--window", type=int, nargs="+", default=[1, 8], help="lockstep windows to run"
+    )
     parser.add_argument("--no-logger", action="store_true", help="run without rig log on the bus")
-    parser.add_argument("--rt-priority", type=int, default=0, metavar="N",
-                        help="run rig tcu and this sender under SCHED_FIFO N (default: normal scheduling)")
+    parser.add_argument(
+        "--rt-priority",
+        type=int,
+        default=0,
+        metavar="N",
+        help="run rig tcu and this sender under SCHED_FIFO N (default: normal scheduling)",
+    )
     args = parser.parse_args()
     profile = build_profile(args.profile, duration=args.duration)
     if args.rt_priority:
         problem = use_realtime_priority(args.rt_priority)
         if problem:
             print(f"warning: {problem}")
-    with tempfile.TemporaryDirectory(prefix="rig-bench-") as tmp, HubProcess() as hub, Supervisor() as sup:
+    with (
+        tempfile.TemporaryDirectory(prefix="rig-bench-") as tmp,
+        HubProcess() as hub,
+        Supervisor() as sup,
+    ):
         bus_args = ["-i", "rig_hub", "-c", hub.channel]
         if not args.no_logger:
             sup.start_rig("rig log", ["log", *bus_args, "-o", str(Path(tmp) / "bench.log")])
         with open_bus(None, interface="rig_hub", channel=hub.channel) as bus:
-            tcu = sup.start_rig("rig tcu", ["tcu", *bus_args, "--clock", "lockstep", "--seed", "1",
-                                             "--rt-priority", str(args.rt_priority)])
+            tcu = sup.start_rig(
+                "rig tcu",
+                [
+                    "tcu",
+                    *bus_args,
+                    "--clock",
+                    "lockstep",
+                    "--seed",
+                    "1",
+                    "--rt-priority",
+                    str(args.rt_priority),
+                ],
+            )
             exciter = Exciter(bus)
             exciter.wait_for_tcu(30.0)
-            scheduling = f"SCHED_FIFO {args.rt_priority}" if args.rt_priority else "normal scheduling"
-            print(f"profile {profile.name}, {len(profile.t)} steps ({profile.duration:.0f} s simulated), "
-                  f"logger {'off' if args.no_logger else 'on'}, {scheduling}, "
-                  f"load average {os.getloadavg()[0]:.2f}, {os.cpu_count()} CPUs")
-            print(f"{'window':>6} {'wall s':>8} {'us/step':>8} {'tcu cpu us/step':>16} {'speed':>8}  bar {BAR:.0f}x")
+            scheduling = (
+                f"SCHED_FIFO {args.rt_priority}" if args.rt_priority else "normal scheduling"
+            )
+            print(
+                f"profile {profile.name}, {len(profile.t)} steps ({profile.duration:.0f} s simulated), "
+                f"logger {'off' if args.no_logger else 'on'}, {scheduling}, "
+                f"load average {os.getloadavg()[0]:.2f}, {os.cpu_count()} CPUs"
+            )
+            print(
+                f"{'window':>6} {'wall s':>8} {'us/step':>8} {'tcu cpu us/step':>16} {'speed':>8}  bar {BAR:.0f}x"
+            )
             for window in args.window:
                 cpu0, started = cpu_seconds(tcu.pid), time.perf_counter()
                 result = exciter.run(profile, clock="lockstep", window=window, progress=False)
                 wall, cpu = time.perf_counter() - started, cpu_seconds(tcu.pid) - cpu0
                 verdict = "ok" if result.speed >= BAR else "BELOW BAR"
-                print(f"{window:>6} {wall:>8.2f} {1e6 * wall / result.steps:>8.0f} {1e6 * cpu / result.steps:>16.0f} "
-                      f"{result.speed:>7.1f}x  {verdict}", flush=True)
+                print(
+                    f"{window:>6} {wall:>8.2f} {1e6 * wall / result.steps:>8.0f} {1e6 * cpu / result.steps:>16.0f} "
+                    f"{result.speed:>7.1f}x  {verdict}",
+                    flush=True,
+                )
     return 0
 
 

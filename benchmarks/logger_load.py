@@ -77,15 +77,21 @@ def wait_for_clients(channel: str, count: int, timeout: float = 20.0) -> None:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=60.0)
-    parser.add_argument("--rate", type=float, default=8000.0, help="frames per second (default 8000)")
-    parser.add_argument("--suffix", default=".log", help="log format of both loggers (default .log)")
+    parser.add_argument(
+        "--rate", type=float, default=8000.0, help="frames per second (default 8000)"
+    )
+    parser.add_argument(
+        "--suffix", default=".log", help="log format of both loggers (default .log)"
+    )
     args = parser.parse_args()
     python = sys.executable
     with tempfile.TemporaryDirectory(prefix="logger_load-") as tmp:
         tmpdir = Path(tmp)
         ready = tmpdir / "hub.ready"
-        hub = subprocess.Popen([python, "-m", "rig.bus.hub", "--port", "0", "--ready-file", str(ready)],
-                               stderr=subprocess.DEVNULL)
+        hub = subprocess.Popen(
+            [python, "-m", "rig.bus.hub", "--port", "0", "--ready-file", str(ready)],
+            stderr=subprocess.DEVNULL,
+        )
         processes = [hub]
         try:
             while not ready.exists():
@@ -95,19 +101,34 @@ def main() -> int:
             bus_flags = ["-i", "rig_hub", "-c", channel]
             rig_log_path = tmpdir / f"rig{args.suffix}"
             can_log_path = tmpdir / f"canlogger{args.suffix}"
-            rig_log = subprocess.Popen([python, "-m", "rig", "log", "-o", str(rig_log_path), *bus_flags],
-                                       stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-            can_logger = subprocess.Popen([python, "-m", "can.logger", *bus_flags, "-f", str(can_log_path)],
-                                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            rig_log = subprocess.Popen(
+                [python, "-m", "rig", "log", "-o", str(rig_log_path), *bus_flags],
+                stdout=subprocess.PIPE,
+                stderr=subprocess.PIPE,
+                text=True,
+            )
+            can_logger = subprocess.Popen(
+                [python, "-m", "can.logger", *bus_flags, "-f", str(can_log_path)],
+                stdout=subprocess.PIPE,
+                stderr=subprocess.PIPE,
+                text=True,
+            )
             processes += [rig_log, can_logger]
             wait_for_clients(channel, 2)
             cpu_before = {p.pid: cpu_seconds(p.pid) for p in (hub, rig_log, can_logger)}
             wall_start = time.monotonic()
-            sender = subprocess.run([python, "-c", SENDER, channel, str(args.rate), str(args.seconds)],
-                                    capture_output=True, text=True, check=True)
+            sender = subprocess.run(
+                [python, "-c", SENDER, channel, str(args.rate), str(args.seconds)],
+                capture_output=True,
+                text=True,
+                check=True,
+            )
             time.sleep(1.0)  # let the last frames reach the loggers
             wall = time.monotonic() - wall_start
-            cpu = {p.pid: (cpu_seconds(p.pid) - cpu_before[p.pid]) / wall for p in (hub, rig_log, can_logger)}
+            cpu = {
+                p.pid: (cpu_seconds(p.pid) - cpu_before[p.pid]) / wall
+                for p in (hub, rig_log, can_logger)
+            }
             relayed = hub_stats(channel)["frames_relayed"]
             for process in (rig_log, can_logger):
                 process.send_signal(signal.SIGINT)
@@ -115,14 +136,22 @@ def main() -> int:
             can_logger.communicate(timeout=60)
             sent, send_seconds = sender.stdout.split()
             sent_frames = int(sent)
-            print(f"sender: {sent_frames} frames in {float(send_seconds):.2f} s "
-                  f"({sent_frames / float(send_seconds):.0f} frames/s); hub relayed {relayed}")
-            print(f"{'logger':<22}{'recorded':>10}{'lost':>8}{'out of order':>14}{'CPU % of a core':>17}{'exit':>6}")
-            for name, process, path in (("rig log", rig_log, rig_log_path),
-                                        ("python -m can.logger", can_logger, can_log_path)):
+            print(
+                f"sender: {sent_frames} frames in {float(send_seconds):.2f} s "
+                f"({sent_frames / float(send_seconds):.0f} frames/s); hub relayed {relayed}"
+            )
+            print(
+                f"{'logger':<22}{'recorded':>10}{'lost':>8}{'out of order':>14}{'CPU % of a core':>17}{'exit':>6}"
+            )
+            for name, process, path in (
+                ("rig log", rig_log, rig_log_path),
+                ("python -m can.logger", can_logger, can_log_path),
+            ):
                 recorded, lost, disorder = check(path, sent_frames)
-                print(f"{name:<22}{recorded:>10}{lost:>8}{disorder:>14}{100 * cpu[process.pid]:>17.1f}"
-                      f"{process.returncode:>6}")
+                print(
+                    f"{name:<22}{recorded:>10}{lost:>8}{disorder:>14}{100 * cpu[process.pid]:>17.1f}"
+                    f"{process.returncode:>6}"
+                )
             print(f"{'loopback hub':<22}{'':>10}{'':>8}{'':>14}{100 * cpu[hub.pid]:>17.1f}")
             print(rig_out.strip())
         finally:

@@ -51,8 +51,15 @@ def paper_sized_model() -> CombinedModel:
 
     def part(na: int, nb: int, y_mean: float) -> NarxModel:
         s = DelayStructure(na, nb, 1, 1)
-        return NarxModel(s, Normalisation(np.array([50.0]), np.array([20.0]), y_mean, 2.0), STEP,
-                         rng.normal(0, 0.2, (8, s.d)), rng.normal(0, 0.1, 8), rng.normal(0, 0.3, 8), 0.0)
+        return NarxModel(
+            s,
+            Normalisation(np.array([50.0]), np.array([20.0]), y_mean, 2.0),
+            STEP,
+            rng.normal(0, 0.2, (8, s.d)),
+            rng.normal(0, 0.1, 8),
+            rng.normal(0, 0.3, 8),
+            0.0,
+        )
 
     return CombinedModel(part(10, 9, 7.0), part(9, 8, 3.0))
 
@@ -79,8 +86,14 @@ def stream(codec: Codec, n: int) -> list[can.Message]:
     pcsv, sol, y = inputs(n)
     out = [codec.encode("TCU_Status", {"Clock_Mode": 1})]
     for k in range(n):
-        out.append(codec.encode("HIL_DutyCmd", {"PCSV_Duty": pcsv[k], "SOL_Duty": sol[k], "Cmd_Tick": k % 65536}))
-        out.append(codec.encode("TCU_Pressure", {"P_Eff": y[k], "P_Line": 6.0, "Step_Tick": k % 65536}))
+        out.append(
+            codec.encode(
+                "HIL_DutyCmd", {"PCSV_Duty": pcsv[k], "SOL_Duty": sol[k], "Cmd_Tick": k % 65536}
+            )
+        )
+        out.append(
+            codec.encode("TCU_Pressure", {"P_Eff": y[k], "P_Line": 6.0, "Step_Tick": k % 65536})
+        )
     for i, msg in enumerate(out):
         msg.timestamp = i * STEP / 2
     return out
@@ -135,8 +148,11 @@ class Monitor(threading.Thread):
         super().__init__(daemon=True)
         self.codec = codec
         self.ids = {codec.frame_id(n): n for n in ("TCU_Pressure", "OBS_Pressure", "OBS_Status")}
-        self.bus = can.Bus(interface="rig_hub", channel=channel,
-                           can_filters=[{"can_id": i, "can_mask": 0x7FF} for i in self.ids])
+        self.bus = can.Bus(
+            interface="rig_hub",
+            channel=channel,
+            can_filters=[{"can_id": i, "can_mask": 0x7FF} for i in self.ids],
+        )
         self.seen: dict[str, list[tuple[float, can.Message]]] = {n: [] for n in self.ids.values()}
         self.stop = threading.Event()
 
@@ -150,14 +166,20 @@ class Monitor(threading.Thread):
         return {n: len(v) for n, v in self.seen.items()}
 
 
-def feed(channel: str, codec: Codec, seconds: float, rate: int, start_tick: int) -> tuple[int, float]:
+def feed(
+    channel: str, codec: Codec, seconds: float, rate: int, start_tick: int
+) -> tuple[int, float]:
     """Send 100 Hz TCU steps plus filler so the total is ``rate`` frames/s; returns (steps, achieved rate)."""
     bus = can.Bus(interface="rig_hub", channel=channel)
     steps = int(seconds / STEP)
     pcsv, sol, y = inputs(steps, seed=start_tick)
     filler_per_step = max(0, int(round(rate * STEP)) - 2)
-    filler = [can.Message(arbitration_id=FILLER_IDS[i % len(FILLER_IDS)], data=bytes(8), is_extended_id=False)
-              for i in range(filler_per_step)]
+    filler = [
+        can.Message(
+            arbitration_id=FILLER_IDS[i % len(FILLER_IDS)], data=bytes(8), is_extended_id=False
+        )
+        for i in range(filler_per_step)
+    ]
     sent = 0
     chunks = 10  # filler spread over 1 ms slots
     t0 = time.perf_counter() + 0.01
@@ -166,11 +188,17 @@ def feed(channel: str, codec: Codec, seconds: float, rate: int, start_tick: int)
             tick = (start_tick + k) % 65536
             base = t0 + k * STEP
             wait_until(base)
-            bus.send(codec.encode("HIL_DutyCmd", {"PCSV_Duty": pcsv[k], "SOL_Duty": sol[k], "Cmd_Tick": tick}))
-            bus.send(codec.encode("TCU_Pressure", {"P_Eff": y[k], "P_Line": 6.0, "Step_Tick": tick}))
+            bus.send(
+                codec.encode(
+                    "HIL_DutyCmd", {"PCSV_Duty": pcsv[k], "SOL_Duty": sol[k], "Cmd_Tick": tick}
+                )
+            )
+            bus.send(
+                codec.encode("TCU_Pressure", {"P_Eff": y[k], "P_Line": 6.0, "Step_Tick": tick})
+            )
             sent += 2
             for c in range(chunks):
-                part = filler[c * len(filler) // chunks:(c + 1) * len(filler) // chunks]
+                part = filler[c * len(filler) // chunks : (c + 1) * len(filler) // chunks]
                 if part:
                     wait_until(base + c * STEP / chunks)
                     for msg in part:
@@ -192,8 +220,23 @@ def live_levels(model_dir: Path, rates: list[int], seconds: float, prefix: list[
         if prefix:
             subprocess.run(["chrt", "-f", "-p", "10", str(hub.pid)], check=True)
         with tempfile.TemporaryFile() as err:
-            daemon = subprocess.Popen([*prefix, sys.executable, "-m", "rig", "observe", "-i", "rig_hub", "-c", hub.channel,
-                                       "--models", str(model_dir)], stdout=subprocess.DEVNULL, stderr=err)
+            daemon = subprocess.Popen(
+                [
+                    *prefix,
+                    sys.executable,
+                    "-m",
+                    "rig",
+                    "observe",
+                    "-i",
+                    "rig_hub",
+                    "-c",
+                    hub.channel,
+                    "--models",
+                    str(model_dir),
+                ],
+                stdout=subprocess.DEVNULL,
+                stderr=err,
+            )
             monitor = Monitor(hub.channel, codec)
             monitor.start()
             try:
@@ -219,16 +262,22 @@ def live_levels(model_dir: Path, rates: list[int], seconds: float, prefix: list[
                 daemon.send_signal(signal.SIGTERM)
                 daemon.wait(15)
             err.seek(0)
-            summary = [line for line in err.read().decode(errors="replace").splitlines() if "stopped:" in line]
+            summary = [
+                line
+                for line in err.read().decode(errors="replace").splitlines()
+                if "stopped:" in line
+            ]
     if summary:
         print("daemon:", summary[-1])
     return results
 
 
-def level_result(monitor: Monitor, codec: Codec, before: dict, steps: int, rate: int, achieved: float) -> dict:
-    pressures = monitor.seen["TCU_Pressure"][before["TCU_Pressure"]:]
-    answers = monitor.seen["OBS_Pressure"][before["OBS_Pressure"]:]
-    statuses = monitor.seen["OBS_Status"][before["OBS_Status"]:]
+def level_result(
+    monitor: Monitor, codec: Codec, before: dict, steps: int, rate: int, achieved: float
+) -> dict:
+    pressures = monitor.seen["TCU_Pressure"][before["TCU_Pressure"] :]
+    answers = monitor.seen["OBS_Pressure"][before["OBS_Pressure"] :]
+    statuses = monitor.seen["OBS_Status"][before["OBS_Status"] :]
     status = codec.decode(statuses[-1][1]).signals if statuses else {}
     n = min(len(pressures), len(answers))
     e2e = np.array([answers[i][0] - pressures[i][0] for i in range(n)]) * 1e6
@@ -248,34 +297,60 @@ def level_result(monitor: Monitor, codec: Codec, before: dict, steps: int, rate:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--models", type=Path, help="models directory (default: shipped models/, else paper-sized)")
-    parser.add_argument("--seconds", type=float, default=12.0, help="seconds per live level (default 12)")
-    parser.add_argument("--rates", type=int, nargs="+", default=[0, 8000, 12000, 16000],
-                        help="total frame rates of the live levels (0: the 100 Hz TCU stream alone)")
-    parser.add_argument("--chrt", action="store_true", help="run the daemon and the hub under `chrt -f 10` (SCHED_FIFO)")
+    parser.add_argument(
+        "--models", type=Path, help="models directory (default: shipped models/, else paper-sized)"
+    )
+    parser.add_argument(
+        "--seconds", type=float, default=12.0, help="seconds per live level (default 12)"
+    )
+    parser.add_argument(
+        "--rates",
+        type=int,
+        nargs="+",
+        default=[0, 8000, 12000, 16000],
+        help="total frame rates of the live levels (0: the 100 Hz TCU stream alone)",
+    )
+    parser.add_argument(
+        "--chrt",
+        action="store_true",
+        help="run the daemon and the hub under `chrt -f 10` (SCHED_FIFO)",
+    )
     args = parser.parse_args()
     model, source = pick_model(args.models)
     print(f"model: {source}")
     costs = per_step_costs(model)
-    print("per-step cost in-process (us): network arithmetic {:.1f}, observer step {:.1f}, "
-          "observer step + OBS_Pressure encode {:.1f}".format(*(v * 1e6 for v in costs.values())))
+    print(
+        "per-step cost in-process (us): network arithmetic {:.1f}, observer step {:.1f}, "
+        "observer step + OBS_Pressure encode {:.1f}".format(*(v * 1e6 for v in costs.values()))
+    )
     with tempfile.TemporaryDirectory(prefix="observer-bench-") as tmp:
         workdir = Path(tmp)
         rates = offline_rates(model, workdir)
-        print(f"offline: {rates['in_memory']:.0f} frames/s in memory, {rates['from_log']:.0f} frames/s from a .log file")
+        print(
+            f"offline: {rates['in_memory']:.0f} frames/s in memory, {rates['from_log']:.0f} frames/s from a .log file"
+        )
         model_dir = args.models
         if model_dir is None or not model_dir.exists():
             model_dir = workdir / "models"
             save_model(model, model_dir / "combined.npz")
-        levels = live_levels(model_dir, args.rates, args.seconds, ["chrt", "-f", "10"] if args.chrt else [])
-    print(f"{'offered fps':>11} {'achieved':>9} {'steps':>6} {'answered':>8} {'drops':>6} "
-          f"{'daemon p50/p99 us':>18} {'end-to-end p50/p99 us':>22}")
+        levels = live_levels(
+            model_dir, args.rates, args.seconds, ["chrt", "-f", "10"] if args.chrt else []
+        )
+    print(
+        f"{'offered fps':>11} {'achieved':>9} {'steps':>6} {'answered':>8} {'drops':>6} "
+        f"{'daemon p50/p99 us':>18} {'end-to-end p50/p99 us':>22}"
+    )
     for r in levels:
-        print(f"{r['rate']:>11} {r['achieved']:>9.0f} {r['steps']:>6} {r['answers']:>8} {r['drops']:>6} "
-              f"{r['daemon_p50_us']:>8.0f} / {r['daemon_p99_us']:<7.0f} {r['e2e_p50_us']:>10.0f} / {r['e2e_p99_us']:<9.0f}")
+        print(
+            f"{r['rate']:>11} {r['achieved']:>9.0f} {r['steps']:>6} {r['answers']:>8} {r['drops']:>6} "
+            f"{r['daemon_p50_us']:>8.0f} / {r['daemon_p99_us']:<7.0f} {r['e2e_p50_us']:>10.0f} / {r['e2e_p99_us']:<9.0f}"
+        )
     sustained = [r["achieved"] for r in levels if r["drops"] == 0]
-    print(f"highest total frame rate with zero drops: {max(sustained):.0f} frames/s" if sustained
-          else "drops at every level")
+    print(
+        f"highest total frame rate with zero drops: {max(sustained):.0f} frames/s"
+        if sustained
+        else "drops at every level"
+    )
     return 0
 
 

@@ -34,10 +34,14 @@ ERROR_BAR = 0.05
 
 def benchmark_input(seed: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """20 s of the paper's 50-sine multisine on both inputs, then 9 steps of 1 s on both."""
-    multi = build_profile("multisine", duration=20.0, seed=seed, pcsv_range=(10, 30), sol_range=(20, 100))
+    multi = build_profile(
+        "multisine", duration=20.0, seed=seed, pcsv_range=(10, 30), sol_range=(20, 100)
+    )
     steps = build_profile("step", pcsv_range=(10, 30), sol_range=(20, 100), levels=5, period=1.0)
-    return (np.concatenate([multi.pcsv_duty, steps.pcsv_duty]),
-            np.concatenate([multi.sol_duty, steps.sol_duty]))
+    return (
+        np.concatenate([multi.pcsv_duty, steps.pcsv_duty]),
+        np.concatenate([multi.sol_duty, steps.sol_duty]),
+    )
 
 
 def timed_run(params, oil_temp_c: float, pcsv: np.ndarray, sol: np.ndarray, per_step: bool = False):
@@ -66,8 +70,13 @@ def plain_child(oil_temp_c: float, n_steps: int) -> None:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--oil-temp", type=float, default=40.0, metavar="C")
-    parser.add_argument("--plain-seconds", type=float, default=0.2, metavar="S",
-                        help="simulated seconds for the plain-CPython run (default 0.2)")
+    parser.add_argument(
+        "--plain-seconds",
+        type=float,
+        default=0.2,
+        metavar="S",
+        help="simulated seconds for the plain-CPython run (default 0.2)",
+    )
     parser.add_argument("--plain-child", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     n_plain = max(1, int(round(args.plain_seconds / STEP_S)))
@@ -92,9 +101,19 @@ def main() -> int:
 
     env = dict(os.environ, NUMBA_DISABLE_JIT="1")
     child = subprocess.run(
-        [sys.executable, __file__, "--plain-child", "--oil-temp", str(args.oil_temp),
-         "--plain-seconds", str(args.plain_seconds)],
-        env=env, capture_output=True, text=True, check=True,
+        [
+            sys.executable,
+            __file__,
+            "--plain-child",
+            "--oil-temp",
+            str(args.oil_temp),
+            "--plain-seconds",
+            str(args.plain_seconds),
+        ],
+        env=env,
+        capture_output=True,
+        text=True,
+        check=True,
     )
     plain = json.loads(child.stdout.strip().splitlines()[-1])
 
@@ -103,22 +122,38 @@ def main() -> int:
     speed_plain = plain["steps"] * STEP_S / plain["cpu"]
     speed_short = n_plain * STEP_S / cpu_short
     print("plant speed, one plant on one core (CPU time: time.process_time)")
-    print(f"input: 50-sine multisine 20 s + 9 steps of 1 s (PCSV 10-30 %, SOL 20-100 %), "
-          f"oil {args.oil_temp:g} C, noise off")
-    print(f"integration: RK4, substep {substep_ms:g} ms ({int(round(10 / substep_ms))} per 10 ms step), "
-          "segments split at SOL PWM edges and hard-stop contacts")
-    print(f"compiled (numba), Plant.run : {sim_s:6.2f} s simulated in {cpu_run:6.3f} s CPU = "
-          f"{speed_run:7.1f}x real time")
-    print(f"compiled (numba), Plant.step: {sim_s:6.2f} s simulated in {cpu_step:6.3f} s CPU = "
-          f"{speed_step:7.1f}x real time (one call per 10 ms step)")
-    print(f"error vs substep {substep_ms / 10:g} ms reference ({cpu_ref:.2f} s CPU): "
-          f"max |dp_line| = {err_line:.4f} bar, max |dp_eff| = {err_eff:.4f} bar")
-    print(f"plain CPython, same code (NUMBA_DISABLE_JIT=1): {plain['steps'] * STEP_S:.2f} s simulated in "
-          f"{plain['cpu']:.2f} s CPU = {speed_plain:.3f}x real time")
-    print(f"compiled on the same {n_plain * STEP_S:.2f} s: {speed_short:.1f}x real time; "
-          f"compiled / plain = {speed_short / speed_plain:,.0f}x")
+    print(
+        f"input: 50-sine multisine 20 s + 9 steps of 1 s (PCSV 10-30 %, SOL 20-100 %), "
+        f"oil {args.oil_temp:g} C, noise off"
+    )
+    print(
+        f"integration: RK4, substep {substep_ms:g} ms ({int(round(10 / substep_ms))} per 10 ms step), "
+        "segments split at SOL PWM edges and hard-stop contacts"
+    )
+    print(
+        f"compiled (numba), Plant.run : {sim_s:6.2f} s simulated in {cpu_run:6.3f} s CPU = "
+        f"{speed_run:7.1f}x real time"
+    )
+    print(
+        f"compiled (numba), Plant.step: {sim_s:6.2f} s simulated in {cpu_step:6.3f} s CPU = "
+        f"{speed_step:7.1f}x real time (one call per 10 ms step)"
+    )
+    print(
+        f"error vs substep {substep_ms / 10:g} ms reference ({cpu_ref:.2f} s CPU): "
+        f"max |dp_line| = {err_line:.4f} bar, max |dp_eff| = {err_eff:.4f} bar"
+    )
+    print(
+        f"plain CPython, same code (NUMBA_DISABLE_JIT=1): {plain['steps'] * STEP_S:.2f} s simulated in "
+        f"{plain['cpu']:.2f} s CPU = {speed_plain:.3f}x real time"
+    )
+    print(
+        f"compiled on the same {n_plain * STEP_S:.2f} s: {speed_short:.1f}x real time; "
+        f"compiled / plain = {speed_short / speed_plain:,.0f}x"
+    )
     ok = min(speed_run, speed_step) >= SPEED_BAR and max(err_line, err_eff) <= ERROR_BAR
-    print(f"bar: >= {SPEED_BAR:g}x real time with <= {ERROR_BAR:g} bar error: {'PASS' if ok else 'FAIL'}")
+    print(
+        f"bar: >= {SPEED_BAR:g}x real time with <= {ERROR_BAR:g} bar error: {'PASS' if ok else 'FAIL'}"
+    )
     return 0 if ok else 1
 
 

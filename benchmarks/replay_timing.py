@@ -53,8 +53,15 @@ def write_log(path: Path, minutes: float) -> int:
             for arbitration_id, period, offset in TRAFFIC:
                 if k % period == 0:
                     data = rng.integers(0, 256, 8, dtype=np.uint8).tobytes()
-                    writer(can.Message(arbitration_id=arbitration_id, is_extended_id=False, data=data,
-                                       timestamp=1_700_000_000.0 + k * 0.01 + offset, channel="vcan0"))
+                    writer(
+                        can.Message(
+                            arbitration_id=arbitration_id,
+                            is_extended_id=False,
+                            data=data,
+                            timestamp=1_700_000_000.0 + k * 0.01 + offset,
+                            channel="vcan0",
+                        )
+                    )
                     count += 1
     return count
 
@@ -77,7 +84,9 @@ class Receiver(threading.Thread):
         self.done.set()
 
 
-def measure(name: str, command: list[str], channel: str, log_stamps: np.ndarray, timeout: float) -> dict:
+def measure(
+    name: str, command: list[str], channel: str, log_stamps: np.ndarray, timeout: float
+) -> dict:
     receiver = Receiver(channel, len(log_stamps))
     receiver.start()
     time.sleep(0.3)  # the receiver is registered at the hub before the first frame
@@ -117,17 +126,25 @@ def measure(name: str, command: list[str], channel: str, log_stamps: np.ndarray,
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--minutes", type=float, default=10.0, help="length of the log (default 10)")
+    parser.add_argument(
+        "--minutes", type=float, default=10.0, help="length of the log (default 10)"
+    )
     parser.add_argument("--json", type=Path, help="also write the results here")
-    parser.add_argument("--chrt", action="store_true",
-                        help="run both tools and the hub under `chrt -f 10` (SCHED_FIFO): takes a busy machine out of the measurement")
+    parser.add_argument(
+        "--chrt",
+        action="store_true",
+        help="run both tools and the hub under `chrt -f 10` (SCHED_FIFO): takes a busy machine out of the measurement",
+    )
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="replay-bench-") as tmp:
         workdir = Path(tmp)
         log_path = workdir / "traffic.log"
         frames = write_log(log_path, args.minutes)
         stamps = np.array([m.timestamp for m in can.LogReader(str(log_path))])
-        print(("under chrt -f 10; " if args.chrt else "") + f"log: {frames} frames, {args.minutes:g} min of rig traffic ({frames / (args.minutes * 60):.0f} frames/s)")
+        print(
+            ("under chrt -f 10; " if args.chrt else "")
+            + f"log: {frames} frames, {args.minutes:g} min of rig traffic ({frames / (args.minutes * 60):.0f} frames/s)"
+        )
         timeout = args.minutes * 60 * 1.5 + 60
         prefix = ["chrt", "-f", "10"] if args.chrt else []
         with HubProcess() as hub:
@@ -135,15 +152,50 @@ def main() -> int:
             if args.chrt:  # the hub stamps the arrivals: it must not wait for a CPU either
                 subprocess.run(["chrt", "-f", "-p", "10", str(hub.pid)], check=True)
             results = [
-                measure("rig replay", [*prefix, PYTHON, "-m", "rig", "replay", str(log_path), "-i", "rig_hub", "-c", channel],
-                        channel, stamps, timeout),
-                measure("can.player", [*prefix, PYTHON, "-m", "can.player", "-i", "rig_hub", "-c", channel, str(log_path)],
-                        channel, stamps, timeout),
+                measure(
+                    "rig replay",
+                    [
+                        *prefix,
+                        PYTHON,
+                        "-m",
+                        "rig",
+                        "replay",
+                        str(log_path),
+                        "-i",
+                        "rig_hub",
+                        "-c",
+                        channel,
+                    ],
+                    channel,
+                    stamps,
+                    timeout,
+                ),
+                measure(
+                    "can.player",
+                    [
+                        *prefix,
+                        PYTHON,
+                        "-m",
+                        "can.player",
+                        "-i",
+                        "rig_hub",
+                        "-c",
+                        channel,
+                        str(log_path),
+                    ],
+                    channel,
+                    stamps,
+                    timeout,
+                ),
             ]
-    print(f"{'tool':<12} {'frames':>15} {'p50 us':>8} {'p99 us':>8} {'max us':>8} {'mean us':>8} {'drift us/min':>13}")
+    print(
+        f"{'tool':<12} {'frames':>15} {'p50 us':>8} {'p99 us':>8} {'max us':>8} {'mean us':>8} {'drift us/min':>13}"
+    )
     for r in results:
-        print(f"{r['tool']:<12} {r['frames_received']:>7}/{r['frames_sent']:<7} {r['p50_abs_us']:>8.0f} "
-              f"{r['p99_abs_us']:>8.0f} {r['max_abs_us']:>8.0f} {r['mean_us']:>+8.0f} {r['drift_us_per_min']:>+13.2f}")
+        print(
+            f"{r['tool']:<12} {r['frames_received']:>7}/{r['frames_sent']:<7} {r['p50_abs_us']:>8.0f} "
+            f"{r['p99_abs_us']:>8.0f} {r['max_abs_us']:>8.0f} {r['mean_us']:>+8.0f} {r['drift_us_per_min']:>+13.2f}"
+        )
     for r in results:
         if "self_report" in r:
             print(f"{r['tool']} self-report: {r['self_report']}")

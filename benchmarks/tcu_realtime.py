@@ -35,18 +35,38 @@ def cpu_seconds(pid: int) -> float:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--duration", type=float, default=60.0, help="seconds of realtime experiment (default: 60)")
-    parser.add_argument("--profile", default="multisine", help="profile or preset to send (default: multisine)")
-    parser.add_argument("--rt-priority", type=int, default=0, metavar="N",
-                        help="pass --rt-priority N to rig tcu (SCHED_FIFO; default: normal scheduling)")
+    parser.add_argument(
+        "--duration", type=float, default=60.0, help="seconds of realtime experiment (default: 60)"
+    )
+    parser.add_argument(
+        "--profile", default="multisine", help="profile or preset to send (default: multisine)"
+    )
+    parser.add_argument(
+        "--rt-priority",
+        type=int,
+        default=0,
+        metavar="N",
+        help="pass --rt-priority N to rig tcu (SCHED_FIFO; default: normal scheduling)",
+    )
     args = parser.parse_args()
     profile = build_profile(args.profile, duration=args.duration)
     os.environ.pop("CAN_INTERFACE", None)
     with HubProcess() as hub, Supervisor() as sup:
         bus_args = ["-i", "rig_hub", "-c", hub.channel]
         with open_bus(None, interface="rig_hub", channel=hub.channel) as bus:
-            tcu = sup.start_rig("rig tcu", ["tcu", *bus_args, "--clock", "realtime", "--seed", "1",
-                                             "--rt-priority", str(args.rt_priority)])
+            tcu = sup.start_rig(
+                "rig tcu",
+                [
+                    "tcu",
+                    *bus_args,
+                    "--clock",
+                    "realtime",
+                    "--seed",
+                    "1",
+                    "--rt-priority",
+                    str(args.rt_priority),
+                ],
+            )
             exciter = Exciter(bus)
             exciter.wait_for_tcu(30.0)
             load_before = os.getloadavg()[0]
@@ -55,7 +75,10 @@ def main() -> int:
             cpu1, wall1 = cpu_seconds(tcu.pid), time.monotonic()
         code = sup.stop(tcu)
     summary = "\n".join(tcu.output())
-    match = re.search(r"p50 ([\d.]+) ms, p99 ([\d.]+) ms, max ([\d.]+) ms over (\d+) steps, (\d+) overruns", summary)
+    match = re.search(
+        r"p50 ([\d.]+) ms, p99 ([\d.]+) ms, max ([\d.]+) ms over (\d+) steps, (\d+) overruns",
+        summary,
+    )
     if code != 0 or match is None:
         print(f"rig tcu exited with {code}:\n{summary}")
         return 1
@@ -63,17 +86,23 @@ def main() -> int:
     steps, overruns = int(match[4]), int(match[5])
     cpu = (cpu1 - cpu0) / (wall1 - wall0)
     scheduling = f"SCHED_FIFO {args.rt_priority}" if args.rt_priority else "normal scheduling"
-    print(f"rig tcu with {scheduling}; profile {profile.name}, {result.steps} commands sent in {result.wall_s:.1f} s, "
-          f"{result.answers} TCU_Pressure frames seen; load average {load_before:.2f} -> "
-          f"{os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")
+    print(
+        f"rig tcu with {scheduling}; profile {profile.name}, {result.steps} commands sent in {result.wall_s:.1f} s, "
+        f"{result.answers} TCU_Pressure frames seen; load average {load_before:.2f} -> "
+        f"{os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs"
+    )
     print(f"sender: {result.send_jitter}")
     print(f"{'metric':<22} {'measured':>10} {'bar':>8}")
     print(f"{'step jitter p50 (ms)':<22} {p50:>10.3f} {'':>8}")
-    print(f"{'step jitter p99 (ms)':<22} {p99:>10.3f} {BAR_P99_MS:>8.2f}  {'ok' if p99 <= BAR_P99_MS else 'ABOVE BAR'}")
+    print(
+        f"{'step jitter p99 (ms)':<22} {p99:>10.3f} {BAR_P99_MS:>8.2f}  {'ok' if p99 <= BAR_P99_MS else 'ABOVE BAR'}"
+    )
     print(f"{'step jitter max (ms)':<22} {worst:>10.3f} {'':>8}")
     print(f"{'steps / overruns':<22} {steps:>5} / {overruns:<4}")
-    print(f"{'CPU share of one core':<22} {100 * cpu:>9.1f}% {100 * BAR_CPU:>7.0f}%  "
-          f"{'ok' if cpu <= BAR_CPU else 'ABOVE BAR'}")
+    print(
+        f"{'CPU share of one core':<22} {100 * cpu:>9.1f}% {100 * BAR_CPU:>7.0f}%  "
+        f"{'ok' if cpu <= BAR_CPU else 'ABOVE BAR'}"
+    )
     return 0
 
 

@@ -42,7 +42,11 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"rig {__version__}")
     parser.add_argument(
-        "-v", "--verbose", action="count", default=0, help="more log output on stderr (-vv for debug)"
+        "-v",
+        "--verbose",
+        action="count",
+        default=0,
+        help="more log output on stderr (-vv for debug)",
     )
     sub = parser.add_subparsers(title="subcommands", dest="subcommand", metavar="COMMAND")
     sub.required = True
@@ -54,7 +58,9 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
 def configure_logging(verbosity: int) -> None:
     """Journal-friendly stderr logging: ``LEVEL name: message``, no timestamps."""
     level = logging.WARNING - 10 * min(verbosity, 2) if verbosity else logging.INFO
-    logging.basicConfig(level=level, stream=sys.stderr, format="%(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(
+        level=level, stream=sys.stderr, format="%(levelname)s %(name)s: %(message)s"
+    )
     if verbosity < 2:
         logging.getLogger("can").setLevel(logging.WARNING)
         logging.getLogger("matplotlib").setLevel(logging.WARNING)

@@ -9,8 +9,16 @@ from pathlib import Path
 import can
 import pytest
 
-from rig.bus import add_bus_arguments, describe_bus, open_bus, resolve_bus_config, service, socketcan, supervise
-from rig.bus import opener
+from rig.bus import (
+    add_bus_arguments,
+    describe_bus,
+    open_bus,
+    opener,
+    resolve_bus_config,
+    service,
+    socketcan,
+    supervise,
+)
 from rig.bus.protocol import parse_address
 from rig.bus.state import read_recorded_bus, state_dir, write_recorded_bus
 from rig.errors import BusError
@@ -54,9 +62,15 @@ def test_recorded_bus_is_the_default() -> None:
 
 def test_can_conf_beats_recorded_bus(isolated: Path) -> None:
     write_recorded_bus({"interface": "virtual", "channel": "recorded"})
-    (isolated / "can.conf").write_text("[default]\ninterface = virtual\nchannel = from_conf\nbitrate = 250000\n")
+    (isolated / "can.conf").write_text(
+        "[default]\ninterface = virtual\nchannel = from_conf\nbitrate = 250000\n"
+    )
     config, source = resolve_bus_config(None)
-    assert (config["interface"], config["channel"], config["bitrate"]) == ("virtual", "from_conf", 250000)
+    assert (config["interface"], config["channel"], config["bitrate"]) == (
+        "virtual",
+        "from_conf",
+        250000,
+    )
     assert source == "python-can configuration"
 
 
@@ -71,10 +85,25 @@ def test_environment_beats_can_conf(isolated: Path, monkeypatch: pytest.MonkeyPa
 def test_flags_beat_environment(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("CAN_INTERFACE", "socketcan")
     monkeypatch.setenv("CAN_CHANNEL", "can7")
-    args = parse(["-i", "virtual", "-c", "from_flags", "-b", "500000", "--bus-kwargs", "receive_own_messages=True"])
+    args = parse(
+        [
+            "-i",
+            "virtual",
+            "-c",
+            "from_flags",
+            "-b",
+            "500000",
+            "--bus-kwargs",
+            "receive_own_messages=True",
+        ]
+    )
     config, source = resolve_bus_config(args)
     assert (config["interface"], config["channel"], config["bitrate"], source) == (
-        "virtual", "from_flags", 500000, "command line")
+        "virtual",
+        "from_flags",
+        500000,
+        "command line",
+    )
     assert config["receive_own_messages"] is True
 
 
@@ -88,7 +117,11 @@ def test_existing_vcan0_is_the_last_resort(monkeypatch: pytest.MonkeyPatch) -> N
     monkeypatch.setattr(opener, "socketcan_supported", lambda: True)
     monkeypatch.setattr(opener, "interface_exists", lambda name: name == "vcan0")
     config, source = resolve_bus_config(None)
-    assert (config["interface"], config["channel"], source) == ("socketcan", "vcan0", "existing vcan0")
+    assert (config["interface"], config["channel"], source) == (
+        "socketcan",
+        "vcan0",
+        "existing vcan0",
+    )
 
 
 def test_unknown_interface_in_environment_is_a_bus_error(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -179,7 +212,9 @@ def fake_hub(monkeypatch: pytest.MonkeyPatch) -> list[dict]:
     return started
 
 
-def test_up_without_socketcan_starts_the_hub(monkeypatch: pytest.MonkeyPatch, fake_hub: list[dict]) -> None:
+def test_up_without_socketcan_starts_the_hub(
+    monkeypatch: pytest.MonkeyPatch, fake_hub: list[dict]
+) -> None:
     monkeypatch.setattr(socketcan, "socketcan_supported", lambda: False)
     result = service.bus_up("auto")
     assert result.record["interface"] == "rig_hub" and len(fake_hub) == 1
@@ -189,7 +224,9 @@ def test_up_without_socketcan_starts_the_hub(monkeypatch: pytest.MonkeyPatch, fa
         service.bus_up("socketcan")
 
 
-def test_up_with_socketcan_creates_vcan0(monkeypatch: pytest.MonkeyPatch, fake_hub: list[dict]) -> None:
+def test_up_with_socketcan_creates_vcan0(
+    monkeypatch: pytest.MonkeyPatch, fake_hub: list[dict]
+) -> None:
     monkeypatch.setattr(socketcan, "socketcan_supported", lambda: True)
     monkeypatch.setattr(socketcan, "create_vcan", lambda name: True)
     result = service.bus_up("auto")
@@ -197,15 +234,22 @@ def test_up_with_socketcan_creates_vcan0(monkeypatch: pytest.MonkeyPatch, fake_h
     assert read_recorded_bus()["created"] is True and not fake_hub
 
 
-def test_up_without_privilege_says_so_and_falls_back(monkeypatch: pytest.MonkeyPatch, fake_hub: list[dict]) -> None:
+def test_up_without_privilege_says_so_and_falls_back(
+    monkeypatch: pytest.MonkeyPatch, fake_hub: list[dict]
+) -> None:
     def refuse(name: str) -> bool:
-        raise socketcan.PrivilegeError(f"ip link add {name} needs root; run: {socketcan.manual_commands(name)}")
+        raise socketcan.PrivilegeError(
+            f"ip link add {name} needs root; run: {socketcan.manual_commands(name)}"
+        )
 
     monkeypatch.setattr(socketcan, "socketcan_supported", lambda: True)
     monkeypatch.setattr(socketcan, "create_vcan", refuse)
     result = service.bus_up("auto")
     assert result.record["interface"] == "rig_hub"
-    assert "needs root" in result.notes[0] and "sudo ip link add dev vcan0 type vcan" in result.notes[0]
+    assert (
+        "needs root" in result.notes[0]
+        and "sudo ip link add dev vcan0 type vcan" in result.notes[0]
+    )
     service.bus_down()
     with pytest.raises(socketcan.PrivilegeError, match="needs root"):
         service.bus_up("socketcan")
@@ -239,12 +283,16 @@ def test_create_vcan_runs_ip_link(monkeypatch: pytest.MonkeyPatch) -> None:
 
 def test_create_vcan_without_privilege(monkeypatch: pytest.MonkeyPatch) -> None:
     def run(command: list[str]) -> subprocess.CompletedProcess[str]:
-        return subprocess.CompletedProcess(command, 2, "", "RTNETLINK answers: Operation not permitted\n")
+        return subprocess.CompletedProcess(
+            command, 2, "", "RTNETLINK answers: Operation not permitted\n"
+        )
 
     monkeypatch.setattr(socketcan.shutil, "which", lambda name: f"/sbin/{name}")
     monkeypatch.setattr(socketcan, "_run", run)
     monkeypatch.setattr(socketcan, "interface_exists", lambda name: False)
-    with pytest.raises(socketcan.PrivilegeError, match="Operation not permitted.*sudo modprobe vcan"):
+    with pytest.raises(
+        socketcan.PrivilegeError, match="Operation not permitted.*sudo modprobe vcan"
+    ):
         socketcan.create_vcan("vcan0")
 
 

@@ -23,7 +23,9 @@ def env(tmp_path: Path) -> dict[str, str]:
 
 
 def rig(env: dict[str, str], *argv: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "rig", *argv], env=env, capture_output=True, text=True, timeout=120)
+    return subprocess.run(
+        [sys.executable, "-m", "rig", *argv], env=env, capture_output=True, text=True, timeout=120
+    )
 
 
 def pid_alive(pid: int) -> bool:
@@ -31,7 +33,10 @@ def pid_alive(pid: int) -> bool:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
-    return Path(f"/proc/{pid}").exists() and "Z" not in Path(f"/proc/{pid}/stat").read_text().split()[2]
+    return (
+        Path(f"/proc/{pid}").exists()
+        and "Z" not in Path(f"/proc/{pid}/stat").read_text().split()[2]
+    )
 
 
 def test_up_status_down(env: dict[str, str], tmp_path: Path) -> None:
@@ -66,11 +71,16 @@ def test_up_status_down(env: dict[str, str], tmp_path: Path) -> None:
 def test_status_reports_python_can_configuration_first(env: dict[str, str]) -> None:
     env.update(CAN_INTERFACE="virtual", CAN_CHANNEL="from_env")
     status = rig(env, "bus", "status")
-    assert status.returncode == 0 and "bus: virtual from_env (from python-can configuration)" in status.stdout
+    assert (
+        status.returncode == 0
+        and "bus: virtual from_env (from python-can configuration)" in status.stdout
+    )
 
 
 def test_status_of_a_dead_recorded_hub_fails(env: dict[str, str], tmp_path: Path) -> None:
     (tmp_path / "state").mkdir()
-    (tmp_path / "state" / "bus.json").write_text(json.dumps({"interface": "rig_hub", "channel": "127.0.0.1:1"}))
+    (tmp_path / "state" / "bus.json").write_text(
+        json.dumps({"interface": "rig_hub", "channel": "127.0.0.1:1"})
+    )
     status = rig(env, "bus", "status")
     assert status.returncode == 1 and "not running" in status.stdout

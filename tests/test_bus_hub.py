@@ -66,14 +66,23 @@ def frame(seq: int) -> can.Message:
 def test_frames_relayed_in_order_without_loss_to_other_processes(hub: HubProcess) -> None:
     count = 20_000
     receivers = [
-        subprocess.Popen([sys.executable, "-c", RECEIVER, hub.channel, str(count)], stdout=subprocess.PIPE, text=True)
+        subprocess.Popen(
+            [sys.executable, "-c", RECEIVER, hub.channel, str(count)],
+            stdout=subprocess.PIPE,
+            text=True,
+        )
         for _ in range(3)
     ]
     try:
         for receiver in receivers:
             assert receiver.stdout.readline().strip() == "connected"
-        subprocess.run([sys.executable, "-c", SENDER, hub.channel, str(count)], check=True, timeout=60)
-        results = [json.loads(receiver.communicate(timeout=60)[0].splitlines()[-1]) for receiver in receivers]
+        subprocess.run(
+            [sys.executable, "-c", SENDER, hub.channel, str(count)], check=True, timeout=60
+        )
+        results = [
+            json.loads(receiver.communicate(timeout=60)[0].splitlines()[-1])
+            for receiver in receivers
+        ]
     finally:
         for receiver in receivers:
             receiver.kill()
@@ -84,7 +93,11 @@ def test_frames_relayed_in_order_without_loss_to_other_processes(hub: HubProcess
 
 
 def test_no_echo_to_the_sender_unless_receive_own_messages(hub: HubProcess) -> None:
-    with HubBus(hub.channel) as a, HubBus(hub.channel) as b, HubBus(hub.channel, receive_own_messages=True) as c:
+    with (
+        HubBus(hub.channel) as a,
+        HubBus(hub.channel) as b,
+        HubBus(hub.channel, receive_own_messages=True) as c,
+    ):
         a.send(frame(1))
         assert b.recv(5).data[:1] == b"\x01"
         b.send(frame(2))
@@ -122,9 +135,13 @@ def test_a_hub_that_does_not_acknowledge_is_an_initialization_error() -> None:
     closer = threading.Thread(target=read_hello_and_close, daemon=True)
     closer.start()
     try:
-        with pytest.raises(can.CanInitializationError, match=r"did not acknowledge joining within 0.2 s"):
+        with pytest.raises(
+            can.CanInitializationError, match=r"did not acknowledge joining within 0.2 s"
+        ):
             HubBus("127.0.0.1:%d" % silent.getsockname()[1], connect_timeout=0.2)
-        with pytest.raises(can.CanInitializationError, match="closed the connection before acknowledging"):
+        with pytest.raises(
+            can.CanInitializationError, match="closed the connection before acknowledging"
+        ):
             HubBus("127.0.0.1:%d" % closing.getsockname()[1], connect_timeout=5)
     finally:
         closer.join(5)
@@ -171,7 +188,10 @@ def test_slow_client_is_disconnected_not_starved() -> None:
                     sender.send(frame(seq))
                     if seq % 10_000 == 0 and hub_stats(hub.channel)["slow_client_disconnects"]:
                         break
-            wait_for(lambda: hub_stats(hub.channel)["slow_client_disconnects"] == 1, "the slow client dropped")
+            wait_for(
+                lambda: hub_stats(hub.channel)["slow_client_disconnects"] == 1,
+                "the slow client dropped",
+            )
             assert "cannot keep up" in hub.log_text()
             slow.settimeout(10)
             with pytest.raises(ConnectionResetError):
@@ -185,7 +205,8 @@ def test_python_can_logger_records_from_the_hub(hub: HubProcess, tmp_path: Path)
     out = tmp_path / "canlogger.log"
     logger = subprocess.Popen(
         [sys.executable, "-m", "can.logger", "-i", "rig_hub", "-c", hub.channel, "-f", str(out)],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
     )
     try:
         wait_for(out.exists, "can.logger to open its file", timeout=60)
@@ -209,8 +230,12 @@ def test_hub_listens_on_loopback_only(hub: HubProcess) -> None:
         if state == "0A" and int(port, 16) == hub.port:
             listening.append(socket.inet_ntoa(bytes.fromhex(address)[::-1]))
     assert listening == ["127.0.0.1"]
-    refused = subprocess.run([sys.executable, "-m", "rig.bus.hub", "--host", "0.0.0.0"],
-                             capture_output=True, text=True, timeout=30)
+    refused = subprocess.run(
+        [sys.executable, "-m", "rig.bus.hub", "--host", "0.0.0.0"],
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
     assert refused.returncode == 2 and "loopback only" in refused.stderr
 
 
@@ -226,7 +251,9 @@ def test_closing_a_client_with_unread_frames_loses_none_of_what_it_sent(hub):
                 other.send(can.Message(arbitration_id=0x300, data=bytes(8), is_extended_id=False))
             time.sleep(0.05)
             for i in range(10):
-                tx.send(can.Message(arbitration_id=0x123, data=bytes([i]) * 8, is_extended_id=False))
+                tx.send(
+                    can.Message(arbitration_id=0x123, data=bytes([i]) * 8, is_extended_id=False)
+                )
             tx.shutdown()
             other.shutdown()
             while (msg := rx.recv(0.5)) is not None:

@@ -20,7 +20,9 @@ pytestmark = pytest.mark.slow
 
 
 def started_pids(lines: list[str]) -> dict[str, int]:
-    return {m[1]: int(m[2]) for line in lines if (m := re.search(r"started (.+) \(pid (\d+)\)", line))}
+    return {
+        m[1]: int(m[2]) for line in lines if (m := re.search(r"started (.+) \(pid (\d+)\)", line))
+    }
 
 
 def assert_gone(pid: int) -> None:
@@ -35,9 +37,23 @@ def assert_gone(pid: int) -> None:
 def test_campaign_brings_up_the_bus_and_writes_logs(isolated):
     out = isolated / "out"
     done = subprocess.run(
-        [sys.executable, "-m", "rig", "campaign", "-o", str(out), "--presets", "mpc-slow", "apc-slow",
-         "--no-progress", "--seed", "5"],
-        capture_output=True, text=True, timeout=300,
+        [
+            sys.executable,
+            "-m",
+            "rig",
+            "campaign",
+            "-o",
+            str(out),
+            "--presets",
+            "mpc-slow",
+            "apc-slow",
+            "--no-progress",
+            "--seed",
+            "5",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
     )
     assert done.returncode == 0, done.stderr
     assert "brought up loopback hub" in done.stderr and "took down loopback hub" in done.stderr
@@ -62,8 +78,21 @@ def running_campaign(isolated):
     with HubProcess() as hub, Supervisor(ready_timeout=120.0, stop_timeout=60.0) as sup:
         campaign = sup.start(
             "rig campaign",
-            [sys.executable, "-m", "rig", "campaign", "-o", str(isolated / "out"), "--presets", "mpc-id",
-             "-i", "rig_hub", "-c", hub.channel, "--no-progress"],
+            [
+                sys.executable,
+                "-m",
+                "rig",
+                "campaign",
+                "-o",
+                str(isolated / "out"),
+                "--presets",
+                "mpc-id",
+                "-i",
+                "rig_hub",
+                "-c",
+                hub.channel,
+                "--no-progress",
+            ],
             ready=r"rig tcu \(mpc-id\) is ready",
             stop_signal=signal.SIGINT,  # what Ctrl-C sends
         )

@@ -23,8 +23,12 @@ print(json.dumps(sorted(name for name in watched if name in sys.modules)))
 
 def loaded_when_parsing(argv: list[str], watched: tuple[str, ...]) -> list[str]:
     """Which of ``watched`` a fresh interpreter has loaded after parsing ``rig ARGV``."""
-    done = subprocess.run([sys.executable, "-c", PROBE, ",".join(watched), *argv],
-                          capture_output=True, text=True, timeout=120)
+    done = subprocess.run(
+        [sys.executable, "-c", PROBE, ",".join(watched), *argv],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert done.returncode == 0, done.stderr
     return json.loads(done.stdout)
 
@@ -56,7 +60,13 @@ def test_invoked_subcommand(argv: list[str], expected: str | None) -> None:
 
 @pytest.mark.parametrize(
     "argv",
-    [["tcu"], ["log", "-o", "x.log"], ["excite", "const"], ["campaign", "-o", "out"], ["bus", "status"]],
+    [
+        ["tcu"],
+        ["log", "-o", "x.log"],
+        ["excite", "const"],
+        ["campaign", "-o", "out"],
+        ["bus", "status"],
+    ],
 )
 def test_parsing_a_bus_command_loads_none_of_the_heavy_modules(argv: list[str]) -> None:
     assert loaded_when_parsing(argv, HEAVY) == []

@@ -20,14 +20,42 @@ PLAIN = cantools.database.load_file(str(rig.DBC_PATH))
 
 SAMPLES = {
     "HIL_DutyCmd": {"PCSV_Duty": 12.34, "SOL_Duty": 100.0, "Cmd_Tick": 65535},
-    "TCU_Pressure": {"Cmd_Timeout": 1, "Failsafe_Active": 0, "Cmd_Rejected": 1, "P_Eff": -1.503,
-                     "P_Line": 7.661, "Step_Tick": 4242},
-    "TCU_Status": {"Clock_Mode": 1, "Plant_Time": 1234.56, "Oil_Temp": -20, "Jitter_P99": 0.42,
-                   "Step_Overruns": 3},
-    "TCU_CmdStats": {"Cmd_Accepted": 1048575, "Rej_CRC": 1, "Rej_Counter": 2, "Rej_DLC": 3, "Rej_Range": 255},
-    "OBS_Pressure": {"Pred_Valid": 1, "Sim_Valid": 0, "P_Eff_Pred": 7.4, "P_Eff_Sim": 32.767, "Residual": -32.768},
-    "OBS_Status": {"Frames_Processed": 60000, "Frames_Rejected": 7, "Gaps": 1, "Latency_P50": 0.12,
-                   "Latency_P99": 10.23},
+    "TCU_Pressure": {
+        "Cmd_Timeout": 1,
+        "Failsafe_Active": 0,
+        "Cmd_Rejected": 1,
+        "P_Eff": -1.503,
+        "P_Line": 7.661,
+        "Step_Tick": 4242,
+    },
+    "TCU_Status": {
+        "Clock_Mode": 1,
+        "Plant_Time": 1234.56,
+        "Oil_Temp": -20,
+        "Jitter_P99": 0.42,
+        "Step_Overruns": 3,
+    },
+    "TCU_CmdStats": {
+        "Cmd_Accepted": 1048575,
+        "Rej_CRC": 1,
+        "Rej_Counter": 2,
+        "Rej_DLC": 3,
+        "Rej_Range": 255,
+    },
+    "OBS_Pressure": {
+        "Pred_Valid": 1,
+        "Sim_Valid": 0,
+        "P_Eff_Pred": 7.4,
+        "P_Eff_Sim": 32.767,
+        "Residual": -32.768,
+    },
+    "OBS_Status": {
+        "Frames_Processed": 60000,
+        "Frames_Rejected": 7,
+        "Gaps": 1,
+        "Latency_P50": 0.12,
+        "Latency_P99": 10.23,
+    },
 }
 
 
@@ -73,8 +101,9 @@ def test_plain_cantools_decodes_and_the_crc_is_standard(name):
         decoded = PLAIN.decode_message(msg.arbitration_id, data, decode_choices=False)
         assert decoded[f"{name}_Counter"] == counter
         assert decoded[f"{name}_CRC"] == data[0]
-        assert {k: v for k, v in decoded.items() if not k.startswith(name + "_")} == \
-            pytest.approx(SAMPLES[name], abs=1e-9)
+        assert {k: v for k, v in decoded.items() if not k.startswith(name + "_")} == pytest.approx(
+            SAMPLES[name], abs=1e-9
+        )
         assert compute_profile2_crc(data, data_id(name, counter)) == data[0]
         assert crc8_autosar(data[1:] + bytes([data_id(name, counter)])) == data[0]
 
@@ -92,29 +121,51 @@ def test_crc_detects_every_single_bit_flip(name):
             flipped = bytearray(data)
             flipped[bit // 8] ^= 1 << (bit % 8)
             with pytest.raises(E2EError) as info:
-                CODEC.decode(can.Message(arbitration_id=CODEC.frame_id(name), data=flipped, is_extended_id=False))
+                CODEC.decode(
+                    can.Message(
+                        arbitration_id=CODEC.frame_id(name), data=flipped, is_extended_id=False
+                    )
+                )
             assert info.value.reason == "crc", (name, bit)
 
 
 @settings(max_examples=150, deadline=None)
 @given(
-    pcsv=st.integers(0, 10000), sol=st.integers(0, 10000), tick=st.integers(0, 65535),
-    p_eff=st.integers(-32768, 32767), p_line=st.integers(-32768, 32767), bits=st.integers(0, 7),
+    pcsv=st.integers(0, 10000),
+    sol=st.integers(0, 10000),
+    tick=st.integers(0, 65535),
+    p_eff=st.integers(-32768, 32767),
+    p_line=st.integers(-32768, 32767),
+    bits=st.integers(0, 7),
 )
 def test_round_trip_is_exact_on_the_resolution_grid(pcsv, sol, tick, p_eff, p_line, bits):
-    duty = CODEC.decode(CODEC.encode("HIL_DutyCmd", {"PCSV_Duty": pcsv * 0.01, "SOL_Duty": sol * 0.01,
-                                                      "Cmd_Tick": tick}))
+    duty = CODEC.decode(
+        CODEC.encode(
+            "HIL_DutyCmd", {"PCSV_Duty": pcsv * 0.01, "SOL_Duty": sol * 0.01, "Cmd_Tick": tick}
+        )
+    )
     assert duty.signals == {"PCSV_Duty": pcsv * 0.01, "SOL_Duty": sol * 0.01, "Cmd_Tick": tick}
-    status = {"Cmd_Timeout": bits & 1, "Failsafe_Active": bits >> 1 & 1, "Cmd_Rejected": bits >> 2 & 1}
-    pressure = CODEC.decode(CODEC.encode("TCU_Pressure", {**status, "P_Eff": p_eff * 0.001,
-                                                          "P_Line": p_line * 0.001, "Step_Tick": tick}))
-    assert pressure.signals == pytest.approx({**status, "P_Eff": p_eff * 0.001, "P_Line": p_line * 0.001,
-                                              "Step_Tick": tick}, abs=1e-12)
+    status = {
+        "Cmd_Timeout": bits & 1,
+        "Failsafe_Active": bits >> 1 & 1,
+        "Cmd_Rejected": bits >> 2 & 1,
+    }
+    pressure = CODEC.decode(
+        CODEC.encode(
+            "TCU_Pressure",
+            {**status, "P_Eff": p_eff * 0.001, "P_Line": p_line * 0.001, "Step_Tick": tick},
+        )
+    )
+    assert pressure.signals == pytest.approx(
+        {**status, "P_Eff": p_eff * 0.001, "P_Line": p_line * 0.001, "Step_Tick": tick}, abs=1e-12
+    )
 
 
 def test_counter_sequence_wraps_and_is_per_message():
     codec = Codec()
-    counters = [codec.encode("HIL_DutyCmd", SAMPLES["HIL_DutyCmd"]).data[1] & 0x0F for _ in range(34)]
+    counters = [
+        codec.encode("HIL_DutyCmd", SAMPLES["HIL_DutyCmd"]).data[1] & 0x0F for _ in range(34)
+    ]
     assert counters == [i % 16 for i in range(34)]
     assert codec.decode(codec.encode("TCU_Pressure", SAMPLES["TCU_Pressure"])).counter == 0
     explicit = codec.decode(codec.encode("HIL_DutyCmd", SAMPLES["HIL_DutyCmd"], counter=9))
@@ -126,7 +177,9 @@ def test_counter_sequence_wraps_and_is_per_message():
 
 def test_counter_check_ok_repeated_skipped_and_wrap():
     codec, check = Codec(), CounterCheck()
-    frames = [codec.decode(codec.encode("TCU_Pressure", SAMPLES["TCU_Pressure"])) for _ in range(40)]
+    frames = [
+        codec.decode(codec.encode("TCU_Pressure", SAMPLES["TCU_Pressure"])) for _ in range(40)
+    ]
     assert [check.check(f) for f in frames[:20]] == ["ok"] * 20  # first frame ok, 15 -> 0 wraps
     assert check.check(frames[19]) == "repeated" and check.last_skipped == 0
     assert check.check(frames[23]) == "skipped" and check.last_skipped == 3
@@ -141,7 +194,9 @@ def test_counter_check_ok_repeated_skipped_and_wrap():
     assert check.check_counter("HIL_DutyCmd", 0) == "ok"
 
 
-@pytest.mark.parametrize("data, dlc, remote", [(bytes(7), 7, False), (b"", 0, False), (None, 8, True)])
+@pytest.mark.parametrize(
+    "data, dlc, remote", [(bytes(7), 7, False), (b"", 0, False), (None, 8, True)]
+)
 def test_wrong_dlc(data, dlc, remote):
     if data is None:
         msg = can.Message(arbitration_id=0x200, is_extended_id=False, is_remote_frame=True, dlc=8)
@@ -161,7 +216,10 @@ def test_out_of_range_duty(field):
         CODEC.encode("HIL_DutyCmd", {**SAMPLES["HIL_DutyCmd"], field: float("nan")})
     # a bad frame built on purpose has a valid CRC and is caught on decode
     bad = CODEC.encode("HIL_DutyCmd", {**SAMPLES["HIL_DutyCmd"], field: 150.0}, check_range=False)
-    assert compute_profile2_crc(bytes(bad.data), data_id("HIL_DutyCmd", bad.data[1] & 15)) == bad.data[0]
+    assert (
+        compute_profile2_crc(bytes(bad.data), data_id("HIL_DutyCmd", bad.data[1] & 15))
+        == bad.data[0]
+    )
     with pytest.raises(E2EError, match=rf"{field} 150 % outside 0..100") as info:
         CODEC.decode(bad)
     assert info.value.reason == "range"
@@ -177,8 +235,10 @@ def test_range_limits_are_inclusive():
 
 
 def test_unknown_frames_and_names():
-    for msg in (can.Message(arbitration_id=0x123, data=bytes(8), is_extended_id=False),
-                can.Message(arbitration_id=0x100, data=bytes(8), is_extended_id=True)):
+    for msg in (
+        can.Message(arbitration_id=0x123, data=bytes(8), is_extended_id=False),
+        can.Message(arbitration_id=0x100, data=bytes(8), is_extended_id=True),
+    ):
         with pytest.raises(E2EError, match="is not in the CAN matrix") as info:
             CODEC.decode(msg)
         assert info.value.reason == "unknown"
@@ -193,29 +253,53 @@ def test_unknown_frames_and_names():
 def test_missing_signals_default_and_numpy_values_encode():
     import numpy as np
 
-    frame = CODEC.decode(CODEC.encode("TCU_Pressure", {"P_Eff": np.float64(1.5), "Step_Tick": np.int64(7)}))
-    assert frame.signals == {"Cmd_Timeout": 0, "Failsafe_Active": 0, "Cmd_Rejected": 0, "P_Eff": 1.5,
-                             "P_Line": 0.0, "Step_Tick": 7}
+    frame = CODEC.decode(
+        CODEC.encode("TCU_Pressure", {"P_Eff": np.float64(1.5), "Step_Tick": np.int64(7)})
+    )
+    assert frame.signals == {
+        "Cmd_Timeout": 0,
+        "Failsafe_Active": 0,
+        "Cmd_Rejected": 0,
+        "P_Eff": 1.5,
+        "P_Line": 0.0,
+        "Step_Tick": 7,
+    }
 
 
 def test_wrapping_and_saturating_signals():
     tick = CODEC.decode(CODEC.encode("TCU_Pressure", {"Step_Tick": 65536 + 5}))
     assert tick.signals["Step_Tick"] == 5
-    status = CODEC.decode(CODEC.encode("TCU_Status", {"Plant_Time": 167772.16 + 1.5, "Jitter_P99": 9.0,
-                                                      "Step_Overruns": 300}))
+    status = CODEC.decode(
+        CODEC.encode(
+            "TCU_Status", {"Plant_Time": 167772.16 + 1.5, "Jitter_P99": 9.0, "Step_Overruns": 300}
+        )
+    )
     assert status.signals["Plant_Time"] == pytest.approx(1.5)
-    assert status.signals["Jitter_P99"] == pytest.approx(5.1) and status.signals["Step_Overruns"] == 44
-    obs = CODEC.decode(CODEC.encode("OBS_Status", {"Latency_P99": 25.0, "Latency_P50": -1.0,
-                                                   "Frames_Processed": 70000}))
+    assert (
+        status.signals["Jitter_P99"] == pytest.approx(5.1) and status.signals["Step_Overruns"] == 44
+    )
+    obs = CODEC.decode(
+        CODEC.encode(
+            "OBS_Status", {"Latency_P99": 25.0, "Latency_P50": -1.0, "Frames_Processed": 70000}
+        )
+    )
     assert obs.signals["Latency_P99"] == pytest.approx(10.23) and obs.signals["Latency_P50"] == 0.0
     assert obs.signals["Frames_Processed"] == 70000 - 65536
-    stats = CODEC.decode(CODEC.encode("TCU_CmdStats", {"Cmd_Accepted": 2**20 + 2, "Rej_CRC": 256 + 9}))
+    stats = CODEC.decode(
+        CODEC.encode("TCU_CmdStats", {"Cmd_Accepted": 2**20 + 2, "Rej_CRC": 256 + 9})
+    )
     assert stats.signals["Cmd_Accepted"] == 2 and stats.signals["Rej_CRC"] == 9
 
 
 def test_unwrapper():
     unwrap = Unwrapper(bits=16)
-    assert [unwrap.unwrap(raw) for raw in (65534, 65535, 0, 1, 5)] == [65534, 65535, 65536, 65537, 65541]
+    assert [unwrap.unwrap(raw) for raw in (65534, 65535, 0, 1, 5)] == [
+        65534,
+        65535,
+        65536,
+        65537,
+        65541,
+    ]
     small = Unwrapper(bits=8)
     assert [small.unwrap(raw) for raw in (250, 10, 10)] == [250, 266, 266]
 
@@ -223,13 +307,21 @@ def test_unwrapper():
 def test_error_messages_are_one_line():
     with pytest.raises(E2EError) as info:
         CODEC.decode(can.Message(arbitration_id=0x100, data=bytes(8), is_extended_id=False))
-    assert info.value.reason == "crc" and "\n" not in str(info.value) and "HIL_DutyCmd: CRC 0x00" in str(info.value)
+    assert (
+        info.value.reason == "crc"
+        and "\n" not in str(info.value)
+        and "HIL_DutyCmd: CRC 0x00" in str(info.value)
+    )
 
 
 def test_frame_ids_and_data_ids():
     assert {name: CODEC.frame_id(name) for name in CODEC.message_names} == {
-        "HIL_DutyCmd": 0x100, "TCU_Pressure": 0x200, "OBS_Pressure": 0x210,
-        "TCU_Status": 0x300, "TCU_CmdStats": 0x301, "OBS_Status": 0x310,
+        "HIL_DutyCmd": 0x100,
+        "TCU_Pressure": 0x200,
+        "OBS_Pressure": 0x210,
+        "TCU_Status": 0x300,
+        "TCU_CmdStats": 0x301,
+        "OBS_Status": 0x310,
     }
     assert CODEC.data_ids("HIL_DutyCmd") == tuple(range(0x10, 0x20))
 
@@ -240,19 +332,34 @@ def test_bad_dbc_is_a_config_error(tmp_path):
     broken = tmp_path / "broken.dbc"
     shutil.copy(rig.DBC_PATH, broken)
     text = broken.read_text()
-    broken.write_text("\n".join(line for line in text.splitlines() if not line.startswith('BA_ "E2E_DataIDList" BO_ 512')))
-    with pytest.raises(ConfigError, match="message TCU_Pressure: E2E_DataIDList must list 16 byte values"):
+    broken.write_text(
+        "\n".join(
+            line
+            for line in text.splitlines()
+            if not line.startswith('BA_ "E2E_DataIDList" BO_ 512')
+        )
+    )
+    with pytest.raises(
+        ConfigError, match="message TCU_Pressure: E2E_DataIDList must list 16 byte values"
+    ):
         Codec(broken)
 
 
 @settings(max_examples=300, deadline=None)
 @given(
     frame_id=st.sampled_from([0x100, 0x200, 0x210, 0x300, 0x301, 0x310, 0x7FF, 0]),
-    data=st.binary(min_size=0, max_size=8), extended=st.booleans(), remote=st.booleans(),
+    data=st.binary(min_size=0, max_size=8),
+    extended=st.booleans(),
+    remote=st.booleans(),
 )
 def test_decode_of_any_frame_returns_a_frame_or_raises_e2e_error(frame_id, data, extended, remote):
-    msg = can.Message(arbitration_id=frame_id, data=None if remote else data, is_extended_id=extended,
-                      is_remote_frame=remote, dlc=len(data))
+    msg = can.Message(
+        arbitration_id=frame_id,
+        data=None if remote else data,
+        is_extended_id=extended,
+        is_remote_frame=remote,
+        dlc=len(data),
+    )
     try:
         frame = CODEC.decode(msg)
     except E2EError as exc:

@@ -13,11 +13,23 @@ from rig.codec import doc
 
 REQUIRED = {
     "HIL_DutyCmd": (0x100, 10, {"PCSV_Duty", "SOL_Duty", "Cmd_Tick"}),
-    "TCU_Pressure": (0x200, 10, {"Cmd_Timeout", "Failsafe_Active", "Cmd_Rejected", "P_Eff", "P_Line", "Step_Tick"}),
+    "TCU_Pressure": (
+        0x200,
+        10,
+        {"Cmd_Timeout", "Failsafe_Active", "Cmd_Rejected", "P_Eff", "P_Line", "Step_Tick"},
+    ),
     "TCU_Status": (0x300, 100, {"Plant_Time", "Oil_Temp", "Jitter_P99", "Step_Overruns"}),
-    "TCU_CmdStats": (0x301, 100, {"Cmd_Accepted", "Rej_CRC", "Rej_Counter", "Rej_DLC", "Rej_Range"}),
+    "TCU_CmdStats": (
+        0x301,
+        100,
+        {"Cmd_Accepted", "Rej_CRC", "Rej_Counter", "Rej_DLC", "Rej_Range"},
+    ),
     "OBS_Pressure": (0x210, 10, {"Pred_Valid", "Sim_Valid", "P_Eff_Pred", "P_Eff_Sim", "Residual"}),
-    "OBS_Status": (0x310, 1000, {"Frames_Processed", "Frames_Rejected", "Gaps", "Latency_P50", "Latency_P99"}),
+    "OBS_Status": (
+        0x310,
+        1000,
+        {"Frames_Processed", "Frames_Rejected", "Gaps", "Latency_P50", "Latency_P99"},
+    ),
 }
 
 
@@ -48,7 +60,10 @@ def test_required_messages_and_signals(cantools_db):
         assert message.cycle_time == cycle
         names = {s.name for s in message.signals}
         assert signals | {f"{name}_CRC", f"{name}_Counter"} <= names
-        crc, counter = message.get_signal_by_name(f"{name}_CRC"), message.get_signal_by_name(f"{name}_Counter")
+        crc, counter = (
+            message.get_signal_by_name(f"{name}_CRC"),
+            message.get_signal_by_name(f"{name}_Counter"),
+        )
         assert (crc.start, crc.length, counter.start, counter.length) == (0, 8, 8, 4)
         assert message.dbc.attributes["E2E_Profile"].value == "P02"
 
@@ -59,7 +74,11 @@ def test_key_resolutions(cantools_db):
     p_eff = cantools_db.get_message_by_name("TCU_Pressure").get_signal_by_name("P_Eff")
     assert p_eff.is_signed and p_eff.scale == 0.001 and p_eff.unit == "bar"
     status = cantools_db.get_message_by_name("TCU_Pressure")
-    assert {s.start // 4 for s in status.signals if s.name in ("Cmd_Timeout", "Failsafe_Active", "Cmd_Rejected")} == {3}
+    assert {
+        s.start // 4
+        for s in status.signals
+        if s.name in ("Cmd_Timeout", "Failsafe_Active", "Cmd_Rejected")
+    } == {3}
     latency = cantools_db.get_message_by_name("OBS_Status").get_signal_by_name("Latency_P99")
     assert latency.scale == 0.01 and latency.unit == "ms"
 
@@ -93,7 +112,9 @@ def test_cantools_and_canmatrix_agree_on_every_signal(cantools_db, canmatrix_db)
         assert {s.name for s in frame.signals} == {s.name for s in message.signals}
         for signal in message.signals:
             other = frame.signal_by_name(signal.name)
-            assert other.get_startbit(bit_numbering=1, start_little=True) == signal.start, signal.name
+            assert other.get_startbit(bit_numbering=1, start_little=True) == signal.start, (
+                signal.name
+            )
             assert other.size == signal.length, signal.name
             assert other.is_little_endian == (signal.byte_order == "little_endian"), signal.name
             assert other.is_signed == signal.is_signed, signal.name
@@ -104,7 +125,9 @@ def test_cantools_and_canmatrix_agree_on_every_signal(cantools_db, canmatrix_db)
             assert other.unit == (signal.unit or ""), signal.name
             assert other.receivers == signal.receivers, signal.name
             assert other.comment == signal.comment, signal.name
-            assert {int(k): v for k, v in other.values.items()} == dict(signal.choices or {}), signal.name
+            assert {int(k): v for k, v in other.values.items()} == dict(signal.choices or {}), (
+                signal.name
+            )
             overflow = signal.dbc.attributes.get("Overflow")
             expected = overflow.definition.choices[overflow.value] if overflow else None
             assert other.attributes.get("Overflow") == expected, signal.name

@@ -44,8 +44,22 @@ def demo_env(tmp_path):
 
 def test_ctrl_c_mid_run_stops_every_process(tmp_path, demo_env):
     env, marker = demo_env
-    demo = subprocess.Popen([sys.executable, "-m", "rig", "demo", "--quick", "--no-progress", "-o", str(tmp_path / "out")],
-                            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    demo = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "rig",
+            "demo",
+            "--quick",
+            "--no-progress",
+            "-o",
+            str(tmp_path / "out"),
+        ],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     seen = []
     deadline = time.monotonic() + 180
     try:
@@ -70,9 +84,25 @@ def test_ctrl_c_mid_run_stops_every_process(tmp_path, demo_env):
 
 def test_a_failing_stage_is_named_with_a_non_zero_exit(tmp_path, demo_env):
     env, _ = demo_env
-    done = subprocess.run([sys.executable, "-m", "rig", "demo", "--quick", "-o", str(tmp_path / "out"),
-                           "-i", "rig_hub", "-c", "127.0.0.1:9"],  # nothing listens there
-                          env=env, capture_output=True, text=True, timeout=120)
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "rig",
+            "demo",
+            "--quick",
+            "-o",
+            str(tmp_path / "out"),
+            "-i",
+            "rig_hub",
+            "-c",
+            "127.0.0.1:9",
+        ],  # nothing listens there
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert done.returncode != 0
     last = done.stderr.strip().splitlines()[-1]
     assert last.startswith("rig demo: error: stage 'bus' failed:"), done.stderr

@@ -86,16 +86,20 @@ def test_lockstep_names_the_lost_step(tcu):
 
 
 def test_lockstep_timeout_without_tcu():
-    with can.Bus(interface="virtual", channel=f"nobody-{uuid.uuid4()}") as bus:
-        with pytest.raises(ExperimentError, match=r"no TCU_Pressure answer to step 0 within 0.2 s: is rig tcu "
-                                                  r"running with --clock lockstep\?"):
-            Exciter(bus).run(build_profile("const", duration=1.0), timeout_s=0.2, progress=False)
+    with can.Bus(interface="virtual", channel=f"nobody-{uuid.uuid4()}") as bus, pytest.raises(
+        ExperimentError,
+        match=r"no TCU_Pressure answer to step 0 within 0.2 s: is rig tcu "
+        r"running with --clock lockstep\?",
+    ):
+        Exciter(bus).run(build_profile("const", duration=1.0), timeout_s=0.2, progress=False)
 
 
 def test_realtime_sends_every_step_with_its_tick():
     channel = f"rt-{uuid.uuid4()}"
-    with can.Bus(interface="virtual", channel=channel) as listener, \
-            can.Bus(interface="virtual", channel=channel) as bus:
+    with (
+        can.Bus(interface="virtual", channel=channel) as listener,
+        can.Bus(interface="virtual", channel=channel) as bus,
+    ):
         exciter = Exciter(bus)
         result = exciter.run(build_profile("const", duration=0.2), clock="realtime", progress=False)
         ticks = []

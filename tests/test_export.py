@@ -33,18 +33,49 @@ def lockstep_frames(codec: Codec, steps: int, answer_lag: int = 3):
     for k in range(steps):
         tick = (first + k) % 65536
         t += 1e-4
-        frames.append(_at(codec.encode("HIL_DutyCmd", {"PCSV_Duty": 10 + k % 20, "SOL_Duty": 100, "Cmd_Tick": tick}), t))
+        frames.append(
+            _at(
+                codec.encode(
+                    "HIL_DutyCmd", {"PCSV_Duty": 10 + k % 20, "SOL_Duty": 100, "Cmd_Tick": tick}
+                ),
+                t,
+            )
+        )
         t += 1e-4
-        frames.append(_at(codec.encode("TCU_Pressure", {"P_Eff": 0.01 * k, "P_Line": 8.0, "Step_Tick": tick}), t))
+        frames.append(
+            _at(
+                codec.encode("TCU_Pressure", {"P_Eff": 0.01 * k, "P_Line": 8.0, "Step_Tick": tick}),
+                t,
+            )
+        )
         if k >= answer_lag:
             t += 1e-4
             j = k - answer_lag
-            frames.append(_at(codec.encode("OBS_Pressure", {"Pred_Valid": 1, "Sim_Valid": 1,
-                                                            "P_Eff_Pred": 0.01 * j + 0.005, "P_Eff_Sim": 0.01 * j,
-                                                            "Residual": -0.001 * j}), t))
+            frames.append(
+                _at(
+                    codec.encode(
+                        "OBS_Pressure",
+                        {
+                            "Pred_Valid": 1,
+                            "Sim_Valid": 1,
+                            "P_Eff_Pred": 0.01 * j + 0.005,
+                            "P_Eff_Sim": 0.01 * j,
+                            "Residual": -0.001 * j,
+                        },
+                    ),
+                    t,
+                )
+            )
         if k == steps // 3:
             t += 1e-4
-            frames.append(_at(codec.encode("TCU_Status", {"Plant_Time": 1.5, "Oil_Temp": 40, "Clock_Mode": 1}), t))
+            frames.append(
+                _at(
+                    codec.encode(
+                        "TCU_Status", {"Plant_Time": 1.5, "Oil_Temp": 40, "Clock_Mode": 1}
+                    ),
+                    t,
+                )
+            )
     return frames
 
 
@@ -62,7 +93,9 @@ def test_lockstep_rows_commands_by_tick_answers_by_order_status_carried(tmp_path
     table = step_table(path)
     assert len(table) == steps and table.aligned_by == "tick" and table.rejected == 1
     assert np.array_equal(np.diff(table.step), np.ones(steps - 1))  # unwrapped across 65535 -> 0
-    np.testing.assert_allclose(table.column("TCU_Pressure", "P_Eff"), 0.01 * np.arange(steps), atol=1e-9)
+    np.testing.assert_allclose(
+        table.column("TCU_Pressure", "P_Eff"), 0.01 * np.arange(steps), atol=1e-9
+    )
     np.testing.assert_allclose(table.column("HIL_DutyCmd", "PCSV_Duty"), 10 + np.arange(steps) % 20)
     sim = table.column("OBS_Pressure", "P_Eff_Sim")
     np.testing.assert_allclose(sim[: steps - 3], 0.01 * np.arange(steps - 3), atol=1e-9)
@@ -76,15 +109,27 @@ def test_realtime_rows_take_the_latest_command(tmp_path):
     frames = []
     for k in range(20):  # one command every second step, its own tick sequence
         if k % 2 == 0:
-            frames.append(_at(codec.encode("HIL_DutyCmd", {"PCSV_Duty": 10 + k, "SOL_Duty": 50, "Cmd_Tick": 1000 + k}),
-                              0.01 * k))
-        frames.append(_at(codec.encode("TCU_Pressure", {"P_Eff": 1.0, "P_Line": 8.0, "Step_Tick": k}),
-                          0.01 * k + 0.005))
+            frames.append(
+                _at(
+                    codec.encode(
+                        "HIL_DutyCmd", {"PCSV_Duty": 10 + k, "SOL_Duty": 50, "Cmd_Tick": 1000 + k}
+                    ),
+                    0.01 * k,
+                )
+            )
+        frames.append(
+            _at(
+                codec.encode("TCU_Pressure", {"P_Eff": 1.0, "P_Line": 8.0, "Step_Tick": k}),
+                0.01 * k + 0.005,
+            )
+        )
     path = tmp_path / "rt.log"
     _write(path, frames)
     table = step_table(path)
     assert table.aligned_by == "time"
-    np.testing.assert_allclose(table.column("HIL_DutyCmd", "PCSV_Duty"), [10 + k - k % 2 for k in range(20)])
+    np.testing.assert_allclose(
+        table.column("HIL_DutyCmd", "PCSV_Duty"), [10 + k - k % 2 for k in range(20)]
+    )
 
 
 def test_cli_writes_the_table_and_errors_are_one_line(tmp_path):
@@ -92,8 +137,12 @@ def test_cli_writes_the_table_and_errors_are_one_line(tmp_path):
     path = tmp_path / "run.log"
     _write(path, lockstep_frames(codec, 30))
     out = tmp_path / "run.csv"
-    done = subprocess.run([sys.executable, "-m", "rig", "export", str(path), "-o", str(out)],
-                          capture_output=True, text=True, timeout=120)
+    done = subprocess.run(
+        [sys.executable, "-m", "rig", "export", str(path), "-o", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert done.returncode == 0, done.stderr
     rows = list(csv.DictReader(out.open()))
     assert len(rows) == 30 and float(rows[4]["TCU_Pressure.P_Eff"]) == pytest.approx(0.04)
@@ -101,8 +150,12 @@ def test_cli_writes_the_table_and_errors_are_one_line(tmp_path):
 
     empty = tmp_path / "empty.log"
     empty.write_text("")
-    done = subprocess.run([sys.executable, "-m", "rig", "export", str(empty), "-o", str(out)],
-                          capture_output=True, text=True, timeout=120)
+    done = subprocess.run(
+        [sys.executable, "-m", "rig", "export", str(empty), "-o", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert done.returncode != 0 and "Traceback" not in done.stderr
     assert done.stderr.strip().count("\n") == 0 and str(empty) in done.stderr
 
@@ -111,11 +164,22 @@ def test_the_tcus_clock_mode_decides_the_pairing(tmp_path):
     """A realtime log whose host and TCU ticks happen to coincide still pairs by time when
     TCU_Status says realtime (the tick heuristic alone would pair it by tick)."""
     codec = Codec()
-    frames = [_at(codec.encode("TCU_Status", {"Plant_Time": 0.0, "Oil_Temp": 40, "Clock_Mode": 0}), 0.0)]
+    frames = [
+        _at(codec.encode("TCU_Status", {"Plant_Time": 0.0, "Oil_Temp": 40, "Clock_Mode": 0}), 0.0)
+    ]
     for k in range(20):
-        frames.append(_at(codec.encode("TCU_Pressure", {"P_Eff": 1.0, "P_Line": 8.0, "Step_Tick": k}), 0.01 * k + 0.001))
-        frames.append(_at(codec.encode("HIL_DutyCmd", {"PCSV_Duty": 10 + k, "SOL_Duty": 50, "Cmd_Tick": k}),
-                          0.01 * k + 0.005))  # arrives after the TCU's step k: applied from step k+1
+        frames.append(
+            _at(
+                codec.encode("TCU_Pressure", {"P_Eff": 1.0, "P_Line": 8.0, "Step_Tick": k}),
+                0.01 * k + 0.001,
+            )
+        )
+        frames.append(
+            _at(
+                codec.encode("HIL_DutyCmd", {"PCSV_Duty": 10 + k, "SOL_Duty": 50, "Cmd_Tick": k}),
+                0.01 * k + 0.005,
+            )
+        )  # arrives after the TCU's step k: applied from step k+1
     path = tmp_path / "rt.log"
     _write(path, frames)
     table = step_table(path)

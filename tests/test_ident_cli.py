@@ -9,8 +9,21 @@ from test_ident_dataset import write_log
 from rig.cli import main
 from rig.ident import CombinedModel, load_model
 
-FAST = ["--mode", "one_step", "--hidden", "2", "--restarts", "1", "--no-progress",
-        "--mpc-delays", "3", "2", "--apc-delays", "3", "2"]
+FAST = [
+    "--mode",
+    "one_step",
+    "--hidden",
+    "2",
+    "--restarts",
+    "1",
+    "--no-progress",
+    "--mpc-delays",
+    "3",
+    "2",
+    "--apc-delays",
+    "3",
+    "2",
+]
 
 
 def _toy(pcsv, sol):
@@ -42,8 +55,13 @@ def logs(tmp_path_factory):
     }
     paths = {}
     for name, (pcsv, sol, kind) in sets.items():
-        paths[name] = write_log(d / f"{name}.log", pcsv, sol, _toy(pcsv, sol),
-                                meta={"experiment": {"preset": name, "profile": {"kind": kind}}})
+        paths[name] = write_log(
+            d / f"{name}.log",
+            pcsv,
+            sol,
+            _toy(pcsv, sol),
+            meta={"experiment": {"preset": name, "profile": {"kind": kind}}},
+        )
     return paths
 
 
@@ -52,8 +70,15 @@ def test_identify_logs_writes_models_metrics_and_report(tmp_path, logs, capsys):
     training = [str(path) for name, path in logs.items() if name != "combined-id"]
     code = main(["identify", *training, "-o", str(out), "--report", str(report), *FAST])
     assert code == 0
-    for name in ("mpc.npz", "apc.npz", "combined.npz", "baselines/apc_arx.npz", "baselines/mpc_hammerstein.npz",
-                 "baselines/apc_arx_oe.npz", "baselines/mpc_hammerstein_oe.npz"):
+    for name in (
+        "mpc.npz",
+        "apc.npz",
+        "combined.npz",
+        "baselines/apc_arx.npz",
+        "baselines/mpc_hammerstein.npz",
+        "baselines/apc_arx_oe.npz",
+        "baselines/mpc_hammerstein_oe.npz",
+    ):
         assert (out / name).is_file(), name
     combined = load_model(out / "combined.npz")
     assert isinstance(combined, CombinedModel) and combined.apc.structure.na == 3
@@ -66,13 +91,20 @@ def test_identify_logs_writes_models_metrics_and_report(tmp_path, logs, capsys):
             assert set(modes["free_run"]) == {"rmse", "max_abs", "p99_abs", "fit_percent"}
     assert metrics["apc-id"]["rnn"]["one_step"]["fit_percent"] > 90
     text = (report / "report.md").read_text()
-    assert "paper" in text and "RMS reduction" in text and "vs ARX-OE" in text and "fig14_apc-step.png" in text
+    assert (
+        "paper" in text
+        and "RMS reduction" in text
+        and "vs ARX-OE" in text
+        and "fig14_apc-step.png" in text
+    )
     assert (report / "fig15_combined.png").stat().st_size > 10_000
     assert "apc-step" in capsys.readouterr().out
 
 
 def test_identify_trains_and_times_the_coupled_part(tmp_path, logs, capsys):
-    code = main(["identify", *map(str, logs.values()), "-o", str(tmp_path), "--no-baselines", *FAST])
+    code = main(
+        ["identify", *map(str, logs.values()), "-o", str(tmp_path), "--no-baselines", *FAST]
+    )
     assert code == 0
     assert load_model(tmp_path / "combined.npz").coupled is not None
     out = capsys.readouterr().out
@@ -80,7 +112,9 @@ def test_identify_trains_and_times_the_coupled_part(tmp_path, logs, capsys):
 
 
 def test_identify_needs_both_training_logs(tmp_path, logs, capsys):
-    code = main(["identify", str(logs["mpc-id"]), str(logs["combined"]), "-o", str(tmp_path), *FAST])
+    code = main(
+        ["identify", str(logs["mpc-id"]), str(logs["combined"]), "-o", str(tmp_path), *FAST]
+    )
     err = capsys.readouterr().err.strip()
     assert code == 2 and "no APC training log" in err and len(err.splitlines()) == 1
 
@@ -100,13 +134,50 @@ def test_identify_csv(tmp_path, capsys):
         y[k] = 0.9 * y[k - 1] + 0.1 * np.sqrt(u[k - 1])
     path = tmp_path / "d.csv"
     path.write_text("u,y\n" + "".join(f"{a:.5f},{b:.5f}\n" for a, b in zip(u, y)))
-    code = main(["identify", "--csv", str(path), "--u", "u", "--y", "y", "--dt", "4", "--val-csv", str(path),
-                 "-o", str(tmp_path / "out"), "--hidden", "2", "--restarts", "1", "--mode", "one_step",
-                 "--no-progress"])
+    code = main(
+        [
+            "identify",
+            "--csv",
+            str(path),
+            "--u",
+            "u",
+            "--y",
+            "y",
+            "--dt",
+            "4",
+            "--val-csv",
+            str(path),
+            "-o",
+            str(tmp_path / "out"),
+            "--hidden",
+            "2",
+            "--restarts",
+            "1",
+            "--mode",
+            "one_step",
+            "--no-progress",
+        ]
+    )
     assert code == 0
     metrics = json.loads((tmp_path / "out" / "metrics.json").read_text())
     assert metrics["val"]["rnn"]["one_step"]["fit_percent"] > 90
-    assert metrics["val"]["arx_oe"]["free_run"]["fit_percent"] > 80  # linear OE simulates the sqrt system roughly
+    assert (
+        metrics["val"]["arx_oe"]["free_run"]["fit_percent"] > 80
+    )  # linear OE simulates the sqrt system roughly
     assert load_model(tmp_path / "out" / "model.npz").dt == 4.0
-    code = main(["identify", "--csv", str(path), "--u", "nope", "--y", "y", "--dt", "4", "-o", str(tmp_path)])
+    code = main(
+        [
+            "identify",
+            "--csv",
+            str(path),
+            "--u",
+            "nope",
+            "--y",
+            "y",
+            "--dt",
+            "4",
+            "-o",
+            str(tmp_path),
+        ]
+    )
     assert code == 2 and "no column 'nope'" in capsys.readouterr().err

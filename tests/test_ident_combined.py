@@ -8,10 +8,25 @@ import pytest
 
 from rig import MODELS_DIR
 from rig.errors import ConfigError
-from rig.ident import CombinedModel, DelayStructure, NarxModel, Normalisation, error_metrics, load_model, save_model
+from rig.ident import (
+    CombinedModel,
+    DelayStructure,
+    NarxModel,
+    Normalisation,
+    error_metrics,
+    load_model,
+    save_model,
+)
 from rig.ident.combined import MinRulePredictor
 from rig.ident.dataset import record_from_arrays
-from rig.ident.pipeline import apc_warm_start, default_config, identify, save, simulate_campaign, training_records
+from rig.ident.pipeline import (
+    apc_warm_start,
+    default_config,
+    identify,
+    save,
+    simulate_campaign,
+    training_records,
+)
 from rig.ident.report import write_report
 from rig.profiles import PRESETS
 
@@ -48,13 +63,24 @@ def _narx(seed: int, na: int, nb: int, n_u: int, y_mean: float) -> NarxModel:
     rng = np.random.default_rng(seed)
     structure = DelayStructure(na, nb, 1, n_u)
     norm = Normalisation(np.full(n_u, 40.0), np.full(n_u, 20.0), y_mean, 2.0)
-    return NarxModel(structure, norm, 0.01, rng.normal(0, 0.3, (3, structure.d)), rng.normal(0, 0.1, 3),
-                     rng.normal(0, 0.5, 3), 0.0, output_limits=(-2.0, 9.0), meta={"prefilter": {"sos": [[1, 0, 0, 1, 0, 0]]}})
+    return NarxModel(
+        structure,
+        norm,
+        0.01,
+        rng.normal(0, 0.3, (3, structure.d)),
+        rng.normal(0, 0.1, 3),
+        rng.normal(0, 0.5, 3),
+        0.0,
+        output_limits=(-2.0, 9.0),
+        meta={"prefilter": {"sos": [[1, 0, 0, 1, 0, 0]]}},
+    )
 
 
 @pytest.fixture(scope="module")
 def coupled_model():
-    return CombinedModel(_narx(1, 4, 3, 1, 7.0), _narx(2, 3, 2, 1, 3.0), coupled=_narx(3, 3, 2, 2, 3.0))
+    return CombinedModel(
+        _narx(1, 4, 3, 1, 7.0), _narx(2, 3, 2, 1, 3.0), coupled=_narx(3, 3, 2, 2, 3.0)
+    )
 
 
 def _duties(n=300, seed=0):
@@ -76,9 +102,15 @@ def _coupled_alone(model, u, y, free_run):
 def test_coupled_part_is_the_combined_prediction_while_both_duties_move(coupled_model):
     u = _duties()
     y = np.sin(np.arange(len(u)) / 20.0) * 3.0 + 2.0
-    assert coupled_model.n0 == max(coupled_model.mpc.n0, coupled_model.apc.n0, coupled_model.coupled.n0)
-    np.testing.assert_allclose(coupled_model.predict(u, y), _coupled_alone(coupled_model, u, y, False), atol=1e-12)
-    np.testing.assert_allclose(coupled_model.simulate(u, y), _coupled_alone(coupled_model, u, y, True), atol=1e-12)
+    assert coupled_model.n0 == max(
+        coupled_model.mpc.n0, coupled_model.apc.n0, coupled_model.coupled.n0
+    )
+    np.testing.assert_allclose(
+        coupled_model.predict(u, y), _coupled_alone(coupled_model, u, y, False), atol=1e-12
+    )
+    np.testing.assert_allclose(
+        coupled_model.simulate(u, y), _coupled_alone(coupled_model, u, y, True), atol=1e-12
+    )
     assert coupled_model.prefilter == coupled_model.coupled.meta["prefilter"]
     assert coupled_model.structure_name == "coupled"
 
@@ -125,7 +157,9 @@ def test_predictor_steps_match_the_batch_runs(coupled_model):
 
 def test_min_rule_is_the_papers_combination(coupled_model):
     paper = coupled_model.min_rule
-    assert paper.coupled is None and paper.mpc is coupled_model.mpc and paper.apc is coupled_model.apc
+    assert (
+        paper.coupled is None and paper.mpc is coupled_model.mpc and paper.apc is coupled_model.apc
+    )
     assert paper.min_rule is paper and paper.structure_name == "min-rule"
     assert isinstance(paper.predictor(), MinRulePredictor)
     u = _duties(seed=2)
@@ -143,7 +177,9 @@ def test_coupled_model_file_round_trip(tmp_path, coupled_model):
     u = _duties(seed=3)
     y = np.linspace(-1.0, 6.0, len(u))
     np.testing.assert_array_equal(loaded.simulate(u, y), coupled_model.simulate(u, y))
-    np.testing.assert_array_equal(loaded.min_rule.predict(u, y), coupled_model.min_rule.predict(u, y))
+    np.testing.assert_array_equal(
+        loaded.min_rule.predict(u, y), coupled_model.min_rule.predict(u, y)
+    )
     paper = load_model(save_model(coupled_model.min_rule, tmp_path / "paper.npz"))
     assert paper.coupled is None
 
@@ -163,7 +199,9 @@ def test_apc_warm_start_is_the_apc_network_at_any_pcsv_duty(coupled_model):
 
 def test_coupled_part_needs_both_duties():
     with pytest.raises(ConfigError, match="coupled part must have 2 inputs"):
-        CombinedModel(_narx(1, 4, 3, 1, 7.0), _narx(2, 3, 2, 1, 3.0), coupled=_narx(3, 3, 2, 1, 3.0))
+        CombinedModel(
+            _narx(1, 4, 3, 1, 7.0), _narx(2, 3, 2, 1, 3.0), coupled=_narx(3, 3, 2, 1, 3.0)
+        )
 
 
 def test_coupled_training_record_is_never_a_validation():
@@ -175,7 +213,9 @@ def test_coupled_training_record_is_never_a_validation():
     apc = rec("apc-id", "apc", np.full(n, 10.0), u[:, 1])
     validation = rec("combined", "combined", u[:, 0], u[:, 1])
     assert set(training_records([mpc, apc, validation])) == {"mpc", "apc"}
-    chosen = training_records([mpc, apc, validation, rec("combined-id", "combined", u[:, 0], u[:, 1])])
+    chosen = training_records(
+        [mpc, apc, validation, rec("combined-id", "combined", u[:, 0], u[:, 1])]
+    )
     assert chosen["combined"].name == "combined-id"
     assert PRESETS["combined-id"].seed != PRESETS["combined"].seed
 
@@ -185,10 +225,16 @@ def test_identify_trains_the_coupled_part_and_reports_the_min_rule(tmp_path):
     rng = np.random.default_rng(4)
     smooth = lambda lo, hi: np.convolve(rng.uniform(lo, hi, n + 19), np.ones(20) / 20, mode="valid")  # noqa: E731
     toy = lambda p, s: np.minimum(np.clip((s - 50.0) * 0.2, -1.5, None), 8.0 - 0.12 * (p - 10.0))  # noqa: E731
-    sets = {"mpc-id": (smooth(10, 30), np.full(n, 100.0), "mpc"), "apc-id": (np.full(n, 10.0), smooth(20, 100), "apc"),
-            "combined-id": (smooth(10, 30), smooth(20, 100), "combined"),
-            "combined": (smooth(10, 30), smooth(20, 100), "combined")}
-    records = [record_from_arrays(name, p, s, toy(p, s), kind=kind, cutoff_hz=None) for name, (p, s, kind) in sets.items()]
+    sets = {
+        "mpc-id": (smooth(10, 30), np.full(n, 100.0), "mpc"),
+        "apc-id": (np.full(n, 10.0), smooth(20, 100), "apc"),
+        "combined-id": (smooth(10, 30), smooth(20, 100), "combined"),
+        "combined": (smooth(10, 30), smooth(20, 100), "combined"),
+    }
+    records = [
+        record_from_arrays(name, p, s, toy(p, s), kind=kind, cutoff_hz=None)
+        for name, (p, s, kind) in sets.items()
+    ]
     fast = {"na": 2, "nb": 1, "hidden": (2,), "mode": "one_step", "max_iter": 5, "progress": False}
     configs = {kind: default_config(kind, **fast) for kind in ("mpc", "apc", "combined")}
     result = identify(records, configs, baselines=False)

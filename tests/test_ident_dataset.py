@@ -11,7 +11,9 @@ from rig.logio import open_writer, write_sidecar
 CODEC = Codec()
 
 
-def write_log(path, pcsv, sol, p_eff, p_line=None, meta=None, skip_steps=(), corrupt=(), tick0=0, lag=0):
+def write_log(
+    path, pcsv, sol, p_eff, p_line=None, meta=None, skip_steps=(), corrupt=(), tick0=0, lag=0
+):
     """A lockstep-style log: per step a HIL_DutyCmd, then its TCU_Pressure (``lag`` steps later)."""
     p_line = p_eff + 0.2 if p_line is None else p_line
     writer = open_writer(path)
@@ -19,14 +21,18 @@ def write_log(path, pcsv, sol, p_eff, p_line=None, meta=None, skip_steps=(), cor
     n = len(pcsv)
     for k in range(n + lag):
         if k < n:
-            msg = CODEC.encode("HIL_DutyCmd", {"PCSV_Duty": pcsv[k], "SOL_Duty": sol[k],
-                                               "Cmd_Tick": (tick0 + k) % 65536})
+            msg = CODEC.encode(
+                "HIL_DutyCmd",
+                {"PCSV_Duty": pcsv[k], "SOL_Duty": sol[k], "Cmd_Tick": (tick0 + k) % 65536},
+            )
             msg.timestamp = t + 0.01 * k
             writer.on_message_received(msg)
         j = k - lag
         if 0 <= j < n and j not in skip_steps:
-            msg = CODEC.encode("TCU_Pressure", {"P_Eff": p_eff[j], "P_Line": p_line[j],
-                                                "Step_Tick": (tick0 + j) % 65536})
+            msg = CODEC.encode(
+                "TCU_Pressure",
+                {"P_Eff": p_eff[j], "P_Line": p_line[j], "Step_Tick": (tick0 + j) % 65536},
+            )
             msg.timestamp = t + 0.01 * k + 0.004
             if j in corrupt:
                 msg.data[0] ^= 0xFF
@@ -48,8 +54,14 @@ def signals():
 @pytest.mark.parametrize("suffix", [".log", ".asc", ".blf", ".csv"])
 def test_read_log_aligns_and_filters(tmp_path, signals, suffix):
     pcsv, sol, p = signals
-    path = write_log(tmp_path / f"exp{suffix}", pcsv, sol, p, tick0=65400,
-                     meta={"experiment": {"preset": "apc-step", "profile": {"kind": "apc"}}})
+    path = write_log(
+        tmp_path / f"exp{suffix}",
+        pcsv,
+        sol,
+        p,
+        tick0=65400,
+        meta={"experiment": {"preset": "apc-step", "profile": {"kind": "apc"}}},
+    )
     rec = read_log(path)
     assert rec.name == "apc-step" and rec.kind == "apc" and rec.n == len(p)
     assert np.allclose(rec.pcsv_duty, pcsv)
@@ -57,14 +69,19 @@ def test_read_log_aligns_and_filters(tmp_path, signals, suffix):
     assert np.allclose(rec.p_eff_raw, p, atol=1e-3)
     assert np.max(np.abs(rec.p_eff - p)) < 0.05  # 10 Hz zero-phase low-pass of a 0.16 Hz sine
     assert rec.meta["aligned_by"] == "tick"
-    assert np.allclose(rec.inputs(), rec.sol_duty[:, None]) and rec.inputs("combined").shape == (len(p), 2)
+    assert np.allclose(rec.inputs(), rec.sol_duty[:, None]) and rec.inputs("combined").shape == (
+        len(p),
+        2,
+    )
 
 
 def test_kind_from_content_without_sidecar(tmp_path, signals):
     pcsv, sol, p = signals
     rec = read_log(write_log(tmp_path / "a.log", pcsv, sol, p))
     assert rec.kind == "apc" and rec.name == "a" and not rec.is_training
-    rec = read_log(write_log(tmp_path / "m.log", np.linspace(10, 30, len(p)), np.full(len(p), 100.0), p))
+    rec = read_log(
+        write_log(tmp_path / "m.log", np.linspace(10, 30, len(p)), np.full(len(p), 100.0), p)
+    )
     assert rec.kind == "mpc"
     assert classify(np.array([10.0, 20.0]), np.array([50.0, 60.0])) == "combined"
 
@@ -79,7 +96,9 @@ def test_bad_frames_are_skipped_but_counted(tmp_path, signals):
 def test_gap_is_an_error(tmp_path, signals):
     pcsv, sol, p = signals
     path = write_log(tmp_path / "g.log", pcsv, sol, p, skip_steps={200, 201})
-    with pytest.raises(LogFormatError, match=r"g\.log: gaps in TCU_Pressure: 2 missing steps, first after step 199"):
+    with pytest.raises(
+        LogFormatError, match=r"g\.log: gaps in TCU_Pressure: 2 missing steps, first after step 199"
+    ):
         read_log(path)
 
 
@@ -87,7 +106,9 @@ def test_missing_messages_and_too_short(tmp_path, signals):
     pcsv, sol, p = signals
     path = tmp_path / "cmd_only.log"
     writer = open_writer(path)
-    writer.on_message_received(CODEC.encode("HIL_DutyCmd", {"PCSV_Duty": 10, "SOL_Duty": 50, "Cmd_Tick": 0}))
+    writer.on_message_received(
+        CODEC.encode("HIL_DutyCmd", {"PCSV_Duty": 10, "SOL_Duty": 50, "Cmd_Tick": 0})
+    )
     writer.stop()
     with pytest.raises(LogFormatError, match="cmd_only.log: no valid TCU_Pressure"):
         read_log(path)
@@ -136,12 +157,22 @@ def test_failsafe_steps_inside_a_realtime_log_use_the_failsafe_duties(tmp_path, 
     stall = range(150, 160)
     for k in range(-5, len(p)):  # five power-up steps in failsafe before the first command
         if k >= 0 and k not in stall:
-            cmd = CODEC.encode("HIL_DutyCmd", {"PCSV_Duty": pcsv[k], "SOL_Duty": sol[k], "Cmd_Tick": k})
+            cmd = CODEC.encode(
+                "HIL_DutyCmd", {"PCSV_Duty": pcsv[k], "SOL_Duty": sol[k], "Cmd_Tick": k}
+            )
             cmd.timestamp = 10.0 + 0.01 * k
             writer.on_message_received(cmd)
         failsafe = k < 0 or k in stall
-        pr = CODEC.encode("TCU_Pressure", {"P_Eff": p[max(k, 0)], "P_Line": 8.0, "Step_Tick": 5000 + k,
-                                           "Failsafe_Active": int(failsafe), "Cmd_Timeout": int(failsafe)})
+        pr = CODEC.encode(
+            "TCU_Pressure",
+            {
+                "P_Eff": p[max(k, 0)],
+                "P_Line": 8.0,
+                "Step_Tick": 5000 + k,
+                "Failsafe_Active": int(failsafe),
+                "Cmd_Timeout": int(failsafe),
+            },
+        )
         pr.timestamp = 10.0 + 0.01 * k + 0.005
         writer.on_message_received(pr)
     writer.stop()

@@ -11,12 +11,12 @@ from rig.ident import (
     error_metrics,
     fit_arx,
     fit_hammerstein,
+    lm,
     lowpass,
     rms_reduction,
     train_narx,
 )
 from rig.ident.delays import regressors
-from rig.ident import lm
 from rig.ident.lm import OneStepProblem, Regularised, SimulationProblem, levenberg_marquardt
 from rig.ident.narx import split_theta
 
@@ -87,8 +87,12 @@ def test_lm_recovers_a_teacher_network():
     target = OneStepProblem(x, np.zeros(len(x)), 3).residuals(teacher, jac=False)[0].numpy()
     problem = OneStepProblem(x, target, 3)
     best = min(
-        (levenberg_marquardt(problem, torch.tensor(rng.normal(size=problem.n_params) * 0.5), max_iter=300)
-         for _ in range(3)),
+        (
+            levenberg_marquardt(
+                problem, torch.tensor(rng.normal(size=problem.n_params) * 0.5), max_iter=300
+            )
+            for _ in range(3)
+        ),
         key=lambda res: res.cost,
     )
     assert best.cost < 1e-12
@@ -101,13 +105,17 @@ def test_narx_beats_baselines_and_simulation_training_helps(data):
     one = train_narx(u, y, TrainConfig(mode="one_step", **cfg))
     sim = train_narx(u, y, TrainConfig(mode="simulation", horizons=(40,), sim_max_iter=30, **cfg))
     arx, ham = fit_arx(u, y, 2, 1), fit_hammerstein(u, y, 2, 1)
-    e = {name: error_metrics(yv, m.simulate(uv, yv), m.n0)["rmse"]
-         for name, m in (("one", one), ("sim", sim), ("arx", arx), ("ham", ham))}
+    e = {
+        name: error_metrics(yv, m.simulate(uv, yv), m.n0)["rmse"]
+        for name, m in (("one", one), ("sim", sim), ("arx", arx), ("ham", ham))
+    }
     assert e["one"] < 0.5 * e["ham"] < 0.5 * e["arx"]
     # Simulation training starts from the one-step solutions and keeps the best free run on
     # the held-out tail, so it can only improve on the one-step model there.
     held_out = slice(int(0.8 * len(y)), None)
-    one_free_run = error_metrics(y[held_out], one.simulate(u[held_out], y[held_out]), one.n0)["rmse"]
+    one_free_run = error_metrics(y[held_out], one.simulate(u[held_out], y[held_out]), one.n0)[
+        "rmse"
+    ]
     assert sim.meta["criterion_rmse"] <= one_free_run + 1e-9
     assert e["sim"] < 1.5 * e["one"]
     assert sim.meta["mode"] == "simulation" and len(sim.meta["train_sha256"]) == 64
@@ -139,7 +147,10 @@ def test_output_error_refit_simulates_where_least_squares_arx_diverges():
     arx = fit_arx(u, y, 4, 3)
     oe = refit_output_error(arx, u, y)
     assert isinstance(oe, type(arx)) and oe.meta["fit"] == "output error"
-    e = {name: error_metrics(y, m.simulate(u, y), m.n0)["fit_percent"] for name, m in (("arx", arx), ("oe", oe))}
+    e = {
+        name: error_metrics(y, m.simulate(u, y), m.n0)["fit_percent"]
+        for name, m in (("arx", arx), ("oe", oe))
+    }
     assert e["oe"] > 95 and e["oe"] > e["arx"]
     ham = refit_output_error(fit_hammerstein(u, y, 4, 3), u, y)
     np.testing.assert_array_equal(ham.knots, fit_hammerstein(u, y, 4, 3).knots)
@@ -160,7 +171,9 @@ def test_hammerstein_captures_a_static_nonlinearity():
 
 def test_predictor_matches_batch_paths(data):
     u, y, uv, yv = data
-    m = train_narx(u, y, TrainConfig(na=3, nb=2, hidden=(3,), restarts=1, max_iter=20, progress=False))
+    m = train_narx(
+        u, y, TrainConfig(na=3, nb=2, hidden=(3,), restarts=1, max_iter=20, progress=False)
+    )
     one, sim = m.predict(uv, yv), m.simulate(uv, yv)
     p = m.predictor()
     got_one, got_sim = [], []
@@ -204,7 +217,12 @@ def test_weight_decay_is_relative_to_the_mean_square_also_on_stacked_problems():
     theta = torch.tensor(rng.normal(size=problem.n_params))
     n = problem.residuals(theta, jac=False)[0].numel()
     plain = Regularised(problem, 1e-2).residuals(theta, jac=False)[0].square().sum() / n
-    stacked = Regularised(lm.Stacked([(problem, 1.0)]), 1e-2).residuals(theta, jac=False)[0].square().sum()
+    stacked = (
+        Regularised(lm.Stacked([(problem, 1.0)]), 1e-2)
+        .residuals(theta, jac=False)[0]
+        .square()
+        .sum()
+    )
     assert float(stacked) == pytest.approx(float(plain), rel=1e-12)
 
 
@@ -236,7 +254,9 @@ def test_init_replaces_the_random_start(data):
     assert calls == [(teacher.structure.d, 4)]
     np.testing.assert_allclose(copy.simulate(uv, yv), teacher.simulate(uv, yv), atol=1e-9)
     with pytest.raises(ConfigError, match="init gave"):
-        train_narx(u, y, TrainConfig(mode="one_step", max_iter=0, **base), init=lambda *a: np.zeros(3))
+        train_narx(
+            u, y, TrainConfig(mode="one_step", max_iter=0, **base), init=lambda *a: np.zeros(3)
+        )
 
 
 def test_lowpass_is_zero_phase():

@@ -37,8 +37,9 @@ def test_prefilter_header_round_trips_into_the_causal_filter():
     f = CausalLowpass.from_header(header, channels=1)
     x = np.sin(np.arange(300) * 2 * np.pi * 2 * DT)  # 2 Hz: well inside the pass band
     zi = signal.sosfilt_zi(butter_sos(DT)) * x[0]
-    np.testing.assert_allclose([f.step((v,))[0] for v in x], signal.sosfilt(butter_sos(DT), x, zi=zi)[0],
-                               atol=1e-12)
+    np.testing.assert_allclose(
+        [f.step((v,))[0] for v in x], signal.sosfilt(butter_sos(DT), x, zi=zi)[0], atol=1e-12
+    )
     assert prefilter_header(DT, None) is None
 
 

@@ -7,7 +7,16 @@ import numpy as np
 import pytest
 
 from rig.errors import ModelFileError
-from rig.ident import CombinedModel, NarxModel, TrainConfig, fit_arx, fit_hammerstein, load_model, save_model, train_narx
+from rig.ident import (
+    CombinedModel,
+    NarxModel,
+    TrainConfig,
+    fit_arx,
+    fit_hammerstein,
+    load_model,
+    save_model,
+    train_narx,
+)
 from rig.ident.delays import DelayStructure, Normalisation
 
 
@@ -16,8 +25,14 @@ def models():
     rng = np.random.default_rng(0)
     u = rng.uniform(0, 1, 600)
     y = np.convolve(np.tanh(3 * u), [0.2, 0.5, 0.3], mode="same")
-    narx = train_narx(u, y, TrainConfig(na=2, nb=2, hidden=(3,), restarts=1, max_iter=15, progress=False))
-    return {"narx": narx, "arx": fit_arx(u, y, 2, 2), "hammerstein": fit_hammerstein(u, y, 2, 2)}, u, y
+    narx = train_narx(
+        u, y, TrainConfig(na=2, nb=2, hidden=(3,), restarts=1, max_iter=15, progress=False)
+    )
+    return (
+        {"narx": narx, "arx": fit_arx(u, y, 2, 2), "hammerstein": fit_hammerstein(u, y, 2, 2)},
+        u,
+        y,
+    )
 
 
 @pytest.mark.parametrize("kind", ["narx", "arx", "hammerstein"])
@@ -46,8 +61,15 @@ def test_combined_takes_the_lower_prediction_and_round_trips(tmp_path):
     rng = np.random.default_rng(1)
     # MPC: a constant saturation level of 6 bar; APC: a first-order lag on SOL duty.
     s = DelayStructure(1, 0, 1, 1)
-    mpc = NarxModel(s, Normalisation(np.array([20.0]), np.array([10.0]), 0.0, 1.0), 0.01,
-                    np.array([[0.0, 0.0]]), np.zeros(1), np.zeros(1), 6.0)
+    mpc = NarxModel(
+        s,
+        Normalisation(np.array([20.0]), np.array([10.0]), 0.0, 1.0),
+        0.01,
+        np.array([[0.0, 0.0]]),
+        np.zeros(1),
+        np.zeros(1),
+        6.0,
+    )
     apc = fit_arx(rng.uniform(0, 100, 400), np.zeros(400), 1, 0)
     apc.theta[:], apc.c = [0.9, 1.0], 0.0  # P[k] = 0.9 P[k-1] + z[k-1], z the normalised SOL duty
     combined = CombinedModel(mpc, apc, meta={"note": "test"})
@@ -123,7 +145,9 @@ def test_edited_and_mismatched_files(tmp_path, models):
     with pytest.raises(ModelFileError, match="checksum"):
         load_model(_rewrite(src, tmp_path / "w.npz", arrays_edit=scale))
     with pytest.raises(ModelFileError, match="version"):
-        load_model(_rewrite(src, tmp_path / "v.npz", header_edit=lambda h: h.update(format_version=99)))
+        load_model(
+            _rewrite(src, tmp_path / "v.npz", header_edit=lambda h: h.update(format_version=99))
+        )
     with pytest.raises(ModelFileError, match="kind"):
         load_model(_rewrite(src, tmp_path / "k.npz", header_edit=lambda h: h.update(kind="lstm")))
 

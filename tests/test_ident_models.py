@@ -62,7 +62,9 @@ def test_free_run_rms_reduction_against_output_error_baselines(metrics, name):
     """The least-squares baselines diverge in free run; the paper's 64 % / 18 % also hold against
     the same structures refitted on free-run error, which do simulate."""
     m = {f: metrics[name][f]["free_run"]["rmse"] for f in ("rnn", "arx_oe", "hammerstein_oe")}
-    assert m["arx_oe"] < 2.0 and m["hammerstein_oe"] < 2.0  # they simulate (diverged ones sit at ~6.6 bar)
+    assert (
+        m["arx_oe"] < 2.0 and m["hammerstein_oe"] < 2.0
+    )  # they simulate (diverged ones sit at ~6.6 bar)
     assert rms_reduction(m["rnn"], m["arx_oe"]) >= 64.0
     assert rms_reduction(m["rnn"], m["hammerstein_oe"]) >= 18.0
 

@@ -4,7 +4,6 @@ rotation, sidecar, E2E gaps, full disk, lost bus, bad input."""
 from __future__ import annotations
 
 import json
-import os
 import resource
 import signal
 import subprocess
@@ -46,13 +45,35 @@ class Logger:
     def __init__(self, hub: HubProcess, output: Path, *extra: str, preexec_fn=None) -> None:
         self.ready = output.parent / f"{output.name}.ready"
         self.process = subprocess.Popen(
-            [sys.executable, "-m", "rig", "log", "-o", str(output), "-i", "rig_hub", "-c", hub.channel,
-             "--ready-file", str(self.ready), *extra],
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=preexec_fn,
+            [
+                sys.executable,
+                "-m",
+                "rig",
+                "log",
+                "-o",
+                str(output),
+                "-i",
+                "rig_hub",
+                "-c",
+                hub.channel,
+                "--ready-file",
+                str(self.ready),
+                *extra,
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            preexec_fn=preexec_fn,
         )
-        wait_for(lambda: self.ready.exists() or self.process.poll() is not None, "rig log ready", timeout=90)
+        wait_for(
+            lambda: self.ready.exists() or self.process.poll() is not None,
+            "rig log ready",
+            timeout=90,
+        )
         if not self.ready.exists():
-            raise AssertionError(f"rig log exited with {self.process.returncode}: {self.process.communicate()[1]}")
+            raise AssertionError(
+                f"rig log exited with {self.process.returncode}: {self.process.communicate()[1]}"
+            )
 
     def finish(self, signum: int | None = signal.SIGTERM) -> tuple[int, str, str]:
         if signum is not None:
@@ -83,7 +104,9 @@ def wait_for(condition, what: str, timeout: float = 30.0) -> None:
 
 
 def send(hub: HubProcess, start: int, stop: int) -> None:
-    subprocess.run([sys.executable, "-c", SENDER, hub.channel, str(start), str(stop)], check=True, timeout=120)
+    subprocess.run(
+        [sys.executable, "-c", SENDER, hub.channel, str(start), str(stop)], check=True, timeout=120
+    )
 
 
 def sequence(path: Path) -> list[int]:
@@ -94,15 +117,23 @@ def settle(hub: HubProcess, total: int) -> None:
     """Wait until a witness client received the last frame: the hub has handed every frame to the kernel."""
     with HubBus(hub.channel) as witness:
         with HubBus(hub.channel) as marker:
-            marker.send(can.Message(arbitration_id=0x7FF, is_extended_id=False, data=total.to_bytes(4, "little")))
+            marker.send(
+                can.Message(
+                    arbitration_id=0x7FF, is_extended_id=False, data=total.to_bytes(4, "little")
+                )
+            )
         message = witness.recv(30)
         assert message is not None and message.arbitration_id == 0x7FF
 
 
 @pytest.mark.parametrize("suffix", [".log", ".mf4"])
-def test_sigterm_loses_no_frame(hub: HubProcess, loggers: list[Logger], tmp_path: Path, suffix: str) -> None:
+def test_sigterm_loses_no_frame(
+    hub: HubProcess, loggers: list[Logger], tmp_path: Path, suffix: str
+) -> None:
     output = tmp_path / f"run{suffix}"
-    loggers.append(logger := Logger(hub, output, "--meta", json.dumps({"experiment": {"preset": "x"}})))
+    loggers.append(
+        logger := Logger(hub, output, "--meta", json.dumps({"experiment": {"preset": "x"}}))
+    )
     assert logger.ready.read_text().strip() == f"loopback hub {hub.channel}"
     send(hub, 0, 20_000)
     settle(hub, 20_000)
@@ -135,7 +166,10 @@ def test_sigkill_mid_stream_leaves_a_readable_file(
     output = tmp_path / f"killed{suffix}"
     loggers.append(logger := Logger(hub, output))
     send(hub, 0, 5000)
-    wait_for(lambda: output.stat().st_size > 0 and len(sequence(output)) == 5000, "the first frames flushed")
+    wait_for(
+        lambda: output.stat().st_size > 0 and len(sequence(output)) == 5000,
+        "the first frames flushed",
+    )
     sender = subprocess.Popen([sys.executable, "-c", SENDER, hub.channel, "5000", "400000"])
     try:
         wait_for(lambda: hub_stats(hub.channel)["frames_relayed"] > 20_000, "traffic")
@@ -160,15 +194,22 @@ def test_rotation_with_file_size(hub: HubProcess, loggers: list[Logger], tmp_pat
     assert [seq for name in files for seq in sequence(Path(name))] == [*range(10_000), 10_000]
 
 
-def test_e2e_counter_gaps_are_reported(hub: HubProcess, loggers: list[Logger], tmp_path: Path) -> None:
+def test_e2e_counter_gaps_are_reported(
+    hub: HubProcess, loggers: list[Logger], tmp_path: Path
+) -> None:
     codec_module = pytest.importorskip("rig.codec")
     codec = codec_module.Codec()
     output = tmp_path / "e2e.log"
     loggers.append(logger := Logger(hub, output))
     with HubBus(hub.channel) as bus:
         for counter in (0, 1, 2, 5, 6):  # counters 3 and 4 missing: one gap
-            bus.send(codec.encode("HIL_DutyCmd", {"PCSV_Duty": 10.0, "SOL_Duty": 20.0, "Cmd_Tick": counter},
-                                  counter=counter))
+            bus.send(
+                codec.encode(
+                    "HIL_DutyCmd",
+                    {"PCSV_Duty": 10.0, "SOL_Duty": 20.0, "Cmd_Tick": counter},
+                    counter=counter,
+                )
+            )
     settle(hub, 5)
     code, out, err = logger.finish()
     assert code == 0, err
@@ -183,11 +224,16 @@ def _file_size_limit() -> None:
     resource.setrlimit(resource.RLIMIT_FSIZE, (100_000, 100_000))
 
 
-def test_full_disk_keeps_earlier_data(hub: HubProcess, loggers: list[Logger], tmp_path: Path) -> None:
+def test_full_disk_keeps_earlier_data(
+    hub: HubProcess, loggers: list[Logger], tmp_path: Path
+) -> None:
     output = tmp_path / "full.log"
     loggers.append(logger := Logger(hub, output, preexec_fn=_file_size_limit))
     send(hub, 0, 1000)  # ~40 kB: fits
-    wait_for(lambda: output.stat().st_size > 0 and len(sequence(output)) == 1000, "the first frames flushed")
+    wait_for(
+        lambda: output.stat().st_size > 0 and len(sequence(output)) == 1000,
+        "the first frames flushed",
+    )
     send(hub, 1000, 10_000)  # exceeds the 100 kB limit
     code, out, err = logger.finish(signum=None)
     assert code != 0
@@ -199,7 +245,9 @@ def test_full_disk_keeps_earlier_data(hub: HubProcess, loggers: list[Logger], tm
     assert "File too large" in read_sidecar(output)["error"]
 
 
-def test_lost_bus_flushes_and_exits_non_zero(hub: HubProcess, loggers: list[Logger], tmp_path: Path) -> None:
+def test_lost_bus_flushes_and_exits_non_zero(
+    hub: HubProcess, loggers: list[Logger], tmp_path: Path
+) -> None:
     output = tmp_path / "lost.log"
     loggers.append(logger := Logger(hub, output))
     send(hub, 0, 3000)
@@ -212,7 +260,9 @@ def test_lost_bus_flushes_and_exits_non_zero(hub: HubProcess, loggers: list[Logg
 
 
 def rig_log(*argv: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "rig", "log", *argv], capture_output=True, text=True, timeout=120)
+    return subprocess.run(
+        [sys.executable, "-m", "rig", "log", *argv], capture_output=True, text=True, timeout=120
+    )
 
 
 @pytest.mark.parametrize(
@@ -239,7 +289,9 @@ def test_meta_from_a_file(hub: HubProcess, loggers: list[Logger], tmp_path: Path
     loggers.append(logger := Logger(hub, output, "--meta", str(meta)))
     code, _, err = logger.finish()
     assert code == 0, err
-    assert read_sidecar(output)["plant"] == {"k": 1.5} and read_sidecar(output)["frames_recorded"] == 0
+    assert (
+        read_sidecar(output)["plant"] == {"k": 1.5} and read_sidecar(output)["frames_recorded"] == 0
+    )
     assert list(read_frames(output)) == []
 
 

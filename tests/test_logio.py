@@ -25,8 +25,12 @@ FORMATS = (".log", ".asc", ".blf", ".csv", ".mf4")
 
 def frames(count: int = 50) -> list[can.Message]:
     return [
-        can.Message(timestamp=1_700_000_000.0 + 0.001 * k, arbitration_id=0x100 + k % 8, is_extended_id=False,
-                    data=bytes([k % 256, 1, 2, 3, 4, 5, 6, 7]))
+        can.Message(
+            timestamp=1_700_000_000.0 + 0.001 * k,
+            arbitration_id=0x100 + k % 8,
+            is_extended_id=False,
+            data=bytes([k % 256, 1, 2, 3, 4, 5, 6, 7]),
+        )
         for k in range(count)
     ]
 
@@ -44,7 +48,9 @@ def test_round_trip(tmp_path: Path, suffix: str) -> None:
     sent = frames()
     write(path, sent)
     got = list(read_frames(path))
-    assert [(m.arbitration_id, bytes(m.data)) for m in got] == [(m.arbitration_id, bytes(m.data)) for m in sent]
+    assert [(m.arbitration_id, bytes(m.data)) for m in got] == [
+        (m.arbitration_id, bytes(m.data)) for m in sent
+    ]
     assert got[-1].timestamp == pytest.approx(sent[-1].timestamp, abs=1e-3)
 
 
@@ -176,10 +182,16 @@ class EndlessBus(can.BusABC):
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         if self.sent >= self.limit:
-            raise can.CanOperationError(f"still receiving after {self.limit} frames: the stop was ignored")
+            raise can.CanOperationError(
+                f"still receiving after {self.limit} frames: the stop was ignored"
+            )
         self.sent += 1
-        return can.Message(timestamp=time.time(), arbitration_id=0x123, is_extended_id=False,
-                           data=self.sent.to_bytes(4, "little")), False
+        return can.Message(
+            timestamp=time.time(),
+            arbitration_id=0x123,
+            is_extended_id=False,
+            data=self.sent.to_bytes(4, "little"),
+        ), False
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         raise NotImplementedError
@@ -197,4 +209,6 @@ def test_a_stop_ends_the_recording_while_frames_keep_coming(tmp_path: Path) -> N
     recorder.close()
     recorded = list(read_frames(path))
     assert 0 < len(recorded) == recorder.frames
-    assert [int.from_bytes(m.data[:4], "little") for m in recorded] == list(range(1, len(recorded) + 1))
+    assert [int.from_bytes(m.data[:4], "little") for m in recorded] == list(
+        range(1, len(recorded) + 1)
+    )

@@ -19,8 +19,15 @@ def narx(seed: int, na: int, nb: int, y_mean: float) -> NarxModel:
     structure = DelayStructure(na, nb, 1, 1)
     hidden = 3
     norm = Normalisation(np.array([50.0]), np.array([20.0]), y_mean, 2.0)
-    return NarxModel(structure, norm, STEP, rng.normal(0, 0.3, (hidden, structure.d)),
-                     rng.normal(0, 0.1, hidden), rng.normal(0, 0.5, hidden), 0.0)
+    return NarxModel(
+        structure,
+        norm,
+        STEP,
+        rng.normal(0, 0.3, (hidden, structure.d)),
+        rng.normal(0, 0.1, hidden),
+        rng.normal(0, 0.5, hidden),
+        0.0,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -55,11 +62,21 @@ def traffic(codec: Codec, u, y, ticks=None, t0: float = 100.0, skip_commands=(),
     for k, tick in enumerate(ticks):
         t = t0 + k * STEP
         if k not in skip_commands:
-            cmd = codec.encode("HIL_DutyCmd", {"PCSV_Duty": u[k, 0], "SOL_Duty": u[k, 1], "Cmd_Tick": tick % 65536})
+            cmd = codec.encode(
+                "HIL_DutyCmd", {"PCSV_Duty": u[k, 0], "SOL_Duty": u[k, 1], "Cmd_Tick": tick % 65536}
+            )
             cmd.timestamp = t
             out.append(cmd)
-        p = codec.encode("TCU_Pressure", {"P_Eff": y[k], "P_Line": 6.0, "Step_Tick": tick % 65536,
-                                          "Cmd_Timeout": int(k in failsafe), "Failsafe_Active": int(k in failsafe)})
+        p = codec.encode(
+            "TCU_Pressure",
+            {
+                "P_Eff": y[k],
+                "P_Line": 6.0,
+                "Step_Tick": tick % 65536,
+                "Cmd_Timeout": int(k in failsafe),
+                "Failsafe_Active": int(k in failsafe),
+            },
+        )
         p.timestamp = t + 0.0004
         out.append(p)
     return out
@@ -95,7 +112,9 @@ def test_step_tick_gap_reinitialises_and_refills(model, codec):
     assert observer.stats.gaps == 1
     n0 = model.n0
     after = est[60:]
-    assert not any(e.pred_valid for e in after[: n0 - 1]) and not any(e.sim_valid for e in after[:n0])
+    assert not any(e.pred_valid for e in after[: n0 - 1]) and not any(
+        e.sim_valid for e in after[:n0]
+    )
     assert all(e.sim_valid for e in after[n0:])
     # After the gap the observer is exactly a fresh one started on the second segment.
     _, fresh = run(model, Codec(), traffic(Codec(), u[60:], y[60:], ticks[60:]))
@@ -136,11 +155,19 @@ def test_bad_crc_and_repeated_counter_are_counted_and_ignored(model, codec):
     reference = [e for e in map(Observer(model, Codec()).feed, list(frames)) if e is not None]
     command, pressure = frames[41], frames[42]  # step 20
     assert command.arbitration_id == codec.frame_id("HIL_DutyCmd")
-    bad = can.Message(arbitration_id=command.arbitration_id, data=bytearray(command.data), is_extended_id=False,
-                      timestamp=command.timestamp)
+    bad = can.Message(
+        arbitration_id=command.arbitration_id,
+        data=bytearray(command.data),
+        is_extended_id=False,
+        timestamp=command.timestamp,
+    )
     bad.data[3] ^= 0xFF  # corrupt a command's SOL duty: CRC fails
-    repeated = can.Message(arbitration_id=pressure.arbitration_id, data=bytes(pressure.data), is_extended_id=False,
-                           timestamp=pressure.timestamp + 0.0001)
+    repeated = can.Message(
+        arbitration_id=pressure.arbitration_id,
+        data=bytes(pressure.data),
+        is_extended_id=False,
+        timestamp=pressure.timestamp + 0.0001,
+    )
     noisy = frames[:41] + [bad] + frames[41:43] + [repeated] + frames[43:]
     foreign = codec.encode("TCU_CmdStats", {"Cmd_Accepted": 1})
     foreign.timestamp = frames[10].timestamp
@@ -185,7 +212,9 @@ def test_lockstep_pairs_each_step_with_the_command_of_its_tick(model, codec):
     t = 100.0
     for k in range(120 + window):
         if k < 120:
-            cmd = codec.encode("HIL_DutyCmd", {"PCSV_Duty": u[k, 0], "SOL_Duty": u[k, 1], "Cmd_Tick": k})
+            cmd = codec.encode(
+                "HIL_DutyCmd", {"PCSV_Duty": u[k, 0], "SOL_Duty": u[k, 1], "Cmd_Tick": k}
+            )
             cmd.timestamp = t
             out.append(cmd)
         if k >= window:
@@ -237,7 +266,9 @@ def test_a_prefiltered_model_gets_its_low_pass_run_causally_on_live_data(model, 
     _, est = run(Prefiltered(model, prefilter_header(STEP, 10.0)), codec, traffic(codec, u, y))
     sos = butter_sos(STEP)
     raw = np.column_stack([u, [e.p_eff for e in est]])
-    filtered = signal.sosfilt(sos, raw, axis=0, zi=signal.sosfilt_zi(sos)[:, :, None] * raw[0][None, None, :])[0]
+    filtered = signal.sosfilt(
+        sos, raw, axis=0, zi=signal.sosfilt_zi(sos)[:, :, None] * raw[0][None, None, :]
+    )[0]
     u_f, y_f = filtered[:, :2], filtered[:, 2]
     one_step, free_run = model.predict(u_f, y_f), model.simulate(u_f, y_f)
     assert [e.p_eff_model for e in est] == pytest.approx(list(y_f), abs=1e-9)
@@ -256,5 +287,7 @@ def test_a_model_file_with_a_bad_prefilter_is_refused_at_load(tmp_path):
     bad = CombinedModel(narx(1, 3, 2, 7.0), narx(2, 2, 1, 3.0))
     bad.mpc.meta["prefilter"] = {"kind": "butterworth", "sos": [[1.0, 2.0, 3.0]]}
     save_model(bad, tmp_path / "combined.npz")
-    with pytest.raises(ModelFileError, match=r"combined\.npz: prefilter: 'sos' must be rows of six"):
+    with pytest.raises(
+        ModelFileError, match=r"combined\.npz: prefilter: 'sos' must be rows of six"
+    ):
         load_observer_model(tmp_path)

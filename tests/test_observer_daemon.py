@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import signal
 import subprocess
 import sys
@@ -27,8 +26,15 @@ def narx(seed: int, na: int, nb: int, y_mean: float) -> NarxModel:
     rng = np.random.default_rng(seed)
     structure = DelayStructure(na, nb, 1, 1)
     norm = Normalisation(np.array([50.0]), np.array([20.0]), y_mean, 2.0)
-    return NarxModel(structure, norm, STEP, rng.normal(0, 0.3, (3, structure.d)),
-                     rng.normal(0, 0.1, 3), rng.normal(0, 0.5, 3), 0.0)
+    return NarxModel(
+        structure,
+        norm,
+        STEP,
+        rng.normal(0, 0.3, (3, structure.d)),
+        rng.normal(0, 0.1, 3),
+        rng.normal(0, 0.5, 3),
+        0.0,
+    )
 
 
 def combined(seed: int) -> CombinedModel:
@@ -55,8 +61,21 @@ class Daemon:
         self.stderr_path = workdir / "observe.stderr"
         with self.stderr_path.open("wb") as err:
             self.process = subprocess.Popen(
-                [sys.executable, "-m", "rig", "observe", "-i", "rig_hub", "-c", channel, "--models", str(models)],
-                stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err,
+                [
+                    sys.executable,
+                    "-m",
+                    "rig",
+                    "observe",
+                    "-i",
+                    "rig_hub",
+                    "-c",
+                    channel,
+                    "--models",
+                    str(models),
+                ],
+                stdin=subprocess.DEVNULL,
+                stdout=subprocess.DEVNULL,
+                stderr=err,
             )
         self.wait_for("observing on")
 
@@ -72,7 +91,9 @@ class Daemon:
             if self.process.poll() is not None:
                 break
             time.sleep(0.05)
-        raise AssertionError(f"no {needle!r} from rig observe (rc {self.process.poll()}):\n{self.text()}")
+        raise AssertionError(
+            f"no {needle!r} from rig observe (rc {self.process.poll()}):\n{self.text()}"
+        )
 
     def close(self) -> None:
         if self.process.poll() is None:
@@ -112,9 +133,15 @@ class Rig:
         """Announce a lockstep TCU, as `rig tcu --clock lockstep` does when it starts."""
         self.bus.send(self.codec.encode("TCU_Status", {"Clock_Mode": 1}))
 
-    def step(self, tick: int, pcsv: float, sol: float, p_eff: float, timeout: float = 5.0) -> can.Message:
-        self.bus.send(self.codec.encode("HIL_DutyCmd", {"PCSV_Duty": pcsv, "SOL_Duty": sol, "Cmd_Tick": tick}))
-        self.bus.send(self.codec.encode("TCU_Pressure", {"P_Eff": p_eff, "P_Line": 6.0, "Step_Tick": tick}))
+    def step(
+        self, tick: int, pcsv: float, sol: float, p_eff: float, timeout: float = 5.0
+    ) -> can.Message:
+        self.bus.send(
+            self.codec.encode("HIL_DutyCmd", {"PCSV_Duty": pcsv, "SOL_Duty": sol, "Cmd_Tick": tick})
+        )
+        self.bus.send(
+            self.codec.encode("TCU_Pressure", {"P_Eff": p_eff, "P_Line": 6.0, "Step_Tick": tick})
+        )
         return self.wait_for(self.obs_id, timeout)
 
     def wait_for(self, frame_id: int, timeout: float) -> can.Message:
@@ -157,22 +184,36 @@ def on_the_wire(codec: Codec, estimates) -> list[dict]:
 def _estimate(run, i: int):
     from rig.observer import Estimate
 
-    return Estimate(int(run.step_tick[i]), float(run.timestamp[i]), float(run.p_eff[i]), float(run.p_eff_model[i]),
-                    bool(run.pred_valid[i]),
-                    float(run.p_eff_pred[i]), bool(run.sim_valid[i]), float(run.p_eff_sim[i]),
-                    float(run.residual[i]))
+    return Estimate(
+        int(run.step_tick[i]),
+        float(run.timestamp[i]),
+        float(run.p_eff[i]),
+        float(run.p_eff_model[i]),
+        bool(run.pred_valid[i]),
+        float(run.p_eff_pred[i]),
+        bool(run.sim_valid[i]),
+        float(run.p_eff_sim[i]),
+        float(run.residual[i]),
+    )
 
 
 def wire(run) -> list[dict]:
     return on_the_wire(Codec(), [_estimate(run, i) for i in range(len(run.p_eff))])
 
 
-def test_daemon_publishes_offline_predictions_counts_rejects_and_reports_status(daemon, rig_client, models_dir):
+def test_daemon_publishes_offline_predictions_counts_rejects_and_reports_status(
+    daemon, rig_client, models_dir
+):
     bad = rig_client.codec.encode("TCU_Pressure", {"P_Eff": 1.0, "Step_Tick": 0}, counter=9)
     bad.data[4] ^= 0x55  # CRC fails
     rig_client.bus.send(bad)
-    rig_client.bus.send(can.Message(arbitration_id=rig_client.codec.frame_id("HIL_DutyCmd"), data=b"\x00\x01",
-                                    is_extended_id=False))  # DLC 2
+    rig_client.bus.send(
+        can.Message(
+            arbitration_id=rig_client.codec.frame_id("HIL_DutyCmd"),
+            data=b"\x00\x01",
+            is_extended_id=False,
+        )
+    )  # DLC 2
     pcsv, sol, y = plant_like(150)
     obs = [rig_client.step(k, pcsv[k], sol[k], y[k]) for k in range(150)]
     live = decoded(rig_client.codec, obs, "OBS_Pressure")
@@ -181,12 +222,15 @@ def test_daemon_publishes_offline_predictions_counts_rejects_and_reports_status(
     assert offline.stats.rejected == {"crc": 1, "dlc": 1}
     assert live == wire(offline)
     status = rig_client.codec.decode(rig_client.wait_for(rig_client.status_id, timeout=3.0)).signals
-    assert status["Frames_Processed"] == 301 and status["Frames_Rejected"] == 2 and status["Gaps"] == 0
+    assert (
+        status["Frames_Processed"] == 301 and status["Frames_Rejected"] == 2 and status["Gaps"] == 0
+    )
     assert status["Latency_P99"] > 0
 
 
-def test_sighup_reloads_good_models_keeps_old_ones_on_a_bad_file_and_sigterm_stops(daemon, rig_client,
-                                                                                   models_dir):
+def test_sighup_reloads_good_models_keeps_old_ones_on_a_bad_file_and_sigterm_stops(
+    daemon, rig_client, models_dir
+):
     pcsv, sol, y = plant_like(120)
     for k in range(40):
         rig_client.step(k, pcsv[k], sol[k], y[k])
@@ -204,8 +248,9 @@ def test_sighup_reloads_good_models_keeps_old_ones_on_a_bad_file_and_sigterm_sto
     live = decoded(rig_client.codec, after_good + after_bad, "OBS_Pressure")
     assert all(s["Pred_Valid"] and s["Sim_Valid"] for s in live)
     reference = wire(observe_frames(rig_client.inputs(), combined(7)))[80:]
-    assert [(s["P_Eff_Pred"], s["Residual"]) for s in live[40:]] == \
-        [(s["P_Eff_Pred"], s["Residual"]) for s in reference]
+    assert [(s["P_Eff_Pred"], s["Residual"]) for s in live[40:]] == [
+        (s["P_Eff_Pred"], s["Residual"]) for s in reference
+    ]
     daemon.process.send_signal(signal.SIGTERM)
     assert daemon.process.wait(15) == 0
     text = daemon.text()
@@ -213,8 +258,23 @@ def test_sighup_reloads_good_models_keeps_old_ones_on_a_bad_file_and_sigterm_sto
 
 
 def test_bad_models_dir_is_a_one_line_error(tmp_path, hub):
-    proc = subprocess.run([sys.executable, "-m", "rig", "observe", "-i", "rig_hub", "-c", hub.channel,
-                           "--models", str(tmp_path)], capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "rig",
+            "observe",
+            "-i",
+            "rig_hub",
+            "-c",
+            hub.channel,
+            "--models",
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert proc.returncode == 2
     assert proc.stderr.strip().splitlines() == [
         f"rig observe: error: {tmp_path}: no combined.npz, nor mpc.npz and apc.npz (train them with `rig identify`)"
@@ -256,11 +316,28 @@ def test_bus_loss_reconnects(tmp_path, models_dir):
         hub.kill()
 
 
-def test_replaying_a_campaign_log_into_the_live_observer_gives_the_offline_predictions(tmp_path, hub, models_dir):
+def test_replaying_a_campaign_log_into_the_live_observer_gives_the_offline_predictions(
+    tmp_path, hub, models_dir
+):
     campaign = subprocess.run(
-        [sys.executable, "-m", "rig", "campaign", "-o", str(tmp_path / "campaign"), "--presets", "combined",
-         "-i", "rig_hub", "-c", hub.channel, "--no-progress"],
-        capture_output=True, text=True, timeout=300,
+        [
+            sys.executable,
+            "-m",
+            "rig",
+            "campaign",
+            "-o",
+            str(tmp_path / "campaign"),
+            "--presets",
+            "combined",
+            "-i",
+            "rig_hub",
+            "-c",
+            hub.channel,
+            "--no-progress",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
     )
     assert campaign.returncode == 0, campaign.stderr
     log = tmp_path / "campaign" / "combined.log"
@@ -273,8 +350,11 @@ def test_replaying_a_campaign_log_into_the_live_observer_gives_the_offline_predi
         answered = False
         for attempt in range(20):
             # A fresh counter each time: a repeated one would be rejected, not answered.
-            probe = listener.codec.encode("TCU_Pressure", {"P_Eff": 0.0, "Step_Tick": 65000 + attempt},
-                                          counter=(14 + attempt) % 16)
+            probe = listener.codec.encode(
+                "TCU_Pressure",
+                {"P_Eff": 0.0, "Step_Tick": 65000 + attempt},
+                counter=(14 + attempt) % 16,
+            )
             listener.bus.send(probe)
             try:
                 listener.wait_for(listener.obs_id, timeout=1.0)
@@ -287,8 +367,12 @@ def test_replaying_a_campaign_log_into_the_live_observer_gives_the_offline_predi
         while listener.bus.recv(timeout=0.1) is not None:
             pass
         listener.seen.clear()
-        replay = subprocess.run([sys.executable, "-m", "rig", "replay", str(log), "-i", "rig_hub", "-c", hub.channel],
-                                capture_output=True, text=True, timeout=300)
+        replay = subprocess.run(
+            [sys.executable, "-m", "rig", "replay", str(log), "-i", "rig_hub", "-c", hub.channel],
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
         assert replay.returncode == 0, replay.stderr
         from rig.logio import read_frames
 
@@ -313,24 +397,45 @@ def observe_log_cli(log: Path, models: Path, report: Path):
     """``rig observe --log`` as a user runs it, and the same run in-process for its estimates."""
     from rig.observer import observe_log
 
-    proc = subprocess.run([sys.executable, "-m", "rig", "observe", "--log", str(log), "--models", str(models),
-                           "--report", str(report)], capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "rig",
+            "observe",
+            "--log",
+            str(log),
+            "--models",
+            str(models),
+            "--report",
+            str(report),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 0, proc.stderr
     import json
 
     metrics = json.loads((report / "metrics.json").read_text())
-    assert set(metrics) == {"combined"} and set(metrics["combined"]["rnn"]) == {"one_step", "free_run"}
+    assert set(metrics) == {"combined"} and set(metrics["combined"]["rnn"]) == {
+        "one_step",
+        "free_run",
+    }
     assert (report / "combined_observer.png").stat().st_size > 0
     run = observe_log(log, load_observer_model(models))
     assert metrics["combined"]["rnn"] == run.metrics()
     return run
 
 
-def test_an_exception_while_handling_a_frame_is_counted_and_the_daemon_goes_on(hub, rig_client, models_dir):
+def test_an_exception_while_handling_a_frame_is_counted_and_the_daemon_goes_on(
+    hub, rig_client, models_dir
+):
     from rig.observer import ObserverDaemon
 
-    daemon = ObserverDaemon(lambda: can.Bus(interface="rig_hub", channel=hub.channel), load_observer_model,
-                            models_dir)
+    daemon = ObserverDaemon(
+        lambda: can.Bus(interface="rig_hub", channel=hub.channel), load_observer_model, models_dir
+    )
     feed, calls = daemon.observer.feed, []
 
     def failing_once(msg):

@@ -12,19 +12,21 @@ import numpy as np
 import pytest
 
 from rig.errors import ConfigError
-from rig.plant import STATE_NAMES, STEP_S, Plant, load_params, simulate
-from rig.plant import kernel
+from rig.plant import STATE_NAMES, STEP_S, Plant, kernel, load_params, simulate
 from rig.profiles import build_profile
 
 PCSV_LEVELS = (10, 15, 20, 25, 30)
 
 
-def steady(pcsv: float, sol: float, oil_temp_c: float = 40.0, hold_s: float = 1.5,
-           avg_s: float = 1.0) -> float:
+def steady(
+    pcsv: float, sol: float, oil_temp_c: float = 40.0, hold_s: float = 1.5, avg_s: float = 1.0
+) -> float:
     """Mean sensed P_eff after settling at constant duties (averages the 50 Hz ripple)."""
     n_hold, n_avg = int(hold_s / STEP_S), int(avg_s / STEP_S)
     n = n_hold + n_avg
-    r = simulate(np.full(n, float(pcsv)), np.full(n, float(sol)), oil_temp_c=oil_temp_c, noise=False)
+    r = simulate(
+        np.full(n, float(pcsv)), np.full(n, float(sol)), oil_temp_c=oil_temp_c, noise=False
+    )
     return float(r.p_eff[n_hold:].mean())
 
 
@@ -42,7 +44,9 @@ def phase_lag_deg(which: str, freq: float, lo: float, hi: float, hold: float) ->
         r = simulate(np.full(n, hold), u, noise=False)
         sign = 1.0
     t, u, y = t[n_settle:], sign * u[n_settle:], r.p_eff[n_settle:]
-    basis = np.column_stack([np.sin(2 * np.pi * freq * t), np.cos(2 * np.pi * freq * t), np.ones_like(t)])
+    basis = np.column_stack(
+        [np.sin(2 * np.pi * freq * t), np.cos(2 * np.pi * freq * t), np.ones_like(t)]
+    )
     cu = np.linalg.lstsq(basis, u, rcond=None)[0]
     cy = np.linalg.lstsq(basis, y, rcond=None)[0]
     lag = math.degrees(math.atan2(cu[1], cu[0]) - math.atan2(cy[1], cy[0])) % 360.0
@@ -50,6 +54,7 @@ def phase_lag_deg(which: str, freq: float, lo: float, hi: float, hold: float) ->
 
 
 # --- parameters ---------------------------------------------------------------------------
+
 
 def test_shipped_parameters_load_and_every_key_is_validated():
     params = load_params()
@@ -70,12 +75,21 @@ def test_user_file_overrides_a_subset(tmp_path):
 @pytest.mark.parametrize(
     "text, message",
     [
-        ("[apc]\nsol_coil_resistance_ohm = -3\n", "plant.toml: apc.sol_coil_resistance_ohm = -3: must be > 0"),
+        (
+            "[apc]\nsol_coil_resistance_ohm = -3\n",
+            "plant.toml: apc.sol_coil_resistance_ohm = -3: must be > 0",
+        ),
         ("[apc]\nsol_coil_resistence_ohm = 3\n", "unknown parameter apc.sol_coil_resistence_ohm"),
         ("[valve]\nx = 1\n", "unknown section [valve]"),
-        ("[apc]\nsol_coil_resistance_ohm = 'high'\n", "apc.sol_coil_resistance_ohm = 'high': must be a number"),
+        (
+            "[apc]\nsol_coil_resistance_ohm = 'high'\n",
+            "apc.sol_coil_resistance_ohm = 'high': must be a number",
+        ),
         ("[oil]\nentrained_air_percent = 20\n", "oil.entrained_air_percent = 20: must be <= 10"),
-        ("[apc]\npiston_fill_stroke_mm = 3\n", "apc.piston_fill_stroke_mm = 3 must be < apc.piston_max_stroke_mm"),
+        (
+            "[apc]\npiston_fill_stroke_mm = 3\n",
+            "apc.piston_fill_stroke_mm = 3 must be < apc.piston_max_stroke_mm",
+        ),
         ("[apc\n", "not valid TOML"),
     ],
 )
@@ -108,22 +122,33 @@ def test_every_shipped_parameter_reaches_the_kernel():
     from rig.plant.model import derive
 
     base = load_params()
-    temps = (40.0, -10.0, 90.0)  # some keys act only away from 40 C: viscosity, mass scaling, pcr floor
+    temps = (
+        40.0,
+        -10.0,
+        90.0,
+    )  # some keys act only away from 40 C: viscosity, mass scaling, pcr floor
     reference = [derive(base, t) for t in temps]
     for section, keys in base.as_dict().items():
         for key, value in keys.items():
             dotted = f"{section}.{key}"
-            if dotted in ("numerics.substep_ms", "sensor.noise_rms_bar", "apc.sol_pwm_frequency_hz"):
+            if dotted in (
+                "numerics.substep_ms",
+                "sensor.noise_rms_bar",
+                "apc.sol_pwm_frequency_hz",
+            ):
                 continue  # used by the Plant itself, not the right-hand side
             try:
                 params = base.replace({dotted: value * 1.1 if value else 0.1})
             except ConfigError:
                 params = base.replace({dotted: value * 0.9})
-            changed = [not np.array_equal(derive(params, t), ref) for t, ref in zip(temps, reference)]
+            changed = [
+                not np.array_equal(derive(params, t), ref) for t, ref in zip(temps, reference)
+            ]
             assert any(changed), dotted
 
 
 # --- API contract -------------------------------------------------------------------------
+
 
 def test_plant_contract():
     plant = Plant(seed=3)
@@ -216,6 +241,7 @@ def test_sensor_is_sampled_and_held_at_the_step_end():
 
 # --- item 1: SOL 100 %, PCSV 10 -> 30 % -------------------------------------------------------
 
+
 def test_item1_pcsv_map_at_sol_100():
     p_eff = [steady(d, 100) for d in PCSV_LEVELS]
     assert all(a > b for a, b in zip(p_eff, p_eff[1:])), p_eff
@@ -224,6 +250,7 @@ def test_item1_pcsv_map_at_sol_100():
 
 
 # --- item 2: SOL maps at PCSV 10/20/30 % --------------------------------------------------------
+
 
 def test_item2_sol_maps_independent_of_pcsv_below_saturation():
     duties = np.arange(30, 101, 5)
@@ -245,6 +272,7 @@ def test_item2_sol_maps_independent_of_pcsv_below_saturation():
 
 
 # --- items 3 and 4: phase lag of P_eff ----------------------------------------------------------
+
 
 @pytest.fixture(scope="module")
 def lags():
@@ -272,6 +300,7 @@ def test_item4_sol_sweep_lags_more_and_grows(lags):
 
 # --- item 5: hysteresis / variability near 60-65 % SOL -------------------------------------------
 
+
 def test_item5_hysteresis_near_60_to_65_percent_sol():
     n = 2500  # 25 s up, 25 s down, PCSV 10 %
     up = np.linspace(40, 90, n)
@@ -294,6 +323,7 @@ def test_item5_hysteresis_near_60_to_65_percent_sol():
 
 
 # --- item 6: stability over the duty box and the oil-temperature range ---------------------------
+
 
 @pytest.mark.parametrize("oil_temp_c", [-20.0, 40.0, 90.0])
 def test_item6_stable_for_steps_and_multisine(oil_temp_c):

@@ -28,7 +28,9 @@ def check_grid(profile: Profile) -> None:
     for duty in (profile.pcsv_duty, profile.sol_duty):
         assert duty.dtype == float and duty.shape == (n,)
         assert duty.min() >= 0.0 and duty.max() <= 100.0
-        np.testing.assert_array_equal(duty, np.rint(duty / 0.01) * 0.01)  # on the CAN matrix's 0.01 % steps
+        np.testing.assert_array_equal(
+            duty, np.rint(duty / 0.01) * 0.01
+        )  # on the CAN matrix's 0.01 % steps
     json.dumps(profile.meta)
 
 
@@ -37,7 +39,10 @@ def test_const():
     check_grid(profile)
     assert len(profile) == 100 and profile.duration == pytest.approx(1.0)
     assert set(profile.pcsv_duty) == {20.0} and set(profile.sol_duty) == {55.5}
-    assert profile.meta["type"] == "const" and profile.meta["parameters"] == {"pcsv": 20.0, "sol": 55.5}
+    assert profile.meta["type"] == "const" and profile.meta["parameters"] == {
+        "pcsv": 20.0,
+        "sol": 55.5,
+    }
 
 
 def test_defaults_vary_pcsv_and_hold_sol():
@@ -57,7 +62,9 @@ def test_ramp_goes_up_and_down_and_hits_both_ends():
     assert sol[0] == 30.0 and sol[-1] == 30.0 and sol.max() == 90.0
     assert np.all(np.diff(sol[: peak + 1]) >= 0) and np.all(np.diff(sol[peak:]) <= 0)
     up = build_profile("ramp", duration=10.0, cycles=0.5)
-    assert up.pcsv_duty[0] == 10.0 and up.pcsv_duty[-1] == 30.0 and np.all(np.diff(up.pcsv_duty) >= 0)
+    assert (
+        up.pcsv_duty[0] == 10.0 and up.pcsv_duty[-1] == 30.0 and np.all(np.diff(up.pcsv_duty) >= 0)
+    )
 
 
 def test_step_updown_levels_and_period():
@@ -130,11 +137,17 @@ def test_low_crest_variant_has_lower_crest_factor(spacing):
 
 def test_csv_resamples_onto_the_grid(tmp_path):
     path = tmp_path / "traj.csv"
-    path.write_text("# my trajectory\nt,sol_duty,pcsv_duty,note\n1.0,20,10,a\n\n2.0,40,30,b\n3.0,40,30,c\n")
+    path.write_text(
+        "# my trajectory\nt,sol_duty,pcsv_duty,note\n1.0,20,10,a\n\n2.0,40,30,b\n3.0,40,30,c\n"
+    )
     linear = build_profile("csv", file=str(path))
     check_grid(linear)
     assert len(linear) == 201
-    assert linear.pcsv_duty[0] == 10.0 and linear.pcsv_duty[50] == 20.0 and linear.sol_duty[100] == 40.0
+    assert (
+        linear.pcsv_duty[0] == 10.0
+        and linear.pcsv_duty[50] == 20.0
+        and linear.sol_duty[100] == 40.0
+    )
     hold = build_profile("csv", file=str(path), interp="hold", duration=1.5)
     assert len(hold) == 150 and hold.pcsv_duty[99] == 10.0 and hold.pcsv_duty[100] == 30.0
     assert linear.meta["parameters"]["file"] == str(path)
@@ -143,7 +156,10 @@ def test_csv_resamples_onto_the_grid(tmp_path):
 def test_csv_reads_back_a_simulate_output(tmp_path):
     original = build_profile("mpc-step", period=0.2)
     path = tmp_path / "sim.csv"
-    rows = [f"{t:.2f},{p:.2f},{s:.2f},7.1,7.0" for t, p, s in zip(original.t, original.pcsv_duty, original.sol_duty)]
+    rows = [
+        f"{t:.2f},{p:.2f},{s:.2f},7.1,7.0"
+        for t, p, s in zip(original.t, original.pcsv_duty, original.sol_duty)
+    ]
     path.write_text("t,pcsv_duty,sol_duty,p_line,p_eff\n" + "\n".join(rows) + "\n")
     again = build_profile("csv", file=str(path))
     np.testing.assert_array_equal(again.pcsv_duty, original.pcsv_duty)
@@ -187,8 +203,16 @@ def test_preset_options_override():
 
 def test_every_type_and_preset_is_known():
     assert set(TYPES) == {"const", "ramp", "step", "sine", "multisine", "csv"}
-    assert set(PRESETS) == {"mpc-id", "apc-id", "combined-id", "mpc-slow", "mpc-step", "apc-slow", "apc-step",
-                            "combined"}
+    assert set(PRESETS) == {
+        "mpc-id",
+        "apc-id",
+        "combined-id",
+        "mpc-slow",
+        "mpc-step",
+        "apc-slow",
+        "apc-step",
+        "combined",
+    }
 
 
 @pytest.mark.parametrize(
@@ -248,8 +272,14 @@ def test_duration_and_seed_errors(kwargs, match):
         ("0,10,100\n1,10,100\n", r":1: header lacks column\(s\) t, pcsv_duty, sol_duty"),
         ("t,pcsv_duty,sol_duty\n", "needs at least 2 data rows, found 0"),
         ("t,pcsv_duty,sol_duty\n0,10,100\n", "needs at least 2 data rows, found 1"),
-        ("t,pcsv_duty,sol_duty\n0,10,100\n1,abc,100\n", r":3: pcsv_duty 'abc' is not a finite number"),
-        ("t,pcsv_duty,sol_duty\n0,10,100\n1,10,nan\n", r":3: sol_duty 'nan' is not a finite number"),
+        (
+            "t,pcsv_duty,sol_duty\n0,10,100\n1,abc,100\n",
+            r":3: pcsv_duty 'abc' is not a finite number",
+        ),
+        (
+            "t,pcsv_duty,sol_duty\n0,10,100\n1,10,nan\n",
+            r":3: sol_duty 'nan' is not a finite number",
+        ),
         ("t,pcsv_duty,sol_duty\n0,10,100\n1,10\n", r":3: expected 3 fields, got 2"),
         ("t,pcsv_duty,sol_duty\n0,10,100\n1,10,101\n", r":3: sol_duty 101 is outside 0-100 %"),
         ("t,pcsv_duty,sol_duty\n0,10,100\n\n0,10,100\n", r":4: t 0 does not increase"),
@@ -280,8 +310,27 @@ def parse(argv):
 
 
 def test_cli_arguments_build_profiles(tmp_path):
-    profile = parse(["multisine", "--duration", "10", "--seed", "5", "--pcsv", "10", "--sol", "30:90",
-                     "--band", "0.2:5", "--n-sines", "20", "--crest", "low", "--spacing", "linear"])
+    profile = parse(
+        [
+            "multisine",
+            "--duration",
+            "10",
+            "--seed",
+            "5",
+            "--pcsv",
+            "10",
+            "--sol",
+            "30:90",
+            "--band",
+            "0.2:5",
+            "--n-sines",
+            "20",
+            "--crest",
+            "low",
+            "--spacing",
+            "linear",
+        ]
+    )
     assert set(profile.pcsv_duty) == {10.0} and profile.sol_duty.min() == 30.0
     assert profile.meta["parameters"]["band"] == [0.2, 5.0] and profile.meta["seed"] == 5
     step = parse(["apc-step", "--levels", "3", "--period", "1", "--order", "random", "--seed", "2"])

@@ -18,6 +18,7 @@ import time
 
 import can
 import pytest
+from benchmark_scripts import load_benchmark
 from test_campaign import assert_gone, started_pids
 from test_rig_multiprocess import STATUS_ID, hub, hub_args, supervisor, wait_for  # noqa: F401 - fixtures
 
@@ -26,8 +27,6 @@ from rig.bus.hub import HubProcess
 from rig.campaign import Supervisor
 from rig.codec import Codec
 from rig.logio import read_frames, read_sidecar
-
-from benchmark_scripts import load_benchmark
 
 pytestmark = pytest.mark.slow
 
@@ -75,7 +74,9 @@ class ObserverWatch:
         deadline = time.monotonic() + timeout
         while self.valid < count:
             if time.monotonic() > deadline:
-                raise AssertionError(f"only {self.valid} valid OBS_Pressure frames within {timeout:g} s")
+                raise AssertionError(
+                    f"only {self.valid} valid OBS_Pressure frames within {timeout:g} s"
+                )
             msg = self.bus.recv(0.1)
             if msg is not None and msg.arbitration_id == self.obs_id:
                 signals = self.codec.decode(msg).signals
@@ -87,17 +88,33 @@ def test_tcu_killed_and_restarted_mid_experiment(hub, supervisor, isolated):
     codec = Codec()
     log_path = isolated / "restart.log"
     models = flood.write_models(isolated / "models")
-    logger = supervisor.start_rig("rig log", ["log", *hub_args(hub), "-o", str(log_path)], ready=r"rig log: ready")
-    observer = supervisor.start_rig("rig observe", ["observe", *hub_args(hub), "--models", str(models)],
-                                    ready=r"observing on")
+    logger = supervisor.start_rig(
+        "rig log", ["log", *hub_args(hub), "-o", str(log_path)], ready=r"rig log: ready"
+    )
+    observer = supervisor.start_rig(
+        "rig observe", ["observe", *hub_args(hub), "--models", str(models)], ready=r"observing on"
+    )
     tcu_argv = ["tcu", *hub_args(hub), "--clock", "realtime", "--seed", "3"]
     with open_bus(None, interface="rig_hub", channel=hub.channel) as bus:
         tcu = supervisor.start_rig("rig tcu", tcu_argv, ready=r"rig tcu: ready")
         wait_for(bus, STATUS_ID)
         excite = supervisor.start_rig(
-            "rig excite", ["excite", "multisine", "--duration", "300", "--seed", "2", "--clock", "realtime",
-                           "--no-progress", *hub_args(hub)],
-            ready=r"rig excite: multisine", stop_signal=signal.SIGINT)
+            "rig excite",
+            [
+                "excite",
+                "multisine",
+                "--duration",
+                "300",
+                "--seed",
+                "2",
+                "--clock",
+                "realtime",
+                "--no-progress",
+                *hub_args(hub),
+            ],
+            ready=r"rig excite: multisine",
+            stop_signal=signal.SIGINT,
+        )
         watch = ObserverWatch(bus, codec)
         watch.until_valid(50, timeout=60)
         tcu.signal_group(signal.SIGKILL)
@@ -109,20 +126,26 @@ def test_tcu_killed_and_restarted_mid_experiment(hub, supervisor, isolated):
         assert supervisor.stop(excite) == 130
         assert supervisor.stop(restarted) == 0
         assert supervisor.stop(observer) == 0
-    observer_summary = next(line for line in observer.output() if "stopped: frames processed" in line)
+    observer_summary = next(
+        line for line in observer.output() if "stopped: frames processed" in line
+    )
     time.sleep(0.3)
     assert supervisor.stop(logger) == 0
 
     frames = list(read_frames(log_path))  # the file is valid: it reads to the end
     assert frames_recorded(logger) == len(frames)
     commands = decoded(codec, frames, "HIL_DutyCmd")
-    assert [int(s["Cmd_Tick"]) for _, s in commands] == list(range(len(commands)))  # none lost, gap or not
+    assert [int(s["Cmd_Tick"]) for _, s in commands] == list(
+        range(len(commands))
+    )  # none lost, gap or not
     pressures = decoded(codec, frames, "TCU_Pressure")
     ticks = [int(s["Step_Tick"]) for _, s in pressures]
     restarts = [i for i in range(1, len(ticks)) if ticks[i] < ticks[i - 1]]
     assert len(restarts) == 1, f"expected one restart of Step_Tick, found {len(restarts)}"
     first_new = restarts[0]
-    assert ticks[first_new] <= 5 and ticks[first_new - 1] >= 50  # recorded before and after the death
+    assert (
+        ticks[first_new] <= 5 and ticks[first_new - 1] >= 50
+    )  # recorded before and after the death
     killed_at, back_at = pressures[first_new - 1][0], pressures[first_new][0]
     lost_commands = sum(1 for ts, _ in commands if killed_at < ts < back_at)
 
@@ -130,16 +153,20 @@ def test_tcu_killed_and_restarted_mid_experiment(hub, supervisor, isolated):
     before = [s for ts, s in answers if ts < back_at]
     after = [(ts, s) for ts, s in answers if ts > back_at]
     assert any(s["Pred_Valid"] and s["Sim_Valid"] for s in before)
-    assert not after[0][1]["Pred_Valid"] and not after[0][1]["Sim_Valid"], "valid right after the TCU restarted"
+    assert not after[0][1]["Pred_Valid"] and not after[0][1]["Sim_Valid"], (
+        "valid right after the TCU restarted"
+    )
     recovered = next(i for i, (_, s) in enumerate(after) if s["Pred_Valid"] and s["Sim_Valid"])
     first_pred = next(i for i, (_, s) in enumerate(after) if s["Pred_Valid"])
     assert all(not s["Sim_Valid"] for _, s in after[:recovered])
     gaps = int(re.search(r"gaps (\d+)", observer_summary)[1])
     assert gaps >= 1
-    print(f"\nmeasured: TCU dead {1e3 * (back_at - killed_at):.0f} ms ({lost_commands} commands unanswered, all "
-          f"{len(commands)} commands and {len(frames)} frames logged); observer: Pred_Valid after {first_pred} "
-          f"steps, Sim_Valid after {recovered} steps = {1e3 * (after[recovered][0] - back_at):.0f} ms after the "
-          f"first TCU_Pressure of the restarted TCU; {observer_summary.split(': ', 1)[1]}")
+    print(
+        f"\nmeasured: TCU dead {1e3 * (back_at - killed_at):.0f} ms ({lost_commands} commands unanswered, all "
+        f"{len(commands)} commands and {len(frames)} frames logged); observer: Pred_Valid after {first_pred} "
+        f"steps, Sim_Valid after {recovered} steps = {1e3 * (after[recovered][0] - back_at):.0f} ms after the "
+        f"first TCU_Pressure of the restarted TCU; {observer_summary.split(': ', 1)[1]}"
+    )
 
 
 def test_campaign_on_its_own_bus_fails_clearly_when_the_tcu_dies(isolated):
@@ -147,13 +174,29 @@ def test_campaign_on_its_own_bus_fails_clearly_when_the_tcu_dies(isolated):
     the finished experiment's log is intact and the broken one reads up to the kill."""
     out = isolated / "out"
     with Supervisor(ready_timeout=120.0, stop_timeout=60.0) as sup:
-        campaign = sup.start("rig campaign", [sys.executable, "-m", "rig", "campaign", "-o", str(out),
-                                              "--presets", "mpc-slow", "mpc-id", "--no-progress"],
-                             ready=r"rig tcu \(mpc-id\) is ready", stop_signal=signal.SIGINT)
+        campaign = sup.start(
+            "rig campaign",
+            [
+                sys.executable,
+                "-m",
+                "rig",
+                "campaign",
+                "-o",
+                str(out),
+                "--presets",
+                "mpc-slow",
+                "mpc-id",
+                "--no-progress",
+            ],
+            ready=r"rig tcu \(mpc-id\) is ready",
+            stop_signal=signal.SIGINT,
+        )
         lines = campaign.output()
         hub_pid = int(re.search(r"brought up loopback hub \S+ \(pid (\d+)\)", "\n".join(lines))[1])
         children = started_pids(lines)
-        wait_until(lambda: (out / "mpc-id.log").stat().st_size > 0, "the first mpc-id frames on disk", 30)
+        wait_until(
+            lambda: (out / "mpc-id.log").stat().st_size > 0, "the first mpc-id frames on disk", 30
+        )
         os.kill(children["rig tcu (mpc-id)"], signal.SIGKILL)
         assert campaign.popen.wait(120) == 1
         lines = campaign.output()
@@ -186,16 +229,24 @@ def test_hub_killed_every_daemon_notices(isolated, supervisor):
     log_path = isolated / "hub.log"
     models = flood.write_models(isolated / "models")
     with HubProcess() as hub:
-        logger = supervisor.start_rig("rig log", ["log", *hub_args(hub), "-o", str(log_path)],
-                                      ready=r"rig log: ready")
-        observer = supervisor.start_rig("rig observe", ["observe", *hub_args(hub), "--models", str(models)],
-                                        ready=r"observing on")
+        logger = supervisor.start_rig(
+            "rig log", ["log", *hub_args(hub), "-o", str(log_path)], ready=r"rig log: ready"
+        )
+        observer = supervisor.start_rig(
+            "rig observe",
+            ["observe", *hub_args(hub), "--models", str(models)],
+            ready=r"observing on",
+        )
         with open_bus(None, interface="rig_hub", channel=hub.channel) as bus:
-            tcu = supervisor.start_rig("rig tcu", ["tcu", *hub_args(hub), "--clock", "lockstep"],
-                                       ready=r"rig tcu: ready")
+            tcu = supervisor.start_rig(
+                "rig tcu", ["tcu", *hub_args(hub), "--clock", "lockstep"], ready=r"rig tcu: ready"
+            )
             wait_for(bus, STATUS_ID)
-        excite = supervisor.start_rig("rig excite", ["excite", "multisine", "--duration", "3000", "--no-progress",
-                                                     *hub_args(hub)], ready=r"rig excite: multisine")
+        excite = supervisor.start_rig(
+            "rig excite",
+            ["excite", "multisine", "--duration", "3000", "--no-progress", *hub_args(hub)],
+            ready=r"rig excite: multisine",
+        )
         wait_until(lambda: log_path.stat().st_size > 200_000, "the experiment under way", 60)
         hub.kill()
         killed = time.monotonic()
@@ -206,12 +257,16 @@ def test_hub_killed_every_daemon_notices(isolated, supervisor):
             for child in (tcu, logger, excite):
                 if child.name not in exited and child.returncode is not None:
                     exited[child.name] = now
-            if "rig observe" not in exited and any("retrying in" in line for line in observer.output()):
+            if "rig observe" not in exited and any(
+                "retrying in" in line for line in observer.output()
+            ):
                 exited["rig observe"] = now
             return len(exited) == 4
 
         wait_until(all_noticed, "every process to notice the lost hub", 30, poll=0.01)
-        assert observer.returncode is None  # it reconnects (test_observer_daemon: test_bus_loss_reconnects)
+        assert (
+            observer.returncode is None
+        )  # it reconnects (test_observer_daemon: test_bus_loss_reconnects)
         assert any("bus lost" in line for line in observer.output())
     assert supervisor.stop(observer) == 0
     for child in (tcu, logger, excite):
@@ -228,10 +283,12 @@ def test_hub_killed_every_daemon_notices(isolated, supervisor):
     answers = [int(s["Step_Tick"]) for _, s in decoded(codec, frames, "TCU_Pressure")]
     assert commands == list(range(len(commands))) and answers == list(range(len(answers)))
     assert len(answers) <= len(commands) and len(answers) > 1000
-    print("\nmeasured: after the hub's SIGKILL: " + ", ".join(f"{name} {1e3 * s:.0f} ms"
-                                                        for name, s in exited.items())
-          + f" (exited, or retrying for rig observe); the log kept {len(frames)} frames "
-          f"({len(commands)} commands, {len(answers)} answers, contiguous)")
+    print(
+        "\nmeasured: after the hub's SIGKILL: "
+        + ", ".join(f"{name} {1e3 * s:.0f} ms" for name, s in exited.items())
+        + f" (exited, or retrying for rig observe); the log kept {len(frames)} frames "
+        f"({len(commands)} commands, {len(answers)} answers, contiguous)"
+    )
 
 
 # -- a full disk ------------------------------------------------------------------------
@@ -242,11 +299,17 @@ def small_disk(tmp_path):
     """A 320 kB tmpfs (root only); skipped where it cannot be mounted."""
     mount_point = tmp_path / "disk"
     mount_point.mkdir()
-    done = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=320k", "tmpfs", str(mount_point)],
-                          capture_output=True, text=True, timeout=30)
+    done = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", "size=320k", "tmpfs", str(mount_point)],
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
     if done.returncode != 0:
-        pytest.skip(f"cannot mount a small tmpfs ({done.stderr.strip() or done.returncode}); "
-                    "tests/test_logger.py covers a full disk with RLIMIT_FSIZE")
+        pytest.skip(
+            f"cannot mount a small tmpfs ({done.stderr.strip() or done.returncode}); "
+            "tests/test_logger.py covers a full disk with RLIMIT_FSIZE"
+        )
     try:
         yield mount_point
     finally:
@@ -256,9 +319,23 @@ def small_disk(tmp_path):
 def test_full_disk_under_the_campaign_logger(isolated, small_disk):
     """The disk fills during the second experiment: one clear error, the first log intact."""
     with HubProcess() as hub, Supervisor(ready_timeout=120.0, stop_timeout=60.0) as sup:
-        campaign = sup.start("rig campaign", [sys.executable, "-m", "rig", "campaign", "-o", str(small_disk),
-                                              "--presets", "mpc-slow", "apc-slow", "--no-progress",
-                                              *hub_args(hub)], ready=None)
+        campaign = sup.start(
+            "rig campaign",
+            [
+                sys.executable,
+                "-m",
+                "rig",
+                "campaign",
+                "-o",
+                str(small_disk),
+                "--presets",
+                "mpc-slow",
+                "apc-slow",
+                "--no-progress",
+                *hub_args(hub),
+            ],
+            ready=None,
+        )
         assert campaign.popen.wait(180) == 1
         lines = campaign.output()
     children = started_pids(lines)
@@ -277,5 +354,7 @@ def test_full_disk_under_the_campaign_logger(isolated, small_disk):
     partial = list(read_frames(small_disk / "apc-slow.log"))  # readable up to the last good flush
     commands = [int(s["Cmd_Tick"]) for _, s in decoded(codec, partial, "HIL_DutyCmd")]
     assert commands == list(range(len(commands))) and len(commands) < 2000
-    print(f"\nmeasured: {len(finished)} frames of mpc-slow intact, {len(partial)} frames of apc-slow kept "
-          f"({len(commands)} of 2000 commands) on a 320 kB disk; {errors[0]}")
+    print(
+        f"\nmeasured: {len(finished)} frames of mpc-slow intact, {len(partial)} frames of apc-slow kept "
+        f"({len(commands)} of 2000 commands) on a 320 kB disk; {errors[0]}"
+    )

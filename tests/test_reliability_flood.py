@@ -11,7 +11,6 @@ from __future__ import annotations
 import re
 
 import pytest
-
 from benchmark_scripts import load_benchmark
 
 pytestmark = pytest.mark.slow
@@ -29,25 +28,47 @@ def result(tmp_path_factory):
 def test_flood_holds_every_kind_of_bad_frame(result):
     kinds = result.plan.kinds
     assert sum(kinds.values()) == FRAMES
-    assert set(kinds) == {"foreign", "extended", "error", "short", "remote", "bad_crc", "range", "random_counter"}
+    assert set(kinds) == {
+        "foreign",
+        "extended",
+        "error",
+        "short",
+        "remote",
+        "bad_crc",
+        "range",
+        "random_counter",
+    }
     assert min(kinds.values()) > 500
 
 
 def test_every_daemon_survives_and_stops_cleanly(result):
-    assert result.daemons_alive_after_flood == {"rig tcu": True, "rig observe": True, "rig log": True}
+    assert result.daemons_alive_after_flood == {
+        "rig tcu": True,
+        "rig observe": True,
+        "rig log": True,
+    }
     assert (result.tcu_code, result.observer_code, result.logger_code) == (0, 0, 0)
     assert set(result.done_s) == {"rig tcu", "rig observe", "rig log"}
 
 
 def test_tcu_counts_every_reject_and_answers_afterwards(result):
-    assert result.cmd_stats == result.cmd_stats_expected  # TCU_CmdStats on the bus (wrapping counts)
+    assert (
+        result.cmd_stats == result.cmd_stats_expected
+    )  # TCU_CmdStats on the bus (wrapping counts)
     expected = result.plan.tcu
-    summary = re.search(r"commands accepted (\d+), rejected \d+ \(crc (\d+), dlc (\d+), range (\d+), "
-                        r"counter repeated (\d+)\), counter gaps (\d+)", result.tcu_summary)
+    summary = re.search(
+        r"commands accepted (\d+), rejected \d+ \(crc (\d+), dlc (\d+), range (\d+), "
+        r"counter repeated (\d+)\), counter gaps (\d+)",
+        result.tcu_summary,
+    )
     assert summary, result.tcu_summary
     accepted, crc, dlc, value_range, repeated, skipped = map(int, summary.groups())
     assert accepted == expected["Cmd_Accepted"] + result.probes  # unwrapped, from its exit summary
-    assert (crc, dlc, value_range) == (expected["Rej_CRC"], expected["Rej_DLC"], expected["Rej_Range"])
+    assert (crc, dlc, value_range) == (
+        expected["Rej_CRC"],
+        expected["Rej_DLC"],
+        expected["Rej_Range"],
+    )
     assert repeated + skipped == expected["Rej_Counter"]
 
 

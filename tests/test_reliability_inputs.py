@@ -20,7 +20,6 @@ import re
 import signal
 import subprocess
 import sys
-import tomllib
 import traceback
 from collections.abc import Callable
 from pathlib import Path
@@ -28,6 +27,8 @@ from pathlib import Path
 import can
 import numpy as np
 import pytest
+import tomllib
+from benchmark_scripts import load_benchmark
 
 import rig
 from rig.cli import main
@@ -37,8 +38,6 @@ from rig.logio.writers import open_writer
 from rig.plant import simulate
 from rig.plant.params import DEFAULT_PARAMS_PATH
 from rig.profiles import build_profile
-
-from benchmark_scripts import load_benchmark
 
 flood = load_benchmark("flood")
 
@@ -56,10 +55,26 @@ def experiment_frames(steps: int = 300) -> list[can.Message]:
     result = simulate(profile, seed=1)
     frames = [codec.encode("TCU_Status", {"Clock_Mode": 1})]
     for k in range(len(result.t)):
-        frames.append(codec.encode("HIL_DutyCmd", {"PCSV_Duty": round(float(result.pcsv_duty[k]), 2),
-                                                   "SOL_Duty": round(float(result.sol_duty[k]), 2), "Cmd_Tick": k}))
-        frames.append(codec.encode("TCU_Pressure", {"P_Eff": float(result.p_eff[k]),
-                                                    "P_Line": float(result.p_line[k]), "Step_Tick": k}))
+        frames.append(
+            codec.encode(
+                "HIL_DutyCmd",
+                {
+                    "PCSV_Duty": round(float(result.pcsv_duty[k]), 2),
+                    "SOL_Duty": round(float(result.sol_duty[k]), 2),
+                    "Cmd_Tick": k,
+                },
+            )
+        )
+        frames.append(
+            codec.encode(
+                "TCU_Pressure",
+                {
+                    "P_Eff": float(result.p_eff[k]),
+                    "P_Line": float(result.p_line[k]),
+                    "Step_Tick": k,
+                },
+            )
+        )
     for i, frame in enumerate(frames):
         frame.timestamp = 1_700_000_000.0 + 0.005 * i
         frame.channel = "vcan0"
@@ -100,7 +115,10 @@ def files(tmp_path_factory) -> dict[str, Path]:
     """One directory of good reference files and every bad file, made once."""
     d = tmp_path_factory.mktemp("inputs")
     frames = experiment_frames()
-    good = {suffix: write_log(d / f"good{suffix}", frames) for suffix in (".log", ".blf", ".asc", ".csv", ".mf4")}
+    good = {
+        suffix: write_log(d / f"good{suffix}", frames)
+        for suffix in (".log", ".blf", ".asc", ".csv", ".mf4")
+    }
     models = flood.write_models(d / "models")
     combined = models / "combined.npz"
     f: dict[str, Path] = {"good.log": good[".log"], "models": models, "combined.npz": combined}
@@ -116,8 +134,16 @@ def files(tmp_path_factory) -> dict[str, Path]:
     f["dir.log"] = d / "dir.log"
     f["dir.log"].mkdir()
     f["json.log"] = text(d / "json.log", json.dumps({"frames": [1, 2, 3]}))
-    foreign = [can.Message(timestamp=1_700_000_000 + i * 0.01, arbitration_id=0x400 + i % 8, data=bytes(8),
-                           is_extended_id=False, channel="vcan0") for i in range(200)]
+    foreign = [
+        can.Message(
+            timestamp=1_700_000_000 + i * 0.01,
+            arbitration_id=0x400 + i % 8,
+            data=bytes(8),
+            is_extended_id=False,
+            channel="vcan0",
+        )
+        for i in range(200)
+    ]
     f["foreign_only.log"] = write_log(d / "foreign_only.log", foreign)
 
     # models
@@ -161,11 +187,19 @@ def files(tmp_path_factory) -> dict[str, Path]:
     f["empty.csv"] = text(d / "empty.csv", "")
     f["random_profile.csv"] = random_bytes(d / "random_profile.csv")
     f["no_columns.csv"] = text(d / "no_columns.csv", "time,duty\n0,10\n1,20\n")
-    f["not_a_number.csv"] = text(d / "not_a_number.csv", "t,pcsv_duty,sol_duty\n0,10,50\n1,ten,50\n")
+    f["not_a_number.csv"] = text(
+        d / "not_a_number.csv", "t,pcsv_duty,sol_duty\n0,10,50\n1,ten,50\n"
+    )
     f["nan.csv"] = text(d / "nan.csv", "t,pcsv_duty,sol_duty\n0,10,50\n1,nan,50\n")
-    f["out_of_range.csv"] = text(d / "out_of_range.csv", "t,pcsv_duty,sol_duty\n0,10,50\n1,20,150\n")
-    f["backwards.csv"] = text(d / "backwards.csv", "t,pcsv_duty,sol_duty\n0,10,50\n1,20,50\n0.5,20,50\n")
-    f["truncated_profile.csv"] = text(d / "truncated_profile.csv", "t,pcsv_duty,sol_duty\n0,10,50\n1,20,50\n2,2")
+    f["out_of_range.csv"] = text(
+        d / "out_of_range.csv", "t,pcsv_duty,sol_duty\n0,10,50\n1,20,150\n"
+    )
+    f["backwards.csv"] = text(
+        d / "backwards.csv", "t,pcsv_duty,sol_duty\n0,10,50\n1,20,50\n0.5,20,50\n"
+    )
+    f["truncated_profile.csv"] = text(
+        d / "truncated_profile.csv", "t,pcsv_duty,sol_duty\n0,10,50\n1,20,50\n2,2"
+    )
     f["one_row.csv"] = text(d / "one_row.csv", "t,pcsv_duty,sol_duty\n0,10,50\n")
     f["missing.csv"] = d / "missing.csv"
     f["out"] = d / "out"
@@ -175,15 +209,57 @@ def files(tmp_path_factory) -> dict[str, Path]:
 
 # -- the commands ---------------------------------------------------------------------
 
-BAD_LOGS = ["empty.log", "random.log", "random.blf", "random.asc", "random.csv", "random.mf4", "truncated.log",
-            "truncated.blf", "truncated.asc", "truncated.csv", "truncated.mf4", "wrong_suffix.txt", "missing.log",
-            "dir.log", "json.log"]
-BAD_MODELS = ["empty.npz", "random.npz", "truncated.npz", "wrong_arrays.npz", "wrong_shapes.npz", "pickled.npz",
-              "json.npz", "mpc_only.npz", "bad_models", "missing.npz"]
-BAD_PARAMS = ["random.toml", "truncated.toml", "unknown_key.toml", "unknown_section.toml", "string_value.toml",
-              "negative.toml", "json.toml", "missing.toml"]
-BAD_PROFILES = ["empty.csv", "random_profile.csv", "no_columns.csv", "not_a_number.csv", "nan.csv",
-                "out_of_range.csv", "backwards.csv", "truncated_profile.csv", "one_row.csv", "missing.csv"]
+BAD_LOGS = [
+    "empty.log",
+    "random.log",
+    "random.blf",
+    "random.asc",
+    "random.csv",
+    "random.mf4",
+    "truncated.log",
+    "truncated.blf",
+    "truncated.asc",
+    "truncated.csv",
+    "truncated.mf4",
+    "wrong_suffix.txt",
+    "missing.log",
+    "dir.log",
+    "json.log",
+]
+BAD_MODELS = [
+    "empty.npz",
+    "random.npz",
+    "truncated.npz",
+    "wrong_arrays.npz",
+    "wrong_shapes.npz",
+    "pickled.npz",
+    "json.npz",
+    "mpc_only.npz",
+    "bad_models",
+    "missing.npz",
+]
+BAD_PARAMS = [
+    "random.toml",
+    "truncated.toml",
+    "unknown_key.toml",
+    "unknown_section.toml",
+    "string_value.toml",
+    "negative.toml",
+    "json.toml",
+    "missing.toml",
+]
+BAD_PROFILES = [
+    "empty.csv",
+    "random_profile.csv",
+    "no_columns.csv",
+    "not_a_number.csv",
+    "nan.csv",
+    "out_of_range.csv",
+    "backwards.csv",
+    "truncated_profile.csv",
+    "one_row.csv",
+    "missing.csv",
+]
 
 Argv = Callable[[dict[str, Path], Path], list[str]]
 
@@ -193,26 +269,89 @@ def has_command(name: str) -> bool:
 
 
 COMMANDS: dict[str, Argv] = {
-    "identify": lambda f, bad: ["identify", str(bad), "-o", str(f["out"] / "identified"), "--no-progress"],
+    "identify": lambda f, bad: [
+        "identify",
+        str(bad),
+        "-o",
+        str(f["out"] / "identified"),
+        "--no-progress",
+    ],
     "observe --log": lambda f, bad: ["observe", "--log", str(bad), "--models", str(f["models"])],
     "replay": lambda f, bad: ["replay", str(bad), "-i", "virtual", "--speed", "1000"],
     "export": lambda f, bad: ["export", str(bad), "-o", str(f["out"] / "export.csv")],
-    "observe --models (offline)": lambda f, bad: ["observe", "--log", str(f["good.log"]), "--models", str(bad)],
+    "observe --models (offline)": lambda f, bad: [
+        "observe",
+        "--log",
+        str(f["good.log"]),
+        "--models",
+        str(bad),
+    ],
     "observe --models (live)": lambda f, bad: ["observe", "-i", "virtual", "--models", str(bad)],
-    "simulate --plant-params": lambda f, bad: ["simulate", "const", "--duration", "0.1", "--plant-params", str(bad),
-                                               "-o", str(f["out"] / "sim.csv")],
-    "tcu --plant-params": lambda f, bad: ["tcu", "-i", "virtual", "--clock", "lockstep", "--plant-params", str(bad)],
-    "simulate csv --file": lambda f, bad: ["simulate", "csv", "--file", str(bad), "-o", str(f["out"] / "sim.csv")],
-    "identify --csv": lambda f, bad: ["identify", "--csv", str(bad), "--u", "pcsv_duty", "--y", "sol_duty",
-                                      "--dt", "0.01", "-o", str(f["out"] / "identified_csv"), "--no-progress"],
+    "simulate --plant-params": lambda f, bad: [
+        "simulate",
+        "const",
+        "--duration",
+        "0.1",
+        "--plant-params",
+        str(bad),
+        "-o",
+        str(f["out"] / "sim.csv"),
+    ],
+    "tcu --plant-params": lambda f, bad: [
+        "tcu",
+        "-i",
+        "virtual",
+        "--clock",
+        "lockstep",
+        "--plant-params",
+        str(bad),
+    ],
+    "simulate csv --file": lambda f, bad: [
+        "simulate",
+        "csv",
+        "--file",
+        str(bad),
+        "-o",
+        str(f["out"] / "sim.csv"),
+    ],
+    "identify --csv": lambda f, bad: [
+        "identify",
+        "--csv",
+        str(bad),
+        "--u",
+        "pcsv_duty",
+        "--y",
+        "sol_duty",
+        "--dt",
+        "0.01",
+        "-o",
+        str(f["out"] / "identified_csv"),
+        "--no-progress",
+    ],
 }
 
 CASES = (
-    [(command, bad) for command in ("identify", "observe --log", "replay", "export") for bad in BAD_LOGS]
+    [
+        (command, bad)
+        for command in ("identify", "observe --log", "replay", "export")
+        for bad in BAD_LOGS
+    ]
     + [("identify", "foreign_only.log"), ("observe --log", "foreign_only.log")]
-    + [(command, bad) for command in ("observe --models (offline)", "observe --models (live)") for bad in BAD_MODELS]
-    + [(command, bad) for command in ("simulate --plant-params", "tcu --plant-params") for bad in BAD_PARAMS]
-    + [(command, bad) for command in ("simulate csv --file", "identify --csv") for bad in BAD_PROFILES]
+    + [
+        (command, bad)
+        for command in ("observe --models (offline)", "observe --models (live)")
+        for bad in BAD_MODELS
+    ]
+    + [
+        (command, bad)
+        for command in ("simulate --plant-params", "tcu --plant-params")
+        for bad in BAD_PARAMS
+    ]
+    + [
+        (command, bad)
+        for command in ("simulate csv --file", "identify --csv")
+        for bad in BAD_PROFILES
+    ]
 )
 
 
@@ -237,7 +376,7 @@ def run_in_process(argv: list[str], timeout: float = CASE_TIMEOUT) -> tuple[int,
         code = main(argv)
     except SystemExit as exc:
         code = exc.code if isinstance(exc.code, int) else 1
-    except BaseException:  # noqa: BLE001 - exactly what the user would see as a traceback
+    except BaseException:
         stderr.write(traceback.format_exc())
         code = 1
     finally:
@@ -253,9 +392,24 @@ def run_in_process(argv: list[str], timeout: float = CASE_TIMEOUT) -> tuple[int,
 
 PROGRESS = re.compile(r"^(INFO|WARNING) [\w.]+: ")
 #: Files that are bad from their first byte: the error is the only line.
-BAD_FROM_THE_START = {"empty.log", "random.log", "random.blf", "random.asc", "random.csv", "random.mf4",
-                      "wrong_suffix.txt", "missing.log", "dir.log", "json.log", *BAD_MODELS, *BAD_PARAMS,
-                      "empty.csv", "random_profile.csv", "no_columns.csv", "missing.csv"}
+BAD_FROM_THE_START = {
+    "empty.log",
+    "random.log",
+    "random.blf",
+    "random.asc",
+    "random.csv",
+    "random.mf4",
+    "wrong_suffix.txt",
+    "missing.log",
+    "dir.log",
+    "json.log",
+    *BAD_MODELS,
+    *BAD_PARAMS,
+    "empty.csv",
+    "random_profile.csv",
+    "no_columns.csv",
+    "missing.csv",
+}
 
 
 def check_one_line_error(command: str, bad: Path, code: int, stderr: str) -> None:
@@ -264,7 +418,9 @@ def check_one_line_error(command: str, bad: Path, code: int, stderr: str) -> Non
     lines = stderr.strip().splitlines()
     name = command.split()[0]
     errors = [line for line in lines if line.startswith(f"rig {name}: error: ")]
-    assert len(errors) == 1 and lines[-1] == errors[0], f"rig {command} on {bad.name}: not one error line last:\n{stderr}"
+    assert len(errors) == 1 and lines[-1] == errors[0], (
+        f"rig {command} on {bad.name}: not one error line last:\n{stderr}"
+    )
     assert bad.name in errors[0], f"the error does not name the file {bad.name}: {errors[0]}"
     progress = lines[:-1]
     assert all(PROGRESS.match(line) for line in progress), f"rig {command} on {bad.name}:\n{stderr}"
@@ -282,21 +438,38 @@ def test_bad_input_is_a_one_line_error(files, command: str, bad: str) -> None:
     check_one_line_error(command, path, code, stderr)
 
 
-REAL_PROCESS_CASES = [("identify", "truncated.log"), ("observe --log", "random.blf"), ("replay", "truncated.blf"),
-                      ("export", "truncated.log"), ("observe --models (live)", "wrong_shapes.npz"),
-                      ("simulate --plant-params", "truncated.toml"), ("tcu --plant-params", "negative.toml"),
-                      ("simulate csv --file", "truncated_profile.csv")]
+REAL_PROCESS_CASES = [
+    ("identify", "truncated.log"),
+    ("observe --log", "random.blf"),
+    ("replay", "truncated.blf"),
+    ("export", "truncated.log"),
+    ("observe --models (live)", "wrong_shapes.npz"),
+    ("simulate --plant-params", "truncated.toml"),
+    ("tcu --plant-params", "negative.toml"),
+    ("simulate csv --file", "truncated_profile.csv"),
+]
 
 
 def test_bad_input_in_a_real_process(files) -> None:
     """One case per command as its own ``python -m rig`` process, all at once (bounded by a timeout)."""
     cases = [(c, b) for c, b in REAL_PROCESS_CASES if has_command(c.split()[0])]
     env = {**os.environ, "PYTHONWARNINGS": "ignore"}
-    running = [(command, files[bad], subprocess.Popen([sys.executable, "-m", "rig", *COMMANDS[command](files, files[bad])],
-                                                      stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                                                      stderr=subprocess.PIPE, text=True, env=env,
-                                                      start_new_session=True))
-               for command, bad in cases]
+    running = [
+        (
+            command,
+            files[bad],
+            subprocess.Popen(
+                [sys.executable, "-m", "rig", *COMMANDS[command](files, files[bad])],
+                stdin=subprocess.DEVNULL,
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.PIPE,
+                text=True,
+                env=env,
+                start_new_session=True,
+            ),
+        )
+        for command, bad in cases
+    ]
     failures = []
     try:
         for command, path, process in running:

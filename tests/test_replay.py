@@ -13,8 +13,10 @@ from rig.replay import Replayer, TimingReport, schedule
 
 def frames(times, ids=None):
     ids = ids or itertools.repeat(0x100)
-    return [can.Message(arbitration_id=i, data=bytes([n % 256] * 8), timestamp=t)
-            for n, (t, i) in enumerate(zip(times, ids))]
+    return [
+        can.Message(arbitration_id=i, data=bytes([n % 256] * 8), timestamp=t)
+        for n, (t, i) in enumerate(zip(times, ids))
+    ]
 
 
 def offsets(items):
@@ -94,7 +96,9 @@ def test_replayer_sends_every_frame_in_order(virtual_pair):
     log = frames([i * 0.002 for i in range(50)], ids=[0x100 + i % 3 for i in range(50)])
     report = Replayer(tx).play(schedule([log], speed=4.0))
     got = drain(rx)
-    assert [(m.arbitration_id, bytes(m.data)) for m in got] == [(m.arbitration_id, bytes(m.data)) for m in log]
+    assert [(m.arbitration_id, bytes(m.data)) for m in got] == [
+        (m.arbitration_id, bytes(m.data)) for m in log
+    ]
     assert report.frames == 50 and report.completed
     assert report.span == pytest.approx(49 * 0.002 / 4.0)
     # Every send happened at or after its own deadline (never early).
@@ -152,7 +156,9 @@ def test_cli_replays_every_format_rig_log_writes(tmp_path, listener, suffix):
     path = write_candump(tmp_path / f"run{suffix}", log)
     assert rig_replay(path, "-i", "virtual", "-c", channel, "--speed", "5") == 0
     got = drain(rx)
-    assert [(m.arbitration_id, bytes(m.data)) for m in got] == [(m.arbitration_id, bytes(m.data)) for m in log]
+    assert [(m.arbitration_id, bytes(m.data)) for m in got] == [
+        (m.arbitration_id, bytes(m.data)) for m in log
+    ]
 
 
 def test_cli_only_loop_and_skip_gaps(tmp_path, listener, caplog):
@@ -164,8 +170,19 @@ def test_cli_only_loop_and_skip_gaps(tmp_path, listener, caplog):
     log = frames(times, ids=[cmd_id, pressure_id] * 3)
     path = write_candump(tmp_path / "run.log", log)
     caplog.set_level("INFO", logger="rig.replay")
-    code = rig_replay(path, "-i", "virtual", "-c", listener[0], "--only", "HIL_DutyCmd", "--loop", "2",
-                      "--skip-gaps", "0.05")
+    code = rig_replay(
+        path,
+        "-i",
+        "virtual",
+        "-c",
+        listener[0],
+        "--only",
+        "HIL_DutyCmd",
+        "--loop",
+        "2",
+        "--skip-gaps",
+        "0.05",
+    )
     assert code == 0
     got = drain(listener[1])
     assert [m.arbitration_id for m in got] == [cmd_id] * 6

@@ -52,7 +52,9 @@ def hub_args(hub) -> list[str]:
     return ["-i", "rig_hub", "-c", hub.channel]
 
 
-def wait_for(bus: can.BusABC, frame_id: int, timeout: float = 30.0, where=lambda msg: True) -> can.Message:
+def wait_for(
+    bus: can.BusABC, frame_id: int, timeout: float = 30.0, where=lambda msg: True
+) -> can.Message:
     deadline = time.monotonic() + timeout
     while (remaining := deadline - time.monotonic()) > 0:
         msg = bus.recv(remaining)
@@ -62,7 +64,9 @@ def wait_for(bus: can.BusABC, frame_id: int, timeout: float = 30.0, where=lambda
 
 
 def run_rig(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "rig", *args], capture_output=True, text=True, timeout=timeout)
+    return subprocess.run(
+        [sys.executable, "-m", "rig", *args], capture_output=True, text=True, timeout=timeout
+    )
 
 
 class PlainDbc:
@@ -71,14 +75,18 @@ class PlainDbc:
     def __init__(self) -> None:
         self.db = cantools.database.load_file(str(rig.DBC_PATH), strict=True)
         self.data_ids = {
-            message.frame_id: [int(x, 0) for x in message.dbc.attributes["E2E_DataIDList"].value.split(",")]
+            message.frame_id: [
+                int(x, 0) for x in message.dbc.attributes["E2E_DataIDList"].value.split(",")
+            ]
             for message in self.db.messages
         }
 
     def decode(self, msg: can.Message) -> dict:
         payload = bytes(msg.data)
         data_id = self.data_ids[msg.arbitration_id][payload[1] & 0x0F]
-        assert check_profile2_crc(payload, data_id), f"bad E2E CRC in frame 0x{msg.arbitration_id:X}"
+        assert check_profile2_crc(payload, data_id), (
+            f"bad E2E CRC in frame 0x{msg.arbitration_id:X}"
+        )
         return self.db.decode_message(msg.arbitration_id, payload, decode_choices=False)
 
 
@@ -88,10 +96,22 @@ def test_lockstep_experiment_over_the_bus(hub, supervisor, isolated):
     profile = build_profile("multisine", duration=3.0, seed=4, n_sines=8)
     logger = supervisor.start_rig("rig log", ["log", *hub_args(hub), "-o", str(log_path)])
     with open_bus(None, interface="rig_hub", channel=hub.channel) as bus:
-        tcu = supervisor.start_rig("rig tcu", ["tcu", *hub_args(hub), "--clock", "lockstep", "--seed", "7"])
+        tcu = supervisor.start_rig(
+            "rig tcu", ["tcu", *hub_args(hub), "--clock", "lockstep", "--seed", "7"]
+        )
         wait_for(bus, STATUS_ID)  # the TCU's power-up status: it is on the bus
-        done = run_rig("excite", "multisine", "--duration", "3", "--seed", "4", "--n-sines", "8", *hub_args(hub),
-                       "--no-progress")
+        done = run_rig(
+            "excite",
+            "multisine",
+            "--duration",
+            "3",
+            "--seed",
+            "4",
+            "--n-sines",
+            "8",
+            *hub_args(hub),
+            "--no-progress",
+        )
     assert done.returncode == 0, done.stderr
     assert "300 TCU_Pressure answers" in done.stderr
     assert supervisor.stop(tcu) == 0
@@ -122,10 +142,14 @@ def test_lockstep_experiment_over_the_bus(hub, supervisor, isolated):
 
 
 def test_excite_without_tcu_fails_clearly(hub):
-    done = run_rig("excite", "const", "--duration", "1", *hub_args(hub), "--timeout", "0.3", "--no-progress")
+    done = run_rig(
+        "excite", "const", "--duration", "1", *hub_args(hub), "--timeout", "0.3", "--no-progress"
+    )
     assert done.returncode != 0
-    assert ("no TCU_Pressure answer to step 0 within 0.3 s: is rig tcu running with --clock lockstep?"
-            in done.stderr)
+    assert (
+        "no TCU_Pressure answer to step 0 within 0.3 s: is rig tcu running with --clock lockstep?"
+        in done.stderr
+    )
     assert "Traceback" not in done.stderr
 
 
@@ -134,21 +158,34 @@ def test_failsafe_engages_after_timeout_and_recovers(hub, supervisor):
     codec = Codec()
     received: list[can.Message] = []
     with open_bus(None, interface="rig_hub", channel=hub.channel) as bus:
-        tcu = supervisor.start_rig("rig tcu", ["tcu", *hub_args(hub), "--clock", "realtime"],
-                                   stop_signal=signal.SIGINT)  # SIGINT stops it as cleanly as SIGTERM
+        tcu = supervisor.start_rig(
+            "rig tcu", ["tcu", *hub_args(hub), "--clock", "realtime"], stop_signal=signal.SIGINT
+        )  # SIGINT stops it as cleanly as SIGTERM
         wait_for(bus, STATUS_ID)
-        for seconds, sending in ((0.3, False), (0.6, True), (0.6, False), (0.6, True), (0.3, False)):
+        for seconds, sending in (
+            (0.3, False),
+            (0.6, True),
+            (0.6, False),
+            (0.6, True),
+            (0.3, False),
+        ):
             end = next_send = time.monotonic()
             end += seconds
             while (now := time.monotonic()) < end:
                 if sending and now >= next_send:
-                    bus.send(codec.encode("HIL_DutyCmd", {"PCSV_Duty": 20.0, "SOL_Duty": 80.0, "Cmd_Tick": 0}))
+                    bus.send(
+                        codec.encode(
+                            "HIL_DutyCmd", {"PCSV_Duty": 20.0, "SOL_Duty": 80.0, "Cmd_Tick": 0}
+                        )
+                    )
                     next_send += 0.01
                 wake = min(end, next_send) if sending else end
                 if (msg := bus.recv(max(0.0, wake - time.monotonic()))) is not None:
                     received.append(msg)
     assert supervisor.stop(tcu) == 0
-    pressure = [(m.timestamp, codec.decode(m).signals) for m in received if m.arbitration_id == PRESSURE_ID]
+    pressure = [
+        (m.timestamp, codec.decode(m).signals) for m in received if m.arbitration_id == PRESSURE_ID
+    ]
     assert all(p["Cmd_Timeout"] == p["Failsafe_Active"] for _, p in pressure)
     states = [int(p["Failsafe_Active"]) for _, p in pressure]
     runs = [state for i, state in enumerate(states) if i == 0 or state != states[i - 1]]
@@ -189,11 +226,21 @@ class FuzzSender:
         self.counter = 0  # the next in-sequence counter
         self.last_valid: can.Message | None = None
         self.tick = 0
-        self.expected = {"Cmd_Accepted": 0, "Rej_CRC": 0, "Rej_Counter": 0, "Rej_DLC": 0, "Rej_Range": 0}
+        self.expected = {
+            "Cmd_Accepted": 0,
+            "Rej_CRC": 0,
+            "Rej_Counter": 0,
+            "Rej_DLC": 0,
+            "Rej_Range": 0,
+        }
 
     def frame(self, counter: int, pcsv: float = 20.0, check_range: bool = True) -> can.Message:
-        return self.codec.encode("HIL_DutyCmd", {"PCSV_Duty": pcsv, "SOL_Duty": 50.0, "Cmd_Tick": self.tick},
-                                 counter=counter, check_range=check_range)
+        return self.codec.encode(
+            "HIL_DutyCmd",
+            {"PCSV_Duty": pcsv, "SOL_Duty": 50.0, "Cmd_Tick": self.tick},
+            counter=counter,
+            check_range=check_range,
+        )
 
     def valid(self, counter: int | None = None) -> None:
         """Send one applied command and wait for its answer."""
@@ -201,19 +248,28 @@ class FuzzSender:
         msg = self.frame(counter)
         self.bus.send(msg)
         tick = self.tick
-        wait_for(self.bus, PRESSURE_ID, 10.0, where=lambda m: self.codec.decode(m).signals["Step_Tick"] == tick)
+        wait_for(
+            self.bus,
+            PRESSURE_ID,
+            10.0,
+            where=lambda m: self.codec.decode(m).signals["Step_Tick"] == tick,
+        )
         self.expected["Cmd_Accepted"] += 1
         self.last_valid = msg
         self.counter = (counter + 1) % 16
         self.tick += 1
 
-    def fault(self, kind: str, data: bytes, dlc: int, frame_id: int, extended: bool, skip: int) -> None:
+    def fault(
+        self, kind: str, data: bytes, dlc: int, frame_id: int, extended: bool, skip: int
+    ) -> None:
         good = self.frame(self.counter)
         if kind == "foreign":
             msg = can.Message(arbitration_id=frame_id, data=data[:dlc], is_extended_id=extended)
         elif kind == "random_payload":
             payload = data.ljust(8, b"\0")
-            assume(not check_profile2_crc(payload, self.plain.data_ids[COMMAND_ID][payload[1] & 0x0F]))
+            assume(
+                not check_profile2_crc(payload, self.plain.data_ids[COMMAND_ID][payload[1] & 0x0F])
+            )
             msg = can.Message(arbitration_id=COMMAND_ID, data=payload, is_extended_id=False)
             self.expected["Rej_CRC"] += 1
         elif kind == "bad_crc":
@@ -222,10 +278,14 @@ class FuzzSender:
             msg = can.Message(arbitration_id=COMMAND_ID, data=payload, is_extended_id=False)
             self.expected["Rej_CRC"] += 1
         elif kind == "short":
-            msg = can.Message(arbitration_id=COMMAND_ID, data=bytes(good.data)[: dlc % 8], is_extended_id=False)
+            msg = can.Message(
+                arbitration_id=COMMAND_ID, data=bytes(good.data)[: dlc % 8], is_extended_id=False
+            )
             self.expected["Rej_DLC"] += 1
         elif kind == "remote":
-            msg = can.Message(arbitration_id=COMMAND_ID, is_remote_frame=True, dlc=dlc, is_extended_id=False)
+            msg = can.Message(
+                arbitration_id=COMMAND_ID, is_remote_frame=True, dlc=dlc, is_extended_id=False
+            )
             self.expected["Rej_DLC"] += 1
         elif kind == "range":
             msg = self.frame(self.counter, pcsv=100.5 + data[0], check_range=False)
@@ -252,21 +312,30 @@ class FuzzSender:
 def test_fuzz_tcu_keeps_answering_and_counts_rejects(hub, supervisor):
     # a long command timeout: no counter re-synchronisation between examples
     with open_bus(None, interface="rig_hub", channel=hub.channel) as bus:
-        tcu = supervisor.start_rig("rig tcu", ["tcu", *hub_args(hub), "--clock", "lockstep",
-                                               "--timeout-ms", "600000"])
+        tcu = supervisor.start_rig(
+            "rig tcu", ["tcu", *hub_args(hub), "--clock", "lockstep", "--timeout-ms", "600000"]
+        )
         wait_for(bus, STATUS_ID)
         sender = FuzzSender(bus)
         sender.valid()
 
-        @settings(max_examples=60, deadline=None, suppress_health_check=list(HealthCheck), database=None)
-        @given(st.lists(st.tuples(
-            st.sampled_from(FAULTS),
-            st.binary(min_size=1, max_size=8),
-            st.integers(0, 8),
-            st.integers(0, 0x7FF).filter(lambda i: i != COMMAND_ID),
-            st.booleans(),
-            st.integers(1, 14),
-        ), min_size=1, max_size=6))
+        @settings(
+            max_examples=60, deadline=None, suppress_health_check=list(HealthCheck), database=None
+        )
+        @given(
+            st.lists(
+                st.tuples(
+                    st.sampled_from(FAULTS),
+                    st.binary(min_size=1, max_size=8),
+                    st.integers(0, 8),
+                    st.integers(0, 0x7FF).filter(lambda i: i != COMMAND_ID),
+                    st.booleans(),
+                    st.integers(1, 14),
+                ),
+                min_size=1,
+                max_size=6,
+            )
+        )
         def fuzz(faults):
             for fault in faults:
                 sender.fault(*fault)
@@ -279,8 +348,10 @@ def test_fuzz_tcu_keeps_answering_and_counts_rejects(hub, supervisor):
     assert supervisor.stop(tcu) == 0
 
 
-@pytest.mark.skipif(not (socketcan_supported() and interface_exists("vcan0")),
-                    reason="no SocketCAN vcan0 on this machine (run `rig bus up` where SocketCAN exists)")
+@pytest.mark.skipif(
+    not (socketcan_supported() and interface_exists("vcan0")),
+    reason="no SocketCAN vcan0 on this machine (run `rig bus up` where SocketCAN exists)",
+)
 def test_lockstep_over_socketcan_vcan0(supervisor, tmp_path):
     args = ["-i", "socketcan", "-c", "vcan0"]
     with can.Bus(interface="socketcan", channel="vcan0") as bus:
@@ -294,8 +365,9 @@ def test_lockstep_over_socketcan_vcan0(supervisor, tmp_path):
 
 def test_no_child_left_behind(supervisor):
     """The fixtures' Supervisor kills what it started (sanity check of the helper itself)."""
-    child = supervisor.start("sleeper", [sys.executable, "-c", "import time; print('ready', flush=True); "
-                                         "time.sleep(60)"])
+    child = supervisor.start(
+        "sleeper", [sys.executable, "-c", "import time; print('ready', flush=True); time.sleep(60)"]
+    )
     pid = child.pid
     supervisor.stop_all()
     with pytest.raises(ProcessLookupError):

@@ -31,10 +31,20 @@ def core() -> TcuCore:
     return TcuCore(RecordingPlant(), TcuConfig(clock="lockstep"))
 
 
-def command(codec: Codec, pcsv: float = 20.0, sol: float = 50.0, tick: int = 0, counter: int | None = None,
-            check_range: bool = True) -> can.Message:
-    return codec.encode(COMMAND, {"PCSV_Duty": pcsv, "SOL_Duty": sol, "Cmd_Tick": tick}, counter=counter,
-                        check_range=check_range)
+def command(
+    codec: Codec,
+    pcsv: float = 20.0,
+    sol: float = 50.0,
+    tick: int = 0,
+    counter: int | None = None,
+    check_range: bool = True,
+) -> can.Message:
+    return codec.encode(
+        COMMAND,
+        {"PCSV_Duty": pcsv, "SOL_Duty": sol, "Cmd_Tick": tick},
+        counter=counter,
+        check_range=check_range,
+    )
 
 
 def test_valid_command_is_applied_and_answered(core, codec):
@@ -55,14 +65,24 @@ def test_rejects_are_counted_by_reason(core, codec):
     assert core.receive(good, 0.0) is not None
     bad_crc = command(codec, counter=1)
     bad_crc.data[0] ^= 0xFF
-    short = can.Message(arbitration_id=codec.frame_id(COMMAND), data=bytes(command(codec, counter=1).data[:5]),
-                        is_extended_id=False)
+    short = can.Message(
+        arbitration_id=codec.frame_id(COMMAND),
+        data=bytes(command(codec, counter=1).data[:5]),
+        is_extended_id=False,
+    )
     out_of_range = command(codec, pcsv=150.0, counter=1, check_range=False)
     repeated = command(codec, counter=0)
     for msg in (bad_crc, short, out_of_range, repeated):
         assert core.receive(msg, 0.001) is None
     s = core.stats
-    assert (s.accepted, s.rej_crc, s.rej_dlc, s.rej_range, s.rej_counter, s.repeated) == (1, 1, 1, 1, 1, 1)
+    assert (s.accepted, s.rej_crc, s.rej_dlc, s.rej_range, s.rej_counter, s.repeated) == (
+        1,
+        1,
+        1,
+        1,
+        1,
+        1,
+    )
     # the next in-sequence command is still accepted, and the answer flags the rejects
     cmd = core.receive(command(codec, counter=1), 0.002)
     assert cmd is not None
@@ -74,7 +94,12 @@ def test_skipped_counter_is_counted_but_applied(core, codec):
     assert core.receive(command(codec, counter=3), 0.0) is not None
     cmd = core.receive(command(codec, pcsv=12.0, counter=6), 0.001)
     assert cmd is not None and cmd.pcsv_duty == pytest.approx(12.0)
-    assert (core.stats.rej_counter, core.stats.skipped, core.stats.repeated, core.stats.accepted) == (1, 1, 0, 2)
+    assert (
+        core.stats.rej_counter,
+        core.stats.skipped,
+        core.stats.repeated,
+        core.stats.accepted,
+    ) == (1, 1, 0, 2)
 
 
 def test_counter_resynchronises_after_timeout(core, codec):
@@ -88,20 +113,26 @@ def test_other_frames_are_ignored(core, codec):
     for msg in (
         can.Message(arbitration_id=0x7FF, data=b"\x00" * 8, is_extended_id=False),
         can.Message(arbitration_id=codec.frame_id(COMMAND), data=b"\x00" * 8, is_extended_id=True),
-        can.Message(arbitration_id=codec.frame_id(COMMAND), is_error_frame=True, is_extended_id=False),
+        can.Message(
+            arbitration_id=codec.frame_id(COMMAND), is_error_frame=True, is_extended_id=False
+        ),
     ):
         assert core.receive(msg, 0.0) is None
     assert core.stats.other_frames == 3 and core.stats.rejected == 0
 
 
 def test_remote_frame_on_the_command_id_is_a_dlc_reject(core, codec):
-    msg = can.Message(arbitration_id=codec.frame_id(COMMAND), is_remote_frame=True, dlc=8, is_extended_id=False)
+    msg = can.Message(
+        arbitration_id=codec.frame_id(COMMAND), is_remote_frame=True, dlc=8, is_extended_id=False
+    )
     assert core.receive(msg, 0.0) is None
     assert core.stats.rej_dlc == 1
 
 
 def test_failsafe_duties_and_timeout(codec):
-    core = TcuCore(RecordingPlant(), TcuConfig(failsafe_pcsv=12.0, failsafe_sol=3.0, timeout_s=0.05))
+    core = TcuCore(
+        RecordingPlant(), TcuConfig(failsafe_pcsv=12.0, failsafe_sol=3.0, timeout_s=0.05)
+    )
     assert core.command_timed_out(0.0)  # no command yet: failsafe from the start
     answer = codec.decode(core.step(None).frames[0]).signals
     assert answer["Failsafe_Active"] == 1 and answer["Cmd_Timeout"] == 1
@@ -153,7 +184,9 @@ def test_schedule_deadlines_are_absolute():
 def test_schedule_skips_ahead_when_far_behind():
     import time
 
-    schedule = DeadlineSchedule(0.01, max_catch_up=5, start=time.monotonic() - 1.0)  # 100 periods behind
+    schedule = DeadlineSchedule(
+        0.01, max_catch_up=5, start=time.monotonic() - 1.0
+    )  # 100 periods behind
     lateness, skipped = schedule.wait()
     assert skipped >= 99
     assert 0 <= lateness < 0.01 + 1e-9

@@ -162,7 +162,9 @@ class _Client(asyncio.Protocol):
                 queued // RECORD_SIZE,
             )
             sock = self.transport.get_extra_info("socket")
-            if sock is not None:  # reset, not close: the client sees "connection reset", not a hub shutdown
+            if (
+                sock is not None
+            ):  # reset, not close: the client sees "connection reset", not a hub shutdown
                 sock.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
             self.transport.abort()
 
@@ -172,7 +174,10 @@ class _Client(asyncio.Protocol):
         if self in self.hub.clients:
             self.hub.clients.remove(self)
             log.info(
-                "client %s left%s (%d clients)", self.peer, f": {exc}" if exc else "", len(self.hub.clients)
+                "client %s left%s (%d clients)",
+                self.peer,
+                f": {exc}" if exc else "",
+                len(self.hub.clients),
             )
 
 
@@ -214,15 +219,28 @@ class HubProcess:
     ``with`` block always reaps it. Its log is kept in ``log_lines()``.
     """
 
-    def __init__(self, port: int = 0, max_queue_frames: int = DEFAULT_MAX_QUEUE_FRAMES, timeout: float = 15.0) -> None:
+    def __init__(
+        self, port: int = 0, max_queue_frames: int = DEFAULT_MAX_QUEUE_FRAMES, timeout: float = 15.0
+    ) -> None:
         self._dir = tempfile.TemporaryDirectory(prefix="rig-hub-")
         ready = Path(self._dir.name) / "ready"
         self._log = Path(self._dir.name) / "hub.log"
         with self._log.open("wb") as log_file:
             self.process = subprocess.Popen(
-                [sys.executable, "-m", "rig.bus.hub", "--port", str(port), "--ready-file", str(ready),
-                 "--max-queue-frames", str(max_queue_frames)],
-                stdin=subprocess.DEVNULL, stdout=log_file, stderr=log_file,
+                [
+                    sys.executable,
+                    "-m",
+                    "rig.bus.hub",
+                    "--port",
+                    str(port),
+                    "--ready-file",
+                    str(ready),
+                    "--max-queue-frames",
+                    str(max_queue_frames),
+                ],
+                stdin=subprocess.DEVNULL,
+                stdout=log_file,
+                stderr=log_file,
             )
         deadline = time.monotonic() + timeout
         while not ready.exists():
@@ -256,11 +274,19 @@ class HubProcess:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m rig.bus.hub", description=__doc__.splitlines()[0])
-    parser.add_argument("--host", default="127.0.0.1", help="loopback address to bind (default 127.0.0.1)")
+    parser = argparse.ArgumentParser(
+        prog="python -m rig.bus.hub", description=__doc__.splitlines()[0]
+    )
+    parser.add_argument(
+        "--host", default="127.0.0.1", help="loopback address to bind (default 127.0.0.1)"
+    )
     parser.add_argument("--port", type=int, default=0, help="TCP port (default: any free port)")
-    parser.add_argument("--ready-file", type=Path, help="write {host, port, pid} (or {error}) here once listening")
-    parser.add_argument("--daemon", action="store_true", help="fork into the background (used by `rig bus up`)")
+    parser.add_argument(
+        "--ready-file", type=Path, help="write {host, port, pid} (or {error}) here once listening"
+    )
+    parser.add_argument(
+        "--daemon", action="store_true", help="fork into the background (used by `rig bus up`)"
+    )
     parser.add_argument(
         "--max-queue-frames",
         type=int,
@@ -269,7 +295,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = parser.parse_args(argv)
     logging.basicConfig(
-        level=logging.INFO, stream=sys.stderr, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+        level=logging.INFO,
+        stream=sys.stderr,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
     )
     if args.daemon and os.fork() > 0:
         os._exit(0)
@@ -279,7 +307,12 @@ def main(argv: list[str] | None = None) -> int:
     else:
         try:
             asyncio.run(
-                serve(args.host, args.port, max_queue_frames=args.max_queue_frames, ready_file=args.ready_file)
+                serve(
+                    args.host,
+                    args.port,
+                    max_queue_frames=args.max_queue_frames,
+                    ready_file=args.ready_file,
+                )
             )
         except OSError as exc:
             error, code = f"cannot listen on {args.host}:{args.port}: {exc}", 3

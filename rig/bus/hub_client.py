@@ -93,7 +93,9 @@ class HubBus(can.BusABC):
         """Send the hello and wait for the hub's acknowledgement: from then on no frame misses us."""
         deadline = time.monotonic() + timeout
         try:
-            self._sock.sendall(control_record(CTRL_HELLO, bytes([1 if receive_own_messages else 0])))
+            self._sock.sendall(
+                control_record(CTRL_HELLO, bytes([1 if receive_own_messages else 0]))
+            )
             while not self._joined:
                 remaining = deadline - time.monotonic()
                 if remaining <= 0 or not self._rx_poll.poll(int(remaining * 1000) + 1):
@@ -108,7 +110,9 @@ class HubBus(can.BusABC):
                     )
                 self._feed(data)
         except OSError as exc:
-            raise can.CanInitializationError(f"lost the loopback hub at {self.address} while joining: {exc}") from None
+            raise can.CanInitializationError(
+                f"lost the loopback hub at {self.address} while joining: {exc}"
+            ) from None
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         rx = self._rx
@@ -129,7 +133,9 @@ class HubBus(can.BusABC):
                     data = b""
                     self._lost = f"lost the loopback hub at {self.address}: {exc}"
                 if not data:
-                    self._lost = self._lost or f"the loopback hub at {self.address} closed the connection"
+                    self._lost = (
+                        self._lost or f"the loopback hub at {self.address} closed the connection"
+                    )
                     if rx:
                         return rx.popleft(), False
                     raise can.CanOperationError(self._lost)
@@ -148,7 +154,9 @@ class HubBus(can.BusABC):
             return
         append = self._rx.append
         message = can.Message
-        for timestamp, arbitration_id, flags, dlc, payload in RECORD.iter_unpack(bytes(buffer[:whole])):
+        for timestamp, arbitration_id, flags, dlc, payload in RECORD.iter_unpack(
+            bytes(buffer[:whole])
+        ):
             if flags & FLAG_CONTROL:
                 self._joined = self._joined or arbitration_id == CTRL_HELLO
                 continue
@@ -169,7 +177,9 @@ class HubBus(can.BusABC):
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         if msg.is_fd or msg.dlc > 8:
-            raise can.CanOperationError("the loopback hub carries classic CAN frames only (DLC 0..8)")
+            raise can.CanOperationError(
+                "the loopback hub carries classic CAN frames only (DLC 0..8)"
+            )
         flags = (
             (FLAG_EXTENDED if msg.is_extended_id else 0)
             | (FLAG_REMOTE if msg.is_remote_frame else 0)
@@ -179,13 +189,17 @@ class HubBus(can.BusABC):
         with self._send_lock:
             for _, events in self._tx_poll.poll(0):
                 if events & (_POLLRDHUP | select.POLLHUP | select.POLLERR):
-                    raise can.CanOperationError(f"the loopback hub at {self.address} closed the connection")
+                    raise can.CanOperationError(
+                        f"the loopback hub at {self.address} closed the connection"
+                    )
             if timeout is not None and not select.select([], [self._sock], [], timeout)[1]:
                 raise can.CanOperationError(f"send to the loopback hub timed out after {timeout} s")
             try:
                 self._sock.sendall(record)
             except OSError as exc:
-                raise can.CanOperationError(f"lost the loopback hub at {self.address}: {exc}") from None
+                raise can.CanOperationError(
+                    f"lost the loopback hub at {self.address}: {exc}"
+                ) from None
 
     def shutdown(self) -> None:
         if self._is_shutdown:

@@ -56,7 +56,9 @@ def _load(config: dict[str, Any], source: str) -> dict[str, Any]:
         raise BusError(f"bad bus configuration from {source}: {exc}") from None
 
 
-def resolve_bus_config(args: argparse.Namespace | None = None, **overrides: Any) -> tuple[dict[str, Any], str]:
+def resolve_bus_config(
+    args: argparse.Namespace | None = None, **overrides: Any
+) -> tuple[dict[str, Any], str]:
     """The python-can bus configuration to open, and where it came from."""
     explicit = _explicit_config(args, overrides)
     if explicit.get("interface"):
@@ -83,7 +85,9 @@ def open_bus(args: argparse.Namespace | None = None, **overrides: Any) -> can.Bu
     channel = config.pop("channel", None)
     try:
         return can.Bus(channel=channel, interface=interface, ignore_config=True, **config)
-    except Exception as exc:  # python-can backends raise many kinds (OSError, CanError, ImportError...)
+    except (
+        Exception
+    ) as exc:  # python-can backends raise many kinds (OSError, CanError, ImportError...)
         hint = " (run `rig bus up` again)" if source == "rig bus up" else ""
         raise BusError(f"cannot open {interface} {channel} (from {source}): {exc}{hint}") from None
 
@@ -94,7 +98,11 @@ def describe_bus(bus: can.BusABC) -> str:
         return f"loopback hub {bus.address}"
     cls = type(bus)
     interface = next(
-        (name for name, (module, attr) in BACKENDS.items() if module == cls.__module__ and attr == cls.__name__),
+        (
+            name
+            for name, (module, attr) in BACKENDS.items()
+            if module == cls.__module__ and attr == cls.__name__
+        ),
         cls.__name__,
     )
     if interface == INTERFACE_NAME:

@@ -15,7 +15,14 @@ from pathlib import Path
 from typing import Any
 
 from rig.bus import socketcan
-from rig.bus.protocol import CTRL_STATS, INTERFACE_NAME, RECORD, RECORD_SIZE, control_record, parse_address
+from rig.bus.protocol import (
+    CTRL_STATS,
+    INTERFACE_NAME,
+    RECORD,
+    RECORD_SIZE,
+    control_record,
+    parse_address,
+)
 from rig.bus.state import (
     HUB_LOG_FILE,
     HUB_PID_FILE,
@@ -60,11 +67,18 @@ def bus_up(kind: str = "auto", *, port: int = 0, vcan: str = socketcan.DEFAULT_V
                 notes.append(f"SocketCAN is available but {exc}")
                 notes.append("falling back to the loopback hub")
             else:
-                record = {"interface": "socketcan", "channel": vcan, "created": created, "started": time.time()}
+                record = {
+                    "interface": "socketcan",
+                    "channel": vcan,
+                    "created": created,
+                    "started": time.time(),
+                }
                 write_recorded_bus(record)
                 return UpResult(record, False, notes)
         elif kind == "socketcan":
-            raise BusError("this kernel has no SocketCAN (AF_CAN sockets fail); use `rig bus up --kind hub`")
+            raise BusError(
+                "this kernel has no SocketCAN (AF_CAN sockets fail); use `rig bus up --kind hub`"
+            )
         else:
             notes.append("no SocketCAN on this kernel: starting the loopback hub")
     return UpResult(start_hub(port=port), False, notes)
@@ -78,8 +92,18 @@ def start_hub(host: str = "127.0.0.1", port: int = 0, timeout: float = 10.0) -> 
     log_path = directory / HUB_LOG_FILE
     with log_path.open("ab") as log_file:
         launcher = subprocess.Popen(
-            [sys.executable, "-m", "rig.bus.hub", "--daemon", "--host", host, "--port", str(port),
-             "--ready-file", str(ready)],
+            [
+                sys.executable,
+                "-m",
+                "rig.bus.hub",
+                "--daemon",
+                "--host",
+                host,
+                "--port",
+                str(port),
+                "--ready-file",
+                str(ready),
+            ],
             stdin=subprocess.DEVNULL,
             stdout=log_file,
             stderr=log_file,

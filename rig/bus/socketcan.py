@@ -44,7 +44,9 @@ def _run(command: list[str]) -> subprocess.CompletedProcess[str]:
 
 
 def manual_commands(name: str = DEFAULT_VCAN) -> str:
-    return f"sudo modprobe vcan && sudo ip link add dev {name} type vcan && sudo ip link set up {name}"
+    return (
+        f"sudo modprobe vcan && sudo ip link add dev {name} type vcan && sudo ip link set up {name}"
+    )
 
 
 def create_vcan(name: str = DEFAULT_VCAN) -> bool:

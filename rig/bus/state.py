@@ -46,9 +46,13 @@ def read_recorded_bus() -> dict[str, Any] | None:
     except FileNotFoundError:
         return None
     except (OSError, ValueError) as exc:
-        raise BusError(f"{path}: unreadable bus record ({exc}); run `rig bus down` then `rig bus up`") from None
+        raise BusError(
+            f"{path}: unreadable bus record ({exc}); run `rig bus down` then `rig bus up`"
+        ) from None
     if not isinstance(record, dict) or "interface" not in record or "channel" not in record:
-        raise BusError(f"{path}: bus record lacks interface/channel; run `rig bus down` then `rig bus up`")
+        raise BusError(
+            f"{path}: bus record lacks interface/channel; run `rig bus down` then `rig bus up`"
+        )
     return record
 
 

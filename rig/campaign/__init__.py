@@ -14,7 +14,16 @@ from rig.lazy import lazy_exports
 
 #: The campaign's presets in order: identification first (the paper's two, and combined-id for
 #: the coupled combined model), then the paper's five validations.
-CAMPAIGN_PRESETS = ("mpc-id", "apc-id", "combined-id", "mpc-slow", "mpc-step", "apc-slow", "apc-step", "combined")
+CAMPAIGN_PRESETS = (
+    "mpc-id",
+    "apc-id",
+    "combined-id",
+    "mpc-slow",
+    "mpc-step",
+    "apc-slow",
+    "apc-step",
+    "combined",
+)
 
 _EXPORTS = {
     "CampaignConfig": "rig.campaign.campaign",

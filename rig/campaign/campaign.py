@@ -117,7 +117,9 @@ def check_log(path: Path, result: ExciteResult, clock: str, codec: Codec) -> int
         try:
             frame = codec.decode(msg)
         except E2EError as exc:
-            raise ExperimentError(f"{path}: a recorded {frame_name(msg, codec)} frame fails its check: {exc}") from None
+            raise ExperimentError(
+                f"{path}: a recorded {frame_name(msg, codec)} frame fails its check: {exc}"
+            ) from None
         if msg.arbitration_id == command_id:
             commands.append(int(frame.signals["Cmd_Tick"]))
         else:
@@ -156,7 +158,8 @@ def run_experiment(
     exciter.drain()  # nothing left over from the previous experiment
     # both start in parallel; a ready line comes once the process is on the bus and receiving
     logger = supervisor.start_rig(
-        f"rig log ({preset})", ["log", *config.bus_args, "-o", str(log_path), "--meta", json.dumps(meta)],
+        f"rig log ({preset})",
+        ["log", *config.bus_args, "-o", str(log_path), "--meta", json.dumps(meta)],
         wait=False,
     )
     tcu = supervisor.start_rig(f"rig tcu ({preset})", tcu_argv(config, seed), wait=False)
@@ -173,8 +176,14 @@ def run_experiment(
     except ExperimentError as exc:
         supervisor.check_alive()  # a dead TCU or logger is the better explanation
         supervisor.stop(tcu)
-        said = [line.removeprefix("rig tcu: ") for line in tcu.output() if line.startswith("rig tcu: commands")]
-        raise ExperimentError(f"{exc} (rig tcu: {said[-1] if said else tcu.last_words()})") from None
+        said = [
+            line.removeprefix("rig tcu: ")
+            for line in tcu.output()
+            if line.startswith("rig tcu: commands")
+        ]
+        raise ExperimentError(
+            f"{exc} (rig tcu: {said[-1] if said else tcu.last_words()})"
+        ) from None
     supervisor.check_alive()
     tcu_code = supervisor.stop(tcu)
     tcu_summary = [line for line in tcu.output() if line.startswith("rig tcu:")]
@@ -195,7 +204,9 @@ def run_campaign(
     """Run every preset of ``config``; bring the bus up (and down again) if none is configured."""
     unknown = [name for name in config.presets if name not in PRESETS]
     if unknown:
-        raise ExperimentError(f"unknown preset(s) {', '.join(unknown)}; known: {', '.join(PRESETS)}")
+        raise ExperimentError(
+            f"unknown preset(s) {', '.join(unknown)}; known: {', '.join(PRESETS)}"
+        )
     out_dir = Path(config.out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     started_bus = None
@@ -211,7 +222,9 @@ def run_campaign(
     try:
         bus = open_bus(namespace_from_bus_args(config.bus_args))
         try:
-            report(f"rig campaign: {len(config.presets)} experiments on {describe_bus(bus)}, clock {config.clock}")
+            report(
+                f"rig campaign: {len(config.presets)} experiments on {describe_bus(bus)}, clock {config.clock}"
+            )
             exciter = Exciter(bus)
             with Supervisor() as supervisor:
                 for index, preset in enumerate(config.presets):
@@ -221,7 +234,9 @@ def run_campaign(
                     except ExperimentError as exc:
                         raise ExperimentError(f"experiment {preset}: {exc}") from None
                     records.append(record)
-                    report(f"rig campaign: {record.result}; {record.frames_logged} frames in {record.log_path}")
+                    report(
+                        f"rig campaign: {record.result}; {record.frames_logged} frames in {record.log_path}"
+                    )
         finally:
             bus.shutdown()
     finally:
@@ -233,13 +248,20 @@ def run_campaign(
 def bus_args_from_namespace(args: argparse.Namespace) -> list[str]:
     """The python-can flags of ``args`` as command-line words, to hand to child processes."""
     argv: list[str] = []
-    for key, flag in (("interface", "-i"), ("channel", "-c"), ("bitrate", "-b"), ("data_bitrate", "--data-bitrate")):
+    for key, flag in (
+        ("interface", "-i"),
+        ("channel", "-c"),
+        ("bitrate", "-b"),
+        ("data_bitrate", "--data-bitrate"),
+    ):
         if getattr(args, key, None) is not None:
             argv += [flag, str(getattr(args, key))]
     if getattr(args, "fd", False):
         argv.append("--fd")
     if getattr(args, "timing", None) is not None:
-        raise ConfigError("--timing cannot be handed on to the campaign's processes; use -b/--bus-kwargs")
+        raise ConfigError(
+            "--timing cannot be handed on to the campaign's processes; use -b/--bus-kwargs"
+        )
     kwargs = getattr(args, "bus_kwargs", None) or {}
     if kwargs:
         argv += ["--bus-kwargs", *(f"{key}={value}" for key, value in kwargs.items())]

@@ -64,8 +64,9 @@ class ChildProcess:
     The child is ready once a line on either stream matches the ``ready`` regex.
     """
 
-    def __init__(self, name: str, argv: Sequence[str], ready: str | None, env: dict | None,
-                 stop_signal: int) -> None:
+    def __init__(
+        self, name: str, argv: Sequence[str], ready: str | None, env: dict | None, stop_signal: int
+    ) -> None:
         self.name = name
         self.argv = list(argv)
         self.stop_signal = stop_signal
@@ -103,7 +104,11 @@ class ChildProcess:
             line = line.rstrip("\n")
             self._tail.append(line)
             log.debug("%s: %s", self.name, line)
-            if self._ready_re is not None and not self._ready.is_set() and self._ready_re.search(line):
+            if (
+                self._ready_re is not None
+                and not self._ready.is_set()
+                and self._ready_re.search(line)
+            ):
                 self.ready_line = line
                 self._ready.set()
         stream.close()
@@ -132,7 +137,9 @@ class ChildProcess:
                     f"{self.name} exited with code {self.popen.returncode} before it was ready: {self.last_words()}"
                 )
             if time.monotonic() > deadline:
-                raise ExperimentError(f"{self.name} not ready within {timeout:g} s: {self.last_words()}")
+                raise ExperimentError(
+                    f"{self.name} not ready within {timeout:g} s: {self.last_words()}"
+                )
         return self.ready_line or ""
 
     def signal_group(self, sig: int) -> None:
@@ -146,7 +153,9 @@ class ChildProcess:
             try:
                 self.popen.wait(timeout)
             except subprocess.TimeoutExpired:
-                log.warning("%s (pid %d) did not stop within %g s: killing it", self.name, self.pid, timeout)
+                log.warning(
+                    "%s (pid %d) did not stop within %g s: killing it", self.name, self.pid, timeout
+                )
                 self.signal_group(signal.SIGKILL)
                 self.popen.wait()
         # anything the child left in its group goes too
@@ -169,8 +178,15 @@ class Supervisor:
         self.stop_timeout = stop_timeout
         self.children: list[ChildProcess] = []
 
-    def start(self, name: str, argv: Sequence[str], ready: str | None = r"\bready\b", env: dict | None = None,
-              stop_signal: int = signal.SIGTERM, wait: bool = True) -> ChildProcess:
+    def start(
+        self,
+        name: str,
+        argv: Sequence[str],
+        ready: str | None = r"\bready\b",
+        env: dict | None = None,
+        stop_signal: int = signal.SIGTERM,
+        wait: bool = True,
+    ) -> ChildProcess:
         """Start ``argv`` and wait for an output line matching ``ready`` (a regex; ``None``: no wait).
 
         ``wait=False`` returns at once; call :meth:`wait_ready` later (to start several in parallel).
@@ -201,7 +217,9 @@ class Supervisor:
         """Raise :class:`ExperimentError` naming the first child that has exited."""
         for child in self.children:
             if child.returncode is not None:
-                raise ExperimentError(f"{child.name} exited with code {child.returncode}: {child.last_words()}")
+                raise ExperimentError(
+                    f"{child.name} exited with code {child.returncode}: {child.last_words()}"
+                )
 
     def stop_all(self) -> None:
         """Stop every child, newest first; never raises, even when interrupted again."""
@@ -211,7 +229,7 @@ class Supervisor:
                 self.stop(child)
             except KeyboardInterrupt:
                 child.signal_group(signal.SIGKILL)
-            except Exception:  # noqa: BLE001 - teardown must reach every child
+            except Exception:
                 log.exception("stopping %s failed; killing it", child.name)
                 child.signal_group(signal.SIGKILL)
                 if child in self.children:

@@ -52,7 +52,9 @@ class _Spec:
     counter_signal: str
     payload: tuple[str, ...]
     defaults: dict[str, float | int]
-    checked: tuple[tuple[str, float, float, str], ...]  # name, minimum, maximum (+- half a step), limits text
+    checked: tuple[
+        tuple[str, float, float, str], ...
+    ]  # name, minimum, maximum (+- half a step), limits text
     wrapped: tuple[tuple[str, float, int], ...]  # name, scale, modulus (raw)
     saturated: tuple[tuple[str, float, float], ...]  # name, minimum, maximum
     fields: tuple[tuple[str, float, float, str], ...]  # bit-field limits, as ``checked``
@@ -101,8 +103,13 @@ class Codec:
         """The 16 E2E profile 2 data IDs of message ``name``, indexed by counter."""
         return self._spec(name).data_ids
 
-    def encode(self, name: str, signals: dict[str, float | int], counter: int | None = None,
-               check_range: bool = True) -> can.Message:
+    def encode(
+        self,
+        name: str,
+        signals: dict[str, float | int],
+        counter: int | None = None,
+        check_range: bool = True,
+    ) -> can.Message:
         """Pack ``signals`` (physical values) into message ``name`` with counter and CRC.
 
         Missing signals take their DBC initial value (0 unless set). Without
@@ -150,14 +157,20 @@ class Codec:
         spec = self._by_id.get(msg.arbitration_id)
         if spec is None or msg.is_extended_id or msg.is_error_frame:
             kind = "extended " if msg.is_extended_id else ""
-            raise E2EError("unknown", f"frame {kind}0x{msg.arbitration_id:X} is not in the CAN matrix")
+            raise E2EError(
+                "unknown", f"frame {kind}0x{msg.arbitration_id:X} is not in the CAN matrix"
+            )
         data = bytes(msg.data)
         if len(data) != DLC or msg.dlc != DLC or msg.is_remote_frame:
-            raise E2EError("dlc", f"{spec.name}: DLC {msg.dlc} ({len(data)} data bytes), expected {DLC}")
+            raise E2EError(
+                "dlc", f"{spec.name}: DLC {msg.dlc} ({len(data)} data bytes), expected {DLC}"
+            )
         counter = data[1] & 0x0F
         crc = compute_profile2_crc(data, spec.data_ids[counter])
         if crc != data[0]:
-            raise E2EError("crc", f"{spec.name}: CRC 0x{data[0]:02X}, expected 0x{crc:02X} (counter {counter})")
+            raise E2EError(
+                "crc", f"{spec.name}: CRC 0x{data[0]:02X}, expected 0x{crc:02X} (counter {counter})"
+            )
         signals = spec.message.decode(data, decode_choices=False)
         del signals[spec.crc_signal], signals[spec.counter_signal]
         for signal, minimum, maximum, text in spec.checked:
@@ -166,11 +179,17 @@ class Codec:
                 raise E2EError("range", f"{spec.name}: {signal} {value:g}{text}")
         return Frame(spec.name, signals, counter, msg.timestamp, spec.frame_id)
 
+    def message(self, name: str) -> Any:
+        """The cantools message ``name`` (signal lengths, scales, choices)."""
+        return self._spec(name).message
+
     def _spec(self, name: str) -> _Spec:
         try:
             return self._by_name[name]
         except KeyError:
-            raise E2EError("unknown", f"no message {name!r} in the CAN matrix {self.dbc_path.name}") from None
+            raise E2EError(
+                "unknown", f"no message {name!r} in the CAN matrix {self.dbc_path.name}"
+            ) from None
 
     def _resolve(self, message: Any) -> _Spec:
         where = f"{self.dbc_path}: message {message.name}"
@@ -178,9 +197,14 @@ class Codec:
             raise ConfigError(f"{where}: must be a classic 11-bit frame with DLC {DLC}")
         crc_signal, counter_signal = f"{message.name}_CRC", f"{message.name}_Counter"
         layout = {s.name: (s.start, s.length, s.byte_order) for s in message.signals}
-        if layout.get(crc_signal) != (0, 8, "little_endian") or \
-                layout.get(counter_signal) != (8, 4, "little_endian"):
-            raise ConfigError(f"{where}: needs {crc_signal} at bit 0 (8 bits) and {counter_signal} at bit 8 (4 bits)")
+        if layout.get(crc_signal) != (0, 8, "little_endian") or layout.get(counter_signal) != (
+            8,
+            4,
+            "little_endian",
+        ):
+            raise ConfigError(
+                f"{where}: needs {crc_signal} at bit 0 (8 bits) and {counter_signal} at bit 8 (4 bits)"
+            )
         attributes = message.dbc.attributes if message.dbc else {}
         profile = attributes.get("E2E_Profile")
         if profile is None or profile.value != "P02":
@@ -193,30 +217,60 @@ class Codec:
             raise ConfigError(f"{where}: E2E_DataIDList must list 16 byte values")
         payload, defaults, checked, wrapped, saturated, fields = [], {}, [], [], [], []
         for signal in message.signals:
-            raw_lo, raw_hi = (-(1 << signal.length - 1), (1 << signal.length - 1) - 1) if signal.is_signed \
+            raw_lo, raw_hi = (
+                (-(1 << signal.length - 1), (1 << signal.length - 1) - 1)
+                if signal.is_signed
                 else (0, (1 << signal.length) - 1)
-            field = tuple(sorted((raw_lo * signal.scale + signal.offset, raw_hi * signal.scale + signal.offset)))
+            )
+            field = tuple(
+                sorted(
+                    (raw_lo * signal.scale + signal.offset, raw_hi * signal.scale + signal.offset)
+                )
+            )
             minimum = field[0] if signal.minimum is None else signal.minimum
             maximum = field[1] if signal.maximum is None else signal.maximum
             initial = signal.initial if isinstance(signal.initial, (int, float)) else None
-            defaults[signal.name] = initial if initial is not None else (0 if minimum <= 0 <= maximum else minimum)
+            defaults[signal.name] = (
+                initial if initial is not None else (0 if minimum <= 0 <= maximum else minimum)
+            )
             if signal.name in (crc_signal, counter_signal):
                 continue
             payload.append(signal.name)
-            fields.append((signal.name, field[0] - abs(signal.scale) / 2, field[1] + abs(signal.scale) / 2,
-                           f" does not fit the {signal.length}-bit field"))
+            fields.append(
+                (
+                    signal.name,
+                    field[0] - abs(signal.scale) / 2,
+                    field[1] + abs(signal.scale) / 2,
+                    f" does not fit the {signal.length}-bit field",
+                )
+            )
             overflow = signal.dbc.attributes.get("Overflow") if signal.dbc else None
             policy = overflow.definition.choices[overflow.value] if overflow is not None else "None"
             tolerance = abs(signal.scale) / 2  # one half resolution step absorbs float rounding
             if policy == "Wrap":
                 if signal.offset != 0 or signal.is_signed:
-                    raise ConfigError(f"{where}: wrapping signal {signal.name} must be unsigned without offset")
+                    raise ConfigError(
+                        f"{where}: wrapping signal {signal.name} must be unsigned without offset"
+                    )
                 wrapped.append((signal.name, signal.scale, 1 << signal.length))
             elif policy == "Saturate":
                 saturated.append((signal.name, minimum, maximum))
             else:
-                text = f"{' ' + signal.unit if signal.unit else ''} outside {minimum:g}..{maximum:g}"
+                text = (
+                    f"{' ' + signal.unit if signal.unit else ''} outside {minimum:g}..{maximum:g}"
+                )
                 checked.append((signal.name, minimum - tolerance, maximum + tolerance, text))
-        return _Spec(message.name, message.frame_id, message, data_ids, crc_signal, counter_signal,
-                     tuple(payload), defaults, tuple(checked), tuple(wrapped), tuple(saturated), tuple(fields))
-
+        return _Spec(
+            message.name,
+            message.frame_id,
+            message,
+            data_ids,
+            crc_signal,
+            counter_signal,
+            tuple(payload),
+            defaults,
+            tuple(checked),
+            tuple(wrapped),
+            tuple(saturated),
+            tuple(fields),
+        )

@@ -57,7 +57,9 @@ def render(dbc_path: str | Path = rig.DBC_PATH) -> str:
         ]
         e2e = (f"{message.name}_CRC", f"{message.name}_Counter")
         for s in message.signals:
-            values = ", ".join(f"{k}={v}" for k, v in sorted(s.choices.items())) if s.choices else ""
+            values = (
+                ", ".join(f"{k}={v}" for k, v in sorted(s.choices.items())) if s.choices else ""
+            )
             lines.append(
                 f"| `{s.name}` | {s.start} | {s.length} | {'Intel' if s.byte_order == 'little_endian' else 'Motorola'} | "
                 f"{'yes' if s.is_signed else 'no'} | {s.scale:g} | {s.offset:g} | {_number(s.minimum)} | "
@@ -70,9 +72,15 @@ def render(dbc_path: str | Path = rig.DBC_PATH) -> str:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m rig.codec.doc", description=__doc__)
     parser.add_argument("--dbc", default=str(rig.DBC_PATH), help="DBC file (default: the rig's)")
-    parser.add_argument("-o", "--output", default=str(rig.PROJECT_ROOT / "docs" / "can_matrix.md"),
-                        help="Markdown file to write (default docs/can_matrix.md)")
-    parser.add_argument("--check", action="store_true", help="only check that the file is up to date")
+    parser.add_argument(
+        "-o",
+        "--output",
+        default=str(rig.PROJECT_ROOT / "docs" / "can_matrix.md"),
+        help="Markdown file to write (default docs/can_matrix.md)",
+    )
+    parser.add_argument(
+        "--check", action="store_true", help="only check that the file is up to date"
+    )
     args = parser.parse_args(argv)
     text = render(args.dbc)
     output = Path(args.output)

@@ -13,7 +13,13 @@ from pathlib import Path
 
 from rig.bus import describe_bus, open_bus, resolve_bus_config
 from rig.bus.service import bus_down, bus_up, describe_record
-from rig.campaign import CampaignConfig, ExperimentRecord, Supervisor, namespace_from_bus_args, run_campaign
+from rig.campaign import (
+    CampaignConfig,
+    ExperimentRecord,
+    Supervisor,
+    namespace_from_bus_args,
+    run_campaign,
+)
 from rig.demo.live import LiveObserverRun, read_live_run
 from rig.errors import BusError, ExperimentError, RigError
 from rig.ident.dataset import read_log
@@ -33,9 +39,23 @@ STAGES = (
 ID_PRESETS = ("mpc-id", "apc-id", "combined-id")
 VALIDATION_PRESETS = ("mpc-slow", "mpc-step", "apc-slow", "apc-step", "combined")
 #: ``--quick``: shorter experiments and one small network per model, for a smoke run.
-QUICK_DURATIONS = {"mpc-id": 40.0, "apc-id": 40.0, "combined-id": 40.0, "mpc-slow": 8.0, "mpc-step": 8.0,
-                   "apc-slow": 8.0, "apc-step": 8.0, "combined": 10.0}
-QUICK_TRAINING = {"hidden": (6,), "restarts": 1, "max_iter": 10, "sim_max_iter": 20, "horizons": (50, 200, 1000)}
+QUICK_DURATIONS = {
+    "mpc-id": 40.0,
+    "apc-id": 40.0,
+    "combined-id": 40.0,
+    "mpc-slow": 8.0,
+    "mpc-step": 8.0,
+    "apc-slow": 8.0,
+    "apc-step": 8.0,
+    "combined": 10.0,
+}
+QUICK_TRAINING = {
+    "hidden": (6,),
+    "restarts": 1,
+    "max_iter": 10,
+    "sim_max_iter": 20,
+    "horizons": (50, 200, 1000),
+}
 #: The coupled part keeps its own short one-step stage (see rig.ident.pipeline.COUPLED).
 QUICK_TRAINING_COUPLED = {**QUICK_TRAINING, "max_iter": 3}
 #: ``--clock realtime``: the TCU and the sender run under SCHED_FIFO at this priority where
@@ -85,9 +105,7 @@ class Stage:
         self.result.stage_seconds[self.name] = seconds
         if exc is None:
             self.say(f"      {self.name}: done in {seconds:.1f} s")
-        elif isinstance(exc, RigError) and not isinstance(exc, ExperimentError):
-            raise ExperimentError(f"stage '{self.name}' failed: {exc}") from None
-        elif isinstance(exc, ExperimentError) and not str(exc).startswith("stage '"):
+        elif (isinstance(exc, RigError) and not isinstance(exc, ExperimentError)) or (isinstance(exc, ExperimentError) and not str(exc).startswith("stage '")):
             raise ExperimentError(f"stage '{self.name}' failed: {exc}") from None
         return False
 
@@ -128,9 +146,16 @@ def run_demo(config: DemoConfig, say: Callable[[str], None] = _say) -> DemoResul
     def campaign(presets: Sequence[str]) -> list[ExperimentRecord]:
         with realtime_sender(config.clock, say):
             return run_campaign(
-                CampaignConfig(out_dir=logs_dir, clock=config.clock, presets=presets, bus_args=config.bus_args,
-                               seed=config.seed + (0 if presets[0] in ID_PRESETS else len(ID_PRESETS)),
-                               progress=config.progress, durations=durations, tcu_args=tcu_args),
+                CampaignConfig(
+                    out_dir=logs_dir,
+                    clock=config.clock,
+                    presets=presets,
+                    bus_args=config.bus_args,
+                    seed=config.seed + (0 if presets[0] in ID_PRESETS else len(ID_PRESETS)),
+                    progress=config.progress,
+                    durations=durations,
+                    tcu_args=tcu_args,
+                ),
                 report=lambda line: say("      " + line.removeprefix("rig campaign: ")),
             )
 
@@ -154,9 +179,20 @@ def run_demo(config: DemoConfig, say: Callable[[str], None] = _say) -> DemoResul
 
         with Stage("identification", result, say):
             records = [read_log(rec.log_path) for rec in result.experiments]
-            quick = {"mpc": QUICK_TRAINING, "apc": QUICK_TRAINING, "combined": QUICK_TRAINING_COUPLED}
-            configs = {kind: default_config(kind, seed=config.seed, progress=config.progress is not False,
-                                            **(quick[kind] if config.quick else {})) for kind in quick}
+            quick = {
+                "mpc": QUICK_TRAINING,
+                "apc": QUICK_TRAINING,
+                "combined": QUICK_TRAINING_COUPLED,
+            }
+            configs = {
+                kind: default_config(
+                    kind,
+                    seed=config.seed,
+                    progress=config.progress is not False,
+                    **(quick[kind] if config.quick else {}),
+                )
+                for kind in quick
+            }
             identified = identify(records, configs)
             for path in save(identified, models_dir):
                 say(f"      wrote {path}")
@@ -165,7 +201,8 @@ def run_demo(config: DemoConfig, say: Callable[[str], None] = _say) -> DemoResul
         with Supervisor(ready_timeout=OBSERVER_READY_S) as supervisor:
             with Stage("observer", result, say):
                 observer = supervisor.start_rig(
-                    "rig observe", ["observe", *config.bus_args, "--models", str(models_dir)],
+                    "rig observe",
+                    ["observe", *config.bus_args, "--models", str(models_dir)],
                     ready=r"observing on",
                 )
                 say(f"      rig observe running (pid {observer.pid}) with {models_dir}")
@@ -175,11 +212,18 @@ def run_demo(config: DemoConfig, say: Callable[[str], None] = _say) -> DemoResul
                 result.experiments += validation
             code = supervisor.stop(observer)
             result.observer_summary = next(
-                (line.split("stopped: ", 1)[1] for line in reversed(observer.output()) if "stopped: " in line), ""
+                (
+                    line.split("stopped: ", 1)[1]
+                    for line in reversed(observer.output())
+                    if "stopped: " in line
+                ),
+                "",
             )
             if code != 0:
-                raise ExperimentError(f"stage 'validation experiments' failed: rig observe exited with code "
-                                      f"{code}: {observer.last_words()}")
+                raise ExperimentError(
+                    f"stage 'validation experiments' failed: rig observe exited with code "
+                    f"{code}: {observer.last_words()}"
+                )
 
         with Stage("evaluation", result, say):
             identified.records += [read_log(rec.log_path) for rec in validation]
@@ -189,7 +233,9 @@ def run_demo(config: DemoConfig, say: Callable[[str], None] = _say) -> DemoResul
             result.live = [read_live_run(rec.log_path) for rec in validation]
             silent = [run.name for run in result.live if run.answered == 0]
             if silent:
-                raise ExperimentError(f"the live observer published nothing during {', '.join(silent)}")
+                raise ExperimentError(
+                    f"the live observer published nothing during {', '.join(silent)}"
+                )
 
         with Stage("report", result, say):
             result.report = write_demo_report(result, out)

@@ -19,7 +19,9 @@ class LiveObserverRun:
     p_eff: np.ndarray  # measured (TCU_Pressure)
     p_eff_pred: np.ndarray  # one-step prediction published for the next step (NaN where invalid)
     p_eff_sim: np.ndarray  # free-run estimate for this step (NaN where invalid)
-    residual: np.ndarray  # low-passed measurement minus the previous step's prediction (NaN where invalid)
+    residual: (
+        np.ndarray
+    )  # low-passed measurement minus the previous step's prediction (NaN where invalid)
     latency_p50_ms: np.ndarray  # as the OBS_Status frames reported them
     latency_p99_ms: np.ndarray
     answered: int  # steps that got an OBS_Pressure answer
@@ -60,7 +62,9 @@ def read_live_run(path: Path) -> LiveObserverRun:
         return table.columns.get(f"{message}.{signal}", nan)
 
     pred_valid, sim_valid = col("Pred_Valid") == 1, col("Sim_Valid") == 1
-    measured = col("Latency_P99", "OBS_Status") > 0  # 0: no TCU_Pressure answered yet (NaN: no status)
+    measured = (
+        col("Latency_P99", "OBS_Status") > 0
+    )  # 0: no TCU_Pressure answered yet (NaN: no status)
     return LiveObserverRun(
         name=Path(path).stem,
         p_eff=table.column("TCU_Pressure", "P_Eff"),

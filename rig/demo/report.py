@@ -11,13 +11,13 @@ import can
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
-from rig import __version__  # noqa: E402
-from rig.demo.demo import DemoResult  # noqa: E402
-from rig.demo.live import LiveObserverRun  # noqa: E402
-from rig.ident.report import write_report  # noqa: E402
+from rig import __version__
+from rig.demo.demo import DemoResult
+from rig.demo.live import LiveObserverRun
+from rig.ident.report import write_report
 
 STEP_S = 0.01
 
@@ -27,9 +27,28 @@ def plot_live(run: LiveObserverRun, path: Path) -> Path:
     t = np.arange(run.p_eff.size) * STEP_S
     fig, (top, bottom) = plt.subplots(2, 1, figsize=(9, 5.5), sharex=True, height_ratios=(3, 1.4))
     top.plot(t, run.p_eff, color="0.65", lw=0.8, label="measured P_eff (TCU_Pressure)")
-    top.plot(t, run.p_eff_model, color="black", lw=1.0, label="measured, low-passed as the model's training data")
-    top.plot(t[1:], run.p_eff_pred[:-1], color="tab:red", lw=0.9, label="one-step prediction (OBS_Pressure)")
-    top.plot(t, run.p_eff_sim, color="tab:blue", lw=0.9, ls="--", label="free-run estimate (OBS_Pressure)")
+    top.plot(
+        t,
+        run.p_eff_model,
+        color="black",
+        lw=1.0,
+        label="measured, low-passed as the model's training data",
+    )
+    top.plot(
+        t[1:],
+        run.p_eff_pred[:-1],
+        color="tab:red",
+        lw=0.9,
+        label="one-step prediction (OBS_Pressure)",
+    )
+    top.plot(
+        t,
+        run.p_eff_sim,
+        color="tab:blue",
+        lw=0.9,
+        ls="--",
+        label="free-run estimate (OBS_Pressure)",
+    )
     top.set_ylabel("pressure (bar)")
     top.set_title(f"{run.name}: live observer on the bus")
     top.legend(loc="best", fontsize=8)
@@ -51,45 +70,76 @@ def _ms(values: np.ndarray) -> str:
 def write_demo_report(result: DemoResult, out: Path) -> Path:
     """Write ``report.md``, ``metrics.json``, the figures and ``observer_live.json`` into ``out``."""
     out.mkdir(parents=True, exist_ok=True)
-    path = write_report(result.identified, out, title="rig demo: You & Hahn (2012) reproduced on the rig")
-    lines = ["", "## How this run was made", "",
-             f"- bus: **{result.bus}** ({result.bus_note or 'given on the command line'})",
-             f"- clock: **{result.clock}**",
-             f"- rig {__version__}, python-can {can.__version__}, Python {platform.python_version()}, "
-             f"{platform.system()} {platform.release()}, {time.strftime('%Y-%m-%d %H:%M:%S')}",
-             "- every experiment ran `rig tcu` and `rig log` as separate processes, the sender in `rig demo`; "
-             "`rig observe` ran through all validation experiments", "",
-             "| stage | seconds |", "|---|---|"]
+    path = write_report(
+        result.identified, out, title="rig demo: You & Hahn (2012) reproduced on the rig"
+    )
+    lines = [
+        "",
+        "## How this run was made",
+        "",
+        f"- bus: **{result.bus}** ({result.bus_note or 'given on the command line'})",
+        f"- clock: **{result.clock}**",
+        f"- rig {__version__}, python-can {can.__version__}, Python {platform.python_version()}, "
+        f"{platform.system()} {platform.release()}, {time.strftime('%Y-%m-%d %H:%M:%S')}",
+        "- every experiment ran `rig tcu` and `rig log` as separate processes, the sender in `rig demo`; "
+        "`rig observe` ran through all validation experiments",
+        "",
+        "| stage | seconds |",
+        "|---|---|",
+    ]
     lines += [f"| {stage} | {seconds:.1f} |" for stage, seconds in result.stage_seconds.items()]
-    lines += ["", "| experiment | steps | wall s | speed | frames logged | log |", "|---|---|---|---|---|---|"]
+    lines += [
+        "",
+        "| experiment | steps | wall s | speed | frames logged | log |",
+        "|---|---|---|---|---|---|",
+    ]
     for rec in result.experiments:
-        lines.append(f"| {rec.preset} | {rec.result.steps} | {rec.result.wall_s:.2f} | {rec.result.speed:.1f}x | "
-                     f"{rec.frames_logged} | `{rec.log_path.relative_to(out) if rec.log_path.is_relative_to(out) else rec.log_path}` |")
-    lines += ["", "## The live observer", "",
-              "`rig observe` ran as its own process on the bus with the models identified above and answered "
-              "every `TCU_Pressure` with an `OBS_Pressure`. Errors below are computed from the frames it "
-              "published, as recorded in the logs. The models were trained on data low-passed at 10 Hz "
-              "(zero-phase, offline); live, the observer runs the same Butterworth causally on the duties "
-              "and the pressure, so its estimates and residuals are of the low-passed pressure, and the "
-              "errors are against the measurement low-passed that way (one-step from the published "
-              "residuals, free run from the published virtual-sensor estimate). Latency is the "
-              "observer's own measurement from `TCU_Pressure` arrival to `OBS_Pressure` sent, the largest "
-              "value its `OBS_Status` frames reported during the experiment.", "",
-              f"Observer summary at stop: {result.observer_summary or '-'}", "",
-              "| experiment | answered | valid % | one-step RMSE / p99 (bar) | free-run RMSE / max (bar) | "
-              "latency p50 / p99 (ms) |", "|---|---|---|---|---|---|"]
+        lines.append(
+            f"| {rec.preset} | {rec.result.steps} | {rec.result.wall_s:.2f} | {rec.result.speed:.1f}x | "
+            f"{rec.frames_logged} | `{rec.log_path.relative_to(out) if rec.log_path.is_relative_to(out) else rec.log_path}` |"
+        )
+    lines += [
+        "",
+        "## The live observer",
+        "",
+        "`rig observe` ran as its own process on the bus with the models identified above and answered "
+        "every `TCU_Pressure` with an `OBS_Pressure`. Errors below are computed from the frames it "
+        "published, as recorded in the logs. The models were trained on data low-passed at 10 Hz "
+        "(zero-phase, offline); live, the observer runs the same Butterworth causally on the duties "
+        "and the pressure, so its estimates and residuals are of the low-passed pressure, and the "
+        "errors are against the measurement low-passed that way (one-step from the published "
+        "residuals, free run from the published virtual-sensor estimate). Latency is the "
+        "observer's own measurement from `TCU_Pressure` arrival to `OBS_Pressure` sent, the largest "
+        "value its `OBS_Status` frames reported during the experiment.",
+        "",
+        f"Observer summary at stop: {result.observer_summary or '-'}",
+        "",
+        "| experiment | answered | valid % | one-step RMSE / p99 (bar) | free-run RMSE / max (bar) | "
+        "latency p50 / p99 (ms) |",
+        "|---|---|---|---|---|---|",
+    ]
     live_json = {}
     for run in result.live:
         m = run.metrics()
         one, free = m.get("one_step"), m.get("free_run")
-        live_json[run.name] = {"answered": run.answered, "pressure_frames": int(run.p_eff.size),
-                               "valid_fraction": run.valid_fraction, "metrics": m,
-                               "latency_p50_ms_max": float(run.latency_p50_ms.max()) if run.latency_p50_ms.size else None,
-                               "latency_p99_ms_max": float(run.latency_p99_ms.max()) if run.latency_p99_ms.size else None}
+        live_json[run.name] = {
+            "answered": run.answered,
+            "pressure_frames": int(run.p_eff.size),
+            "valid_fraction": run.valid_fraction,
+            "metrics": m,
+            "latency_p50_ms_max": float(run.latency_p50_ms.max())
+            if run.latency_p50_ms.size
+            else None,
+            "latency_p99_ms_max": float(run.latency_p99_ms.max())
+            if run.latency_p99_ms.size
+            else None,
+        }
         lines.append(
             f"| {run.name} | {run.answered} / {run.p_eff.size} | {100 * run.valid_fraction:.1f} | "
-            + (f"{one['rmse']:.3f} / {one['p99_abs']:.3f}" if one else "-") + " | "
-            + (f"{free['rmse']:.3f} / {free['max_abs']:.3f}" if free else "-") + " | "
+            + (f"{one['rmse']:.3f} / {one['p99_abs']:.3f}" if one else "-")
+            + " | "
+            + (f"{free['rmse']:.3f} / {free['max_abs']:.3f}" if free else "-")
+            + " | "
             + f"{_ms(run.latency_p50_ms)} / {_ms(run.latency_p99_ms)} |"
         )
     lines.append("")

@@ -135,7 +135,9 @@ class Exciter:
 
     # -- clocks ---------------------------------------------------------------------
 
-    def _lockstep(self, profile, timeout_s: float, window: int, bar: tqdm, should_stop) -> ExciteResult:
+    def _lockstep(
+        self, profile, timeout_s: float, window: int, bar: tqdm, should_stop
+    ) -> ExciteResult:
         steps = len(profile.t)
         modulus = self.tick_modulus
         answers = bad = sent = 0
@@ -173,7 +175,9 @@ class Exciter:
             answers += 1
             progress_at = time.monotonic()
             bar.update()
-        return ExciteResult(profile.name, "lockstep", steps, answers, bad, time.perf_counter() - start)
+        return ExciteResult(
+            profile.name, "lockstep", steps, answers, bad, time.perf_counter() - start
+        )
 
     def _realtime(self, profile, bar: tqdm, should_stop) -> ExciteResult:
         steps = len(profile.t)
@@ -208,5 +212,12 @@ class Exciter:
                         answers += 1
                 except E2EError:
                     bad += 1
-        return ExciteResult(profile.name, "realtime", steps, answers, bad, time.perf_counter() - start,
-                            jitter.summary())
+        return ExciteResult(
+            profile.name,
+            "realtime",
+            steps,
+            answers,
+            bad,
+            time.perf_counter() - start,
+            jitter.summary(),
+        )

@@ -88,9 +88,13 @@ def step_table(path: str | Path, codec: Codec | None = None) -> StepTable:
         if frame.name == PRESSURE:
             unanswered.append(len(rows))
             carried[len(rows)] = dict(latest)
-            rows.append((step_unwrap.unwrap(frame.signals["Step_Tick"]), frame.timestamp, frame.signals))
+            rows.append(
+                (step_unwrap.unwrap(frame.signals["Step_Tick"]), frame.timestamp, frame.signals)
+            )
         elif frame.name == COMMAND:
-            commands.append((cmd_unwrap.unwrap(frame.signals["Cmd_Tick"]), frame.timestamp, frame.signals))
+            commands.append(
+                (cmd_unwrap.unwrap(frame.signals["Cmd_Tick"]), frame.timestamp, frame.signals)
+            )
         elif frame.name == ANSWER:
             if unanswered:
                 answers[unanswered.popleft()] = frame.signals
@@ -99,8 +103,10 @@ def step_table(path: str | Path, codec: Codec | None = None) -> StepTable:
             if frame.name == STATUS:
                 clock_modes.append(int(frame.signals["Clock_Mode"]))
     if not rows:
-        raise LogFormatError(f"{path}: no valid {PRESSURE} frames to align on"
-                             + (f" ({rejected} frames failed their E2E check)" if rejected else ""))
+        raise LogFormatError(
+            f"{path}: no valid {PRESSURE} frames to align on"
+            + (f" ({rejected} frames failed their E2E check)" if rejected else "")
+        )
     by_tick = {tick: signals for tick, _, signals in commands}
     lockstep = pairs_by_tick([tick for tick, _, _ in rows], set(by_tick), clock_modes)
     command_times = [t for _, t, _ in commands]
@@ -113,14 +119,24 @@ def step_table(path: str | Path, codec: Codec | None = None) -> StepTable:
 
     per_row = []
     for i, (tick, t, signals) in enumerate(rows):
-        values = {PRESSURE: signals, COMMAND: command_for(tick, t), ANSWER: answers.get(i), **carried[i]}
+        values = {
+            PRESSURE: signals,
+            COMMAND: command_for(tick, t),
+            ANSWER: answers.get(i),
+            **carried[i],
+        }
         per_row.append(values)
-    order = [PRESSURE, COMMAND, ANSWER] + sorted(n for n in names if n not in (PRESSURE, COMMAND, ANSWER))
+    order = [PRESSURE, COMMAND, ANSWER] + sorted(
+        n for n in names if n not in (PRESSURE, COMMAND, ANSWER)
+    )
     columns: dict[str, np.ndarray] = {}
     for message in order:
         for signal in names.get(message, []):
             columns[f"{message}.{signal}"] = np.array(
-                [float(v[message][signal]) if v.get(message) is not None else np.nan for v in per_row]
+                [
+                    float(v[message][signal]) if v.get(message) is not None else np.nan
+                    for v in per_row
+                ]
             )
     return StepTable(
         source=str(path),
@@ -141,8 +157,13 @@ def write_csv(table: StepTable, out: str | Path) -> Path:
             writer.writerow(["t", "step", *table.columns])
             data = np.column_stack([table.t, table.step, *table.columns.values()])
             for row in data:
-                writer.writerow([f"{row[0]:.6f}", int(row[1]),
-                                 *("" if np.isnan(v) else f"{v:.6g}" for v in row[2:])])
+                writer.writerow(
+                    [
+                        f"{row[0]:.6f}",
+                        int(row[1]),
+                        *("" if np.isnan(v) else f"{v:.6g}" for v in row[2:]),
+                    ]
+                )
     except OSError as exc:
         raise LogFormatError(f"{out}: cannot write: {exc.strerror or exc}") from None
     return out

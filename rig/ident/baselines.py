@@ -32,13 +32,23 @@ class ArxModel(DelayModel):
 
     kind = "arx"
 
-    def __init__(self, structure: DelayStructure, norm: Normalisation, dt: float, theta: np.ndarray, c: float,
-                 output_limits=None, meta=None) -> None:
+    def __init__(
+        self,
+        structure: DelayStructure,
+        norm: Normalisation,
+        dt: float,
+        theta: np.ndarray,
+        c: float,
+        output_limits=None,
+        meta=None,
+    ) -> None:
         super().__init__(structure, norm, dt, output_limits, meta)
         self.theta = np.ascontiguousarray(theta, dtype=float).reshape(-1)
         self.c = float(c)
         if self.theta.shape != (structure.d,):
-            raise ConfigError(f"ARX coefficients have shape {self.theta.shape}, delays need ({structure.d},)")
+            raise ConfigError(
+                f"ARX coefficients have shape {self.theta.shape}, delays need ({structure.d},)"
+            )
 
     def f_rows(self, x: np.ndarray) -> np.ndarray:
         return x @ self.theta + self.c
@@ -55,13 +65,25 @@ class HammersteinModel(ArxModel):
 
     kind = "hammerstein"
 
-    def __init__(self, structure, norm, dt, theta, c, knots: np.ndarray, gains: np.ndarray,
-                 output_limits=None, meta=None) -> None:
+    def __init__(
+        self,
+        structure,
+        norm,
+        dt,
+        theta,
+        c,
+        knots: np.ndarray,
+        gains: np.ndarray,
+        output_limits=None,
+        meta=None,
+    ) -> None:
         super().__init__(structure, norm, dt, theta, c, output_limits, meta)
         self.knots = np.asarray(knots, dtype=float).reshape(structure.n_u, -1)
         self.gains = np.asarray(gains, dtype=float).reshape(structure.n_u, -1)
         if self.gains.shape[1] != self.knots.shape[1] + 1:
-            raise ConfigError(f"Hammerstein gains {self.gains.shape} do not match knots {self.knots.shape}")
+            raise ConfigError(
+                f"Hammerstein gains {self.gains.shape} do not match knots {self.knots.shape}"
+            )
 
     def input_map(self, z: np.ndarray) -> np.ndarray:
         return np.einsum("...jm,jm->...j", _basis(z, self.knots), self.gains)
@@ -86,18 +108,33 @@ def _prepare(u, y, na, nb, nk):
     return structure, u, y, Normalisation.fit(u, y)
 
 
-def fit_arx(u: np.ndarray, y: np.ndarray, na: int, nb: int, nk: int = 1, dt: float = 0.01,
-            output_limits=None) -> ArxModel:
+def fit_arx(
+    u: np.ndarray,
+    y: np.ndarray,
+    na: int,
+    nb: int,
+    nk: int = 1,
+    dt: float = 0.01,
+    output_limits=None,
+) -> ArxModel:
     """Least-squares ARX with the given delays."""
     structure, u, y, norm = _prepare(u, y, na, nb, nk)
     yn = norm.y(y)
     theta, c = _lstsq(regressors(norm.u(u), yn, structure), yn[structure.n0 :])
-    meta = {"train_sha256": data_hash(u, y), "n_train": int(len(y))}
+    meta = {"train_sha256": data_hash(u, y), "n_train": len(y)}
     return ArxModel(structure, norm, dt, theta, c, output_limits, meta)
 
 
-def fit_hammerstein(u: np.ndarray, y: np.ndarray, na: int, nb: int, nk: int = 1, dt: float = 0.01,
-                    n_knots: int = 6, output_limits=None) -> HammersteinModel:
+def fit_hammerstein(
+    u: np.ndarray,
+    y: np.ndarray,
+    na: int,
+    nb: int,
+    nk: int = 1,
+    dt: float = 0.01,
+    n_knots: int = 6,
+    output_limits=None,
+) -> HammersteinModel:
     """Hammerstein model by Bai's over-parametrisation: relaxed least squares on the
     basis expansion of every input tap, a rank-1 (SVD) split of each input's
     coefficient block into FIR gains times a static map, then ARX refitted on the
@@ -105,7 +142,9 @@ def fit_hammerstein(u: np.ndarray, y: np.ndarray, na: int, nb: int, nk: int = 1,
     structure, u, y, norm = _prepare(u, y, na, nb, nk)
     z, yn = norm.u(u), norm.y(y)
     s = structure
-    knots = np.stack([np.quantile(z[:, j], np.linspace(0, 1, n_knots + 2)[1:-1]) for j in range(s.n_u)])
+    knots = np.stack(
+        [np.quantile(z[:, j], np.linspace(0, 1, n_knots + 2)[1:-1]) for j in range(s.n_u)]
+    )
     phi = _basis(z, knots)  # (N, n_u, M)
     M = phi.shape[2]
     # Relaxed problem: each (input, basis function) pair is its own input channel.
@@ -119,11 +158,13 @@ def fit_hammerstein(u: np.ndarray, y: np.ndarray, na: int, nb: int, nk: int = 1,
         gains[j] = right[0] if right[0, 0] >= 0 else -right[0]
     model = HammersteinModel(s, norm, dt, np.zeros(s.d), 0.0, knots, gains, output_limits)
     theta, c = _lstsq(regressors(model.input_map(z), yn, s), yn[s.n0 :])
-    meta = {"train_sha256": data_hash(u, y), "n_train": int(len(y)), "n_knots": n_knots}
+    meta = {"train_sha256": data_hash(u, y), "n_train": len(y), "n_knots": n_knots}
     return HammersteinModel(s, norm, dt, theta, c, knots, gains, output_limits, meta)
 
 
-def _free_run_n(theta: np.ndarray, c: float, v_taps: np.ndarray, y0: np.ndarray, s: DelayStructure) -> np.ndarray:
+def _free_run_n(
+    theta: np.ndarray, c: float, v_taps: np.ndarray, y0: np.ndarray, s: DelayStructure
+) -> np.ndarray:
     """Normalised free run of the linear part from outputs ``y0`` (the first ``n0``): rows n0 .. N-1."""
     from scipy import signal
 
@@ -154,8 +195,22 @@ def refit_output_error(model: ArxModel, u: np.ndarray, y: np.ndarray) -> ArxMode
         return np.nan_to_num(r, nan=1e6, posinf=1e6, neginf=-1e6)
 
     sol = optimize.least_squares(residuals, start, method="lm", max_nfev=OE_MAX_EVALUATIONS)
-    meta = {**model.meta, "fit": "output error", "oe_evaluations": int(sol.nfev), "oe_status": int(sol.status)}
+    meta = {
+        **model.meta,
+        "fit": "output error",
+        "oe_evaluations": int(sol.nfev),
+        "oe_status": int(sol.status),
+    }
     if isinstance(model, HammersteinModel):
-        return HammersteinModel(s, norm, model.dt, sol.x[:-1], sol.x[-1], model.knots, model.gains,
-                                model.output_limits, meta)
+        return HammersteinModel(
+            s,
+            norm,
+            model.dt,
+            sol.x[:-1],
+            sol.x[-1],
+            model.knots,
+            model.gains,
+            model.output_limits,
+            meta,
+        )
     return ArxModel(s, norm, model.dt, sol.x[:-1], sol.x[-1], model.output_limits, meta)

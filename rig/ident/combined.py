@@ -72,7 +72,9 @@ class MinRulePredictor:
         """Whether the clutch pressure measured at this step is the MPC output (the limiting branch)."""
         if self._apc.ready:
             return self._level_one < self._apc.predict_next()
-        return self._in_mpc_range(y_k)  # filling up: a pressure in the MPC range is the supply level
+        return self._in_mpc_range(
+            y_k
+        )  # filling up: a pressure in the MPC range is the supply level
 
     def _mpc_limits(self) -> tuple[float, float]:
         """The range of pressures the MPC part was trained on (its output limits, else 5 sigma)."""
@@ -140,7 +142,9 @@ class CoupledPredictor:
         self._min_rule = MinRulePredictor(model)
         self.n0 = model.n0
         #: Steps a duty must be held before the min-rule predicts: the longest input delay line.
-        self.hold_steps = max(p.structure.nk + p.structure.nb for p in (model.mpc, model.apc, model.coupled))
+        self.hold_steps = max(
+            p.structure.nk + p.structure.nb for p in (model.mpc, model.apc, model.coupled)
+        )
         self._held = 0  # consecutive steps with a duty at its hold value
         self._sim: float | None = None
 
@@ -186,19 +190,32 @@ class CombinedModel:
 
     kind = "combined"
 
-    def __init__(self, mpc: DelayModel, apc: DelayModel, meta: dict | None = None,
-                 coupled: DelayModel | None = None) -> None:
+    def __init__(
+        self,
+        mpc: DelayModel,
+        apc: DelayModel,
+        meta: dict | None = None,
+        coupled: DelayModel | None = None,
+    ) -> None:
         for name, part in (("MPC", mpc), ("APC", apc)):
             if part.structure.n_u != 1:
-                raise ConfigError(f"combined model: the {name} part must have one input, has {part.structure.n_u}")
+                raise ConfigError(
+                    f"combined model: the {name} part must have one input, has {part.structure.n_u}"
+                )
         if abs(mpc.dt - apc.dt) > 1e-12:
-            raise ConfigError(f"combined model: MPC and APC sample times differ ({mpc.dt} s vs {apc.dt} s)")
+            raise ConfigError(
+                f"combined model: MPC and APC sample times differ ({mpc.dt} s vs {apc.dt} s)"
+            )
         if coupled is not None:
             if coupled.structure.n_u != len(INPUTS):
-                raise ConfigError(f"combined model: the coupled part must have {len(INPUTS)} inputs "
-                                  f"({', '.join(INPUTS)}), has {coupled.structure.n_u}")
+                raise ConfigError(
+                    f"combined model: the coupled part must have {len(INPUTS)} inputs "
+                    f"({', '.join(INPUTS)}), has {coupled.structure.n_u}"
+                )
             if abs(coupled.dt - mpc.dt) > 1e-12:
-                raise ConfigError(f"combined model: coupled and MPC sample times differ ({coupled.dt} s vs {mpc.dt} s)")
+                raise ConfigError(
+                    f"combined model: coupled and MPC sample times differ ({coupled.dt} s vs {mpc.dt} s)"
+                )
         self.mpc, self.apc, self.coupled = mpc, apc, coupled
         self.meta = dict(meta or {})
 
@@ -235,7 +252,9 @@ class CombinedModel:
         y = np.asarray(y, dtype=float).reshape(-1)
         n0 = self.n0
         if len(y) < (n0 if free_run else len(u)):
-            raise ConfigError(f"combined model: need {'%d initial' % n0 if free_run else len(u)} outputs, got {len(y)}")
+            raise ConfigError(
+                f"combined model: need {'%d initial' % n0 if free_run else len(u)} outputs, got {len(y)}"
+            )
         p = self.predictor()
         out = np.empty(len(u))
         out[:n0] = y[:n0]

@@ -92,12 +92,20 @@ def _preset_of(meta: dict) -> tuple[str | None, str | None]:
     return name, kind if kind in KINDS else None
 
 
-def read_log(path: str | Path, codec: Codec | None = None, cutoff_hz: float | None = PAPER_CUTOFF_HZ,
-             min_steps: int = MIN_STEPS) -> Record:
+def read_log(
+    path: str | Path,
+    codec: Codec | None = None,
+    cutoff_hz: float | None = PAPER_CUTOFF_HZ,
+    min_steps: int = MIN_STEPS,
+) -> Record:
     """Decode, align and filter one log; :class:`LogFormatError` names the file and what is wrong."""
     path = Path(path)
     codec = codec or Codec()
-    cmd_id, p_id, status_id = codec.frame_id(COMMAND), codec.frame_id(PRESSURE), codec.frame_id("TCU_Status")
+    cmd_id, p_id, status_id = (
+        codec.frame_id(COMMAND),
+        codec.frame_id(PRESSURE),
+        codec.frame_id("TCU_Status"),
+    )
     clock_modes: list[int] = []
     cmd_ticks, cmd_times, cmd_values = [], [], []
     steps: dict[int, tuple[float, float, float, bool]] = {}
@@ -120,12 +128,18 @@ def read_log(path: str | Path, codec: Codec | None = None, cutoff_hz: float | No
             cmd_values.append((float(s["PCSV_Duty"]), float(s["SOL_Duty"])))
         else:
             failsafe = bool(s.get("Failsafe_Active", 0))
-            steps[unwrap_step.unwrap(s["Step_Tick"])] = (frame.timestamp, float(s["P_Eff"]), float(s["P_Line"]),
-                                                          failsafe)
+            steps[unwrap_step.unwrap(s["Step_Tick"])] = (
+                frame.timestamp,
+                float(s["P_Eff"]),
+                float(s["P_Line"]),
+                failsafe,
+            )
     missing = [name for name, got in ((COMMAND, cmd_ticks), (PRESSURE, steps)) if not got]
     if missing:
-        raise LogFormatError(f"{path}: no valid {' and no '.join(missing)} frames"
-                             + (f" ({bad} frames failed their E2E check)" if bad else ""))
+        raise LogFormatError(
+            f"{path}: no valid {' and no '.join(missing)} frames"
+            + (f" ({bad} frames failed their E2E check)" if bad else "")
+        )
     ticks = sorted(steps)
     meta = read_sidecar(path)
     failsafe_u = failsafe_duties(meta)
@@ -143,27 +157,37 @@ def read_log(path: str | Path, codec: Codec | None = None, cutoff_hz: float | No
     # Trim leading and trailing steps without an applied command.
     first = next((i for i, p in enumerate(paired) if p[1] is not None), None)
     if first is None:
-        raise LogFormatError(f"{path}: no TCU_Pressure step matches a HIL_DutyCmd (no command was applied)")
+        raise LogFormatError(
+            f"{path}: no TCU_Pressure step matches a HIL_DutyCmd (no command was applied)"
+        )
     last = max(i for i, p in enumerate(paired) if p[1] is not None)
     if not lockstep:
         # A realtime TCU idles in failsafe until the first command; the plant's response to
         # leaving it is start-up, not the experiment (lockstep TCUs start settled instead).
         first += REALTIME_SETTLE_STEPS
     # Inside the experiment, a failsafe step ran on the TCU's failsafe duties: that was its input.
-    paired = [(tick, failsafe_u if steps[tick][3] else u, p_eff, p_line)
-              for tick, u, p_eff, p_line in paired[first : last + 1]]
+    paired = [
+        (tick, failsafe_u if steps[tick][3] else u, p_eff, p_line)
+        for tick, u, p_eff, p_line in paired[first : last + 1]
+    ]
     unpaired = [p[0] for p in paired if p[1] is None]
     if unpaired:
-        raise LogFormatError(f"{path}: {len(unpaired)} steps without an applied command (lost HIL_DutyCmd), "
-                             f"first at step {unpaired[0]}")
+        raise LogFormatError(
+            f"{path}: {len(unpaired)} steps without an applied command (lost HIL_DutyCmd), "
+            f"first at step {unpaired[0]}"
+        )
     tick_arr = np.array([p[0] for p in paired])
     jumps = np.flatnonzero(np.diff(tick_arr) != 1)
     if len(jumps):
         lost = int(np.sum(np.diff(tick_arr)[jumps] - 1))
-        raise LogFormatError(f"{path}: gaps in TCU_Pressure: {lost} missing steps, first after step "
-                             f"{int(tick_arr[jumps[0]])}")
+        raise LogFormatError(
+            f"{path}: gaps in TCU_Pressure: {lost} missing steps, first after step "
+            f"{int(tick_arr[jumps[0]])}"
+        )
     if len(paired) < min_steps:
-        raise LogFormatError(f"{path}: only {len(paired)} aligned steps, at least {min_steps} are needed")
+        raise LogFormatError(
+            f"{path}: only {len(paired)} aligned steps, at least {min_steps} are needed"
+        )
     if bad:
         log.warning("%s: %d frames failed their E2E check and were skipped", path, bad)
     u = np.array([p[1] for p in paired])
@@ -171,10 +195,23 @@ def read_log(path: str | Path, codec: Codec | None = None, cutoff_hz: float | No
     p_line = np.array([p[3] for p in paired])
     in_failsafe = sum(steps[p[0]][3] for p in paired)
     if in_failsafe:
-        log.warning("%s: %d steps ran on the TCU's failsafe duties (PCSV %g %%, SOL %g %%): used as their input",
-                    path, in_failsafe, *failsafe_u)
-    return _record(path.stem, str(path), u[:, 0], u[:, 1], p_eff, p_line, meta, cutoff_hz,
-                   extra={"e2e_rejected": bad, "aligned_by": "tick" if lockstep else "time"})
+        log.warning(
+            "%s: %d steps ran on the TCU's failsafe duties (PCSV %g %%, SOL %g %%): used as their input",
+            path,
+            in_failsafe,
+            *failsafe_u,
+        )
+    return _record(
+        path.stem,
+        str(path),
+        u[:, 0],
+        u[:, 1],
+        p_eff,
+        p_line,
+        meta,
+        cutoff_hz,
+        extra={"e2e_rejected": bad, "aligned_by": "tick" if lockstep else "time"},
+    )
 
 
 def failsafe_duties(meta: dict) -> tuple[float, float]:
@@ -189,27 +226,52 @@ def failsafe_duties(meta: dict) -> tuple[float, float]:
     return duties["--failsafe-pcsv"], duties["--failsafe-sol"]
 
 
-def _record(stem: str, source: str, pcsv, sol, p_eff, p_line, meta: dict, cutoff_hz, extra=None) -> Record:
+def _record(
+    stem: str, source: str, pcsv, sol, p_eff, p_line, meta: dict, cutoff_hz, extra=None
+) -> Record:
     preset, kind = _preset_of(meta)
     content_kind = classify(pcsv, sol)
     if kind is not None and kind != content_kind:
-        log.warning("%s: sidecar says %s, content looks like %s; using the sidecar", source, kind, content_kind)
+        log.warning(
+            "%s: sidecar says %s, content looks like %s; using the sidecar",
+            source,
+            kind,
+            content_kind,
+        )
     filt = (lambda x: lowpass(x, STEP_S, cutoff_hz)) if cutoff_hz else (lambda x: x)
     info = {"preset": preset, "n": len(p_eff), "cutoff_hz": cutoff_hz, **(extra or {})}
-    return Record(preset or stem, kind or content_kind, source, filt(np.asarray(pcsv, float)),
-                  filt(np.asarray(sol, float)), filt(np.asarray(p_eff, float)), filt(np.asarray(p_line, float)),
-                  np.asarray(p_eff, float), STEP_S, info)
+    return Record(
+        preset or stem,
+        kind or content_kind,
+        source,
+        filt(np.asarray(pcsv, float)),
+        filt(np.asarray(sol, float)),
+        filt(np.asarray(p_eff, float)),
+        filt(np.asarray(p_line, float)),
+        np.asarray(p_eff, float),
+        STEP_S,
+        info,
+    )
 
 
-def record_from_arrays(name: str, pcsv, sol, p_eff, p_line=None, kind: str | None = None,
-                       cutoff_hz: float | None = PAPER_CUTOFF_HZ) -> Record:
+def record_from_arrays(
+    name: str,
+    pcsv,
+    sol,
+    p_eff,
+    p_line=None,
+    kind: str | None = None,
+    cutoff_hz: float | None = PAPER_CUTOFF_HZ,
+) -> Record:
     """A record from simulated or otherwise obtained arrays on the 10 ms grid."""
     p_line = p_eff if p_line is None else p_line
     meta = {"experiment": {"preset": name, "profile": {"kind": kind}}} if kind else {}
     return _record(name, name, pcsv, sol, p_eff, p_line, meta, cutoff_hz)
 
 
-def read_csv_columns(path: str | Path, u_cols: list[str], y_col: str) -> tuple[np.ndarray, np.ndarray]:
+def read_csv_columns(
+    path: str | Path, u_cols: list[str], y_col: str
+) -> tuple[np.ndarray, np.ndarray]:
     """Columns ``u_cols`` (N, n_u) and ``y_col`` (N,) of a CSV with a header row; empty cells end a column."""
     path = Path(path)
     try:
@@ -218,7 +280,9 @@ def read_csv_columns(path: str | Path, u_cols: list[str], y_col: str) -> tuple[n
             header = reader.fieldnames or []
             missing = [c for c in [*u_cols, y_col] if c not in header]
             if missing:
-                raise ConfigError(f"{path}: no column {', '.join(map(repr, missing))}; columns: {', '.join(header)}")
+                raise ConfigError(
+                    f"{path}: no column {', '.join(map(repr, missing))}; columns: {', '.join(header)}"
+                )
             rows = []
             for line, row in enumerate(reader, start=2):
                 cells = [row[c] for c in [*u_cols, y_col]]

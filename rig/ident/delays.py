@@ -12,8 +12,8 @@ and lives in normalised units (zero mean, unit standard deviation per signal).
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 
@@ -24,13 +24,13 @@ from rig.errors import ConfigError
 DIVERGENCE_BOUND = 1e3
 
 
-
 def data_hash(*arrays: np.ndarray) -> str:
     """sha256 over the float64 bytes of the training arrays."""
     h = hashlib.sha256()
     for a in arrays:
         h.update(np.ascontiguousarray(a, dtype=np.float64).tobytes())
     return h.hexdigest()
+
 
 @dataclass(frozen=True)
 class DelayStructure:
@@ -52,7 +52,9 @@ class DelayStructure:
         if self.nk < 1:
             raise ConfigError(f"delay structure: nk (input dead time) must be >= 1, got {self.nk}")
         if self.n_u < 1:
-            raise ConfigError(f"delay structure: n_u (number of inputs) must be >= 1, got {self.n_u}")
+            raise ConfigError(
+                f"delay structure: n_u (number of inputs) must be >= 1, got {self.n_u}"
+            )
 
     @property
     def n_taps(self) -> int:
@@ -128,13 +130,17 @@ def as_inputs(u: np.ndarray, n_u: int | None = None) -> np.ndarray:
     return u
 
 
-def check_pair(u: np.ndarray, y: np.ndarray, structure: DelayStructure) -> tuple[np.ndarray, np.ndarray]:
+def check_pair(
+    u: np.ndarray, y: np.ndarray, structure: DelayStructure
+) -> tuple[np.ndarray, np.ndarray]:
     u = as_inputs(u, structure.n_u)
     y = np.asarray(y, dtype=float).reshape(-1)
     if len(u) != len(y):
         raise ConfigError(f"inputs have {len(u)} samples but the output has {len(y)}")
     if len(y) <= structure.n0 + 1:
-        raise ConfigError(f"{len(y)} samples are too few for delays (na={structure.na}, nb={structure.nb})")
+        raise ConfigError(
+            f"{len(y)} samples are too few for delays (na={structure.na}, nb={structure.nb})"
+        )
     if not (np.all(np.isfinite(u)) and np.all(np.isfinite(y))):
         raise ConfigError("inputs or output contain NaN or infinite values")
     return u, y
@@ -143,7 +149,9 @@ def check_pair(u: np.ndarray, y: np.ndarray, structure: DelayStructure) -> tuple
 def input_taps(z: np.ndarray, s: DelayStructure) -> np.ndarray:
     """Input part of every regressor row k = n0 .. N-1, shape (N - n0, n_u * (nb + 1))."""
     n = len(z)
-    cols = [z[s.n0 - s.nk - j : n - s.nk - j, c] for c in range(z.shape[1]) for j in range(s.n_taps)]
+    cols = [
+        z[s.n0 - s.nk - j : n - s.nk - j, c] for c in range(z.shape[1]) for j in range(s.n_taps)
+    ]
     return np.stack(cols, axis=1)
 
 
@@ -269,7 +277,9 @@ class DelayModel:
         self.structure = structure
         self.norm = norm
         self.dt = float(dt)
-        self.output_limits = None if output_limits is None else (float(output_limits[0]), float(output_limits[1]))
+        self.output_limits = (
+            None if output_limits is None else (float(output_limits[0]), float(output_limits[1]))
+        )
         self.meta = dict(meta or {})
 
     @property

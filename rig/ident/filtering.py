@@ -26,11 +26,15 @@ def butter_sos(dt: float, cutoff_hz: float = PAPER_CUTOFF_HZ, order: int = ORDER
 
     fs = 1.0 / dt
     if not 0.0 < cutoff_hz < fs / 2:
-        raise ConfigError(f"low-pass cut-off {cutoff_hz} Hz must lie in (0, {fs / 2:g}) Hz for a {dt} s sample time")
+        raise ConfigError(
+            f"low-pass cut-off {cutoff_hz} Hz must lie in (0, {fs / 2:g}) Hz for a {dt} s sample time"
+        )
     return signal.butter(order, cutoff_hz, btype="low", fs=fs, output="sos")
 
 
-def lowpass(x: np.ndarray, dt: float, cutoff_hz: float = PAPER_CUTOFF_HZ, order: int = ORDER) -> np.ndarray:
+def lowpass(
+    x: np.ndarray, dt: float, cutoff_hz: float = PAPER_CUTOFF_HZ, order: int = ORDER
+) -> np.ndarray:
     """Butterworth low-pass run forwards and backwards (``sosfiltfilt``) along axis 0."""
     from scipy import signal
 
@@ -45,8 +49,13 @@ def prefilter_header(dt: float, cutoff_hz: float | None, order: int = ORDER) -> 
     if not cutoff_hz:
         return None
     sos = butter_sos(dt, cutoff_hz, order)
-    return {"kind": "butterworth", "cutoff_hz": float(cutoff_hz), "order": order, "zero_phase": True,
-            "sos": sos.tolist()}
+    return {
+        "kind": "butterworth",
+        "cutoff_hz": float(cutoff_hz),
+        "order": order,
+        "zero_phase": True,
+        "sos": sos.tolist(),
+    }
 
 
 class CausalLowpass:
@@ -61,9 +70,13 @@ class CausalLowpass:
     def __init__(self, sos: Sequence[Sequence[float]], channels: int) -> None:
         sections = [tuple(float(c) for c in row) for row in sos]
         if not sections or any(len(row) != 6 or row[3] == 0.0 for row in sections):
-            raise ConfigError("prefilter: 'sos' must be rows of six coefficients (b0 b1 b2 a0 a1 a2), a0 non-zero")
+            raise ConfigError(
+                "prefilter: 'sos' must be rows of six coefficients (b0 b1 b2 a0 a1 a2), a0 non-zero"
+            )
         # Normalised to a0 = 1: (b0, b1, b2, a1, a2).
-        self._sections = [(b0 / a0, b1 / a0, b2 / a0, a1 / a0, a2 / a0) for b0, b1, b2, a0, a1, a2 in sections]
+        self._sections = [
+            (b0 / a0, b1 / a0, b2 / a0, a1 / a0, a2 / a0) for b0, b1, b2, a0, a1, a2 in sections
+        ]
         self.channels = channels
         self._state: list[list[float]] | None = None  # per channel: z1, z2 of every section
 

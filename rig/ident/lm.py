@@ -11,8 +11,9 @@ Two problems are provided:
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable, Protocol
+from typing import Protocol
 
 import numpy as np
 import torch
@@ -29,8 +30,9 @@ STEP_OVERHEAD_S = 40e-6
 class Problem(Protocol):
     n_params: int
 
-    def residuals(self, theta: torch.Tensor, jac: bool = True) -> tuple[torch.Tensor, torch.Tensor | None]:
-        ...
+    def residuals(
+        self, theta: torch.Tensor, jac: bool = True
+    ) -> tuple[torch.Tensor, torch.Tensor | None]: ...
 
 
 def _forward(theta: torch.Tensor, hidden: int, x: torch.Tensor):
@@ -39,7 +41,9 @@ def _forward(theta: torch.Tensor, hidden: int, x: torch.Tensor):
     return s, s @ w2 + b2, W1, w2
 
 
-def _direct_jacobian(x: torch.Tensor, s: torch.Tensor, w2: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def _direct_jacobian(
+    x: torch.Tensor, s: torch.Tensor, w2: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
     """d yhat / d theta holding the regressor fixed, and ``ds = w2 * sigmoid'``."""
     ds = s * (1.0 - s) * w2
     dW1 = (ds[:, :, None] * x[:, None, :]).reshape(x.shape[0], -1)
@@ -102,7 +106,9 @@ class SimulationProblem:
         idx = (starts - s.n0)[:, None] + np.arange(h)[None, :]
         self.xu = torch.as_tensor(xu[idx].transpose(1, 0, 2).copy(), dtype=DTYPE)  # (L, B, nu*taps)
         self.y0 = torch.as_tensor(yl[starts - s.n0], dtype=DTYPE)  # (B, na), newest first
-        self.t = torch.as_tensor(y_n[starts[:, None] + np.arange(h)[None, :]].T.copy(), dtype=DTYPE)  # (L, B)
+        self.t = torch.as_tensor(
+            y_n[starts[:, None] + np.arange(h)[None, :]].T.copy(), dtype=DTYPE
+        )  # (L, B)
         self.limits = limits
         self.n_params = hidden * s.d + 2 * hidden + 1
 
@@ -141,7 +147,9 @@ class SimulationProblem:
         x = torch.cat([ylags, self.xu], dim=2)
         ds = sg_all * (1.0 - sg_all) * w2
         ones = torch.ones(L, B, 1, dtype=DTYPE)
-        direct = torch.cat([(ds[..., :, None] * x[..., None, :]).reshape(L, B, -1), ds, sg_all, ones], dim=2)
+        direct = torch.cat(
+            [(ds[..., :, None] * x[..., None, :]).reshape(L, B, -1), ds, sg_all, ones], dim=2
+        )
         coupling = ds @ W1y  # (L, B, na): d y[k] / d y[k-i]
         if clip:  # a limited output does not move with the weights nor with its past
             inside = ((out > lo) & (out < hi)).to(DTYPE)[..., None]
@@ -162,7 +170,9 @@ class SimulationProblem:
         M = torch.eye(L, dtype=DTYPE).repeat(B, 1, 1)
         for i in range(1, min(self.structure.na, L - 1) + 1):
             torch.diagonal(M, offset=-i, dim1=1, dim2=2).copy_(-coupling[i:, :, i - 1].T)
-        return torch.linalg.solve_triangular(M, direct.transpose(0, 1), upper=False, unitriangular=True)
+        return torch.linalg.solve_triangular(
+            M, direct.transpose(0, 1), upper=False, unitriangular=True
+        )
 
     def _recurse(self, direct: torch.Tensor, coupling: torch.Tensor) -> torch.Tensor:
         L, B, P = direct.shape
@@ -170,8 +180,12 @@ class SimulationProblem:
         sb = torch.zeros(B, L + na, P, dtype=DTYPE)  # reversed time, as the outputs
         for k in range(L):
             c = L - k
-            torch.baddbmm(direct[k][:, None, :], coupling[k][:, None, :], sb[:, c : c + na],
-                          out=sb[:, c - 1 : c].view(B, 1, P))
+            torch.baddbmm(
+                direct[k][:, None, :],
+                coupling[k][:, None, :],
+                sb[:, c : c + na],
+                out=sb[:, c - 1 : c].view(B, 1, P),
+            )
         return sb[:, :L].flip(1)
 
 

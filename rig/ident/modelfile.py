@@ -36,7 +36,12 @@ def _arrays(model: DelayModel) -> dict[str, np.ndarray]:
     if isinstance(model, NarxModel):
         return {"W1": model.W1, "b1": model.b1, "w2": model.w2, "b2": np.array([model.b2])}
     if isinstance(model, HammersteinModel):
-        return {"theta": model.theta, "c": np.array([model.c]), "knots": model.knots, "gains": model.gains}
+        return {
+            "theta": model.theta,
+            "c": np.array([model.c]),
+            "knots": model.knots,
+            "gains": model.gains,
+        }
     if isinstance(model, ArxModel):
         return {"theta": model.theta, "c": np.array([model.c])}
     raise ModelFileError(f"cannot save a model of type {type(model).__name__}")
@@ -75,8 +80,12 @@ def save_model(model: DelayModel | CombinedModel, path: str | os.PathLike) -> Pa
     else:
         arrays, header = dict(_arrays(model)), _header(model)
     arrays = {k: np.asarray(v, dtype=np.float64) for k, v in arrays.items()}
-    header.update(format=FORMAT, format_version=FORMAT_VERSION, rig_version=__version__,
-                  arrays_sha256=_checksum(arrays))
+    header.update(
+        format=FORMAT,
+        format_version=FORMAT_VERSION,
+        rig_version=__version__,
+        arrays_sha256=_checksum(arrays),
+    )
     blob = json.dumps(header, sort_keys=True, allow_nan=True).encode()
     buffer = io.BytesIO()
     np.savez(buffer, header=np.frombuffer(blob, dtype=np.uint8), **arrays)
@@ -116,28 +125,42 @@ def load_model(path: str | os.PathLike) -> DelayModel | CombinedModel:
             f"{path}: model format version {header.get('format_version')!r}, this rig reads {FORMAT_VERSION}"
         )
     if header.get("arrays_sha256") != _checksum(arrays):
-        raise ModelFileError(f"{path}: weights do not match the header checksum (file corrupt or edited)")
+        raise ModelFileError(
+            f"{path}: weights do not match the header checksum (file corrupt or edited)"
+        )
     try:
         if header.get("kind") == "combined":
             parts = header["parts"]
             mpc, apc, coupled = (
-                _build(parts[name], {k.split(".", 1)[1]: v for k, v in arrays.items() if k.startswith(name + ".")})
-                if name in parts else None
+                _build(
+                    parts[name],
+                    {k.split(".", 1)[1]: v for k, v in arrays.items() if k.startswith(name + ".")},
+                )
+                if name in parts
+                else None
                 for name in ("mpc", "apc", "coupled")
             )
             if mpc is None or apc is None:
-                raise ModelFileError("combined model lacks its " + ("MPC" if mpc is None else "APC") + " part")
+                raise ModelFileError(
+                    "combined model lacks its " + ("MPC" if mpc is None else "APC") + " part"
+                )
             return CombinedModel(mpc, apc, meta=header.get("meta") or {}, coupled=coupled)
         return _build(header, arrays)
     except ModelFileError as exc:
         raise ModelFileError(f"{path}: {exc}") from None
     except (ConfigError, KeyError, TypeError, ValueError, IndexError) as exc:
-        raise ModelFileError(f"{path}: inconsistent model file ({type(exc).__name__}: {exc})") from None
+        raise ModelFileError(
+            f"{path}: inconsistent model file ({type(exc).__name__}: {exc})"
+        ) from None
 
 
 def _build(header: dict, arrays: dict[str, np.ndarray]) -> DelayModel:
     kind = header.get("kind")
-    need = {"narx": ("W1", "b1", "w2", "b2"), "arx": ("theta", "c"), "hammerstein": ("theta", "c", "knots", "gains")}
+    need = {
+        "narx": ("W1", "b1", "w2", "b2"),
+        "arx": ("theta", "c"),
+        "hammerstein": ("theta", "c", "knots", "gains"),
+    }
     if kind not in need:
         raise ModelFileError(f"unknown model kind {kind!r}")
     missing = [k for k in need[kind] if k not in arrays]
@@ -148,14 +171,20 @@ def _build(header: dict, arrays: dict[str, np.ndarray]) -> DelayModel:
     structure = DelayStructure(**header["structure"])
     norm = Normalisation.from_dict(header["normalisation"])
     if norm.u_mean.shape != (structure.n_u,) or norm.u_std.shape != (structure.n_u,):
-        raise ModelFileError(f"normalisation has {norm.u_mean.shape} inputs, delays say {structure.n_u}")
+        raise ModelFileError(
+            f"normalisation has {norm.u_mean.shape} inputs, delays say {structure.n_u}"
+        )
     limits = header.get("output_limits")
     limits = None if limits is None else (float(limits[0]), float(limits[1]))
     common = {"output_limits": limits, "meta": header.get("meta") or {}}
     dt = float(header["dt"])
     a = arrays
     if kind == "narx":
-        return NarxModel(structure, norm, dt, a["W1"], a["b1"], a["w2"], float(a["b2"][0]), **common)
+        return NarxModel(
+            structure, norm, dt, a["W1"], a["b1"], a["w2"], float(a["b2"][0]), **common
+        )
     if kind == "arx":
         return ArxModel(structure, norm, dt, a["theta"], float(a["c"][0]), **common)
-    return HammersteinModel(structure, norm, dt, a["theta"], float(a["c"][0]), a["knots"], a["gains"], **common)
+    return HammersteinModel(
+        structure, norm, dt, a["theta"], float(a["c"][0]), a["knots"], a["gains"], **common
+    )

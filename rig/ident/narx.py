@@ -53,8 +53,16 @@ class NarxModel(DelayModel):
         return np.concatenate([self.W1.reshape(-1), self.b1, self.w2, [self.b2]])
 
     @classmethod
-    def from_theta(cls, theta: np.ndarray, hidden: int, structure: DelayStructure, norm: Normalisation,
-                   dt: float, output_limits=None, meta=None) -> NarxModel:
+    def from_theta(
+        cls,
+        theta: np.ndarray,
+        hidden: int,
+        structure: DelayStructure,
+        norm: Normalisation,
+        dt: float,
+        output_limits=None,
+        meta=None,
+    ) -> NarxModel:
         W1, b1, w2, b2 = split_theta(np.asarray(theta, dtype=float), hidden, structure.d)
         return cls(structure, norm, dt, W1, b1, w2, float(b2), output_limits, meta)
 

@@ -23,8 +23,8 @@ from rig.errors import ConfigError
 from rig.ident.baselines import fit_arx, fit_hammerstein, refit_output_error
 from rig.ident.combined import CombinedModel
 from rig.ident.dataset import Record, record_from_arrays
-from rig.ident.filtering import prefilter_header
 from rig.ident.delays import DelayStructure, Normalisation
+from rig.ident.filtering import prefilter_header
 from rig.ident.metrics import error_metrics
 from rig.ident.modelfile import save_model
 from rig.ident.narx import NarxModel
@@ -43,7 +43,16 @@ PAPER_ORDER = ("mpc-id", "mpc-slow", "mpc-step", "apc-id", "apc-slow", "apc-step
 #: (every model, baselines too): the pressure cannot leave what supply and tank allow.
 LIMIT_MARGIN = 0.05
 #: Campaign order for offline simulation (experiment i uses seed + i): training sets first.
-CAMPAIGN_ORDER = ("mpc-id", "apc-id", "combined-id", "mpc-slow", "mpc-step", "apc-slow", "apc-step", "combined")
+CAMPAIGN_ORDER = (
+    "mpc-id",
+    "apc-id",
+    "combined-id",
+    "mpc-slow",
+    "mpc-step",
+    "apc-slow",
+    "apc-step",
+    "combined",
+)
 #: The coupled combined model's training preset (both duties varying), beyond the paper.
 COUPLED_TRAINING = "combined-id"
 
@@ -73,16 +82,29 @@ def default_config(kind: str, **overrides) -> TrainConfig:
     costs as much again. The coupled part has one start, the trained APC network.
     """
     if kind not in ONE_STEP_WEIGHT:
-        raise ConfigError(f"no training defaults for model kind {kind!r} (kinds: {', '.join(ONE_STEP_WEIGHT)})")
+        raise ConfigError(
+            f"no training defaults for model kind {kind!r} (kinds: {', '.join(ONE_STEP_WEIGHT)})"
+        )
     na, nb = COUPLED["delays"] if kind == "combined" else PAPER_DELAYS[kind]
     hidden, max_iter = (6,), 40
     if kind == "combined":  # its short one-step stage only precedes the free-run stages
         hidden = COUPLED["hidden"]
         max_iter = max_iter if overrides.get("mode") == "one_step" else COUPLED["max_iter"]
-    base = TrainConfig(na=na, nb=nb, nk=1, hidden=hidden, restarts=1 if kind == "combined" else RESTARTS,
-                       accept_fit_percent=ACCEPT_FIT_PERCENT, mode="simulation", max_iter=max_iter,
-                       sim_max_iter=30, horizons=(50, 200, 1000), patience=8, val_fraction=0.2,
-                       one_step_weight=ONE_STEP_WEIGHT[kind])
+    base = TrainConfig(
+        na=na,
+        nb=nb,
+        nk=1,
+        hidden=hidden,
+        restarts=1 if kind == "combined" else RESTARTS,
+        accept_fit_percent=ACCEPT_FIT_PERCENT,
+        mode="simulation",
+        max_iter=max_iter,
+        sim_max_iter=30,
+        horizons=(50, 200, 1000),
+        patience=8,
+        val_fraction=0.2,
+        one_step_weight=ONE_STEP_WEIGHT[kind],
+    )
     return replace(base, **overrides)
 
 
@@ -95,9 +117,13 @@ def apc_warm_start(apc: NarxModel) -> Initialiser:
     """
     s0, n0 = apc.structure, apc.norm
 
-    def init(norm: Normalisation, structure: DelayStructure, hidden: int, rng: np.random.Generator) -> np.ndarray:
+    def init(
+        norm: Normalisation, structure: DelayStructure, hidden: int, rng: np.random.Generator
+    ) -> np.ndarray:
         if hidden < apc.hidden:
-            raise ConfigError(f"coupled part: {hidden} hidden units cannot start from the {apc.hidden}-unit APC network")
+            raise ConfigError(
+                f"coupled part: {hidden} hidden units cannot start from the {apc.hidden}-unit APC network"
+            )
         na, taps = structure.na, structure.n_taps
         lags, lag_taps = min(na, s0.na), min(taps, s0.n_taps)
         # x0 = a x + c per regressor: the APC's normalised lags and SOL taps from the coupled part's.
@@ -111,7 +137,11 @@ def apc_warm_start(apc: NarxModel) -> Initialiser:
         W1[:h, :lags] = apc.W1[:, :lags] * a_y
         sol = na + taps  # the coupled regressor: [lags, PCSV taps, SOL taps]
         W1[:h, sol : sol + lag_taps] = apc.W1[:, s0.na : s0.na + lag_taps] * a_u
-        b1[:h] = apc.b1 + apc.W1[:, :lags].sum(axis=1) * c_y + apc.W1[:, s0.na : s0.na + lag_taps].sum(axis=1) * c_u
+        b1[:h] = (
+            apc.b1
+            + apc.W1[:, :lags].sum(axis=1) * c_y
+            + apc.W1[:, s0.na : s0.na + lag_taps].sum(axis=1) * c_u
+        )
         w2[:h] = apc.w2 * n0.y_std / norm.y_std
         b2 = (n0.y_std * apc.b2 + n0.y_mean - norm.y_mean) / norm.y_std
         return np.concatenate([W1.reshape(-1), b1, w2, [b2]])
@@ -155,22 +185,29 @@ def training_records(records: list[Record]) -> dict[str, Record]:
         of_kind = [r for r in records if r.kind == kind]
         named = [r for r in of_kind if r.is_training]
         if len(named) > 1:
-            raise ConfigError(f"more than one {kind.upper()} training log: {', '.join(r.source for r in named)}")
+            raise ConfigError(
+                f"more than one {kind.upper()} training log: {', '.join(r.source for r in named)}"
+            )
         pick = named[0] if named else (of_kind[0] if of_kind else None)
         if pick is None:
             hold = "SOL at 100 %" if kind == "mpc" else "PCSV at 10 %"
-            raise ConfigError(f"no {kind.upper()} training log (preset {kind}-id, or a log with {hold})")
+            raise ConfigError(
+                f"no {kind.upper()} training log (preset {kind}-id, or a log with {hold})"
+            )
         chosen[kind] = pick
     coupled = [r for r in records if r.kind == "combined" and r.is_training]
     if len(coupled) > 1:
-        raise ConfigError(f"more than one combined training log: {', '.join(r.source for r in coupled)}")
+        raise ConfigError(
+            f"more than one combined training log: {', '.join(r.source for r in coupled)}"
+        )
     if coupled:
         chosen["combined"] = coupled[0]
     return chosen
 
 
-def identify(records: list[Record], configs: dict[str, TrainConfig] | None = None,
-             baselines: bool = True) -> Identified:
+def identify(
+    records: list[Record], configs: dict[str, TrainConfig] | None = None, baselines: bool = True
+) -> Identified:
     """Train on the training records, evaluate on all of them."""
     configs = configs or {kind: default_config(kind) for kind in ("mpc", "apc")}
     train = training_records(records)
@@ -181,18 +218,25 @@ def identify(records: list[Record], configs: dict[str, TrainConfig] | None = Non
         u, y = rec.inputs(kind), rec.p_eff
         if cfg.output_limits is None:
             cfg = replace(cfg, output_limits=training_range(y))
-        log.info("training the %s RNN on %s (%d steps, %s)", kind.upper(), rec.name, rec.n, cfg.mode)
+        log.info(
+            "training the %s RNN on %s (%d steps, %s)", kind.upper(), rec.name, rec.n, cfg.mode
+        )
         t0, c0 = time.perf_counter(), time.process_time()
         rnn = train_narx(u, y, cfg, dt=rec.dt)
         seconds[kind] = time.perf_counter() - t0
         seconds[f"{kind}_cpu"] = time.process_time() - c0
         rnn.meta["trained_on"] = rec.name
-        rnn.meta["prefilter"] = prefilter_header(rec.dt, rec.meta.get("cutoff_hz"))  # on duties and pressures
+        rnn.meta["prefilter"] = prefilter_header(
+            rec.dt, rec.meta.get("cutoff_hz")
+        )  # on duties and pressures
         found: dict[str, object] = {"rnn": rnn}
         if baselines:
-            found["arx"] = fit_arx(u, y, cfg.na, cfg.nb, cfg.nk, dt=rec.dt, output_limits=cfg.output_limits)
-            found["hammerstein"] = fit_hammerstein(u, y, cfg.na, cfg.nb, cfg.nk, dt=rec.dt,
-                                                   output_limits=cfg.output_limits)
+            found["arx"] = fit_arx(
+                u, y, cfg.na, cfg.nb, cfg.nk, dt=rec.dt, output_limits=cfg.output_limits
+            )
+            found["hammerstein"] = fit_hammerstein(
+                u, y, cfg.na, cfg.nb, cfg.nk, dt=rec.dt, output_limits=cfg.output_limits
+            )
             for family in ("arx", "hammerstein"):
                 found[f"{family}_oe"] = refit_output_error(found[family], u, y)
             for family in FAMILIES[1:]:
@@ -201,8 +245,9 @@ def identify(records: list[Record], configs: dict[str, TrainConfig] | None = Non
     coupled = None
     if "combined" in train:
         rec = train["combined"]
-        cfg = configs.get("combined") or default_config("combined", seed=configs["apc"].seed,
-                                                        progress=configs["apc"].progress)
+        cfg = configs.get("combined") or default_config(
+            "combined", seed=configs["apc"].seed, progress=configs["apc"].progress
+        )
         u, y = rec.inputs("combined"), rec.p_eff
         if cfg.output_limits is None:
             cfg = replace(cfg, output_limits=training_range(y))
@@ -215,16 +260,23 @@ def identify(records: list[Record], configs: dict[str, TrainConfig] | None = Non
         seconds["combined_cpu"] = time.process_time() - c0
         coupled.meta["trained_on"] = rec.name
         coupled.meta["prefilter"] = prefilter_header(rec.dt, rec.meta.get("cutoff_hz"))
-    combined = {family: CombinedModel(models["mpc"][family], models["apc"][family],
-                                      coupled=coupled if family == "rnn" else None)
-                for family in models["mpc"]}
+    combined = {
+        family: CombinedModel(
+            models["mpc"][family],
+            models["apc"][family],
+            coupled=coupled if family == "rnn" else None,
+        )
+        for family in models["mpc"]
+    }
     result = Identified(models, combined, {}, records, seconds)
     evaluate(result)
     return result
 
 
 def model_for(result: Identified, record: Record, family: str):
-    return result.combined[family] if record.kind == "combined" else result.models[record.kind][family]
+    return (
+        result.combined[family] if record.kind == "combined" else result.models[record.kind][family]
+    )
 
 
 def evaluate(result: Identified) -> None:
@@ -238,7 +290,10 @@ def evaluate(result: Identified) -> None:
             one = model.predict(u, y)
             free = model.simulate(u, y)
             start = model.n0
-            per_model[family] = {"one_step": error_metrics(y, one, start), "free_run": error_metrics(y, free, start)}
+            per_model[family] = {
+                "one_step": error_metrics(y, one, start),
+                "free_run": error_metrics(y, free, start),
+            }
             preds[family] = {"one_step": one, "free_run": free}
         name = rec.name
         if name in result.metrics:
@@ -251,12 +306,16 @@ def evaluate(result: Identified) -> None:
             if rec.kind == "combined":
                 result.combined_metrics[name] = per_model["rnn"]
             else:
-                result.combined_metrics[name] = {"one_step": error_metrics(y, rnn.predict(u, y), rnn.n0),
-                                                 "free_run": error_metrics(y, rnn.simulate(u, y), rnn.n0)}
+                result.combined_metrics[name] = {
+                    "one_step": error_metrics(y, rnn.predict(u, y), rnn.n0),
+                    "free_run": error_metrics(y, rnn.simulate(u, y), rnn.n0),
+                }
             paper = rnn.min_rule
             one, free = paper.predict(u, y), paper.simulate(u, y)
-            result.min_rule_metrics[name] = {"one_step": error_metrics(y, one, paper.n0),
-                                             "free_run": error_metrics(y, free, paper.n0)}
+            result.min_rule_metrics[name] = {
+                "one_step": error_metrics(y, one, paper.n0),
+                "free_run": error_metrics(y, free, paper.n0),
+            }
             if rec.kind == "combined":  # the combined records' figures show it
                 result.min_rule_predictions[name] = {"one_step": one, "free_run": free}
 
@@ -271,10 +330,14 @@ def save(result: Identified, models_dir: Path) -> list[Path]:
                 r.name: result.metrics[r.name][family] for r in result.records if r.kind == kind
             }
             model.meta["train_seconds"] = result.seconds.get(kind) if family == "rnn" else None
-            path = models_dir / (f"{kind}.npz" if family == "rnn" else f"baselines/{kind}_{family}.npz")
+            path = models_dir / (
+                f"{kind}.npz" if family == "rnn" else f"baselines/{kind}_{family}.npz"
+            )
             written.append(save_model(model, path))
     rnn = result.combined["rnn"]
-    rnn.meta["metrics"] = {r.name: result.metrics[r.name]["rnn"] for r in result.records if r.kind == "combined"}
+    rnn.meta["metrics"] = {
+        r.name: result.metrics[r.name]["rnn"] for r in result.records if r.kind == "combined"
+    }
     if rnn.coupled is not None:
         rnn.meta["structure"] = rnn.structure_name
         rnn.meta["combined_metrics"] = result.combined_metrics
@@ -284,8 +347,9 @@ def save(result: Identified, models_dir: Path) -> list[Path]:
     return written
 
 
-def simulate_campaign(seed: int = 0, noise: bool = True, presets=CAMPAIGN_ORDER,
-                      cutoff_hz: float | None = 10.0) -> list[Record]:
+def simulate_campaign(
+    seed: int = 0, noise: bool = True, presets=CAMPAIGN_ORDER, cutoff_hz: float | None = 10.0
+) -> list[Record]:
     """The campaign's presets run offline through :func:`rig.plant.simulate` (experiment i: seed + i)."""
     from rig.plant import simulate
     from rig.profiles import PRESETS, build_profile
@@ -294,6 +358,15 @@ def simulate_campaign(seed: int = 0, noise: bool = True, presets=CAMPAIGN_ORDER,
     for i, name in enumerate(presets):
         profile = build_profile(name)
         sim = simulate(profile, seed=None if seed is None else seed + i, noise=noise)
-        records.append(record_from_arrays(name, sim.pcsv_duty, sim.sol_duty, sim.p_eff, sim.p_line,
-                                          kind=PRESETS[name].kind, cutoff_hz=cutoff_hz))
+        records.append(
+            record_from_arrays(
+                name,
+                sim.pcsv_duty,
+                sim.sol_duty,
+                sim.p_eff,
+                sim.p_line,
+                kind=PRESETS[name].kind,
+                cutoff_hz=cutoff_hz,
+            )
+        )
     return records

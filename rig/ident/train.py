@@ -12,7 +12,14 @@ import torch
 
 from rig.errors import ConfigError
 from rig.ident.delays import DelayStructure, Normalisation, check_pair, data_hash, regressors
-from rig.ident.lm import DTYPE, OneStepProblem, Regularised, SimulationProblem, Stacked, levenberg_marquardt
+from rig.ident.lm import (
+    DTYPE,
+    OneStepProblem,
+    Regularised,
+    SimulationProblem,
+    Stacked,
+    levenberg_marquardt,
+)
 from rig.ident.narx import NarxModel, n_params
 
 log = logging.getLogger(__name__)
@@ -147,20 +154,32 @@ def _train(u, y, cfg: TrainConfig, u_val, y_val, dt: float, init: Initialiser | 
     candidates = []
     for hidden in cfg.hidden:
         one_problem = OneStepProblem(x_t, tgt_t, hidden)
-        sim_problems = [SimulationProblem(z_t, yn_t, structure, hidden, h, limits=limits_n) for h in cfg.horizons]
+        sim_problems = [
+            SimulationProblem(z_t, yn_t, structure, hidden, h, limits=limits_n)
+            for h in cfg.horizons
+        ]
         v_one, v_sim = one_step_val(hidden), sim_val(hidden)
         full_sim = SimulationProblem(z_t, yn_t, structure, hidden, len(yn_t), limits=limits_n)
         for restart in range(cfg.restarts):
             if init is None:
                 theta0 = _init_theta(rng, hidden, structure.d)
             else:
-                theta0 = torch.as_tensor(np.asarray(init(norm, structure, hidden, rng), dtype=float), dtype=DTYPE)
+                theta0 = torch.as_tensor(
+                    np.asarray(init(norm, structure, hidden, rng), dtype=float), dtype=DTYPE
+                )
                 if theta0.shape != (n_params(hidden, structure.d),):
-                    raise ConfigError(f"init gave {tuple(theta0.shape)} parameters, a {hidden}-unit network on "
-                                      f"{structure.d} regressors has {n_params(hidden, structure.d)}")
+                    raise ConfigError(
+                        f"init gave {tuple(theta0.shape)} parameters, a {hidden}-unit network on "
+                        f"{structure.d} regressors has {n_params(hidden, structure.d)}"
+                    )
             res = levenberg_marquardt(
-                _regularise(one_problem, cfg.l2), theta0, max_iter=cfg.max_iter, validate=v_one, patience=cfg.patience,
-                progress=cfg.progress, desc=f"LM one-step H={hidden} #{restart + 1}",
+                _regularise(one_problem, cfg.l2),
+                theta0,
+                max_iter=cfg.max_iter,
+                validate=v_one,
+                patience=cfg.patience,
+                progress=cfg.progress,
+                desc=f"LM one-step H={hidden} #{restart + 1}",
             )
             theta, info = res.theta, {"one_step": _lm_info(res)}
             if cfg.mode == "simulation":
@@ -168,25 +187,51 @@ def _train(u, y, cfg: TrainConfig, u_val, y_val, dt: float, init: Initialiser | 
                     if cfg.one_step_weight > 0:  # keep the one-step predictions good as well
                         problem = Stacked([(problem, 1.0), (one_problem, cfg.one_step_weight)])
                     res = levenberg_marquardt(
-                        _regularise(problem, cfg.l2), theta, max_iter=cfg.sim_max_iter, validate=v_sim, patience=cfg.patience,
-                        progress=cfg.progress, desc=f"LM free-run L={h} H={hidden} #{restart + 1}",
+                        _regularise(problem, cfg.l2),
+                        theta,
+                        max_iter=cfg.sim_max_iter,
+                        validate=v_sim,
+                        patience=cfg.patience,
+                        progress=cfg.progress,
+                        desc=f"LM free-run L={h} H={hidden} #{restart + 1}",
                     )
                     theta = res.theta
                     info[f"simulation_{h}"] = _lm_info(res)
-                crit_fn = v_sim or (lambda th: float(full_sim.residuals(th, jac=False)[0].square().mean().sqrt()))
+                crit_fn = v_sim or (
+                    lambda th: float(full_sim.residuals(th, jac=False)[0].square().mean().sqrt())
+                )
             else:
-                crit_fn = v_one or (lambda th: float(one_problem.residuals(th, jac=False)[0].square().mean().sqrt()))
+                crit_fn = v_one or (
+                    lambda th: float(one_problem.residuals(th, jac=False)[0].square().mean().sqrt())
+                )
             crit = crit_fn(theta)
             if not math.isfinite(crit):
                 crit = math.inf
-            if cfg.mode == "simulation" and not _settles(theta.numpy(), hidden, structure, norm, u2, y, dt,
-                                                        cfg.output_limits):
-                log.info("H=%d restart %d: its free run does not settle at held inputs; rejected", hidden, restart)
+            if cfg.mode == "simulation" and not _settles(
+                theta.numpy(), hidden, structure, norm, u2, y, dt, cfg.output_limits
+            ):
+                log.info(
+                    "H=%d restart %d: its free run does not settle at held inputs; rejected",
+                    hidden,
+                    restart,
+                )
                 crit = math.inf
             fit = 100.0 * (1.0 - crit / spread)
-            candidates.append({"hidden": hidden, "restart": restart, "criterion": crit * norm.y_std,
-                               "criterion_fit_percent": fit})
-            log.debug("H=%d restart %d: criterion %.4g (fit %.1f %%)", hidden, restart, crit * norm.y_std, fit)
+            candidates.append(
+                {
+                    "hidden": hidden,
+                    "restart": restart,
+                    "criterion": crit * norm.y_std,
+                    "criterion_fit_percent": fit,
+                }
+            )
+            log.debug(
+                "H=%d restart %d: criterion %.4g (fit %.1f %%)",
+                hidden,
+                restart,
+                crit * norm.y_std,
+                fit,
+            )
             if best is None or crit < best[0]:
                 best = (crit, hidden, theta, info)
             if cfg.accept_fit_percent is not None and fit >= cfg.accept_fit_percent:
@@ -199,7 +244,7 @@ def _train(u, y, cfg: TrainConfig, u_val, y_val, dt: float, init: Initialiser | 
         "candidates": candidates,
         "lm": info,
         "train_sha256": data_hash(u2, y),
-        "n_train": int(len(y)),
+        "n_train": len(y),
         "config": {k: v for k, v in asdict(cfg).items() if k not in ("progress", "extra")},
         "n_params": n_params(hidden, structure.d),
     }
@@ -211,8 +256,16 @@ SETTLE_LEVELS = 7
 SETTLE_STEPS = 400
 
 
-def _settles(theta: np.ndarray, hidden: int, structure: DelayStructure, norm: Normalisation, u: np.ndarray,
-             y: np.ndarray, dt: float, limits: tuple[float, float] | None) -> bool:
+def _settles(
+    theta: np.ndarray,
+    hidden: int,
+    structure: DelayStructure,
+    norm: Normalisation,
+    u: np.ndarray,
+    y: np.ndarray,
+    dt: float,
+    limits: tuple[float, float] | None,
+) -> bool:
     """Whether the network's free run settles at held inputs, from the lowest and the highest output.
 
     A network can fit its training record in free run and still run away, or oscillate, where the
@@ -230,7 +283,9 @@ def _settles(theta: np.ndarray, hidden: int, structure: DelayStructure, norm: No
             tail = run[-20:]
             if not np.all(np.isfinite(tail)) or np.ptp(tail) > 0.01 * span:
                 return False
-            if limits is not None and (np.min(tail) <= limits[0] + 1e-9 or np.max(tail) >= limits[1] - 1e-9):
+            if limits is not None and (
+                np.min(tail) <= limits[0] + 1e-9 or np.max(tail) >= limits[1] - 1e-9
+            ):
                 return False
     return True
 
@@ -240,5 +295,9 @@ def _regularise(problem, l2: float):
 
 
 def _lm_info(res) -> dict:
-    return {"iterations": res.n_iter, "stop": res.reason, "cost": res.cost,
-            "val_rmse_normalised": None if math.isnan(res.val) else res.val}
+    return {
+        "iterations": res.n_iter,
+        "stop": res.reason,
+        "cost": res.cost,
+        "val_rmse_normalised": None if math.isnan(res.val) else res.val,
+    }

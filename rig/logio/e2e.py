@@ -50,7 +50,9 @@ class E2EGapCounter:
             frame = self._codec.decode(msg)
         except E2EError as exc:
             if exc.reason != "unknown":
-                self.failed[self._codec.message_name(msg.arbitration_id) or hex(msg.arbitration_id)] += 1
+                self.failed[
+                    self._codec.message_name(msg.arbitration_id) or hex(msg.arbitration_id)
+                ] += 1
             return
         name = frame.name
         self.checked[name] += 1

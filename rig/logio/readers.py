@@ -33,14 +33,18 @@ def read_frames(path: str | Path) -> Iterator[can.Message]:
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix not in READ_SUFFIXES:
-        raise LogFormatError(f"{path}: unknown log format {suffix or '(no suffix)'!r}; expected one of {', '.join(READ_SUFFIXES)}")
+        raise LogFormatError(
+            f"{path}: unknown log format {suffix or '(no suffix)'!r}; expected one of {', '.join(READ_SUFFIXES)}"
+        )
     if not path.is_file():
         raise LogFormatError(f"{path}: no such log file")
     if suffix in (".log", ".asc", ".csv"):
         first = _first_line(path)
         if suffix == ".log" and first and not _CANDUMP_LOG.match(first):
             if not _CANDUMP_PLAIN.match(first):
-                raise LogFormatError(f"{path}: line 1 is neither candump -l nor candump output: {first[:60]!r}")
+                raise LogFormatError(
+                    f"{path}: line 1 is neither candump -l nor candump output: {first[:60]!r}"
+                )
             return _read_plain_candump(path)
         if suffix == ".asc" and first and not first.lower().startswith(("date", "base", "//")):
             raise LogFormatError(f"{path}: not a Vector ASC log (line 1: {first[:60]!r})")
@@ -51,7 +55,9 @@ def read_frames(path: str | Path) -> Iterator[can.Message]:
     try:
         # ASC: absolute timestamps (from the header's date), like every other format.
         reader = can.LogReader(path, **({"relative_timestamp": False} if suffix == ".asc" else {}))
-    except Exception as exc:  # each python-can reader fails in its own way (struct.error, BLFParseError ...)
+    except (
+        Exception
+    ) as exc:  # each python-can reader fails in its own way (struct.error, BLFParseError ...)
         raise LogFormatError(f"{path}: unreadable {suffix} log: {_reason(exc)}") from None
     return _guarded(path, reader)
 
@@ -61,15 +67,23 @@ def _guarded(path: Path, reader: Iterator[can.Message]) -> Iterator[can.Message]
     try:
         for message in reader:
             count += 1
-            if not message.is_remote_frame and not message.is_error_frame and len(message.data) != message.dlc:
+            if (
+                not message.is_remote_frame
+                and not message.is_error_frame
+                and len(message.data) != message.dlc
+            ):
                 # python-can's text readers take a line cut short for a frame with fewer bytes
-                raise LogFormatError(f"{path}: frame {count} (0x{message.arbitration_id:X}) has DLC "
-                                     f"{message.dlc} but {len(message.data)} data bytes: truncated or corrupt")
+                raise LogFormatError(
+                    f"{path}: frame {count} (0x{message.arbitration_id:X}) has DLC "
+                    f"{message.dlc} but {len(message.data)} data bytes: truncated or corrupt"
+                )
             yield message
     except LogFormatError:
         raise
     except Exception as exc:  # a parser error anywhere means the file is corrupt or truncated
-        raise LogFormatError(f"{path}: corrupt or truncated after {count} frames: {_reason(exc)}") from None
+        raise LogFormatError(
+            f"{path}: corrupt or truncated after {count} frames: {_reason(exc)}"
+        ) from None
     finally:
         stop = getattr(reader, "stop", None)
         if stop is not None:
@@ -83,12 +97,16 @@ def _read_plain_candump(path: Path) -> Iterator[can.Message]:
                 continue
             match = _CANDUMP_PLAIN.match(line)
             if match is None:
-                raise LogFormatError(f"{path}: line {number} is not candump output: {line.strip()[:60]!r}")
+                raise LogFormatError(
+                    f"{path}: line {number} is not candump output: {line.strip()[:60]!r}"
+                )
             remote = match["data"] == "remote request"
             data = b"" if remote else bytes.fromhex(match["data"])
             dlc = int(match["dlc"])
             if not remote and len(data) != dlc:
-                raise LogFormatError(f"{path}: line {number}: [{dlc}] but {len(data)} data bytes (truncated?)")
+                raise LogFormatError(
+                    f"{path}: line {number}: [{dlc}] but {len(data)} data bytes (truncated?)"
+                )
             yield can.Message(
                 timestamp=float(match["ts"]) if match["ts"] else 0.0,
                 arbitration_id=int(match["id"], 16),
@@ -101,7 +119,9 @@ def _read_plain_candump(path: Path) -> Iterator[can.Message]:
 
 
 _BLF_FILE_START = struct.Struct("<4sI")  # "LOGG", header size
-_BLF_OBJECT = struct.Struct("<4sHHII")  # "LOBJ", header size, header version, object size, object type
+_BLF_OBJECT = struct.Struct(
+    "<4sHHII"
+)  # "LOBJ", header size, header version, object size, object type
 
 
 def _check_blf_objects(path: Path) -> None:

@@ -58,7 +58,9 @@ class Recorder:
             if file_size:
                 raise LogFormatError(f"{self.path}: --file-size rotation is not available for .mf4")
             self.journal = target = self.path.with_name(self.path.name + ".journal.log")
-        self.writer = RotatingLogWriter(target, max_bytes=file_size) if file_size else open_writer(target)
+        self.writer = (
+            RotatingLogWriter(target, max_bytes=file_size) if file_size else open_writer(target)
+        )
         self._target = target
         self._good_size = 0
         self._queue: queue.SimpleQueue[object] = queue.SimpleQueue()
@@ -76,7 +78,9 @@ class Recorder:
 
         Every frame received before either is written and flushed.
         """
-        receiver = threading.Thread(target=self._receive, args=(bus, stop), name="rig-log-receive", daemon=True)
+        receiver = threading.Thread(
+            target=self._receive, args=(bus, stop), name="rig-log-receive", daemon=True
+        )
         receiver.start()
         try:
             self._write_until_end()

@@ -30,7 +30,9 @@ def open_writer(path: str | Path, **kwargs: Any) -> MessageWriter:
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix not in WRITE_SUFFIXES:
-        raise LogFormatError(f"{path}: cannot write {suffix or '(no suffix)'!r} logs; use one of {', '.join(WRITE_SUFFIXES)}")
+        raise LogFormatError(
+            f"{path}: cannot write {suffix or '(no suffix)'!r} logs; use one of {', '.join(WRITE_SUFFIXES)}"
+        )
     writer_class = MESSAGE_WRITERS[suffix]
     try:
         if suffix == ".mf4":
@@ -50,7 +52,7 @@ def flush_writer(writer: MessageWriter) -> None:
         writer = writer.writer
     if isinstance(writer, can.BLFWriter):
         # python-can's BLF writer has no public flush: close the open log container.
-        writer._flush()  # noqa: SLF001
+        writer._flush()
     file = getattr(writer, "file", None)
     if file is not None and not file.closed:
         file.flush()
@@ -73,7 +75,9 @@ class RotatingLogWriter(can.SizedRotatingLogger):
     def __init__(self, base_filename: str | Path, max_bytes: int, **kwargs: Any) -> None:
         suffix = Path(base_filename).suffix.lower()
         if suffix not in ROTATING_SUFFIXES:
-            raise LogFormatError(f"{base_filename}: --file-size rotation supports {', '.join(ROTATING_SUFFIXES)} only")
+            raise LogFormatError(
+                f"{base_filename}: --file-size rotation supports {', '.join(ROTATING_SUFFIXES)} only"
+            )
         self.rotated_files: list[str] = []
         super().__init__(base_filename=base_filename, max_bytes=max_bytes, **kwargs)
         self.namer = self._remember

@@ -139,7 +139,9 @@ class Observer:
     :param stale_after: command timeout in seconds, on frame timestamps.
     """
 
-    def __init__(self, model: StepModel, codec: Codec | None = None, stale_after: float = STALE_AFTER) -> None:
+    def __init__(
+        self, model: StepModel, codec: Codec | None = None, stale_after: float = STALE_AFTER
+    ) -> None:
         self.codec = codec or Codec()
         self.stale_after = stale_after
         self.stats = ObserverStats()
@@ -174,7 +176,10 @@ class Observer:
         arbitration_id = msg.arbitration_id
         if arbitration_id not in self.input_ids or msg.is_extended_id or msg.is_error_frame:
             return None
-        if arbitration_id == self.command_id and msg.timestamp - self._command_at > self.stale_after:
+        if (
+            arbitration_id == self.command_id
+            and msg.timestamp - self._command_at > self.stale_after
+        ):
             # Like the TCU: after a command timeout the next valid frame re-synchronises.
             self._counters.reset(COMMAND)
         try:
@@ -191,8 +196,12 @@ class Observer:
         self.stats.processed += 1
         signals = frame.signals
         if arbitration_id == self.command_id:
-            self._on_command(int(signals["Cmd_Tick"]), float(signals["PCSV_Duty"]), float(signals["SOL_Duty"]),
-                             msg.timestamp)
+            self._on_command(
+                int(signals["Cmd_Tick"]),
+                float(signals["PCSV_Duty"]),
+                float(signals["SOL_Duty"]),
+                msg.timestamp,
+            )
             return None
         if arbitration_id == self.status_id:
             lockstep = bool(signals["Clock_Mode"])
@@ -201,7 +210,9 @@ class Observer:
             self.lockstep = lockstep
             return None
         failsafe = bool(signals["Cmd_Timeout"]) or bool(signals["Failsafe_Active"])
-        return self.on_pressure(int(signals["Step_Tick"]), float(signals["P_Eff"]), msg.timestamp, failsafe)
+        return self.on_pressure(
+            int(signals["Step_Tick"]), float(signals["P_Eff"]), msg.timestamp, failsafe
+        )
 
     def _on_command(self, tick: int, pcsv: float, sol: float, timestamp: float) -> None:
         u = (pcsv, sol)
@@ -222,7 +233,9 @@ class Observer:
             return None
         return self._command
 
-    def on_pressure(self, tick: int, p_eff: float, timestamp: float, failsafe: bool = False) -> Estimate:
+    def on_pressure(
+        self, tick: int, p_eff: float, timestamp: float, failsafe: bool = False
+    ) -> Estimate:
         """Advance one step on a decoded, checked ``TCU_Pressure``."""
         self.stats.estimates += 1
         if self._last_tick is not None and tick != (self._last_tick + 1) % self._tick_modulus:

@@ -111,7 +111,12 @@ class ObserverDaemon:
         from rig.bus import describe_bus
 
         observer = self.observer
-        bus.set_filters([{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in sorted(observer.input_ids)])
+        bus.set_filters(
+            [
+                {"can_id": i, "can_mask": 0x7FF, "extended": False}
+                for i in sorted(observer.input_ids)
+            ]
+        )
         log.info("observing on %s", describe_bus(bus))
         clock = time.perf_counter
         record = self.stats.latency.record
@@ -172,7 +177,9 @@ class ObserverDaemon:
         if self._reload_thread is not None and self._reload_thread.is_alive():
             return  # the running reload picks up the newest files anyway
         self._reload_requested.clear()
-        self._reload_thread = threading.Thread(target=self._reload, name="model-reload", daemon=True)
+        self._reload_thread = threading.Thread(
+            target=self._reload, name="model-reload", daemon=True
+        )
         self._reload_thread.start()
 
     def _reload(self) -> None:

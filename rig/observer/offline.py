@@ -39,8 +39,14 @@ class OfflineRun:
     seconds: float
 
     @classmethod
-    def from_estimates(cls, source: str, estimates: list[Estimate], stats: ObserverStats,
-                       frames: int, seconds: float) -> OfflineRun:
+    def from_estimates(
+        cls,
+        source: str,
+        estimates: list[Estimate],
+        stats: ObserverStats,
+        frames: int,
+        seconds: float,
+    ) -> OfflineRun:
         def column(name: str, dtype=float) -> np.ndarray:
             return np.array([getattr(e, name) for e in estimates], dtype=dtype)
 
@@ -77,7 +83,9 @@ class OfflineRun:
         """
         valid = self.sim_valid
         if not valid.any():
-            raise LogFormatError(f"{self.source}: the observer never became valid (no complete delay lines)")
+            raise LogFormatError(
+                f"{self.source}: the observer never became valid (no complete delay lines)"
+            )
         y = self.p_eff_model[valid]
         return {
             "one_step": error_metrics(y, self.one_step_prediction()[valid]),
@@ -85,8 +93,12 @@ class OfflineRun:
         }
 
 
-def observe_frames(messages: Iterable[can.Message], model: StepModel, codec: Codec | None = None,
-                   source: str = "frames") -> OfflineRun:
+def observe_frames(
+    messages: Iterable[can.Message],
+    model: StepModel,
+    codec: Codec | None = None,
+    source: str = "frames",
+) -> OfflineRun:
     """Run a fresh :class:`Observer` over ``messages`` as fast as possible."""
     observer = Observer(model, codec)
     estimates: list[Estimate] = []

@@ -55,18 +55,29 @@ def plot_run(run: OfflineRun, path: Path, title: str) -> Path:
     free_run = np.where(valid, run.p_eff_sim, np.nan)
     fig, (ax_p, ax_e) = plt.subplots(2, 1, figsize=(10, 6), sharex=True, height_ratios=(2, 1))
     ax_p.plot(t, run.p_eff, color="0.6", lw=0.8, label="measured P_eff")
-    ax_p.plot(t, run.p_eff_model, color="black", lw=1.0, label="measured, low-passed as in training")
+    ax_p.plot(
+        t, run.p_eff_model, color="black", lw=1.0, label="measured, low-passed as in training"
+    )
     ax_p.plot(t, one_step, color="tab:blue", lw=0.8, label="one-step prediction")
     ax_p.plot(t, free_run, color="tab:orange", lw=0.8, label="free-run estimate")
     ax_p.set_ylabel("pressure (bar)")
     ax_p.legend(loc="best", fontsize=8)
     ax_p.set_title(f"observer on {title}")
-    ax_e.plot(t, np.where(valid, run.residual, np.nan), color="tab:blue", lw=0.8, label="one-step error")
+    ax_e.plot(
+        t, np.where(valid, run.residual, np.nan), color="tab:blue", lw=0.8, label="one-step error"
+    )
     ax_e.plot(t, run.p_eff_model - free_run, color="tab:orange", lw=0.8, label="free-run error")
     invalid = ~valid
     if invalid.any():
-        ax_e.fill_between(t, 0, 1, where=invalid, color="0.85", transform=ax_e.get_xaxis_transform(),
-                          label="not valid")
+        ax_e.fill_between(
+            t,
+            0,
+            1,
+            where=invalid,
+            color="0.85",
+            transform=ax_e.get_xaxis_transform(),
+            label="not valid",
+        )
     ax_e.set_xlabel("plant time (s, from Step_Tick)")
     ax_e.set_ylabel("error (bar)")
     ax_e.legend(loc="best", fontsize=8)

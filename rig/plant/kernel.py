@@ -160,22 +160,100 @@ PARAM_NAMES = (
 N_PARAMS = len(PARAM_NAMES)
 # One integer constant per name, in the order above (tests check the two agree).
 (
-    P_K_ORIFICE, P_PCR, P_BULK_LIQUID, P_AIR_FRACTION, P_FLOW_FORCE, P_V_BATTERY, P_V_DIODE, P_P_MIN,
-    P_PCSV_R, P_PCSV_L, P_PCSV_KF, P_PCSV_ISAT, P_POPPET_M, P_POPPET_K, P_POPPET_F0, P_POPPET_B,
-    P_POPPET_SEAT_PERIMETER, P_POPPET_SEAT_AREA, P_POPPET_STROKE,
-    P_PILOT_FEED_AREA, P_PILOT_VOLUME, P_PILOT_COMPLIANCE, P_PILOT_LEAK,
-    P_REG_M, P_REG_K, P_REG_F0, P_REG_B, P_REG_FC, P_REG_FEEDBACK_AREA, P_REG_PILOT_AREA, P_REG_WIDTH,
-    P_REG_OVERLAP, P_REG_STROKE, P_LINE_VOLUME, P_LINE_COMPLIANCE, P_LINE_LEAK, P_PUMP_FLOW, P_PUMP_LEAK,
-    P_FEED_M, P_FEED_K, P_FEED_F0, P_FEED_B, P_FEED_AREA, P_FEED_WIDTH, P_FEED_CUT, P_FEED_OVERLAP,
-    P_FEED_STROKE, P_FEED_VOLUME, P_FEED_COMPLIANCE, P_FEED_LEAK,
-    P_SOL_R, P_SOL_L, P_SOL_KM, P_SOL_GAP0, P_BALL_M, P_BALL_B, P_BALL_F0, P_BALL_STROKE,
-    P_BALL_SEAT_AREA, P_BALL_SUPPLY_PERIMETER, P_BALL_EXHAUST_PERIMETER, P_SIGNAL_IN_AREA,
-    P_SIGNAL_OUT_AREA, P_SIGNAL_VOLUME, P_SIGNAL_COMPLIANCE,
-    P_FBV_M, P_FBV_K, P_FBV_F0, P_FBV_B, P_FBV_FC, P_FBV_SIGNAL_AREA, P_FBV_FEEDBACK_AREA, P_FBV_WIDTH,
-    P_FBV_UNDERLAP, P_FBV_PORT, P_FBV_STROKE,
-    P_ENG_VOLUME, P_ENG_COMPLIANCE, P_ENG_LEAK, P_PISTON_AREA, P_PISTON_FILL_STROKE, P_PISTON_MAX_STROKE,
-    P_RETURN_F0, P_RETURN_K, P_PACK_K, P_PISTON_FC, P_PISTON_B, P_DIS_SUPPLY, P_DIS_FEED_AREA,
-    P_DIS_VOLUME, P_DIS_COMPLIANCE, P_VENT_AREA, P_VENT_START, P_VENT_TRAVEL,
+    P_K_ORIFICE,
+    P_PCR,
+    P_BULK_LIQUID,
+    P_AIR_FRACTION,
+    P_FLOW_FORCE,
+    P_V_BATTERY,
+    P_V_DIODE,
+    P_P_MIN,
+    P_PCSV_R,
+    P_PCSV_L,
+    P_PCSV_KF,
+    P_PCSV_ISAT,
+    P_POPPET_M,
+    P_POPPET_K,
+    P_POPPET_F0,
+    P_POPPET_B,
+    P_POPPET_SEAT_PERIMETER,
+    P_POPPET_SEAT_AREA,
+    P_POPPET_STROKE,
+    P_PILOT_FEED_AREA,
+    P_PILOT_VOLUME,
+    P_PILOT_COMPLIANCE,
+    P_PILOT_LEAK,
+    P_REG_M,
+    P_REG_K,
+    P_REG_F0,
+    P_REG_B,
+    P_REG_FC,
+    P_REG_FEEDBACK_AREA,
+    P_REG_PILOT_AREA,
+    P_REG_WIDTH,
+    P_REG_OVERLAP,
+    P_REG_STROKE,
+    P_LINE_VOLUME,
+    P_LINE_COMPLIANCE,
+    P_LINE_LEAK,
+    P_PUMP_FLOW,
+    P_PUMP_LEAK,
+    P_FEED_M,
+    P_FEED_K,
+    P_FEED_F0,
+    P_FEED_B,
+    P_FEED_AREA,
+    P_FEED_WIDTH,
+    P_FEED_CUT,
+    P_FEED_OVERLAP,
+    P_FEED_STROKE,
+    P_FEED_VOLUME,
+    P_FEED_COMPLIANCE,
+    P_FEED_LEAK,
+    P_SOL_R,
+    P_SOL_L,
+    P_SOL_KM,
+    P_SOL_GAP0,
+    P_BALL_M,
+    P_BALL_B,
+    P_BALL_F0,
+    P_BALL_STROKE,
+    P_BALL_SEAT_AREA,
+    P_BALL_SUPPLY_PERIMETER,
+    P_BALL_EXHAUST_PERIMETER,
+    P_SIGNAL_IN_AREA,
+    P_SIGNAL_OUT_AREA,
+    P_SIGNAL_VOLUME,
+    P_SIGNAL_COMPLIANCE,
+    P_FBV_M,
+    P_FBV_K,
+    P_FBV_F0,
+    P_FBV_B,
+    P_FBV_FC,
+    P_FBV_SIGNAL_AREA,
+    P_FBV_FEEDBACK_AREA,
+    P_FBV_WIDTH,
+    P_FBV_UNDERLAP,
+    P_FBV_PORT,
+    P_FBV_STROKE,
+    P_ENG_VOLUME,
+    P_ENG_COMPLIANCE,
+    P_ENG_LEAK,
+    P_PISTON_AREA,
+    P_PISTON_FILL_STROKE,
+    P_PISTON_MAX_STROKE,
+    P_RETURN_F0,
+    P_RETURN_K,
+    P_PACK_K,
+    P_PISTON_FC,
+    P_PISTON_B,
+    P_DIS_SUPPLY,
+    P_DIS_FEED_AREA,
+    P_DIS_VOLUME,
+    P_DIS_COMPLIANCE,
+    P_VENT_AREA,
+    P_VENT_START,
+    P_VENT_TRAVEL,
     P_SENSOR_TAU,
 ) = range(N_PARAMS)
 
@@ -255,8 +333,14 @@ def mpc_derivatives(x, prm, pcsv_u, q_feed_out, q_line_out, dx):
     vb = x[X_VB]
     a_b = min(prm[P_POPPET_SEAT_PERIMETER] * xb, prm[P_POPPET_SEAT_AREA])
     q_bleed = orifice(prm, a_b, p_pil)
-    force = (p_pil * prm[P_POPPET_SEAT_AREA] + f_mag - prm[P_POPPET_F0] - prm[P_POPPET_K] * xb
-             - prm[P_POPPET_B] * vb - ff * a_b * p_pil)
+    force = (
+        p_pil * prm[P_POPPET_SEAT_AREA]
+        + f_mag
+        - prm[P_POPPET_F0]
+        - prm[P_POPPET_K] * xb
+        - prm[P_POPPET_B] * vb
+        - ff * a_b * p_pil
+    )
     dx[X_XB] = vb
     dx[X_VB] = stop_force(xb, 0.0, prm[P_POPPET_STROKE], vb, force) / prm[P_POPPET_M]
 
@@ -266,9 +350,15 @@ def mpc_derivatives(x, prm, pcsv_u, q_feed_out, q_line_out, dx):
     vr = x[X_VR]
     a_r = prm[P_REG_WIDTH] * max(xr - prm[P_REG_OVERLAP], 0.0)
     q_reg = orifice(prm, a_r, p_l)
-    force = (p_l * prm[P_REG_FEEDBACK_AREA] - p_pil * prm[P_REG_PILOT_AREA] - prm[P_REG_F0]
-             - prm[P_REG_K] * xr - prm[P_REG_B] * vr - prm[P_REG_FC] * math.tanh(vr / VELOCITY_SCALE)
-             - ff * a_r * p_l)
+    force = (
+        p_l * prm[P_REG_FEEDBACK_AREA]
+        - p_pil * prm[P_REG_PILOT_AREA]
+        - prm[P_REG_F0]
+        - prm[P_REG_K] * xr
+        - prm[P_REG_B] * vr
+        - prm[P_REG_FC] * math.tanh(vr / VELOCITY_SCALE)
+        - ff * a_r * p_l
+    )
     dx[X_XR] = vr
     dx[X_VR] = stop_force(xr, 0.0, prm[P_REG_STROKE], vr, force) / prm[P_REG_M]
 
@@ -280,8 +370,13 @@ def mpc_derivatives(x, prm, pcsv_u, q_feed_out, q_line_out, dx):
     a_fex = prm[P_FEED_WIDTH] * max(xf - prm[P_FEED_CUT] - prm[P_FEED_OVERLAP], 0.0)
     q_fin = orifice(prm, a_fin, p_l - p_fd)
     q_fex = orifice(prm, a_fex, p_fd)
-    force = (p_fd * prm[P_FEED_AREA] - prm[P_FEED_F0] - prm[P_FEED_K] * xf - prm[P_FEED_B] * vf
-             + ff * a_fin * abs(p_l - p_fd))
+    force = (
+        p_fd * prm[P_FEED_AREA]
+        - prm[P_FEED_F0]
+        - prm[P_FEED_K] * xf
+        - prm[P_FEED_B] * vf
+        + ff * a_fin * abs(p_l - p_fd)
+    )
     dx[X_XF] = vf
     dx[X_VF] = stop_force(xf, 0.0, prm[P_FEED_STROKE], vf, force) / prm[P_FEED_M]
 
@@ -291,11 +386,13 @@ def mpc_derivatives(x, prm, pcsv_u, q_feed_out, q_line_out, dx):
     dx[X_PPIL] = (q_pf - q_bleed - prm[P_PILOT_LEAK] * p_pil + prm[P_REG_PILOT_AREA] * vr) / c
     q_pump = prm[P_PUMP_FLOW] - prm[P_PUMP_LEAK] * p_l
     c = compliance(prm, prm[P_LINE_VOLUME], prm[P_LINE_COMPLIANCE], p_l)
-    dx[X_PL] = (q_pump - q_reg - q_fin - q_line_out - prm[P_LINE_LEAK] * p_l
-                - prm[P_REG_FEEDBACK_AREA] * vr) / c
+    dx[X_PL] = (
+        q_pump - q_reg - q_fin - q_line_out - prm[P_LINE_LEAK] * p_l - prm[P_REG_FEEDBACK_AREA] * vr
+    ) / c
     c = compliance(prm, prm[P_FEED_VOLUME], prm[P_FEED_COMPLIANCE], p_fd)
-    dx[X_PFD] = (q_fin - q_fex - q_pf - q_feed_out - prm[P_FEED_LEAK] * p_fd
-                 - prm[P_FEED_AREA] * vf) / c
+    dx[X_PFD] = (
+        q_fin - q_fex - q_pf - q_feed_out - prm[P_FEED_LEAK] * p_fd - prm[P_FEED_AREA] * vf
+    ) / c
 
 
 # --- APC: SOL coil, 3-way ball, signal, pressure-feedback valve, clutch ----------------------
@@ -337,9 +434,15 @@ def apc_derivatives(x, prm, sol_on, dx):
     a_vex = prm[P_FBV_WIDTH] * clip(lap - xv, 0.0, port)
     q_vin = orifice(prm, a_vin, p_l - p_e)
     q_vex = orifice(prm, a_vex, p_e)
-    force = (p_sig * prm[P_FBV_SIGNAL_AREA] - p_e * prm[P_FBV_FEEDBACK_AREA] - prm[P_FBV_F0]
-             - prm[P_FBV_K] * xv - prm[P_FBV_B] * vv - prm[P_FBV_FC] * math.tanh(vv / VELOCITY_SCALE)
-             - ff * (a_vin * abs(p_l - p_e) - a_vex * abs(p_e)))
+    force = (
+        p_sig * prm[P_FBV_SIGNAL_AREA]
+        - p_e * prm[P_FBV_FEEDBACK_AREA]
+        - prm[P_FBV_F0]
+        - prm[P_FBV_K] * xv
+        - prm[P_FBV_B] * vv
+        - prm[P_FBV_FC] * math.tanh(vv / VELOCITY_SCALE)
+        - ff * (a_vin * abs(p_l - p_e) - a_vex * abs(p_e))
+    )
     dx[X_XV] = vv
     dx[X_VV] = stop_force(xv, -xv_max, xv_max, vv, force) / prm[P_FBV_M]
 
@@ -348,8 +451,12 @@ def apc_derivatives(x, prm, sol_on, dx):
     a_c = prm[P_PISTON_AREA]
     xc = clip(x[X_XC], 0.0, prm[P_PISTON_MAX_STROKE])
     fill = prm[P_PISTON_FILL_STROKE]
-    force = (a_c * (p_e - p_d) - prm[P_RETURN_F0] - prm[P_RETURN_K] * xc
-             - prm[P_PACK_K] * smooth_ramp(xc - fill, PACK_CONTACT_M))
+    force = (
+        a_c * (p_e - p_d)
+        - prm[P_RETURN_F0]
+        - prm[P_RETURN_K] * xc
+        - prm[P_PACK_K] * smooth_ramp(xc - fill, PACK_CONTACT_M)
+    )
     excess = smooth_ramp(abs(force) - prm[P_PISTON_FC], FRICTION_FORCE_N)
     vc = math.copysign(excess, force) / prm[P_PISTON_B]
     if (xc <= 0.0 and vc < 0.0) or (xc >= prm[P_PISTON_MAX_STROKE] and vc > 0.0):
@@ -359,7 +466,9 @@ def apc_derivatives(x, prm, sol_on, dx):
     c = compliance(prm, prm[P_SIGNAL_VOLUME], prm[P_SIGNAL_COMPLIANCE], p_sig)
     dx[X_PSIG] = (q_sin - q_sout - prm[P_FBV_SIGNAL_AREA] * vv) / c
     c = compliance(prm, prm[P_ENG_VOLUME] + a_c * xc, prm[P_ENG_COMPLIANCE], p_e)
-    dx[X_PE] = (q_vin - q_vex - prm[P_ENG_LEAK] * p_e - a_c * vc + prm[P_FBV_FEEDBACK_AREA] * vv) / c
+    dx[X_PE] = (
+        q_vin - q_vex - prm[P_ENG_LEAK] * p_e - a_c * vc + prm[P_FBV_FEEDBACK_AREA] * vv
+    ) / c
 
     # disengaging side: fed from a low-pressure source, vented by a port the piston uncovers
     a_vent = prm[P_VENT_AREA] * clip((xc - prm[P_VENT_START]) / prm[P_VENT_TRAVEL], 0.0, 1.0)
@@ -531,4 +640,3 @@ def run(x, prm, pwm, pcsv_duty, sol_duty, t0, step, h_max, out):
         yl, ye = advance(x, prm, pwm, pcsv_duty[k], sol_duty[k], t0 + k * step, step, h_max, work)
         out[k, 0] = yl
         out[k, 1] = ye
-

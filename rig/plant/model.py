@@ -79,7 +79,10 @@ def derive(params: PlantParams, oil_temp_c: float) -> np.ndarray:
         prm[kernel.PARAM_NAMES.index(name)] = value
 
     put("k_orifice", p["oil.discharge_coefficient"] * math.sqrt(2.0 / p["oil.density_kg_m3"]))
-    put("pcr", BAR * max(p["oil.critical_pressure_min_bar"], p["oil.critical_pressure_bar"] * nu_ratio))
+    put(
+        "pcr",
+        BAR * max(p["oil.critical_pressure_min_bar"], p["oil.critical_pressure_bar"] * nu_ratio),
+    )
     put("bulk_liquid", p["oil.liquid_bulk_modulus_mpa"] * 1e6)
     put("air_fraction", p["oil.entrained_air_percent"] / 100.0)
     put("flow_force", p["oil.flow_force_coefficient"])
@@ -209,7 +212,13 @@ class SimResult:
             writer.writerow(self.COLUMNS)
             for row in zip(self.t, self.pcsv_duty, self.sol_duty, self.p_line, self.p_eff):
                 writer.writerow(
-                    (f"{row[0]:.2f}", f"{row[1]:.3f}", f"{row[2]:.3f}", f"{row[3]:.4f}", f"{row[4]:.4f}")
+                    (
+                        f"{row[0]:.2f}",
+                        f"{row[1]:.3f}",
+                        f"{row[2]:.3f}",
+                        f"{row[3]:.4f}",
+                        f"{row[4]:.4f}",
+                    )
                 )
 
 
@@ -265,8 +274,17 @@ class Plant:
         pwm = np.array([self._period, -SETTLE_S - self._period, 0.0])
         n = int(round(SETTLE_S / STEP_S))
         out = np.empty((n, 2))
-        kernel.run(x, self._prm, pwm, np.full(n, pcsv_duty), np.full(n, sol_duty),
-                   -SETTLE_S, STEP_S, self._h_max, out)
+        kernel.run(
+            x,
+            self._prm,
+            pwm,
+            np.full(n, pcsv_duty),
+            np.full(n, sol_duty),
+            -SETTLE_S,
+            STEP_S,
+            self._h_max,
+            out,
+        )
         if not np.all(np.isfinite(x)):
             raise ConfigError(f"{self.params.source}: plant does not settle with these parameters")
         return x
@@ -303,7 +321,15 @@ class Plant:
         u_p = check_duty("pcsv_duty", pcsv_duty)
         u_s = check_duty("sol_duty", sol_duty)
         y_l, y_e = kernel.advance(
-            self._x, self._prm, self._pwm, u_p, u_s, self._k * STEP_S, STEP_S, self._h_max, self._work
+            self._x,
+            self._prm,
+            self._pwm,
+            u_p,
+            u_s,
+            self._k * STEP_S,
+            STEP_S,
+            self._h_max,
+            self._work,
         )
         self._k += 1
         if self.noise and self._noise_rms > 0.0:
@@ -322,7 +348,9 @@ class Plant:
         if u_p.shape != u_s.shape:
             raise ValueError(f"pcsv_duty has {u_p.size} samples but sol_duty has {u_s.size}")
         out = np.empty((u_p.size, 2))
-        kernel.run(self._x, self._prm, self._pwm, u_p, u_s, self._k * STEP_S, STEP_S, self._h_max, out)
+        kernel.run(
+            self._x, self._prm, self._pwm, u_p, u_s, self._k * STEP_S, STEP_S, self._h_max, out
+        )
         self._k += u_p.size
         sensed = out / BAR + self._noise(u_p.size)
         return sensed[:, 0].copy(), sensed[:, 1].copy()

@@ -10,9 +10,17 @@ from rig.profiles.profile import Profile
 
 #: (option dest, build_profile keyword) for every per-type option.
 _OPTIONS = (
-    ("freq", "freq"), ("band", "band"), ("n_sines", "n_sines"), ("crest", "crest"),
-    ("spacing", "spacing"), ("levels", "levels"), ("period", "period"), ("order", "order"),
-    ("cycles", "cycles"), ("file", "file"), ("interp", "interp"),
+    ("freq", "freq"),
+    ("band", "band"),
+    ("n_sines", "n_sines"),
+    ("crest", "crest"),
+    ("spacing", "spacing"),
+    ("levels", "levels"),
+    ("period", "period"),
+    ("order", "order"),
+    ("cycles", "cycles"),
+    ("file", "file"),
+    ("interp", "interp"),
 )
 
 
@@ -40,7 +48,8 @@ def _band_spec(text: str) -> float | tuple[float, float]:
 def add_profile_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the positional PROFILE and the profile options to ``parser``."""
     parser.add_argument(
-        "profile", metavar="PROFILE",
+        "profile",
+        metavar="PROFILE",
         help=f"profile type ({', '.join(TYPES)}) or preset ({', '.join(PRESETS)})",
     )
     group = parser.add_argument_group(
@@ -50,27 +59,58 @@ def add_profile_arguments(parser: argparse.ArgumentParser) -> None:
         "Options given with a preset override the preset's.",
     )
     group.add_argument("--duration", type=float, metavar="S", help="length in seconds")
-    group.add_argument("--seed", type=int, metavar="N", help="seed of the random draws (multisine, random steps)")
-    group.add_argument("--pcsv", type=_duty_spec, metavar="D|LO:HI", help="PCSV duty: constant D or range LO:HI")
-    group.add_argument("--sol", type=_duty_spec, metavar="D|LO:HI", help="SOL duty: constant D or range LO:HI")
+    group.add_argument(
+        "--seed", type=int, metavar="N", help="seed of the random draws (multisine, random steps)"
+    )
+    group.add_argument(
+        "--pcsv", type=_duty_spec, metavar="D|LO:HI", help="PCSV duty: constant D or range LO:HI"
+    )
+    group.add_argument(
+        "--sol", type=_duty_spec, metavar="D|LO:HI", help="SOL duty: constant D or range LO:HI"
+    )
     group.add_argument("--freq", type=float, metavar="HZ", help="sine: frequency (default 0.5)")
-    group.add_argument("--band", type=_band_spec, metavar="HI|LO:HI", help="multisine: band in Hz (default 0.05:10)")
-    group.add_argument("--n-sines", type=int, metavar="N", help="multisine: number of sines (default 50)")
-    group.add_argument("--crest", choices=("random", "low"),
-                       help="multisine: random phases (default) or low crest factor")
-    group.add_argument("--spacing", choices=("log", "linear"),
-                       help="multisine: log-spaced frequencies (default) or harmonics of one base")
+    group.add_argument(
+        "--band",
+        type=_band_spec,
+        metavar="HI|LO:HI",
+        help="multisine: band in Hz (default 0.05:10)",
+    )
+    group.add_argument(
+        "--n-sines", type=int, metavar="N", help="multisine: number of sines (default 50)"
+    )
+    group.add_argument(
+        "--crest",
+        choices=("random", "low"),
+        help="multisine: random phases (default) or low crest factor",
+    )
+    group.add_argument(
+        "--spacing",
+        choices=("log", "linear"),
+        help="multisine: log-spaced frequencies (default) or harmonics of one base",
+    )
     group.add_argument("--levels", type=int, metavar="N", help="step: number of levels (default 5)")
-    group.add_argument("--period", type=float, metavar="S", help="step: hold time per level (default 2)")
-    group.add_argument("--order", choices=("updown", "random"), help="step: level order (default updown)")
-    group.add_argument("--cycles", type=float, metavar="N", help="ramp: up-down cycles (default 1; 0.5 = up only)")
-    group.add_argument("--file", metavar="CSV", help="csv: trajectory file with columns t,pcsv_duty,sol_duty")
-    group.add_argument("--interp", choices=("linear", "hold"), help="csv: resampling to 10 ms (default linear)")
+    group.add_argument(
+        "--period", type=float, metavar="S", help="step: hold time per level (default 2)"
+    )
+    group.add_argument(
+        "--order", choices=("updown", "random"), help="step: level order (default updown)"
+    )
+    group.add_argument(
+        "--cycles", type=float, metavar="N", help="ramp: up-down cycles (default 1; 0.5 = up only)"
+    )
+    group.add_argument(
+        "--file", metavar="CSV", help="csv: trajectory file with columns t,pcsv_duty,sol_duty"
+    )
+    group.add_argument(
+        "--interp", choices=("linear", "hold"), help="csv: resampling to 10 ms (default linear)"
+    )
 
 
 def profile_from_args(args: argparse.Namespace) -> Profile:
     """Build the profile named by ``args.profile`` with the options given on the command line."""
-    options = {key: getattr(args, dest) for dest, key in _OPTIONS if getattr(args, dest, None) is not None}
+    options = {
+        key: getattr(args, dest) for dest, key in _OPTIONS if getattr(args, dest, None) is not None
+    }
     for key in ("pcsv", "sol"):
         value = getattr(args, key, None)
         if isinstance(value, tuple):

@@ -34,22 +34,38 @@ TYPES: dict[str, ProfileType] = {
     t.name: t
     for t in (
         ProfileType("const", "constant duties (--pcsv D --sol D)", {}, 10.0),
-        ProfileType("ramp", "slow triangle LO -> HI -> LO per varying input, for steady-state maps",
-                    {"cycles": 1.0}, 20.0),
-        ProfileType("step", "staircase over LEVELS levels of the range, each held PERIOD s",
-                    {"levels": 5, "period": 2.0, "order": "updown"}, None),
+        ProfileType(
+            "ramp",
+            "slow triangle LO -> HI -> LO per varying input, for steady-state maps",
+            {"cycles": 1.0},
+            20.0,
+        ),
+        ProfileType(
+            "step",
+            "staircase over LEVELS levels of the range, each held PERIOD s",
+            {"levels": 5, "period": 2.0, "order": "updown"},
+            None,
+        ),
         ProfileType("sine", "one sine at FREQ Hz spanning the range", {"freq": 0.5}, 10.0),
-        ProfileType("multisine", "N_SINES sines with random magnitudes and phases in BAND (the paper's)",
-                    {"n_sines": 50, "band": (0.05, 10.0), "crest": "random", "spacing": "log"},
-                    120.0),
-        ProfileType("csv", "a duty trajectory from FILE (columns t,pcsv_duty,sol_duty)",
-                    {"file": None, "interp": "linear"}, None),
+        ProfileType(
+            "multisine",
+            "N_SINES sines with random magnitudes and phases in BAND (the paper's)",
+            {"n_sines": 50, "band": (0.05, 10.0), "crest": "random", "spacing": "log"},
+            120.0,
+        ),
+        ProfileType(
+            "csv",
+            "a duty trajectory from FILE (columns t,pcsv_duty,sol_duty)",
+            {"file": None, "interp": "linear"},
+            None,
+        ),
     )
 }
 
 
-def build_profile(name: str, duration: float | None = None, seed: int | None = None,
-                  **options: Any) -> Profile:
+def build_profile(
+    name: str, duration: float | None = None, seed: int | None = None, **options: Any
+) -> Profile:
     """Build the profile type or preset ``name``.
 
     Inputs: ``pcsv=D`` / ``sol=D`` hold a constant duty (%), ``pcsv_range=(LO, HI)``
@@ -66,8 +82,13 @@ def build_profile(name: str, duration: float | None = None, seed: int | None = N
                 merged.pop(key, None)
                 merged.pop(f"{key}_range", None)
         merged.update(options)
-        profile = _build_type(preset.type, name, duration or preset.duration,
-                              preset.seed if seed is None else seed, merged)
+        profile = _build_type(
+            preset.type,
+            name,
+            duration or preset.duration,
+            preset.seed if seed is None else seed,
+            merged,
+        )
         profile.meta.update(preset=name, kind=preset.kind)
         return profile
     if name not in TYPES:
@@ -77,8 +98,9 @@ def build_profile(name: str, duration: float | None = None, seed: int | None = N
     return _build_type(name, name, duration, seed, options)
 
 
-def _build_type(type_name: str, name: str, duration: float | None, seed: int | None,
-                options: dict[str, Any]) -> Profile:
+def _build_type(
+    type_name: str, name: str, duration: float | None, seed: int | None, options: dict[str, Any]
+) -> Profile:
     kind = TYPES[type_name]
     allowed = set(kind.options) | set(INPUT_OPTIONS)
     unknown = sorted(set(options) - allowed)
@@ -122,13 +144,15 @@ def _build_type(type_name: str, name: str, duration: float | None, seed: int | N
         pcsv, sol = duty["pcsv"], duty["sol"]
     meta["parameters"] = parameters
     meta["duration"] = round(len(t) * DT, 10)
-    return Profile(t=t, pcsv_duty=quantise_duty(pcsv), sol_duty=quantise_duty(sol),
-                   name=name, meta=meta)
+    return Profile(
+        t=t, pcsv_duty=quantise_duty(pcsv), sol_duty=quantise_duty(sol), name=name, meta=meta
+    )
 
 
 def _multisine(n: int, rng: np.random.Generator, opts: dict[str, Any]) -> tuple[np.ndarray, dict]:
-    x, crest = multisine.multisine(n, rng, int(opts["n_sines"]), opts["band"], opts["spacing"],
-                                   opts["crest"])
+    x, crest = multisine.multisine(
+        n, rng, int(opts["n_sines"]), opts["band"], opts["spacing"], opts["crest"]
+    )
     return 0.5 * (x + 1.0), {"crest_factor": round(crest, 4)}
 
 
@@ -145,16 +169,22 @@ def _resolve_inputs(type_name: str, opts: dict[str, Any]) -> dict[str, float | t
     for key in INPUTS:
         if opts.get(key) is not None and opts.get(f"{key}_range") is not None:
             raise ProfileError(f"give either {key} or {key}_range, not both")
-    ranges = {key: _range(f"{key}_range", opts[f"{key}_range"])
-              for key in INPUTS if opts.get(f"{key}_range") is not None}
+    ranges = {
+        key: _range(f"{key}_range", opts[f"{key}_range"])
+        for key in INPUTS
+        if opts.get(f"{key}_range") is not None
+    }
     if type_name == "const":
         if ranges:
             raise ProfileError("profile 'const' takes constant duties only (--pcsv D --sol D)")
     elif not ranges and opts.get("pcsv") is None:
         ranges["pcsv"] = PCSV_RANGE
-    return {key: ranges[key] if key in ranges
-            else _duty(key, DEFAULT_HOLD[key] if opts.get(key) is None else opts[key])
-            for key in INPUTS}
+    return {
+        key: ranges[key]
+        if key in ranges
+        else _duty(key, DEFAULT_HOLD[key] if opts.get(key) is None else opts[key])
+        for key in INPUTS
+    }
 
 
 def _step_duration(opts: dict[str, Any]) -> float:
@@ -201,7 +231,9 @@ def _from_csv(opts: dict[str, Any], duration: float | None):
     available = csvfile.span_samples(t_file)
     n = available if duration is None else n_samples(duration)
     if n > available:
-        raise ProfileError(f"{path}: duration {duration:g} s exceeds the {available * DT:g} s in the file")
+        raise ProfileError(
+            f"{path}: duration {duration:g} s exceeds the {available * DT:g} s in the file"
+        )
     if n < 2:
         raise ProfileError(f"{path}: spans less than two 10 ms steps")
     pcsv = csvfile.resample(t_file, pcsv_file, n, opts["interp"])
@@ -236,7 +268,9 @@ def _band(value: Any) -> tuple[float, float]:
     except (TypeError, ValueError):
         raise ProfileError(f"band must be HI or (LO, HI) in Hz, got {value!r}") from None
     if hi > NYQUIST:
-        raise ProfileError(f"band {lo:g}-{hi:g} Hz reaches above the {NYQUIST:g} Hz Nyquist frequency of the 10 ms grid")
+        raise ProfileError(
+            f"band {lo:g}-{hi:g} Hz reaches above the {NYQUIST:g} Hz Nyquist frequency of the 10 ms grid"
+        )
     if not 0.0 <= lo < hi:
         raise ProfileError(f"band {lo:g}-{hi:g} Hz: need 0 <= LO < HI")
     return lo, hi

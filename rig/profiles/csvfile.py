@@ -71,9 +71,7 @@ def _number(path: Path, line: int, column: str, text: str) -> float:
     return value
 
 
-def resample(
-    t: np.ndarray, values: np.ndarray, n: int, interp: str
-) -> np.ndarray:
+def resample(t: np.ndarray, values: np.ndarray, n: int, interp: str) -> np.ndarray:
     """``values(t)`` on ``n`` samples of the 10 ms grid from ``t[0]``: ``linear`` or ``hold`` (zero order)."""
     grid = t[0] + DT * np.arange(n)
     if interp == "linear":

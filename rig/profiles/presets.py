@@ -37,30 +37,101 @@ class Preset:
     seed: int | None = None
 
 
-def _preset(name: str, kind: str, description: str, type_: str, duration: float | None,
-            seed: int | None = None, **options: Any) -> Preset:
+def _preset(
+    name: str,
+    kind: str,
+    description: str,
+    type_: str,
+    duration: float | None,
+    seed: int | None = None,
+    **options: Any,
+) -> Preset:
     return Preset(name, kind, description, type_, MappingProxyType(options), duration, seed)
 
 
 PRESETS: dict[str, Preset] = {
     p.name: p
     for p in (
-        _preset("mpc-id", "mpc", "MPC training: 50-sine multisine (<= 10 Hz) on PCSV 10-30 %, SOL 100 %, 120 s",
-                "multisine", 120.0, seed=1, pcsv_range=PCSV_RANGE, sol=SOL_HOLD),
-        _preset("apc-id", "apc", "APC training: 50-sine multisine (<= 10 Hz) on SOL 20-100 %, PCSV 10 %, 120 s",
-                "multisine", 120.0, seed=2, sol_range=SOL_RANGE, pcsv=PCSV_HOLD),
-        _preset("combined-id", "combined", "coupled-model training (beyond the paper): independent 50-sine "
-                "multisines (<= 10 Hz) on PCSV 10-30 % and SOL 20-100 %, 120 s",
-                "multisine", 120.0, seed=6, pcsv_range=PCSV_RANGE, sol_range=SOL_RANGE),
-        _preset("mpc-slow", "mpc", "validation 1: slow PCSV ramp 10 -> 30 -> 10 %, SOL 100 %, 20 s",
-                "ramp", 20.0, pcsv_range=PCSV_RANGE, sol=SOL_HOLD),
-        _preset("mpc-step", "mpc", "validation 2: PCSV steps 10/15/20/25/30 % up and down, 2.5 s each, SOL 100 %",
-                "step", None, pcsv_range=PCSV_RANGE, sol=SOL_HOLD, levels=5, period=2.5),
-        _preset("apc-slow", "apc", "validation 3: slow SOL ramp 20 -> 100 -> 20 %, PCSV 10 %, 20 s",
-                "ramp", 20.0, sol_range=SOL_RANGE, pcsv=PCSV_HOLD),
-        _preset("apc-step", "apc", "validation 4: SOL steps 20/40/60/80/100 % up and down, 2.5 s each, PCSV 10 %",
-                "step", None, sol_range=SOL_RANGE, pcsv=PCSV_HOLD, levels=5, period=2.5),
-        _preset("combined", "combined", "validation 5: independent multisines on PCSV 10-30 % and SOL 20-100 %, 30 s",
-                "multisine", 30.0, seed=5, pcsv_range=PCSV_RANGE, sol_range=SOL_RANGE),
+        _preset(
+            "mpc-id",
+            "mpc",
+            "MPC training: 50-sine multisine (<= 10 Hz) on PCSV 10-30 %, SOL 100 %, 120 s",
+            "multisine",
+            120.0,
+            seed=1,
+            pcsv_range=PCSV_RANGE,
+            sol=SOL_HOLD,
+        ),
+        _preset(
+            "apc-id",
+            "apc",
+            "APC training: 50-sine multisine (<= 10 Hz) on SOL 20-100 %, PCSV 10 %, 120 s",
+            "multisine",
+            120.0,
+            seed=2,
+            sol_range=SOL_RANGE,
+            pcsv=PCSV_HOLD,
+        ),
+        _preset(
+            "combined-id",
+            "combined",
+            "coupled-model training (beyond the paper): independent 50-sine "
+            "multisines (<= 10 Hz) on PCSV 10-30 % and SOL 20-100 %, 120 s",
+            "multisine",
+            120.0,
+            seed=6,
+            pcsv_range=PCSV_RANGE,
+            sol_range=SOL_RANGE,
+        ),
+        _preset(
+            "mpc-slow",
+            "mpc",
+            "validation 1: slow PCSV ramp 10 -> 30 -> 10 %, SOL 100 %, 20 s",
+            "ramp",
+            20.0,
+            pcsv_range=PCSV_RANGE,
+            sol=SOL_HOLD,
+        ),
+        _preset(
+            "mpc-step",
+            "mpc",
+            "validation 2: PCSV steps 10/15/20/25/30 % up and down, 2.5 s each, SOL 100 %",
+            "step",
+            None,
+            pcsv_range=PCSV_RANGE,
+            sol=SOL_HOLD,
+            levels=5,
+            period=2.5,
+        ),
+        _preset(
+            "apc-slow",
+            "apc",
+            "validation 3: slow SOL ramp 20 -> 100 -> 20 %, PCSV 10 %, 20 s",
+            "ramp",
+            20.0,
+            sol_range=SOL_RANGE,
+            pcsv=PCSV_HOLD,
+        ),
+        _preset(
+            "apc-step",
+            "apc",
+            "validation 4: SOL steps 20/40/60/80/100 % up and down, 2.5 s each, PCSV 10 %",
+            "step",
+            None,
+            sol_range=SOL_RANGE,
+            pcsv=PCSV_HOLD,
+            levels=5,
+            period=2.5,
+        ),
+        _preset(
+            "combined",
+            "combined",
+            "validation 5: independent multisines on PCSV 10-30 % and SOL 20-100 %, 30 s",
+            "multisine",
+            30.0,
+            seed=5,
+            pcsv_range=PCSV_RANGE,
+            sol_range=SOL_RANGE,
+        ),
     )
 }

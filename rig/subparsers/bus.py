@@ -18,14 +18,18 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     )
     actions = parser.add_subparsers(dest="bus_action", metavar="ACTION")
     actions.required = True
-    up = actions.add_parser("up", help="create and raise vcan0, or start the loopback hub (idempotent)")
+    up = actions.add_parser(
+        "up", help="create and raise vcan0, or start the loopback hub (idempotent)"
+    )
     up.add_argument(
         "--kind",
         choices=service.KINDS,
         default="auto",
         help="auto (default): vcan0 if SocketCAN works, else the hub; socketcan or hub to force one",
     )
-    up.add_argument("--port", type=int, default=0, help="hub TCP port on 127.0.0.1 (default: any free port)")
+    up.add_argument(
+        "--port", type=int, default=0, help="hub TCP port on 127.0.0.1 (default: any free port)"
+    )
     up.set_defaults(func=_up)
     down = actions.add_parser("down", help="stop the hub (or delete the vcan0 that `up` created)")
     down.set_defaults(func=_down)
@@ -51,7 +55,9 @@ def _down(args: argparse.Namespace) -> int:
 
 
 def _status(args: argparse.Namespace) -> int:
-    from rig.bus import resolve_bus_config  # python-can's configuration; `up` and `down` run without it
+    from rig.bus import (
+        resolve_bus_config,
+    )  # python-can's configuration; `up` and `down` run without it
 
     try:
         config, source = resolve_bus_config()

@@ -19,13 +19,28 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
             "write OUT/report.md, OUT/metrics.json and the figures. Leaves no process behind."
         ),
     )
-    parser.add_argument("-o", "--output", type=Path, default=Path("out"), metavar="DIR",
-                        help="output directory (default: %(default)s)")
-    parser.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep",
-                        help="lockstep: as fast as the bus allows, deterministic (default); realtime: true time")
-    parser.add_argument("--quick", action="store_true",
-                        help="smoke run: short experiments and one small network per model")
-    parser.add_argument("--seed", type=int, default=0, metavar="N", help="noise and training seed (default: 0)")
+    parser.add_argument(
+        "-o",
+        "--output",
+        type=Path,
+        default=Path("out"),
+        metavar="DIR",
+        help="output directory (default: %(default)s)",
+    )
+    parser.add_argument(
+        "--clock",
+        choices=("lockstep", "realtime"),
+        default="lockstep",
+        help="lockstep: as fast as the bus allows, deterministic (default); realtime: true time",
+    )
+    parser.add_argument(
+        "--quick",
+        action="store_true",
+        help="smoke run: short experiments and one small network per model",
+    )
+    parser.add_argument(
+        "--seed", type=int, default=0, metavar="N", help="noise and training seed (default: 0)"
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     add_bus_arguments(parser)
     parser.set_defaults(func=run)
@@ -35,9 +50,14 @@ def run(args: argparse.Namespace) -> int:
     from rig.campaign import bus_args_from_namespace, sigterm_as_interrupt
     from rig.demo import DemoConfig, run_demo
 
-    config = DemoConfig(out_dir=args.output, clock=args.clock, quick=args.quick,
-                        bus_args=bus_args_from_namespace(args), seed=args.seed,
-                        progress=False if args.no_progress else None)
+    config = DemoConfig(
+        out_dir=args.output,
+        clock=args.clock,
+        quick=args.quick,
+        bus_args=bus_args_from_namespace(args),
+        seed=args.seed,
+        progress=False if args.no_progress else None,
+    )
     with sigterm_as_interrupt():
         result = run_demo(config)
     print_summary(result)
@@ -51,15 +71,19 @@ def print_summary(result) -> None:
     metrics = result.identified.metrics
     live = {run.name: run.metrics() for run in result.live}
     print(f"bus: {result.bus}; clock: {result.clock}; report: {result.report}")
-    header = (f"{'data set':<10} {'paper (one-step)':<21} {'1-step p99':>10} {'free fit%':>9} {'free max':>8} "
-              f"{'ARX rmse':>8} {'Ham rmse':>8} {'RNN rmse':>8} {'live p99':>8}")
+    header = (
+        f"{'data set':<10} {'paper (one-step)':<21} {'1-step p99':>10} {'free fit%':>9} {'free max':>8} "
+        f"{'ARX rmse':>8} {'Ham rmse':>8} {'RNN rmse':>8} {'live p99':>8}"
+    )
     print(header)
     for name, per_model in metrics.items():
         one, free = per_model["rnn"]["one_step"], per_model["rnn"]["free_run"]
         live_one = live.get(name, {}).get("one_step")
-        print(f"{name:<10} {PAPER.get(name, (None, None, '-'))[2]:<21} {one['p99_abs']:>10.3f} "
-              f"{free['fit_percent']:>9.1f} {free['max_abs']:>8.3f} {per_model['arx']['one_step']['rmse']:>8.3f} "
-              f"{per_model['hammerstein']['one_step']['rmse']:>8.3f} {one['rmse']:>8.3f} "
-              f"{live_one['p99_abs'] if live_one else float('nan'):>8.3f}")
+        print(
+            f"{name:<10} {PAPER.get(name, (None, None, '-'))[2]:<21} {one['p99_abs']:>10.3f} "
+            f"{free['fit_percent']:>9.1f} {free['max_abs']:>8.3f} {per_model['arx']['one_step']['rmse']:>8.3f} "
+            f"{per_model['hammerstein']['one_step']['rmse']:>8.3f} {one['rmse']:>8.3f} "
+            f"{live_one['p99_abs'] if live_one else float('nan'):>8.3f}"
+        )
     total = sum(result.stage_seconds.values())
     print(f"{len(result.experiments)} experiments, {total:.0f} s in all")

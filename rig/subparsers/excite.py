@@ -26,16 +26,35 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     )
     add_profile_arguments(parser)
     add_bus_arguments(parser)
-    parser.add_argument("--clock", choices=CLOCKS, default="lockstep",
-                        help="lockstep (wait for each answer) or realtime (default: %(default)s)")
-    parser.add_argument("--timeout", type=float, default=1.0, metavar="S",
-                        help="lockstep: longest wait for one TCU_Pressure answer (default: %(default)s s)")
-    parser.add_argument("--window", type=int, default=DEFAULT_WINDOW, metavar="N",
-                        help="lockstep: commands sent ahead of their answers; the TCU still steps once per "
-                        "command in order, so results do not depend on it (default: %(default)s)")
-    parser.add_argument("--rt-priority", type=int, default=0, metavar="N",
-                        help="realtime: send under SCHED_FIFO at priority N (1-99; needs CAP_SYS_NICE) "
-                        "for a low send jitter on a busy machine (default: 0, normal scheduling)")
+    parser.add_argument(
+        "--clock",
+        choices=CLOCKS,
+        default="lockstep",
+        help="lockstep (wait for each answer) or realtime (default: %(default)s)",
+    )
+    parser.add_argument(
+        "--timeout",
+        type=float,
+        default=1.0,
+        metavar="S",
+        help="lockstep: longest wait for one TCU_Pressure answer (default: %(default)s s)",
+    )
+    parser.add_argument(
+        "--window",
+        type=int,
+        default=DEFAULT_WINDOW,
+        metavar="N",
+        help="lockstep: commands sent ahead of their answers; the TCU still steps once per "
+        "command in order, so results do not depend on it (default: %(default)s)",
+    )
+    parser.add_argument(
+        "--rt-priority",
+        type=int,
+        default=0,
+        metavar="N",
+        help="realtime: send under SCHED_FIFO at priority N (1-99; needs CAP_SYS_NICE) "
+        "for a low send jitter on a busy machine (default: 0, normal scheduling)",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(func=run)
 
@@ -56,9 +75,17 @@ def run(args: argparse.Namespace) -> int:
         if problem is not None:
             log.warning("%s; running with normal scheduling", problem)
     with sigterm_as_interrupt(), open_bus(args) as bus:
-        print(f"rig excite: {profile.name}, {len(profile.t)} steps on {describe_bus(bus)}, clock {args.clock}",
-              file=sys.stderr, flush=True)
-        result = Exciter(bus).run(profile, clock=args.clock, timeout_s=args.timeout, window=args.window,
-                                  progress=False if args.no_progress else None)
+        print(
+            f"rig excite: {profile.name}, {len(profile.t)} steps on {describe_bus(bus)}, clock {args.clock}",
+            file=sys.stderr,
+            flush=True,
+        )
+        result = Exciter(bus).run(
+            profile,
+            clock=args.clock,
+            timeout_s=args.timeout,
+            window=args.window,
+            progress=False if args.no_progress else None,
+        )
     print(f"rig excite: {result}", file=sys.stderr)
     return 0

@@ -19,7 +19,9 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
         ),
     )
     parser.add_argument("log", type=Path, metavar="LOG", help="recorded log")
-    parser.add_argument("-o", "--output", type=Path, required=True, metavar="OUT.csv", help="CSV to write")
+    parser.add_argument(
+        "-o", "--output", type=Path, required=True, metavar="OUT.csv", help="CSV to write"
+    )
     parser.set_defaults(func=run)
 
 
@@ -28,6 +30,9 @@ def run(args: argparse.Namespace) -> int:
 
     table = step_table(args.log)
     write_csv(table, args.output)
-    print(f"rig export: {args.output}: {len(table)} steps x {len(table.columns)} signals "
-          f"(aligned by {table.aligned_by}; {table.rejected} frames failed their E2E check)", file=sys.stderr)
+    print(
+        f"rig export: {args.output}: {len(table)} steps x {len(table.columns)} signals "
+        f"(aligned by {table.aligned_by}; {table.rejected} frames failed their E2E check)",
+        file=sys.stderr,
+    )
     return 0

@@ -26,31 +26,86 @@ def add_subparser(subparsers) -> None:
             "if given, trains the combined model's coupled part; the rest validate."
         ),
     )
-    p.add_argument("logs", nargs="*", type=Path, metavar="LOG", help="logs (.log .asc .blf .csv .mf4, candump)")
-    p.add_argument("-o", "--output", type=Path, required=True, metavar="MODELS_DIR", help="directory for the models")
-    p.add_argument("--report", type=Path, metavar="DIR", help="write metrics.json, report.md and figures here")
-    p.add_argument("--simulate", action="store_true",
-                   help="instead of logs: run the campaign's presets offline through the plant (rig.plant.simulate)")
-    p.add_argument("--seed", type=int, default=0, help="training seed; with --simulate also the plant noise seed")
+    p.add_argument(
+        "logs", nargs="*", type=Path, metavar="LOG", help="logs (.log .asc .blf .csv .mf4, candump)"
+    )
+    p.add_argument(
+        "-o",
+        "--output",
+        type=Path,
+        required=True,
+        metavar="MODELS_DIR",
+        help="directory for the models",
+    )
+    p.add_argument(
+        "--report", type=Path, metavar="DIR", help="write metrics.json, report.md and figures here"
+    )
+    p.add_argument(
+        "--simulate",
+        action="store_true",
+        help="instead of logs: run the campaign's presets offline through the plant (rig.plant.simulate)",
+    )
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="training seed; with --simulate also the plant noise seed",
+    )
     src = p.add_argument_group("plain CSV (public benchmarks)")
-    src.add_argument("--csv", type=Path, metavar="FILE", help="train one NARX on columns of this CSV")
+    src.add_argument(
+        "--csv", type=Path, metavar="FILE", help="train one NARX on columns of this CSV"
+    )
     src.add_argument("--u", metavar="COLS", help="comma-separated input columns")
     src.add_argument("--y", metavar="COL", help="output column")
     src.add_argument("--dt", type=float, metavar="S", help="sample time of the CSV rows (s)")
-    src.add_argument("--val-csv", type=Path, metavar="FILE", help="validation CSV with the same columns")
+    src.add_argument(
+        "--val-csv", type=Path, metavar="FILE", help="validation CSV with the same columns"
+    )
     src.add_argument("--val-u", metavar="COLS", help="validation input columns (default: --u)")
     src.add_argument("--val-y", metavar="COL", help="validation output column (default: --y)")
-    src.add_argument("--delays", type=int, nargs=2, metavar=("NA", "NB"), default=(2, 2),
-                     help="CSV model: output and input delays (default 2 2)")
-    src.add_argument("--limits", type=float, nargs=2, metavar=("LO", "HI"), help="CSV model: sensor range of y")
+    src.add_argument(
+        "--delays",
+        type=int,
+        nargs=2,
+        metavar=("NA", "NB"),
+        default=(2, 2),
+        help="CSV model: output and input delays (default 2 2)",
+    )
+    src.add_argument(
+        "--limits", type=float, nargs=2, metavar=("LO", "HI"), help="CSV model: sensor range of y"
+    )
     tr = p.add_argument_group("training")
-    tr.add_argument("--mode", choices=("simulation", "one_step"), default="simulation",
-                    help="simulation: one-step LM then LM on free-run windows (default); one_step: the paper's")
-    tr.add_argument("--hidden", type=int, nargs="+", metavar="H", help="hidden sizes to choose from on validation")
+    tr.add_argument(
+        "--mode",
+        choices=("simulation", "one_step"),
+        default="simulation",
+        help="simulation: one-step LM then LM on free-run windows (default); one_step: the paper's",
+    )
+    tr.add_argument(
+        "--hidden",
+        type=int,
+        nargs="+",
+        metavar="H",
+        help="hidden sizes to choose from on validation",
+    )
     tr.add_argument("--restarts", type=int, metavar="N", help="random restarts per hidden size")
-    tr.add_argument("--mpc-delays", type=int, nargs=2, metavar=("NA", "NB"), help="MPC output/input delays (10 9)")
-    tr.add_argument("--apc-delays", type=int, nargs=2, metavar=("NA", "NB"), help="APC output/input delays (9 8)")
-    tr.add_argument("--cutoff", type=float, default=10.0, metavar="HZ", help="low-pass cut-off, 0 for none (10)")
+    tr.add_argument(
+        "--mpc-delays",
+        type=int,
+        nargs=2,
+        metavar=("NA", "NB"),
+        help="MPC output/input delays (10 9)",
+    )
+    tr.add_argument(
+        "--apc-delays",
+        type=int,
+        nargs=2,
+        metavar=("NA", "NB"),
+        help="APC output/input delays (9 8)",
+    )
+    tr.add_argument(
+        "--cutoff", type=float, default=10.0, metavar="HZ", help="low-pass cut-off, 0 for none (10)"
+    )
     tr.add_argument("--no-baselines", action="store_true", help="skip ARX and Hammerstein")
     tr.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
@@ -89,19 +144,26 @@ def run(args: argparse.Namespace) -> int:
         if delays:
             extra.update(na=delays[0], nb=delays[1])
         configs[kind] = default_config(kind, **extra)
-    configs["combined"] = default_config("combined", **_overrides(args))  # the coupled part (combined-id)
+    configs["combined"] = default_config(
+        "combined", **_overrides(args)
+    )  # the coupled part (combined-id)
     for rec in records:
         log.info("%s: %s, %d steps (%s)", rec.name, rec.kind, rec.n, rec.source)
     t0 = time.perf_counter()
     result = identify(records, configs, baselines=not args.no_baselines)
     written = save(result, args.output)
     sec = result.seconds
-    parts = [f"{name} ({sec[kind]:.1f} s, CPU {sec[kind + '_cpu']:.1f} s)"
-             for kind, name in (("mpc", "MPC"), ("apc", "APC"), ("combined", "coupled")) if kind in sec]
+    parts = [
+        f"{name} ({sec[kind]:.1f} s, CPU {sec[kind + '_cpu']:.1f} s)"
+        for kind, name in (("mpc", "MPC"), ("apc", "APC"), ("combined", "coupled"))
+        if kind in sec
+    ]
     training = sum(sec[kind] for kind in ("mpc", "apc", "combined") if kind in sec)
-    print(f"rig identify: trained {', '.join(parts[:-1])} and {parts[-1]} RNNs: {training:.1f} s of training, "
-          f"{time.perf_counter() - t0:.1f} s with baselines and evaluation (load average {os.getloadavg()[0]:.1f}); "
-          f"wrote {len(written)} model files to {args.output}")
+    print(
+        f"rig identify: trained {', '.join(parts[:-1])} and {parts[-1]} RNNs: {training:.1f} s of training, "
+        f"{time.perf_counter() - t0:.1f} s with baselines and evaluation (load average {os.getloadavg()[0]:.1f}); "
+        f"wrote {len(written)} model files to {args.output}"
+    )
     _print_summary(result.metrics)
     if args.report:
         from rig.ident.report import write_report
@@ -112,16 +174,27 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _print_summary(metrics: dict) -> None:
-    print(f"{'data set':<11} {'model':<14} {'one-step p99':>12} {'free-run RMSE':>14} {'max':>7} {'fit %':>7}")
+    print(
+        f"{'data set':<11} {'model':<14} {'one-step p99':>12} {'free-run RMSE':>14} {'max':>7} {'fit %':>7}"
+    )
     for name, per_model in metrics.items():
         for family, modes in per_model.items():
             one, free = modes["one_step"], modes["free_run"]
-            print(f"{name:<11} {family:<14} {one['p99_abs']:12.3f} {free['rmse']:14.3f} {free['max_abs']:7.3f} "
-                  f"{free['fit_percent']:7.1f}")
+            print(
+                f"{name:<11} {family:<14} {one['p99_abs']:12.3f} {free['rmse']:14.3f} {free['max_abs']:7.3f} "
+                f"{free['fit_percent']:7.1f}"
+            )
 
 
 def _run_csv(args) -> int:
-    from rig.ident import TrainConfig, error_metrics, fit_arx, fit_hammerstein, save_model, train_narx
+    from rig.ident import (
+        TrainConfig,
+        error_metrics,
+        fit_arx,
+        fit_hammerstein,
+        save_model,
+        train_narx,
+    )
     from rig.ident.baselines import refit_output_error
     from rig.ident.dataset import read_csv_columns
     from rig.ident.report import write_metrics
@@ -144,9 +217,20 @@ def _run_csv(args) -> int:
         sets["val"] = read_csv_columns(args.val_csv, val_u, args.val_y or args.y)
     na, nb = args.delays
     limits = tuple(args.limits) if args.limits else None
-    cfg = TrainConfig(na=na, nb=nb, nk=1, hidden=tuple(args.hidden or (3,)), restarts=args.restarts or 3,
-                      mode=args.mode, horizons=(50, 200, 1000), sim_max_iter=100, val_fraction=0.0,
-                      output_limits=limits, seed=args.seed, progress=not args.no_progress)
+    cfg = TrainConfig(
+        na=na,
+        nb=nb,
+        nk=1,
+        hidden=tuple(args.hidden or (3,)),
+        restarts=args.restarts or 3,
+        mode=args.mode,
+        horizons=(50, 200, 1000),
+        sim_max_iter=100,
+        val_fraction=0.0,
+        output_limits=limits,
+        seed=args.seed,
+        progress=not args.no_progress,
+    )
     models = {"rnn": train_narx(u, y, cfg, dt=args.dt)}
     if not args.no_baselines:
         models["arx"] = fit_arx(u, y, na, nb, 1, args.dt, output_limits=limits)

@@ -30,18 +30,44 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
         "write the sidecar <FILE>.json and report frames recorded and E2E counter gaps. The file is "
         "flushed at least every second, so after a SIGKILL it is readable up to the last flush.",
     )
-    parser.add_argument("-o", "--output", required=True, type=Path, metavar="FILE",
-                        help=f"log file; the format follows the suffix ({' '.join(WRITE_SUFFIXES)})")
-    parser.add_argument("--file-size", type=int, default=0, metavar="BYTES",
-                        help="rotate to a new file when this size is reached (.log .asc .blf .csv)")
-    parser.add_argument("--meta", metavar="JSON_FILE_OR_STRING",
-                        help="experiment, profile and plant metadata (a JSON object) for the sidecar")
-    parser.add_argument("--dbc", type=Path, default=rig.DBC_PATH,
-                        help="CAN matrix whose hash goes into the sidecar and decodes E2E counters")
-    parser.add_argument("--ready-file", type=Path,
-                        help="also write this file once the bus is open (for scripts waiting on the logger)")
-    parser.add_argument("--flush-interval", type=float, default=0.5, metavar="S",
-                        help="flush the file at least this often (default 0.5 s, at most 1 s)")
+    parser.add_argument(
+        "-o",
+        "--output",
+        required=True,
+        type=Path,
+        metavar="FILE",
+        help=f"log file; the format follows the suffix ({' '.join(WRITE_SUFFIXES)})",
+    )
+    parser.add_argument(
+        "--file-size",
+        type=int,
+        default=0,
+        metavar="BYTES",
+        help="rotate to a new file when this size is reached (.log .asc .blf .csv)",
+    )
+    parser.add_argument(
+        "--meta",
+        metavar="JSON_FILE_OR_STRING",
+        help="experiment, profile and plant metadata (a JSON object) for the sidecar",
+    )
+    parser.add_argument(
+        "--dbc",
+        type=Path,
+        default=rig.DBC_PATH,
+        help="CAN matrix whose hash goes into the sidecar and decodes E2E counters",
+    )
+    parser.add_argument(
+        "--ready-file",
+        type=Path,
+        help="also write this file once the bus is open (for scripts waiting on the logger)",
+    )
+    parser.add_argument(
+        "--flush-interval",
+        type=float,
+        default=0.5,
+        metavar="S",
+        help="flush the file at least this often (default 0.5 s, at most 1 s)",
+    )
     add_bus_arguments(parser)
     parser.set_defaults(func=run)
 
@@ -85,8 +111,12 @@ def run(args: argparse.Namespace) -> int:
     if not output.parent.is_dir():
         raise LogFormatError(f"{output}: directory {output.parent} does not exist")
     gaps = E2EGapCounter.for_dbc(args.dbc)
-    recorder = Recorder(output, file_size=args.file_size, flush_interval=args.flush_interval,
-                        frame_hook=gaps.observe if gaps is not None else None)
+    recorder = Recorder(
+        output,
+        file_size=args.file_size,
+        flush_interval=args.flush_interval,
+        frame_hook=gaps.observe if gaps is not None else None,
+    )
     gc.freeze()  # the loaded modules live until exit: never walk them again (collector pauses, slow exit)
     stop = threading.Event()
     for signum in (signal.SIGTERM, signal.SIGINT):
@@ -97,7 +127,9 @@ def run(args: argparse.Namespace) -> int:
     def session(bus: can.BusABC) -> None:
         nonlocal bus_description
         bus_description = describe_bus(bus)
-        print(f"rig log: ready: recording {bus_description} to {output}", file=sys.stderr, flush=True)
+        print(
+            f"rig log: ready: recording {bus_description} to {output}", file=sys.stderr, flush=True
+        )
         if args.ready_file is not None:
             partial = args.ready_file.with_name(args.ready_file.name + ".tmp")
             partial.write_text(f"{bus_description}\n")
@@ -132,7 +164,11 @@ def run(args: argparse.Namespace) -> int:
         write_sidecar(output, sidecar)
     except OSError as exc:
         print(f"rig log: cannot write the sidecar of {output}: {exc.strerror}", file=sys.stderr)
-    gap_text = f", {gaps.total_gaps} E2E counter gaps" if gaps is not None else ", E2E counters not checked"
+    gap_text = (
+        f", {gaps.total_gaps} E2E counter gaps"
+        if gaps is not None
+        else ", E2E counters not checked"
+    )
     print(f"rig log: {recorder.frames} frames recorded to {output}{gap_text}", flush=True)
     if failure is not None:
         raise failure

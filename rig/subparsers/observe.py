@@ -26,12 +26,27 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
         ),
     )
     add_bus_arguments(parser)
-    parser.add_argument("--models", type=Path, default=rig.MODELS_DIR, metavar="DIR",
-                        help=f"directory of the identified models (default {rig.MODELS_DIR})")
-    parser.add_argument("--log", type=Path, default=None, metavar="FILE",
-                        help="offline: observe this recorded log instead of the bus")
-    parser.add_argument("--report", type=Path, default=None, metavar="DIR",
-                        help="offline: write DIR/metrics.json and plots (needs --log)")
+    parser.add_argument(
+        "--models",
+        type=Path,
+        default=rig.MODELS_DIR,
+        metavar="DIR",
+        help=f"directory of the identified models (default {rig.MODELS_DIR})",
+    )
+    parser.add_argument(
+        "--log",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="offline: observe this recorded log instead of the bus",
+    )
+    parser.add_argument(
+        "--report",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="offline: write DIR/metrics.json and plots (needs --log)",
+    )
     parser.set_defaults(func=run)
 
 
@@ -51,11 +66,22 @@ def run_offline(args: argparse.Namespace) -> int:
     model = load_observer_model(args.models)
     result = observe_log(args.log, model)
     log.info("%s: %s", args.log, result.stats.summary())
-    log.info("%d frames in %.3f s (%.0f frames/s)", result.frames, result.seconds, result.frames_per_second)
+    log.info(
+        "%d frames in %.3f s (%.0f frames/s)",
+        result.frames,
+        result.seconds,
+        result.frames_per_second,
+    )
     metrics = result.metrics()
     for mode, values in metrics.items():
-        log.info("%s: rmse %.4f bar, p99 %.4f bar, max %.4f bar, fit %.1f %%", mode,
-                 values["rmse"], values["p99_abs"], values["max_abs"], values["fit_percent"])
+        log.info(
+            "%s: rmse %.4f bar, p99 %.4f bar, max %.4f bar, fit %.1f %%",
+            mode,
+            values["rmse"],
+            values["p99_abs"],
+            values["max_abs"],
+            values["fit_percent"],
+        )
     if args.report is not None:
         path = write_report(result, args.report)
         log.info("wrote %s", path)

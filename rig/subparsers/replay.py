@@ -27,14 +27,34 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("file", type=Path, metavar="FILE", help="the log to replay")
     add_bus_arguments(parser)
-    parser.add_argument("--speed", type=_positive_float, default=1.0, metavar="X",
-                        help="playback speed factor (default 1: original timing)")
-    parser.add_argument("--loop", type=_non_negative_int, default=1, metavar="N",
-                        help="play the log N times, 0 for ever (default 1)")
-    parser.add_argument("--only", type=_names, default=None, metavar="MSG[,MSG]",
-                        help="send only these DBC messages, e.g. HIL_DutyCmd")
-    parser.add_argument("--skip-gaps", type=_positive_float, default=None, metavar="S",
-                        help="shorten idle gaps longer than S seconds (recorded time) to S")
+    parser.add_argument(
+        "--speed",
+        type=_positive_float,
+        default=1.0,
+        metavar="X",
+        help="playback speed factor (default 1: original timing)",
+    )
+    parser.add_argument(
+        "--loop",
+        type=_non_negative_int,
+        default=1,
+        metavar="N",
+        help="play the log N times, 0 for ever (default 1)",
+    )
+    parser.add_argument(
+        "--only",
+        type=_names,
+        default=None,
+        metavar="MSG[,MSG]",
+        help="send only these DBC messages, e.g. HIL_DutyCmd",
+    )
+    parser.add_argument(
+        "--skip-gaps",
+        type=_positive_float,
+        default=None,
+        metavar="S",
+        help="shorten idle gaps longer than S seconds (recorded time) to S",
+    )
     parser.set_defaults(func=run)
 
 
@@ -73,7 +93,9 @@ def resolve_ids(names: list[str]) -> set[int]:
     unknown = [name for name in names if name not in codec.message_names]
     if unknown:
         known = ", ".join(sorted(codec.message_names))
-        raise ConfigError(f"--only: no message {', '.join(map(repr, unknown))} in the DBC (known: {known})")
+        raise ConfigError(
+            f"--only: no message {', '.join(map(repr, unknown))} in the DBC (known: {known})"
+        )
     return {codec.frame_id(name) for name in names}
 
 
@@ -84,7 +106,9 @@ def run(args: argparse.Namespace) -> int:
 
     path: Path = args.file
     ids = resolve_ids(args.only) if args.only else None
-    passes = (read_frames(path) for _ in (itertools.count() if args.loop == 0 else range(args.loop)))
+    passes = (
+        read_frames(path) for _ in (itertools.count() if args.loop == 0 else range(args.loop))
+    )
     frames = schedule(passes, speed=args.speed, skip_gaps=args.skip_gaps, arbitration_ids=ids)
     # Read the first frame before opening the bus: a bad file fails fast, with nothing sent.
     first = next(frames, None)

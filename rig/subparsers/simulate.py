@@ -29,12 +29,23 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     )
     add_profile_arguments(parser)
     plant = parser.add_argument_group("plant")
-    plant.add_argument("--plant-params", metavar="FILE", help="plant parameter file (TOML); default: shipped")
-    plant.add_argument("--oil-temp", type=float, default=40.0, metavar="C",
-                       help="oil temperature, -20..90 C (default: 40)")
+    plant.add_argument(
+        "--plant-params", metavar="FILE", help="plant parameter file (TOML); default: shipped"
+    )
+    plant.add_argument(
+        "--oil-temp",
+        type=float,
+        default=40.0,
+        metavar="C",
+        help="oil temperature, -20..90 C (default: 40)",
+    )
     plant.add_argument("--no-noise", action="store_true", help="switch the sensor noise off")
-    parser.add_argument("-o", "--output", required=True, metavar="OUT.csv", help="CSV file to write")
-    parser.add_argument("--plot", metavar="OUT.png", help="also plot duties and pressures to this image")
+    parser.add_argument(
+        "-o", "--output", required=True, metavar="OUT.csv", help="CSV file to write"
+    )
+    parser.add_argument(
+        "--plot", metavar="OUT.png", help="also plot duties and pressures to this image"
+    )
     parser.set_defaults(func=run)
 
 
@@ -43,14 +54,17 @@ def run(args: argparse.Namespace) -> int:
 
     profile = profile_from_args(args)
     params = load_params(args.plant_params)
-    result = simulate(profile, params=params, oil_temp_c=args.oil_temp, seed=args.seed,
-                      noise=not args.no_noise)
+    result = simulate(
+        profile, params=params, oil_temp_c=args.oil_temp, seed=args.seed, noise=not args.no_noise
+    )
     output = Path(args.output)
     try:
         result.write_csv(output)
     except OSError as exc:
         raise ConfigError(f"{output}: cannot write: {exc.strerror}") from None
-    log.info("%s: %d samples (%.2f s) of %s", output, len(result.t), len(result.t) * 0.01, profile.name)
+    log.info(
+        "%s: %d samples (%.2f s) of %s", output, len(result.t), len(result.t) * 0.01, profile.name
+    )
     if args.plot:
         plot(result, args.plot, title=f"{profile.name}, oil {args.oil_temp:g} C")
         log.info("%s: plot written", args.plot)

@@ -37,19 +37,45 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
         help="realtime: a 10 ms schedule on the monotonic clock; lockstep: one step per valid "
         "command, answered at once (default: %(default)s)",
     )
-    parser.add_argument("--plant-params", metavar="FILE", help="plant parameter file (TOML); default: shipped")
-    parser.add_argument("--oil-temp", type=float, default=40.0, metavar="C", help="oil temperature (default: 40)")
-    parser.add_argument("--seed", type=int, default=None, metavar="N", help="seed of the sensor noise")
+    parser.add_argument(
+        "--plant-params", metavar="FILE", help="plant parameter file (TOML); default: shipped"
+    )
+    parser.add_argument(
+        "--oil-temp", type=float, default=40.0, metavar="C", help="oil temperature (default: 40)"
+    )
+    parser.add_argument(
+        "--seed", type=int, default=None, metavar="N", help="seed of the sensor noise"
+    )
     parser.add_argument("--no-noise", action="store_true", help="noise-free plant")
-    parser.add_argument("--failsafe-pcsv", type=float, default=10.0, metavar="PCT",
-                        help="PCSV duty on command timeout (default: 10)")
-    parser.add_argument("--failsafe-sol", type=float, default=0.0, metavar="PCT",
-                        help="SOL duty on command timeout (default: 0)")
-    parser.add_argument("--timeout-ms", type=float, default=50.0, metavar="MS",
-                        help="command timeout before failsafe, realtime (default: 50)")
-    parser.add_argument("--rt-priority", type=int, default=0, metavar="N",
-                        help="run the TCU under SCHED_FIFO at priority N (1-99; needs CAP_SYS_NICE), "
-                        "for a low step jitter on a busy machine (default: 0, normal scheduling)")
+    parser.add_argument(
+        "--failsafe-pcsv",
+        type=float,
+        default=10.0,
+        metavar="PCT",
+        help="PCSV duty on command timeout (default: 10)",
+    )
+    parser.add_argument(
+        "--failsafe-sol",
+        type=float,
+        default=0.0,
+        metavar="PCT",
+        help="SOL duty on command timeout (default: 0)",
+    )
+    parser.add_argument(
+        "--timeout-ms",
+        type=float,
+        default=50.0,
+        metavar="MS",
+        help="command timeout before failsafe, realtime (default: 50)",
+    )
+    parser.add_argument(
+        "--rt-priority",
+        type=int,
+        default=0,
+        metavar="N",
+        help="run the TCU under SCHED_FIFO at priority N (1-99; needs CAP_SYS_NICE), "
+        "for a low step jitter on a busy machine (default: 0, normal scheduling)",
+    )
     parser.set_defaults(func=run)
 
 
@@ -62,7 +88,9 @@ def run(args: argparse.Namespace) -> int:
     for option in ("failsafe_pcsv", "failsafe_sol"):
         value = getattr(args, option)
         if not 0.0 <= value <= 100.0:
-            raise ConfigError(f"--{option.replace('_', '-')} {value}: a duty must be within 0..100 %")
+            raise ConfigError(
+                f"--{option.replace('_', '-')} {value}: a duty must be within 0..100 %"
+            )
     if args.timeout_ms <= 0:
         raise ConfigError(f"--timeout-ms {args.timeout_ms}: must be positive")
     params = load_params(args.plant_params)
@@ -85,7 +113,10 @@ def run(args: argparse.Namespace) -> int:
             log.warning("%s; running with normal scheduling", problem)
     with open_bus(args) as bus:
         runner = TcuRunner(bus, core)
-        previous = {sig: signal.signal(sig, lambda *_: runner.stop()) for sig in (signal.SIGTERM, signal.SIGINT)}
+        previous = {
+            sig: signal.signal(sig, lambda *_: runner.stop())
+            for sig in (signal.SIGTERM, signal.SIGINT)
+        }
         try:
             runner.announce()
             print(f"rig tcu: ready on {describe_bus(bus)} (clock {args.clock})", flush=True)

@@ -115,6 +115,7 @@ class TcuCore:
         self.failsafe = True
         self._counter_check = CounterCheck()
         self._rejected_since_step = False
+
     # -- commands -------------------------------------------------------------------
 
     def receive(self, msg: can.Message, now: float) -> Command | None:
@@ -122,7 +123,10 @@ class TcuCore:
         if msg.arbitration_id != self.command_id or msg.is_extended_id or msg.is_error_frame:
             self.stats.other_frames += 1
             return None
-        if self.last_command is not None and now - self.last_command.received_at > self.config.timeout_s:
+        if (
+            self.last_command is not None
+            and now - self.last_command.received_at > self.config.timeout_s
+        ):
             self._counter_check.reset()  # re-synchronise after a command timeout
         try:
             frame = self.codec.decode(msg)
@@ -152,12 +156,19 @@ class TcuCore:
         return command
 
     def command_timed_out(self, now: float) -> bool:
-        return self.last_command is None or now - self.last_command.received_at > self.config.timeout_s
+        return (
+            self.last_command is None or now - self.last_command.received_at > self.config.timeout_s
+        )
 
     # -- steps ----------------------------------------------------------------------
 
-    def step(self, command: Command | None, step_tick: int | None = None, jitter_p99_s: float = 0.0,
-             overruns: int = 0) -> StepResult:
+    def step(
+        self,
+        command: Command | None,
+        step_tick: int | None = None,
+        jitter_p99_s: float = 0.0,
+        overruns: int = 0,
+    ) -> StepResult:
         """Advance the plant one step with ``command`` (``None``: failsafe duties).
 
         ``step_tick`` is the tick carried by ``TCU_Pressure`` (lockstep: the command's

@@ -105,7 +105,9 @@ class TcuRunner:
             try:
                 self.bus.send(frame)
             except (can.CanError, OSError) as exc:
-                raise BusError(f"bus lost while sending frame 0x{frame.arbitration_id:03X}: {exc}") from exc
+                raise BusError(
+                    f"bus lost while sending frame 0x{frame.arbitration_id:03X}: {exc}"
+                ) from exc
 
     # -- lockstep -------------------------------------------------------------------
 
@@ -137,7 +139,7 @@ class TcuRunner:
                     command = core.receive(msg, time.monotonic())
                     if command is not None:
                         self._latest = command
-        except BaseException as exc:  # noqa: BLE001 - handed to the main thread, never lost
+        except BaseException as exc:
             self._bus_error = exc
             self._stop.set()
 
