@@ -29,28 +29,41 @@ import can
 import numpy as np
 
 from rig.bus.hub import HubProcess
+from rig.codec import Codec
+from rig.vocab import (
+    CMD_STATS,
+    COMMAND,
+    OBS_STATUS,
+    OBSERVED,
+    PRESSURE,
+    STATUS,
+    STATUS_EVERY,
+    STEP_S,
+)
 
 ROOT = Path(__file__).resolve().parent.parent
 PYTHON = sys.executable
-#: (arbitration id, period in 10 ms steps, offset within the step in seconds): the rig's traffic.
+#: (message, period in steps, offset within the step in seconds): the rig's traffic.
 TRAFFIC = (
-    (0x100, 1, 0.0000),  # HIL_DutyCmd
-    (0x200, 1, 0.0004),  # TCU_Pressure
-    (0x300, 1, 0.0009),  # OBS_Pressure
-    (0x210, 10, 0.0006),  # TCU_Status
-    (0x211, 10, 0.0007),  # TCU_CmdStats
-    (0x310, 100, 0.0012),  # OBS_Status
+    (COMMAND, 1, 0.0000),
+    (PRESSURE, 1, 0.0004),
+    (OBSERVED, 1, 0.0009),
+    (STATUS, STATUS_EVERY, 0.0006),
+    (CMD_STATS, STATUS_EVERY, 0.0007),
+    (OBS_STATUS, round(1.0 / STEP_S), 0.0012),
 )
 
 
 def write_log(path: Path, minutes: float) -> int:
     """A candump log of ``minutes`` of rig traffic; returns the frame count."""
-    steps = int(round(minutes * 60 / 0.01))
+    steps = round(minutes * 60 / STEP_S)
     rng = np.random.default_rng(0)
+    codec = Codec()
+    traffic = [(codec.frame_id(name), period, offset) for name, period, offset in TRAFFIC]
     count = 0
     with can.Logger(str(path)) as writer:
         for k in range(steps):
-            for arbitration_id, period, offset in TRAFFIC:
+            for arbitration_id, period, offset in traffic:
                 if k % period == 0:
                     data = rng.integers(0, 256, 8, dtype=np.uint8).tobytes()
                     writer(
@@ -58,7 +71,7 @@ def write_log(path: Path, minutes: float) -> int:
                             arbitration_id=arbitration_id,
                             is_extended_id=False,
                             data=data,
-                            timestamp=1_700_000_000.0 + k * 0.01 + offset,
+                            timestamp=1_700_000_000.0 + k * STEP_S + offset,
                             channel="vcan0",
                         )
                     )
@@ -133,7 +146,10 @@ def main() -> int:
     parser.add_argument(
         "--chrt",
         action="store_true",
-        help="run both tools and the hub under `chrt -f 10` (SCHED_FIFO): takes a busy machine out of the measurement",
+        help=(
+            "run both tools and the hub under `chrt -f 10` (SCHED_FIFO): takes a busy machine "
+            "out of the measurement"
+        ),
     )
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="replay-bench-") as tmp:
@@ -143,7 +159,8 @@ def main() -> int:
         stamps = np.array([m.timestamp for m in can.LogReader(str(log_path))])
         print(
             ("under chrt -f 10; " if args.chrt else "")
-            + f"log: {frames} frames, {args.minutes:g} min of rig traffic ({frames / (args.minutes * 60):.0f} frames/s)"
+            + f"log: {frames} frames, {args.minutes:g} min of rig traffic "
+            f"({frames / (args.minutes * 60):.0f} frames/s)"
         )
         timeout = args.minutes * 60 * 1.5 + 60
         prefix = ["chrt", "-f", "10"] if args.chrt else []
@@ -189,12 +206,14 @@ def main() -> int:
                 ),
             ]
     print(
-        f"{'tool':<12} {'frames':>15} {'p50 us':>8} {'p99 us':>8} {'max us':>8} {'mean us':>8} {'drift us/min':>13}"
+        f"{'tool':<12} {'frames':>15} {'p50 us':>8} {'p99 us':>8} {'max us':>8} {'mean us':>8} "
+        f"{'drift us/min':>13}"
     )
     for r in results:
         print(
-            f"{r['tool']:<12} {r['frames_received']:>7}/{r['frames_sent']:<7} {r['p50_abs_us']:>8.0f} "
-            f"{r['p99_abs_us']:>8.0f} {r['max_abs_us']:>8.0f} {r['mean_us']:>+8.0f} {r['drift_us_per_min']:>+13.2f}"
+            f"{r['tool']:<12} {r['frames_received']:>7}/{r['frames_sent']:<7} "
+            f"{r['p50_abs_us']:>8.0f} {r['p99_abs_us']:>8.0f} {r['max_abs_us']:>8.0f} "
+            f"{r['mean_us']:>+8.0f} {r['drift_us_per_min']:>+13.2f}"
         )
     for r in results:
         if "self_report" in r:

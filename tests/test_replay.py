@@ -15,7 +15,7 @@ def frames(times, ids=None):
     ids = ids or itertools.repeat(0x100)
     return [
         can.Message(arbitration_id=i, data=bytes([n % 256] * 8), timestamp=t)
-        for n, (t, i) in enumerate(zip(times, ids))
+        for n, (t, i) in enumerate(zip(times, ids, strict=False))
     ]
 
 
@@ -61,7 +61,7 @@ def test_empty_pass_ends_the_schedule():
 
 
 def test_timing_report_measures_percentiles_and_drift():
-    t = [i * 0.01 for i in range(1000)]
+    t = [i * 0.01 for i in range(1200)]
     drifting = TimingReport.from_samples(t, [1e-5 * x for x in t])
     assert drifting.drift == pytest.approx(1e-5)
     assert drifting.max_abs == pytest.approx(1e-5 * t[-1])
@@ -106,7 +106,7 @@ def test_replayer_sends_every_frame_in_order(virtual_pair):
 
 
 def test_replayer_stops_when_asked(virtual_pair):
-    tx, rx = virtual_pair
+    tx, _ = virtual_pair
     stop = threading.Event()
     stop.set()
     report = Replayer(tx, stop=stop).play(schedule([frames([0.0, 10.0])]))
@@ -208,3 +208,127 @@ def test_cli_no_matching_frames_is_an_error(tmp_path, capsys):
     path = write_candump(tmp_path / "run.log", frames([0.0, 0.1], ids=[0x7FF, 0x7FF]))
     assert rig_replay(path, "-i", "virtual", "-c", "x", "--only", "HIL_DutyCmd") == 2
     assert "no frames matching --only HIL_DutyCmd to replay" in capsys.readouterr().err
+
+
+# -- defects of the second wave (issue 16 item 12) ----------------------------------------
+
+
+@pytest.mark.parametrize("bad", [float("inf"), float("nan"), float("-inf")])
+def test_non_finite_timestamp_is_an_error_naming_the_log_and_frame(bad):
+    from rig.errors import LogFormatError
+
+    log = frames([0.0, 0.01, bad, 0.03])
+    with pytest.raises(LogFormatError, match=r"^run\.csv: frame 3: timestamp .* is not finite$"):
+        list(schedule([log], source="run.csv"))
+
+
+@pytest.mark.parametrize("jump", [1e7, -1e7])
+def test_a_jump_past_max_gap_is_an_error_that_names_skip_gaps(jump):
+    from rig.errors import LogFormatError
+
+    log = frames([100.0, 100.01, 100.01 + jump, 100.03 + jump])
+    with pytest.raises(LogFormatError, match=r"^run\.log: frame 3: timestamp jumps .*--skip-gaps"):
+        list(schedule([log], source="run.log"))
+    # A jump within the bound is waited out.
+    assert offsets(schedule([frames([0.0, 30.0])])) == [0.0, 30.0]
+    assert offsets(schedule([frames([0.0, 90.0])], max_gap=100.0)) == [0.0, 90.0]
+
+
+def test_skip_gaps_shortens_forward_jumps_and_reanchors_backward_ones():
+    forward = frames([5.0, 5.01, 5.01 + 1e7, 5.02 + 1e7])
+    assert offsets(schedule([forward], skip_gaps=0.5)) == pytest.approx([0.0, 0.01, 0.51, 0.52])
+    backward = frames([1e7, 1e7 + 0.01, 5.0, 5.01, 5.02])
+    expected = [0.0, 0.01, 0.01, 0.02, 0.03]
+    assert offsets(schedule([backward], skip_gaps=0.5)) == pytest.approx(expected)
+
+
+def test_timing_report_gives_no_drift_below_the_minimum_span():
+    from rig.replay.timing import MIN_DRIFT_SPAN_S
+
+    # The issue's case: 0.025 s of replay with a few us of jitter read as -1,266,684 us/min.
+    short = TimingReport.from_samples([0.0, 0.0125, 0.025], [2e-5, 1e-5, -1e-6])
+    assert short.drift is None
+    assert f"drift not measured (needs a span of {MIN_DRIFT_SPAN_S:g} s or more)" in short.summary()
+    assert "us/min" not in short.summary()
+    t = [i * 0.01 for i in range(int(MIN_DRIFT_SPAN_S / 0.01) + 1)]
+    assert TimingReport.from_samples(t, [1e-6 * x for x in t]).drift == pytest.approx(1e-6)
+
+
+def fd_log():
+    log = frames([i * 0.001 for i in range(6)])
+    log[2] = can.Message(
+        arbitration_id=0x123, is_fd=True, data=bytes(range(12)), timestamp=log[2].timestamp
+    )
+    return log
+
+
+def test_fd_frames_are_skipped_and_counted_on_a_classic_bus(virtual_pair):
+    tx, rx = virtual_pair
+    log = fd_log()
+    report = Replayer(tx).play(schedule([log]))
+    assert report.frames == 5 and report.skipped_fd == 1 and report.completed
+    assert [bytes(m.data) for m in drain(rx)] == [
+        bytes(m.data) for i, m in enumerate(log) if i != 2
+    ]
+    assert "skipped 1 CAN FD frames" in report.summary()
+
+
+def test_fd_frames_are_sent_on_an_fd_bus():
+    channel = f"replay-fd-{id(object())}"
+    with (
+        can.Bus(interface="virtual", channel=channel, protocol=can.CanProtocol.CAN_FD) as tx,
+        can.Bus(interface="virtual", channel=channel) as rx,
+    ):
+        report = Replayer(tx).play(schedule([fd_log()]))
+        assert report.frames == 6 and report.skipped_fd == 0
+        assert [m.is_fd for m in drain(rx)] == [False, False, True, False, False, False]
+
+
+def run_rig(*argv, timeout=60.0):
+    """``python -m rig`` in a child process: a hang fails the test instead of stalling it."""
+    import subprocess
+    import sys
+
+    return subprocess.run(
+        [sys.executable, "-m", "rig", *map(str, argv)],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+
+
+@pytest.fixture(scope="module")
+def hub():
+    from rig.bus.hub import HubProcess
+
+    with HubProcess() as process:
+        yield process
+
+
+@pytest.mark.parametrize("bad", ["inf", "jump"])
+def test_cli_bad_timestamp_after_frame_200_fails_in_one_line_instead_of_hanging(tmp_path, hub, bad):
+    times = [i * 0.001 for i in range(300)]
+    times[200] = float("inf") if bad == "inf" else times[199] + 1e7
+    path = write_candump(tmp_path / "run.csv", frames(times))
+    proc = run_rig("replay", path, "-i", "rig_hub", "-c", hub.channel, "--speed", "10")
+    err = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2, proc.stderr
+    assert err[-1].startswith(f"rig replay: error: {path}: frame 201: ")
+    assert ("not finite" if bad == "inf" else "--skip-gaps") in err[-1]
+    if bad == "jump":
+        skipped = run_rig(
+            "replay", path, "-i", "rig_hub", "-c", hub.channel, "--speed", "10", "--skip-gaps", "1"
+        )
+        assert skipped.returncode == 0, skipped.stderr
+        assert "replayed 300 frames over" in skipped.stderr
+
+
+def test_cli_fd_frame_on_the_classic_hub_is_skipped_and_counted_not_fatal(tmp_path, hub):
+    log = frames([i * 0.001 for i in range(40)])
+    log[20] = can.Message(arbitration_id=0x123, is_fd=True, data=bytes(16), timestamp=0.020)
+    path = write_candump(tmp_path / "run.log", log)
+    proc = run_rig("replay", path, "-i", "rig_hub", "-c", hub.channel, "--speed", "10")
+    assert proc.returncode == 0, proc.stderr
+    assert "replayed 39 frames over" in proc.stderr
+    assert "skipped 1 CAN FD frames (the bus is classic CAN" in proc.stderr
+    assert "drift not measured" in proc.stderr

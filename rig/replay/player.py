@@ -71,6 +71,10 @@ class Replayer:
     :param bus: any python-can bus.
     :param stop: set it (from a signal handler or another thread) to end early.
     :param clock: monotonic clock in seconds.
+
+    CAN FD frames (``is_fd``, or more than 8 data bytes) are sent only if the bus
+    carries FD (``bus.protocol`` is CAN FD, e.g. opened with ``--fd``); otherwise
+    they are skipped and counted in the report's ``skipped_fd``.
     """
 
     def __init__(
@@ -85,6 +89,7 @@ class Replayer:
         self.stop = stop if stop is not None else threading.Event()
         self.clock = clock
         self.spin_margin = spin_margin
+        self.carries_fd = bus.protocol in (can.CanProtocol.CAN_FD, can.CanProtocol.CAN_FD_NON_ISO)
 
     def play(self, frames: Iterable[tuple[float, can.Message]]) -> TimingReport:
         """Send ``(offset, message)`` pairs (see :func:`rig.replay.schedule`).
@@ -101,7 +106,11 @@ class Replayer:
         errors = array("d")
         t0: float | None = None
         completed = True
+        skipped_fd = 0
         for offset, message in frames:
+            if not self.carries_fd and (message.is_fd or len(message.data) > 8):
+                skipped_fd += 1
+                continue
             if t0 is None:
                 t0 = self.clock() + START_LEAD
             deadline = t0 + offset
@@ -118,4 +127,4 @@ class Replayer:
                 ) from exc
             offsets.append(offset)
             errors.append(sent_at - deadline)
-        return TimingReport.from_samples(offsets, errors, completed)
+        return TimingReport.from_samples(offsets, errors, completed, skipped_fd)

@@ -16,6 +16,7 @@ log = logging.getLogger("rig.replay")
 
 def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     from rig.bus import add_bus_arguments
+    from rig.replay.schedule import MAX_GAP_S
 
     parser = subparsers.add_parser(
         "replay",
@@ -53,7 +54,20 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
         type=_positive_float,
         default=None,
         metavar="S",
-        help="shorten idle gaps longer than S seconds (recorded time) to S",
+        help=(
+            "shorten idle gaps longer than S seconds (recorded time) to S, and play a timestamp "
+            "that jumps back more than S right after the frame before it"
+        ),
+    )
+    parser.add_argument(
+        "--max-gap",
+        type=_positive_float,
+        default=MAX_GAP_S,
+        metavar="S",
+        help=(
+            "without --skip-gaps, a timestamp jump longer than S seconds (recorded time) is an "
+            "error (default %(default)g)"
+        ),
     )
     parser.set_defaults(func=run)
 
@@ -109,7 +123,14 @@ def run(args: argparse.Namespace) -> int:
     passes = (
         read_frames(path) for _ in (itertools.count() if args.loop == 0 else range(args.loop))
     )
-    frames = schedule(passes, speed=args.speed, skip_gaps=args.skip_gaps, arbitration_ids=ids)
+    frames = schedule(
+        passes,
+        speed=args.speed,
+        skip_gaps=args.skip_gaps,
+        max_gap=args.max_gap,
+        arbitration_ids=ids,
+        source=str(path),
+    )
     # Read the first frame before opening the bus: a bad file fails fast, with nothing sent.
     first = next(frames, None)
     if first is None:
