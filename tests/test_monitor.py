@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import re
+import signal
 import subprocess
 import sys
 import time
@@ -122,8 +123,8 @@ def test_traces_show_duties_pressures_and_observer_output(codec):
     view.feed_all(traffic(codec, steps=50))
     lines = view.lines(width=120, unicode=False)
     traces = {line.split()[0]: line for line in lines if line.startswith("  ")}
-    for signal in ("PCSV_Duty", "SOL_Duty", "P_Eff", "P_Line", "P_Eff_Pred", "P_Eff_Sim"):
-        assert signal in traces
+    for name in ("PCSV_Duty", "SOL_Duty", "P_Eff", "P_Line", "P_Eff_Pred", "P_Eff_Sim"):
+        assert name in traces
     assert traces["P_Eff"].endswith("0.490 bar [0.000..0.490]")
     assert traces["PCSV_Duty"].endswith("12.45 % [10.00..12.45]")
 
@@ -163,14 +164,15 @@ def test_rig_monitor_shows_a_replayed_log_decoded_with_its_rejects(tmp_path, cod
     env = {**os.environ, STATUS_FILE_ENV: str(status)}
     witness = can.Bus(interface="rig_hub", channel=hub.channel)
     monitor = subprocess.Popen(
-        [*RIG, "monitor", "-i", "rig_hub", "-c", hub.channel, "--plain", "--duration", "8"],
+        [*RIG, "monitor", "-i", "rig_hub", "-c", hub.channel, "--plain", "--duration", "120"],
         env=env,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
     )
+    seen = []
     try:
-        wait_for(lambda: last_event(status, "ready") is not None, 30, "the monitor to be ready")
+        wait_for(lambda: last_event(status, "ready") is not None, 60, "the monitor to be ready")
         replay = subprocess.run(
             [*RIG, "replay", str(log), "-i", "rig_hub", "-c", hub.channel, "--speed", "4"],
             capture_output=True,
@@ -178,14 +180,16 @@ def test_rig_monitor_shows_a_replayed_log_decoded_with_its_rejects(tmp_path, cod
             timeout=60,
         )
         assert replay.returncode == 0, replay.stderr
+        while (msg := witness.recv(timeout=1.0)) is not None:
+            seen.append(msg)
+        # The hub relays every frame to the monitor as to the witness; SIGTERM ends the
+        # monitor, which takes what has arrived and prints its snapshot.
+        monitor.send_signal(signal.SIGTERM)
         out, err = monitor.communicate(timeout=60)
     finally:
         monitor.kill()
         monitor.wait()
-    seen = []
-    while (msg := witness.recv(timeout=0.5)) is not None:
-        seen.append(msg)
-    witness.shutdown()
+        witness.shutdown()
     assert monitor.returncode == 0, err
     assert "Traceback" not in err
     # The monitor is passive: the bus carried the replayed frames and nothing else.
@@ -217,6 +221,20 @@ def test_rig_monitor_shows_a_replayed_log_decoded_with_its_rejects(tmp_path, cod
     assert fields["messages"][PRESSURE]["rejects"] == {"crc": 1, "dlc": 1}
     assert fields["messages"][PRESSURE]["last"]["Step_Tick"] == last
     assert fields["cpu_s"] >= 0.0
+
+
+def test_rig_monitor_stops_after_its_duration_with_a_snapshot(hub):
+    proc = subprocess.run(
+        [*RIG, "monitor", "-i", "rig_hub", "-c", hub.channel, "--duration", "0.5"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stdout.splitlines()  # not a terminal: the plain snapshot
+    assert lines[0].startswith(f"rig monitor on loopback hub {hub.channel}: ")
+    assert "HIL_DutyCmd 0x100  0 frames" in proc.stdout
+    assert "    (no valid frame)" in lines
 
 
 def test_rig_monitor_without_a_bus_is_a_one_line_error(isolated):

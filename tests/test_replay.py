@@ -3,12 +3,16 @@
 from __future__ import annotations
 
 import itertools
+import os
+import subprocess
+import sys
 import threading
 
 import can
 import pytest
 
 from rig.replay import Replayer, TimingReport, schedule
+from rig.status import STATUS_FILE_ENV, last_event
 
 
 def frames(times, ids=None):
@@ -284,16 +288,18 @@ def test_fd_frames_are_sent_on_an_fd_bus():
         assert [m.is_fd for m in drain(rx)] == [False, False, True, False, False, False]
 
 
-def run_rig(*argv, timeout=60.0):
-    """``python -m rig`` in a child process: a hang fails the test instead of stalling it."""
-    import subprocess
-    import sys
+def run_rig(*argv, timeout=60.0, status=None):
+    """``python -m rig`` in a child process: a hang fails the test instead of stalling it.
 
+    ``status``: the file its typed status reports go to (``rig.status``).
+    """
+    env = {**os.environ, STATUS_FILE_ENV: str(status)} if status else None
     return subprocess.run(
         [sys.executable, "-m", "rig", *map(str, argv)],
         capture_output=True,
         text=True,
         timeout=timeout,
+        env=env,
     )
 
 
@@ -327,8 +333,15 @@ def test_cli_fd_frame_on_the_classic_hub_is_skipped_and_counted_not_fatal(tmp_pa
     log = frames([i * 0.001 for i in range(40)])
     log[20] = can.Message(arbitration_id=0x123, is_fd=True, data=bytes(16), timestamp=0.020)
     path = write_candump(tmp_path / "run.log", log)
-    proc = run_rig("replay", path, "-i", "rig_hub", "-c", hub.channel, "--speed", "10")
+    status = tmp_path / "replay.status"
+    proc = run_rig(
+        "replay", path, "-i", "rig_hub", "-c", hub.channel, "--speed", "10", status=status
+    )
     assert proc.returncode == 0, proc.stderr
+    result = last_event(status, "result")
+    assert result is not None
+    assert result.fields["frames"] == 39 and result.fields["skipped_fd"] == 1
+    assert result.fields["drift"] is None
     assert "replayed 39 frames over" in proc.stderr
     assert "skipped 1 CAN FD frames (the bus is classic CAN" in proc.stderr
     assert "drift not measured" in proc.stderr

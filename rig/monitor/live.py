@@ -32,6 +32,8 @@ RECV_TIMEOUT_S = 0.1
 class Receiver(threading.Thread):
     """Drains ``bus`` into :attr:`inbox` until :meth:`stop`; counts what overflows.
 
+    After :meth:`stop` it still takes the frames that have already arrived, then ends.
+
     A bus error (the connection lost) ends the thread and is kept in :attr:`error`.
     """
 
@@ -50,9 +52,13 @@ class Receiver(threading.Thread):
         recv, inbox = self.bus.recv, self.inbox
         self.receiving.set()
         try:
-            while not self._stopping.is_set():
-                msg = recv(RECV_TIMEOUT_S)
+            while True:
+                # Once stopping, take what has already arrived, then end.
+                stopping = self._stopping.is_set()
+                msg = recv(0.0 if stopping else RECV_TIMEOUT_S)
                 if msg is None:
+                    if stopping:
+                        break
                     continue
                 self.received += 1
                 if len(inbox) < self.max_inbox:

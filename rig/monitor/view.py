@@ -15,6 +15,7 @@ import math
 from collections import Counter, deque
 from collections.abc import Iterable
 from dataclasses import dataclass, field
+from typing import Any
 
 import can
 
@@ -82,8 +83,11 @@ class MessageStats:
         """Frames per second within :data:`RATE_WINDOW_S` of the newest frame."""
         if not self.arrivals:
             return 0.0
-        newest = self.arrivals[-1]
-        recent = sum(1 for t in self.arrivals if newest - t < RATE_WINDOW_S)
+        newest, recent = self.arrivals[-1], 0
+        for t in reversed(self.arrivals):
+            if newest - t >= RATE_WINDOW_S:
+                break
+            recent += 1
         return recent / RATE_WINDOW_S
 
 
@@ -220,13 +224,12 @@ def sparkline(values: Iterable[float], width: int, levels: str = BLOCKS) -> str:
     return "".join(chars)
 
 
-def _signal_format(signal: object) -> SignalFormat:
-    scale = abs(float(getattr(signal, "scale", 1) or 1))
+def _signal_format(signal: Any) -> SignalFormat:
+    """``signal`` is a cantools signal."""
+    scale = abs(float(signal.scale or 1))
     decimals = max(0, -math.floor(math.log10(scale) + 1e-9)) if scale < 1 else 0
-    choices = {int(k): str(v) for k, v in (getattr(signal, "choices", None) or {}).items()}
-    return SignalFormat(
-        str(getattr(signal, "name", "")), decimals, str(getattr(signal, "unit", "") or ""), choices
-    )
+    choices = {int(k): str(v) for k, v in (signal.choices or {}).items()}
+    return SignalFormat(signal.name, decimals, signal.unit or "", choices)
 
 
 def _wrap(items: list[str], width: int, indent: str) -> list[str]:

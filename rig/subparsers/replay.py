@@ -117,6 +117,7 @@ def run(args: argparse.Namespace) -> int:
     from rig.bus import open_bus
     from rig.logio import read_frames
     from rig.replay import Replayer, schedule
+    from rig.status import report_result
 
     path: Path = args.file
     ids = resolve_ids(args.only) if args.only else None
@@ -153,6 +154,7 @@ def run(args: argparse.Namespace) -> int:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
     log.info("%s", report.summary())
+    report_result(**report.as_dict())
     if stopped_by:
         return 128 + stopped_by[0]
     return 0
