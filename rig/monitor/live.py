@@ -154,9 +154,10 @@ def run_screen(bus: can.BusABC, view: BusView, name: str, **options: Any) -> Rec
             height, width = screen.getmaxyx()
             lines = screen_lines(view, receiver, elapsed, name, width - 1, unicode=True)
             screen.erase()
-            for row, line in enumerate(lines[: height - 1]):
-                screen.addnstr(row, 0, line, width - 1)
-            screen.addnstr(height - 1, 0, "q quits", width - 1)
+            # A terminal resized to a few cells refuses some writes: show what fits.
+            with contextlib.suppress(curses.error):
+                for row, line in enumerate([*lines[: height - 1], "q quits"]):
+                    screen.addnstr(row, 0, line, width - 1)
             screen.refresh()
             return screen.getch() not in (ord("q"), ord("Q"))
 
