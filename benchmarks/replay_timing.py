@@ -7,7 +7,8 @@ with each tool in turn while a receiver on the hub records the hub's arrival
 stamp of every frame. The timing error of frame i is its lag
 ``arrival_i - ts_i`` minus the median lag (one constant offset is when playback
 started, not a timing error); drift is the least-squares slope of that error
-over the run. Bar: p99 at most 1 ms, no drift.
+over the run, given only over a span of ``MIN_DRIFT_SPAN_S`` (10 s) or more.
+Bar: p99 at most 1 ms, no drift.
 
     .venv/bin/python benchmarks/replay_timing.py            # 10 minutes of log per tool
     .venv/bin/python benchmarks/replay_timing.py --minutes 1
@@ -30,6 +31,7 @@ import numpy as np
 
 from rig.bus.hub import HubProcess
 from rig.codec import Codec
+from rig.replay.timing import MIN_DRIFT_SPAN_S
 from rig.vocab import (
     CMD_STATS,
     COMMAND,
@@ -128,7 +130,10 @@ def measure(
         "p99_abs_us": float(np.percentile(abs_error, 99) * 1e6),
         "max_abs_us": float(abs_error.max() * 1e6),
         "mean_us": float(error.mean() * 1e6),
-        "drift_us_per_min": float(np.polyfit(t, error, 1)[0] * 60e6),
+        # A slope over a short span is jitter, not drift (as in rig replay's own report).
+        "drift_us_per_min": (
+            float(np.polyfit(t, error, 1)[0] * 60e6) if t[-1] >= MIN_DRIFT_SPAN_S else None
+        ),
         "wall_s": wall,
     }
     own = re.search(r"replayed .*", proc.stderr)
@@ -210,10 +215,11 @@ def main() -> int:
         f"{'drift us/min':>13}"
     )
     for r in results:
+        drift = "n/a" if r["drift_us_per_min"] is None else f"{r['drift_us_per_min']:+.2f}"
         print(
             f"{r['tool']:<12} {r['frames_received']:>7}/{r['frames_sent']:<7} "
             f"{r['p50_abs_us']:>8.0f} {r['p99_abs_us']:>8.0f} {r['max_abs_us']:>8.0f} "
-            f"{r['mean_us']:>+8.0f} {r['drift_us_per_min']:>+13.2f}"
+            f"{r['mean_us']:>+8.0f} {drift:>13}"
         )
     for r in results:
         if "self_report" in r:
