@@ -345,3 +345,14 @@ def test_cli_fd_frame_on_the_classic_hub_is_skipped_and_counted_not_fatal(tmp_pa
     assert "replayed 39 frames over" in proc.stderr
     assert "skipped 1 CAN FD frames (the bus is classic CAN" in proc.stderr
     assert "drift not measured" in proc.stderr
+
+
+def test_a_long_idle_gap_is_announced_not_silent(virtual_pair, monkeypatch, caplog):
+    from rig.replay import player
+
+    monkeypatch.setattr(player, "NOTICE_WAIT_S", 0.05)
+    caplog.set_level("INFO", logger="rig.replay")
+    tx, _ = virtual_pair
+    report = Replayer(tx).play(schedule([frames([0.0, 0.001, 0.2])]))
+    assert report.frames == 3
+    assert "after 2 frames: an idle gap in the log (--skip-gaps S shortens it)" in caplog.text

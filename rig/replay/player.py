@@ -5,6 +5,7 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import gc
+import logging
 import sys
 import threading
 import time
@@ -27,6 +28,10 @@ TIMER_SLACK_NS = 1000
 MAX_SLEEP = 0.1
 #: The first frame is scheduled this long after playback starts.
 START_LEAD = 0.002
+#: A wait longer than this (an idle gap in the log) is announced, so it never looks like a hang.
+NOTICE_WAIT_S = 5.0
+
+log = logging.getLogger("rig.replay")
 
 
 def reduce_timer_slack(nanoseconds: int = TIMER_SLACK_NS) -> bool:
@@ -114,6 +119,13 @@ class Replayer:
             if t0 is None:
                 t0 = self.clock() + START_LEAD
             deadline = t0 + offset
+            if deadline - self.clock() > NOTICE_WAIT_S:
+                log.info(
+                    "waiting %.1f s after %d frames: an idle gap in the log (--skip-gaps S "
+                    "shortens it)",
+                    deadline - self.clock(),
+                    len(errors),
+                )
             if not wait_until(deadline, self.clock, self.spin_margin, self.stop):
                 completed = False
                 break
