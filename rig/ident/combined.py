@@ -30,10 +30,14 @@ import numpy as np
 from rig.errors import ConfigError
 from rig.ident.delays import DelayModel, as_inputs
 from rig.profiles.presets import HOLD_TOLERANCE, PCSV_HOLD, SOL_HOLD
+from rig.vocab import COUPLED_PART, ModelKind
 
+#: :attr:`CombinedModel.structure_name` of a model without a coupled part.
+MIN_RULE = "min-rule"
 #: Input columns of a combined model.
 INPUTS = ("pcsv_duty", "sol_duty")
-#: The MPC part's warm-up runs until its level moves less than this per step (bar), at most MAX steps.
+#: The MPC part's warm-up runs until its level moves less than this per step (bar), at most
+#: ``WARMUP_MAX_STEPS`` steps.
 WARMUP_TOLERANCE = 1e-5
 WARMUP_MAX_STEPS = 5000
 
@@ -69,12 +73,11 @@ class MinRulePredictor:
         self._count = 0
 
     def _at_supply_level(self, y_k: float) -> bool:
-        """Whether the clutch pressure measured at this step is the MPC output (the limiting branch)."""
+        """Whether the pressure measured at this step is the MPC output (the limiting branch)."""
         if self._apc.ready:
             return self._level_one < self._apc.predict_next()
-        return self._in_mpc_range(
-            y_k
-        )  # filling up: a pressure in the MPC range is the supply level
+        # Filling up: a pressure in the MPC range is the supply level.
+        return self._in_mpc_range(y_k)
 
     def _mpc_limits(self) -> tuple[float, float]:
         """The range of pressures the MPC part was trained on (its output limits, else 5 sigma)."""
@@ -105,7 +108,7 @@ class MinRulePredictor:
         self._level_one = self._level_sim = level
 
     def push(self, u_k, y_k: float, y_sim_k: float | None = None) -> None:
-        """Append step k; ``y_sim_k`` overrides the free-run output fed back (default: the last one)."""
+        """Append step k; ``y_sim_k`` overrides the free-run output fed back (default: the last)."""
         pcsv, sol = float(u_k[0]), float(u_k[1])
         if self._count == 0:
             self._warm_up(pcsv, y_k)
@@ -129,7 +132,7 @@ class MinRulePredictor:
 
 
 class CoupledPredictor:
-    """Single-step inference for a combined model with a coupled part; inputs ``(pcsv_duty, sol_duty)``.
+    """Single-step inference of a combined model with a coupled part; inputs ``(pcsv, sol)``.
 
     The coupled part predicts while both duties move. Once SOL has been held at 100 % (the
     MPC's region) or PCSV at 10 % (the APC's) over the whole input delay line of every part,
@@ -138,12 +141,15 @@ class CoupledPredictor:
     """
 
     def __init__(self, model: CombinedModel) -> None:
-        self._coupled = model.coupled.predictor()
+        coupled = model.coupled
+        if coupled is None:
+            raise ConfigError("combined model: a coupled predictor needs a coupled part")
+        self._coupled = coupled.predictor()
         self._min_rule = MinRulePredictor(model)
         self.n0 = model.n0
         #: Steps a duty must be held before the min-rule predicts: the longest input delay line.
         self.hold_steps = max(
-            p.structure.nk + p.structure.nb for p in (model.mpc, model.apc, model.coupled)
+            p.structure.nk + p.structure.nb for p in (model.mpc, model.apc, coupled)
         )
         self._held = 0  # consecutive steps with a duty at its hold value
         self._sim: float | None = None
@@ -181,14 +187,14 @@ class CoupledPredictor:
 
 
 class CombinedModel:
-    """MPC and APC models, and optionally a coupled two-input part, on inputs ``(pcsv_duty, sol_duty)``.
+    """MPC and APC models, and optionally a coupled part, on inputs ``(pcsv_duty, sol_duty)``.
 
     Without ``coupled`` the model is the paper's min-rule; with it, predictions come
     from :class:`CoupledPredictor` (the coupled part, and the min-rule while a duty is held
     at its MPC or APC value) and :attr:`min_rule` is the paper's combination.
     """
 
-    kind = "combined"
+    kind = ModelKind.COMBINED
 
     def __init__(
         self,
@@ -214,7 +220,8 @@ class CombinedModel:
                 )
             if abs(coupled.dt - mpc.dt) > 1e-12:
                 raise ConfigError(
-                    f"combined model: coupled and MPC sample times differ ({coupled.dt} s vs {mpc.dt} s)"
+                    "combined model: coupled and MPC sample times differ "
+                    f"({coupled.dt} s vs {mpc.dt} s)"
                 )
         self.mpc, self.apc, self.coupled = mpc, apc, coupled
         self.meta = dict(meta or {})
@@ -235,12 +242,13 @@ class CombinedModel:
 
     @property
     def structure_name(self) -> str:
-        """``coupled`` or ``min-rule``: what :meth:`predict` and :meth:`simulate` run."""
-        return "min-rule" if self.coupled is None else "coupled"
+        """``coupled`` (:data:`~rig.vocab.COUPLED_PART`) or ``min-rule``: what :meth:`predict`
+        and :meth:`simulate` run."""
+        return MIN_RULE if self.coupled is None else COUPLED_PART
 
     @property
     def min_rule(self) -> CombinedModel:
-        """The paper's Fig. 6 combination of the MPC and APC parts (this model if it has no coupled part)."""
+        """The paper's Fig. 6 combination of the MPC and APC parts (this model if it is one)."""
         return self if self.coupled is None else CombinedModel(self.mpc, self.apc)
 
     def predictor(self):
@@ -252,9 +260,8 @@ class CombinedModel:
         y = np.asarray(y, dtype=float).reshape(-1)
         n0 = self.n0
         if len(y) < (n0 if free_run else len(u)):
-            raise ConfigError(
-                f"combined model: need {'%d initial' % n0 if free_run else len(u)} outputs, got {len(y)}"
-            )
+            need = f"{n0} initial" if free_run else str(len(u))
+            raise ConfigError(f"combined model: need {need} outputs, got {len(y)}")
         p = self.predictor()
         out = np.empty(len(u))
         out[:n0] = y[:n0]

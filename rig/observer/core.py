@@ -43,11 +43,10 @@ import can
 from rig.codec import Codec, CounterCheck
 from rig.errors import E2EError
 from rig.ident.filtering import CausalLowpass
+from rig.observer.kernel import compiled_predictor
 from rig.observer.stats import ObserverStats
+from rig.vocab import COMMAND, PRESSURE, STATUS, tick_modulus
 
-COMMAND = "HIL_DutyCmd"
-PRESSURE = "TCU_Pressure"
-STATUS = "TCU_Status"
 #: Seconds without a valid ``HIL_DutyCmd`` after which commands are stale.
 STALE_AFTER = 0.050
 #: ``(u, y)`` steps kept since the last re-initialisation, to warm up swapped models.
@@ -150,11 +149,10 @@ class Observer:
         self.status_id = self.codec.frame_id(STATUS)
         #: The frame ids the observer uses; everything else can be dropped unread.
         self.input_ids = frozenset((self.command_id, self.pressure_id, self.status_id))
-        tick = self.codec.db.get_message_by_name(PRESSURE).get_signal_by_name("Step_Tick")
-        self._tick_modulus = 1 << tick.length
+        self._tick_modulus = tick_modulus(self.codec, PRESSURE)
         self._counters = CounterCheck()
         self._model = model
-        self._predictor = model.predictor()
+        self._predictor = _predictor(model)
         self._prefilter = _causal_prefilter(model)
         self._history: deque[tuple[tuple[float, float], float]] = deque(maxlen=HISTORY)
         self.lockstep: bool | None = None  # the TCU's clock mode, once a TCU_Status told it
@@ -266,26 +264,22 @@ class Observer:
         )
 
     def swap_model(self, model: StepModel) -> None:
-        """Use ``model`` from the next step on, warmed up on the steps seen since the last gap."""
-        predictor = model.predictor()
-        self._model, self._predictor = model, predictor
-        self._prefilter = _causal_prefilter(model)
-        self._pred = self._sim = None
+        """Use ``model`` from the next step on, warmed up on the steps seen since the last gap.
+
+        The new model is built and warmed up aside: if anything fails on the way the
+        exception propagates and the observer keeps running the old model, untouched.
+        """
+        predictor = _predictor(model)
+        prefilter = _causal_prefilter(model)
+        pred = sim = None
         for u, y in self._history:
-            self._step(u, y)
+            pred, sim, _ = _advance(predictor, prefilter, u, y)
+        self._model, self._predictor, self._prefilter = model, predictor, prefilter
+        self._pred, self._sim = pred, sim
 
     def _step(self, u: tuple[float, float], y: float) -> float:
         """Push one step into the model; returns the measurement as the model saw it."""
-        if self._prefilter is not None:
-            pcsv, sol, y = self._prefilter.step((u[0], u[1], y))
-            u = (pcsv, sol)
-        predictor = self._predictor
-        predictor.push(u, y)
-        if predictor.ready:
-            self._pred = _finite(predictor.predict_next())
-            self._sim = _finite(predictor.simulate_next())
-        else:
-            self._pred = self._sim = None
+        self._pred, self._sim, y = _advance(self._predictor, self._prefilter, u, y)
         return y
 
     def _reinitialise(self) -> None:
@@ -294,6 +288,25 @@ class Observer:
             self._prefilter.reset()
         self._history.clear()
         self._pred = self._sim = None
+
+
+def _predictor(model: StepModel) -> StepPredictor:
+    """The model's compiled predictor where there is one (NARX parts), else its own."""
+    compiled = compiled_predictor(model)
+    return model.predictor() if compiled is None else compiled
+
+
+def _advance(
+    predictor: StepPredictor, prefilter: CausalLowpass | None, u: tuple[float, float], y: float
+) -> tuple[float | None, float | None, float]:
+    """One step of ``predictor`` (after ``prefilter``): ``(prediction, free run, y as seen)``."""
+    if prefilter is not None:
+        pcsv, sol, y = prefilter.step((u[0], u[1], y))
+        u = (pcsv, sol)
+    predictor.push(u, y)
+    if not predictor.ready:
+        return None, None, y
+    return _finite(predictor.predict_next()), _finite(predictor.simulate_next()), y
 
 
 def _causal_prefilter(model: StepModel) -> CausalLowpass | None:

@@ -7,7 +7,11 @@ returning the ``TCU_Pressure`` to ``send`` of its ``OBS_Pressure`` returning.
 An exception while handling a frame is caught, counted and logged; it never
 ends the loop. Bus loss reconnects with back-off (:func:`rig.bus.recovery.supervise`).
 SIGHUP reloads the models on a helper thread and swaps them in between two
-frames, or keeps the old ones if the new files are bad.
+frames, or keeps the old ones if the new files are bad or the swap fails.
+
+Under a supervisor (``$RIG_STATUS_FILE``, :mod:`rig.status`) the daemon reports
+``ready`` (``models``, ``bus``) once it is receiving, and ``result``
+(``stats``: :meth:`ObserverStats.as_dict` plus the reload counts) when it stops.
 """
 
 from __future__ import annotations
@@ -22,14 +26,14 @@ from pathlib import Path
 
 import can
 
+from rig import status
 from rig.codec import Codec
 from rig.errors import RigError
 from rig.observer.core import Estimate, Observer, StepModel
+from rig.vocab import OBS_STATUS, OBSERVED
 
 log = logging.getLogger("rig.observer")
 
-OBS_PRESSURE = "OBS_Pressure"
-OBS_STATUS = "OBS_Status"
 #: Seconds between two ``OBS_Status`` frames.
 STATUS_PERIOD = 1.0
 #: ``OBS_Status`` latency percentiles are over this many recent frames (10 s at 100 Hz).
@@ -82,7 +86,9 @@ class ObserverDaemon:
         self._stop = threading.Event()
         self._reload_requested = threading.Event()
         self._reload_thread: threading.Thread | None = None
+        self.failed_swaps = 0
         self._loaded: list[StepModel] = []  # a freshly loaded model, waiting to be swapped in
+        self._reported_ready = False
 
     # -- control, safe from signal handlers and other threads ---------------------
 
@@ -106,6 +112,16 @@ class ObserverDaemon:
             if self._reload_thread is not None:
                 self._reload_thread.join()
         log.info("stopped: %s", self.stats.summary())
+        status.report_result(stats=self.result())
+
+    def result(self) -> dict[str, object]:
+        """What the daemon reports when it stops: the observer's counts and the reloads."""
+        return {
+            **self.stats.as_dict(),
+            "reloads": self.reloads,
+            "failed_reloads": self.failed_reloads,
+            "failed_swaps": self.failed_swaps,
+        }
 
     def _session(self, bus: can.BusABC) -> None:
         from rig.bus import describe_bus
@@ -117,7 +133,11 @@ class ObserverDaemon:
                 for i in sorted(observer.input_ids)
             ]
         )
-        log.info("observing on %s", describe_bus(bus))
+        described = describe_bus(bus)
+        log.info("observing on %s", described)
+        if not self._reported_ready:
+            status.report_ready(models=str(self.models_dir), bus=described)
+            self._reported_ready = True
         clock = time.perf_counter
         record = self.stats.latency.record
         next_status = clock() + self.status_period
@@ -135,7 +155,7 @@ class ObserverDaemon:
                 except Exception:  # a bug must not end the observer: count, log, go on
                     self._count_error(msg)
             if self._loaded:
-                observer.swap_model(self._loaded.pop())
+                self._swap(self._loaded.pop())
             if self._reload_requested.is_set():
                 self._start_reload()
             now = clock()
@@ -145,8 +165,19 @@ class ObserverDaemon:
                 if next_status <= now:  # fell behind (suspended): no burst of late statuses
                     next_status = now + self.status_period
 
+    def _swap(self, model: StepModel) -> None:
+        try:
+            self.observer.swap_model(model)
+        except Exception as exc:  # a model that cannot run must not end the observer
+            self.failed_swaps += 1
+            log.error(
+                "swapping in the reloaded models failed, keeping the current ones: %s: %s",
+                type(exc).__name__,
+                exc,
+            )
+
     def _publish(self, bus: can.BusABC, estimate: Estimate) -> None:
-        bus.send(self.codec.encode(OBS_PRESSURE, estimate.signals()))
+        bus.send(self.codec.encode(OBSERVED, estimate.signals()))
 
     def _send_status(self, bus: can.BusABC) -> None:
         s = self.stats

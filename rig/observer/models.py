@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from rig.errors import ConfigError, ModelFileError
-from rig.ident import CombinedModel, load_model
+from rig.ident import CombinedModel, DelayModel, load_model
 from rig.ident.filtering import CausalLowpass
 
 #: In a models directory: the combined model, or else its two parts.
@@ -17,7 +17,8 @@ def load_observer_model(models: Path) -> CombinedModel:
     """The combined model from ``models`` (a directory or one ``.npz`` file).
 
     A directory must hold ``combined.npz``, or ``mpc.npz`` and ``apc.npz``,
-    which are combined as in the paper's Fig. 6. Raises
+    which are combined as in the paper's Fig. 6. A model the identifier marked
+    rejected is refused. Raises
     :class:`~rig.errors.ModelFileError` naming what is missing or bad (its
     ``prefilter`` too, so a reload never swaps in a model the observer cannot
     run); loading never executes code from the file (:func:`rig.ident.load_model`).
@@ -35,7 +36,14 @@ def load_observer_model(models: Path) -> CombinedModel:
                     f"{models}: no {COMBINED_FILE}, nor {' and '.join(PART_FILES)} "
                     "(train them with `rig identify`)"
                 )
-            model = CombinedModel(load_model(mpc_path), load_model(apc_path))
+            parts = [load_model(path) for path in (mpc_path, apc_path)]
+            for path, part in zip((mpc_path, apc_path), parts, strict=True):
+                if not isinstance(part, DelayModel):
+                    raise ModelFileError(f"{path}: a {part.kind} model, not one MPC or APC part")
+            try:
+                model = CombinedModel(*parts)
+            except ConfigError as exc:
+                raise ModelFileError(f"{models}: {exc}") from None
             where = models
     else:
         model = load_model(models)

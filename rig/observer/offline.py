@@ -116,7 +116,8 @@ def observe_frames(
 
 
 def observe_log(path: Path, model: StepModel, codec: Codec | None = None) -> OfflineRun:
-    """Run the observer over the log at ``path`` (any format :func:`rig.logio.read_frames` reads)."""
+    """Run the observer over the log at ``path`` (any format :func:`rig.logio.read_frames`
+    reads)."""
     from rig.logio import read_frames
 
     return observe_frames(read_frames(path), model, codec, source=str(path))

@@ -7,9 +7,10 @@ from pathlib import Path
 
 import numpy as np
 
-from rig.codec import Unwrapper
+from rig.codec import Codec, Unwrapper
 from rig.logio import read_sidecar
 from rig.observer.offline import MODEL_NAME, OfflineRun
+from rig.vocab import PRESSURE, STEP_S, tick_modulus
 
 
 def dataset_name(log_path: str | Path) -> str:
@@ -35,9 +36,10 @@ def write_report(run: OfflineRun, out_dir: Path) -> Path:
     return metrics_path
 
 
-def plant_time(step_tick: np.ndarray, step: float = 0.01) -> np.ndarray:
-    """Seconds of plant time from the wrapping 16-bit ``Step_Tick`` (lockstep logs run faster than real time)."""
-    ticks = Unwrapper(16)
+def plant_time(step_tick: np.ndarray, modulus: int, step: float = STEP_S) -> np.ndarray:
+    """Seconds of plant time from the ``Step_Tick`` that wraps at ``modulus`` (lockstep logs
+    run faster than real time)."""
+    ticks = Unwrapper(modulus.bit_length() - 1)
     steps = np.array([ticks.unwrap(int(t)) for t in step_tick], dtype=float)
     return (steps - steps[0]) * step if steps.size else steps
 
@@ -49,7 +51,7 @@ def plot_run(run: OfflineRun, path: Path, title: str) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    t = plant_time(run.step_tick)
+    t = plant_time(run.step_tick, tick_modulus(Codec(), PRESSURE))
     valid = run.sim_valid
     one_step = np.where(valid, run.one_step_prediction(), np.nan)
     free_run = np.where(valid, run.p_eff_sim, np.nan)

@@ -65,6 +65,24 @@ class ObserverStats:
     def rejected_total(self) -> int:
         return sum(self.rejected.values())
 
+    def as_dict(self) -> dict[str, object]:
+        """The counts and latency figures (microseconds) as a JSON-serialisable dict."""
+        p50, p99 = self.latency.percentiles()
+        return {
+            "processed": self.processed,
+            "rejected": dict(sorted(self.rejected.items())),
+            "rejected_total": self.rejected_total,
+            "estimates": self.estimates,
+            "gaps": self.gaps,
+            "stale": self.stale,
+            "counter_skips": self.counter_skips,
+            "errors": self.errors,
+            "latency_count": self.latency.count,
+            "latency_p50_us": p50 * 1e6,
+            "latency_p99_us": p99 * 1e6,
+            "latency_max_us": self.latency.max * 1e6,
+        }
+
     def summary(self) -> str:
         p50, p99 = self.latency.percentiles()
         reasons = ", ".join(f"{k} {v}" for k, v in sorted(self.rejected.items())) or "none"

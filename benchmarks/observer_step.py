@@ -1,0 +1,147 @@
+"""The observer's per-step cost offline, before and after the compiled predictor, in one run.
+
+*before* is the combined model's own predictor (:meth:`rig.ident.CombinedModel.predictor`,
+numpy per network), *after* the compiled one the observer runs
+(:func:`rig.observer.kernel.compiled_predictor`). Three levels, each timed over the same
+simulated sequence with both predictors, interleaved over ``--rounds`` (best round kept):
+
+- ``model``: push, one-step and free-run prediction of one step;
+- ``observer``: :meth:`Observer.on_pressure` after its command (pairing, prefilter, model),
+  without decoding;
+- ``feed``: :meth:`Observer.feed` of the ``HIL_DutyCmd`` and ``TCU_Pressure`` frames of a
+  step (E2E decode and checks included).
+
+Before the timing both predictors run the sequence and their predictions are compared.
+
+    .venv/bin/python benchmarks/observer_step.py
+    .venv/bin/python benchmarks/observer_step.py --models models --steps 4000 --rounds 5
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+import rig
+from rig.codec import Codec
+from rig.ident import CombinedModel
+from rig.observer import Observer, load_observer_model
+from rig.observer.core import StepPredictor
+from rig.observer.kernel import compiled_predictor
+from rig.vocab import COMMAND, PRESSURE, STATUS, STEP_S
+
+
+def sequence(steps: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Duties and pressure on the DBC's resolution; SOL held at 100 % over the middle third."""
+    rng = np.random.default_rng(seed)
+    k = np.arange(steps)
+    pcsv = np.round(np.clip(20 + 8 * np.sin(k / 37) + rng.normal(0, 1, steps), 10, 30), 2)
+    sol = np.round(np.clip(60 + 35 * np.sin(k / 23), 0, 100), 2)
+    sol[steps // 3 : 2 * steps // 3] = 100.0
+    y = np.round(3 + 2.5 * np.sin(k / 29) + rng.normal(0, 0.05, steps), 3)
+    return pcsv, sol, y
+
+
+def model_step(make: Callable[[], StepPredictor], pcsv, sol, y) -> tuple[float, np.ndarray]:
+    predictor = make()
+    out = np.empty((len(y), 2))
+    push, predict, simulate = predictor.push, predictor.predict_next, predictor.simulate_next
+    t = time.perf_counter()
+    for k in range(len(y)):
+        push((pcsv[k], sol[k]), y[k])
+        out[k] = predict(), simulate()
+    return (time.perf_counter() - t) / len(y), out
+
+
+def observer_for(model: CombinedModel, make: Callable[[], StepPredictor], codec: Codec) -> Observer:
+    observer = Observer(model, codec)
+    observer._predictor = make()  # the benchmark's one way to run the observer on either predictor
+    return observer
+
+
+def observer_step(model, make, codec, pcsv, sol, y) -> float:
+    observer = observer_for(model, make, codec)
+    observer.lockstep = True
+    on_command, on_pressure = observer._on_command, observer.on_pressure
+    t0 = 100.0
+    t = time.perf_counter()
+    for k in range(len(y)):
+        on_command(k, pcsv[k], sol[k], t0 + k * STEP_S)
+        on_pressure(k, y[k], t0 + k * STEP_S + 0.001)
+    return (time.perf_counter() - t) / len(y)
+
+
+def feed_step(model, make, codec, frames) -> float:
+    observer = observer_for(model, make, codec)
+    feed = observer.feed
+    t = time.perf_counter()
+    for msg in frames:
+        feed(msg)
+    return (time.perf_counter() - t) / ((len(frames) - 1) / 2)
+
+
+def frames_of(codec: Codec, pcsv, sol, y) -> list:
+    out = [codec.encode(STATUS, {"Clock_Mode": 1})]
+    for k in range(len(y)):
+        tick = k % 65536
+        out.append(
+            codec.encode(COMMAND, {"PCSV_Duty": pcsv[k], "SOL_Duty": sol[k], "Cmd_Tick": tick})
+        )
+        out.append(codec.encode(PRESSURE, {"P_Eff": y[k], "P_Line": 6.0, "Step_Tick": tick}))
+    for i, msg in enumerate(out):
+        msg.timestamp = i * STEP_S / 2
+    return out
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--models", type=Path, default=rig.MODELS_DIR, metavar="DIR")
+    parser.add_argument("--steps", type=int, default=3000)
+    parser.add_argument("--rounds", type=int, default=3)
+    args = parser.parse_args()
+    model = load_observer_model(args.models)
+    codec = Codec()
+    pcsv, sol, y = sequence(args.steps)
+    frames = frames_of(codec, pcsv, sol, y)
+
+    def compiled() -> StepPredictor:
+        predictor = compiled_predictor(model)
+        if predictor is None:
+            raise SystemExit(f"{args.models}: no compiled predictor for this model's families")
+        return predictor
+
+    variants = {"before": model.predictor, "after": compiled}
+    compiled()  # compile (or load numba's cache) outside the timing
+    _, reference = model_step(model.predictor, pcsv, sol, y)
+    _, fast = model_step(compiled, pcsv, sol, y)
+    difference = float(np.nanmax(np.abs(reference - fast)))
+    print(
+        f"model: {args.models} ({model.structure_name}); {args.steps} steps, best of {args.rounds}"
+    )
+    print(f"largest difference between the predictions: {difference:.3g} bar")
+    best = {(level, v): float("inf") for level in ("model", "observer", "feed") for v in variants}
+    for _ in range(args.rounds):
+        for name, make in variants.items():
+            cost, _ = model_step(make, pcsv, sol, y)
+            best["model", name] = min(best["model", name], cost)
+            cost = observer_step(model, make, codec, pcsv, sol, y)
+            best["observer", name] = min(best["observer", name], cost)
+            cost = feed_step(model, make, codec, frames)
+            best["feed", name] = min(best["feed", name], cost)
+    print("per step (us)            before    after   ratio")
+    for level, label in (
+        ("model", "model (push+pred+sim)"),
+        ("observer", "observer, no decode"),
+        ("feed", "observer feed, 2 frames"),
+    ):
+        before, after = best[level, "before"] * 1e6, best[level, "after"] * 1e6
+        print(f"{label:<24} {before:7.1f}  {after:7.1f}  {before / after:5.1f}x")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
