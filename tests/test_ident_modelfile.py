@@ -108,19 +108,19 @@ def test_missing_file(tmp_path):
 def test_garbage_and_truncated_files(tmp_path, models):
     bad = tmp_path / "bad.npz"
     bad.write_bytes(b"this is not a zip")
-    with pytest.raises(ModelFileError, match="bad.npz"):
+    with pytest.raises(ModelFileError, match=r"bad.npz"):
         load_model(bad)
     good = save_model(models[0]["narx"], tmp_path / "good.npz")
     cut = tmp_path / "cut.npz"
     cut.write_bytes(good.read_bytes()[:-200])
-    with pytest.raises(ModelFileError, match="cut.npz"):
+    with pytest.raises(ModelFileError, match=r"cut.npz"):
         load_model(cut)
 
 
 def test_pickled_content_is_refused(tmp_path):
     path = tmp_path / "pickle.npz"
     np.savez(path, header=np.array([{"format": "rig-model"}], dtype=object))
-    with pytest.raises(ModelFileError, match="pickle.npz"):
+    with pytest.raises(ModelFileError, match=r"pickle.npz"):
         load_model(path)
 
 
@@ -154,9 +154,9 @@ def test_edited_and_mismatched_files(tmp_path, models):
     def more_delays(h):
         h["structure"]["na"] = 5
 
-    with pytest.raises(ModelFileError, match="m.npz.*delays"):
+    with pytest.raises(ModelFileError, match=r"m.npz.*delays"):
         load_model(_rewrite(src, tmp_path / "m.npz", header_edit=more_delays))
     with zipfile.ZipFile(tmp_path / "nohead.npz", "w") as z:
         z.writestr("W1.npy", b"")
-    with pytest.raises(ModelFileError, match="nohead.npz"):
+    with pytest.raises(ModelFileError, match=r"nohead.npz"):
         load_model(tmp_path / "nohead.npz")

@@ -9,8 +9,7 @@ import pytest
 from rig.codec import Codec
 from rig.ident import CombinedModel, DelayStructure, NarxModel, Normalisation
 from rig.observer import Observer, observe_frames
-
-STEP = 0.01
+from rig.vocab import STEP_S
 
 
 def narx(seed: int, na: int, nb: int, y_mean: float) -> NarxModel:
@@ -22,7 +21,7 @@ def narx(seed: int, na: int, nb: int, y_mean: float) -> NarxModel:
     return NarxModel(
         structure,
         norm,
-        STEP,
+        STEP_S,
         rng.normal(0, 0.3, (hidden, structure.d)),
         rng.normal(0, 0.1, hidden),
         rng.normal(0, 0.5, hidden),
@@ -56,11 +55,12 @@ def status(codec: Codec, lockstep: bool, t: float):
 
 
 def traffic(codec: Codec, u, y, ticks=None, t0: float = 100.0, skip_commands=(), failsafe=()):
-    """A realtime TCU: its power-up status, then command and pressure per step, timestamped as on the bus."""
+    """A realtime TCU: its power-up status, then command and pressure per step, timestamped as
+    on the bus."""
     ticks = range(len(y)) if ticks is None else ticks
     out = [status(codec, False, t0 - 0.005)]
     for k, tick in enumerate(ticks):
-        t = t0 + k * STEP
+        t = t0 + k * STEP_S
         if k not in skip_commands:
             cmd = codec.encode(
                 "HIL_DutyCmd", {"PCSV_Duty": u[k, 0], "SOL_Duty": u[k, 1], "Cmd_Tick": tick % 65536}
@@ -168,7 +168,7 @@ def test_bad_crc_and_repeated_counter_are_counted_and_ignored(model, codec):
         is_extended_id=False,
         timestamp=pressure.timestamp + 0.0001,
     )
-    noisy = frames[:41] + [bad] + frames[41:43] + [repeated] + frames[43:]
+    noisy = [*frames[:41], bad, *frames[41:43], repeated, *frames[43:]]
     foreign = codec.encode("TCU_CmdStats", {"Cmd_Accepted": 1})
     foreign.timestamp = frames[10].timestamp
     noisy.insert(10, foreign)  # not an input: ignored, not counted
@@ -191,6 +191,43 @@ def test_swap_model_keeps_validity_and_matches_the_new_model(model, codec):
     one_step = other.predict(u, y_q)
     for k in range(51, 100):
         assert est[k - 1].p_eff_pred == pytest.approx(one_step[k], abs=1e-9)
+
+
+def test_a_swap_that_fails_while_warming_up_leaves_the_old_model_running(model, codec):
+    """The new model's predictor breaks on the 20th step of its warm-up: the observer keeps the
+    old model with all its state, as if the swap had never been tried."""
+
+    class Breaking:
+        prefilter = None
+
+        def predictor(self):
+            inner, pushed = other.predictor(), []
+
+            class Predictor:
+                ready = property(lambda _: inner.ready)
+                predict_next = inner.predict_next
+                simulate_next = inner.simulate_next
+                reset = inner.reset
+
+                def push(self, u_k, y_k):
+                    pushed.append(1)
+                    if len(pushed) == 20:
+                        raise ZeroDivisionError("float division by zero")
+                    inner.push(u_k, y_k)
+
+            return Predictor()
+
+    other = CombinedModel(narx(3, 3, 2, 7.0), narx(4, 3, 2, 3.0))
+    u, y = signals(100)
+    frames = traffic(codec, u, y)
+    _, untouched = run(model, codec, frames)
+    observer = Observer(model, codec)
+    est = [e for e in map(observer.feed, frames[:100]) if e is not None]
+    with pytest.raises(ZeroDivisionError):
+        observer.swap_model(Breaking())
+    assert observer.model is model
+    est += [e for e in map(observer.feed, frames[100:]) if e is not None]
+    assert est == untouched
 
 
 def test_offline_run_metrics_have_the_identifiers_shape(model, codec):
@@ -248,7 +285,7 @@ def test_no_estimate_is_valid_before_the_tcu_clock_mode_is_known(model, codec):
 
 
 class Prefiltered:
-    """A model with a header ``prefilter``, as the identifier writes for low-passed training data."""
+    """A model with a header ``prefilter``, as the identifier writes for low-passed data."""
 
     def __init__(self, model, prefilter: dict) -> None:
         self.model, self.prefilter = model, prefilter
@@ -263,8 +300,8 @@ def test_a_prefiltered_model_gets_its_low_pass_run_causally_on_live_data(model, 
     from rig.ident.filtering import butter_sos, prefilter_header
 
     u, y = signals(200)
-    _, est = run(Prefiltered(model, prefilter_header(STEP, 10.0)), codec, traffic(codec, u, y))
-    sos = butter_sos(STEP)
+    _, est = run(Prefiltered(model, prefilter_header(STEP_S, 10.0)), codec, traffic(codec, u, y))
+    sos = butter_sos(STEP_S)
     raw = np.column_stack([u, [e.p_eff for e in est]])
     filtered = signal.sosfilt(
         sos, raw, axis=0, zi=signal.sosfilt_zi(sos)[:, :, None] * raw[0][None, None, :]

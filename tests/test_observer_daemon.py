@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
+import json
+import os
 import signal
 import subprocess
 import sys
@@ -17,9 +20,9 @@ from rig.bus.hub import HubProcess
 from rig.codec import Codec
 from rig.ident import CombinedModel, DelayStructure, NarxModel, Normalisation, save_model
 from rig.observer import load_observer_model, observe_frames
+from rig.vocab import STEP_S
 
 pytestmark = pytest.mark.slow
-STEP = 0.01
 
 
 def narx(seed: int, na: int, nb: int, y_mean: float) -> NarxModel:
@@ -29,7 +32,7 @@ def narx(seed: int, na: int, nb: int, y_mean: float) -> NarxModel:
     return NarxModel(
         structure,
         norm,
-        STEP,
+        STEP_S,
         rng.normal(0, 0.3, (3, structure.d)),
         rng.normal(0, 0.1, 3),
         rng.normal(0, 0.5, 3),
@@ -57,7 +60,7 @@ def models_dir(tmp_path):
 class Daemon:
     """A ``rig observe`` child process; stderr goes to a file we can poll."""
 
-    def __init__(self, channel: str, models: Path, workdir: Path) -> None:
+    def __init__(self, channel: str, models: Path, workdir: Path, env: dict | None = None) -> None:
         self.stderr_path = workdir / "observe.stderr"
         with self.stderr_path.open("wb") as err:
             self.process = subprocess.Popen(
@@ -76,6 +79,7 @@ class Daemon:
                 stdin=subprocess.DEVNULL,
                 stdout=subprocess.DEVNULL,
                 stderr=err,
+                env=None if env is None else {**os.environ, **env},
             )
         self.wait_for("observing on")
 
@@ -277,7 +281,8 @@ def test_bad_models_dir_is_a_one_line_error(tmp_path, hub):
     )
     assert proc.returncode == 2
     assert proc.stderr.strip().splitlines() == [
-        f"rig observe: error: {tmp_path}: no combined.npz, nor mpc.npz and apc.npz (train them with `rig identify`)"
+        f"rig observe: error: {tmp_path}: no combined.npz, nor mpc.npz and apc.npz "
+        "(train them with `rig identify`)"
     ]
 
 
@@ -453,13 +458,117 @@ def test_an_exception_while_handling_a_frame_is_counted_and_the_daemon_goes_on(
         rig_client.power_up()
         answered = []
         for k in range(30):
-            try:
+            # The frame the bug hit gets no answer.
+            with contextlib.suppress(AssertionError):
                 answered.append(rig_client.step(k, pcsv[k], sol[k], y[k], timeout=2.0))
-            except AssertionError:  # the frame the bug hit gets no answer
-                pass
         assert daemon.stats.errors == 1
         assert len(answered) == 29 and thread.is_alive()
     finally:
         daemon.stop()
         thread.join(10)
     assert not thread.is_alive()
+
+
+def _zero_input_std(models_dir: Path) -> None:
+    """Overwrite the models with ones whose APC input standard deviation is 0 (16.3)."""
+    from rig.ident.modelfile import _checksum
+
+    path = models_dir / "combined.npz"
+    save_model(combined(9), path)
+    with np.load(path, allow_pickle=False) as npz:
+        arrays = {k: npz[k] for k in npz.files}
+    header = json.loads(arrays.pop("header").tobytes())
+    header["parts"]["apc"]["normalisation"]["u_std"] = [0.0]
+    header["arrays_sha256"] = _checksum(arrays)
+    np.savez(path, header=np.frombuffer(json.dumps(header).encode(), np.uint8), **arrays)
+
+
+def test_sighup_with_a_zero_std_or_a_rejected_model_keeps_the_old_ones_and_reports_status(
+    hub, rig_client, models_dir, tmp_path
+):
+    """16.3: the observer logged "reloaded", then died of a ZeroDivisionError in the swap. Both
+    files are refused at load now, with one line naming file and field (or check); ready and
+    result go to the supervisor's status file."""
+    from rig.ident.modelfile import Rejection
+    from rig.status import read_events
+
+    status_file = tmp_path / "status.jsonl"
+    daemon = Daemon(hub.channel, models_dir, tmp_path, env={"RIG_STATUS_FILE": str(status_file)})
+    try:
+        (ready,) = read_events(status_file)
+        assert ready.event == "ready" and ready.pid == daemon.process.pid
+        assert ready.fields["models"] == str(models_dir) and ready.fields["bus"]
+        rig_client.power_up()  # again: the daemon started after the client's first one
+        pcsv, sol, y = plant_like(120)
+        live = [rig_client.step(k, pcsv[k], sol[k], y[k]) for k in range(40)]
+        _zero_input_std(models_dir)
+        daemon.process.send_signal(signal.SIGHUP)
+        text = daemon.wait_for("reload failed, keeping the current models")
+        line = text.split("reload failed", 1)[1].splitlines()[0]
+        assert "combined.npz" in line and "parts.apc.normalisation.u_std[0]" in line
+        live += [rig_client.step(k, pcsv[k], sol[k], y[k]) for k in range(40, 80)]
+        rejection = Rejection("free_run_fit", "fit 12 % below the bar")
+        save_model(combined(9), models_dir / "combined.npz", rejected=rejection)
+        daemon.process.send_signal(signal.SIGHUP)
+        text = daemon.wait_for("reload failed, keeping the current models", count=2)
+        line = text.split("reload failed")[2].splitlines()[0]
+        assert "combined.npz" in line and "free_run_fit" in line
+        live += [rig_client.step(k, pcsv[k], sol[k], y[k]) for k in range(80, 120)]
+        daemon.process.send_signal(signal.SIGTERM)
+        assert daemon.process.wait(15) == 0
+    finally:
+        daemon.close()
+    text = daemon.text()
+    assert "Traceback" not in text and "reloaded the models" not in text
+    signals = decoded(rig_client.codec, live, "OBS_Pressure")
+    reference = wire(observe_frames(rig_client.inputs(), combined(1)))
+    assert [(s["P_Eff_Pred"], s["Residual"]) for s in signals] == [
+        (s["P_Eff_Pred"], s["Residual"]) for s in reference
+    ]
+    events = read_events(status_file)
+    assert [e.event for e in events] == ["ready", "result"]
+    stats = events[-1].fields["stats"]
+    assert stats["processed"] == 241 and stats["estimates"] == 120 and stats["gaps"] == 0
+    assert stats["reloads"] == 0 and stats["failed_reloads"] == 2 and stats["failed_swaps"] == 0
+    assert stats["latency_count"] == 120 and stats["latency_p99_us"] > 0
+
+
+def test_a_rejected_model_stops_rig_observe_with_one_line(tmp_path, hub):
+    from rig.ident.modelfile import Rejection
+
+    path = save_model(combined(1), tmp_path / "combined.npz", rejected=Rejection("gate", "why"))
+    proc = subprocess.run(
+        [
+            sys.executable,
+            *("-m", "rig", "observe", "-i", "rig_hub", "-c", hub.channel),
+            "--models",
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines() == [
+        f"rig observe: error: {path}: rejected by the identifier's gate check (why); not loaded"
+    ]
+
+
+def test_a_swap_that_fails_keeps_the_old_model_and_logs_one_line(models_dir, caplog):
+    """Whatever a loaded model does wrong while it is swapped in, the daemon keeps its model."""
+    from rig.observer import ObserverDaemon
+
+    class Broken:
+        prefilter = None
+
+        def predictor(self):
+            raise ZeroDivisionError("float division by zero")
+
+    daemon = ObserverDaemon(lambda: None, load_observer_model, models_dir)
+    before = daemon.observer.model
+    with caplog.at_level("ERROR", logger="rig.observer"):
+        daemon._swap(Broken())
+    assert daemon.observer.model is before and daemon.failed_swaps == 1
+    (record,) = caplog.records
+    assert "keeping the current ones: ZeroDivisionError" in record.getMessage()
+    assert record.exc_info is None
