@@ -1,8 +1,9 @@
 """Observer latency and throughput: ``rig observe`` live on the loopback hub, and offline.
 
-1. Per-step cost in-process: the bare network arithmetic (the combined model's
-   predictor: push, one-step and free-run), the full observer step (decode and
-   E2E-check two frames, pair, step), and that plus encoding ``OBS_Pressure``.
+1. Per-step cost in-process: the bare network arithmetic (the observer's
+   predictor, compiled for NARX parts: push, one-step and free-run), the full
+   observer step (decode and E2E-check two frames, pair, step), and that plus
+   encoding ``OBS_Pressure``.
 2. Offline: :func:`rig.observer.observe_frames` over frames in memory, and
    ``observe_log`` over a candump file (including parsing), in frames per second.
 3. Live: a ``rig observe`` process on a private hub, fed a lockstep-announced TCU
@@ -40,9 +41,10 @@ from rig.codec import Codec
 from rig.errors import ModelFileError
 from rig.ident import CombinedModel, DelayStructure, NarxModel, Normalisation, save_model
 from rig.observer import Observer, load_observer_model, observe_frames, observe_log
+from rig.observer.kernel import compiled_predictor
 from rig.replay import wait_until
+from rig.vocab import STEP_S
 
-STEP = 0.01
 FILLER_IDS = tuple(range(0x600, 0x610))  # not in the CAN matrix: the observer drops them unread
 
 
@@ -54,7 +56,7 @@ def paper_sized_model() -> CombinedModel:
         return NarxModel(
             s,
             Normalisation(np.array([50.0]), np.array([20.0]), y_mean, 2.0),
-            STEP,
+            STEP_S,
             rng.normal(0, 0.2, (8, s.d)),
             rng.normal(0, 0.1, 8),
             rng.normal(0, 0.3, 8),
@@ -95,14 +97,14 @@ def stream(codec: Codec, n: int) -> list[can.Message]:
             codec.encode("TCU_Pressure", {"P_Eff": y[k], "P_Line": 6.0, "Step_Tick": k % 65536})
         )
     for i, msg in enumerate(out):
-        msg.timestamp = i * STEP / 2
+        msg.timestamp = i * STEP_S / 2
     return out
 
 
 def per_step_costs(model: CombinedModel, steps: int = 5000) -> dict[str, float]:
     codec = Codec()
     pcsv, sol, y = inputs(steps)
-    predictor = model.predictor()
+    predictor = compiled_predictor(model) or model.predictor()  # what the observer runs
     for k in range(50):  # fill the delay lines first
         predictor.push((pcsv[k], sol[k]), y[k])
     t = time.perf_counter()
@@ -169,11 +171,13 @@ class Monitor(threading.Thread):
 def feed(
     channel: str, codec: Codec, seconds: float, rate: int, start_tick: int
 ) -> tuple[int, float]:
-    """Send 100 Hz TCU steps plus filler so the total is ``rate`` frames/s; returns (steps, achieved rate)."""
+    """Send 100 Hz TCU steps plus filler so the total is ``rate`` frames/s.
+
+    Returns (steps, achieved rate)."""
     bus = can.Bus(interface="rig_hub", channel=channel)
-    steps = int(seconds / STEP)
+    steps = int(seconds / STEP_S)
     pcsv, sol, y = inputs(steps, seed=start_tick)
-    filler_per_step = max(0, int(round(rate * STEP)) - 2)
+    filler_per_step = max(0, round(rate * STEP_S) - 2)
     filler = [
         can.Message(
             arbitration_id=FILLER_IDS[i % len(FILLER_IDS)], data=bytes(8), is_extended_id=False
@@ -186,7 +190,7 @@ def feed(
     try:
         for k in range(steps):
             tick = (start_tick + k) % 65536
-            base = t0 + k * STEP
+            base = t0 + k * STEP_S
             wait_until(base)
             bus.send(
                 codec.encode(
@@ -200,7 +204,7 @@ def feed(
             for c in range(chunks):
                 part = filler[c * len(filler) // chunks : (c + 1) * len(filler) // chunks]
                 if part:
-                    wait_until(base + c * STEP / chunks)
+                    wait_until(base + c * STEP_S / chunks)
                     for msg in part:
                         bus.send(msg)
                     sent += len(part)
@@ -327,7 +331,8 @@ def main() -> int:
         workdir = Path(tmp)
         rates = offline_rates(model, workdir)
         print(
-            f"offline: {rates['in_memory']:.0f} frames/s in memory, {rates['from_log']:.0f} frames/s from a .log file"
+            f"offline: {rates['in_memory']:.0f} frames/s in memory, "
+            f"{rates['from_log']:.0f} frames/s from a .log file"
         )
         model_dir = args.models
         if model_dir is None or not model_dir.exists():
@@ -342,8 +347,9 @@ def main() -> int:
     )
     for r in levels:
         print(
-            f"{r['rate']:>11} {r['achieved']:>9.0f} {r['steps']:>6} {r['answers']:>8} {r['drops']:>6} "
-            f"{r['daemon_p50_us']:>8.0f} / {r['daemon_p99_us']:<7.0f} {r['e2e_p50_us']:>10.0f} / {r['e2e_p99_us']:<9.0f}"
+            f"{r['rate']:>11} {r['achieved']:>9.0f} {r['steps']:>6} {r['answers']:>8} "
+            f"{r['drops']:>6} {r['daemon_p50_us']:>8.0f} / {r['daemon_p99_us']:<7.0f} "
+            f"{r['e2e_p50_us']:>10.0f} / {r['e2e_p99_us']:<9.0f}"
         )
     sustained = [r["achieved"] for r in levels if r["drops"] == 0]
     print(

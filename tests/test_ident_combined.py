@@ -1,62 +1,77 @@
-"""The combined model: the paper's min-rule (one-step uses the measured pressure while the MPC level limits)
-and the coupled part on both duties that is the combined prediction when present."""
+"""The combined model: the paper's min-rule (one-step uses the measured pressure while the MPC
+level limits) and the coupled part on both duties that is the combined prediction when present."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from rig import MODELS_DIR
 from rig.errors import ConfigError
 from rig.ident import (
     CombinedModel,
     DelayStructure,
     NarxModel,
     Normalisation,
-    error_metrics,
     load_model,
     save_model,
 )
-from rig.ident.combined import MinRulePredictor
+from rig.ident.combined import CoupledPredictor, MinRulePredictor
 from rig.ident.dataset import record_from_arrays
 from rig.ident.pipeline import (
     apc_warm_start,
     default_config,
     identify,
     save,
-    simulate_campaign,
     training_records,
 )
 from rig.ident.report import write_report
 from rig.profiles import PRESETS
+from rig.vocab import ModelKind, PresetName, RecordKind
 
 
-@pytest.fixture(scope="module")
-def combined():
-    return load_model(MODELS_DIR / "combined.npz")
+def _level(level: float) -> NarxModel:
+    """An APC part whose output is ``level`` whatever the input (zero hidden weights)."""
+    s = DelayStructure(2, 1, 1, 1)
+    norm = Normalisation(np.array([50.0]), np.array([20.0]), 0.0, 1.0)
+    return NarxModel(s, norm, 0.01, np.zeros((1, s.d)), np.zeros(1), np.zeros(1), level)
 
 
-@pytest.mark.parametrize("preset", ["mpc-slow", "apc-slow"])
-def test_one_step_at_saturation_follows_the_measurement(combined, preset):
-    """On an MPC set (SOL 100 %) and an APC set the clutch sits at the supply-set level for long
-    stretches: the combined one-step prediction must track it (measured p99: mpc-slow 0.06, apc-slow
-    0.10 bar; 1.2 bar when the MPC part drifted free, 0.21 bar for the coupled part alone), not drift
-    with the MPC part's free run."""
-    (record,) = simulate_campaign(seed=321, presets=(preset,))
-    y = record.p_eff
-    one = combined.predict(record.inputs("combined"), y)
-    assert error_metrics(y, one, combined.n0)["p99_abs"] <= 0.3
+def _saturated(coupled: bool) -> CombinedModel:
+    """An MPC part below an APC part that never limits: the clutch always at the supply level."""
+    return CombinedModel(
+        _narx(1, 4, 3, 1, 7.0),
+        _level(20.0),
+        coupled=_narx(3, 3, 2, 2, 3.0) if coupled else None,
+    )
+
+
+@pytest.mark.parametrize("coupled", [False, True])
+def test_one_step_at_saturation_follows_the_measurement(coupled):
+    """While the MPC level limits (SOL at 100 %), the combined one-step prediction is the MPC
+    part's one-step prediction from the measured pressure, not its free run."""
+    model = _saturated(coupled)
+    rng = np.random.default_rng(5)
+    n = 400
+    u = np.column_stack([20 + 8 * np.sin(np.arange(n) / 31), np.full(n, 100.0)])
+    y = 6.5 + np.sin(np.arange(n) / 17) + rng.normal(0, 0.05, n)
+    one = model.predict(u, y)
+    mpc_alone = model.mpc.predict(u[:, :1], y)
+    start = model.n0 if not coupled else max(model.n0, CoupledPredictor(model).hold_steps)
+    np.testing.assert_allclose(one[start:], mpc_alone[start:], rtol=0, atol=1e-12)
+    assert not np.allclose(one[start:], model.mpc.simulate(u[:, :1], y)[start:], atol=1e-3)
 
 
 @pytest.mark.parametrize("rule", [False, True])
-def test_predictor_starts_at_the_measured_level(combined, rule):
-    """The first prediction after the delay lines fill is near the measured steady pressure at the
-    corner PCSV 10 % / SOL 100 % (measured: 7.37 bar for 7.40; the coupled part alone gave 7.19)."""
-    model = combined.min_rule if rule else combined
+def test_predictor_starts_at_the_measured_level(rule):
+    """At the corner PCSV 10 % / SOL 100 % with the clutch at the MPC part's steady level, the
+    first prediction after the delay lines fill is that level."""
+    model = _saturated(coupled=True)
+    model = model.min_rule if rule else model
+    steady = model.mpc.simulate(np.full(3000, 10.0), np.full(3000, 9.0))[-1]
     p = model.predictor()
     for _ in range(model.n0 + 1):
-        p.push((10.0, 100.0), 7.40)
-    assert p.predict_next() == pytest.approx(7.40, abs=0.1)
+        p.push((10.0, 100.0), steady)
+    assert p.predict_next() == pytest.approx(steady, abs=1e-6)
 
 
 def _narx(seed: int, na: int, nb: int, n_u: int, y_mean: float) -> NarxModel:
@@ -117,7 +132,8 @@ def test_coupled_part_is_the_combined_prediction_while_both_duties_move(coupled_
 
 @pytest.mark.parametrize("column, hold", [(1, 100.0), (0, 10.0)])  # an MPC set, an APC set
 def test_min_rule_predicts_while_a_duty_is_held(coupled_model, column, hold):
-    """Where the MPC and APC parts were identified (SOL 100 % or PCSV 10 %), the paper's rule predicts."""
+    """Where the MPC and APC parts were identified (SOL 100 % or PCSV 10 %), the min-rule
+    predicts."""
     u = _duties(seed=4)
     u[:, column] = hold
     y = np.linspace(-1.0, 7.0, len(u))
@@ -138,7 +154,7 @@ def test_the_coupled_part_takes_over_when_the_held_duty_moves(coupled_model):
 
 
 def test_predictor_steps_match_the_batch_runs(coupled_model):
-    """The observer's per-step path (push / predict_next / simulate_next) gives the batch results."""
+    """The observer's per-step path (push, predict_next, simulate_next) gives the batch results."""
     u = _duties(seed=1)
     y = np.cos(np.arange(len(u)) / 15.0) * 2.0 + 3.0
     one, free = coupled_model.predict(u, y), coupled_model.simulate(u, y)
@@ -209,15 +225,15 @@ def test_coupled_training_record_is_never_a_validation():
     u = _duties(n)
     y = np.linspace(0.0, 5.0, n)
     rec = lambda name, kind, p, s: record_from_arrays(name, p, s, y, kind=kind, cutoff_hz=None)  # noqa: E731
-    mpc = rec("mpc-id", "mpc", u[:, 0], np.full(n, 100.0))
-    apc = rec("apc-id", "apc", np.full(n, 10.0), u[:, 1])
-    validation = rec("combined", "combined", u[:, 0], u[:, 1])
-    assert set(training_records([mpc, apc, validation])) == {"mpc", "apc"}
+    mpc = rec(PresetName.MPC_ID, RecordKind.MPC, u[:, 0], np.full(n, 100.0))
+    apc = rec(PresetName.APC_ID, RecordKind.APC, np.full(n, 10.0), u[:, 1])
+    validation = rec(PresetName.COMBINED, RecordKind.COMBINED, u[:, 0], u[:, 1])
+    assert set(training_records([mpc, apc, validation])) == {RecordKind.MPC, RecordKind.APC}
     chosen = training_records(
-        [mpc, apc, validation, rec("combined-id", "combined", u[:, 0], u[:, 1])]
+        [mpc, apc, validation, rec(PresetName.COMBINED_ID, RecordKind.COMBINED, u[:, 0], u[:, 1])]
     )
-    assert chosen["combined"].name == "combined-id"
-    assert PRESETS["combined-id"].seed != PRESETS["combined"].seed
+    assert chosen[RecordKind.COMBINED].name == PresetName.COMBINED_ID
+    assert PRESETS[PresetName.COMBINED_ID].seed != PRESETS[PresetName.COMBINED].seed
 
 
 def test_identify_trains_the_coupled_part_and_reports_the_min_rule(tmp_path):
@@ -226,24 +242,25 @@ def test_identify_trains_the_coupled_part_and_reports_the_min_rule(tmp_path):
     smooth = lambda lo, hi: np.convolve(rng.uniform(lo, hi, n + 19), np.ones(20) / 20, mode="valid")  # noqa: E731
     toy = lambda p, s: np.minimum(np.clip((s - 50.0) * 0.2, -1.5, None), 8.0 - 0.12 * (p - 10.0))  # noqa: E731
     sets = {
-        "mpc-id": (smooth(10, 30), np.full(n, 100.0), "mpc"),
-        "apc-id": (np.full(n, 10.0), smooth(20, 100), "apc"),
-        "combined-id": (smooth(10, 30), smooth(20, 100), "combined"),
-        "combined": (smooth(10, 30), smooth(20, 100), "combined"),
+        PresetName.MPC_ID: (smooth(10, 30), np.full(n, 100.0), RecordKind.MPC),
+        PresetName.APC_ID: (np.full(n, 10.0), smooth(20, 100), RecordKind.APC),
+        PresetName.COMBINED_ID: (smooth(10, 30), smooth(20, 100), RecordKind.COMBINED),
+        PresetName.COMBINED: (smooth(10, 30), smooth(20, 100), RecordKind.COMBINED),
     }
     records = [
         record_from_arrays(name, p, s, toy(p, s), kind=kind, cutoff_hz=None)
         for name, (p, s, kind) in sets.items()
     ]
     fast = {"na": 2, "nb": 1, "hidden": (2,), "mode": "one_step", "max_iter": 5, "progress": False}
-    configs = {kind: default_config(kind, **fast) for kind in ("mpc", "apc", "combined")}
+    configs = {kind: default_config(kind, **fast) for kind in ModelKind}
     result = identify(records, configs, baselines=False)
     rnn = result.combined["rnn"]
-    assert rnn.coupled is not None and rnn.coupled.meta["trained_on"] == "combined-id"
+    assert rnn.coupled is not None and rnn.coupled.meta["trained_on"] == PresetName.COMBINED_ID
     assert set(result.min_rule_metrics) == set(result.combined_metrics) == set(sets)
-    assert result.combined_metrics["combined"] == result.metrics["combined"]["rnn"]
-    assert set(result.min_rule_predictions) == {"combined-id", "combined"}
-    assert "combined" in result.seconds
+    validation = PresetName.COMBINED
+    assert result.combined_metrics[validation] == result.metrics[validation]["rnn"]
+    assert set(result.min_rule_predictions) == {PresetName.COMBINED_ID, PresetName.COMBINED}
+    assert ModelKind.COMBINED in result.seconds
     save(result, tmp_path / "models")
     assert load_model(tmp_path / "models" / "combined.npz").coupled is not None
     text = write_report(result, tmp_path / "report").read_text()
