@@ -221,7 +221,8 @@ def test_a_deflated_bomb_is_refused_before_it_is_inflated(tmp_path, big):
         fit_arx(rng.uniform(0, 1, 200), rng.normal(0, 1, 200), 2, 1) if big == "theta" else narx()
     )
     header, arrays = members(save_model(model, tmp_path / "source.npz"))
-    elements = (MAX_INFLATED_BYTES // 8) * 2  # twice the budget: 64 MB of zeros
+    # theta: 8 MB, within the total budget but not its shape's; W1: twice the budget.
+    elements = 1_000_000 if big == "theta" else (MAX_INFLATED_BYTES // 8) * 2
     path = bomb(tmp_path / "bomb.npz", header, arrays, big, elements)
     assert path.stat().st_size < 1 << 20
     tracemalloc.start()
@@ -231,7 +232,7 @@ def test_a_deflated_bomb_is_refused_before_it_is_inflated(tmp_path, big):
         peak = tracemalloc.get_traced_memory()[1]
     finally:
         tracemalloc.stop()
-    one_line(exc, path)
+    one_line(exc, path, "its shape (4,) allows" if big == "theta" else "would inflate to")
     assert peak < 4 << 20, f"{peak} bytes allocated while refusing the bomb"
 
 
