@@ -103,3 +103,16 @@ def test_other_families_keep_their_own_predictor():
     arx = fit_arx(rng.uniform(0, 100, 300), rng.normal(0, 1, 300), 2, 1)
     assert compiled_predictor(CombinedModel(arx, arx)) is None
     assert compiled_predictor(arx) is None
+
+
+def test_the_kernels_are_compiled_when_the_predictor_is_made_and_its_state_is_untouched():
+    from rig.observer import kernel
+
+    for name, model in MODELS.items():
+        predictor = compiled_predictor(model)
+        roots = (kernel.mr_push,) if name == "min-rule" else (kernel.cp_push, kernel.cp_simulate)
+        assert all(root.signatures for root in roots)
+        assert not predictor.ready
+        fresh = (MinRulePredictor if model.coupled is None else CoupledPredictor)(model)
+        u, y = sequence(300)
+        np.testing.assert_allclose(run(predictor, u, y), run(fresh, u, y), atol=1e-12)

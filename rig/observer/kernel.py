@@ -8,13 +8,19 @@ numba function. A network whose output the gate does not use at this step is not
 evaluated; its delay lines are still pushed, and the value it would have fed back is
 one its next push overrides, so the state stays the reference implementation's.
 
+The kernels are compiled (or loaded from numba's cache) when the first predictor of a
+kind is made, on a copy of its state, so the first frame never waits for the compiler.
+
 Every numba function lives in this one module on purpose: numba's on-disk cache
 (``cache=True``) only notices edits to the file that defines a cached function.
 """
 
 from __future__ import annotations
 
+import copy
+import logging
 import math
+import time
 from collections.abc import Sequence
 from typing import cast
 
@@ -25,6 +31,8 @@ from rig.ident.combined import WARMUP_MAX_STEPS, WARMUP_TOLERANCE, CombinedModel
 from rig.ident.delays import DIVERGENCE_BOUND
 from rig.ident.narx import NarxModel
 from rig.profiles.presets import HOLD_TOLERANCE, PCSV_HOLD, SOL_HOLD
+
+log = logging.getLogger("rig.observer")
 
 # Layout table T: per network (MPC 0, APC 1, coupled 2) NET ints, then the gate's block.
 NET = 16
@@ -340,6 +348,26 @@ class CompiledCoupledPredictor(CompiledMinRulePredictor):
         return cp_simulate(self._f, self._i)
 
 
+def _warm_up(predictor: CompiledMinRulePredictor) -> None:
+    """Compile every kernel (or load numba's cache) on a copy of the state, so that the first
+    frame does not wait for the compiler."""
+    started = time.perf_counter()
+    scratch = copy.copy(predictor)
+    scratch._f = predictor._f.copy()
+    scratch.push((20.0, 50.0), 3.0)
+    scratch.predict_next()
+    scratch.simulate_next()
+    scratch.reset()
+    seconds = time.perf_counter() - started
+    if seconds > 1.0:
+        log.info("compiled the observer's kernels in %.1f s (cached for later starts)", seconds)
+    _compiled.add(type(predictor))
+
+
+#: Predictor classes whose kernels this process has compiled.
+_compiled: set[type] = set()
+
+
 def compiled_predictor(model: object) -> CompiledMinRulePredictor | None:
     """The compiled predictor of ``model`` (a combined model of NARX parts), else ``None``."""
     if not isinstance(model, CombinedModel):
@@ -347,6 +375,11 @@ def compiled_predictor(model: object) -> CompiledMinRulePredictor | None:
     parts = [model.mpc, model.apc] + ([] if model.coupled is None else [model.coupled])
     if not all(type(part) is NarxModel for part in parts):
         return None
-    if model.coupled is None:
-        return CompiledMinRulePredictor(model)
-    return CompiledCoupledPredictor(model)
+    predictor = (
+        CompiledMinRulePredictor(model)
+        if model.coupled is None
+        else CompiledCoupledPredictor(model)
+    )
+    if type(predictor) not in _compiled:
+        _warm_up(predictor)
+    return predictor
