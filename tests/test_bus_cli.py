@@ -78,7 +78,7 @@ def test_status_reports_python_can_configuration_first(env: dict[str, str]) -> N
 
 
 def test_status_of_a_dead_recorded_hub_fails(env: dict[str, str], tmp_path: Path) -> None:
-    (tmp_path / "state").mkdir()
+    (tmp_path / "state").mkdir(mode=0o700)
     (tmp_path / "state" / "bus.json").write_text(
         json.dumps({"interface": "rig_hub", "channel": "127.0.0.1:1"})
     )
