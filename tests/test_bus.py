@@ -1,4 +1,4 @@
-"""rig.bus unit tests: resolution order, describe_bus, supervise, vcan decision logic (in-process)."""
+"""rig.bus unit tests (in-process): resolution order, describe_bus, supervise, vcan decisions."""
 
 from __future__ import annotations
 
@@ -178,7 +178,7 @@ def test_supervise_without_reconnect_raises_bus_error() -> None:
     def session(bus: can.BusABC) -> None:
         raise can.CanOperationError("connection lost")
 
-    with pytest.raises(BusError, match="bus lost .*connection lost"):
+    with pytest.raises(BusError, match=r"bus lost .*connection lost"):
         supervise(_virtual, session, reconnect=False)
 
 
@@ -291,7 +291,7 @@ def test_create_vcan_without_privilege(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(socketcan, "_run", run)
     monkeypatch.setattr(socketcan, "interface_exists", lambda name: False)
     with pytest.raises(
-        socketcan.PrivilegeError, match="Operation not permitted.*sudo modprobe vcan"
+        socketcan.PrivilegeError, match=r"Operation not permitted.*sudo modprobe vcan"
     ):
         socketcan.create_vcan("vcan0")
 

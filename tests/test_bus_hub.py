@@ -1,7 +1,9 @@
-"""The loopback hub across processes: relay order, no loss, no echo, lost connections, loopback only."""
+"""The loopback hub across processes: relay order, no loss, no echo, lost connections, loopback
+only, bounded and validated traffic."""
 
 from __future__ import annotations
 
+import itertools
 import json
 import socket
 import subprocess
@@ -40,7 +42,8 @@ SENDER = r"""
 import sys, can
 bus = can.Bus(interface="rig_hub", channel=sys.argv[1])
 for seq in range(int(sys.argv[2])):
-    bus.send(can.Message(arbitration_id=0x7FF & seq, is_extended_id=False, data=seq.to_bytes(4, "little") + b"\xAA" * 4))
+    data = seq.to_bytes(4, "little") + b"\xAA" * 4
+    bus.send(can.Message(arbitration_id=0x7FF & seq, is_extended_id=False, data=data))
 bus.shutdown()
 """
 
@@ -138,11 +141,11 @@ def test_a_hub_that_does_not_acknowledge_is_an_initialization_error() -> None:
         with pytest.raises(
             can.CanInitializationError, match=r"did not acknowledge joining within 0.2 s"
         ):
-            HubBus("127.0.0.1:%d" % silent.getsockname()[1], connect_timeout=0.2)
+            HubBus(f"127.0.0.1:{silent.getsockname()[1]}", connect_timeout=0.2)
         with pytest.raises(
             can.CanInitializationError, match="closed the connection before acknowledging"
         ):
-            HubBus("127.0.0.1:%d" % closing.getsockname()[1], connect_timeout=5)
+            HubBus(f"127.0.0.1:{closing.getsockname()[1]}", connect_timeout=5)
     finally:
         closer.join(5)
         silent.close()
@@ -154,7 +157,7 @@ def test_hub_timestamps_are_strictly_increasing(hub: HubProcess) -> None:
         for seq in range(500):
             a.send(frame(seq))
         stamps = [b.recv(5).timestamp for _ in range(500)]
-    assert all(later > earlier for earlier, later in zip(stamps, stamps[1:]))
+    assert all(later > earlier for earlier, later in itertools.pairwise(stamps))
     assert abs(stamps[-1] - time.time()) < 60
 
 
@@ -168,7 +171,7 @@ def test_hub_killed_clients_get_errors_on_recv_and_send(hub: HubProcess) -> None
         assert receiver.recv(5).data[0] == 7
         with pytest.raises(can.CanOperationError, match="closed the connection"):
             receiver.recv(5)
-        with pytest.raises(can.CanOperationError, match="closed the connection|lost"):
+        with pytest.raises(can.CanOperationError, match=r"closed the connection|lost"):
             sender.send(frame(8))
     finally:
         receiver.shutdown()
@@ -241,7 +244,8 @@ def test_hub_listens_on_loopback_only(hub: HubProcess) -> None:
 
 def test_closing_a_client_with_unread_frames_loses_none_of_what_it_sent(hub):
     """Closing a socket with unread incoming data resets the connection, which would discard the
-    frames sent last that the hub had not read yet: HubBus.shutdown drains to the hub's EOF first."""
+    frames sent last that the hub had not read yet: HubBus.shutdown drains to the hub's EOF
+    first."""
     rx = HubBus(channel=hub.channel)
     try:
         received = 0

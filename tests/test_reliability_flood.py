@@ -1,4 +1,4 @@
-"""A flood of 100,000 random frames at rig tcu, rig log and rig observe at once (benchmarks/flood.py).
+"""A flood of 100,000 random frames at rig tcu, rig log and rig observe at once (flood.py).
 
 Each daemon keeps running, answers valid traffic afterwards and counts exactly what
 the flood held: ``TCU_CmdStats`` and the TCU's exit summary, the observer's
@@ -78,7 +78,8 @@ def test_observer_counts_every_reject_and_answers_afterwards(result):
     counts, expected = result.observer_counts, result.plan.observer
     for reason in ("crc", "dlc", "range"):
         assert counts.get(reason, 0) == expected[reason], reason
-    # repeated counters: at most those of the flood (the observer re-synchronises after 50 ms of silence)
+    # repeated counters: at most those of the flood (the observer re-synchronises after 50 ms
+    # of silence)
     assert counts.get("counter", 0) <= expected["counter"]
     assert counts["processed"] + counts["rejected"] == result.observer_inputs_logged
     assert result.obs_status["Frames_Processed"] == counts["processed"] % (1 << 16)

@@ -1,64 +1,142 @@
-"""The loopback hub: a cross-process CAN bus on 127.0.0.1 for machines without SocketCAN.
+"""The loopback hub server: a cross-process CAN bus on 127.0.0.1 for machines without SocketCAN.
 
-Every client is a TCP connection carrying :mod:`rig.bus.protocol` records; it
-joins the bus with its hello record, which the hub acknowledges. The hub stamps each frame with its arrival time and relays it, in order, to every
-*other* client, like a real bus (and back to its sender only when that client
-asked for ``receive_own_messages``). A client whose send queue exceeds
-``max_queue_frames`` is disconnected with a logged error, never silently
-starved, so it notices the loss. Run it with ``python -m rig.bus.hub`` or
-``rig bus up``.
+Every client is a TCP connection carrying :mod:`rig.bus.protocol` records; it joins
+the bus with its hello record, which the hub acknowledges. The hub stamps each
+frame with its arrival time and relays it, in order, to every *other* client, like
+a real bus (and back to its sender only when that client asked for
+``receive_own_messages``). Started by ``rig bus up`` (in the background) or
+``rig bus serve`` (in the foreground).
+
+What the hub bounds, so that no client can exhaust it or starve the others:
+
+- a connection that has not joined within ``hello_timeout`` seconds is dropped;
+- frames from a connection that has not joined are dropped (and counted);
+- a client whose send queue exceeds ``max_queue_frames`` is disconnected with a
+  logged error, never silently starved, so it notices the loss; a connection that
+  has not joined may have at most :data:`MAX_UNJOINED_REPLY_BYTES` of replies unread;
+- each client's records are taken at most ``max_rate`` per second (bursts of
+  ``burst`` records); beyond that the hub stops reading from it, so its own socket
+  pushes back, and the records of the other clients are relayed in between;
+- relayed records are valid classic CAN frames: DLC 0..8, known flag bits only,
+  standard ids <= 0x7FF, extended ids <= 0x1FFFFFFF. Others are counted by reason
+  in the statistics and dropped.
+
+With a ``token`` (``rig bus up`` always sets one and keeps it in the bus record),
+a client joins only after presenting it (:data:`~rig.bus.protocol.CTRL_TOKEN`).
+
+Timestamps come from a monotonic clock anchored once to the wall clock at start,
+so a wall-clock step neither squeezes nor stretches the spacing of frames.
 """
 
 from __future__ import annotations
 
-import argparse
 import asyncio
+import hmac
 import json
 import logging
 import os
 import signal
 import socket
 import struct
-import subprocess
-import sys
-import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from rig.bus.protocol import (
     CTRL_HELLO,
+    CTRL_REFUSED,
     CTRL_STATS,
+    CTRL_TOKEN,
     FLAG_CONTROL,
+    FLAG_ERROR,
+    FLAG_EXTENDED,
     FLAG_OWN,
-    OFFSET_DLC,
+    FLAG_REMOTE,
     OFFSET_FLAGS,
     RECORD,
     RECORD_SIZE,
+    REFUSED_TOKEN,
+    TOKEN_SIZE,
     control_record,
     is_loopback,
 )
+from rig.bus.state import write_atomically
 
 log = logging.getLogger("rig.bus.hub")
 
-_TIMESTAMP = struct.Struct("<d")
 _U64 = struct.Struct("<Q")
+_TIMESTAMP = struct.Struct("<d")
+#: ``(arbitration id, flags, dlc)`` of a record.
+_HEAD = struct.Struct("<8xIBB")
 
 #: Default bound of each client's send queue: 20 s of a saturated 1 Mbit/s bus.
 DEFAULT_MAX_QUEUE_FRAMES = 160_000
+#: Seconds a connection may stay without joining (statistics queries are answered at once).
+DEFAULT_HELLO_TIMEOUT_S = 5.0
+#: Default bound of the records taken from one client per second: a saturated 1 Mbit/s bus
+#: of the shortest frames, and 4x what lockstep at 40x real time sends.
+DEFAULT_MAX_RATE = 20_000.0
+#: Default number of records taken from one client before the other clients' turn.
+DEFAULT_BURST = 256
+#: Replies a connection that has not joined may leave unread before it is dropped.
+MAX_UNJOINED_REPLY_BYTES = 64 * 1024
+
+_CLIENT_FLAGS = FLAG_EXTENDED | FLAG_REMOTE | FLAG_ERROR
+
+
+def _id_limit(flags: int) -> int:
+    """The largest arbitration id a frame with ``flags`` may carry, or -1 if none is valid."""
+    if flags & ~_CLIENT_FLAGS:
+        return -1
+    return 0x1FFFFFFF if flags & (FLAG_EXTENDED | FLAG_ERROR) else 0x7FF
+
+
+#: Indexed by the flags byte: the id bound of a valid frame (control records: -1, handled apart).
+_ID_LIMIT = tuple(_id_limit(flags) for flags in range(256))
 
 
 class Hub:
-    """The relay state shared by all client connections."""
+    """The relay state shared by all client connections.
 
-    def __init__(self, max_queue_frames: int = DEFAULT_MAX_QUEUE_FRAMES) -> None:
+    ``clock`` (monotonic seconds) spaces the timestamps; ``wall_clock`` is read once
+    to anchor them to the epoch.
+    """
+
+    def __init__(
+        self,
+        max_queue_frames: int = DEFAULT_MAX_QUEUE_FRAMES,
+        *,
+        hello_timeout: float = DEFAULT_HELLO_TIMEOUT_S,
+        max_rate: float = DEFAULT_MAX_RATE,
+        burst: int = DEFAULT_BURST,
+        token: bytes | None = None,
+        clock: Callable[[], float] = time.monotonic,
+        wall_clock: Callable[[], float] = time.time,
+        loop: asyncio.AbstractEventLoop | None = None,
+    ) -> None:
+        if token is not None and len(token) != TOKEN_SIZE:
+            raise ValueError(f"the hub token has {TOKEN_SIZE} bytes, not {len(token)}")
         self.max_queue_bytes = max_queue_frames * RECORD_SIZE
+        self.hello_timeout = hello_timeout
+        self.max_rate = max_rate
+        self.burst = burst
+        self.token = token
+        self.clock = clock
+        self.loop = loop
         #: Clients on the bus: connections that sent their hello (a statistics query never does).
         self.clients: list[_Client] = []
-        self.started = time.time()
+        self.started = wall_clock()
+        self._epoch = self.started - clock()
         self.frames_relayed = 0
-        self.malformed = 0
+        self.rejected = {"dlc": 0, "id": 0, "flags": 0, "control": 0, "not_joined": 0}
+        self.partial_records = 0
         self.connections_total = 0
         self.slow_disconnects = 0
+        self.hello_timeouts = 0
+        self.request_floods = 0
+        self.auth_failures = 0
+        self.throttled = 0
         self._last_timestamp = 0.0
 
     def stats(self) -> dict[str, object]:
@@ -68,68 +146,132 @@ class Hub:
             "clients": len(self.clients),
             "connections_total": self.connections_total,
             "frames_relayed": self.frames_relayed,
-            "malformed_records": self.malformed,
+            "malformed_records": sum(self.rejected.values()) + self.partial_records,
+            "rejected_records": dict(self.rejected),
+            "partial_records": self.partial_records,
             "slow_client_disconnects": self.slow_disconnects,
+            "hello_timeouts": self.hello_timeouts,
+            "request_floods": self.request_floods,
+            "auth_failures": self.auth_failures,
+            "throttled": self.throttled,
+            "authenticated": self.token is not None,
         }
 
+    def now(self) -> float:
+        """Seconds since the epoch, from the monotonic clock and the anchor taken at start."""
+        return self._epoch + self.clock()
+
     def relay(self, sender: _Client, chunk: bytearray) -> None:
-        """Stamp the whole records in ``chunk`` and send them to the other clients."""
-        now = time.time()
-        timestamp = self._last_timestamp
-        frames = bytearray()
+        """Stamp the valid frames among the whole records in ``chunk``, relay them to the others."""
+        if not sender.joined:
+            self._relay_unjoined(sender, chunk)
+            return
+        now = self.now()
+        last = self._last_timestamp
+        pack_into = _TIMESTAMP.pack_into
+        head = _HEAD.unpack_from
+        limits = _ID_LIMIT
+        bad: list[int] | None = None
         for offset in range(0, len(chunk), RECORD_SIZE):
-            flags = chunk[offset + OFFSET_FLAGS]
-            if flags & FLAG_CONTROL:
-                self._control(sender, chunk[offset : offset + RECORD_SIZE])
-                continue
-            if chunk[offset + OFFSET_DLC] > 8:
-                self.malformed += 1
+            arbitration_id, flags, dlc = head(chunk, offset)
+            if dlc > 8 or arbitration_id > limits[flags]:
+                if bad is None:
+                    bad = []
+                bad.append(offset)
                 continue
             # Strictly increasing arrival times keep logs sortable without reordering.
-            timestamp = max(now, timestamp + 1e-6)
-            record = chunk[offset : offset + RECORD_SIZE]
-            _TIMESTAMP.pack_into(record, 0, timestamp)
-            frames += record
-        self._last_timestamp = timestamp
-        if not frames:
-            return
-        self.frames_relayed += len(frames) // RECORD_SIZE
-        data = bytes(frames)
-        for client in self.clients:
-            if client is sender:
-                if sender.receive_own:
-                    own = bytearray(data)
-                    for offset in range(OFFSET_FLAGS, len(own), RECORD_SIZE):
-                        own[offset] |= FLAG_OWN
-                    client.deliver(bytes(own))
+            last = now if now > last + 1e-6 else last + 1e-6
+            pack_into(chunk, offset, last)
+        self._last_timestamp = last
+        if bad is not None:
+            chunk = self._take_out(sender, chunk, bad)
+        if chunk:
+            self._fan_out(sender, chunk)
+
+    def _take_out(self, sender: _Client, chunk: bytearray, bad: list[int]) -> bytearray:
+        """``chunk`` without the records at ``bad``; control records among them are served."""
+        frames = bytearray()
+        start = 0
+        for offset in bad:
+            frames += chunk[start:offset]
+            start = offset + RECORD_SIZE
+            record = chunk[offset:start]
+            if record[OFFSET_FLAGS] & FLAG_CONTROL:
+                self._control(sender, record)
             else:
+                self._reject(record)
+        frames += chunk[start:]
+        return frames
+
+    def _reject(self, record: bytearray) -> None:
+        _, flags, dlc = _HEAD.unpack_from(record)
+        reason = "flags" if _ID_LIMIT[flags] < 0 else "dlc" if dlc > 8 else "id"
+        self.rejected[reason] += 1
+
+    def _relay_unjoined(self, sender: _Client, chunk: bytearray) -> None:
+        """Records of a connection before its hello, one by one: control, or frames not relayed."""
+        for offset in range(0, len(chunk), RECORD_SIZE):
+            record = chunk[offset : offset + RECORD_SIZE]
+            if sender.joined:
+                self.relay(sender, chunk[offset:])
+                return
+            if record[OFFSET_FLAGS] & FLAG_CONTROL:
+                self._control(sender, record)
+            else:
+                self.rejected["not_joined"] += 1
+            if sender.closing:
+                return
+
+    def _fan_out(self, sender: _Client, data: bytearray) -> None:
+        # ``data`` is never changed after this: the transports may keep it unsent.
+        self.frames_relayed += len(data) // RECORD_SIZE
+        for client in self.clients:
+            if client is not sender:
                 client.deliver(data)
+            elif sender.receive_own:
+                own = bytearray(data)
+                for offset in range(OFFSET_FLAGS, len(own), RECORD_SIZE):
+                    own[offset] |= FLAG_OWN
+                client.deliver(own)
 
     def _control(self, client: _Client, record: bytearray) -> None:
-        _, command, _, _, payload = RECORD.unpack(record)
+        _, command, _, dlc, payload = RECORD.unpack(record)
         if command == CTRL_HELLO:
-            client.receive_own = bool(payload[0] & 1)
-            if client not in self.clients:
-                self.clients.append(client)
-                log.info("client %s joined the bus (%d clients)", client.peer, len(self.clients))
-            client.transport.write(control_record(CTRL_HELLO))
+            if self.token is not None and not hmac.compare_digest(
+                bytes(client.token_presented), self.token
+            ):
+                self.auth_failures += 1
+                log.warning("client %s refused: it did not present the hub's token", client.peer)
+                client.refuse(REFUSED_TOKEN)
+                return
+            client.join(bool(payload[0] & 1))
+        elif command == CTRL_TOKEN and len(client.token_presented) < TOKEN_SIZE:
+            client.token_presented += payload[: min(dlc, 8)]
         elif command == CTRL_STATS:
             document = json.dumps(self.stats()).encode()
-            client.transport.write(
-                RECORD.pack(time.time(), CTRL_STATS, FLAG_CONTROL, 0, _U64.pack(len(document)))
+            client.deliver(
+                RECORD.pack(self.now(), CTRL_STATS, FLAG_CONTROL, 0, _U64.pack(len(document)))
                 + document
             )
         else:
-            self.malformed += 1
+            self.rejected["control"] += 1
 
 
 class _Client(asyncio.Protocol):
     def __init__(self, hub: Hub) -> None:
         self.hub = hub
         self.receive_own = False
+        self.joined = False
+        self.closing = False
         self.peer = "?"
+        self.token_presented = bytearray()
         self.transport: asyncio.Transport
         self._buffer = bytearray()
+        self._tokens = float(hub.burst)
+        self._refilled = hub.clock()
+        self._paused = False
+        self._scheduled = False
+        self._hello_timer: asyncio.TimerHandle | None = None
 
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
         assert isinstance(transport, asyncio.Transport)
@@ -137,40 +279,117 @@ class _Client(asyncio.Protocol):
         sock = transport.get_extra_info("socket")
         if sock is not None:
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        self.peer = "%s:%s" % transport.get_extra_info("peername")[:2]
+        peer = transport.get_extra_info("peername")
+        self.peer = f"{peer[0]}:{peer[1]}" if peer else "?"
         self.hub.connections_total += 1
+        loop = self.hub.loop
+        if loop is not None:
+            self._hello_timer = loop.call_later(self.hub.hello_timeout, self._hello_expired)
+
+    def _hello_expired(self) -> None:
+        if not self.joined and not self.closing:
+            self.hub.hello_timeouts += 1
+            log.info("client %s dropped: no hello within %g s", self.peer, self.hub.hello_timeout)
+            self.abort()
+
+    def join(self, receive_own: bool) -> None:
+        self.receive_own = receive_own
+        if not self.joined:
+            self.joined = True
+            if self._hello_timer is not None:
+                self._hello_timer.cancel()
+            self.hub.clients.append(self)
+            log.info("client %s joined the bus (%d clients)", self.peer, len(self.hub.clients))
+        self.deliver(control_record(CTRL_HELLO))
+
+    def refuse(self, reason: int) -> None:
+        self.transport.write(control_record(CTRL_REFUSED, bytes([reason])))
+        self.closing = True
+        self.transport.close()
 
     def data_received(self, data: bytes) -> None:
-        buffer = self._buffer
-        buffer += data
-        whole = len(buffer) - len(buffer) % RECORD_SIZE
-        if whole:
-            chunk = buffer[:whole]
-            del buffer[:whole]
-            self.hub.relay(self, chunk)
+        self._buffer += data
+        if not self._scheduled:
+            self._drain()
 
-    def deliver(self, data: bytes) -> None:
-        if self.transport.is_closing():
+    def _drain(self) -> None:
+        """Relay the whole records buffered, within this client's rate and burst bounds."""
+        self._scheduled = False
+        if self.closing:
             return
-        self.transport.write(data)
-        queued = self.transport.get_write_buffer_size()
-        if queued > self.hub.max_queue_bytes:
-            self.hub.slow_disconnects += 1
-            log.error(
-                "client %s cannot keep up (%d frames queued): disconnecting it",
-                self.peer,
-                queued // RECORD_SIZE,
-            )
-            sock = self.transport.get_extra_info("socket")
-            if (
-                sock is not None
-            ):  # reset, not close: the client sees "connection reset", not a hub shutdown
-                sock.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
-            self.transport.abort()
+        hub = self.hub
+        buffer = self._buffer
+        available = len(buffer) // RECORD_SIZE
+        now = hub.clock()
+        self._tokens = min(float(hub.burst), self._tokens + (now - self._refilled) * hub.max_rate)
+        self._refilled = now
+        take = min(available, int(self._tokens))
+        if take:
+            self._tokens -= take
+            size = take * RECORD_SIZE
+            chunk = buffer[:size]
+            del buffer[:size]
+            hub.relay(self, chunk)
+        if len(buffer) < RECORD_SIZE or self.closing:
+            if self._paused and not self.closing:
+                self._paused = False
+                self.transport.resume_reading()
+            return
+        # More records wait: stop reading this client, give the others their turn, come back.
+        if not self._paused:
+            self._paused = True
+            self.transport.pause_reading()
+        loop = hub.loop
+        assert loop is not None
+        self._scheduled = True
+        if self._tokens >= 1:
+            loop.call_soon(self._drain)
+        else:
+            hub.throttled += 1
+            loop.call_later((1.0 - self._tokens) / hub.max_rate, self._drain)
+
+    def deliver(self, data: bytes | bytearray) -> None:
+        """Queue ``data`` to this client; drop the client if its queue is over its bound."""
+        transport = self.transport
+        if self.closing or transport.is_closing():
+            return
+        transport.write(data)
+        queued = transport.get_write_buffer_size()
+        if self.joined:
+            if queued > self.hub.max_queue_bytes:
+                self.hub.slow_disconnects += 1
+                log.error(
+                    "client %s cannot keep up (%d frames queued): disconnecting it",
+                    self.peer,
+                    queued // RECORD_SIZE,
+                )
+                self.abort()
+        elif queued > MAX_UNJOINED_REPLY_BYTES:
+            self.hub.request_floods += 1
+            log.warning("client %s dropped: it does not read its replies", self.peer)
+            self.abort()
+
+    def abort(self) -> None:
+        """Reset the connection: the client sees "connection reset", not a hub shutdown."""
+        self.closing = True
+        sock = self.transport.get_extra_info("socket")
+        if sock is not None:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
+        self.transport.abort()
 
     def connection_lost(self, exc: Exception | None) -> None:
-        if self._buffer:
-            self.hub.malformed += 1
+        if self._hello_timer is not None:
+            self._hello_timer.cancel()
+        if not self.closing:
+            # What it sent before it closed is still relayed, in order.
+            whole = len(self._buffer) - len(self._buffer) % RECORD_SIZE
+            if whole:
+                chunk = self._buffer[:whole]
+                del self._buffer[:whole]
+                self.hub.relay(self, chunk)
+        self.closing = True
+        if self._buffer and len(self._buffer) % RECORD_SIZE:
+            self.hub.partial_records += 1
         if self in self.hub.clients:
             self.hub.clients.remove(self)
             log.info(
@@ -185,22 +404,27 @@ async def serve(
     host: str = "127.0.0.1",
     port: int = 0,
     *,
-    max_queue_frames: int = DEFAULT_MAX_QUEUE_FRAMES,
     ready_file: Path | None = None,
     stop: asyncio.Event | None = None,
+    **options: Any,
 ) -> None:
-    """Run a hub on ``host:port`` (loopback only) until ``stop`` is set."""
+    """Run a hub on ``host:port`` (loopback only) until ``stop`` is set (or SIGTERM/SIGINT).
+
+    ``options`` are :class:`Hub`'s. ``ready_file`` receives ``{host, port, pid}`` once
+    listening (and ``token``, hex, if the hub has one), mode 0600.
+    """
     if not is_loopback(host):
         raise ValueError(f"the hub binds loopback only, not {host!r}")
-    hub = Hub(max_queue_frames)
     loop = asyncio.get_running_loop()
+    hub = Hub(loop=loop, **options)
     server = await loop.create_server(lambda: _Client(hub), host, port, reuse_address=True)
     bound_host, bound_port = server.sockets[0].getsockname()[:2]
     log.info("loopback hub listening on %s:%d (pid %d)", bound_host, bound_port, os.getpid())
     if ready_file is not None:
-        tmp = ready_file.with_suffix(".tmp")
-        tmp.write_text(json.dumps({"host": bound_host, "port": bound_port, "pid": os.getpid()}))
-        tmp.replace(ready_file)
+        ready: dict[str, object] = {"host": bound_host, "port": bound_port, "pid": os.getpid()}
+        if hub.token is not None:
+            ready["token"] = hub.token.hex()
+        write_atomically(ready_file, json.dumps(ready))
     stop = stop or asyncio.Event()
     for signum in (signal.SIGTERM, signal.SIGINT):
         loop.add_signal_handler(signum, stop.set)
@@ -212,117 +436,19 @@ async def serve(
     log.info("loopback hub stopped: %s", json.dumps(hub.stats()))
 
 
-class HubProcess:
-    """A hub in a child process, for tests and benchmarks: ``with HubProcess() as hub: hub.channel``.
+def __getattr__(name: str) -> object:
+    # HubProcess moved to rig.bus.hub_process; importers of the old place keep working.
+    if name == "HubProcess":
+        from rig.bus.hub_process import HubProcess
 
-    ``stop()`` ends it with SIGTERM, ``kill()`` with SIGKILL; leaving the
-    ``with`` block always reaps it. Its log is kept in ``log_lines()``.
-    """
-
-    def __init__(
-        self, port: int = 0, max_queue_frames: int = DEFAULT_MAX_QUEUE_FRAMES, timeout: float = 15.0
-    ) -> None:
-        self._dir = tempfile.TemporaryDirectory(prefix="rig-hub-")
-        ready = Path(self._dir.name) / "ready"
-        self._log = Path(self._dir.name) / "hub.log"
-        with self._log.open("wb") as log_file:
-            self.process = subprocess.Popen(
-                [
-                    sys.executable,
-                    "-m",
-                    "rig.bus.hub",
-                    "--port",
-                    str(port),
-                    "--ready-file",
-                    str(ready),
-                    "--max-queue-frames",
-                    str(max_queue_frames),
-                ],
-                stdin=subprocess.DEVNULL,
-                stdout=log_file,
-                stderr=log_file,
-            )
-        deadline = time.monotonic() + timeout
-        while not ready.exists():
-            if self.process.poll() is not None or time.monotonic() > deadline:
-                self.kill()
-                raise RuntimeError(f"hub did not start: {self.log_text()}")
-            time.sleep(0.01)
-        info = json.loads(ready.read_text())
-        self.host, self.port, self.pid = info["host"], info["port"], info["pid"]
-        self.channel = f"{self.host}:{self.port}"
-
-    def log_text(self) -> str:
-        return self._log.read_text(errors="replace")
-
-    def stop(self) -> int:
-        if self.process.poll() is None:
-            self.process.terminate()
-        return self.process.wait(10)
-
-    def kill(self) -> int:
-        if self.process.poll() is None:
-            self.process.kill()
-        return self.process.wait(10)
-
-    def __enter__(self) -> HubProcess:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.kill()
-        self._dir.cleanup()
-
-
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
-        prog="python -m rig.bus.hub", description=__doc__.splitlines()[0]
-    )
-    parser.add_argument(
-        "--host", default="127.0.0.1", help="loopback address to bind (default 127.0.0.1)"
-    )
-    parser.add_argument("--port", type=int, default=0, help="TCP port (default: any free port)")
-    parser.add_argument(
-        "--ready-file", type=Path, help="write {host, port, pid} (or {error}) here once listening"
-    )
-    parser.add_argument(
-        "--daemon", action="store_true", help="fork into the background (used by `rig bus up`)"
-    )
-    parser.add_argument(
-        "--max-queue-frames",
-        type=int,
-        default=DEFAULT_MAX_QUEUE_FRAMES,
-        help="disconnect a client with more frames than this waiting to be sent to it",
-    )
-    args = parser.parse_args(argv)
-    logging.basicConfig(
-        level=logging.INFO,
-        stream=sys.stderr,
-        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
-    )
-    if args.daemon and os.fork() > 0:
-        os._exit(0)
-    error = None
-    if not is_loopback(args.host):
-        error, code = f"the hub binds loopback only, not {args.host!r}", 2
-    else:
-        try:
-            asyncio.run(
-                serve(
-                    args.host,
-                    args.port,
-                    max_queue_frames=args.max_queue_frames,
-                    ready_file=args.ready_file,
-                )
-            )
-        except OSError as exc:
-            error, code = f"cannot listen on {args.host}:{args.port}: {exc}", 3
-    if error is None:
-        return 0
-    log.error("%s", error)
-    if args.ready_file is not None:
-        args.ready_file.write_text(json.dumps({"error": error}))
-    return code
+        return HubProcess
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    # `python -m rig.bus.hub ARGS` is `rig bus serve ARGS`, for callers of the old entry point.
+    import sys
+
+    from rig.cli import main
+
+    raise SystemExit(main(["bus", "serve", *sys.argv[1:]]))

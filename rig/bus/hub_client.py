@@ -2,7 +2,10 @@
 
 Any python-can tool works against the hub, e.g.
 ``python -m can.logger -i rig_hub -c 127.0.0.1:PORT``; without a channel it
-connects to the hub that ``rig bus up`` started. The constructor returns once the
+connects to the hub that ``rig bus up`` started. A hub started by ``rig bus up``
+admits only clients presenting its token: ``token`` (hex), else the token of the
+bus record when the channel is the recorded hub's, so python-can users need
+nothing more. The constructor returns once the
 hub has acknowledged the client's hello, so every frame sent on the bus after
 that reaches it. A closed or reset connection
 raises :class:`can.CanOperationError` on the next ``send`` and, once the frames
@@ -22,6 +25,7 @@ import can
 
 from rig.bus.protocol import (
     CTRL_HELLO,
+    CTRL_REFUSED,
     FLAG_CONTROL,
     FLAG_ERROR,
     FLAG_EXTENDED,
@@ -32,8 +36,10 @@ from rig.bus.protocol import (
     RECORD_SIZE,
     control_record,
     parse_address,
+    token_records,
 )
 from rig.bus.state import read_recorded_bus
+from rig.errors import BusError
 
 _POLLRDHUP = getattr(select, "POLLRDHUP", 0)
 _RECV_BYTES = 256 * 1024
@@ -56,10 +62,12 @@ class HubBus(can.BusABC):
         host: str | None = None,
         port: int | None = None,
         connect_timeout: float = 5.0,
+        token: str | None = None,
         **kwargs: Any,
     ) -> None:
         host, port = _resolve_address(channel, host, port)
         self.address = f"{host}:{port}"
+        secret = _token_for(host, port, token)
         try:
             sock = socket.create_connection((host, port), timeout=connect_timeout)
         except OSError as exc:
@@ -82,31 +90,43 @@ class HubBus(can.BusABC):
         self.channel = self.address
         self.channel_info = f"loopback hub {self.address}"
         self._joined = False
+        self._refused: int | None = None
         try:
-            self._join(receive_own_messages, connect_timeout)
+            self._join(receive_own_messages, connect_timeout, secret)
         except BaseException:
             sock.close()
             raise
         super().__init__(channel=self.address, can_filters=can_filters, **kwargs)
 
-    def _join(self, receive_own_messages: bool, timeout: float) -> None:
-        """Send the hello and wait for the hub's acknowledgement: from then on no frame misses us."""
+    def _join(self, receive_own_messages: bool, timeout: float, token: bytes) -> None:
+        """Send the hello (after the token) and wait for the hub's acknowledgement: from then on
+        no frame misses us."""
         deadline = time.monotonic() + timeout
         try:
             self._sock.sendall(
-                control_record(CTRL_HELLO, bytes([1 if receive_own_messages else 0]))
+                token_records(token)
+                + control_record(CTRL_HELLO, bytes([1 if receive_own_messages else 0]))
             )
             while not self._joined:
+                if self._refused is not None:
+                    raise can.CanInitializationError(
+                        f"the loopback hub at {self.address} refused to let us join: "
+                        + ("wrong token" if token else "it requires a token")
+                        + " (python-can users: use the channel recorded by `rig bus up`, "
+                        "or pass its token)"
+                    )
                 remaining = deadline - time.monotonic()
                 if remaining <= 0 or not self._rx_poll.poll(int(remaining * 1000) + 1):
                     raise can.CanInitializationError(
-                        f"the loopback hub at {self.address} did not acknowledge joining within {timeout:g} s "
-                        "(is it a rig hub of this version? restart it with `rig bus down` and `rig bus up`)"
+                        f"the loopback hub at {self.address} did not acknowledge joining within "
+                        f"{timeout:g} s (is it a rig hub of this version? restart it with "
+                        "`rig bus down` and `rig bus up`)"
                     )
                 data = self._sock.recv(_RECV_BYTES)
-                if not data:
+                if not data and self._refused is None:
                     raise can.CanInitializationError(
-                        f"the loopback hub at {self.address} closed the connection before acknowledging joining"
+                        f"the loopback hub at {self.address} closed the connection before "
+                        "acknowledging joining"
                     )
                 self._feed(data)
         except OSError as exc:
@@ -159,6 +179,8 @@ class HubBus(can.BusABC):
         ):
             if flags & FLAG_CONTROL:
                 self._joined = self._joined or arbitration_id == CTRL_HELLO
+                if arbitration_id == CTRL_REFUSED:
+                    self._refused = payload[0]
                 continue
             append(
                 message(
@@ -235,3 +257,34 @@ def _resolve_address(channel: str | None, host: str | None, port: int | None) ->
     raise can.CanInitializationError(
         "rig_hub needs a channel HOST:PORT (or run `rig bus up` to start and record a hub)"
     )
+
+
+def _token_for(host: str, port: int, token: str | None) -> bytes:
+    """The token to present: ``token`` (hex), else the recorded hub's if it is at ``host:port``."""
+    if token is None:
+        try:
+            recorded = read_recorded_bus()
+        except BusError:
+            recorded = None  # an unsafe or broken state directory: present nothing from it
+        if (
+            recorded
+            and recorded.get("interface") == INTERFACE_NAME
+            and _same_address(str(recorded["channel"]), host, port)
+        ):
+            token = recorded.get("token")
+    if not token:
+        return b""
+    try:
+        return bytes.fromhex(str(token))
+    except ValueError:
+        raise can.CanInitializationError("rig_hub token is not hexadecimal") from None
+
+
+def _same_address(channel: str, host: str, port: int) -> bool:
+    try:
+        recorded_host, recorded_port = parse_address(channel)
+    except ValueError:
+        return False
+    local = {"localhost", "127.0.0.1"}
+    same_host = recorded_host == host or {recorded_host, host} <= local
+    return same_host and recorded_port == port

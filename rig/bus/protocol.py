@@ -38,6 +38,16 @@ CTRL_HELLO = 1
 #: (u64) of the JSON document that follows the record.
 CTRL_STATS = 2
 
+#: Client -> hub, before its hello when the hub has a token: the next ``dlc`` bytes of the
+#: token (two records carry the :data:`TOKEN_SIZE` bytes).
+CTRL_TOKEN = 3
+#: Hub -> client, instead of the hello acknowledgement: ``data[0]`` holds the reason
+#: (:data:`REFUSED_TOKEN`); the hub closes the connection after it.
+CTRL_REFUSED = 4
+REFUSED_TOKEN = 1
+#: Bytes of the secret a client of an authenticated hub presents.
+TOKEN_SIZE = 16
+
 #: Byte offsets inside a record, for in-place edits by the hub.
 OFFSET_FLAGS = 12
 OFFSET_DLC = 13
@@ -48,6 +58,11 @@ LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1")
 def control_record(command: int, payload: bytes = b"") -> bytes:
     """A control record carrying up to 8 bytes of ``payload``."""
     return RECORD.pack(0.0, command, FLAG_CONTROL, len(payload), payload)
+
+
+def token_records(token: bytes) -> bytes:
+    """The :data:`CTRL_TOKEN` records presenting ``token``."""
+    return b"".join(control_record(CTRL_TOKEN, token[i : i + 8]) for i in range(0, len(token), 8))
 
 
 def parse_address(channel: str) -> tuple[str, int]:

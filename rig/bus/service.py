@@ -1,10 +1,12 @@
-"""``rig bus up | down | status``: SocketCAN vcan0 where possible, else the loopback hub."""
+"""``rig bus up | down | status | serve``: SocketCAN vcan0 where possible, else the loopback hub."""
 
 from __future__ import annotations
 
+import asyncio
 import json
 import logging
 import os
+import secrets
 import signal
 import socket
 import subprocess
@@ -17,10 +19,13 @@ from typing import Any
 from rig.bus import socketcan
 from rig.bus.protocol import (
     CTRL_STATS,
+    FLAG_CONTROL,
     INTERFACE_NAME,
     RECORD,
     RECORD_SIZE,
+    TOKEN_SIZE,
     control_record,
+    is_loopback,
     parse_address,
 )
 from rig.bus.state import (
@@ -29,12 +34,20 @@ from rig.bus.state import (
     HUB_READY_FILE,
     ensure_state_dir,
     forget_recorded_bus,
+    open_state_log,
     read_recorded_bus,
+    read_state_file,
+    remove_state_files,
+    write_atomically,
     write_recorded_bus,
+    write_state_file,
 )
 from rig.errors import BusError
 
 log = logging.getLogger("rig.bus")
+
+#: Longest statistics document accepted from a hub (a real one sends well under 1 kB).
+MAX_STATS_BYTES = 64 * 1024
 
 KINDS = ("auto", "socketcan", "hub")
 
@@ -85,18 +98,21 @@ def bus_up(kind: str = "auto", *, port: int = 0, vcan: str = socketcan.DEFAULT_V
 
 
 def start_hub(host: str = "127.0.0.1", port: int = 0, timeout: float = 10.0) -> dict[str, Any]:
-    """Start the hub as a background service and record it."""
+    """Start the hub as a background service requiring a token, and record it (with the token)."""
     directory = ensure_state_dir()
     ready = directory / HUB_READY_FILE
-    ready.unlink(missing_ok=True)
+    remove_state_files(HUB_READY_FILE)
     log_path = directory / HUB_LOG_FILE
-    with log_path.open("ab") as log_file:
+    with open_state_log(HUB_LOG_FILE) as log_file:
         launcher = subprocess.Popen(
             [
                 sys.executable,
                 "-m",
-                "rig.bus.hub",
+                "rig",
+                "bus",
+                "serve",
                 "--daemon",
+                "--auth",
                 "--host",
                 host,
                 "--port",
@@ -112,23 +128,63 @@ def start_hub(host: str = "127.0.0.1", port: int = 0, timeout: float = 10.0) -> 
         )
     launcher.wait(timeout)  # the hub forks into the background and the launcher exits at once
     deadline = time.monotonic() + timeout
-    while not ready.exists():
+    while (text := read_state_file(HUB_READY_FILE)) is None:
         if time.monotonic() > deadline:
             raise BusError(f"the loopback hub did not start within {timeout:.0f} s; see {log_path}")
         time.sleep(0.02)
-    info = json.loads(ready.read_text())
+    info = json.loads(text)
     if "error" in info:
         raise BusError(f"the loopback hub failed to start: {info['error']}; see {log_path}")
-    (directory / HUB_PID_FILE).write_text(f"{info['pid']}\n")
+    write_state_file(HUB_PID_FILE, f"{info['pid']}\n")
     record = {
         "interface": INTERFACE_NAME,
         "channel": f"{info['host']}:{info['port']}",
         "pid": info["pid"],
         "log": str(log_path),
         "started": time.time(),
+        "token": info["token"],
     }
     write_recorded_bus(record)
     return record
+
+
+def run_hub(
+    host: str = "127.0.0.1",
+    port: int = 0,
+    *,
+    ready_file: Path | None = None,
+    daemon: bool = False,
+    auth: bool = False,
+    **options: Any,
+) -> int:
+    """``rig bus serve``: run the hub (forked into the background with ``daemon``) until
+    SIGTERM/SIGINT; 0 when stopped, 2 for a non-loopback host, 3 if it cannot listen.
+
+    ``options`` are :class:`rig.bus.hub.Hub`'s; ``auth`` makes up its token.
+    """
+    from rig.bus import hub
+
+    logging.basicConfig(
+        level=logging.INFO,
+        stream=sys.stderr,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+        force=True,
+    )
+    if daemon and os.fork() > 0:
+        os._exit(0)
+    token = secrets.token_bytes(TOKEN_SIZE) if auth else None
+    if not is_loopback(host):
+        error, code = f"the hub binds loopback only, not {host!r}", 2
+    else:
+        try:
+            asyncio.run(hub.serve(host, port, ready_file=ready_file, token=token, **options))
+            return 0
+        except OSError as exc:
+            error, code = f"cannot listen on {host}:{port}: {exc}", 3
+    log.error("%s", error)
+    if ready_file is not None:
+        write_atomically(ready_file, json.dumps({"error": error}))
+    return code
 
 
 def bus_down() -> str | None:
@@ -166,23 +222,36 @@ def recorded_bus_alive(record: dict[str, Any]) -> bool:
 
 
 def hub_stats(channel: str, timeout: float = 2.0) -> dict[str, Any]:
-    """Ask a running hub for its statistics (clients, frames relayed ...)."""
+    """Ask a running hub for its statistics (clients, frames relayed ...).
+
+    Whatever answers is read with bounds: a reply that is not a statistics record, or
+    announces more than :data:`MAX_STATS_BYTES`, is a :class:`BusError` (not a rig hub).
+    """
     host, port = parse_address(channel)
     try:
         with socket.create_connection((host, port), timeout=timeout) as sock:
             sock.sendall(control_record(CTRL_STATS))
-            header = _read_exactly(sock, RECORD_SIZE)
-            length = int.from_bytes(RECORD.unpack(header)[4], "little")
+            _, command, flags, _, payload = RECORD.unpack(_read_exactly(sock, RECORD_SIZE))
+            length = int.from_bytes(payload, "little")
+            if command != CTRL_STATS or not flags & FLAG_CONTROL:
+                raise BusError(f"what answers at {channel} is not a rig hub (no statistics record)")
+            if length > MAX_STATS_BYTES:
+                raise BusError(
+                    f"what answers at {channel} is not a rig hub: it announces {length} bytes "
+                    f"of statistics (at most {MAX_STATS_BYTES})"
+                )
             stats = json.loads(_read_exactly(sock, length))
     except (OSError, ValueError) as exc:
         raise BusError(f"no loopback hub answers at {channel}: {exc}") from None
+    if not isinstance(stats, dict):
+        raise BusError(f"what answers at {channel} is not a rig hub (statistics not an object)")
     return stats
 
 
 def _read_exactly(sock: socket.socket, size: int) -> bytes:
     data = bytearray()
     while len(data) < size:
-        chunk = sock.recv(size - len(data))
+        chunk = sock.recv(min(size - len(data), 65536))
         if not chunk:
             raise ConnectionError("connection closed")
         data += chunk
@@ -211,7 +280,8 @@ def _is_hub_process(pid: int) -> bool:
         cmdline = Path(f"/proc/{pid}/cmdline").read_bytes()
     except OSError:
         return _pid_alive(pid)
-    return b"rig.bus.hub" in cmdline and _pid_alive(pid)
+    started_by_rig = b"rig\0bus\0serve" in cmdline or b"rig.bus.hub" in cmdline
+    return started_by_rig and _pid_alive(pid)
 
 
 def _terminate(pid: int, timeout: float = 5.0) -> None:

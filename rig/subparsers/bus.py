@@ -1,11 +1,13 @@
-"""``rig bus up | down | status``: bring up the rig's CAN bus and tell which one is in use."""
+"""``rig bus up | down | status | serve``: bring up the rig's CAN bus, tell which one is in use,
+or run the loopback hub in the foreground."""
 
 from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
-from rig.bus import HUB_INTERFACE, service, socketcan
+from rig.bus import HUB_INTERFACE, hub, service, socketcan
 from rig.errors import BusError
 
 
@@ -25,7 +27,8 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
         "--kind",
         choices=service.KINDS,
         default="auto",
-        help="auto (default): vcan0 if SocketCAN works, else the hub; socketcan or hub to force one",
+        help="auto (default): vcan0 if SocketCAN works, else the hub; socketcan or hub to force "
+        "one",
     )
     up.add_argument(
         "--port", type=int, default=0, help="hub TCP port on 127.0.0.1 (default: any free port)"
@@ -35,6 +38,54 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     down.set_defaults(func=_down)
     status = actions.add_parser("status", help="which bus rig commands use; exits 1 if none works")
     status.set_defaults(func=_status)
+    serve = actions.add_parser(
+        "serve",
+        help="run the loopback hub in the foreground (for a service manager; `up` starts it "
+        "in the background)",
+    )
+    serve.add_argument(
+        "--host", default="127.0.0.1", help="loopback address to bind (default 127.0.0.1)"
+    )
+    serve.add_argument("--port", type=int, default=0, help="TCP port (default: any free port)")
+    serve.add_argument(
+        "--ready-file",
+        type=Path,
+        help="write {host, port, pid[, token]} (or {error}) here once listening (mode 0600)",
+    )
+    serve.add_argument(
+        "--daemon", action="store_true", help="fork into the background (used by `rig bus up`)"
+    )
+    serve.add_argument(
+        "--auth",
+        action="store_true",
+        help="make up a token that clients must present to join (written to the ready file)",
+    )
+    serve.add_argument(
+        "--max-queue-frames",
+        type=int,
+        default=hub.DEFAULT_MAX_QUEUE_FRAMES,
+        help="disconnect a client with more frames than this waiting to be sent to it "
+        "(default %(default)s)",
+    )
+    serve.add_argument(
+        "--hello-timeout",
+        type=float,
+        default=hub.DEFAULT_HELLO_TIMEOUT_S,
+        help="drop a connection that has not joined within this many seconds (default %(default)s)",
+    )
+    serve.add_argument(
+        "--max-rate",
+        type=float,
+        default=hub.DEFAULT_MAX_RATE,
+        help="records taken from one client per second at most (default %(default)s)",
+    )
+    serve.add_argument(
+        "--burst",
+        type=int,
+        default=hub.DEFAULT_BURST,
+        help="records taken from one client before the others' turn (default %(default)s)",
+    )
+    serve.set_defaults(func=_serve)
 
 
 def _up(args: argparse.Namespace) -> int:
@@ -52,6 +103,20 @@ def _down(args: argparse.Namespace) -> int:
     description = service.bus_down()
     print(f"{description}: stopped" if description else "no bus was up")
     return 0
+
+
+def _serve(args: argparse.Namespace) -> int:
+    return service.run_hub(
+        args.host,
+        args.port,
+        ready_file=args.ready_file,
+        daemon=args.daemon,
+        auth=args.auth,
+        max_queue_frames=args.max_queue_frames,
+        hello_timeout=args.hello_timeout,
+        max_rate=args.max_rate,
+        burst=args.burst,
+    )
 
 
 def _status(args: argparse.Namespace) -> int:
@@ -74,7 +139,9 @@ def _status(args: argparse.Namespace) -> int:
             return 1
         print(
             f"loopback hub {channel}: pid {stats['pid']}, {stats['clients']} clients, "
-            f"{stats['frames_relayed']} frames relayed, {stats['slow_client_disconnects']} slow clients dropped"
+            f"{stats['frames_relayed']} frames relayed, "
+            f"{stats['malformed_records']} malformed records dropped, "
+            f"{stats['slow_client_disconnects']} slow clients dropped"
         )
     elif interface == "socketcan":
         if not socketcan.interface_exists(str(channel)):
