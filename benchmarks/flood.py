@@ -11,7 +11,17 @@ to work through it.
 
     .venv/bin/python benchmarks/flood.py --frames 100000
 
-``tests/test_reliability_flood.py`` runs :func:`run_flood` and asserts on its result.
+``--fairness`` measures instead what a flood does to the latency of legitimate
+frames: a flooder sending as fast as the hub takes, ``--stalled`` clients that joined
+and never read, and a prober sending one frame every 10 ms (a TCU command's rate)
+and timing its echo, which reaches it behind the flood. It runs twice side by side:
+with the hub's per-client bounds off (``--max-rate 1e12 --burst 1000000000``, the
+relay as it was) and with its defaults.
+
+    .venv/bin/python benchmarks/flood.py --fairness --seconds 5 --stalled 50
+
+``tests/test_reliability_flood.py`` runs :func:`run_flood` and asserts on its result;
+``tests/test_bus_relay.py`` checks the fairness mechanism itself.
 """
 
 from __future__ import annotations
@@ -20,6 +30,10 @@ import argparse
 import json
 import random
 import re
+import socket
+import statistics
+import struct
+import subprocess
 import sys
 import tempfile
 import time
@@ -35,7 +49,8 @@ import numpy as np  # noqa: E402
 from cantools.autosar import compute_profile2_crc  # noqa: E402
 
 from rig.bus import HubBus  # noqa: E402
-from rig.bus.hub import HubProcess  # noqa: E402
+from rig.bus.hub_process import HubProcess  # noqa: E402
+from rig.bus.protocol import CTRL_HELLO, control_record  # noqa: E402
 from rig.bus.service import hub_stats  # noqa: E402
 from rig.campaign import Supervisor  # noqa: E402
 from rig.codec import Codec  # noqa: E402
@@ -294,7 +309,7 @@ def _is_subsequence(needles: list, haystack) -> bool:
 
 
 def _parse_counts(text: str) -> dict[str, int]:
-    """``frames processed 12, rejected 3 (crc 2, dlc 1)`` -> ``{"processed": 12, "crc": 2, ...}``."""
+    """``frames processed 12, rejected 3 (crc 2, dlc 1)`` -> ``{"processed": 12, "crc": 2}``."""
     match = re.search(r"frames processed (\d+), rejected (\d+) \(([^)]*)\)", text)
     if match is None:
         return {}
@@ -372,13 +387,15 @@ class _Probe:
 def run_flood(
     workdir: Path, n: int = 100_000, seed: int = 1, timeout: float = 120.0, report=lambda line: None
 ) -> FloodResult:
-    """Start hub, logger, observer and lockstep TCU, flood them, probe them, stop them; return what was seen."""
+    """Start hub, logger, observer and lockstep TCU, flood them, probe them, stop them; return
+    what was seen."""
     codec = Codec()
     log_path = workdir / "flood.log"
     models = write_models(workdir / "models")
     with HubProcess() as hub, Supervisor(ready_timeout=90.0, stop_timeout=30.0) as sup:
         bus_args = ["-i", "rig_hub", "-c", hub.channel]
-        # The logger joins first: every frame the hub relays from now on is on the bus while it listens.
+        # The logger joins first: every frame the hub relays from now on is on the bus while it
+        # listens.
         logger = sup.start_rig(
             "rig log", ["log", *bus_args, "-o", str(log_path)], ready=r"rig log: ready"
         )
@@ -408,7 +425,8 @@ def run_flood(
             send_s = time.monotonic() - start
             relayed_after_flood = hub_stats(hub.channel)["frames_relayed"]
             report(f"sent in {send_s:.2f} s ({n / send_s:,.0f} frames/s)")
-            # The TCU handles frames in order: its answer to this probe means the flood is behind it.
+            # The TCU handles frames in order: its answer to this probe means the flood is behind
+            # it.
             # Every valid TCU_Pressure gets one OBS_Pressure: the observer is through once all came.
             # The logger is through once its file holds every frame relayed so far.
             probe.counter = (
@@ -515,16 +533,166 @@ def _lines(path: Path) -> int:
         return 0
 
 
+# -- fairness: the latency of legitimate frames behind a flood ---------------------------
+
+#: A flooder process: joins, then sends batches of valid frames as fast as the hub takes them.
+FLOODER = r"""
+import socket, sys, time
+from rig.bus.protocol import CTRL_HELLO, RECORD, control_record
+host, port, rate = sys.argv[1], int(sys.argv[2]), float(sys.argv[3])
+sock = socket.create_connection((host, port))
+sock.sendall(control_record(CTRL_HELLO, b"\x00"))
+batch = b"".join(RECORD.pack(0.0, 0x100 + i % 0x400, 0, 8, bytes(8)) for i in range(100))
+period, due = (100 / rate if rate > 0 else 0.0), time.monotonic()
+try:
+    while True:
+        sock.sendall(batch)
+        due += period
+        if (wait := due - time.monotonic()) > 0:
+            time.sleep(wait)
+except OSError:
+    pass
+"""
+
+PROBE_ID = 0x7F0
+_SENT = struct.Struct("<d")
+
+
+@dataclass
+class FairnessResult:
+    """Latencies (s) of the prober's frames, and the flood the hub relayed meanwhile.
+
+    ``to_hub``: from sending to the hub's arrival stamp (how long the hub left the frame
+    waiting behind others); ``latencies``: from sending to receiving it back, behind the
+    flood the prober reads too.
+    """
+
+    label: str
+    to_hub: list[float]
+    latencies: list[float]
+    lost: int
+    flood_rate: float
+    stats: dict
+    prober_dropped: bool
+
+    def line(self) -> str:
+        def figures(seconds: list[float]) -> str:
+            ms = sorted(1e3 * x for x in seconds)
+            if not ms:
+                return f"{'-':>7} {'-':>7} {'-':>7}"
+            p99 = ms[min(len(ms) - 1, int(0.99 * len(ms)))]
+            return f"{statistics.median(ms):>7.2f} {p99:>7.2f} {ms[-1]:>7.2f}"
+
+        return (
+            f"{self.label:<34} {figures(self.to_hub)}  {figures(self.latencies)} "
+            f"{len(self.latencies):>6} "
+            f"{self.lost:>5} {self.flood_rate:>12,.0f} {self.stats.get('throttled', 0):>9} "
+            f"{self.stats.get('slow_client_disconnects', 0):>6}"
+            + ("  prober disconnected as too slow" if self.prober_dropped else "")
+        )
+
+
+def run_fairness(
+    label: str,
+    seconds: float,
+    stalled: int,
+    flood_rate: float,
+    max_rate: float | None,
+    burst: int | None,
+) -> FairnessResult:
+    """One run: a hub with the given bounds, ``stalled`` silent clients, a flooder sending
+    ``flood_rate`` frames/s (0: as fast as the hub takes them), a prober."""
+    with HubProcess(max_rate=max_rate, burst=burst) as hub:
+        silent = []
+        for _ in range(stalled):
+            sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+            sock.connect((hub.host, hub.port))
+            sock.sendall(control_record(CTRL_HELLO, b"\x00"))  # ... and never reads
+            silent.append(sock)
+        prober = HubBus(hub.channel, receive_own_messages=True)
+        flooder = subprocess.Popen(
+            [sys.executable, "-c", FLOODER, hub.host, str(hub.port), str(flood_rate)]
+        )
+        latencies: list[float] = []
+        to_hub: list[float] = []
+        sent = 0
+        dropped = False
+        try:
+            _wait(lambda: hub_stats(hub.channel)["frames_relayed"] > 10_000, "the flood", 30)
+            relayed_before, started = hub_stats(hub.channel)["frames_relayed"], time.monotonic()
+            next_probe = started
+            probe = can.Message(arbitration_id=PROBE_ID, is_extended_id=False, dlc=8)
+            while (now := time.monotonic()) < started + seconds:
+                try:
+                    if now >= next_probe:
+                        probe.data = bytearray(_SENT.pack(time.time()))
+                        prober.send(probe)
+                        sent += 1
+                        next_probe += 0.01
+                    msg = prober.recv(max(0.0, next_probe - time.monotonic()))
+                except can.CanOperationError:
+                    dropped = True  # the hub found the prober too slow for the flood
+                    break
+                if msg is not None and msg.arbitration_id == PROBE_ID and not msg.is_rx:
+                    sent_at = _SENT.unpack(msg.data)[0]
+                    latencies.append(time.time() - sent_at)
+                    to_hub.append(msg.timestamp - sent_at)
+            stats = hub_stats(hub.channel)
+            rate = (stats["frames_relayed"] - relayed_before) / (time.monotonic() - started)
+        finally:
+            flooder.kill()
+            flooder.wait()
+            prober.shutdown()
+            for sock in silent:
+                sock.close()
+    return FairnessResult(label, to_hub, latencies, sent - len(latencies), rate, stats, dropped)
+
+
+def fairness_main(seconds: float, stalled: int, flood_rate: float) -> int:
+    off, on = (1e12, 1_000_000_000), (None, None)
+    runs = [
+        run_fairness("bounds off (the relay as it was)", seconds, stalled, flood_rate, *off),
+        run_fairness("per-client bounds (defaults)", seconds, stalled, flood_rate, *on),
+    ]
+    flood = f"{flood_rate:,.0f} frames/s" if flood_rate > 0 else "as fast as the hub takes"
+    print(
+        f"{stalled} stalled clients, a flood of {flood}, a probe every 10 ms for {seconds:g} s; "
+        "probe latency in ms (median, p99, max)"
+    )
+    print(
+        f"{'hub':<34} {'sent -> stamped by the hub':^23}  {'sent -> received back':^23} "
+        f"{'probes':>6} {'lost':>5} {'flood fr/s':>12} {'throttled':>9} {'slow':>6}"
+    )
+    for run in runs:
+        print(run.line())
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=100_000)
     parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument(
+        "--fairness", action="store_true", help="measure probe latency behind a flood instead"
+    )
+    parser.add_argument("--seconds", type=float, default=5.0, help="--fairness: probing time")
+    parser.add_argument("--stalled", type=int, default=50, help="--fairness: silent clients")
+    parser.add_argument(
+        "--flood-rate",
+        type=float,
+        default=50_000,
+        help="--fairness: frames/s the flooder tries to send (0: as fast as the hub takes them)",
+    )
     args = parser.parse_args(argv)
+    if args.fairness:
+        return fairness_main(args.seconds, args.stalled, args.flood_rate)
     with tempfile.TemporaryDirectory(prefix="rig-flood-") as tmp:
         result = run_flood(Path(tmp), args.frames, args.seed, report=print)
     plan = result.plan
     print(
-        f"flood: {len(plan.frames)} frames sent in {result.send_s:.2f} s = {result.rate:,.0f} frames/s "
+        f"flood: {len(plan.frames)} frames sent in {result.send_s:.2f} s = "
+        f"{result.rate:,.0f} frames/s "
         f"({result.rate / 8000:.1f}x a saturated 1 Mbit/s bus)"
     )
     print(f"{'daemon':<12} {'through the flood after':>24}  counted")
@@ -537,7 +705,8 @@ def main(argv: list[str] | None = None) -> int:
         f"(rejects expected {plan.observer}, counter at most); OBS_Status {result.obs_status}"
     )
     print(
-        f"{'rig log':<12} {result.done_s['rig log']:>22.2f} s  {result.frames_in_log} frames in the log, "
+        f"{'rig log':<12} {result.done_s['rig log']:>22.2f} s  "
+        f"{result.frames_in_log} frames in the log, "
         f"{result.hub_relayed} relayed by the hub, flood in order: {result.flood_in_log_in_order}"
     )
     print(

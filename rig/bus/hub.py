@@ -166,7 +166,7 @@ class Hub:
         if not sender.joined:
             self._relay_unjoined(sender, chunk)
             return
-        now = self.now()
+        now = self._epoch + self.clock()
         last = self._last_timestamp
         pack_into = _TIMESTAMP.pack_into
         head = _HEAD.unpack_from
@@ -185,8 +185,18 @@ class Hub:
         self._last_timestamp = last
         if bad is not None:
             chunk = self._take_out(sender, chunk, bad)
-        if chunk:
-            self._fan_out(sender, chunk)
+            if not chunk:
+                return
+        # ``chunk`` is never changed after this: the transports may keep it unsent.
+        self.frames_relayed += len(chunk) // RECORD_SIZE
+        for client in self.clients:
+            if client is not sender:
+                client.deliver(chunk)
+            elif sender.receive_own:
+                own = bytearray(chunk)
+                for offset in range(OFFSET_FLAGS, len(own), RECORD_SIZE):
+                    own[offset] |= FLAG_OWN
+                client.deliver(own)
 
     def _take_out(self, sender: _Client, chunk: bytearray, bad: list[int]) -> bytearray:
         """``chunk`` without the records at ``bad``; control records among them are served."""
@@ -222,18 +232,6 @@ class Hub:
             if sender.closing:
                 return
 
-    def _fan_out(self, sender: _Client, data: bytearray) -> None:
-        # ``data`` is never changed after this: the transports may keep it unsent.
-        self.frames_relayed += len(data) // RECORD_SIZE
-        for client in self.clients:
-            if client is not sender:
-                client.deliver(data)
-            elif sender.receive_own:
-                own = bytearray(data)
-                for offset in range(OFFSET_FLAGS, len(own), RECORD_SIZE):
-                    own[offset] |= FLAG_OWN
-                client.deliver(own)
-
     def _control(self, client: _Client, record: bytearray) -> None:
         _, command, _, dlc, payload = RECORD.unpack(record)
         if command == CTRL_HELLO:
@@ -267,8 +265,11 @@ class _Client(asyncio.Protocol):
         self.token_presented = bytearray()
         self.transport: asyncio.Transport
         self._buffer = bytearray()
+        #: Records this client may still send now (refilled at ``max_rate`` up to ``burst``).
         self._tokens = float(hub.burst)
         self._refilled = hub.clock()
+        #: Bytes its send queue may hold before it is dropped.
+        self._queue_limit = MAX_UNJOINED_REPLY_BYTES
         self._paused = False
         self._scheduled = False
         self._hello_timer: asyncio.TimerHandle | None = None
@@ -296,6 +297,7 @@ class _Client(asyncio.Protocol):
         self.receive_own = receive_own
         if not self.joined:
             self.joined = True
+            self._queue_limit = self.hub.max_queue_bytes
             if self._hello_timer is not None:
                 self._hello_timer.cancel()
             self.hub.clients.append(self)
@@ -308,6 +310,12 @@ class _Client(asyncio.Protocol):
         self.transport.close()
 
     def data_received(self, data: bytes) -> None:
+        records, partial = divmod(len(data), RECORD_SIZE)
+        if not partial and not self._buffer and records <= self._tokens and not self._scheduled:
+            # The usual case, taken without a copy through the buffer or a clock reading.
+            self._tokens -= records
+            self.hub.relay(self, bytearray(data))
+            return
         self._buffer += data
         if not self._scheduled:
             self._drain()
@@ -320,9 +328,12 @@ class _Client(asyncio.Protocol):
         hub = self.hub
         buffer = self._buffer
         available = len(buffer) // RECORD_SIZE
-        now = hub.clock()
-        self._tokens = min(float(hub.burst), self._tokens + (now - self._refilled) * hub.max_rate)
-        self._refilled = now
+        if available > self._tokens:
+            now = hub.clock()
+            self._tokens = min(
+                float(hub.burst), self._tokens + (now - self._refilled) * hub.max_rate
+            )
+            self._refilled = now
         take = min(available, int(self._tokens))
         if take:
             self._tokens -= take
@@ -351,23 +362,24 @@ class _Client(asyncio.Protocol):
     def deliver(self, data: bytes | bytearray) -> None:
         """Queue ``data`` to this client; drop the client if its queue is over its bound."""
         transport = self.transport
-        if self.closing or transport.is_closing():
+        if transport.is_closing():
             return
         transport.write(data)
-        queued = transport.get_write_buffer_size()
+        if transport.get_write_buffer_size() > self._queue_limit:
+            self._overflow()
+
+    def _overflow(self) -> None:
         if self.joined:
-            if queued > self.hub.max_queue_bytes:
-                self.hub.slow_disconnects += 1
-                log.error(
-                    "client %s cannot keep up (%d frames queued): disconnecting it",
-                    self.peer,
-                    queued // RECORD_SIZE,
-                )
-                self.abort()
-        elif queued > MAX_UNJOINED_REPLY_BYTES:
+            self.hub.slow_disconnects += 1
+            log.error(
+                "client %s cannot keep up (%d frames queued): disconnecting it",
+                self.peer,
+                self.transport.get_write_buffer_size() // RECORD_SIZE,
+            )
+        else:
             self.hub.request_floods += 1
             log.warning("client %s dropped: it does not read its replies", self.peer)
-            self.abort()
+        self.abort()
 
     def abort(self) -> None:
         """Reset the connection: the client sees "connection reset", not a hub shutdown."""
