@@ -265,3 +265,26 @@ def test_closing_a_client_with_unread_frames_loses_none_of_what_it_sent(hub):
         assert received == 50
     finally:
         rx.shutdown()
+
+
+def test_a_connection_without_hello_is_dropped_and_counted() -> None:
+    with HubProcess(hello_timeout=0.5) as hub:
+        idle = socket.create_connection((hub.host, hub.port))
+        idle.settimeout(30)
+        try:
+            with pytest.raises(ConnectionResetError):
+                while idle.recv(65536):
+                    pass
+        finally:
+            idle.close()
+        assert hub_stats(hub.channel)["hello_timeouts"] == 1
+
+
+def test_a_standard_id_beyond_11_bits_is_not_relayed(hub: HubProcess) -> None:
+    with HubBus(hub.channel) as receiver, HubBus(hub.channel) as sender:
+        sender.send(can.Message(arbitration_id=0xFFFFFFFF, is_extended_id=False, check=False))
+        sender.send(frame(5))
+        received = receiver.recv(5)
+        assert received.arbitration_id == 0x123 and received.data[0] == 5
+    stats = hub_stats(hub.channel)
+    assert stats["rejected_records"]["id"] == 1 and stats["frames_relayed"] == 1
