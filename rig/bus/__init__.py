@@ -4,7 +4,10 @@
   flags and configuration, then the bus recorded by ``rig bus up``, then ``vcan0``.
 - :func:`describe_bus`: ``"socketcan vcan0"`` or ``"loopback hub 127.0.0.1:PORT"`` for reports.
 - :func:`supervise`: the one lost-connection policy (reconnect with back-off, or exit non-zero).
-- :class:`HubBus` (python-can interface ``rig_hub``) and :mod:`rig.bus.hub` (the hub server).
+- :class:`HubBus` (python-can interface ``rig_hub``) and :mod:`rig.bus.hub` (the hub server,
+  run by ``rig bus up`` or ``rig bus serve``); :mod:`rig.bus.state` (the checked state
+  directory); :class:`rig.bus.hub_process.HubProcess` (a hub in a child process, for tests
+  and benchmarks).
 
 Names are imported lazily, so the hub process starts without loading python-can.
 """
