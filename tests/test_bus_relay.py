@@ -13,7 +13,6 @@ from collections.abc import Callable
 
 import pytest
 
-from rig.bus import hub as hub_module
 from rig.bus.hub import MAX_UNJOINED_REPLY_BYTES, Hub, _Client
 from rig.bus.protocol import (
     CTRL_HELLO,
@@ -66,10 +65,22 @@ class FakeTransport(asyncio.Transport):
         return ("127.0.0.1", 40000 + self.number) if name == "peername" else default
 
     def records(self) -> list[tuple]:
-        return list(RECORD.iter_unpack(bytes(self.sent[: len(self.sent) // RECORD_SIZE * 24])))
+        whole = len(self.sent) - len(self.sent) % RECORD_SIZE
+        return list(RECORD.iter_unpack(bytes(self.sent[:whole])))
 
     def frames(self) -> list[tuple]:
         return [r for r in self.records() if not r[2] & FLAG_CONTROL]
+
+
+class Handle:
+    def __init__(self) -> None:
+        self._cancelled = False
+
+    def cancel(self) -> None:
+        self._cancelled = True
+
+    def cancelled(self) -> bool:
+        return self._cancelled
 
 
 class FakeLoop:
@@ -77,13 +88,13 @@ class FakeLoop:
 
     def __init__(self) -> None:
         self.soon: list[Callable[[], None]] = []
-        self.timers: list[tuple[float, Callable[[], None], asyncio.TimerHandle]] = []
+        self.timers: list[tuple[float, Callable[[], None], Handle]] = []
 
     def call_soon(self, callback: Callable[[], None]) -> None:
         self.soon.append(callback)
 
-    def call_later(self, delay: float, callback: Callable[[], None]) -> asyncio.TimerHandle:
-        handle = asyncio.TimerHandle(0.0, callback, (), asyncio.new_event_loop())
+    def call_later(self, delay: float, callback: Callable[[], None]) -> Handle:
+        handle = Handle()
         self.timers.append((delay, callback, handle))
         return handle
 
@@ -252,8 +263,7 @@ def test_timestamps_follow_the_monotonic_clock_across_a_wall_clock_step(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     wall = Clock(1.7e9)
-    monkeypatch.setattr(time, "time", wall)
-    monkeypatch.setattr(hub_module.time, "time", wall)
+    monkeypatch.setattr(time, "time", wall)  # whoever reads the wall clock sees the step
     bench = Bench()
     bench.hub = Hub(clock=bench.clock, wall_clock=wall, loop=bench.loop)  # type: ignore[arg-type]
     sender, _ = bench.connect()
