@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from rig.codec import Codec
-from rig.export import step_table
+from rig.export import step_table, write_csv
 
 
 def _write(path, frames):
@@ -186,3 +186,36 @@ def test_the_tcus_clock_mode_decides_the_pairing(tmp_path):
     assert table.aligned_by == "time"
     duty = table.column("HIL_DutyCmd", "PCSV_Duty")
     assert np.isnan(duty[0]) and np.allclose(duty[1:], 10 + np.arange(19))
+
+
+def test_two_runs_in_one_log_are_numbered_as_segments(tmp_path):
+    """Two lockstep runs recorded by one ``rig log``: the second's steps count from 0 again
+    (not from 65536), and the CSV gains a segment column; a one-run log has none."""
+    codec = Codec()
+    first, second = lockstep_frames(codec, 40), lockstep_frames(codec, 30)
+    for msg in second:
+        msg.timestamp += 10.0
+    path = tmp_path / "twice.log"
+    _write(path, [*first, *second])
+    table = step_table(path)
+    assert len(table) == 70 and table.segments == 2
+    assert list(table.segment) == [0] * 40 + [1] * 30
+    assert table.step[40] == 65536 - 15 and np.array_equal(np.diff(table.step[40:]), np.ones(29))
+    np.testing.assert_allclose(
+        table.column("HIL_DutyCmd", "PCSV_Duty")[40:], 10 + np.arange(30) % 20
+    )
+    out = tmp_path / "twice.csv"
+    done = subprocess.run(
+        [sys.executable, "-m", "rig", "export", str(path), "-o", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert done.returncode == 0, done.stderr
+    rows = list(csv.DictReader(out.open()))
+    assert [r["segment"] for r in rows] == ["1"] * 40 + ["2"] * 30
+    assert "2 runs" in done.stderr
+    single = tmp_path / "once.log"
+    _write(single, first)
+    with write_csv(step_table(single), tmp_path / "o.csv").open() as handle:
+        assert "segment" not in next(csv.reader(handle))

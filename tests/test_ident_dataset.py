@@ -5,8 +5,14 @@ import pytest
 
 from rig.codec import Codec
 from rig.errors import LogFormatError
-from rig.ident.dataset import REALTIME_SETTLE_STEPS, classify, read_csv_columns, read_log
-from rig.logio import open_writer, write_sidecar
+from rig.ident.dataset import (
+    REALTIME_SETTLE_STEPS,
+    classify,
+    read_csv_columns,
+    read_log,
+    read_log_segments,
+)
+from rig.logio import open_writer, read_frames, write_sidecar
 
 CODEC = Codec()
 
@@ -110,12 +116,12 @@ def test_missing_messages_and_too_short(tmp_path, signals):
         CODEC.encode("HIL_DutyCmd", {"PCSV_Duty": 10, "SOL_Duty": 50, "Cmd_Tick": 0})
     )
     writer.stop()
-    with pytest.raises(LogFormatError, match="cmd_only.log: no valid TCU_Pressure"):
+    with pytest.raises(LogFormatError, match=r"cmd_only\.log: no valid TCU_Pressure"):
         read_log(path)
     short = write_log(tmp_path / "short.log", pcsv[:50], sol[:50], p[:50])
-    with pytest.raises(LogFormatError, match="short.log: only 50 aligned steps"):
+    with pytest.raises(LogFormatError, match=r"short\.log: only 50 aligned steps"):
         read_log(short)
-    with pytest.raises(LogFormatError, match="nothere.log"):
+    with pytest.raises(LogFormatError, match=r"nothere\.log"):
         read_log(tmp_path / "nothere.log")
 
 
@@ -150,7 +156,8 @@ def test_csv_columns(tmp_path):
 
 def test_failsafe_steps_inside_a_realtime_log_use_the_failsafe_duties(tmp_path, signals):
     """A sender that stalls past the TCU's timeout: those steps ran on the failsafe duties
-    (from the sidecar's TCU options, else the TCU's defaults); leading failsafe steps are trimmed."""
+    (from the sidecar's TCU configuration document, else the TCU's defaults); leading failsafe
+    steps are trimmed."""
     pcsv, sol, p = signals
     path = tmp_path / "rt.log"
     writer = open_writer(path)
@@ -176,7 +183,7 @@ def test_failsafe_steps_inside_a_realtime_log_use_the_failsafe_duties(tmp_path, 
         pr.timestamp = 10.0 + 0.01 * k + 0.005
         writer.on_message_received(pr)
     writer.stop()
-    write_sidecar(path, {"tcu": {"options": ["--failsafe-pcsv", "12.5"]}})
+    write_sidecar(path, {"tcu": {"config": {"failsafe_pcsv": 12.5, "failsafe_sol": 0.0}}})
     rec = read_log(path, cutoff_hz=None)
     settle = REALTIME_SETTLE_STEPS
     assert rec.n == len(p) - settle
@@ -184,3 +191,97 @@ def test_failsafe_steps_inside_a_realtime_log_use_the_failsafe_duties(tmp_path, 
     assert np.allclose(rec.pcsv_duty[at], 12.5) and np.allclose(rec.sol_duty[at], 0.0)
     keep = [k for k in range(settle, len(p)) if k not in stall]
     assert np.allclose(rec.sol_duty[[k - settle for k in keep]], sol[keep])
+
+
+def test_failsafe_duties_come_from_the_config_document_never_from_argv_words(tmp_path):
+    from rig.ident.dataset import failsafe_duties
+    from rig.tcu.core import TcuConfig
+
+    assert failsafe_duties({}) == (TcuConfig.failsafe_pcsv, TcuConfig.failsafe_sol)
+    assert failsafe_duties({"tcu": {"options": ["--seed", "3"]}}) == (10.0, 0.0)
+    config = {"tcu": {"config": {"failsafe_pcsv": 20.0, "failsafe_sol": 5, "clock": "lockstep"}}}
+    assert failsafe_duties(config) == (20.0, 5.0)
+    # older sidecars: only the argv words; the duties are not guessed from them
+    for options in (["--failsafe-pcsv", "12.5"], ["--failsafe-sol=3"]):
+        with pytest.raises(LogFormatError, match=r"x\.log\.json: the TCU ran with --failsafe-"):
+            failsafe_duties({"tcu": {"options": options}}, "x.log.json")
+    with pytest.raises(LogFormatError, match=r"tcu\.config\.failsafe_sol is not a finite number"):
+        failsafe_duties({"tcu": {"config": {"failsafe_sol": "nan"}}})
+
+
+def test_a_realtime_log_with_old_failsafe_options_is_refused_in_one_line(tmp_path, signals):
+    pcsv, sol, p = signals
+    path = write_log(tmp_path / "old.log", pcsv, sol, p, meta={"tcu": {"options": []}})
+    assert read_log(path).n == len(p)
+    write_sidecar(path, {"tcu": {"options": ["--failsafe-pcsv", "12.5"]}})
+    with pytest.raises(LogFormatError, match=r"old\.log\.json: the TCU ran with --failsafe-pcsv"):
+        read_log(path)
+
+
+def two_runs(path, first, second, gap_s=5.0):
+    """Two lockstep experiments recorded by one ``rig log``: ticks from 0 again after a pause."""
+    runs = []
+    for k, (pcsv, sol, p) in enumerate((first, second)):
+        part = write_log(path.with_name(f"part{k}.log"), pcsv, sol, p)
+        frames = list(read_frames(part))
+        if runs:
+            shift = runs[-1].timestamp + gap_s - frames[0].timestamp
+            for msg in frames:
+                msg.timestamp += shift
+        runs.extend(frames)
+    writer = open_writer(path)
+    for msg in runs:
+        writer.on_message_received(msg)
+    writer.stop()
+    return path
+
+
+def test_two_experiments_in_one_log_are_separate_segments(tmp_path, signals):
+    """The TCU's tick restarting at 0 is a new run, not a wrap (numbered from 65536) or a gap."""
+    pcsv, sol, p = signals
+    first = (pcsv, sol, p)
+    second = (np.full(300, 10.0), np.round(np.linspace(30, 90, 300), 2), np.linspace(1, 4, 300))
+    path = two_runs(tmp_path / "twice.log", first, second)
+    with pytest.raises(
+        LogFormatError,
+        match=r"twice\.log: 2 runs \(#1 from t=100\.00 s \(400 steps\), "
+        r"#2 from t=\S+ s \(300 steps\)\): the TCU's Step_Tick restarts; "
+        r"identification needs one experiment per log",
+    ):
+        read_log(path)
+    records = read_log_segments(path, cutoff_hz=None)
+    assert [r.name for r in records] == ["twice#1", "twice#2"]
+    assert [r.n for r in records] == [400, 300]
+    assert np.allclose(records[0].sol_duty, sol) and np.allclose(records[1].sol_duty, second[1])
+    assert records[1].meta["segment"] == 2 and records[1].meta["segments"] == 2
+    assert records[1].meta["t_start"] > records[0].meta["t_start"] + 4
+    # a log of one run: the same single record either way
+    one = write_log(tmp_path / "one.log", *first)
+    (record,) = read_log_segments(one)
+    assert record.name == "one" and np.array_equal(record.p_eff, read_log(one).p_eff)
+
+
+def test_a_wrapping_tick_is_not_a_restart(tmp_path, signals):
+    pcsv, sol, p = signals
+    rec = read_log(write_log(tmp_path / "wrap.log", pcsv, sol, p, tick0=65500))
+    assert rec.n == len(p)
+
+
+def test_rejects_are_counted_the_same_way_as_export(tmp_path, signals):
+    """One aligner, one count: a corrupt frame of any matrix message is one reject in both."""
+    from rig.export import step_table
+
+    pcsv, sol, p = signals
+    path = write_log(tmp_path / "r.log", pcsv, sol, p)
+    frames = list(read_frames(path))
+    answer = CODEC.encode(
+        "OBS_Pressure",
+        {"Pred_Valid": 1, "Sim_Valid": 1, "P_Eff_Pred": 1.0, "P_Eff_Sim": 1.0, "Residual": 0.0},
+    )
+    answer.data[0] ^= 0xFF
+    answer.timestamp = frames[-1].timestamp
+    writer = open_writer(path)
+    for msg in [*frames, answer]:
+        writer.on_message_received(msg)
+    writer.stop()
+    assert read_log(path).meta["e2e_rejected"] == step_table(path).rejected == 1

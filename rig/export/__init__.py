@@ -1,5 +1,15 @@
-"""Decode a recorded log into a signal table aligned on the TCU's step tick (``rig export``)."""
+"""Recorded logs on the TCU's step grid: the one aligner, and the signal table of ``rig export``."""
 
-from rig.export.table import StepTable, pairs_by_tick, step_table, write_csv
+from rig.export.align import AlignedLog, Row, Segment, align_log, pairs_by_tick
+from rig.export.table import StepTable, step_table, write_csv
 
-__all__ = ["StepTable", "pairs_by_tick", "step_table", "write_csv"]
+__all__ = [
+    "AlignedLog",
+    "Row",
+    "Segment",
+    "StepTable",
+    "align_log",
+    "pairs_by_tick",
+    "step_table",
+    "write_csv",
+]

@@ -1,64 +1,42 @@
 """One row per ``TCU_Pressure`` step, one column per signal of the CAN matrix.
 
-Alignment rules (the same a reader of a real TCU trace would apply):
-
-- ``TCU_Pressure`` defines the rows; ``Step_Tick`` is unwrapped into ``step``.
-- ``HIL_DutyCmd``: the command applied in that step. In lockstep logs (as
-  ``TCU_Status.Clock_Mode`` says; without status frames, when most ``Cmd_Tick``
-  values equal a ``Step_Tick``) matched by tick; otherwise the latest command
-  received before the step's ``TCU_Pressure``.
-- ``OBS_Pressure``: the observer's answer to that step, i.e. each
-  ``OBS_Pressure`` belongs to the oldest ``TCU_Pressure`` not yet answered.
-- Every other message (status, statistics): its latest frame at or before the
-  row, carried forward.
-
-Frames that fail their E2E check are counted and left out; frames outside the
-matrix are ignored. Missing values are NaN.
+The rows come from the one log aligner, :func:`rig.export.align.align_log` (its
+docstring states the alignment, segment and reject rules). Missing values are NaN.
+A log holding several runs (segments) gets a ``segment`` column numbering them
+from 1; ``step`` counts within each run.
 """
 
 from __future__ import annotations
 
-import bisect
 import csv
-from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from rig.codec import Codec, Unwrapper
-from rig.errors import E2EError, LogFormatError
-from rig.logio import read_frames
-
-PRESSURE = "TCU_Pressure"
-COMMAND = "HIL_DutyCmd"
-ANSWER = "OBS_Pressure"
-STATUS = "TCU_Status"
-#: Without TCU_Status frames: lockstep when at least this share of steps has a command with the same tick.
-LOCKSTEP_SHARE = 0.9
-
-
-def pairs_by_tick(step_ticks: list[int], command_ticks: set[int], clock_modes: list[int]) -> bool:
-    """Whether a log's commands pair with its steps by tick (lockstep) rather than by time (realtime).
-
-    ``clock_modes``: the ``TCU_Status.Clock_Mode`` values seen (1 lockstep, 0 realtime).
-    """
-    if clock_modes:
-        return bool(clock_modes[-1])
-    return sum(tick in command_ticks for tick in step_ticks) >= LOCKSTEP_SHARE * len(step_ticks)
+from rig.codec import Codec
+from rig.errors import LogFormatError
+from rig.export.align import Signals, align_log
+from rig.vocab import COMMAND, OBSERVED, PRESSURE
 
 
 @dataclass
 class StepTable:
     source: str
-    step: np.ndarray  # unwrapped Step_Tick
+    step: np.ndarray  # Step_Tick unwrapped within its segment
     t: np.ndarray  # timestamp of the step's TCU_Pressure (s)
     columns: dict[str, np.ndarray]  # "Message.Signal" -> values per step
     aligned_by: str  # "tick" or "time"
     rejected: int  # frames that failed their E2E check
+    segment: np.ndarray  # the run each step belongs to, from 0
 
     def __len__(self) -> int:
         return int(self.step.size)
+
+    @property
+    def segments(self) -> int:
+        """How many runs the log holds (1 for a log of one experiment)."""
+        return int(self.segment.max()) + 1 if self.segment.size else 0
 
     def column(self, message: str, signal: str) -> np.ndarray:
         return self.columns[f"{message}.{signal}"]
@@ -66,102 +44,58 @@ class StepTable:
 
 def step_table(path: str | Path, codec: Codec | None = None) -> StepTable:
     """Decode ``path`` (any format ``rig log`` writes, or candump) into a :class:`StepTable`."""
-    path = Path(path)
-    codec = codec or Codec()
-    rows: list[tuple[int, float, dict]] = []
-    commands: list[tuple[int, float, dict]] = []
-    answers: dict[int, dict] = {}
-    carried: dict[int, dict[str, dict]] = {}
-    latest: dict[str, dict] = {}
-    unanswered: deque[int] = deque()
-    step_unwrap, cmd_unwrap = Unwrapper(16), Unwrapper(16)
-    names: dict[str, list[str]] = {}
-    clock_modes: list[int] = []
-    rejected = 0
-    for msg in read_frames(path):
-        try:
-            frame = codec.decode(msg)
-        except E2EError as exc:
-            rejected += exc.reason != "unknown"
-            continue
-        names.setdefault(frame.name, list(frame.signals))
-        if frame.name == PRESSURE:
-            unanswered.append(len(rows))
-            carried[len(rows)] = dict(latest)
-            rows.append(
-                (step_unwrap.unwrap(frame.signals["Step_Tick"]), frame.timestamp, frame.signals)
-            )
-        elif frame.name == COMMAND:
-            commands.append(
-                (cmd_unwrap.unwrap(frame.signals["Cmd_Tick"]), frame.timestamp, frame.signals)
-            )
-        elif frame.name == ANSWER:
-            if unanswered:
-                answers[unanswered.popleft()] = frame.signals
-        else:
-            latest[frame.name] = frame.signals
-            if frame.name == STATUS:
-                clock_modes.append(int(frame.signals["Clock_Mode"]))
-    if not rows:
+    aligned = align_log(path, codec)
+    if not aligned.rows:
         raise LogFormatError(
             f"{path}: no valid {PRESSURE} frames to align on"
-            + (f" ({rejected} frames failed their E2E check)" if rejected else "")
+            + (f" ({aligned.rejected} frames failed their E2E check)" if aligned.rejected else "")
         )
-    by_tick = {tick: signals for tick, _, signals in commands}
-    lockstep = pairs_by_tick([tick for tick, _, _ in rows], set(by_tick), clock_modes)
-    command_times = [t for _, t, _ in commands]
-
-    def command_for(tick: int, t: float) -> dict | None:
-        if lockstep:
-            return by_tick.get(tick)
-        i = bisect.bisect_right(command_times, t) - 1
-        return commands[i][2] if i >= 0 else None
-
-    per_row = []
-    for i, (tick, t, signals) in enumerate(rows):
-        values = {
-            PRESSURE: signals,
-            COMMAND: command_for(tick, t),
-            ANSWER: answers.get(i),
-            **carried[i],
-        }
-        per_row.append(values)
-    order = [PRESSURE, COMMAND, ANSWER] + sorted(
-        n for n in names if n not in (PRESSURE, COMMAND, ANSWER)
-    )
+    names = aligned.names
+    first = (PRESSURE, COMMAND, OBSERVED)
+    order = [*first, *sorted(n for n in names if n not in first)]
+    per_row: list[dict[str, Signals | None]] = [
+        {PRESSURE: row.pressure, COMMAND: row.command, OBSERVED: row.answer, **row.carried}
+        for row in aligned.rows
+    ]
     columns: dict[str, np.ndarray] = {}
     for message in order:
         for signal in names.get(message, []):
             columns[f"{message}.{signal}"] = np.array(
                 [
-                    float(v[message][signal]) if v.get(message) is not None else np.nan
+                    np.nan if (values := v.get(message)) is None else float(values[signal])
                     for v in per_row
                 ]
             )
     return StepTable(
         source=str(path),
-        step=np.array([tick for tick, _, _ in rows], dtype=np.int64),
-        t=np.array([t for _, t, _ in rows]),
+        step=np.array([row.step for row in aligned.rows], dtype=np.int64),
+        t=np.array([row.t for row in aligned.rows]),
         columns=columns,
-        aligned_by="tick" if lockstep else "time",
-        rejected=rejected,
+        aligned_by=aligned.aligned_by,
+        rejected=aligned.rejected,
+        segment=np.array([row.segment for row in aligned.rows], dtype=np.int64),
     )
 
 
 def write_csv(table: StepTable, out: str | Path) -> Path:
-    """``t,step,<Message.Signal>...``: one row per step, empty cells where no value is known."""
+    """``t,step,<Message.Signal>...``: one row per step, empty cells where no value is known.
+
+    A table of several runs has a ``segment`` column (1, 2, ...) after ``step``.
+    """
     out = Path(out)
+    several = table.segments > 1
     try:
         with out.open("w", newline="") as handle:
             writer = csv.writer(handle)
-            writer.writerow(["t", "step", *table.columns])
-            data = np.column_stack([table.t, table.step, *table.columns.values()])
+            writer.writerow(["t", "step", *(["segment"] if several else []), *table.columns])
+            data = np.column_stack([table.t, table.step, table.segment, *table.columns.values()])
             for row in data:
                 writer.writerow(
                     [
                         f"{row[0]:.6f}",
                         int(row[1]),
-                        *("" if np.isnan(v) else f"{v:.6g}" for v in row[2:]),
+                        *([int(row[2]) + 1] if several else []),
+                        *("" if np.isnan(v) else f"{v:.6g}" for v in row[3:]),
                     ]
                 )
     except OSError as exc:

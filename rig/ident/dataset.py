@@ -1,11 +1,12 @@
 """From recorded CAN logs (or a CSV) to aligned, filtered arrays on the 10 ms step grid.
 
-A log is decoded with the rig's codec (E2E-checked; bad frames are counted and
-skipped). ``TCU_Pressure`` frames define the grid by their ``Step_Tick``; each step
-is paired with the ``HIL_DutyCmd`` the TCU applied: the one whose ``Cmd_Tick``
-equals the step (lockstep logs), otherwise the last command received before the
-pressure frame (realtime logs). Leading and trailing steps without a command are
-dropped; a missing step inside the record is a gap and an error. All the data,
+A log is put on the step grid by the rig's one log aligner,
+:func:`rig.export.align.align_log` (E2E-checked; bad frames are counted and skipped;
+each ``TCU_Pressure`` step paired with the ``HIL_DutyCmd`` the TCU applied, by tick in
+lockstep logs, by time in realtime ones; runs of a log that holds several as
+segments). Leading and trailing steps without a command are dropped; a missing step
+inside the record is a gap and an error. The failsafe duties come from the TCU's
+configuration document in the sidecar (``tcu.config``). All the data,
 duties and pressures, are low-passed at 10 Hz, zero-phase, as the paper did:
 a duty step then has the bandwidth of the 10 Hz training excitation, instead
 of an edge no training record contains.
@@ -13,36 +14,34 @@ of an edge no training record contains.
 
 from __future__ import annotations
 
-import bisect
 import csv
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from rig.codec import Codec, Unwrapper
-from rig.errors import ConfigError, E2EError, LogFormatError
-from rig.export import pairs_by_tick
+from rig.codec import Codec
+from rig.errors import ConfigError, LogFormatError
+from rig.export.align import AlignedLog, Segment, align_log, describe_segments
 from rig.ident.filtering import PAPER_CUTOFF_HZ, lowpass
-from rig.logio import read_frames, read_sidecar
+from rig.logio import read_sidecar, sidecar_path
 from rig.profiles import PRESETS
 from rig.profiles.presets import HOLD_TOLERANCE, PCSV_HOLD, SOL_HOLD
+from rig.vocab import COMMAND, PRESSURE, STEP_S, RecordKind
 
 log = logging.getLogger(__name__)
 
-STEP_S = 0.01
-COMMAND, PRESSURE = "HIL_DutyCmd", "TCU_Pressure"
 #: Fewest aligned steps a log must have (1 s at 10 ms).
 MIN_STEPS = 100
 #: Realtime logs: steps after the first command left out as the plant's start-up (1 s).
 REALTIME_SETTLE_STEPS = 100
-KINDS = ("mpc", "apc", "combined")
 
 
 @dataclass
 class Record:
-    """One experiment on the step grid: filtered duties (%) and pressures (bar), and the raw P_eff."""
+    """One experiment on the step grid: filtered duties (%), pressures (bar), and the raw P_eff."""
 
     name: str
     kind: str
@@ -66,9 +65,9 @@ class Record:
     def inputs(self, kind: str | None = None) -> np.ndarray:
         """Inputs for a model of ``kind``: PCSV (mpc), SOL (apc), or both (combined)."""
         kind = kind or self.kind
-        if kind == "mpc":
+        if kind == RecordKind.MPC:
             return self.pcsv_duty[:, None]
-        if kind == "apc":
+        if kind == RecordKind.APC:
             return self.sol_duty[:, None]
         return np.column_stack([self.pcsv_duty, self.sol_duty])
 
@@ -76,10 +75,10 @@ class Record:
 def classify(pcsv: np.ndarray, sol: np.ndarray) -> str:
     """``mpc`` if SOL is held at 100 %, ``apc`` if PCSV is held at 10 %, else ``combined``."""
     if np.all(np.abs(sol - SOL_HOLD) <= HOLD_TOLERANCE):
-        return "mpc"
+        return RecordKind.MPC
     if np.all(np.abs(pcsv - PCSV_HOLD) <= HOLD_TOLERANCE):
-        return "apc"
-    return "combined"
+        return RecordKind.APC
+    return RecordKind.COMBINED
 
 
 def _preset_of(meta: dict) -> tuple[str | None, str | None]:
@@ -89,7 +88,8 @@ def _preset_of(meta: dict) -> tuple[str | None, str | None]:
     kind = profile.get("kind") if isinstance(profile, dict) else None
     if kind is None and name in PRESETS:
         kind = PRESETS[name].kind
-    return name, kind if kind in KINDS else None
+    known = kind in {k.value for k in RecordKind}
+    return name, RecordKind(kind) if known else None
 
 
 def read_log(
@@ -98,67 +98,82 @@ def read_log(
     cutoff_hz: float | None = PAPER_CUTOFF_HZ,
     min_steps: int = MIN_STEPS,
 ) -> Record:
-    """Decode, align and filter one log; :class:`LogFormatError` names the file and what is wrong."""
+    """Decode, align and filter a log of one experiment.
+
+    :class:`LogFormatError` names the file and what is wrong; a log of several runs
+    (see :func:`read_log_segments`) is refused naming where each run starts.
+    """
     path = Path(path)
-    codec = codec or Codec()
-    cmd_id, p_id, status_id = (
-        codec.frame_id(COMMAND),
-        codec.frame_id(PRESSURE),
-        codec.frame_id("TCU_Status"),
-    )
-    clock_modes: list[int] = []
-    cmd_ticks, cmd_times, cmd_values = [], [], []
-    steps: dict[int, tuple[float, float, float, bool]] = {}
-    unwrap_cmd, unwrap_step = Unwrapper(16), Unwrapper(16)
-    bad = 0
-    for msg in read_frames(path):
-        if msg.arbitration_id not in (cmd_id, p_id, status_id) or msg.is_extended_id:
-            continue
-        try:
-            frame = codec.decode(msg)
-        except E2EError:
-            bad += 1
-            continue
-        s = frame.signals
-        if frame.name == "TCU_Status":
-            clock_modes.append(int(s["Clock_Mode"]))
-        elif frame.name == COMMAND:
-            cmd_ticks.append(unwrap_cmd.unwrap(s["Cmd_Tick"]))
-            cmd_times.append(frame.timestamp)
-            cmd_values.append((float(s["PCSV_Duty"]), float(s["SOL_Duty"])))
-        else:
-            failsafe = bool(s.get("Failsafe_Active", 0))
-            steps[unwrap_step.unwrap(s["Step_Tick"])] = (
-                frame.timestamp,
-                float(s["P_Eff"]),
-                float(s["P_Line"]),
-                failsafe,
-            )
-    missing = [name for name, got in ((COMMAND, cmd_ticks), (PRESSURE, steps)) if not got]
+    aligned = _aligned(path, codec)
+    if len(aligned.segments) > 1:
+        raise LogFormatError(
+            f"{path}: {describe_segments(aligned)}: the TCU's Step_Tick restarts; "
+            "identification needs one experiment per log"
+        )
+    return _segment_record(path, aligned, aligned.segments[0], cutoff_hz, min_steps)
+
+
+def read_log_segments(
+    path: str | Path,
+    codec: Codec | None = None,
+    cutoff_hz: float | None = PAPER_CUTOFF_HZ,
+    min_steps: int = MIN_STEPS,
+) -> list[Record]:
+    """One :class:`Record` per run of the log (segments, see :mod:`rig.export.align`).
+
+    A log of one run gives the same single record as :func:`read_log`. With several,
+    record ``k`` (from 1) is named ``"<name>#k"`` and its ``meta`` holds ``segment`` (k),
+    ``segments`` (their number) and ``t_start`` (s). Each run must pass the checks of
+    :func:`read_log` on its own; the error names the run.
+    """
+    path = Path(path)
+    aligned = _aligned(path, codec)
+    if len(aligned.segments) == 1:
+        return [_segment_record(path, aligned, aligned.segments[0], cutoff_hz, min_steps)]
+    return [
+        _segment_record(path, aligned, segment, cutoff_hz, min_steps)
+        for segment in aligned.segments
+    ]
+
+
+def _aligned(path: Path, codec: Codec | None) -> AlignedLog:
+    aligned = align_log(path, codec)
+    missing = [
+        name for name, got in ((COMMAND, aligned.commands), (PRESSURE, aligned.rows)) if not got
+    ]
     if missing:
         raise LogFormatError(
             f"{path}: no valid {' and no '.join(missing)} frames"
-            + (f" ({bad} frames failed their E2E check)" if bad else "")
+            + (f" ({aligned.rejected} frames failed their E2E check)" if aligned.rejected else "")
         )
-    ticks = sorted(steps)
+    return aligned
+
+
+def _segment_record(
+    path: Path,
+    aligned: AlignedLog,
+    segment: Segment,
+    cutoff_hz: float | None,
+    min_steps: int,
+) -> Record:
+    several = len(aligned.segments) > 1
+    where = f"{path} (run #{segment.index + 1})" if several else str(path)
+    rows = aligned.rows[segment.start : segment.stop]
+    lockstep = aligned.lockstep
     meta = read_sidecar(path)
-    failsafe_u = failsafe_duties(meta)
-    by_tick = dict(zip(cmd_ticks, cmd_values))
-    lockstep = pairs_by_tick(ticks, set(by_tick), clock_modes)
-    paired = []
-    for tick in ticks:
-        t, p_eff, p_line, failsafe = steps[tick]
-        if lockstep:
-            u = by_tick.get(tick)
-        else:
-            i = bisect.bisect_right(cmd_times, t) - 1
-            u = cmd_values[i] if i >= 0 else None
-        paired.append((tick, None if failsafe else u, p_eff, p_line))
+    failsafe_u = failsafe_duties(meta, sidecar_path(path))
+    paired: list[tuple[int, tuple[float, float] | None, float, float]] = []
+    for row in rows:
+        failsafe = bool(row.pressure.get("Failsafe_Active", 0))
+        command = row.command
+        u = None if failsafe or command is None else _duties(command)
+        paired.append((row.step, u, float(row.pressure["P_Eff"]), float(row.pressure["P_Line"])))
+    in_failsafe_at = {row.step for row in rows if bool(row.pressure.get("Failsafe_Active", 0))}
     # Trim leading and trailing steps without an applied command.
     first = next((i for i, p in enumerate(paired) if p[1] is not None), None)
     if first is None:
         raise LogFormatError(
-            f"{path}: no TCU_Pressure step matches a HIL_DutyCmd (no command was applied)"
+            f"{where}: no TCU_Pressure step matches a HIL_DutyCmd (no command was applied)"
         )
     last = max(i for i, p in enumerate(paired) if p[1] is not None)
     if not lockstep:
@@ -167,13 +182,13 @@ def read_log(
         first += REALTIME_SETTLE_STEPS
     # Inside the experiment, a failsafe step ran on the TCU's failsafe duties: that was its input.
     paired = [
-        (tick, failsafe_u if steps[tick][3] else u, p_eff, p_line)
+        (tick, failsafe_u if tick in in_failsafe_at else u, p_eff, p_line)
         for tick, u, p_eff, p_line in paired[first : last + 1]
     ]
     unpaired = [p[0] for p in paired if p[1] is None]
     if unpaired:
         raise LogFormatError(
-            f"{path}: {len(unpaired)} steps without an applied command (lost HIL_DutyCmd), "
+            f"{where}: {len(unpaired)} steps without an applied command (lost HIL_DutyCmd), "
             f"first at step {unpaired[0]}"
         )
     tick_arr = np.array([p[0] for p in paired])
@@ -181,49 +196,92 @@ def read_log(
     if len(jumps):
         lost = int(np.sum(np.diff(tick_arr)[jumps] - 1))
         raise LogFormatError(
-            f"{path}: gaps in TCU_Pressure: {lost} missing steps, first after step "
+            f"{where}: gaps in TCU_Pressure: {lost} missing steps, first after step "
             f"{int(tick_arr[jumps[0]])}"
         )
     if len(paired) < min_steps:
         raise LogFormatError(
-            f"{path}: only {len(paired)} aligned steps, at least {min_steps} are needed"
+            f"{where}: only {len(paired)} aligned steps, at least {min_steps} are needed"
         )
-    if bad:
-        log.warning("%s: %d frames failed their E2E check and were skipped", path, bad)
-    u = np.array([p[1] for p in paired])
+    if aligned.rejected:
+        log.warning("%s: %d frames failed their E2E check and were skipped", path, aligned.rejected)
+    duties = np.array([p[1] for p in paired])
     p_eff = np.array([p[2] for p in paired])
     p_line = np.array([p[3] for p in paired])
-    in_failsafe = sum(steps[p[0]][3] for p in paired)
+    in_failsafe = sum(p[0] in in_failsafe_at for p in paired)
     if in_failsafe:
         log.warning(
-            "%s: %d steps ran on the TCU's failsafe duties (PCSV %g %%, SOL %g %%): used as their input",
-            path,
+            "%s: %d steps ran on the TCU's failsafe duties (PCSV %g %%, SOL %g %%): "
+            "used as their input",
+            where,
             in_failsafe,
             *failsafe_u,
         )
-    return _record(
+    extra: dict[str, Any] = {"e2e_rejected": aligned.rejected, "aligned_by": aligned.aligned_by}
+    if several:
+        extra.update(
+            segment=segment.index + 1, segments=len(aligned.segments), t_start=segment.t_start
+        )
+    record = _record(
         path.stem,
         str(path),
-        u[:, 0],
-        u[:, 1],
+        duties[:, 0],
+        duties[:, 1],
         p_eff,
         p_line,
         meta,
         cutoff_hz,
-        extra={"e2e_rejected": bad, "aligned_by": "tick" if lockstep else "time"},
+        extra=extra,
     )
+    if several:
+        record.name = f"{record.name}#{segment.index + 1}"
+    return record
 
 
-def failsafe_duties(meta: dict) -> tuple[float, float]:
-    """The (PCSV, SOL) duties the TCU applied in failsafe: its defaults, or the options in the sidecar."""
+def _duties(command: dict[str, Any]) -> tuple[float, float]:
+    return float(command["PCSV_Duty"]), float(command["SOL_Duty"])
+
+
+#: The TCU configuration's fields that give the duties applied in failsafe.
+FAILSAFE_FIELDS = ("failsafe_pcsv", "failsafe_sol")
+#: The command-line flags an older campaign saved as words in ``tcu.options``.
+_FAILSAFE_FLAGS = ("--failsafe-pcsv", "--failsafe-sol")
+
+
+def failsafe_duties(meta: dict, source: str | Path = "sidecar") -> tuple[float, float]:
+    """The (PCSV, SOL) duties the TCU applied in failsafe, from the sidecar's TCU configuration
+    document ``meta["tcu"]["config"]``, else :class:`rig.tcu.core.TcuConfig`'s defaults.
+
+    A sidecar that has only the TCU's command-line words (``meta["tcu"]["options"]``, older
+    campaigns) naming a failsafe flag is refused: its duties are not guessed from argv.
+    A field that is not a finite number is refused naming it.
+    """
     from rig.tcu.core import TcuConfig
 
-    duties = {"--failsafe-pcsv": TcuConfig.failsafe_pcsv, "--failsafe-sol": TcuConfig.failsafe_sol}
-    options = list((meta.get("tcu") or {}).get("options") or [])
-    for flag, value in zip(options, options[1:]):
-        if flag in duties:
-            duties[flag] = float(value)
-    return duties["--failsafe-pcsv"], duties["--failsafe-sol"]
+    tcu = meta.get("tcu") or {}
+    if not isinstance(tcu, dict):
+        tcu = {}
+    config = tcu.get("config")
+    where = str(source)
+    if config is None:
+        options = tcu.get("options") or []
+        flagged = [word for word in map(str, options) if word.split("=", 1)[0] in _FAILSAFE_FLAGS]
+        if flagged:
+            raise LogFormatError(
+                f"{where}: the TCU ran with {flagged[0].split('=', 1)[0]}, recorded only as "
+                "command-line words (tcu.options); its failsafe duties need tcu.config "
+                "(record the log again with this rig version)"
+            )
+        return TcuConfig.failsafe_pcsv, TcuConfig.failsafe_sol
+    if not isinstance(config, dict):
+        raise LogFormatError(f"{where}: tcu.config is not a JSON object")
+    duties = []
+    for name in FAILSAFE_FIELDS:
+        value = config.get(name, getattr(TcuConfig, name))
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value):
+            raise LogFormatError(f"{where}: tcu.config.{name} is not a finite number: {value!r}")
+        duties.append(float(value))
+    return duties[0], duties[1]
 
 
 def _record(
@@ -272,7 +330,8 @@ def record_from_arrays(
 def read_csv_columns(
     path: str | Path, u_cols: list[str], y_col: str
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Columns ``u_cols`` (N, n_u) and ``y_col`` (N,) of a CSV with a header row; empty cells end a column."""
+    """Columns ``u_cols`` (N, n_u) and ``y_col`` (N,) of a CSV with a header row; rows with an
+    empty cell are left out."""
     path = Path(path)
     try:
         with path.open(newline="") as file:
@@ -281,7 +340,8 @@ def read_csv_columns(
             missing = [c for c in [*u_cols, y_col] if c not in header]
             if missing:
                 raise ConfigError(
-                    f"{path}: no column {', '.join(map(repr, missing))}; columns: {', '.join(header)}"
+                    f"{path}: no column {', '.join(map(repr, missing))}; "
+                    f"columns: {', '.join(header)}"
                 )
             rows = []
             for line, row in enumerate(reader, start=2):

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import re
 import struct
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 import can
@@ -62,7 +62,7 @@ def read_frames(path: str | Path) -> Iterator[can.Message]:
     return _guarded(path, reader)
 
 
-def _guarded(path: Path, reader: Iterator[can.Message]) -> Iterator[can.Message]:
+def _guarded(path: Path, reader: Iterable[can.Message]) -> Iterator[can.Message]:
     count = 0
     try:
         for message in reader:

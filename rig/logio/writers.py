@@ -87,6 +87,6 @@ class RotatingLogWriter(can.SizedRotatingLogger):
         return str(name)
 
     def _get_new_writer(self, filename: str | os.PathLike[str]) -> SizedMessageWriter:
-        writer = open_writer(filename, **self.writer_kwargs)
+        writer = open_writer(os.fspath(filename), **self.writer_kwargs)
         assert isinstance(writer, SizedMessageWriter)
         return writer

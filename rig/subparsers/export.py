@@ -12,10 +12,12 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
         "export",
         help="decode a log into a CSV signal table, one row per TCU step",
         description=(
-            "Decode LOG (.log .asc .blf .csv .mf4, or a can-utils candump log) with the DBC into a CSV with "
-            "columns t, step and one per signal (Message.Signal), one row per TCU_Pressure step: commands "
-            "matched by tick (lockstep) or as the latest before the step (realtime), observer answers paired "
-            "with the step they answer, status messages carried forward. E2E failures are counted and left out."
+            "Decode LOG (.log .asc .blf .csv .mf4, or a can-utils candump log) with the DBC into "
+            "a CSV with columns t, step and one per signal (Message.Signal), one row per "
+            "TCU_Pressure step: commands matched by tick (lockstep) or as the latest before the "
+            "step (realtime), observer answers paired with the step they answer, status messages "
+            "carried forward. E2E failures are counted and left out. A log of several runs (the "
+            "TCU's tick restarting) gets a segment column numbering them."
         ),
     )
     parser.add_argument("log", type=Path, metavar="LOG", help="recorded log")
@@ -30,9 +32,10 @@ def run(args: argparse.Namespace) -> int:
 
     table = step_table(args.log)
     write_csv(table, args.output)
+    runs = f"; {table.segments} runs, numbered in column segment" if table.segments > 1 else ""
     print(
         f"rig export: {args.output}: {len(table)} steps x {len(table.columns)} signals "
-        f"(aligned by {table.aligned_by}; {table.rejected} frames failed their E2E check)",
+        f"(aligned by {table.aligned_by}; {table.rejected} frames failed their E2E check{runs})",
         file=sys.stderr,
     )
     return 0
