@@ -4,6 +4,7 @@ rotation, sidecar, E2E gaps, full disk, lost bus, bad input."""
 from __future__ import annotations
 
 import json
+import os
 import resource
 import signal
 import subprocess
@@ -15,6 +16,7 @@ from pathlib import Path
 import can
 import pytest
 
+from rig import status
 from rig.bus import HubBus
 from rig.bus.hub import HubProcess
 from rig.bus.service import hub_stats
@@ -43,7 +45,7 @@ class Logger:
     """A ``rig log`` child process; always killed at the end of the test."""
 
     def __init__(self, hub: HubProcess, output: Path, *extra: str, preexec_fn=None) -> None:
-        self.ready = output.parent / f"{output.name}.ready"
+        self.status = output.parent / f"{output.name}.status"
         self.process = subprocess.Popen(
             [
                 sys.executable,
@@ -56,24 +58,31 @@ class Logger:
                 "rig_hub",
                 "-c",
                 hub.channel,
-                "--ready-file",
-                str(self.ready),
                 *extra,
             ],
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,
             preexec_fn=preexec_fn,
+            env={**os.environ, status.STATUS_FILE_ENV: str(self.status)},
         )
         wait_for(
-            lambda: self.ready.exists() or self.process.poll() is not None,
+            lambda: self.ready is not None or self.process.poll() is not None,
             "rig log ready",
             timeout=90,
         )
-        if not self.ready.exists():
+        if self.ready is None:
             raise AssertionError(
                 f"rig log exited with {self.process.returncode}: {self.process.communicate()[1]}"
             )
+
+    @property
+    def ready(self) -> status.StatusEvent | None:
+        return status.last_event(self.status, status.READY)
+
+    @property
+    def result(self) -> status.StatusEvent | None:
+        return status.last_event(self.status, status.RESULT)
 
     def finish(self, signum: int | None = signal.SIGTERM) -> tuple[int, str, str]:
         if signum is not None:
@@ -134,7 +143,9 @@ def test_sigterm_loses_no_frame(
     loggers.append(
         logger := Logger(hub, output, "--meta", json.dumps({"experiment": {"preset": "x"}}))
     )
-    assert logger.ready.read_text().strip() == f"loopback hub {hub.channel}"
+    ready = logger.ready
+    assert ready is not None
+    assert ready.fields == {"path": str(output), "bus": f"loopback hub {hub.channel}"}
     send(hub, 0, 20_000)
     settle(hub, 20_000)
     code, out, err = logger.finish(signal.SIGTERM)
@@ -147,6 +158,10 @@ def test_sigterm_loses_no_frame(
     assert meta["experiment"] == {"preset": "x"} and len(meta["dbc"]["sha256"]) == 64
     assert meta["error"] is None and meta["format"] == suffix
     assert not (tmp_path / f"run{suffix}.journal.log").exists()
+    result = logger.result
+    assert result is not None and result.fields["frames_recorded"] == 20_001
+    assert result.fields["path"] == str(output) and result.fields["gaps"] == 0
+    assert result.fields["error"] is None
 
 
 def test_sigint_stops_cleanly_too(hub: HubProcess, loggers: list[Logger], tmp_path: Path) -> None:

@@ -212,3 +212,53 @@ def test_a_stop_ends_the_recording_while_frames_keep_coming(tmp_path: Path) -> N
     assert [int.from_bytes(m.data[:4], "little") for m in recorded] == list(
         range(1, len(recorded) + 1)
     )
+
+
+def _blf_bomb(path: Path, inflated: int, declared: int) -> None:
+    """A BLF file whose one log container inflates to ``inflated`` zero bytes (``declared`` in
+    its header), compressed in pieces so the test itself never holds it."""
+    import struct
+    import zlib
+
+    deflater = zlib.compressobj(9)
+    piece = bytes(1 << 20)
+    body = b"".join(deflater.compress(piece) for _ in range(inflated >> 20)) + deflater.flush()
+    valid = path.with_name("valid.blf")
+    with can.Logger(str(valid)) as writer:
+        writer.on_message_received(frames(1)[0])
+    header = valid.read_bytes()[:144]  # python-can's BLF file header
+    container = struct.pack("<H6xL4x", 2, declared) + body
+    obj = struct.pack("<4sHHII", b"LOBJ", 16, 1, 16 + len(container), 10) + container
+    path.write_bytes(header + obj + bytes(len(obj) % 4))
+
+
+def test_a_blf_decompression_bomb_is_refused_before_it_is_inflated(tmp_path: Path) -> None:
+    import tracemalloc
+
+    from rig.logio.readers import MAX_BLF_CONTAINER_BYTES
+
+    for declared in (128 * 1024, 1 << 30):  # lying about its size, or saying it
+        path = tmp_path / f"bomb{declared}.blf"
+        _blf_bomb(path, 256 << 20, declared)
+        assert path.stat().st_size < 1 << 20
+        tracemalloc.start()
+        try:
+            with pytest.raises(
+                LogFormatError,
+                match=rf"bomb{declared}\.blf: the BLF log container at byte 144 inflates to more "
+                rf"than {MAX_BLF_CONTAINER_BYTES} bytes: refused",
+            ):
+                list(read_frames(path))
+            peak = tracemalloc.get_traced_memory()[1]
+        finally:
+            tracemalloc.stop()
+        assert peak < 4 * MAX_BLF_CONTAINER_BYTES
+
+
+def test_a_big_valid_blf_still_reads(tmp_path: Path) -> None:
+    path = tmp_path / "big.blf"
+    sent = frames(20_000)
+    with can.Logger(str(path)) as writer:
+        for msg in sent:
+            writer.on_message_received(msg)
+    assert [m.data for m in read_frames(path)] == [m.data for m in sent]

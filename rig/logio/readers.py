@@ -2,10 +2,15 @@
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import re
 import struct
+import sys
+import zlib
 from collections.abc import Iterable, Iterator
 from pathlib import Path
+from typing import BinaryIO
 
 import can
 
@@ -37,6 +42,12 @@ def read_frames(path: str | Path) -> Iterator[can.Message]:
             f"{path}: unknown log format {suffix or '(no suffix)'!r}; expected one of {', '.join(READ_SUFFIXES)}"
         )
     if not path.is_file():
+        journal = journal_path(path)
+        if suffix == ".mf4" and journal.is_file():
+            raise LogFormatError(
+                f"{path}: no such log file, but {journal} holds the frames of an interrupted "
+                f"recording: rig log --recover {path}"
+            )
         raise LogFormatError(f"{path}: no such log file")
     if suffix in (".log", ".asc", ".csv"):
         first = _first_line(path)
@@ -52,14 +63,43 @@ def read_frames(path: str | Path) -> Iterator[can.Message]:
             raise LogFormatError(f"{path}: not a python-can CSV log (line 1: {first[:60]!r})")
     if suffix == ".blf":
         _check_blf_objects(path)
-    try:
-        # ASC: absolute timestamps (from the header's date), like every other format.
-        reader = can.LogReader(path, **({"relative_timestamp": False} if suffix == ".asc" else {}))
-    except (
-        Exception
-    ) as exc:  # each python-can reader fails in its own way (struct.error, BLFParseError ...)
-        raise LogFormatError(f"{path}: unreadable {suffix} log: {_reason(exc)}") from None
+    failure = None
+    with _quiet_asammdf_destructors():
+        try:
+            # ASC: absolute timestamps (from the header's date), like every other format.
+            options = {"relative_timestamp": False} if suffix == ".asc" else {}
+            reader = can.LogReader(path, **options)
+        except Exception as exc:  # each reader fails its own way (struct.error, BLFParseError ...)
+            failure = _reason(exc)
+        if failure is not None:
+            gc.collect()  # the half-built reader goes now, while its destructor's noise is muted
+    if failure is not None:
+        raise LogFormatError(f"{path}: unreadable {suffix} log: {failure}")
     return _guarded(path, reader)
+
+
+def journal_path(path: str | Path) -> Path:
+    """The candump journal ``<file>.journal.log`` an ``.mf4`` recording writes until it closes."""
+    path = Path(path)
+    return path.with_name(path.name + ".journal.log")
+
+
+@contextlib.contextmanager
+def _quiet_asammdf_destructors() -> Iterator[None]:
+    """asammdf's ``MDF4.__del__`` fails on an object its constructor gave up on (a truncated
+    file) and Python prints that as "Exception ignored in ...": the file's error is already
+    reported in one line, so that noise is dropped; any other unraisable goes to the usual hook."""
+    previous = sys.unraisablehook
+
+    def hook(unraisable: sys.UnraisableHookArgs) -> None:
+        if not getattr(unraisable.object, "__module__", "").startswith("asammdf"):
+            previous(unraisable)
+
+    sys.unraisablehook = hook
+    try:
+        yield
+    finally:
+        sys.unraisablehook = previous
 
 
 def _guarded(path: Path, reader: Iterable[can.Message]) -> Iterator[can.Message]:
@@ -119,14 +159,24 @@ def _read_plain_candump(path: Path) -> Iterator[can.Message]:
 
 
 _BLF_FILE_START = struct.Struct("<4sI")  # "LOGG", header size
-_BLF_OBJECT = struct.Struct(
-    "<4sHHII"
-)  # "LOBJ", header size, header version, object size, object type
+#: "LOBJ", header size, header version, object size, object type
+_BLF_OBJECT = struct.Struct("<4sHHII")
+#: A log container's compression method and declared uncompressed size (after the header).
+_BLF_CONTAINER = struct.Struct("<H6xL4x")
+_BLF_LOG_CONTAINER, _BLF_ZLIB = 10, 2
+#: Largest uncompressed BLF log container read (python-can and Vector write 128 KiB ones): a
+#: container inflating beyond it is refused before anything holds its data.
+MAX_BLF_CONTAINER_BYTES = 4 << 20
+_INFLATE_CHUNK = 1 << 16
 
 
 def _check_blf_objects(path: Path) -> None:
-    """Walk the object headers of a BLF file: python-can's reader yields a truncated
-    last container without complaint, so a cut file is caught here."""
+    """Walk the objects of a BLF file before python-can reads it.
+
+    python-can's reader yields a truncated last container without complaint, and inflates
+    each log container whole, so a cut file, and a container that inflates (or says it
+    inflates) beyond :data:`MAX_BLF_CONTAINER_BYTES`, are caught here, in bounded memory.
+    """
     try:
         with path.open("rb") as file:
             size = file.seek(0, 2)
@@ -140,17 +190,53 @@ def _check_blf_objects(path: Path) -> None:
                 header = file.read(_BLF_OBJECT.size)
                 if len(header) < _BLF_OBJECT.size:
                     raise LogFormatError(f"{path}: truncated BLF object header at byte {position}")
-                signature, _, _, object_size, _ = _BLF_OBJECT.unpack(header)
+                signature, header_size, _, object_size, object_type = _BLF_OBJECT.unpack(header)
                 if signature != b"LOBJ" or object_size < _BLF_OBJECT.size:
                     raise LogFormatError(f"{path}: corrupt BLF object at byte {position}")
                 if position + object_size > size:
                     raise LogFormatError(
-                        f"{path}: truncated: the BLF object at byte {position} needs {object_size} bytes, "
-                        f"the file ends {size - position} bytes later"
+                        f"{path}: truncated: the BLF object at byte {position} needs "
+                        f"{object_size} bytes, the file ends {size - position} bytes later"
                     )
+                if object_type == _BLF_LOG_CONTAINER:
+                    file.seek(position + header_size)
+                    _check_container(path, position, file, object_size - header_size)
                 position += object_size + object_size % 4
     except OSError as exc:
         raise LogFormatError(f"{path}: cannot read: {exc.strerror}") from None
+
+
+def _check_container(path: Path, position: int, file: BinaryIO, size: int) -> None:
+    """Refuse a log container at byte ``position`` that inflates beyond the bound."""
+    head = file.read(_BLF_CONTAINER.size)
+    if len(head) < _BLF_CONTAINER.size:
+        raise LogFormatError(f"{path}: corrupt BLF log container at byte {position}")
+    method, declared = _BLF_CONTAINER.unpack(head)
+    too_big = (
+        f"{path}: the BLF log container at byte {position} inflates to more than "
+        f"{MAX_BLF_CONTAINER_BYTES} bytes: refused (corrupt, or a decompression bomb)"
+    )
+    if declared > MAX_BLF_CONTAINER_BYTES:
+        raise LogFormatError(too_big)
+    if method != _BLF_ZLIB:
+        return
+    inflater = zlib.decompressobj()
+    remaining, inflated = size - _BLF_CONTAINER.size, 0
+    try:
+        while remaining > 0 and not inflater.eof:
+            chunk = file.read(min(_INFLATE_CHUNK, remaining))
+            if not chunk:
+                break
+            remaining -= len(chunk)
+            while chunk and not inflater.eof:
+                inflated += len(inflater.decompress(chunk, _INFLATE_CHUNK))
+                if inflated > MAX_BLF_CONTAINER_BYTES:
+                    raise LogFormatError(too_big)
+                chunk = inflater.unconsumed_tail
+    except zlib.error as exc:
+        raise LogFormatError(
+            f"{path}: corrupt BLF log container at byte {position}: {exc}"
+        ) from None
 
 
 def _first_line(path: Path) -> str:

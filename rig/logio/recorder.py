@@ -4,20 +4,24 @@ Frames are received on a dedicated thread into a queue, so a slow disk never
 stalls the socket, and written on the calling thread. The file is flushed at
 least every ``flush_interval`` seconds in whole records (see
 :mod:`rig.logio.writers`), so a SIGKILL loses at most that much. A write error
-truncates the file back to its last good flush and raises
-:class:`~rig.errors.LogFormatError`; a lost bus ends the recording with the
-queue drained and flushed, then re-raises the :class:`can.CanError`.
+(disk full) cuts the file back to its last good flush, which is a valid log (for
+``.blf``: whole log containers), with :attr:`Recorder.frames` the frames it holds,
+and raises :class:`~rig.errors.LogFormatError`; a lost bus ends the recording with
+the queue drained and flushed, then re-raises the :class:`can.CanError`.
 
 A stop records every frame that reached the bus before it, then ends, even
 while frames keep coming (compared by timestamp: SocketCAN, python-can's
 virtual bus and the loopback hub stamp frames on the epoch clock).
 
 ``.mf4`` is written by python-can only when closed, so it is recorded into a
-candump journal ``<file>.mf4.journal.log`` (crash safe) and converted at close.
+candump journal ``<file>.mf4.journal.log`` (crash safe) and converted at close,
+into a temporary renamed over ``<file>.mf4`` once complete; after a crash,
+:func:`recover_journal` (``rig log --recover``) does that conversion.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import queue
@@ -29,7 +33,7 @@ from pathlib import Path
 import can
 
 from rig.errors import LogFormatError
-from rig.logio.readers import read_frames
+from rig.logio.readers import journal_path, read_frames
 from rig.logio.writers import RotatingLogWriter, current_file, flush_writer, open_writer
 
 log = logging.getLogger("rig.log")
@@ -57,12 +61,13 @@ class Recorder:
         if self.path.suffix.lower() == ".mf4":
             if file_size:
                 raise LogFormatError(f"{self.path}: --file-size rotation is not available for .mf4")
-            self.journal = target = self.path.with_name(self.path.name + ".journal.log")
+            self.journal = target = journal_path(self.path)
         self.writer = (
             RotatingLogWriter(target, max_bytes=file_size) if file_size else open_writer(target)
         )
         self._target = target
         self._good_size = 0
+        self._good_frames = 0
         self._queue: queue.SimpleQueue[object] = queue.SimpleQueue()
         self._bus_error: can.CanError | None = None
         self._closed = False
@@ -138,22 +143,34 @@ class Recorder:
         file = current_file(self.writer)
         if file is not None and not file.closed:
             self._good_size = os.fstat(file.fileno()).st_size
+            self._good_frames = self.frames
 
     def _fail(self, exc: OSError) -> None:
-        """Keep what reached the disk in whole records; drop the rest of the file."""
+        """Keep what reached the disk in whole records; drop the rest of the file.
+
+        The writer's file still buffers records that did not fit: its descriptor is pointed
+        at ``/dev/null`` first, so closing it (or the garbage collector) can never write them
+        after the cut, where the space the cut freed would let them land.
+        """
         self._closed = True
-        try:
-            self.writer.stop()
-        except OSError:
-            pass  # the failing flush again; the file is truncated below
+        file = current_file(self.writer)
+        if file is not None and not file.closed:
+            sink = os.open(os.devnull, os.O_WRONLY)
+            try:
+                os.dup2(sink, file.fileno())
+            finally:
+                os.close(sink)
+        with contextlib.suppress(OSError, ValueError):
+            self.writer.stop()  # into /dev/null: only closes the file
         current = self._target
         try:
             os.truncate(current, self._good_size)
         except OSError as truncate_error:
             log.error("cannot truncate %s to its last good flush: %s", current, truncate_error)
+        self.frames = self._good_frames
         raise LogFormatError(
-            f"writing {current} failed: {exc.strerror or exc}; the log keeps the frames flushed before "
-            f"({self._good_size} bytes)"
+            f"writing {current} failed: {exc.strerror or exc}; the log keeps the "
+            f"{self._good_frames} frames flushed before ({self._good_size} bytes)"
         ) from None
 
     def close(self) -> None:
@@ -170,13 +187,53 @@ class Recorder:
 
     def _convert_journal(self) -> None:
         assert self.journal is not None
+        convert_journal(self.journal, self.path)
+
+
+def convert_journal(journal: Path, path: Path) -> int:
+    """Write the frames of the candump ``journal`` as the ``.mf4`` ``path``; returns their count.
+
+    The ``.mf4`` is built in a temporary next to ``path`` and renamed over it only once
+    complete; the journal is deleted only then. A failure leaves the journal and raises
+    :class:`~rig.errors.LogFormatError` naming it.
+    """
+    partial = path.with_name(f".{path.stem}.partial{path.suffix}")
+    count = 0
+    try:
+        writer = open_writer(partial)
         try:
-            writer = open_writer(self.path)
-            for message in read_frames(self.journal):
+            for message in read_frames(journal):
                 writer.on_message_received(message)
+                count += 1
+        finally:
             writer.stop()
-        except (OSError, ValueError) as exc:
-            raise LogFormatError(
-                f"writing {self.path} failed: {exc}; the frames are kept in {self.journal}"
-            ) from None
-        self.journal.unlink()
+        os.replace(partial, path)
+    except (OSError, ValueError, LogFormatError) as exc:
+        with contextlib.suppress(OSError):
+            partial.unlink()
+        raise LogFormatError(
+            f"writing {path} failed: {exc}; the frames are kept in {journal}"
+        ) from None
+    journal.unlink()
+    return count
+
+
+def recover_journal(path: str | Path) -> int:
+    """Build the ``.mf4`` ``path`` from the journal an interrupted recording left; returns the
+    frame count. The journal is readable up to its last flush (whole records).
+
+    Refuses (:class:`~rig.errors.LogFormatError`, one line) a path that is no ``.mf4``, has no
+    journal, or already exists (nothing is overwritten).
+    """
+    path = Path(path)
+    journal = journal_path(path)
+    if path.suffix.lower() != ".mf4":
+        raise LogFormatError(
+            f"{path}: only .mf4 recordings keep a journal to recover; other formats are "
+            "readable as they are after a crash (up to their last flush)"
+        )
+    if not journal.is_file():
+        raise LogFormatError(f"{path}: no journal {journal} to recover from")
+    if path.exists():
+        raise LogFormatError(f"{path}: exists; move it away to build it from its journal {journal}")
+    return convert_journal(journal, path)

@@ -17,26 +17,44 @@ import can
 
 import rig
 from rig.bus import add_bus_arguments, describe_bus, open_bus, supervise
+from rig import status
 from rig.errors import BusError, ConfigError, LogFormatError
-from rig.logio import WRITE_SUFFIXES, Recorder, write_sidecar
+from rig.logio import WRITE_SUFFIXES, Recorder, read_sidecar, write_sidecar
 from rig.logio.e2e import E2EGapCounter
+from rig.logio.recorder import recover_journal
+from rig.logio.replace import ReplacedLog
 
 
 def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "log",
         help="record every frame on the bus (.log candump, .asc, .blf, .csv, .mf4)",
-        description="Record every frame on the bus with its timestamp until SIGTERM/SIGINT, then flush, "
-        "write the sidecar <FILE>.json and report frames recorded and E2E counter gaps. The file is "
-        "flushed at least every second, so after a SIGKILL it is readable up to the last flush.",
+        description="Record every frame on the bus with its timestamp until SIGTERM/SIGINT, "
+        "then flush, write the sidecar <FILE>.json (bus, DBC hash, start and stop times, "
+        "frames recorded, E2E counter gaps, and the experiment metadata given with --meta) and "
+        "report frames recorded and E2E counter gaps. The file is flushed at least every "
+        "second, so after a SIGKILL it is readable up to the last flush. An existing FILE is "
+        "never overwritten without --force.",
     )
-    parser.add_argument(
+    target = parser.add_mutually_exclusive_group(required=True)
+    target.add_argument(
         "-o",
         "--output",
-        required=True,
         type=Path,
         metavar="FILE",
         help=f"log file; the format follows the suffix ({' '.join(WRITE_SUFFIXES)})",
+    )
+    parser.add_argument(
+        "--force",
+        action="store_true",
+        help="replace an existing FILE (and its sidecar): the old one is moved aside once the "
+        "bus is open, and deleted only when the new recording has ended cleanly",
+    )
+    target.add_argument(
+        "--recover",
+        type=Path,
+        metavar="FILE",
+        help="build the .mf4 FILE from the journal its interrupted recording left, then exit",
     )
     parser.add_argument(
         "--file-size",
@@ -55,11 +73,6 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
         type=Path,
         default=rig.DBC_PATH,
         help="CAN matrix whose hash goes into the sidecar and decodes E2E counters",
-    )
-    parser.add_argument(
-        "--ready-file",
-        type=Path,
-        help="also write this file once the bus is open (for scripts waiting on the logger)",
     )
     parser.add_argument(
         "--flush-interval",
@@ -102,6 +115,8 @@ def _dbc_info(path: Path) -> dict[str, Any] | None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.recover is not None:
+        return _recover(args.recover)
     if not 0 < args.flush_interval <= 1.0:
         raise ConfigError("--flush-interval must be in (0, 1] seconds")
     if args.file_size < 0:
@@ -110,30 +125,32 @@ def run(args: argparse.Namespace) -> int:
     output: Path = args.output
     if not output.parent.is_dir():
         raise LogFormatError(f"{output}: directory {output.parent} does not exist")
+    replaced = ReplacedLog.check(output, force=args.force)
     gaps = E2EGapCounter.for_dbc(args.dbc)
-    recorder = Recorder(
-        output,
-        file_size=args.file_size,
-        flush_interval=args.flush_interval,
-        frame_hook=gaps.observe if gaps is not None else None,
-    )
     gc.freeze()  # the loaded modules live until exit: never walk them again (collector pauses, slow exit)
     stop = threading.Event()
     for signum in (signal.SIGTERM, signal.SIGINT):
         signal.signal(signum, lambda *_: stop.set())
     bus_description = "?"
     started = time.time()
+    recorder: Recorder | None = None
 
     def session(bus: can.BusABC) -> None:
-        nonlocal bus_description
+        # The file is touched only now that the bus is open: a bus that cannot be reached
+        # leaves an existing log as it was.
+        nonlocal bus_description, recorder
         bus_description = describe_bus(bus)
+        replaced.set_aside()
+        recorder = Recorder(
+            output,
+            file_size=args.file_size,
+            flush_interval=args.flush_interval,
+            frame_hook=gaps.observe if gaps is not None else None,
+        )
         print(
             f"rig log: ready: recording {bus_description} to {output}", file=sys.stderr, flush=True
         )
-        if args.ready_file is not None:
-            partial = args.ready_file.with_name(args.ready_file.name + ".tmp")
-            partial.write_text(f"{bus_description}\n")
-            partial.replace(args.ready_file)
+        status.report_ready(path=str(output), bus=bus_description)
         recorder.record(bus, stop)
 
     failure: Exception | None = None
@@ -141,6 +158,11 @@ def run(args: argparse.Namespace) -> int:
         supervise(lambda: open_bus(args), session, reconnect=False, stop=stop)
     except (BusError, LogFormatError) as exc:
         failure = exc
+    if recorder is None:  # the bus never opened, or the file could not be created
+        status.report_result(frames_recorded=0, path=str(output), gaps=None, error=str(failure))
+        if failure is not None:
+            raise failure
+        return 0
     if not isinstance(failure, LogFormatError):
         try:
             recorder.close()
@@ -164,12 +186,34 @@ def run(args: argparse.Namespace) -> int:
         write_sidecar(output, sidecar)
     except OSError as exc:
         print(f"rig log: cannot write the sidecar of {output}: {exc.strerror}", file=sys.stderr)
+        failure = failure or LogFormatError(f"{output}: cannot write its sidecar: {exc.strerror}")
+    if failure is None:
+        replaced.discard()
+    else:
+        replaced.keep()
     gap_text = (
         f", {gaps.total_gaps} E2E counter gaps"
         if gaps is not None
         else ", E2E counters not checked"
     )
     print(f"rig log: {recorder.frames} frames recorded to {output}{gap_text}", flush=True)
+    status.report_result(
+        frames_recorded=recorder.frames,
+        path=str(output),
+        files=recorder.files,
+        gaps=gaps.total_gaps if gaps is not None else None,
+        error=str(failure) if failure else None,
+    )
     if failure is not None:
         raise failure
+    return 0
+
+
+def _recover(path: Path) -> int:
+    """``--recover FILE``: the .mf4 from its journal, and the sidecar's frame count made true."""
+    frames = recover_journal(path)
+    meta = read_sidecar(path) or {"log": str(path), "files": [str(path)], "format": ".mf4"}
+    meta.update(frames_recorded=frames, recovered_from_journal=True)
+    write_sidecar(path, meta)
+    print(f"rig log: {frames} frames recovered to {path}", flush=True)
     return 0
