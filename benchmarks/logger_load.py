@@ -38,7 +38,8 @@ sent = 0
 while sent < total:
     due = min(total, int((time.perf_counter() - start) * rate) + 1)
     while sent < due:
-        bus.send(can.Message(arbitration_id=ids[sent % 16], is_extended_id=False, data=pack(sent, 0xA5A5, 0x5A5A)))
+        data = pack(sent, 0xA5A5, 0x5A5A)
+        bus.send(can.Message(arbitration_id=ids[sent % 16], is_extended_id=False, data=data))
         sent += 1
     time.sleep(0.0005)
 elapsed = time.perf_counter() - start
@@ -132,7 +133,7 @@ def main() -> int:
             relayed = hub_stats(channel)["frames_relayed"]
             for process in (rig_log, can_logger):
                 process.send_signal(signal.SIGINT)
-            rig_out, rig_err = rig_log.communicate(timeout=60)
+            rig_out, _ = rig_log.communicate(timeout=60)
             can_logger.communicate(timeout=60)
             sent, send_seconds = sender.stdout.split()
             sent_frames = int(sent)
@@ -141,7 +142,8 @@ def main() -> int:
                 f"({sent_frames / float(send_seconds):.0f} frames/s); hub relayed {relayed}"
             )
             print(
-                f"{'logger':<22}{'recorded':>10}{'lost':>8}{'out of order':>14}{'CPU % of a core':>17}{'exit':>6}"
+                f"{'logger':<22}{'recorded':>10}{'lost':>8}{'out of order':>14}"
+                f"{'CPU % of a core':>17}{'exit':>6}"
             )
             for name, process, path in (
                 ("rig log", rig_log, rig_log_path),
@@ -149,7 +151,8 @@ def main() -> int:
             ):
                 recorded, lost, disorder = check(path, sent_frames)
                 print(
-                    f"{name:<22}{recorded:>10}{lost:>8}{disorder:>14}{100 * cpu[process.pid]:>17.1f}"
+                    f"{name:<22}{recorded:>10}{lost:>8}{disorder:>14}"
+                    f"{100 * cpu[process.pid]:>17.1f}"
                     f"{process.returncode:>6}"
                 )
             print(f"{'loopback hub':<22}{'':>10}{'':>8}{'':>14}{100 * cpu[hub.pid]:>17.1f}")

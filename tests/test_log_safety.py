@@ -11,13 +11,17 @@ from pathlib import Path
 
 import can
 import pytest
-from test_logger import Logger, _file_size_limit, hub, loggers, send, sequence, settle, wait_for  # noqa: F401
+import test_logger
+from test_logger import Logger, _file_size_limit, send, sequence, settle, wait_for
 
 from rig.errors import LogFormatError
 from rig.logio import read_frames, read_sidecar, write_sidecar
 from rig.logio.recorder import recover_journal
 
 pytestmark = pytest.mark.slow
+
+hub = test_logger.hub
+loggers = test_logger.loggers
 
 
 def rig(*argv: str, cwd: Path | None = None) -> subprocess.CompletedProcess[str]:
@@ -160,5 +164,5 @@ def test_a_truncated_mf4_is_one_line_without_asammdf_noise(tmp_path: Path) -> No
         line for line in done.stderr.strip().splitlines() if line.startswith("rig export: error:")
     ], done.stderr
     assert len(done.stderr.strip().splitlines()) == 1 and str(path) in done.stderr
-    with pytest.raises(LogFormatError, match="unreadable .mf4 log"):
+    with pytest.raises(LogFormatError, match=r"unreadable \.mf4 log"):
         list(read_frames(path))

@@ -1,5 +1,5 @@
-"""``rig log`` as a separate process on the loopback hub: no loss on SIGTERM, readable after SIGKILL,
-rotation, sidecar, E2E gaps, full disk, lost bus, bad input."""
+"""``rig log`` as a separate process on the loopback hub: no loss on SIGTERM, readable after
+SIGKILL, rotation, sidecar, E2E gaps, full disk, lost bus, bad input."""
 
 from __future__ import annotations
 
@@ -30,7 +30,8 @@ import sys, can
 bus = can.Bus(interface="rig_hub", channel=sys.argv[1])
 start, stop = int(sys.argv[2]), int(sys.argv[3])
 for seq in range(start, stop):
-    bus.send(can.Message(arbitration_id=0x400 + seq % 16, is_extended_id=False, data=seq.to_bytes(4, "little") + bytes(4)))
+    data = seq.to_bytes(4, "little") + bytes(4)
+    bus.send(can.Message(arbitration_id=0x400 + seq % 16, is_extended_id=False, data=data))
 bus.shutdown()
 """
 
@@ -123,7 +124,7 @@ def sequence(path: Path) -> list[int]:
 
 
 def settle(hub: HubProcess, total: int) -> None:
-    """Wait until a witness client received the last frame: the hub has handed every frame to the kernel."""
+    """Wait until a witness client received the last frame: the hub has handed every frame on."""
     with HubBus(hub.channel) as witness:
         with HubBus(hub.channel) as marker:
             marker.send(
@@ -250,7 +251,7 @@ def test_full_disk_keeps_earlier_data(
         "the first frames flushed",
     )
     send(hub, 1000, 10_000)  # exceeds the 100 kB limit
-    code, out, err = logger.finish(signum=None)
+    code, _, err = logger.finish(signum=None)
     assert code != 0
     errors = [line for line in err.splitlines() if "error" in line]
     assert len(errors) == 1 and "File too large" in errors[0] and str(output) in errors[0]
@@ -313,5 +314,5 @@ def test_meta_from_a_file(hub: HubProcess, loggers: list[Logger], tmp_path: Path
 def test_read_frames_error_names_the_file(tmp_path: Path) -> None:
     path = tmp_path / "broken.log"
     path.write_text("nonsense\n")
-    with pytest.raises(LogFormatError, match="broken.log"):
+    with pytest.raises(LogFormatError, match=r"broken\.log"):
         list(read_frames(path))

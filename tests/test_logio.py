@@ -1,4 +1,5 @@
-"""rig.logio: every format round-trips, plain candump logs read, bad files fail with one LogFormatError."""
+"""rig.logio: every format round-trips, plain candump logs read, bad files fail with one
+LogFormatError."""
 
 from __future__ import annotations
 
@@ -161,12 +162,12 @@ def test_sidecar_round_trip(tmp_path: Path) -> None:
     assert path == tmp_path / "run.log.json"
     assert read_sidecar(log) == {"bus": "loopback hub 127.0.0.1:1", "frames_recorded": 3}
     path.write_text("{broken")
-    with pytest.raises(LogFormatError, match="run.log.json"):
+    with pytest.raises(LogFormatError, match=r"run\.log\.json"):
         read_sidecar(log)
 
 
 def test_open_writer_errors(tmp_path: Path) -> None:
-    with pytest.raises(LogFormatError, match="cannot write '.txt'"):
+    with pytest.raises(LogFormatError, match=r"cannot write '\.txt'"):
         open_writer(tmp_path / "x.txt")
     with pytest.raises(LogFormatError, match="cannot create"):
         open_writer(tmp_path / "no" / "dir.log")

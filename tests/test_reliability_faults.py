@@ -18,9 +18,10 @@ import time
 
 import can
 import pytest
+import test_rig_multiprocess
 from benchmark_scripts import load_benchmark
 from test_campaign import assert_gone, started_pids
-from test_rig_multiprocess import STATUS_ID, hub, hub_args, supervisor, wait_for  # noqa: F401 - fixtures
+from test_rig_multiprocess import STATUS_ID, hub_args, wait_for
 
 from rig.bus import open_bus
 from rig.bus.hub import HubProcess
@@ -31,6 +32,8 @@ from rig.logio import read_frames, read_sidecar
 pytestmark = pytest.mark.slow
 
 flood = load_benchmark("flood")
+hub = test_rig_multiprocess.hub
+supervisor = test_rig_multiprocess.supervisor
 
 
 def wait_until(condition, what: str, timeout: float, poll: float = 0.05):
@@ -84,7 +87,7 @@ class ObserverWatch:
 
 
 def test_tcu_killed_and_restarted_mid_experiment(hub, supervisor, isolated):
-    """Realtime: the logger records across the TCU's death, the observer goes invalid and recovers."""
+    """Realtime: the logger records across the TCU's death; the observer goes invalid, recovers."""
     codec = Codec()
     log_path = isolated / "restart.log"
     models = flood.write_models(isolated / "models")
@@ -162,10 +165,11 @@ def test_tcu_killed_and_restarted_mid_experiment(hub, supervisor, isolated):
     gaps = int(re.search(r"gaps (\d+)", observer_summary)[1])
     assert gaps >= 1
     print(
-        f"\nmeasured: TCU dead {1e3 * (back_at - killed_at):.0f} ms ({lost_commands} commands unanswered, all "
-        f"{len(commands)} commands and {len(frames)} frames logged); observer: Pred_Valid after {first_pred} "
-        f"steps, Sim_Valid after {recovered} steps = {1e3 * (after[recovered][0] - back_at):.0f} ms after the "
-        f"first TCU_Pressure of the restarted TCU; {observer_summary.split(': ', 1)[1]}"
+        f"\nmeasured: TCU dead {1e3 * (back_at - killed_at):.0f} ms ({lost_commands} commands "
+        f"unanswered, all {len(commands)} commands and {len(frames)} frames logged); observer: "
+        f"Pred_Valid after {first_pred} steps, Sim_Valid after {recovered} steps = "
+        f"{1e3 * (after[recovered][0] - back_at):.0f} ms after the first TCU_Pressure of the "
+        f"restarted TCU; {observer_summary.split(': ', 1)[1]}"
     )
 
 
@@ -224,7 +228,8 @@ def test_campaign_on_its_own_bus_fails_clearly_when_the_tcu_dies(isolated):
 
 
 def test_hub_killed_every_daemon_notices(isolated, supervisor):
-    """TCU, logger and sender exit non-zero saying so; the observer keeps retrying; the log keeps its frames."""
+    """TCU, logger and sender exit non-zero saying so; the observer keeps retrying; the log keeps
+    its frames."""
     codec = Codec()
     log_path = isolated / "hub.log"
     models = flood.write_models(isolated / "models")
@@ -355,6 +360,6 @@ def test_full_disk_under_the_campaign_logger(isolated, small_disk):
     commands = [int(s["Cmd_Tick"]) for _, s in decoded(codec, partial, "HIL_DutyCmd")]
     assert commands == list(range(len(commands))) and len(commands) < 2000
     print(
-        f"\nmeasured: {len(finished)} frames of mpc-slow intact, {len(partial)} frames of apc-slow kept "
-        f"({len(commands)} of 2000 commands) on a 320 kB disk; {errors[0]}"
+        f"\nmeasured: {len(finished)} frames of mpc-slow intact, {len(partial)} frames of "
+        f"apc-slow kept ({len(commands)} of 2000 commands) on a 320 kB disk; {errors[0]}"
     )

@@ -30,7 +30,7 @@ class E2EGapCounter:
 
     @classmethod
     def for_dbc(cls, dbc_path: Path) -> E2EGapCounter | None:
-        """A counter for the CAN matrix at ``dbc_path``, or ``None`` (with a warning) if it cannot load."""
+        """A counter for the matrix at ``dbc_path``; ``None`` (with a warning) if it cannot load."""
         try:
             from rig.codec import Codec, CounterCheck
 

@@ -21,7 +21,8 @@ READ_SUFFIXES = (".log", ".asc", ".blf", ".csv", ".mf4")
 #: ``candump -l`` / python-can ``.log`` line: ``(1436509053.249713) vcan0 123#0011223344556677``.
 _CANDUMP_LOG = re.compile(r"^\(\d+(\.\d+)?\)\s+\S+\s+[0-9A-Fa-f]+#")
 #: Plain ``candump`` output, with or without ``-t a|z|d`` timestamps:
-#: ``(1436509053.249713)  vcan0  123   [8]  00 11 22 33 44 55 66 77`` or ``vcan0  1F334455   [2]  remote request``.
+#: ``(1436509053.249713)  vcan0  123   [8]  00 11 22 33 44 55 66 77`` or
+#: ``vcan0  1F334455   [2]  remote request``.
 _CANDUMP_PLAIN = re.compile(
     r"^\s*(?:\((?P<ts>\d+(?:\.\d+)?)\)\s+)?(?P<channel>\S+)\s+(?P<id>[0-9A-Fa-f]{1,8})\s+"
     r"\[(?P<dlc>\d)\]\s*(?P<data>(?:[0-9A-Fa-f]{2}(?:\s+|$))*|remote request)\s*$"
@@ -39,7 +40,8 @@ def read_frames(path: str | Path) -> Iterator[can.Message]:
     suffix = path.suffix.lower()
     if suffix not in READ_SUFFIXES:
         raise LogFormatError(
-            f"{path}: unknown log format {suffix or '(no suffix)'!r}; expected one of {', '.join(READ_SUFFIXES)}"
+            f"{path}: unknown log format {suffix or '(no suffix)'!r}; "
+            f"expected one of {', '.join(READ_SUFFIXES)}"
         )
     if not path.is_file():
         journal = journal_path(path)

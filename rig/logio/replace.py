@@ -63,7 +63,9 @@ class ReplacedLog:
     def set_aside(self) -> None:
         """Rename the existing log and sidecar out of the way (atomic, same directory)."""
         backup = replaced_path(self.path)
-        for old, new in zip((self.path, sidecar_path(self.path)), (backup, sidecar_path(backup))):
+        for old, new in zip(
+            (self.path, sidecar_path(self.path)), (backup, sidecar_path(backup)), strict=True
+        ):
             if old in self.existing:
                 try:
                     os.replace(old, new)

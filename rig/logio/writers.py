@@ -31,7 +31,8 @@ def open_writer(path: str | Path, **kwargs: Any) -> MessageWriter:
     suffix = path.suffix.lower()
     if suffix not in WRITE_SUFFIXES:
         raise LogFormatError(
-            f"{path}: cannot write {suffix or '(no suffix)'!r} logs; use one of {', '.join(WRITE_SUFFIXES)}"
+            f"{path}: cannot write {suffix or '(no suffix)'!r} logs; "
+            f"use one of {', '.join(WRITE_SUFFIXES)}"
         )
     writer_class = MESSAGE_WRITERS[suffix]
     try:
@@ -76,7 +77,8 @@ class RotatingLogWriter(can.SizedRotatingLogger):
         suffix = Path(base_filename).suffix.lower()
         if suffix not in ROTATING_SUFFIXES:
             raise LogFormatError(
-                f"{base_filename}: --file-size rotation supports {', '.join(ROTATING_SUFFIXES)} only"
+                f"{base_filename}: --file-size rotation supports "
+                f"{', '.join(ROTATING_SUFFIXES)} only"
             )
         self.rotated_files: list[str] = []
         super().__init__(base_filename=base_filename, max_bytes=max_bytes, **kwargs)

@@ -16,8 +16,8 @@ from typing import Any
 import can
 
 import rig
-from rig.bus import add_bus_arguments, describe_bus, open_bus, supervise
 from rig import status
+from rig.bus import add_bus_arguments, describe_bus, open_bus, supervise
 from rig.errors import BusError, ConfigError, LogFormatError
 from rig.logio import WRITE_SUFFIXES, Recorder, read_sidecar, write_sidecar
 from rig.logio.e2e import E2EGapCounter
@@ -127,7 +127,7 @@ def run(args: argparse.Namespace) -> int:
         raise LogFormatError(f"{output}: directory {output.parent} does not exist")
     replaced = ReplacedLog.check(output, force=args.force)
     gaps = E2EGapCounter.for_dbc(args.dbc)
-    gc.freeze()  # the loaded modules live until exit: never walk them again (collector pauses, slow exit)
+    gc.freeze()  # the loaded modules live until exit: never walk them again (pauses, slow exit)
     stop = threading.Event()
     for signum in (signal.SIGTERM, signal.SIGINT):
         signal.signal(signum, lambda *_: stop.set())
