@@ -218,8 +218,10 @@ def _segments(rows: list[Row]) -> list[Segment]:
 
 
 def describe_segments(aligned: AlignedLog) -> str:
-    """``2 runs (#1 from t=12.30 s (400 steps), ...)``: where each segment starts."""
-    starts = ", ".join(
-        f"#{s.index + 1} from t={s.t_start:.2f} s ({len(s)} steps)" for s in aligned.segments
+    """``2 runs (#1 at 0.00 s, 400 steps; #2 at 9.00 s, 300 steps)``: where each segment
+    starts, in seconds from the first step of the log."""
+    origin = aligned.segments[0].t_start if aligned.segments else 0.0
+    starts = "; ".join(
+        f"#{s.index + 1} at {s.t_start - origin:.2f} s, {len(s)} steps" for s in aligned.segments
     )
     return f"{len(aligned.segments)} runs ({starts})"
