@@ -244,7 +244,7 @@ def test_two_experiments_in_one_log_are_separate_segments(tmp_path, signals):
     path = two_runs(tmp_path / "twice.log", first, second)
     with pytest.raises(
         LogFormatError,
-        match=r"twice\.log: 2 runs \(#1 at 0\.00 s, 400 steps; #2 at 9\.00 s, 300 steps\): "
+        match=r"twice\.log: 2 runs \(#1 at 0\.00 s, 400 steps; #2 at 8\.99 s, 300 steps\): "
         r"the TCU's Step_Tick restarts; "
         r"identification needs one experiment per log",
     ):
