@@ -363,3 +363,32 @@ def test_full_disk_under_the_campaign_logger(isolated, small_disk):
         f"\nmeasured: {len(finished)} frames of mpc-slow intact, {len(partial)} frames of "
         f"apc-slow kept ({len(commands)} of 2000 commands) on a 320 kB disk; {errors[0]}"
     )
+
+
+def test_full_disk_under_a_blf_recording_leaves_a_valid_log(isolated, small_disk, supervisor):
+    """A real ENOSPC under ``rig log -o x.blf``: the file is cut to its last good flush and stays
+    valid for python-can itself; the sidecar counts the frames it holds."""
+    log_path = small_disk / "x.blf"
+    with HubProcess() as hub:
+        logger = supervisor.start_rig(
+            "rig log", ["log", *hub_args(hub), "-o", str(log_path)], ready=r"rig log: ready"
+        )
+        with open_bus(None, interface="rig_hub", channel=hub.channel) as bus:
+            for k in range(80_000):  # random data: compresses badly, fills 320 kB quickly
+                bus.send(
+                    can.Message(arbitration_id=0x123, is_extended_id=False, data=os.urandom(8))
+                )
+                if k % 2000 == 0 and logger.returncode is not None:
+                    break
+                if k % 2000 == 0:
+                    time.sleep(0.05)
+        assert logger.popen.wait(60) == 2
+    (error,) = error_lines(logger.output())
+    assert "No space left on device" in error and str(log_path) in error
+    frames = list(can.BLFReader(str(log_path)))
+    assert len(frames) == len(list(read_frames(log_path))) > 0
+    assert (
+        f"keeps the {len(frames)} frames flushed before ({log_path.stat().st_size} bytes)" in error
+    )
+    assert read_sidecar(log_path)["frames_recorded"] == len(frames) == frames_recorded(logger)
+    print(f"\nmeasured: {error}")
