@@ -166,3 +166,16 @@ def test_a_truncated_mf4_is_one_line_without_asammdf_noise(tmp_path: Path) -> No
     assert len(done.stderr.strip().splitlines()) == 1 and str(path) in done.stderr
     with pytest.raises(LogFormatError, match=r"unreadable \.mf4 log"):
         list(read_frames(path))
+
+
+def test_a_log_that_cannot_be_created_puts_the_replaced_one_back(tmp_path: Path) -> None:
+    from rig.logio.replace import ReplacedLog
+
+    path = tmp_path / "run.log"
+    before = old_log(path)
+    replaced = ReplacedLog.check(path, force=True)
+    replaced.set_aside()
+    assert not path.exists() and (tmp_path / "run.replaced.log").read_bytes() == before
+    replaced.restore()
+    assert path.read_bytes() == before and read_sidecar(path)["frames_recorded"] == 5000
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run.log", "run.log.json"]

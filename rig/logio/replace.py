@@ -84,6 +84,15 @@ class ReplacedLog:
                 log.warning("cannot delete the replaced %s: %s", new, exc.strerror)
         self.aside.clear()
 
+    def restore(self) -> None:
+        """No new log was created after all: the old files go back to their names."""
+        for old, new in reversed(self.aside):
+            try:
+                os.replace(new, old)
+            except OSError as exc:
+                log.warning("cannot move %s back to %s: %s", new, old, exc.strerror)
+        self.aside.clear()
+
     def keep(self) -> None:
         """The new recording failed: the replaced files stay, and the user is told where."""
         for old, new in self.aside:

@@ -159,6 +159,7 @@ def run(args: argparse.Namespace) -> int:
     except (BusError, LogFormatError) as exc:
         failure = exc
     if recorder is None:  # the bus never opened, or the file could not be created
+        replaced.restore()
         status.report_result(frames_recorded=0, path=str(output), gaps=None, error=str(failure))
         if failure is not None:
             raise failure
