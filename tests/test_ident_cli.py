@@ -8,6 +8,8 @@ from test_ident_dataset import write_log
 
 from rig.cli import main
 from rig.ident import CombinedModel, load_model
+from rig.profiles.presets import PCSV_HOLD, SOL_HOLD
+from rig.vocab import PresetName, RecordKind
 
 FAST = [
     "--mode",
@@ -46,12 +48,13 @@ def logs(tmp_path_factory):
         x = np.convolve(rng.uniform(lo, hi, n + 20), np.ones(20) / 20, mode="valid")[:n]
         return np.round(x, 2)
 
+    P, K = PresetName, RecordKind
     sets = {
-        "mpc-id": (smooth(10, 30), np.full(n, 100.0), "mpc"),
-        "apc-id": (np.full(n, 10.0), smooth(20, 100), "apc"),
-        "apc-step": (np.full(n, 10.0), np.repeat([30.0, 70.0, 90.0, 50.0], n // 4), "apc"),
-        "combined": (smooth(10, 30), smooth(20, 100), "combined"),
-        "combined-id": (smooth(10, 30), smooth(20, 100), "combined"),
+        P.MPC_ID: (smooth(10, 30), np.full(n, SOL_HOLD), K.MPC),
+        P.APC_ID: (np.full(n, PCSV_HOLD), smooth(20, 100), K.APC),
+        P.APC_STEP: (np.full(n, PCSV_HOLD), np.repeat([30.0, 70.0, 90.0, 50.0], n // 4), K.APC),
+        P.COMBINED: (smooth(10, 30), smooth(20, 100), K.COMBINED),
+        P.COMBINED_ID: (smooth(10, 30), smooth(20, 100), K.COMBINED),
     }
     paths = {}
     for name, (pcsv, sol, kind) in sets.items():
@@ -60,7 +63,7 @@ def logs(tmp_path_factory):
             pcsv,
             sol,
             _toy(pcsv, sol),
-            meta={"experiment": {"preset": name, "profile": {"kind": kind}}},
+            meta={"experiment": {"preset": name.value, "profile": {"kind": kind.value}}},
         )
     return paths
 
@@ -133,7 +136,7 @@ def test_identify_csv(tmp_path, capsys):
     for k in range(1, 400):
         y[k] = 0.9 * y[k - 1] + 0.1 * np.sqrt(u[k - 1])
     path = tmp_path / "d.csv"
-    path.write_text("u,y\n" + "".join(f"{a:.5f},{b:.5f}\n" for a, b in zip(u, y)))
+    path.write_text("u,y\n" + "".join(f"{a:.5f},{b:.5f}\n" for a, b in zip(u, y, strict=True)))
     code = main(
         [
             "identify",
@@ -181,3 +184,65 @@ def test_identify_csv(tmp_path, capsys):
         ]
     )
     assert code == 2 and "no column 'nope'" in capsys.readouterr().err
+
+
+def _csv(tmp_path, rows=400, bad_row=None):
+    rng = np.random.default_rng(2)
+    u = rng.uniform(0, 5, rows)
+    y = np.zeros(rows)
+    for k in range(1, rows):
+        y[k] = 0.9 * y[k - 1] + 0.1 * np.sqrt(u[k - 1])
+    lines = [f"{a:.5f},{b:.5f}\n" for a, b in zip(u, y, strict=True)]
+    if bad_row is not None:
+        lines[bad_row] = f"{u[bad_row]:.5f},nan\n"
+    path = tmp_path / "d.csv"
+    path.write_text("u,y\n" + "".join(lines))
+    return path
+
+
+CSV_FAST = ["--hidden", "2", "--restarts", "1", "--mode", "one_step"]
+
+
+@pytest.mark.parametrize("dt", ["nan", "inf", "0", "-1"])
+def test_identify_csv_bad_dt_is_one_line(tmp_path, capsys, dt):
+    path = _csv(tmp_path)
+    code = main(["identify", "--csv", str(path), "--u", "u", "--y", "y", "--dt", dt, "-o", "x"])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and "--dt" in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "x").exists()
+
+
+def test_identify_csv_non_finite_data_names_file_column_and_row(tmp_path, capsys):
+    path = _csv(tmp_path, bad_row=40)
+    out = tmp_path / "out"
+    code = main(
+        ["identify", "--csv", str(path), "--u", "u", "--y", "y", "--dt", "1", "-o", str(out)]
+    )
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1
+    assert "d.csv" in err and "'y'" in err and "row 41" in err
+    assert not out.exists()
+
+
+def test_identify_csv_unknown_validation_column_is_one_line(tmp_path, capsys):
+    path = _csv(tmp_path)
+    args = ["identify", "--csv", str(path), "--u", "u", "--y", "y", "--dt", "1"]
+    code = main([*args, "--val-csv", str(path), "--val-y", "z", "-o", str(tmp_path / "o")])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and "no column 'z'" in err and len(err.splitlines()) == 1
+
+
+def test_identify_shows_no_progress_bars_when_stderr_is_not_a_terminal(tmp_path, capsys):
+    path = _csv(tmp_path)
+    args = ["identify", "--csv", str(path), "--u", "u", "--y", "y", "--dt", "1", *CSV_FAST]
+    assert main([*args, "--no-baselines", "-o", str(tmp_path / "o")]) == 0
+    err = capsys.readouterr().err
+    assert "LM one-step" not in err and "it/s" not in err
+
+
+def test_identify_help_names_the_logs_it_needs(capsys):
+    with pytest.raises(SystemExit):
+        main(["identify", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "MPC log and an APC log" in text and "mpc-id and apc-id" in text
+    assert "eight presets" in text and "seven" not in text and "%%" not in text

@@ -1,4 +1,7 @@
-"""Identification engine on arrays: Jacobians, LM, NARX, baselines, metrics, filtering, predictor."""
+"""Identification engine on arrays: Jacobians, LM, NARX, baselines, metrics, filtering,
+predictor."""
+
+import json
 
 import numpy as np
 import pytest
@@ -19,6 +22,7 @@ from rig.ident import (
 from rig.ident.delays import regressors
 from rig.ident.lm import OneStepProblem, Regularised, SimulationProblem, levenberg_marquardt
 from rig.ident.narx import split_theta
+from rig.vocab import STEP_S
 
 
 def _nonlinear_system(u: np.ndarray) -> np.ndarray:
@@ -209,6 +213,38 @@ def test_metrics_by_hand():
         error_metrics(y, yhat[:3])
 
 
+def test_evaluations_are_typed_and_keep_the_metrics_json_layout(tmp_path):
+    """``metrics.json`` is written from dataclasses, byte for byte in the layout readers know."""
+    from rig.ident.metrics import ErrorMetrics, Evaluation
+    from rig.ident.report import write_metrics
+
+    y = np.array([0.0, 1.0, 2.0, 3.0])
+    one = ErrorMetrics.of(y, np.array([0.0, 1.0, 2.0, 3.5]))
+    free = ErrorMetrics.of(y, y)
+    assert one.as_dict() == error_metrics(y, np.array([0.0, 1.0, 2.0, 3.5]))
+    ev = Evaluation(one_step=one, free_run=free)
+    assert ev["free_run"]["fit_percent"] == ev.free_run.fit_percent == 100.0  # dict-style reads
+    assert dict(ev.items()) == {"one_step": one, "free_run": free}
+    with pytest.raises(KeyError):
+        ev["simulation"]
+    path = write_metrics({"val": {"rnn": ev}}, tmp_path / "metrics.json")
+    expected = {
+        "val": {
+            "rnn": {
+                "free_run": {"fit_percent": 100.0, "max_abs": 0.0, "p99_abs": 0.0, "rmse": 0.0},
+                "one_step": {
+                    "fit_percent": one.fit_percent,
+                    "max_abs": 0.5,
+                    "p99_abs": one.p99_abs,
+                    "rmse": 0.25,
+                },
+            }
+        }
+    }
+    assert path.read_text() == json.dumps(expected, indent=2, sort_keys=True) + "\n"
+    assert path.read_text().startswith('{\n  "val": {\n    "rnn": {\n      "free_run": {\n')
+
+
 def test_weight_decay_is_relative_to_the_mean_square_also_on_stacked_problems():
     rng = np.random.default_rng(5)
     s = DelayStructure(2, 1, 1, 1)
@@ -233,11 +269,11 @@ def test_settling_check_rejects_a_network_that_oscillates_at_held_inputs():
     s = DelayStructure(1, 0, 1, 1)
     norm = Normalisation(np.array([0.0]), np.array([1.0]), 0.0, 1.0)
     u, y = np.linspace(-1, 1, 200)[:, None], np.linspace(-1, 1, 200)
-    # y[k+1] = 4 sigmoid(g y[k] + u[k]) - 2: slope g at the fixed point; |g| > 1 with g < 0 oscillates.
+    # y[k+1] = 4 sigmoid(g y[k] + u[k]) - 2: slope g at the fixed point; g < -1 oscillates.
     oscillating = np.array([-20.0, 0.5, 0.0, 4.0, -2.0])
     settling = np.array([0.1, 0.5, 0.0, 4.0, -2.0])
-    assert not _settles(oscillating, 1, s, norm, u, y, 0.01, None)
-    assert _settles(settling, 1, s, norm, u, y, 0.01, None)
+    assert not _settles(oscillating, 1, s, norm, u, y, STEP_S, None)
+    assert _settles(settling, 1, s, norm, u, y, STEP_S, None)
 
 
 def test_init_replaces_the_random_start(data):
@@ -260,7 +296,7 @@ def test_init_replaces_the_random_start(data):
 
 
 def test_lowpass_is_zero_phase():
-    dt = 0.01
+    dt = STEP_S
     t = np.arange(0, 20, dt)
     slow, fast = np.sin(2 * np.pi * 1.0 * t), np.sin(2 * np.pi * 30.0 * t)
     out = lowpass(slow + fast, dt)
@@ -297,7 +333,7 @@ def test_diverging_free_run_stays_finite_without_warnings():
     from rig.ident.delays import DIVERGENCE_BOUND
 
     norm = Normalisation(np.zeros(1), np.ones(1), 0.0, 1.0)
-    unstable = ArxModel(DelayStructure(1, 0, 1, 1), norm, 0.01, np.array([1.5, 0.1]), 0.0)
+    unstable = ArxModel(DelayStructure(1, 0, 1, 1), norm, STEP_S, np.array([1.5, 0.1]), 0.0)
     u, y = np.ones(5000), np.sin(np.arange(5000) * 0.01)
     with warnings.catch_warnings():
         warnings.simplefilter("error")

@@ -1,14 +1,28 @@
-"""``rig identify``: train the MPC and APC RNNs (and baselines) from logs, a CSV, or an offline campaign."""
+"""``rig identify``: train the MPC and APC RNNs (and baselines) from logs, a CSV, or an offline
+campaign.
+
+The command parses its arguments and reports; training, evaluation and saving are
+:mod:`rig.ident.pipeline`'s, for logs and for a plain CSV alike.
+"""
 
 from __future__ import annotations
 
 import argparse
 import logging
+import math
 import os
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
 
 from rig.errors import ConfigError
+from rig.ident.recipe import PAPER_DELAYS
+
+if TYPE_CHECKING:
+    from rig.ident.train import TrainConfig
+from rig.vocab import ModelKind
 
 log = logging.getLogger("rig.identify")
 
@@ -18,12 +32,16 @@ def add_subparser(subparsers) -> None:
         "identify",
         help="identify the MPC/APC RNN models from logs (or a CSV) by Levenberg-Marquardt",
         description=(
-            "Decode the logs with the DBC, align commands and pressures on the 10 ms step grid, low-pass the "
-            "pressures at 10 Hz (zero-phase), train the paper's NARX networks for MPC and APC plus ARX and "
-            "Hammerstein baselines, and write models (mpc.npz, apc.npz, combined.npz, baselines/) and, with "
-            "--report, metrics.json, report.md and figures. Logs are assigned to MPC or APC by their preset "
-            "metadata or content (MPC: SOL at 100 %%; APC: PCSV at 10 %%); mpc-id/apc-id train, and combined-id, "
-            "if given, trains the combined model's coupled part; the rest validate."
+            "Needs at least an MPC log and an APC log: the presets mpc-id and apc-id make them "
+            "(rig excite mpc-id / apc-id while rig log records, or rig campaign for all eight "
+            "presets); --simulate makes the eight offline instead. "
+            "Decodes the logs with the DBC, aligns commands and pressures on the 10 ms step grid, "
+            "low-passes the pressures at 10 Hz (zero-phase), trains the paper's NARX networks for "
+            "MPC and APC plus ARX and Hammerstein baselines, and writes models (mpc.npz, apc.npz, "
+            "combined.npz, baselines/) and, with --report, metrics.json, report.md and figures. "
+            "Logs are assigned to MPC or APC by their preset metadata or content (MPC: SOL held at "
+            "100 %; APC: PCSV held at 10 %); mpc-id/apc-id train, combined-id, if given, trains "
+            "the combined model's coupled part, and the rest validate."
         ),
     )
     p.add_argument(
@@ -43,7 +61,8 @@ def add_subparser(subparsers) -> None:
     p.add_argument(
         "--simulate",
         action="store_true",
-        help="instead of logs: run the campaign's presets offline through the plant (rig.plant.simulate)",
+        help="instead of logs: run the campaign's eight presets offline through the plant "
+        "(rig.plant.simulate)",
     )
     p.add_argument(
         "--seed",
@@ -94,20 +113,24 @@ def add_subparser(subparsers) -> None:
         type=int,
         nargs=2,
         metavar=("NA", "NB"),
-        help="MPC output/input delays (10 9)",
+        help="MPC output/input delays ({} {})".format(*PAPER_DELAYS[ModelKind.MPC]),
     )
     tr.add_argument(
         "--apc-delays",
         type=int,
         nargs=2,
         metavar=("NA", "NB"),
-        help="APC output/input delays (9 8)",
+        help="APC output/input delays ({} {})".format(*PAPER_DELAYS[ModelKind.APC]),
     )
     tr.add_argument(
         "--cutoff", type=float, default=10.0, metavar="HZ", help="low-pass cut-off, 0 for none (10)"
     )
     tr.add_argument("--no-baselines", action="store_true", help="skip ARX and Hammerstein")
-    tr.add_argument("--no-progress", action="store_true", help="no progress bars")
+    tr.add_argument(
+        "--no-progress",
+        action="store_true",
+        help="no progress bars (shown only when stderr is a terminal)",
+    )
     p.set_defaults(func=run)
 
 
@@ -138,15 +161,14 @@ def run(args: argparse.Namespace) -> int:
 
         codec = Codec()
         records = [read_log(path, codec, cutoff_hz=cutoff) for path in args.logs]
-    configs = {}
-    for kind, delays in (("mpc", args.mpc_delays), ("apc", args.apc_delays)):
+    configs: dict[str, TrainConfig] = {}
+    for kind, delays in ((ModelKind.MPC, args.mpc_delays), (ModelKind.APC, args.apc_delays)):
         extra = _overrides(args)
         if delays:
             extra.update(na=delays[0], nb=delays[1])
         configs[kind] = default_config(kind, **extra)
-    configs["combined"] = default_config(
-        "combined", **_overrides(args)
-    )  # the coupled part (combined-id)
+    # the coupled part, trained when combined-id is among the logs
+    configs[ModelKind.COMBINED] = default_config(ModelKind.COMBINED, **_overrides(args))
     for rec in records:
         log.info("%s: %s, %d steps (%s)", rec.name, rec.kind, rec.n, rec.source)
     t0 = time.perf_counter()
@@ -154,14 +176,19 @@ def run(args: argparse.Namespace) -> int:
     written = save(result, args.output)
     sec = result.seconds
     parts = [
-        f"{name} ({sec[kind]:.1f} s, CPU {sec[kind + '_cpu']:.1f} s)"
-        for kind, name in (("mpc", "MPC"), ("apc", "APC"), ("combined", "coupled"))
+        f"{name} ({sec[kind]:.1f} s, CPU {sec[f'{kind}_cpu']:.1f} s)"
+        for kind, name in (
+            (ModelKind.MPC, "MPC"),
+            (ModelKind.APC, "APC"),
+            (ModelKind.COMBINED, "coupled"),
+        )
         if kind in sec
     ]
-    training = sum(sec[kind] for kind in ("mpc", "apc", "combined") if kind in sec)
+    training = sum(sec[kind] for kind in ModelKind if kind in sec)
     print(
-        f"rig identify: trained {', '.join(parts[:-1])} and {parts[-1]} RNNs: {training:.1f} s of training, "
-        f"{time.perf_counter() - t0:.1f} s with baselines and evaluation (load average {os.getloadavg()[0]:.1f}); "
+        f"rig identify: trained {', '.join(parts[:-1])} and {parts[-1]} RNNs: "
+        f"{training:.1f} s of training, {time.perf_counter() - t0:.1f} s with baselines and "
+        f"evaluation (load average {os.getloadavg()[0]:.1f}); "
         f"wrote {len(written)} model files to {args.output}"
     )
     _print_summary(result.metrics)
@@ -173,82 +200,78 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _print_summary(metrics: dict) -> None:
+def _print_summary(metrics) -> None:
     print(
-        f"{'data set':<11} {'model':<14} {'one-step p99':>12} {'free-run RMSE':>14} {'max':>7} {'fit %':>7}"
+        f"{'data set':<11} {'model':<14} {'one-step p99':>12} {'free-run RMSE':>14} {'max':>7} "
+        f"{'fit %':>7}"
     )
     for name, per_model in metrics.items():
-        for family, modes in per_model.items():
-            one, free = modes["one_step"], modes["free_run"]
+        for family, ev in per_model.items():
+            one, free = ev.one_step, ev.free_run
             print(
-                f"{name:<11} {family:<14} {one['p99_abs']:12.3f} {free['rmse']:14.3f} {free['max_abs']:7.3f} "
-                f"{free['fit_percent']:7.1f}"
+                f"{name:<11} {family:<14} {one.p99_abs:12.3f} {free.rmse:14.3f} "
+                f"{free.max_abs:7.3f} {free.fit_percent:7.1f}"
             )
 
 
-def _run_csv(args) -> int:
-    from rig.ident import (
-        TrainConfig,
-        error_metrics,
-        fit_arx,
-        fit_hammerstein,
-        save_model,
-        train_narx,
-    )
-    from rig.ident.baselines import refit_output_error
+def _columns(flag: str, text: str) -> list[str]:
+    cols = [c.strip() for c in text.split(",") if c.strip()]
+    if not cols:
+        raise ConfigError(f"{flag} names no column, got {text!r}")
+    return cols
+
+
+def _read_table(path: Path, u_cols: list[str], y_col: str) -> tuple[np.ndarray, np.ndarray]:
+    """The columns of a CSV, every value finite (a clear error naming the column otherwise)."""
     from rig.ident.dataset import read_csv_columns
+
+    u, y = read_csv_columns(path, u_cols, y_col)
+    for name, column in [*zip(u_cols, u.T, strict=True), (y_col, y)]:
+        bad = np.flatnonzero(~np.isfinite(column))
+        if bad.size:
+            more = f" and {bad.size - 1} more" if bad.size > 1 else ""
+            raise ConfigError(
+                f"{path}: column {name!r} is not finite ({column[bad[0]]}) in data row "
+                f"{bad[0] + 1}{more}"
+            )
+    return u, y
+
+
+def _run_csv(args) -> int:
+    from rig.ident.persistence import save_table_models
+    from rig.ident.pipeline import identify_table
+    from rig.ident.recipe import table_config
     from rig.ident.report import write_metrics
 
     if args.logs or args.simulate:
         raise ConfigError("--csv trains on the CSV alone: give no LOG files and no --simulate")
-    if not (args.u and args.y and args.dt):
+    if not (args.u and args.y and args.dt is not None):
         raise ConfigError("--csv needs --u COLS, --y COL and --dt S")
-    if args.dt <= 0:
-        raise ConfigError(f"--dt must be positive, got {args.dt}")
-    u_cols = [c.strip() for c in args.u.split(",") if c.strip()]
-    u, y = read_csv_columns(args.csv, u_cols, args.y)
+    if not math.isfinite(args.dt) or args.dt <= 0:
+        raise ConfigError(f"--dt must be a positive number of seconds, got {args.dt}")
+    u_cols = _columns("--u", args.u)
+    u, y = _read_table(args.csv, u_cols, args.y)
     if args.cutoff and args.cutoff < 0.5 / args.dt:
         from rig.ident.filtering import lowpass
 
         y = lowpass(y, args.dt, args.cutoff)
     sets = {"train": (u, y)}
     if args.val_csv:
-        val_u = [c.strip() for c in (args.val_u or args.u).split(",")]
-        sets["val"] = read_csv_columns(args.val_csv, val_u, args.val_y or args.y)
+        val_u = _columns("--val-u" if args.val_u else "--u", args.val_u or args.u)
+        sets["val"] = _read_table(args.val_csv, val_u, args.val_y or args.y)
     na, nb = args.delays
-    limits = tuple(args.limits) if args.limits else None
-    cfg = TrainConfig(
-        na=na,
-        nb=nb,
-        nk=1,
-        hidden=tuple(args.hidden or (3,)),
-        restarts=args.restarts or 3,
+    cfg = table_config(
+        na,
+        nb,
+        hidden=tuple(args.hidden) if args.hidden else None,
+        restarts=args.restarts,
         mode=args.mode,
-        horizons=(50, 200, 1000),
-        sim_max_iter=100,
-        val_fraction=0.0,
-        output_limits=limits,
+        output_limits=tuple(args.limits) if args.limits else None,
         seed=args.seed,
         progress=not args.no_progress,
     )
-    models = {"rnn": train_narx(u, y, cfg, dt=args.dt)}
-    if not args.no_baselines:
-        models["arx"] = fit_arx(u, y, na, nb, 1, args.dt, output_limits=limits)
-        models["hammerstein"] = fit_hammerstein(u, y, na, nb, 1, args.dt, output_limits=limits)
-        for family in ("arx", "hammerstein"):
-            models[f"{family}_oe"] = refit_output_error(models[family], u, y)
-    metrics = {}
-    for name, (su, sy) in sets.items():
-        metrics[name] = {}
-        for family, model in models.items():
-            metrics[name][family] = {
-                "one_step": error_metrics(sy, model.predict(su, sy), model.n0),
-                "free_run": error_metrics(sy, model.simulate(su, sy), model.n0),
-            }
-    out = Path(args.output)
-    for family, model in models.items():
-        model.meta["metrics"] = {name: metrics[name][family] for name in metrics}
-        save_model(model, out / ("model.npz" if family == "rnn" else f"{family}.npz"))
-    write_metrics(metrics, (args.report or out) / "metrics.json")
-    _print_summary(metrics)
+    result = identify_table(sets, cfg, args.dt, baselines=not args.no_baselines)
+    save_table_models(result.models, result.metrics, args.output)
+    write_metrics(result.metrics, (args.report or args.output) / "metrics.json")
+    _print_summary(result.metrics)
     return 0

@@ -1,0 +1,104 @@
+"""The training recipe: the settings every model kind is trained with by default.
+
+The values were chosen by measurement on the default plant; docs/benchmarks.md
+("Identification of the default plant") records what the alternatives gave.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from typing import TYPE_CHECKING
+
+from rig.errors import ConfigError
+from rig.vocab import ModelKind
+
+if TYPE_CHECKING:  # training loads torch; the CLI reads the defaults below without it
+    from rig.ident.train import TrainConfig
+
+#: Paper defaults for the delays (Sec. 4), output / input: MPC 10 / 9, APC 9 / 8.
+PAPER_DELAYS: dict[str, tuple[int, int]] = {ModelKind.MPC: (10, 9), ModelKind.APC: (9, 8)}
+#: Free runs are limited to the training pressure range widened by this share of its span
+#: (every model, baselines too): the pressure cannot leave what supply and tank allow.
+LIMIT_MARGIN = 0.05
+#: Weight of the one-step objective stacked with the free-run one: it keeps one-step predictions
+#: good without biasing the free run.
+ONE_STEP_WEIGHT: dict[str, float] = {
+    ModelKind.MPC: 0.1,
+    ModelKind.APC: 0.5,
+    ModelKind.COMBINED: 0.5,
+}
+#: The coupled part (inputs PCSV and SOL duty): the APC delays, 8 hidden units, and only 3
+#: one-step LM iterations before the free-run stages, because a network trained fully one step
+#: ahead on zero-phase filtered data runs away in free run and the validation-stopped free-run
+#: stages never leave it. It starts from the trained APC network (rig.ident.warmstart).
+COUPLED_DELAYS = (9, 8)
+COUPLED_HIDDEN = (8,)
+COUPLED_ONE_STEP_ITER = 3
+#: MPC and APC: up to this many seeded restarts, stopping at the first whose held-out free-run
+#: fit reaches ACCEPT_FIT_PERCENT: a restart can run away in free run, and further restarts of
+#: a network that simulates cost as much again without winning.
+RESTARTS = 3
+ACCEPT_FIT_PERCENT = 50.0
+
+
+def default_config(kind: str, **overrides) -> TrainConfig:
+    """The recipe's training settings for a model kind (``mpc``, ``apc``, ``combined``).
+
+    ``overrides`` replace fields of the result. The coupled part (``combined``) has one start,
+    the trained APC network, and its short one-step stage unless ``mode="one_step"``.
+    """
+    from rig.ident.train import TrainConfig
+
+    if kind not in ONE_STEP_WEIGHT:
+        raise ConfigError(
+            f"no training defaults for model kind {kind!r} (kinds: {', '.join(ONE_STEP_WEIGHT)})"
+        )
+    coupled = kind == ModelKind.COMBINED
+    na, nb = COUPLED_DELAYS if coupled else PAPER_DELAYS[kind]
+    hidden: tuple[int, ...] = (6,)
+    max_iter = 40
+    if coupled:
+        hidden = COUPLED_HIDDEN
+        max_iter = max_iter if overrides.get("mode") == "one_step" else COUPLED_ONE_STEP_ITER
+    base = TrainConfig(
+        na=na,
+        nb=nb,
+        nk=1,
+        hidden=hidden,
+        restarts=1 if coupled else RESTARTS,
+        accept_fit_percent=ACCEPT_FIT_PERCENT,
+        mode="simulation",
+        max_iter=max_iter,
+        sim_max_iter=30,
+        horizons=(50, 200, 1000),
+        patience=8,
+        val_fraction=0.2,
+        one_step_weight=ONE_STEP_WEIGHT[kind],
+    )
+    return replace(base, **overrides)
+
+
+def table_config(
+    na: int,
+    nb: int,
+    hidden: tuple[int, ...] | None = None,
+    restarts: int | None = None,
+    **overrides,
+) -> TrainConfig:
+    """Settings for one NARX on a plain table (``rig identify --csv``): 3 hidden units, 3 restarts.
+
+    Every sample trains (no held-out share): public benchmarks bring their own validation set.
+    """
+    from rig.ident.train import TrainConfig
+
+    base = TrainConfig(
+        na=na,
+        nb=nb,
+        nk=1,
+        hidden=tuple(hidden or (3,)),
+        restarts=restarts or 3,
+        horizons=(50, 200, 1000),
+        sim_max_iter=100,
+        val_fraction=0.0,
+    )
+    return replace(base, **overrides)
