@@ -11,6 +11,7 @@ Two problems are provided:
 from __future__ import annotations
 
 import math
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Protocol
@@ -131,7 +132,7 @@ class SimulationProblem:
         sg_all = torch.empty(L, B, H, dtype=DTYPE)
         b2v = b2.expand(B)
         clip = self.limits is not None
-        lo, hi = self.limits if clip else (0.0, 0.0)
+        lo, hi = self.limits if self.limits is not None else (0.0, 0.0)
         for k in range(L):
             c = L - k
             torch.sigmoid(torch.addmm(a_u[k], yb[c : c + na].T, W1yT), out=sg_all[k])
@@ -206,7 +207,8 @@ class Stacked:
             r, J = problem.residuals(theta, jac)
             scale = math.sqrt(weight / r.numel())
             rs.append(scale * r)
-            js.append(None if J is None else scale * J)
+            if J is not None:
+                js.append(scale * J)
         return torch.cat(rs), (torch.cat(js) if jac else None)
 
 
@@ -236,6 +238,12 @@ class LMResult:
     history: list[tuple[float, float]] = field(default_factory=list)
 
 
+def _with_jacobian(problem, theta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    r, J = problem.residuals(theta)
+    assert J is not None, "a problem asked for its Jacobian returns one"
+    return r, J
+
+
 def levenberg_marquardt(
     problem: Problem,
     theta0: torch.Tensor,
@@ -257,7 +265,7 @@ def levenberg_marquardt(
     validated parameters are returned).
     """
     theta = theta0.clone().to(DTYPE)
-    r, J = problem.residuals(theta)
+    r, J = _with_jacobian(problem, theta)
     m = r.numel()
     cost = 0.5 * float(r @ r) / m
     A, g = (J.T @ J) / m, (J.T @ r) / m
@@ -266,10 +274,13 @@ def levenberg_marquardt(
     best_theta, best_val = theta.clone(), (validate(theta) if validate else math.nan)
     since_best, history, reason = 0, [(cost, best_val)], "max_iter"
     eye = torch.eye(theta.numel(), dtype=DTYPE)
-    bar = tqdm(total=max_iter, desc=desc, disable=not progress, leave=False, dynamic_ncols=True)
+    # Bars only on a terminal: redirected into a file they are hundreds of lines of noise.
+    shown = progress and sys.stderr.isatty()
+    bar = tqdm(total=max_iter, desc=desc, disable=not shown, leave=False, dynamic_ncols=True)
     it = 0
     try:
-        for it in range(1, max_iter + 1):
+        for _ in range(max_iter):
+            it += 1
             bar.update(1)
             if float(g.abs().max()) <= tol_grad:
                 reason = "gradient"
@@ -298,14 +309,17 @@ def levenberg_marquardt(
                 continue
             improvement = cost - cost_new
             theta = trial
-            r, J = problem.residuals(theta)
+            r, J = _with_jacobian(problem, theta)
             cost = 0.5 * float(r @ r) / m
             A, g = (J.T @ J) / m, (J.T @ r) / m
             mu *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
             nu = 2.0
             val = validate(theta) if validate else math.nan
             history.append((cost, val))
-            bar.set_postfix(cost=f"{cost:.3g}", val=f"{val:.3g}", mu=f"{mu:.1e}")
+            if validate:
+                bar.set_postfix(cost=f"{cost:.3g}", val=f"{val:.3g}", mu=f"{mu:.1e}")
+            else:
+                bar.set_postfix(cost=f"{cost:.3g}", mu=f"{mu:.1e}")
             if validate:
                 if val < best_val:
                     best_theta, best_val, since_best = theta.clone(), val, 0
