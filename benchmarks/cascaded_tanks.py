@@ -175,7 +175,8 @@ def cross_validate(ue: np.ndarray, ye: np.ndarray, args, dt: float, folds: int =
             flush=True,
         )
     print(
-        f"Est {folds}-fold CV, na={args.na} nb={args.nb} H={args.hidden}: median ensemble {_rms(med):.3f} V, "
+        f"Est {folds}-fold CV, na={args.na} nb={args.nb} H={args.hidden}: "
+        f"median ensemble {_rms(med):.3f} V, "
         f"single networks {_rms(single):.3f} V (RMS over folds)"
     )
 
@@ -252,15 +253,18 @@ def main() -> None:
         report(name, model, time.perf_counter() - t)
 
     print(
-        f"Cascaded Tanks, na={args.na} nb={args.nb} nk=1, {args.hidden} sigmoid units, seed {args.seed}"
+        f"Cascaded Tanks, na={args.na} nb={args.nb} nk=1, {args.hidden} sigmoid units, "
+        f"seed {args.seed}"
     )
     print(
-        "| model | free-run test RMSE (V) | test fit % | one-step test RMSE (V) | free-run Est RMSE (V) | train s |"
+        "| model | free-run test RMSE (V) | test fit % | one-step test RMSE (V) "
+        "| free-run Est RMSE (V) | train s |"
     )
     print("|---|---|---|---|---|---|")
     for name, rmse, fit, one_rmse, train_rmse, seconds in rows:
         print(
-            f"| {name} | {rmse:.3f} | {fit:.1f} | {one_rmse:.3f} | {train_rmse:.3f} | {seconds:.1f} |"
+            f"| {name} | {rmse:.3f} | {fit:.1f} | {one_rmse:.3f} | {train_rmse:.3f} "
+            f"| {seconds:.1f} |"
         )
     print(
         "published free-run test RMSE (V): " + ", ".join(f"{k} {v}" for k, v in PUBLISHED.items())

@@ -13,6 +13,7 @@ function evaluation, so "time to target" includes all of its overhead.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import time
 
 import numpy as np
@@ -22,12 +23,13 @@ from scipy.optimize import least_squares
 from rig.ident.delays import DelayStructure, Normalisation, regressors
 from rig.ident.lm import DTYPE, OneStepProblem, levenberg_marquardt
 from rig.ident.train import TrainConfig, _init_theta
+from rig.vocab import STEP_S
 
 
 def test_system(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """SOL-like duty (%) -> pressure (bar): a static dead-zone/saturation map into 2nd-order dynamics."""
+    """SOL-like duty (%) -> pressure (bar): a static dead-zone/saturation map, 2nd order."""
     rng = np.random.default_rng(seed)
-    t = np.arange(n) * 0.01
+    t = np.arange(n) * STEP_S
     freqs = rng.uniform(0.05, 10.0, 50)
     u = sum(
         rng.uniform(0.2, 1.0) * np.sin(2 * np.pi * f * t + rng.uniform(0, 2 * np.pi)) for f in freqs
@@ -78,7 +80,8 @@ def main() -> None:
     theta0 = _init_theta(np.random.default_rng(args.seed), args.hidden, s.d)
     m = len(target_y)
     print(
-        f"problem: {m} one-step residuals, {problem.n_params} weights (H={args.hidden}, na=9, nb=8), torch threads 1"
+        f"problem: {m} one-step residuals, {problem.n_params} weights "
+        f"(H={args.hidden}, na=9, nb=8), torch threads 1"
     )
 
     # Our LM with the settings training uses; its final loss (+0.1 %) is the target.
@@ -114,7 +117,7 @@ def main() -> None:
     def jac(th):
         return problem.residuals(torch.as_tensor(th, dtype=DTYPE))[1].numpy()
 
-    try:
+    with contextlib.suppress(StopIteration):
         least_squares(
             fun,
             theta0.numpy(),
@@ -125,8 +128,6 @@ def main() -> None:
             gtol=1e-12,
             max_nfev=100_000,
         )
-    except StopIteration:
-        pass
 
     # Adam on the mean squared one-step error, full batch.
     rec_ad = Recorder(target)

@@ -1,4 +1,4 @@
-"""The Cascaded Tanks benchmark's Est-only cross-validation trains the same networks as its recipe."""
+"""The Cascaded Tanks benchmark's Est-only cross-validation trains the networks of its recipe."""
 
 from __future__ import annotations
 

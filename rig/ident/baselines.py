@@ -1,4 +1,5 @@
-"""Baselines on the same data and delays: linear ARX and Hammerstein, by least squares and by output error.
+"""Baselines on the same data and delays: linear ARX and Hammerstein, by least squares and by
+output error.
 
 Least squares fits the one-step (equation) error; on smooth 10 ms data that gives
 near-perfect one-step predictions from models whose free run is unstable. The
@@ -22,6 +23,7 @@ from rig.ident.delays import (
     input_taps,
     regressors,
 )
+from rig.vocab import STEP_S
 
 #: Evaluations of the free-run error the output-error fit may spend.
 OE_MAX_EVALUATIONS = 4000
@@ -90,7 +92,7 @@ class HammersteinModel(ArxModel):
 
 
 def _basis(z: np.ndarray, knots: np.ndarray) -> np.ndarray:
-    """Piecewise-linear basis ``[z, max(0, z - knot_1), ...]`` per input: shape (..., n_u, 1 + K)."""
+    """Piecewise-linear basis ``[z, max(0, z - knot_1), ...]`` per input: (..., n_u, 1 + K)."""
     hinge = np.maximum(0.0, z[..., :, None] - knots)
     return np.concatenate([z[..., :, None], hinge], axis=-1)
 
@@ -114,7 +116,7 @@ def fit_arx(
     na: int,
     nb: int,
     nk: int = 1,
-    dt: float = 0.01,
+    dt: float = STEP_S,
     output_limits=None,
 ) -> ArxModel:
     """Least-squares ARX with the given delays."""
@@ -131,7 +133,7 @@ def fit_hammerstein(
     na: int,
     nb: int,
     nk: int = 1,
-    dt: float = 0.01,
+    dt: float = STEP_S,
     n_knots: int = 6,
     output_limits=None,
 ) -> HammersteinModel:
@@ -165,7 +167,7 @@ def fit_hammerstein(
 def _free_run_n(
     theta: np.ndarray, c: float, v_taps: np.ndarray, y0: np.ndarray, s: DelayStructure
 ) -> np.ndarray:
-    """Normalised free run of the linear part from outputs ``y0`` (the first ``n0``): rows n0 .. N-1."""
+    """Normalised free run of the linear part from outputs ``y0`` (the first ``n0``): n0..N-1."""
     from scipy import signal
 
     a = np.r_[1.0, -theta[: s.na]]

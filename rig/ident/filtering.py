@@ -27,7 +27,8 @@ def butter_sos(dt: float, cutoff_hz: float = PAPER_CUTOFF_HZ, order: int = ORDER
     fs = 1.0 / dt
     if not 0.0 < cutoff_hz < fs / 2:
         raise ConfigError(
-            f"low-pass cut-off {cutoff_hz} Hz must lie in (0, {fs / 2:g}) Hz for a {dt} s sample time"
+            f"low-pass cut-off {cutoff_hz} Hz must lie in (0, {fs / 2:g}) Hz "
+            f"for a {dt} s sample time"
         )
     return signal.butter(order, cutoff_hz, btype="low", fs=fs, output="sos")
 
@@ -109,7 +110,7 @@ class CausalLowpass:
         if self._state is None:
             self._state = self._settle(x)
         out = []
-        for value, z in zip(x, self._state):
+        for value, z in zip(x, self._state, strict=True):
             i = 0
             for b0, b1, b2, a1, a2 in self._sections:
                 y = b0 * value + z[i]

@@ -15,12 +15,14 @@ from rig.ident.delays import DelayStructure, Normalisation, check_pair, data_has
 from rig.ident.lm import (
     DTYPE,
     OneStepProblem,
+    Problem,
     Regularised,
     SimulationProblem,
     Stacked,
     levenberg_marquardt,
 )
 from rig.ident.narx import NarxModel, n_params
+from rig.vocab import STEP_S
 
 log = logging.getLogger(__name__)
 
@@ -40,7 +42,7 @@ class TrainConfig:
     nk: int = 1
     hidden: tuple[int, ...] = (4, 8)
     restarts: int = 3
-    #: Skip a hidden size's remaining restarts once a candidate's criterion fit reaches this (percent).
+    #: Skip a hidden size's remaining restarts once a candidate's criterion fit reaches this (%).
     accept_fit_percent: float | None = None
     mode: str = "one_step"
     max_iter: int = 150
@@ -75,7 +77,7 @@ def _init_theta(rng: np.random.Generator, hidden: int, d: int) -> torch.Tensor:
 
 def _split(u: np.ndarray, y: np.ndarray, fraction: float, n0: int):
     n = len(y)
-    n_val = int(round(n * fraction))
+    n_val = round(n * fraction)
     if n_val == 0:
         return (u, y), None
     if n - n_val <= 3 * n0 or n_val <= 3 * n0:
@@ -90,7 +92,7 @@ def train_narx(
     *,
     u_val: np.ndarray | None = None,
     y_val: np.ndarray | None = None,
-    dt: float = 0.01,
+    dt: float = STEP_S,
     init: Initialiser | None = None,
 ) -> NarxModel:
     """Train a NARX model on ``u`` (N, n_u) -> ``y`` (N,).
@@ -124,7 +126,7 @@ def _train(u, y, cfg: TrainConfig, u_val, y_val, dt: float, init: Initialiser | 
     limits_n = None
     if cfg.output_limits is not None:
         lo, hi = cfg.output_limits
-        limits_n = (float(norm.y(lo)), float(norm.y(hi)))
+        limits_n = (float(norm.y(np.asarray(lo))), float(norm.y(np.asarray(hi))))
 
     def prepare(pair):
         z, yn = norm.u(pair[0]), norm.y(pair[1])
@@ -183,11 +185,12 @@ def _train(u, y, cfg: TrainConfig, u_val, y_val, dt: float, init: Initialiser | 
             )
             theta, info = res.theta, {"one_step": _lm_info(res)}
             if cfg.mode == "simulation":
-                for h, problem in zip(cfg.horizons, sim_problems):
+                for h, problem in zip(cfg.horizons, sim_problems, strict=True):
+                    objective: Problem = problem
                     if cfg.one_step_weight > 0:  # keep the one-step predictions good as well
-                        problem = Stacked([(problem, 1.0), (one_problem, cfg.one_step_weight)])
+                        objective = Stacked([(problem, 1.0), (one_problem, cfg.one_step_weight)])
                     res = levenberg_marquardt(
-                        _regularise(problem, cfg.l2),
+                        _regularise(objective, cfg.l2),
                         theta,
                         max_iter=cfg.sim_max_iter,
                         validate=v_sim,
@@ -198,11 +201,15 @@ def _train(u, y, cfg: TrainConfig, u_val, y_val, dt: float, init: Initialiser | 
                     theta = res.theta
                     info[f"simulation_{h}"] = _lm_info(res)
                 crit_fn = v_sim or (
-                    lambda th: float(full_sim.residuals(th, jac=False)[0].square().mean().sqrt())
+                    lambda th, p=full_sim: float(
+                        p.residuals(th, jac=False)[0].square().mean().sqrt()
+                    )
                 )
             else:
                 crit_fn = v_one or (
-                    lambda th: float(one_problem.residuals(th, jac=False)[0].square().mean().sqrt())
+                    lambda th, p=one_problem: float(
+                        p.residuals(th, jac=False)[0].square().mean().sqrt()
+                    )
                 )
             crit = crit_fn(theta)
             if not math.isfinite(crit):
@@ -236,6 +243,7 @@ def _train(u, y, cfg: TrainConfig, u_val, y_val, dt: float, init: Initialiser | 
                 best = (crit, hidden, theta, info)
             if cfg.accept_fit_percent is not None and fit >= cfg.accept_fit_percent:
                 break
+    assert best is not None, "TrainConfig asks for at least one hidden size and restart"
     crit, hidden, theta, info = best
     meta = {
         "mode": cfg.mode,
@@ -266,7 +274,7 @@ def _settles(
     dt: float,
     limits: tuple[float, float] | None,
 ) -> bool:
-    """Whether the network's free run settles at held inputs, from the lowest and the highest output.
+    """Whether the network's free run settles at held inputs, from the lowest and highest output.
 
     A network can fit its training record in free run and still run away, or oscillate, where the
     record only passed through: at steady duties. Each held input (every input at the same quantile
