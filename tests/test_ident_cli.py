@@ -17,7 +17,7 @@ FAST = [
     "--hidden",
     "2",
     "--restarts",
-    "1",
+    "3",
     "--no-progress",
     "--mpc-delays",
     "3",
@@ -45,8 +45,10 @@ def logs(tmp_path_factory):
     n = 600
 
     def smooth(lo, hi):
-        x = np.convolve(rng.uniform(lo, hi, n + 20), np.ones(20) / 20, mode="valid")[:n]
-        return np.round(x, 2)
+        """Random levels held 30 steps, edges smoothed: the toy settles at each, as the
+        acceptance check's held inputs ask of the networks."""
+        levels = np.repeat(rng.uniform(lo, hi, n // 30 + 1), 30)[: n + 4]
+        return np.round(np.convolve(levels, np.ones(5) / 5, mode="valid")[:n], 2)
 
     P, K = PresetName, RecordKind
     sets = {
@@ -85,6 +87,7 @@ def test_identify_logs_writes_models_metrics_and_report(tmp_path, logs, capsys):
         assert (out / name).is_file(), name
     combined = load_model(out / "combined.npz")
     assert isinstance(combined, CombinedModel) and combined.apc.structure.na == 3
+    assert "rejected" not in combined.meta and "rejected" not in load_model(out / "mpc.npz").meta
     metrics = json.loads((report / "metrics.json").read_text())
     assert set(metrics) == {"mpc-id", "apc-id", "apc-step", "combined"}
     for per_model in metrics.values():

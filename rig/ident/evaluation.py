@@ -9,7 +9,7 @@ every experiment).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -18,6 +18,9 @@ from rig.ident.combined import CombinedModel
 from rig.ident.dataset import Record
 from rig.ident.metrics import ErrorMetrics, Evaluation, Metrics
 from rig.vocab import ModelKind, RecordKind
+
+if TYPE_CHECKING:
+    from rig.ident.acceptance import Rejection
 
 #: ``arx`` and ``hammerstein`` by least squares, ``*_oe`` refitted on free-run error.
 FAMILIES = ("rnn", "arx", "hammerstein", "arx_oe", "hammerstein_oe")
@@ -41,6 +44,9 @@ class Identified:
     combined_metrics: dict[str, Evaluation] = field(default_factory=dict)
     min_rule_metrics: dict[str, Evaluation] = field(default_factory=dict)
     min_rule_predictions: dict[str, Predictions] = field(default_factory=dict)
+    #: The RNNs that failed an acceptance check, ``{kind: Rejection}`` (:mod:`rig.ident.acceptance`;
+    #: kind ``combined`` is the coupled part).
+    rejected: dict[str, Rejection] = field(default_factory=dict)
 
 
 def evaluate_model(model, u: np.ndarray, y: np.ndarray) -> tuple[Evaluation, Predictions]:

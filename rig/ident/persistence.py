@@ -15,6 +15,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from rig.errors import ConfigError
+from rig.ident.acceptance import Rejection
 from rig.ident.evaluation import Identified
 from rig.ident.metrics import Metrics
 from rig.ident.modelfile import save_model
@@ -48,9 +49,19 @@ def staged(models_dir: Path) -> Iterator[Path]:
         shutil.rmtree(stage, ignore_errors=True)
 
 
+def _mark(model, rejection: Rejection | None) -> None:
+    if rejection is None:
+        model.meta.pop("rejected", None)
+    else:
+        model.meta["rejected"] = rejection.as_header()
+
+
 def save(result: Identified, models_dir: Path) -> list[Path]:
     """``mpc.npz``, ``apc.npz``, ``combined.npz`` (RNN) and ``baselines/*.npz``, metrics in each
     header.
+
+    An RNN in ``result.rejected`` is marked ``"rejected": {"check", "reason"}`` in its header's
+    meta; the combined model is marked when its coupled part, its MPC or its APC part is.
     """
     models_dir = Path(models_dir)
     written = []
@@ -64,6 +75,8 @@ def save(result: Identified, models_dir: Path) -> list[Path]:
                 }
                 model.meta["train_seconds"] = result.seconds.get(kind) if family == "rnn" else None
                 name = f"{kind}.npz" if family == "rnn" else f"baselines/{kind}_{family}.npz"
+                if family == "rnn":
+                    _mark(model, result.rejected.get(kind))
                 save_model(model, stage / name)
                 written.append(models_dir / name)
         rnn = result.combined["rnn"]
@@ -81,19 +94,28 @@ def save(result: Identified, models_dir: Path) -> list[Path]:
                 k: ev.as_dict() for k, ev in result.min_rule_metrics.items()
             }
             rnn.coupled.meta["train_seconds"] = result.seconds.get(ModelKind.COMBINED)
+        parts = (ModelKind.COMBINED, ModelKind.MPC, ModelKind.APC)
+        _mark(rnn, next((result.rejected[k] for k in parts if k in result.rejected), None))
         save_model(rnn, stage / "combined.npz")
         written.append(models_dir / "combined.npz")
     return written
 
 
-def save_table_models(models: dict, metrics: Metrics, models_dir: Path) -> list[Path]:
-    """A table's models (``rig identify --csv``): ``model.npz`` (RNN) and ``<family>.npz``."""
+def save_table_models(
+    models: dict, metrics: Metrics, models_dir: Path, rejected: Rejection | None = None
+) -> list[Path]:
+    """A table's models (``rig identify --csv``): ``model.npz`` (RNN) and ``<family>.npz``.
+
+    The RNN is marked ``"rejected"`` in its header's meta when ``rejected`` is given.
+    """
     models_dir = Path(models_dir)
     written = []
     with staged(models_dir) as stage:
         for family, model in models.items():
             model.meta["metrics"] = {name: metrics[name][family].as_dict() for name in metrics}
             name = "model.npz" if family == "rnn" else f"{family}.npz"
+            if family == "rnn":
+                _mark(model, rejected)
             save_model(model, stage / name)
             written.append(models_dir / name)
     return written

@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from rig.errors import ConfigError
+from rig.ident.acceptance import QualityGateError, Rejection, check_network
 from rig.ident.baselines import fit_arx, fit_hammerstein, refit_output_error
 from rig.ident.combined import CombinedModel
 from rig.ident.dataset import Record
@@ -46,6 +47,7 @@ __all__ = [
     "default_config",
     "evaluate",
     "fit_baselines",
+    "gate_error",
     "identify",
     "identify_table",
     "model_for",
@@ -121,6 +123,7 @@ def identify(
     train = training_records(records)
     models: dict[str, dict[str, Any]] = {}
     seconds: dict[str, float] = {}
+    rejected: dict[str, Rejection] = {}
     for kind in (RecordKind.MPC, RecordKind.APC):
         rec, cfg = train[kind], configs[kind]
         u, y = rec.inputs(kind), rec.p_eff
@@ -135,6 +138,9 @@ def identify(
         seconds[f"{kind}_cpu"] = time.process_time() - c0
         # the low-pass the training data passed, on duties and pressures
         rnn.meta["prefilter"] = prefilter_header(rec.dt, rec.meta.get("cutoff_hz"))
+        rejection = check_network(rnn, u, y, cfg.val_fraction)
+        if rejection is not None:
+            rejected[kind] = rejection
         found: dict[str, Any] = {"rnn": rnn}
         if baselines:
             found.update(fit_baselines(u, y, cfg, rec.dt))
@@ -159,6 +165,9 @@ def identify(
         seconds[RecordKind.COMBINED] = time.perf_counter() - t0
         seconds[f"{RecordKind.COMBINED}_cpu"] = time.process_time() - c0
         coupled.meta["trained_on"] = rec.name
+        rejection = check_network(coupled, u, y, cfg.val_fraction)
+        if rejection is not None:
+            rejected[RecordKind.COMBINED] = rejection
         coupled.meta["prefilter"] = prefilter_header(rec.dt, rec.meta.get("cutoff_hz"))
     combined = {
         family: CombinedModel(
@@ -168,7 +177,7 @@ def identify(
         )
         for family in models[RecordKind.MPC]
     }
-    result = Identified(models, combined, {}, records, seconds)
+    result = Identified(models, combined, {}, records, seconds, rejected=rejected)
     evaluate(result)
     return result
 
@@ -179,6 +188,8 @@ class TableIdentified:
 
     models: dict[str, Any]  # family -> model
     metrics: Metrics  # set name -> family -> Evaluation
+    #: The RNN's failed acceptance check, if it failed one (:mod:`rig.ident.acceptance`).
+    rejected: Rejection | None = None
 
 
 def identify_table(
@@ -192,10 +203,34 @@ def identify_table(
     """Train on ``sets[train_set]`` (inputs (N, n_u), output (N,)), evaluate on every set."""
     u, y = sets[train_set]
     models: dict[str, Any] = {"rnn": train_narx(u, y, cfg, dt=dt)}
+    rejected = check_network(models["rnn"], u, y, cfg.val_fraction)
     if baselines:
         models.update(fit_baselines(u, y, cfg, dt))
     metrics: Metrics = {
         name: {family: evaluate_model(model, su, sy)[0] for family, model in models.items()}
         for name, (su, sy) in sets.items()
     }
-    return TableIdentified(models, metrics)
+    return TableIdentified(models, metrics, rejected)
+
+
+#: What each gated network is called in messages: kind -> (name, model file).
+GATED: dict[str, tuple[str, str]] = {
+    "rnn": ("the RNN", "model.npz"),
+    RecordKind.MPC: ("the MPC RNN", "mpc.npz"),
+    RecordKind.APC: ("the APC RNN", "apc.npz"),
+    RecordKind.COMBINED: ("the combined RNN's coupled part", "combined.npz"),
+}
+
+
+def gate_error(rejected: dict[str, Rejection], kept: bool) -> QualityGateError:
+    """One line naming each rejected network (kinds of :data:`GATED`), its file and its check."""
+    parts = [
+        f"{GATED[kind][0]} ({GATED[kind][1]}) failed the {r.check!r} check: {r.reason}"
+        for kind, r in rejected.items()
+    ]
+    tail = (
+        "; written marked rejected (--keep-rejects)"
+        if kept
+        else "; no model written (--keep-rejects writes them marked rejected)"
+    )
+    return QualityGateError("; ".join(parts) + tail)

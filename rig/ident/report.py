@@ -183,6 +183,9 @@ def write_report(result: Identified, out_dir: Path, title: str = "Identification
             "PCSV 10 % "
             "level the APC model was trained at.",
         ]
+    if result.rejected:
+        lines += ["", "## Rejected by the acceptance checks", ""]
+        lines += [f"- {kind}: {r.check}: {r.reason}" for kind, r in result.rejected.items()]
     lines += [
         "",
         "## The paper's table beside ours (RNN)",

@@ -214,9 +214,7 @@ def _train(u, y, cfg: TrainConfig, u_val, y_val, dt: float, init: Initialiser | 
             crit = crit_fn(theta)
             if not math.isfinite(crit):
                 crit = math.inf
-            if cfg.mode == "simulation" and not _settles(
-                theta.numpy(), hidden, structure, norm, u2, y, dt, cfg.output_limits
-            ):
+            if not _settles(theta.numpy(), hidden, structure, norm, u2, y, dt, cfg.output_limits):
                 log.info(
                     "H=%d restart %d: its free run does not settle at held inputs; rejected",
                     hidden,
@@ -274,14 +272,23 @@ def _settles(
     dt: float,
     limits: tuple[float, float] | None,
 ) -> bool:
-    """Whether the network's free run settles at held inputs, from the lowest and highest output.
+    """:func:`settles_at_held_inputs` for a candidate's parameter vector."""
+    return settles_at_held_inputs(
+        NarxModel.from_theta(theta, hidden, structure, norm, dt, limits), u, y
+    )
 
-    A network can fit its training record in free run and still run away, or oscillate, where the
-    record only passed through: at steady duties. Each held input (every input at the same quantile
-    of its training values) is run from both ends of the output range; the last 20 steps must move
-    less than 1 % of that range and stay off the output limits.
+
+def settles_at_held_inputs(model: NarxModel, u: np.ndarray, y: np.ndarray) -> bool:
+    """Whether ``model``'s free run settles at held inputs, from the lowest and highest output.
+
+    A network can fit its training record ``u``, ``y`` in free run and still run away, or
+    oscillate, where the record only passed through: at steady duties. Each held input (every
+    input at the same quantile of its training values) is run from both ends of the output range;
+    the last 20 steps must move less than 1 % of that range and stay off the output limits.
     """
-    model = NarxModel.from_theta(theta, hidden, structure, norm, dt, limits)
+    u = np.asarray(u, dtype=float)
+    u = u[:, None] if u.ndim == 1 else u
+    structure, limits = model.structure, model.output_limits
     lo, hi = float(np.min(y)), float(np.max(y))
     span = hi - lo or 1.0
     for q in np.linspace(0.0, 1.0, SETTLE_LEVELS):

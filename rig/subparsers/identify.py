@@ -127,6 +127,14 @@ def add_subparser(subparsers) -> None:
     )
     tr.add_argument("--no-baselines", action="store_true", help="skip ARX and Hammerstein")
     tr.add_argument(
+        "--keep-rejects",
+        action="store_true",
+        help="when an RNN fails an acceptance check (its free run settles at held inputs; its "
+        "free-run fit on the held-out part of its training record reaches 50 %%), still write "
+        "the models, marked rejected in their header (the exit status stays 1); without it "
+        "nothing is written into MODELS_DIR",
+    )
+    tr.add_argument(
         "--no-progress",
         action="store_true",
         help="no progress bars (shown only when stderr is a terminal)",
@@ -147,7 +155,7 @@ def run(args: argparse.Namespace) -> int:
     if args.csv:
         return _run_csv(args)
     from rig.ident.dataset import read_log
-    from rig.ident.pipeline import default_config, identify, save, simulate_campaign
+    from rig.ident.pipeline import default_config, gate_error, identify, save, simulate_campaign
 
     cutoff = args.cutoff or None
     if args.simulate:
@@ -173,6 +181,10 @@ def run(args: argparse.Namespace) -> int:
         log.info("%s: %s, %d steps (%s)", rec.name, rec.kind, rec.n, rec.source)
     t0 = time.perf_counter()
     result = identify(records, configs, baselines=not args.no_baselines)
+    if result.rejected and not args.keep_rejects:
+        _print_summary(result.metrics)
+        _report(result, args.report)
+        raise gate_error(result.rejected, kept=False)
     written = save(result, args.output)
     sec = result.seconds
     parts = [
@@ -192,12 +204,18 @@ def run(args: argparse.Namespace) -> int:
         f"wrote {len(written)} model files to {args.output}"
     )
     _print_summary(result.metrics)
-    if args.report:
+    _report(result, args.report)
+    if result.rejected:
+        raise gate_error(result.rejected, kept=True)
+    return 0
+
+
+def _report(result, report_dir: Path | None) -> None:
+    if report_dir:
         from rig.ident.report import write_report
 
-        path = write_report(result, args.report)
-        print(f"rig identify: report {path}, metrics {args.report / 'metrics.json'}")
-    return 0
+        path = write_report(result, report_dir)
+        print(f"rig identify: report {path}, metrics {report_dir / 'metrics.json'}")
 
 
 def _print_summary(metrics) -> None:
@@ -239,7 +257,7 @@ def _read_table(path: Path, u_cols: list[str], y_col: str) -> tuple[np.ndarray, 
 
 def _run_csv(args) -> int:
     from rig.ident.persistence import save_table_models
-    from rig.ident.pipeline import identify_table
+    from rig.ident.pipeline import gate_error, identify_table
     from rig.ident.recipe import table_config
     from rig.ident.report import write_metrics
 
@@ -271,7 +289,14 @@ def _run_csv(args) -> int:
         progress=not args.no_progress,
     )
     result = identify_table(sets, cfg, args.dt, baselines=not args.no_baselines)
-    save_table_models(result.models, result.metrics, args.output)
-    write_metrics(result.metrics, (args.report or args.output) / "metrics.json")
     _print_summary(result.metrics)
+    rejected = {"rnn": result.rejected} if result.rejected else {}
+    if rejected and not args.keep_rejects:
+        if args.report:
+            write_metrics(result.metrics, args.report / "metrics.json")
+        raise gate_error(rejected, kept=False)
+    save_table_models(result.models, result.metrics, args.output, result.rejected)
+    write_metrics(result.metrics, (args.report or args.output) / "metrics.json")
+    if rejected:
+        raise gate_error(rejected, kept=True)
     return 0
