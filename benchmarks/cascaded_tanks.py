@@ -28,16 +28,13 @@ import numpy as np
 import torch
 
 from rig.ident import (
-    NarxModel,
     TrainConfig,
     error_metrics,
     fit_arx,
     fit_hammerstein,
     train_narx,
 )
-from rig.ident.delays import DelayStructure, Normalisation, regressors
-from rig.ident.lm import OneStepProblem, SimulationProblem, levenberg_marquardt
-from rig.ident.train import _init_theta
+from rig.ident.train import train_narx_segments
 
 DATA = (
     Path(__file__).resolve().parents[2]
@@ -111,45 +108,6 @@ def train_ensemble(u: np.ndarray, y: np.ndarray, args, dt: float) -> MedianEnsem
     )
 
 
-class _Segments:
-    """Residuals of one problem per record segment, side by side (no false joins between them)."""
-
-    def __init__(self, parts: list) -> None:
-        self.parts, self.n_params = parts, parts[0].n_params
-
-    def residuals(self, theta, jac: bool = True):
-        out = [p.residuals(theta, jac) for p in self.parts]
-        return torch.cat([r for r, _ in out]), (torch.cat([J for _, J in out]) if jac else None)
-
-
-def train_segments(
-    segments: list[tuple[np.ndarray, np.ndarray]], cfg: TrainConfig, dt: float
-) -> NarxModel:
-    """``train_narx``'s simulation mode for one restart, on several record segments at once.
-
-    On a single segment this gives the same network as ``train_narx`` with the same config.
-    """
-    s = DelayStructure(cfg.na, cfg.nb, cfg.nk, 1)
-    norm = Normalisation.fit(
-        np.concatenate([u for u, _ in segments])[:, None], np.concatenate([y for _, y in segments])
-    )
-    lim = tuple(float(norm.y(v)) for v in cfg.output_limits)
-    zy = [(norm.u(u[:, None]), norm.y(y)) for u, y in segments]
-    one = OneStepProblem(
-        np.vstack([regressors(z, yn, s) for z, yn in zy]),
-        np.concatenate([yn[s.n0 :] for _, yn in zy]),
-        cfg.hidden[0],
-    )
-    theta = _init_theta(np.random.default_rng(cfg.seed), cfg.hidden[0], s.d)
-    theta = levenberg_marquardt(one, theta, max_iter=cfg.max_iter).theta
-    for h in cfg.horizons:
-        problem = _Segments(
-            [SimulationProblem(z, yn, s, cfg.hidden[0], h, limits=lim) for z, yn in zy]
-        )
-        theta = levenberg_marquardt(problem, theta, max_iter=cfg.sim_max_iter).theta
-    return NarxModel.from_theta(theta.numpy(), cfg.hidden[0], s, norm, dt, cfg.output_limits)
-
-
 def cross_validate(ue: np.ndarray, ye: np.ndarray, args, dt: float, folds: int = 4) -> None:
     """Est-only model selection: free-run RMSE on each held-out quarter of Est."""
     n = len(ye)
@@ -161,7 +119,9 @@ def cross_validate(ue: np.ndarray, ye: np.ndarray, args, dt: float, folds: int =
         lower = float(min(y.min() for _, y in train)) - 1.0
         runs = [
             free_run(
-                train_segments(train, recipe_config(args, args.seed + 1000 * i + j, lower), dt),
+                train_narx_segments(
+                    train, recipe_config(args, args.seed + 1000 * i + j, lower), dt=dt
+                ),
                 ue[a:b],
                 ye[a:b],
             )

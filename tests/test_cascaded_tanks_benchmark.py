@@ -1,4 +1,4 @@
-"""The Cascaded Tanks benchmark's Est-only cross-validation trains the networks of its recipe."""
+"""The Cascaded Tanks benchmark: its median ensemble, and free runs from measured outputs."""
 
 from __future__ import annotations
 
@@ -20,16 +20,6 @@ def record():
     for k in range(2, len(u)):
         y[k] = 0.6 * y[k - 1] + 0.2 * y[k - 2] + 0.5 * np.sqrt(u[k - 1])
     return u, y + rng.normal(0.0, 0.01, len(u))
-
-
-def test_segment_training_on_one_segment_is_train_narx(record):
-    u, y = record
-    args = SimpleNamespace(na=2, nb=2, hidden=2, members=1, seed=4)
-    cfg = ct.recipe_config(args, seed=4, lower=float(y.min()) - 1.0)
-    cfg.horizons, cfg.max_iter, cfg.sim_max_iter = (20, 60), 30, 15
-    engine = ct.train_narx(u, y, cfg, dt=4.0)
-    segments = ct.train_segments([(u, y)], cfg, dt=4.0)
-    np.testing.assert_allclose(segments.theta, engine.theta, rtol=1e-9, atol=1e-12)
 
 
 def test_median_ensemble_and_free_run_start_from_measured_outputs(record):

@@ -212,6 +212,25 @@ class Stacked:
         return torch.cat(rs), (torch.cat(js) if jac else None)
 
 
+class Segments:
+    """Several problems on the same weights, their residuals side by side (unweighted).
+
+    One problem per record segment: regressors and free-run windows never cross from one
+    segment into the next.
+    """
+
+    def __init__(self, parts: list[Problem]) -> None:
+        self.parts = parts
+        self.n_params = parts[0].n_params
+
+    def residuals(self, theta: torch.Tensor, jac: bool = True):
+        out = [problem.residuals(theta, jac) for problem in self.parts]
+        rs = torch.cat([r for r, _ in out])
+        if not jac:
+            return rs, None
+        return rs, torch.cat([J for _, J in out if J is not None])
+
+
 class Regularised:
     """Adds weight decay ``l2 * |theta|^2`` (relative to the mean squared residual) to a problem."""
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -17,6 +17,7 @@ from rig.ident.lm import (
     OneStepProblem,
     Problem,
     Regularised,
+    Segments,
     SimulationProblem,
     Stacked,
     levenberg_marquardt,
@@ -85,6 +86,9 @@ def _split(u: np.ndarray, y: np.ndarray, fraction: float, n0: int):
     return (u[: n - n_val], y[: n - n_val]), (u[n - n_val :], y[n - n_val :])
 
 
+Segment = tuple[np.ndarray, np.ndarray]
+
+
 def train_narx(
     u: np.ndarray,
     y: np.ndarray,
@@ -103,26 +107,67 @@ def train_narx(
     then refined by LM on free-run windows of increasing ``horizons``. ``init`` replaces
     the random start of every candidate (for example a smaller model's network, to warm start).
     """
+    validation = [(u_val, y_val)] if u_val is not None and y_val is not None else None
+    return train_narx_segments([(u, y)], config, validation=validation, dt=dt, init=init)
+
+
+def train_narx_segments(
+    segments: Sequence[Segment],
+    config: TrainConfig | None = None,
+    *,
+    validation: Sequence[Segment] | None = None,
+    dt: float = STEP_S,
+    init: Initialiser | None = None,
+) -> NarxModel:
+    """:func:`train_narx` as one training problem over several records or segments ``(u, y)``.
+
+    No regressor, free-run window or delay line crosses from one segment into the next: every
+    objective is the residuals of each segment side by side, each free run starts from that
+    segment's measured outputs. The normalisation is fitted on all training samples together.
+    Without ``validation`` segments, the last ``val_fraction`` of each segment is held out.
+    On one segment this is :func:`train_narx`, to the bit.
+    """
+    if not segments:
+        raise ConfigError("training needs at least one segment")
     cfg = config or TrainConfig()
     threads = torch.get_num_threads()
     # Small dense problems: one thread is faster, and never spin-waits on a busy machine.
     torch.set_num_threads(1)
     try:
-        return _train(u, y, cfg, u_val, y_val, dt, init)
+        return _train(segments, cfg, validation, dt, init)
     finally:
         torch.set_num_threads(threads)
 
 
-def _train(u, y, cfg: TrainConfig, u_val, y_val, dt: float, init: Initialiser | None) -> NarxModel:
-    u2 = np.asarray(u, dtype=float)
-    u2 = u2[:, None] if u2.ndim == 1 else u2
-    structure = DelayStructure(cfg.na, cfg.nb, cfg.nk, u2.shape[1])
-    u2, y = check_pair(u2, y, structure)
-    if u_val is not None and y_val is not None:
-        train, val = (u2, y), check_pair(u_val, y_val, structure)
+def _joined(parts: list) -> Problem:
+    """One problem of ``parts``' residuals side by side (the part itself when there is one)."""
+    return parts[0] if len(parts) == 1 else Segments(parts)
+
+
+def _cat(arrays: list[np.ndarray]) -> np.ndarray:
+    return arrays[0] if len(arrays) == 1 else np.concatenate(arrays)
+
+
+def _train(
+    segments: Sequence[Segment],
+    cfg: TrainConfig,
+    validation: Sequence[Segment] | None,
+    dt: float,
+    init: Initialiser | None,
+) -> NarxModel:
+    first = np.asarray(segments[0][0], dtype=float)
+    structure = DelayStructure(cfg.na, cfg.nb, cfg.nk, 1 if first.ndim == 1 else first.shape[1])
+    pairs = [check_pair(np.asarray(u, dtype=float), y, structure) for u, y in segments]
+    if validation is not None:
+        train = pairs
+        val: list[Segment] | None = [check_pair(uv, yv, structure) for uv, yv in validation]
     else:
-        train, val = _split(u2, y, cfg.val_fraction, structure.n0)
-    norm = Normalisation.fit(*train)
+        split = [_split(u2, y2, cfg.val_fraction, structure.n0) for u2, y2 in pairs]
+        train = [t for t, _ in split]
+        held = [v for _, v in split if v is not None]
+        val = held or None
+    u_all, y_all = _cat([u2 for u2, _ in pairs]), _cat([y2 for _, y2 in pairs])
+    norm = Normalisation.fit(_cat([u2 for u2, _ in train]), _cat([y2 for _, y2 in train]))
     limits_n = None
     if cfg.output_limits is not None:
         lo, hi = cfg.output_limits
@@ -132,36 +177,45 @@ def _train(u, y, cfg: TrainConfig, u_val, y_val, dt: float, init: Initialiser | 
         z, yn = norm.u(pair[0]), norm.y(pair[1])
         return z, yn, regressors(z, yn, structure), yn[structure.n0 :]
 
-    z_t, yn_t, x_t, tgt_t = prepare(train)
-    prepared_val = prepare(val) if val is not None else None
+    prepared = [prepare(pair) for pair in train]
+    x_t = np.vstack([p[2] for p in prepared]) if len(prepared) > 1 else prepared[0][2]
+    tgt_t = _cat([p[3] for p in prepared])
+    prepared_val = [prepare(pair) for pair in val] if val is not None else None
+
+    def sim_parts(hidden: int, data, horizon: int | None = None) -> Problem:
+        return _joined(
+            [
+                SimulationProblem(z, yn, structure, hidden, horizon or len(yn), limits=limits_n)
+                for z, yn, _, _ in data
+            ]
+        )
 
     def one_step_val(hidden):
         if prepared_val is None:
             return None
-        p = OneStepProblem(prepared_val[2], prepared_val[3], hidden)
+        xv = (
+            np.vstack([p[2] for p in prepared_val]) if len(prepared_val) > 1 else prepared_val[0][2]
+        )
+        p = OneStepProblem(xv, _cat([p[3] for p in prepared_val]), hidden)
         return lambda th: float(p.residuals(th, jac=False)[0].square().mean().sqrt())
 
     def sim_val(hidden):
         if prepared_val is None:
             return None
-        zv, ynv = prepared_val[0], prepared_val[1]
-        p = SimulationProblem(zv, ynv, structure, hidden, len(ynv), limits=limits_n)
+        p = sim_parts(hidden, prepared_val)
         return lambda th: float(p.residuals(th, jac=False)[0].square().mean().sqrt())
 
     # The criterion's data (held-out, else training) set the scale of its fit percentage.
-    reference = prepared_val[1] if prepared_val is not None else yn_t
-    spread = float(np.std(reference[structure.n0 :])) or 1.0
+    reference = prepared_val if prepared_val is not None else prepared
+    spread = float(np.std(_cat([yn[structure.n0 :] for _, yn, _, _ in reference]))) or 1.0
     rng = np.random.default_rng(cfg.seed)
     best = None  # (criterion, hidden, theta, info)
     candidates = []
     for hidden in cfg.hidden:
         one_problem = OneStepProblem(x_t, tgt_t, hidden)
-        sim_problems = [
-            SimulationProblem(z_t, yn_t, structure, hidden, h, limits=limits_n)
-            for h in cfg.horizons
-        ]
+        sim_problems = [sim_parts(hidden, prepared, h) for h in cfg.horizons]
         v_one, v_sim = one_step_val(hidden), sim_val(hidden)
-        full_sim = SimulationProblem(z_t, yn_t, structure, hidden, len(yn_t), limits=limits_n)
+        full_sim = sim_parts(hidden, prepared)
         for restart in range(cfg.restarts):
             if init is None:
                 theta0 = _init_theta(rng, hidden, structure.d)
@@ -214,7 +268,9 @@ def _train(u, y, cfg: TrainConfig, u_val, y_val, dt: float, init: Initialiser | 
             crit = crit_fn(theta)
             if not math.isfinite(crit):
                 crit = math.inf
-            if not _settles(theta.numpy(), hidden, structure, norm, u2, y, dt, cfg.output_limits):
+            if not _settles(
+                theta.numpy(), hidden, structure, norm, u_all, y_all, dt, cfg.output_limits
+            ):
                 log.info(
                     "H=%d restart %d: its free run does not settle at held inputs; rejected",
                     hidden,
@@ -249,8 +305,8 @@ def _train(u, y, cfg: TrainConfig, u_val, y_val, dt: float, init: Initialiser | 
         "criterion_rmse": crit * norm.y_std,
         "candidates": candidates,
         "lm": info,
-        "train_sha256": data_hash(u2, y),
-        "n_train": len(y),
+        "train_sha256": data_hash(u_all, y_all),
+        "n_train": len(y_all),
         "config": {k: v for k, v in asdict(cfg).items() if k not in ("progress", "extra")},
         "n_params": n_params(hidden, structure.d),
     }

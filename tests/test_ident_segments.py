@@ -1,0 +1,93 @@
+"""Multi-segment training: one problem over several records, with no false joins between them."""
+
+import numpy as np
+import pytest
+
+from rig.ident.delays import DelayStructure, Normalisation
+from rig.ident.narx import NarxModel
+from rig.ident.train import TrainConfig, train_narx, train_narx_segments
+from rig.vocab import STEP_S
+
+S = DelayStructure(2, 1, 1, 1)
+HIDDEN = 3
+
+
+@pytest.fixture(scope="module")
+def teacher():
+    """A NARX network in raw units (identity normalisation) that generates the records."""
+    rng = np.random.default_rng(11)
+    W1 = rng.normal(0.0, 0.6, (HIDDEN, S.d))
+    W1[:, : S.na] *= 0.5  # a stable recursion
+    theta = np.concatenate([W1.reshape(-1), rng.normal(0, 0.3, HIDDEN), rng.normal(0, 1, HIDDEN)])
+    identity = Normalisation(np.array([0.0]), np.array([1.0]), 0.0, 1.0)
+    return NarxModel.from_theta(np.append(theta, 0.2), HIDDEN, S, identity, STEP_S, None)
+
+
+def _segments(teacher, lengths=(300, 260)):
+    """Records of the teacher, each from its own initial outputs (a jump between them)."""
+    rng = np.random.default_rng(5)
+    out = []
+    for i, n in enumerate(lengths):
+        u = rng.uniform(-1.0, 1.0, n)
+        out.append((u, teacher.simulate(u, np.full(S.n0, 3.0 * (-1) ** i))))
+    return out
+
+
+def _teacher_start(teacher):
+    """The teacher's weights re-expressed in the normalisation training fits (an exact start)."""
+
+    def init(norm, structure, hidden, rng):
+        scale = np.concatenate([np.full(S.na, norm.y_std), np.full(S.n_taps, norm.u_std[0])])
+        shift = np.concatenate([np.full(S.na, norm.y_mean), np.full(S.n_taps, norm.u_mean[0])])
+        W1 = teacher.W1 * scale
+        b1 = teacher.b1 + teacher.W1 @ shift
+        w2 = teacher.w2 / norm.y_std
+        b2 = (teacher.b2 - norm.y_mean) / norm.y_std
+        return np.concatenate([W1.reshape(-1), b1, w2, [b2]])
+
+    return init
+
+
+CFG = TrainConfig(
+    na=S.na,
+    nb=S.nb,
+    nk=1,
+    hidden=(HIDDEN,),
+    restarts=1,
+    mode="one_step",
+    max_iter=5,
+    val_fraction=0.0,
+    progress=False,
+)
+
+
+def test_no_regressor_crosses_from_one_segment_into_the_next(teacher):
+    """Started at the generating network, segment training has nothing to correct; the same data
+    joined end to end into one record do (the rows across the joint mix two records)."""
+    segments = _segments(teacher)
+    init = _teacher_start(teacher)
+    joint = train_narx_segments(segments, CFG, init=init)
+    assert joint.meta["criterion_rmse"] < 1e-9
+    assert joint.meta["n_train"] == sum(len(y) for _, y in segments)
+    u = np.concatenate([u for u, _ in segments])
+    y = np.concatenate([y for _, y in segments])
+    glued = train_narx(u, y, CFG, init=init)
+    assert glued.meta["criterion_rmse"] > 1e-3
+
+
+def test_free_runs_start_from_each_segments_outputs(teacher):
+    """In simulation mode too the teacher is exact: every free-run window of every segment starts
+    from that segment's measured outputs, none runs across a joint."""
+    segments = _segments(teacher)
+    cfg = TrainConfig(**{**CFG.__dict__, "mode": "simulation", "horizons": (40, 1000)})
+    cfg.sim_max_iter = 3
+    model = train_narx_segments(segments, cfg, init=_teacher_start(teacher))
+    assert model.meta["criterion_rmse"] < 1e-9
+
+
+def test_one_segment_is_train_narx(teacher):
+    (u, y), _ = _segments(teacher)
+    cfg = TrainConfig(**{**CFG.__dict__, "val_fraction": 0.2, "hidden": (2,), "seed": 3})
+    a = train_narx(u, y, cfg)
+    b = train_narx_segments([(u, y)], cfg)
+    np.testing.assert_array_equal(a.theta, b.theta)
