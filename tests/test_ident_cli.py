@@ -87,7 +87,8 @@ def test_identify_logs_writes_models_metrics_and_report(tmp_path, logs, capsys):
         assert (out / name).is_file(), name
     combined = load_model(out / "combined.npz")
     assert isinstance(combined, CombinedModel) and combined.apc.structure.na == 3
-    assert "rejected" not in combined.meta and "rejected" not in load_model(out / "mpc.npz").meta
+    for name in ("mpc.npz", "combined.npz"):  # accepted: no mark, loadable as is
+        assert "rejected" not in json.loads(bytes(np.load(out / name)["header"]))
     metrics = json.loads((report / "metrics.json").read_text())
     assert set(metrics) == {"mpc-id", "apc-id", "apc-step", "combined"}
     for per_model in metrics.values():

@@ -9,6 +9,7 @@ from test_ident_dataset import write_log
 
 import rig.ident.persistence as persistence
 from rig.cli import main
+from rig.errors import ModelFileError
 from rig.ident import load_model
 from rig.ident.acceptance import check_network, held_out_segment
 from rig.ident.delays import DelayStructure, Normalisation
@@ -70,12 +71,14 @@ def test_keep_rejects_writes_them_marked_rejected(tmp_path, noise_logs, capsys):
     code = main(["identify", *noise_logs, *args])
     err = capsys.readouterr().err.strip()
     assert code == 1 and len(err.splitlines()) == 1 and "marked rejected" in err
-    mpc = load_model(out / "mpc.npz")
-    assert mpc.meta["rejected"]["check"] == "held_out_fit"
-    assert "below the 50 % floor" in mpc.meta["rejected"]["reason"]
-    assert set(load_model(out / "combined.npz").meta["rejected"]) == {"check", "reason"}
     header = json.loads(bytes(np.load(out / "mpc.npz")["header"]))
-    assert header["meta"]["rejected"] == mpc.meta["rejected"]
+    assert header["rejected"]["check"] == "held_out_fit"
+    assert "below the 50 % floor" in header["rejected"]["reason"]
+    combined = json.loads(bytes(np.load(out / "combined.npz")["header"]))
+    assert set(combined["rejected"]) == {"check", "reason"}
+    with pytest.raises(ModelFileError, match="rejected"):
+        load_model(out / "mpc.npz")  # the observer's loader refuses it
+    assert load_model(out / "mpc.npz", allow_rejected=True).structure.na == 3
     assert "Rejected by the acceptance checks" in (report / "report.md").read_text()
 
 
@@ -142,3 +145,16 @@ def test_csv_of_pure_noise_exits_non_zero_and_writes_nothing(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert code == 1 and len(err.splitlines()) == 1 and "the RNN (model.npz) failed" in err
     assert not out.exists()
+
+
+def test_save_refuses_rejected_networks_unless_asked(tmp_path):
+    """Every caller of the identifier's save (rig identify, rig demo) gets the gate."""
+    from rig.ident.acceptance import QualityGateError
+    from rig.ident.evaluation import Identified
+    from rig.ident.modelfile import Rejection
+
+    why = Rejection("settles", "its free run does not settle at held inputs")
+    result = Identified({}, {}, {}, [], rejected={RecordKind.APC: why})
+    with pytest.raises(QualityGateError, match=r"the APC RNN \(apc.npz\) failed the 'settles'"):
+        persistence.save(result, tmp_path / "models")
+    assert not list(tmp_path.iterdir())

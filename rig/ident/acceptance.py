@@ -11,21 +11,23 @@ The checks use the training data only, never a validation set:
     reaches :data:`rig.ident.recipe.ACCEPT_FIT_PERCENT`.
 
 A network that fails is not saved unless the user asks to keep rejects; then its model file
-carries ``"rejected": {"check": ..., "reason": ...}`` in its header's meta.
+carries ``"rejected": {"check": ..., "reason": ...}`` in its header
+(:class:`rig.ident.modelfile.Rejection`), and loading it needs ``allow_rejected``.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 
 from rig.errors import RigError
 from rig.ident.metrics import ErrorMetrics
+from rig.ident.modelfile import Rejection
 from rig.ident.narx import NarxModel
 from rig.ident.recipe import ACCEPT_FIT_PERCENT
 from rig.ident.train import settles_at_held_inputs
+from rig.vocab import ModelKind
 
 CHECKS = ("settles", "held_out_fit")
 
@@ -34,18 +36,6 @@ class QualityGateError(RigError):
     """An identified model failed an acceptance check (nothing was written unless asked)."""
 
     exit_code = 1
-
-
-@dataclass(frozen=True)
-class Rejection:
-    """Why a network was rejected: the check (one of :data:`CHECKS`) and a one-line reason."""
-
-    check: str
-    reason: str
-
-    def as_header(self) -> dict[str, str]:
-        """The ``"rejected"`` entry of a model file's header."""
-        return {"check": self.check, "reason": self.reason}
 
 
 def held_out_segment(n: int, val_fraction: float) -> slice:
@@ -78,3 +68,26 @@ def check_network(
             f"its free-run fit on {where} is {fit:.1f} %, below the {floor_percent:g} % floor",
         )
     return None
+
+
+#: What each gated network is called in messages: kind -> (name, model file).
+GATED: dict[str, tuple[str, str]] = {
+    "rnn": ("the RNN", "model.npz"),
+    ModelKind.MPC: ("the MPC RNN", "mpc.npz"),
+    ModelKind.APC: ("the APC RNN", "apc.npz"),
+    ModelKind.COMBINED: ("the combined RNN's coupled part", "combined.npz"),
+}
+
+
+def gate_error(rejected: dict[str, Rejection], kept: bool) -> QualityGateError:
+    """One line naming each rejected network (kinds of :data:`GATED`), its file and its check."""
+    parts = [
+        f"{GATED[kind][0]} ({GATED[kind][1]}) failed the {r.check!r} check: {r.reason}"
+        for kind, r in rejected.items()
+    ]
+    tail = (
+        "; written marked rejected (--keep-rejects)"
+        if kept
+        else "; no model written (--keep-rejects writes them marked rejected)"
+    )
+    return QualityGateError("; ".join(parts) + tail)

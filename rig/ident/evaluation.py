@@ -20,7 +20,7 @@ from rig.ident.metrics import ErrorMetrics, Evaluation, Metrics
 from rig.vocab import ModelKind, RecordKind
 
 if TYPE_CHECKING:
-    from rig.ident.acceptance import Rejection
+    from rig.ident.modelfile import Rejection
 
 #: ``arx`` and ``hammerstein`` by least squares, ``*_oe`` refitted on free-run error.
 FAMILIES = ("rnn", "arx", "hammerstein", "arx_oe", "hammerstein_oe")

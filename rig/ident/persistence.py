@@ -15,10 +15,10 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from rig.errors import ConfigError
-from rig.ident.acceptance import Rejection
+from rig.ident.acceptance import gate_error
 from rig.ident.evaluation import Identified
 from rig.ident.metrics import Metrics
-from rig.ident.modelfile import save_model
+from rig.ident.modelfile import Rejection, save_model
 from rig.vocab import ModelKind, RecordKind
 
 
@@ -49,20 +49,16 @@ def staged(models_dir: Path) -> Iterator[Path]:
         shutil.rmtree(stage, ignore_errors=True)
 
 
-def _mark(model, rejection: Rejection | None) -> None:
-    if rejection is None:
-        model.meta.pop("rejected", None)
-    else:
-        model.meta["rejected"] = rejection.as_header()
-
-
-def save(result: Identified, models_dir: Path) -> list[Path]:
+def save(result: Identified, models_dir: Path, keep_rejects: bool = False) -> list[Path]:
     """``mpc.npz``, ``apc.npz``, ``combined.npz`` (RNN) and ``baselines/*.npz``, metrics in each
     header.
 
-    An RNN in ``result.rejected`` is marked ``"rejected": {"check", "reason"}`` in its header's
-    meta; the combined model is marked when its coupled part, its MPC or its APC part is.
+    When an RNN is in ``result.rejected``, nothing is written and ``QualityGateError``
+    names it, unless ``keep_rejects``: then it is marked ``"rejected": {"check", "reason"}`` in
+    its header (the combined model when its coupled part, its MPC or its APC part is).
     """
+    if result.rejected and not keep_rejects:
+        raise gate_error(result.rejected, kept=False)
     models_dir = Path(models_dir)
     written = []
     with staged(models_dir) as stage:
@@ -75,9 +71,8 @@ def save(result: Identified, models_dir: Path) -> list[Path]:
                 }
                 model.meta["train_seconds"] = result.seconds.get(kind) if family == "rnn" else None
                 name = f"{kind}.npz" if family == "rnn" else f"baselines/{kind}_{family}.npz"
-                if family == "rnn":
-                    _mark(model, result.rejected.get(kind))
-                save_model(model, stage / name)
+                mark = result.rejected.get(kind) if family == "rnn" else None
+                save_model(model, stage / name, rejected=mark)
                 written.append(models_dir / name)
         rnn = result.combined["rnn"]
         rnn.meta["metrics"] = {
@@ -95,27 +90,32 @@ def save(result: Identified, models_dir: Path) -> list[Path]:
             }
             rnn.coupled.meta["train_seconds"] = result.seconds.get(ModelKind.COMBINED)
         parts = (ModelKind.COMBINED, ModelKind.MPC, ModelKind.APC)
-        _mark(rnn, next((result.rejected[k] for k in parts if k in result.rejected), None))
-        save_model(rnn, stage / "combined.npz")
+        mark = next((result.rejected[k] for k in parts if k in result.rejected), None)
+        save_model(rnn, stage / "combined.npz", rejected=mark)
         written.append(models_dir / "combined.npz")
     return written
 
 
 def save_table_models(
-    models: dict, metrics: Metrics, models_dir: Path, rejected: Rejection | None = None
+    models: dict,
+    metrics: Metrics,
+    models_dir: Path,
+    rejected: Rejection | None = None,
+    keep_rejects: bool = False,
 ) -> list[Path]:
     """A table's models (``rig identify --csv``): ``model.npz`` (RNN) and ``<family>.npz``.
 
-    The RNN is marked ``"rejected"`` in its header's meta when ``rejected`` is given.
+    A ``rejected`` RNN stops the save (``QualityGateError``) unless ``keep_rejects``; then it
+    is marked ``"rejected"`` in its header.
     """
+    if rejected is not None and not keep_rejects:
+        raise gate_error({"rnn": rejected}, kept=False)
     models_dir = Path(models_dir)
     written = []
     with staged(models_dir) as stage:
         for family, model in models.items():
             model.meta["metrics"] = {name: metrics[name][family].as_dict() for name in metrics}
             name = "model.npz" if family == "rnn" else f"{family}.npz"
-            if family == "rnn":
-                _mark(model, rejected)
-            save_model(model, stage / name)
+            save_model(model, stage / name, rejected=rejected if family == "rnn" else None)
             written.append(models_dir / name)
     return written

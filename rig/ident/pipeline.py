@@ -19,13 +19,14 @@ from typing import Any
 import numpy as np
 
 from rig.errors import ConfigError
-from rig.ident.acceptance import QualityGateError, Rejection, check_network
+from rig.ident.acceptance import check_network, gate_error
 from rig.ident.baselines import fit_arx, fit_hammerstein, refit_output_error
 from rig.ident.combined import CombinedModel
 from rig.ident.dataset import Record
 from rig.ident.evaluation import FAMILIES, Identified, evaluate, evaluate_model, model_for
 from rig.ident.filtering import prefilter_header
 from rig.ident.metrics import MODES, Metrics
+from rig.ident.modelfile import Rejection
 from rig.ident.narx import NarxModel
 from rig.ident.persistence import save
 from rig.ident.recipe import LIMIT_MARGIN, default_config
@@ -211,26 +212,3 @@ def identify_table(
         for name, (su, sy) in sets.items()
     }
     return TableIdentified(models, metrics, rejected)
-
-
-#: What each gated network is called in messages: kind -> (name, model file).
-GATED: dict[str, tuple[str, str]] = {
-    "rnn": ("the RNN", "model.npz"),
-    RecordKind.MPC: ("the MPC RNN", "mpc.npz"),
-    RecordKind.APC: ("the APC RNN", "apc.npz"),
-    RecordKind.COMBINED: ("the combined RNN's coupled part", "combined.npz"),
-}
-
-
-def gate_error(rejected: dict[str, Rejection], kept: bool) -> QualityGateError:
-    """One line naming each rejected network (kinds of :data:`GATED`), its file and its check."""
-    parts = [
-        f"{GATED[kind][0]} ({GATED[kind][1]}) failed the {r.check!r} check: {r.reason}"
-        for kind, r in rejected.items()
-    ]
-    tail = (
-        "; written marked rejected (--keep-rejects)"
-        if kept
-        else "; no model written (--keep-rejects writes them marked rejected)"
-    )
-    return QualityGateError("; ".join(parts) + tail)

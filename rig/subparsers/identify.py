@@ -185,7 +185,7 @@ def run(args: argparse.Namespace) -> int:
         _print_summary(result.metrics)
         _report(result, args.report)
         raise gate_error(result.rejected, kept=False)
-    written = save(result, args.output)
+    written = save(result, args.output, keep_rejects=args.keep_rejects)
     sec = result.seconds
     parts = [
         f"{name} ({sec[kind]:.1f} s, CPU {sec[f'{kind}_cpu']:.1f} s)"
@@ -295,7 +295,9 @@ def _run_csv(args) -> int:
         if args.report:
             write_metrics(result.metrics, args.report / "metrics.json")
         raise gate_error(rejected, kept=False)
-    save_table_models(result.models, result.metrics, args.output, result.rejected)
+    save_table_models(
+        result.models, result.metrics, args.output, result.rejected, keep_rejects=args.keep_rejects
+    )
     write_metrics(result.metrics, (args.report or args.output) / "metrics.json")
     if rejected:
         raise gate_error(rejected, kept=True)
