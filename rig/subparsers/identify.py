@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from rig.errors import ConfigError
-from rig.ident.recipe import PAPER_DELAYS
+from rig.ident.recipe import ACCEPT_FIT_PERCENT, PAPER_DELAYS
 
 if TYPE_CHECKING:
     from rig.ident.train import TrainConfig
@@ -130,7 +130,8 @@ def add_subparser(subparsers) -> None:
         "--keep-rejects",
         action="store_true",
         help="when an RNN fails an acceptance check (its free run settles at held inputs; its "
-        "free-run fit on the held-out part of its training record reaches 50 %%), still write "
+        f"free-run fit on the held-out part of its training record reaches "
+        f"{ACCEPT_FIT_PERCENT:g} %%), still write "
         "the models, marked rejected in their header (the exit status stays 1); without it "
         "nothing is written into MODELS_DIR",
     )
