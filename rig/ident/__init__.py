@@ -18,6 +18,8 @@ _EXPORTS = {
     "DelayStructure": "rig.ident.delays",
     "Normalisation": "rig.ident.delays",
     "lowpass": "rig.ident.filtering",
+    "ErrorMetrics": "rig.ident.metrics",
+    "Evaluation": "rig.ident.metrics",
     "error_metrics": "rig.ident.metrics",
     "rms_reduction": "rig.ident.metrics",
     "load_model": "rig.ident.modelfile",
@@ -25,6 +27,7 @@ _EXPORTS = {
     "NarxModel": "rig.ident.narx",
     "TrainConfig": "rig.ident.train",
     "train_narx": "rig.ident.train",
+    "train_narx_segments": "rig.ident.train",
 }
 
 __all__ = list(_EXPORTS)
