@@ -261,7 +261,9 @@ def test_identify_trains_the_coupled_part_and_reports_the_min_rule(tmp_path):
     assert result.combined_metrics[validation] == result.metrics[validation]["rnn"]
     assert set(result.min_rule_predictions) == {PresetName.COMBINED_ID, PresetName.COMBINED}
     assert ModelKind.COMBINED in result.seconds
-    save(result, tmp_path / "models")
-    assert load_model(tmp_path / "models" / "combined.npz").coupled is not None
+    # a toy recipe may fail the quality gate; this test is about the coupled part's wiring
+    save(result, tmp_path / "models", keep_rejects=bool(result.rejected))
+    combined = load_model(tmp_path / "models" / "combined.npz", allow_rejected=True)
+    assert combined.coupled is not None
     text = write_report(result, tmp_path / "report").read_text()
     assert "Fig. 6 min-rule" in text and "coupled RNN" in text
