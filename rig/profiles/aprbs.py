@@ -89,7 +89,8 @@ def check_options(opts: dict[str, Any]) -> None:
     opts["dwell"] = (lo, hi)
     if opts["dwell_dist"] not in DWELL_DISTRIBUTIONS:
         raise ProfileError(
-            f"dwell_dist must be one of {', '.join(DWELL_DISTRIBUTIONS)}, got {opts['dwell_dist']!r}"
+            f"dwell_dist must be one of {', '.join(DWELL_DISTRIBUTIONS)}, "
+            f"got {opts['dwell_dist']!r}"
         )
     try:
         mix = tuple(float(v) for v in opts["mix"])
@@ -97,7 +98,8 @@ def check_options(opts: dict[str, Any]) -> None:
         raise ProfileError(f"mix must be three shares A:M:R, got {opts['mix']!r}") from None
     if len(mix) != len(SEGMENT_KINDS) or not all(math.isfinite(v) and v >= 0 for v in mix):
         raise ProfileError(
-            f"mix must be three non-negative shares ({', '.join(SEGMENT_KINDS)}), got {opts['mix']!r}"
+            f"mix must be three non-negative shares ({', '.join(SEGMENT_KINDS)}), "
+            f"got {opts['mix']!r}"
         )
     if sum(mix) <= 0:
         raise ProfileError("mix: at least one share must be positive")
@@ -119,8 +121,8 @@ def dwell_steps(
 
     Only the last one may be shorter than ``dwell[0]``: the end of the record cuts it.
     """
-    lo = max(1, int(round(dwell[0] / DT)))
-    hi = max(lo, int(round(dwell[1] / DT)))
+    lo = max(1, round(dwell[0] / DT))
+    hi = max(lo, round(dwell[1] / DT))
     lengths: list[int] = []
     total = 0
     while total < n:
@@ -147,7 +149,7 @@ def aprbs(
 def _segment_multisine(n: int, rng: np.random.Generator) -> np.ndarray:
     duration = n * DT
     band = (max(SEGMENT_BAND[0], 1.0 / duration), SEGMENT_BAND[1])
-    bins = int(math.floor(band[1] * duration)) - int(math.ceil(band[0] * duration)) + 1
+    bins = math.floor(band[1] * duration) - math.ceil(band[0] * duration) + 1
     n_sines = min(SEGMENT_SINES, bins)
     if n_sines < 1:  # too short to hold one sine of the band: a held level instead
         return np.full(n, rng.uniform())
@@ -160,7 +162,7 @@ def waveform(n: int, rng: np.random.Generator, opts: dict[str, Any]) -> tuple[np
     dwell, distribution, mix = opts["dwell"], opts["dwell_dist"], np.asarray(opts["mix"], float)
     if mix[1] == 0 and mix[2] == 0:
         return aprbs(n, rng, dwell, distribution), {}
-    per = max(2, int(round(opts["segment"] / DT)))
+    per = max(2, round(opts["segment"] / DT))
     out = np.empty(n)
     kinds = []
     level = rng.uniform()
@@ -180,9 +182,7 @@ def waveform(n: int, rng: np.random.Generator, opts: dict[str, Any]) -> tuple[np
     return out, {"segments": kinds}
 
 
-def _input_spec(
-    label: str, hold: Any, span: Any, default: float | None
-) -> float | tuple[float, float]:
+def _input_spec(label: str, hold: Any, span: Any, default: float) -> float | tuple[float, float]:
     if hold is not None and span is not None:
         raise ProfileError(f"give either {label} or {label}_range, not both")
     if span is not None:
@@ -193,7 +193,10 @@ def _input_spec(
         if not DUTY_MIN <= lo < hi <= DUTY_MAX:
             raise ProfileError(f"{label}_range {lo:g}:{hi:g}: need 0 <= LO < HI <= 100 %")
         return lo, hi
-    value = float(default if hold is None else hold)
+    try:
+        value = float(default if hold is None else hold)
+    except (TypeError, ValueError):
+        raise ProfileError(f"{label} duty must be a number, got {hold!r}") from None
     if not (math.isfinite(value) and DUTY_MIN <= value <= DUTY_MAX):
         raise ProfileError(f"{label} duty {value:g} % is outside 0-100 %")
     return value
@@ -213,8 +216,9 @@ def aprbs_profile(
 
     As for every profile type: an input with a range varies over it, one without holds
     its constant (PCSV 10 %, SOL 100 % by default); with no range and no PCSV duty,
-    PCSV varies over 10-30 %. ``options`` are those of :data:`OPTIONS`. Without a seed one is drawn and
-    recorded in ``meta["seed"]``. Raises :class:`ProfileError` on bad input.
+    PCSV varies over 10-30 %. ``options`` are those of :data:`OPTIONS`. Without a seed
+    one is drawn and recorded in ``meta["seed"]``. Raises :class:`ProfileError` on bad
+    input.
     """
     unknown = sorted(set(options) - set(OPTIONS))
     if unknown:
@@ -231,7 +235,7 @@ def aprbs_profile(
         "sol": _input_spec("sol", sol, sol_range, SOL_HOLD),
     }
     if seed is None:
-        seed = int(np.random.SeedSequence().entropy % 2**32)
+        seed = int(np.random.SeedSequence().generate_state(1)[0])
     elif not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or seed < 0:
         raise ProfileError(f"seed must be a non-negative integer, got {seed!r}")
     rng = np.random.default_rng(seed)

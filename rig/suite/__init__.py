@@ -1,4 +1,5 @@
-"""The generalization suite: how identified models do on signals, units and temperatures they never saw.
+"""The generalization suite: how identified models do on signals, units and temperatures
+they never saw.
 
 Families of held-out signals (:mod:`rig.suite.families`: APRBS, chirps, shift-like
 profiles, a slow random walk, multisines), each with its own seeds that are never

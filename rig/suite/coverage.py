@@ -33,7 +33,9 @@ def _arrays(samples: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         def get(name: str) -> Any:
             return getattr(samples, name)
 
-    return tuple(np.asarray(get(k), dtype=float).ravel() for k in ("pcsv_duty", "sol_duty", "p_eff"))  # type: ignore[return-value]
+    return tuple(
+        np.asarray(get(k), dtype=float).ravel() for k in ("pcsv_duty", "sol_duty", "p_eff")
+    )  # type: ignore[return-value]
 
 
 def _edges() -> tuple[np.ndarray, np.ndarray]:
@@ -92,7 +94,7 @@ def coverage_figure(
         ((tp, te), "PCSV duty (%)", "P_eff (bar)", (0, 2)),
     )
     colours = plt.get_cmap("tab20")
-    for ax, ((x, y), xlabel, ylabel, _) in zip(axes, pairs):
+    for ax, ((x, y), xlabel, ylabel, _) in zip(axes, pairs, strict=True):
         ax.hist2d(x, y, bins=(40, 40), cmap="Greys", cmin=1, norm=matplotlib.colors.LogNorm())
         ax.set_xlabel(xlabel)
         ax.set_ylabel(ylabel)
@@ -101,7 +103,7 @@ def coverage_figure(
         arrays = _arrays(samples)
         pick = np.linspace(0, len(arrays[0]) - 1, min(POINTS, len(arrays[0]))).astype(int)
         share = coverage_fraction(training, samples)
-        for ax, (_, _, _, (a, b)) in zip(axes, pairs):
+        for ax, (_, _, _, (a, b)) in zip(axes, pairs, strict=True):
             ax.scatter(
                 arrays[a][pick],
                 arrays[b][pick],

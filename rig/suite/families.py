@@ -71,7 +71,9 @@ def check_seeds(seeds: Iterable[tuple[str, int]]) -> None:
     reserved = training_seeds()
     for name, seed in seeds:
         if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-            raise ConfigError(f"suite family {name}: seed must be a non-negative integer, got {seed!r}")
+            raise ConfigError(
+                f"suite family {name}: seed must be a non-negative integer, got {seed!r}"
+            )
         if seed in reserved:
             raise ConfigError(
                 f"suite family {name}: seed {seed} is the seed of training/selection preset "
@@ -186,7 +188,7 @@ def _shift(duration: float, seed: int) -> Profile:
     total = 0
 
     def steps(lo: float, hi: float) -> int:
-        return max(2, int(round(rng.uniform(lo, hi) / DT)))
+        return max(2, round(rng.uniform(lo, hi) / DT))
 
     while total < n:
         margin = rng.uniform(0.0, 0.25)

@@ -1,4 +1,5 @@
-"""``run_suite``: every family x oil temperature x unit, offline on the plant, scored like the identifier.
+"""``run_suite``: every family x oil temperature x unit, offline on the plant, scored like
+the identifier.
 
 Each experiment runs the family's profile through :func:`rig.plant.simulate` (the
 TCU's plant, no bus) with the unit's parameters and oil temperature, low-passes
@@ -38,8 +39,14 @@ UNITS = 6
 #: Root entropy of the sensor-noise seeds (one per family, unit and temperature).
 NOISE_SEED = 5011
 #: Metrics where smaller is better; the others (fit) larger is better.
-SMALLER_BETTER = ("one_step_rmse", "one_step_p99", "one_step_max", "free_run_rmse")
-SMALLER_BETTER += ("free_run_p99", "free_run_max")
+SMALLER_BETTER = (
+    "one_step_rmse",
+    "one_step_p99",
+    "one_step_max",
+    "free_run_rmse",
+    "free_run_p99",
+    "free_run_max",
+)
 
 
 @dataclass(frozen=True)
@@ -209,7 +216,7 @@ def _spreads(rows: list[SuiteRow]) -> list[Spread]:
 
 
 def _write_text(path: Path, text: str) -> Path:
-    """Write through a temporary in the same directory; the old file stays until the new is whole."""
+    """Write via a temporary in the same directory: the old file stays until the new is whole."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
     try:
@@ -237,7 +244,7 @@ def _units(units: int | Iterable[int]) -> list[Unit]:
 
 def noise_seed(family_seed: int, unit_index: int, oil_temp_c: float) -> int:
     """The plant's sensor-noise seed for one experiment (independent of the other experiments)."""
-    temp_key = int(round(oil_temp_c * 100)) + 100_000
+    temp_key = round(oil_temp_c * 100) + 100_000
     entropy = [NOISE_SEED, int(family_seed), int(unit_index), temp_key]
     return int(np.random.SeedSequence(entropy).generate_state(1)[0])
 
