@@ -202,3 +202,15 @@ def test_coverage_fraction_and_figure(tmp_path):
     assert coverage_fraction(training, outside) == 0.0
     path = coverage_figure(training, {"inside": inside, "outside": outside}, tmp_path / "c.png")
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and path.stat().st_size < 200_000
+
+
+def test_benchmark_prints_the_spreads_against_the_bars_and_writes_tables(tmp_path, capsys):
+    from benchmark_scripts import load_benchmark
+
+    bench = load_benchmark("generalization")
+    argv = ["--units", "1", "--temps", "40", "--families", "walk", "shift", "--duration", "2"]
+    assert bench.main([*argv, "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "2 experiments of 2 s (2 families x 1 oil temperatures x 1 units)" in out
+    assert "free-run fit >= 92 %" in out and "### By family x oil_temp_c" in out
+    assert (tmp_path / "suite.csv").is_file() and (tmp_path / "suite.json").is_file()

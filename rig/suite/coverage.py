@@ -22,7 +22,7 @@ from rig.profiles import PCSV_RANGE, SOL_RANGE
 CELL = (1.0, 4.0)
 MIN_SAMPLES = 5
 #: Points drawn per test set (evenly spaced samples), to keep the figure small.
-POINTS = 400
+POINTS = 300
 
 
 def _arrays(samples: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -108,7 +108,8 @@ def coverage_figure(
                 arrays[a][pick],
                 arrays[b][pick],
                 s=3,
-                color=colours(n % 20),
+                marker="os^v"[n // 10 % 4],
+                color=colours((2 * n + n // 10) % 20),  # dark shades first
                 alpha=0.6,
                 label=f"{name} ({100 * share:.0f} %)" if ax is axes[0] else None,
                 rasterized=True,
@@ -129,3 +130,25 @@ def coverage_figure(
     fig.savefig(path, dpi=dpi)
     plt.close(fig)
     return path
+
+
+def preset_coverage_figure(
+    path: str | Path, duration: float = 30.0, seed: int = 0, dpi: int = 72
+) -> Path:
+    """:func:`coverage_figure` of the shipped training presets against the validations and
+    every suite family, all run offline on the shipped unit at 40 C (plant noise seed ``seed``)."""
+    from rig.plant import simulate
+    from rig.profiles import PRESETS
+    from rig.suite.families import FAMILIES, preset_profile
+
+    training = {
+        name: simulate(preset_profile(name), seed=seed) for name in PRESETS if name.endswith("-id")
+    }
+    tests = {
+        name: simulate(preset_profile(name), seed=seed)
+        for name in PRESETS
+        if not name.endswith("-id")
+    }
+    for name, family in FAMILIES.items():
+        tests[f"suite {name}"] = simulate(family.profile(duration), seed=seed)
+    return coverage_figure(training, tests, path, title="validations and suite", dpi=dpi)

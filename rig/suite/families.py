@@ -135,6 +135,13 @@ def _aprbs(duration: float, seed: int) -> Profile:
     )
 
 
+def preset_profile(name: str) -> Profile:
+    """The preset ``name`` as the campaign sends it (``rig.profiles.build_profile``)."""
+    from rig.profiles import build_profile
+
+    return build_profile(name)
+
+
 def _multisine(duration: float, seed: int) -> Profile:
     from rig.profiles import TYPES, build_profile
 
