@@ -21,7 +21,7 @@ import tempfile
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from tqdm import tqdm
@@ -29,6 +29,9 @@ from tqdm import tqdm
 from rig.errors import ConfigError
 from rig.suite.families import DURATION_S, Family, check_seeds, resolve
 from rig.suite.units import Unit, draw_unit, write_unit
+
+if TYPE_CHECKING:
+    from rig.ident.metrics import Evaluation
 
 #: The issue's bars (every family, unit and temperature).
 BARS = {"one_step_p99": 0.15, "free_run_fit": 92.0, "free_run_p99": 0.5}
@@ -256,10 +259,10 @@ def _simulate(profile, unit: Unit, oil_temp_c: float, seed: int):
     return simulate(profile, params=unit.params, oil_temp_c=oil_temp_c, seed=seed)
 
 
-def _score(model, family: Family, sim, cutoff_hz: float | None) -> dict[str, dict[str, float]]:
-    """The identifier's filtering and metrics on one simulated run."""
+def _score(model, family: Family, sim, cutoff_hz: float | None) -> Evaluation:
+    """The identifier's filtering and evaluation on one simulated run."""
     from rig.ident.dataset import record_from_arrays
-    from rig.ident.metrics import error_metrics
+    from rig.ident.evaluation import evaluate_model
 
     record = record_from_arrays(
         family.name,
@@ -270,11 +273,8 @@ def _score(model, family: Family, sim, cutoff_hz: float | None) -> dict[str, dic
         kind=str(family.kind),
         cutoff_hz=cutoff_hz,
     )
-    u, y = record.inputs("combined"), record.p_eff
-    return {
-        "one_step": error_metrics(y, model.predict(u, y), model.n0),
-        "free_run": error_metrics(y, model.simulate(u, y), model.n0),
-    }
+    evaluation, _predictions = evaluate_model(model, record.inputs("combined"), record.p_eff)
+    return evaluation
 
 
 def run_suite(
@@ -320,8 +320,8 @@ def run_suite(
         profile = profiles[family.name]
         family_seed = int(profile.meta["seed"])
         sim = _simulate(profile, unit, temp, noise_seed(family_seed, unit.index, temp))
-        m = _score(model, family, sim, cutoff)
-        one, free = m["one_step"], m["free_run"]
+        evaluation = _score(model, family, sim, cutoff)
+        one, free = evaluation.one_step, evaluation.free_run
         table.rows.append(
             SuiteRow(
                 family=family.name,
@@ -330,13 +330,13 @@ def run_suite(
                 unit=unit.name,
                 unit_index=unit.index,
                 steps=len(sim.t),
-                one_step_rmse=one["rmse"],
-                one_step_p99=one["p99_abs"],
-                one_step_max=one["max_abs"],
-                free_run_rmse=free["rmse"],
-                free_run_fit=free["fit_percent"],
-                free_run_p99=free["p99_abs"],
-                free_run_max=free["max_abs"],
+                one_step_rmse=one.rmse,
+                one_step_p99=one.p99_abs,
+                one_step_max=one.max_abs,
+                free_run_rmse=free.rmse,
+                free_run_fit=free.fit_percent,
+                free_run_p99=free.p99_abs,
+                free_run_max=free.max_abs,
             )
         )
     if out_dir is not None:
