@@ -17,6 +17,7 @@ from rig.profiles import PCSV_RANGE, PRESETS, SOL_RANGE
 from rig.suite import (
     FAMILIES,
     Family,
+    SuiteRow,
     check_seeds,
     coverage_figure,
     coverage_fraction,
@@ -214,3 +215,13 @@ def test_benchmark_prints_the_spreads_against_the_bars_and_writes_tables(tmp_pat
     assert "2 experiments of 2 s (2 families x 1 oil temperatures x 1 units)" in out
     assert "free-run fit >= 92 %" in out and "### By family x oil_temp_c" in out
     assert (tmp_path / "suite.csv").is_file() and (tmp_path / "suite.json").is_file()
+
+
+def test_json_table_is_strict_json_with_null_for_a_non_finite_metric():
+    from rig.suite.run import SuiteTable
+
+    row = SuiteRow(
+        "walk", 1601, 40.0, "default", 0, 300, 0.1, 0.1, 0.2, 0.1, float("nan"), 0.2, 0.3
+    )
+    document = json.loads(SuiteTable("m", 0, [row]).json_text())
+    assert document["rows"][0]["free_run_fit"] is None and document["rows"][0]["passes"] is False

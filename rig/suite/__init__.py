@@ -33,6 +33,7 @@ _EXPORTS = {
     "write_unit": "rig.suite.units",
     "coverage_figure": "rig.suite.coverage",
     "coverage_fraction": "rig.suite.coverage",
+    "suite_samples": "rig.suite.coverage",
 }
 
 __all__ = list(_EXPORTS)

@@ -132,6 +132,18 @@ def coverage_figure(
     return path
 
 
+def suite_samples(duration: float = 30.0, seed: int = 0, run_seed: int = 0) -> dict[str, Any]:
+    """``{"suite <family>": SimResult}``: every suite family (at suite seed ``run_seed``) run
+    offline on the shipped unit at 40 C, plant noise seed ``seed``; for :func:`coverage_figure`."""
+    from rig.plant import simulate
+    from rig.suite.families import FAMILIES
+
+    return {
+        f"suite {name}": simulate(family.profile(duration, run_seed), seed=seed)
+        for name, family in FAMILIES.items()
+    }
+
+
 def preset_coverage_figure(
     path: str | Path, duration: float = 30.0, seed: int = 0, dpi: int = 72
 ) -> Path:
@@ -139,7 +151,7 @@ def preset_coverage_figure(
     every suite family, all run offline on the shipped unit at 40 C (plant noise seed ``seed``)."""
     from rig.plant import simulate
     from rig.profiles import PRESETS
-    from rig.suite.families import FAMILIES, preset_profile
+    from rig.suite.families import preset_profile
 
     training = {
         name: simulate(preset_profile(name), seed=seed) for name in PRESETS if name.endswith("-id")
@@ -149,6 +161,5 @@ def preset_coverage_figure(
         for name in PRESETS
         if not name.endswith("-id")
     }
-    for name, family in FAMILIES.items():
-        tests[f"suite {name}"] = simulate(family.profile(duration), seed=seed)
+    tests.update(suite_samples(duration, seed))
     return coverage_figure(training, tests, path, title="validations and suite", dpi=dpi)

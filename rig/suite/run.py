@@ -15,6 +15,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import math
 import os
 import sys
 import tempfile
@@ -121,14 +122,21 @@ class SuiteTable:
         return out.getvalue()
 
     def json_text(self) -> str:
+        """The table as strict JSON (a non-finite metric, e.g. a flat record's fit, is null)."""
         document = {
             "models": self.models,
             "seed": self.seed,
             "bars": BARS,
             "units": {u.name: dict(u.overrides) for u in self.units},
-            "rows": self.to_records(),
+            "rows": [
+                {
+                    k: None if isinstance(v, float) and not math.isfinite(v) else v
+                    for k, v in r.items()
+                }
+                for r in self.to_records()
+            ],
         }
-        return json.dumps(document, indent=2, allow_nan=True) + "\n"
+        return json.dumps(document, indent=2, allow_nan=False) + "\n"
 
     def write(self, out_dir: str | Path) -> list[Path]:
         """``suite.csv``, ``suite.json`` and ``units/<unit>.toml`` (``--plant-params`` files)."""
