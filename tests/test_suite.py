@@ -225,3 +225,20 @@ def test_json_table_is_strict_json_with_null_for_a_non_finite_metric():
     )
     document = json.loads(SuiteTable("m", 0, [row]).json_text())
     assert document["rows"][0]["free_run_fit"] is None and document["rows"][0]["passes"] is False
+
+
+def test_suite_report_section_with_tables_and_coverage_of_the_campaign_records(tmp_path):
+    from rig.ident.dataset import record_from_arrays
+    from rig.plant import simulate
+    from rig.suite import suite_report
+    from rig.suite.families import preset_profile
+
+    records = []
+    for name in ("apc-id", "apc-step"):
+        sim = simulate(preset_profile(name), seed=0)
+        records.append(record_from_arrays(name, sim.pcsv_duty, sim.sol_duty, sim.p_eff, kind="apc"))
+    text = suite_report(MODELS_DIR, tmp_path, records, units=1, temps=[40], duration=2.0)
+    assert text.startswith("## Generalization suite") and "![coverage](suite_coverage.png)" in text
+    assert all(f"| {name} |" in text for name in FAMILIES)
+    assert (tmp_path / "suite" / "suite.csv").is_file()
+    assert (tmp_path / "suite_coverage.png").stat().st_size < 200_000

@@ -34,6 +34,7 @@ _EXPORTS = {
     "coverage_figure": "rig.suite.coverage",
     "coverage_fraction": "rig.suite.coverage",
     "suite_samples": "rig.suite.coverage",
+    "suite_report": "rig.suite.report",
 }
 
 __all__ = list(_EXPORTS)
