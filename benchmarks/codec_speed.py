@@ -1,7 +1,13 @@
-"""Cost of one codec encode and decode (E2E profile 2 protected) beside plain cantools.
+"""Cost of one E2E-protected frame: the rig's codec beside cantools plus cantools.autosar.
 
 Usage: .venv/bin/python benchmarks/codec_speed.py [--repeat N]
-Prints microseconds per call, best of 5 runs, for TCU_Pressure and HIL_DutyCmd.
+
+Prints microseconds per frame, best of 5 runs, for every message of the matrix:
+``rig encode`` (range checks, pack, counter, CRC, ``can.Message``) and ``rig decode``
+(DLC and CRC check, unpack, range checks, ``Frame``), beside the same work done by
+``cantools`` (``Message.encode``/``decode``) with
+:func:`cantools.autosar.compute_profile2_crc`, measured in the same run. Bar: encode
+and decode each <= 5 us per frame.
 """
 
 from __future__ import annotations
@@ -16,7 +22,10 @@ from cantools.autosar import compute_profile2_crc
 import rig
 from rig.codec import Codec
 
+BAR_US = 5.0
+#: A representative value for every payload signal of every message.
 SIGNALS = {
+    "HIL_DutyCmd": {"PCSV_Duty": 12.34, "SOL_Duty": 100.0, "Cmd_Tick": 123},
     "TCU_Pressure": {
         "Cmd_Timeout": 0,
         "Failsafe_Active": 0,
@@ -25,12 +34,47 @@ SIGNALS = {
         "P_Line": 7.2,
         "Step_Tick": 123,
     },
-    "HIL_DutyCmd": {"PCSV_Duty": 12.34, "SOL_Duty": 100.0, "Cmd_Tick": 123},
+    "TCU_Status": {
+        "Clock_Mode": 1,
+        "Plant_Time": 12.3,
+        "Oil_Temp": 40,
+        "Jitter_P99": 0.2,
+        "Step_Overruns": 0,
+    },
+    "TCU_CmdStats": {"Cmd_Accepted": 1230, "Rej_CRC": 0, "Rej_Counter": 1, "Rej_DLC": 0},
+    "OBS_Pressure": {"Pred_Valid": 1, "Sim_Valid": 1, "P_Eff_Pred": 5.1, "P_Eff_Sim": 5.0},
+    "OBS_Status": {"Frames_Processed": 1000, "Latency_P50": 0.1, "Latency_P99": 0.4},
 }
 
 
 def best_us(func, repeat: int) -> float:
     return min(timeit.repeat(func, number=repeat, repeat=5)) / repeat * 1e6
+
+
+def measure(codec: Codec, message, signals: dict, n: int) -> tuple[float, float, float, float]:
+    """``(rig encode, rig decode, cantools encode, cantools decode)`` in us per frame."""
+    name = message.name
+    msg = codec.encode(name, signals)
+    data_ids = codec.data_ids(name)
+    full = {s.name: 0 for s in message.signals} | signals
+    data = bytes(msg.data)
+
+    def cantools_encode() -> can.Message:
+        payload = bytearray(message.encode(full, strict=False))
+        payload[0] = compute_profile2_crc(payload, data_ids[payload[1] & 0x0F])
+        return can.Message(arbitration_id=message.frame_id, data=payload, is_extended_id=False)
+
+    def cantools_decode() -> dict:
+        if compute_profile2_crc(data, data_ids[data[1] & 0x0F]) != data[0]:
+            raise ValueError("crc")
+        return message.decode(data, decode_choices=False)
+
+    return (
+        best_us(lambda: codec.encode(name, signals), n),
+        best_us(lambda: codec.decode(msg), n),
+        best_us(cantools_encode, n),
+        best_us(cantools_decode, n),
+    )
 
 
 def main() -> None:
@@ -40,28 +84,17 @@ def main() -> None:
     codec = Codec()
     plain = cantools.database.load_file(str(rig.DBC_PATH))
     print(
-        f"{'message':14s} {'rig encode':>11s} {'rig decode':>11s} {'rig both':>9s} "
-        f"{'cantools enc':>13s} {'cantools dec':>13s} {'E2E CRC':>8s}   (microseconds per call)"
+        f"{'message':14s} {'rig encode':>11s} {'rig decode':>11s} "
+        f"{'cantools enc':>13s} {'cantools dec':>13s}   (us per frame, with E2E; bar {BAR_US:g} us)"
     )
-    for name, signals in SIGNALS.items():
-        msg = codec.encode(name, signals)
-        message = plain.get_message_by_name(name)
-        full = {**signals, f"{name}_CRC": 0, f"{name}_Counter": 0}
-        data = bytes(msg.data)
-        encode = best_us(lambda: codec.encode(name, signals), n)
-        decode = best_us(lambda: codec.decode(msg), n)
-        plain_encode = best_us(
-            lambda: can.Message(
-                arbitration_id=message.frame_id, data=message.encode(full), is_extended_id=False
-            ),
-            n,
+    worst = 0.0
+    for name in codec.message_names:
+        encode, decode, plain_encode, plain_decode = measure(
+            codec, plain.get_message_by_name(name), SIGNALS.get(name, {}), n
         )
-        plain_decode = best_us(lambda: message.decode(data, decode_choices=False), n)
-        crc = best_us(lambda: compute_profile2_crc(data, 0x20), n)
-        print(
-            f"{name:14s} {encode:11.1f} {decode:11.1f} {encode + decode:9.1f} "
-            f"{plain_encode:13.1f} {plain_decode:13.1f} {crc:8.1f}"
-        )
+        worst = max(worst, encode, decode)
+        print(f"{name:14s} {encode:11.1f} {decode:11.1f} {plain_encode:13.1f} {plain_decode:13.1f}")
+    print(f"worst rig frame {worst:.1f} us: {'ok' if worst <= BAR_US else 'ABOVE BAR'}")
 
 
 if __name__ == "__main__":

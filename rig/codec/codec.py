@@ -3,9 +3,16 @@
 Each message carries AUTOSAR E2E profile 2 protection: a CRC-8/AUTOSAR in
 byte 0 over bytes 1-7 and a data ID, and a 4-bit sequence counter in the low
 nibble of byte 1 that also selects the data ID from the message's 16-entry
-``E2E_DataIDList`` DBC attribute.  The CRC is computed with
-:func:`cantools.autosar.compute_profile2_crc`; signals are packed by the
-cached :class:`cantools.database.can.Message` objects.
+``E2E_DataIDList`` DBC attribute.
+
+The cantools database is the source of truth: every signal's start bit, length,
+signedness, scale, offset, limits, initial value and ``Overflow`` attribute, and
+every message's data IDs, are read from it once, into a flat layout per
+message. Frames are then packed and unpacked as one 64-bit little-endian
+integer with shifts and masks, and the CRC is table-driven, which gives the same
+bytes, signals and rejections as ``cantools`` plus
+:func:`cantools.autosar.compute_profile2_crc` at a fraction of the cost (the
+property tests in ``tests/test_codec_fast.py`` compare both).
 
 Signals whose DBC attribute ``Overflow`` is ``Wrap`` are encoded modulo their
 bit range, ``Saturate`` ones are clamped, all others are range-checked
@@ -20,13 +27,44 @@ from typing import Any
 
 import can
 import cantools
-from cantools.autosar import compute_profile2_crc
 
 import rig
 from rig.errors import ConfigError, E2EError
 
 DLC = 8
 COUNTER_MODULUS = 16
+#: CRC-8/AUTOSAR (E2E profile 2): polynomial 0x2F, initial value 0xFF, final XOR 0xFF.
+CRC8_POLY, CRC8_INIT, CRC8_XOR = 0x2F, 0xFF, 0xFF
+
+# how an encoded value is treated before packing
+_CHECK, _WRAP, _SATURATE = 0, 1, 2
+_INFINITIES = (float("inf"), float("-inf"))
+
+
+def _crc8_table(poly: int) -> tuple[int, ...]:
+    table = []
+    for byte in range(256):
+        crc = byte
+        for _ in range(8):
+            crc = ((crc << 1) ^ poly) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+        table.append(crc)
+    return tuple(table)
+
+
+CRC8_TABLE = _crc8_table(CRC8_POLY)
+
+
+def crc8_profile2(data: bytes | bytearray, data_id: int) -> int:
+    """The E2E profile 2 CRC of an 8-byte frame: CRC-8/AUTOSAR over bytes 1-7, then ``data_id``."""
+    t = CRC8_TABLE
+    crc = t[CRC8_INIT ^ data[1]]
+    crc = t[crc ^ data[2]]
+    crc = t[crc ^ data[3]]
+    crc = t[crc ^ data[4]]
+    crc = t[crc ^ data[5]]
+    crc = t[crc ^ data[6]]
+    crc = t[crc ^ data[7]]
+    return t[crc ^ data_id] ^ CRC8_XOR
 
 
 @dataclass(slots=True)
@@ -40,6 +78,36 @@ class Frame:
     frame_id: int
 
 
+@dataclass(frozen=True, slots=True)
+class _Field:
+    """One payload signal, resolved from cantools: where it sits, its scaling and its limits.
+
+    ``lo``/``hi`` (with ``text``) are the range check of a ``_CHECK`` signal, or
+    the clamp of a ``_SATURATE`` one; ``field_lo``/``field_hi`` what fits the bit
+    field (``check_range=False``). Both absorb half a resolution step of float
+    rounding. ``raw_lo``/``raw_hi`` bound the raw integer.
+    """
+
+    name: str
+    default: float | int
+    policy: int
+    lo: float
+    hi: float
+    text: str
+    field_lo: float
+    field_hi: float
+    field_text: str
+    start: int
+    mask: int
+    sign_bit: int  # 0 for unsigned signals
+    scale: float
+    offset: float
+    identity: bool  # scale 1, offset 0: the raw value is the physical one
+    modulus: int
+    raw_lo: int
+    raw_hi: int
+
+
 @dataclass(slots=True)
 class _Spec:
     """Everything the codec needs about one message, resolved once."""
@@ -48,16 +116,17 @@ class _Spec:
     frame_id: int
     message: Any  # cantools Message
     data_ids: tuple[int, ...]
-    crc_signal: str
-    counter_signal: str
+    names: frozenset[str]  # every signal name encode accepts (payload, CRC, counter)
     payload: tuple[str, ...]
-    defaults: dict[str, float | int]
-    checked: tuple[
-        tuple[str, float, float, str], ...
-    ]  # name, minimum, maximum (+- half a step), limits text
-    wrapped: tuple[tuple[str, float, int], ...]  # name, scale, modulus (raw)
-    saturated: tuple[tuple[str, float, float], ...]  # name, minimum, maximum
-    fields: tuple[tuple[str, float, float, str], ...]  # bit-field limits, as ``checked``
+    fields: tuple[_Field, ...]
+    checked: tuple[_Field, ...]  # range-checked on decode
+
+
+def _to_raw(value: float, field: _Field) -> int:
+    """Physical to raw as cantools rounds it (``LinearIntegerConversion.numeric_scaled_to_raw``)."""
+    raw = value - field.offset
+    quotient, remainder = divmod(raw, field.scale)
+    return round(quotient if remainder == 0 else raw / field.scale)
 
 
 class Codec:
@@ -116,34 +185,43 @@ class Codec:
         ``counter`` the message's own sequence 0..15 is used and advanced; an
         explicit ``counter`` leaves that sequence alone. ``check_range=False``
         only requires values to fit their bit fields (to build bad frames on
-        purpose). Raises :class:`E2EError` with reason ``unknown`` or ``range``.
+        purpose). Raises :class:`E2EError` with reason ``range`` for a value
+        outside its limits (NaN included), :class:`KeyError` for an unknown signal.
         """
-        spec = self._spec(name)
-        unknown = signals.keys() - spec.defaults.keys()
-        if unknown:
-            raise KeyError(f"{name}: no signal(s) {', '.join(sorted(unknown))}")
-        values = dict(spec.defaults)
-        values.update(signals)
-        for signal, scale, modulus in spec.wrapped:
-            values[signal] = (round(values[signal] / scale) % modulus) * scale
-        for signal, minimum, maximum in spec.saturated:
-            values[signal] = min(max(values[signal], minimum), maximum)
-        limits = spec.checked if check_range else spec.fields
-        for signal, minimum, maximum, text in limits:
-            value = values[signal]
-            if not minimum <= value <= maximum:  # also catches NaN
-                raise E2EError("range", f"{name}: {signal} {value:g}{text}")
-        for signal, value in values.items():
+        spec = self._by_name.get(name) or self._spec(name)
+        if not spec.names.issuperset(signals):
+            unknown = sorted(set(signals) - spec.names)
+            raise KeyError(f"{name}: no signal(s) {', '.join(unknown)}")
+        word = 0
+        get = signals.get
+        for f in spec.fields:
+            value = get(f.name, f.default)
+            policy = f.policy
+            if policy == _CHECK and check_range:
+                if not f.lo <= value <= f.hi:  # also catches NaN
+                    raise E2EError("range", f"{name}: {f.name} {value:g}{f.text}")
+            else:
+                if policy == _WRAP:
+                    if value != value or value in _INFINITIES:
+                        raise E2EError("range", f"{name}: {f.name} {value:g}{f.field_text}")
+                    value = (round(value / f.scale) % f.modulus) * f.scale
+                elif policy == _SATURATE:
+                    value = min(max(value, f.lo), f.hi)
+                if not f.field_lo <= value <= f.field_hi:
+                    raise E2EError("range", f"{name}: {f.name} {value:g}{f.field_text}")
             if not isinstance(value, (int, float)):
-                values[signal] = float(value)
+                value = float(value)
+            raw = round(value) if f.identity else _to_raw(value, f)
+            if not f.raw_lo <= raw <= f.raw_hi:
+                raise E2EError("range", f"{name}: {f.name} {value:g}{f.field_text}")
+            word |= (raw & f.mask) << f.start
         if counter is None:
             counter = self._next_counter[name]
             self._next_counter[name] = (counter + 1) % COUNTER_MODULUS
         elif not 0 <= counter < COUNTER_MODULUS:
             raise E2EError("range", f"{name}: counter {counter} outside 0..15")
-        values[spec.counter_signal] = counter
-        payload = bytearray(spec.message.encode(values, strict=False))
-        payload[0] = compute_profile2_crc(payload, spec.data_ids[counter])
+        payload = bytearray((word | counter << 8).to_bytes(DLC, "little"))
+        payload[0] = crc8_profile2(payload, spec.data_ids[counter])
         return can.Message(arbitration_id=spec.frame_id, data=payload, is_extended_id=False)
 
     def decode(self, msg: can.Message) -> Frame:
@@ -160,23 +238,28 @@ class Codec:
             raise E2EError(
                 "unknown", f"frame {kind}0x{msg.arbitration_id:X} is not in the CAN matrix"
             )
-        data = bytes(msg.data)
+        data = msg.data
         if len(data) != DLC or msg.dlc != DLC or msg.is_remote_frame:
             raise E2EError(
                 "dlc", f"{spec.name}: DLC {msg.dlc} ({len(data)} data bytes), expected {DLC}"
             )
         counter = data[1] & 0x0F
-        crc = compute_profile2_crc(data, spec.data_ids[counter])
+        crc = crc8_profile2(data, spec.data_ids[counter])
         if crc != data[0]:
             raise E2EError(
                 "crc", f"{spec.name}: CRC 0x{data[0]:02X}, expected 0x{crc:02X} (counter {counter})"
             )
-        signals = spec.message.decode(data, decode_choices=False)
-        del signals[spec.crc_signal], signals[spec.counter_signal]
-        for signal, minimum, maximum, text in spec.checked:
-            value = signals[signal]
-            if not minimum <= value <= maximum:
-                raise E2EError("range", f"{spec.name}: {signal} {value:g}{text}")
+        word = int.from_bytes(data, "little")
+        signals: dict[str, float | int] = {}
+        for f in spec.fields:
+            raw = (word >> f.start) & f.mask
+            if raw & f.sign_bit:
+                raw -= f.mask + 1
+            signals[f.name] = raw if f.identity else raw * f.scale + f.offset
+        for f in spec.checked:
+            value = signals[f.name]
+            if not f.lo <= value <= f.hi:
+                raise E2EError("range", f"{spec.name}: {f.name} {value:g}{f.text}")
         return Frame(spec.name, signals, counter, msg.timestamp, spec.frame_id)
 
     def message(self, name: str) -> Any:
@@ -215,62 +298,71 @@ class Codec:
             data_ids = ()
         if len(data_ids) != COUNTER_MODULUS or not all(0 <= d <= 0xFF for d in data_ids):
             raise ConfigError(f"{where}: E2E_DataIDList must list 16 byte values")
-        payload, defaults, checked, wrapped, saturated, fields = [], {}, [], [], [], []
-        for signal in message.signals:
-            raw_lo, raw_hi = (
-                (-(1 << signal.length - 1), (1 << signal.length - 1) - 1)
-                if signal.is_signed
-                else (0, (1 << signal.length) - 1)
-            )
-            field = tuple(
-                sorted(
-                    (raw_lo * signal.scale + signal.offset, raw_hi * signal.scale + signal.offset)
-                )
-            )
-            minimum = field[0] if signal.minimum is None else signal.minimum
-            maximum = field[1] if signal.maximum is None else signal.maximum
-            initial = signal.initial if isinstance(signal.initial, (int, float)) else None
-            defaults[signal.name] = (
-                initial if initial is not None else (0 if minimum <= 0 <= maximum else minimum)
-            )
-            if signal.name in (crc_signal, counter_signal):
-                continue
-            payload.append(signal.name)
-            fields.append(
-                (
-                    signal.name,
-                    field[0] - abs(signal.scale) / 2,
-                    field[1] + abs(signal.scale) / 2,
-                    f" does not fit the {signal.length}-bit field",
-                )
-            )
-            overflow = signal.dbc.attributes.get("Overflow") if signal.dbc else None
-            policy = overflow.definition.choices[overflow.value] if overflow is not None else "None"
-            tolerance = abs(signal.scale) / 2  # one half resolution step absorbs float rounding
-            if policy == "Wrap":
-                if signal.offset != 0 or signal.is_signed:
-                    raise ConfigError(
-                        f"{where}: wrapping signal {signal.name} must be unsigned without offset"
-                    )
-                wrapped.append((signal.name, signal.scale, 1 << signal.length))
-            elif policy == "Saturate":
-                saturated.append((signal.name, minimum, maximum))
-            else:
-                text = (
-                    f"{' ' + signal.unit if signal.unit else ''} outside {minimum:g}..{maximum:g}"
-                )
-                checked.append((signal.name, minimum - tolerance, maximum + tolerance, text))
+        fields = [
+            self._resolve_signal(where, signal)
+            for signal in message.signals
+            if signal.name not in (crc_signal, counter_signal)
+        ]
         return _Spec(
-            message.name,
-            message.frame_id,
-            message,
-            data_ids,
-            crc_signal,
-            counter_signal,
-            tuple(payload),
-            defaults,
-            tuple(checked),
-            tuple(wrapped),
-            tuple(saturated),
-            tuple(fields),
+            name=message.name,
+            frame_id=message.frame_id,
+            message=message,
+            data_ids=data_ids,
+            names=frozenset(s.name for s in message.signals),
+            payload=tuple(f.name for f in fields),
+            fields=tuple(fields),
+            checked=tuple(f for f in fields if f.policy == _CHECK),
+        )
+
+    @staticmethod
+    def _resolve_signal(where: str, signal: Any) -> _Field:
+        if signal.byte_order != "little_endian" or signal.is_float:
+            raise ConfigError(
+                f"{where}: signal {signal.name} must be an Intel (little-endian) integer signal"
+            )
+        if signal.multiplexer_ids or signal.is_multiplexer:
+            raise ConfigError(f"{where}: signal {signal.name}: multiplexing is not supported")
+        scale, offset = signal.conversion.scale, signal.conversion.offset
+        raw_lo, raw_hi = (
+            (-(1 << signal.length - 1), (1 << signal.length - 1) - 1)
+            if signal.is_signed
+            else (0, (1 << signal.length) - 1)
+        )
+        field_lo, field_hi = sorted((raw_lo * scale + offset, raw_hi * scale + offset))
+        minimum = field_lo if signal.minimum is None else signal.minimum
+        maximum = field_hi if signal.maximum is None else signal.maximum
+        initial = signal.initial if isinstance(signal.initial, (int, float)) else None
+        default = initial if initial is not None else (0 if minimum <= 0 <= maximum else minimum)
+        overflow = signal.dbc.attributes.get("Overflow") if signal.dbc else None
+        choice = overflow.definition.choices[overflow.value] if overflow is not None else "None"
+        tolerance = abs(scale) / 2  # one half resolution step absorbs float rounding
+        if choice == "Wrap":
+            if offset != 0 or signal.is_signed:
+                raise ConfigError(
+                    f"{where}: wrapping signal {signal.name} must be unsigned without offset"
+                )
+            policy, lo, hi = _WRAP, minimum, maximum
+        elif choice == "Saturate":
+            policy, lo, hi = _SATURATE, minimum, maximum
+        else:
+            policy, lo, hi = _CHECK, minimum - tolerance, maximum + tolerance
+        return _Field(
+            name=signal.name,
+            default=default,
+            policy=policy,
+            lo=lo,
+            hi=hi,
+            text=f"{' ' + signal.unit if signal.unit else ''} outside {minimum:g}..{maximum:g}",
+            field_lo=field_lo - tolerance,
+            field_hi=field_hi + tolerance,
+            field_text=f" does not fit the {signal.length}-bit field",
+            start=signal.start,
+            mask=(1 << signal.length) - 1,
+            sign_bit=1 << signal.length - 1 if signal.is_signed else 0,
+            scale=scale,
+            offset=offset,
+            identity=scale == 1 and offset == 0,
+            modulus=1 << signal.length,
+            raw_lo=raw_lo,
+            raw_hi=raw_hi,
         )

@@ -1,0 +1,190 @@
+"""The precomputed codec against cantools: same bytes, same signals, same rejections.
+
+The oracle packs with ``cantools`` (``Message.encode``/``decode``) and protects
+with :func:`cantools.autosar.compute_profile2_crc`, reading limits, initial
+values and the ``Overflow`` attribute straight from the cantools signals, as the
+codec did before it precomputed its layouts.
+"""
+
+from __future__ import annotations
+
+import math
+
+import can
+import cantools
+import pytest
+from cantools.autosar import compute_profile2_crc
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import rig
+from rig.codec import Codec
+from rig.codec.codec import crc8_profile2
+from rig.errors import E2EError
+
+CODEC = Codec()
+DB = cantools.database.load_file(str(rig.DBC_PATH), strict=True)
+NAMES = tuple(m.name for m in DB.messages)
+
+
+class Rejected(Exception):
+    """The oracle refuses the value (cantools raises, or a limit of the DBC is violated)."""
+
+
+def _field(signal) -> tuple[float, float]:
+    lo, hi = (
+        (-(1 << signal.length - 1), (1 << signal.length - 1) - 1)
+        if signal.is_signed
+        else (0, (1 << signal.length) - 1)
+    )
+    return tuple(sorted((lo * signal.scale + signal.offset, hi * signal.scale + signal.offset)))
+
+
+def _limits(signal) -> tuple[float, float]:
+    field = _field(signal)
+    return (
+        field[0] if signal.minimum is None else signal.minimum,
+        field[1] if signal.maximum is None else signal.maximum,
+    )
+
+
+def _policy(signal) -> str:
+    overflow = signal.dbc.attributes.get("Overflow")
+    return overflow.definition.choices[overflow.value] if overflow is not None else "None"
+
+
+def _default(signal):
+    lo, hi = _limits(signal)
+    if isinstance(signal.initial, (int, float)):
+        return signal.initial
+    return 0 if lo <= 0 <= hi else lo
+
+
+def _data_id(message, counter: int) -> int:
+    return int(message.dbc.attributes["E2E_DataIDList"].value.split(",")[counter], 0)
+
+
+def oracle_encode(name: str, signals: dict, counter: int, check_range: bool) -> bytes:
+    message = DB.get_message_by_name(name)
+    values = {s.name: _default(s) for s in message.signals}
+    values.update(signals)
+    e2e = (f"{name}_CRC", f"{name}_Counter")
+    for signal in message.signals:
+        if signal.name in e2e:
+            continue
+        value, half = values[signal.name], abs(signal.scale) / 2
+        lo, hi = _limits(signal)
+        policy = _policy(signal)
+        try:
+            if policy == "Wrap":
+                value = (round(value / signal.scale) % (1 << signal.length)) * signal.scale
+            elif policy == "Saturate":
+                value = min(max(value, lo), hi)
+        except (ValueError, OverflowError) as exc:  # NaN, infinity
+            raise Rejected(exc) from None
+        if policy == "None" and check_range:
+            lo, hi = lo - half, hi + half
+        else:
+            lo, hi = _field(signal)
+            lo, hi = lo - half, hi + half
+        if not lo <= value <= hi:
+            raise Rejected(signal.name)
+        values[signal.name] = value
+    values[e2e[1]] = counter
+    try:
+        payload = bytearray(message.encode(values, strict=False))
+    except Exception as exc:  # bitstruct refuses a raw value that does not fit its field
+        raise Rejected(exc) from None
+    payload[0] = compute_profile2_crc(payload, _data_id(message, counter))
+    return bytes(payload)
+
+
+def oracle_decode(frame_id: int, data: bytes) -> tuple[str, dict]:
+    """``(name, signals)`` or ``Rejected`` with the reason as its message."""
+    try:
+        message = DB.get_message_by_frame_id(frame_id)
+    except KeyError:
+        raise Rejected("unknown") from None
+    if len(data) != 8:
+        raise Rejected("dlc")
+    if compute_profile2_crc(data, _data_id(message, data[1] & 0x0F)) != data[0]:
+        raise Rejected("crc")
+    signals = message.decode(data, decode_choices=False)
+    for signal in message.signals:
+        if signal.name.endswith(("_CRC", "_Counter")) or _policy(signal) != "None":
+            continue
+        lo, hi = _limits(signal)
+        half = abs(signal.scale) / 2
+        if not lo - half <= signals[signal.name] <= hi + half:
+            raise Rejected("range")
+    del signals[f"{message.name}_CRC"], signals[f"{message.name}_Counter"]
+    return message.name, signals
+
+
+def value_strategy(signal) -> st.SearchStrategy:
+    lo, hi = _field(signal)
+    span = hi - lo
+    grid = st.integers(-2, (1 << signal.length) + 1).map(lambda r: r * signal.scale + lo)
+    return st.one_of(
+        grid,
+        st.floats(lo - 0.1 * span - 1, hi + 0.1 * span + 1),
+        st.integers(int(lo) - 3, int(hi) + 3),
+        st.sampled_from([math.nan, math.inf, -math.inf, lo, hi, (lo + hi) / 2]),
+    )
+
+
+@st.composite
+def encodings(draw):
+    name = draw(st.sampled_from(NAMES))
+    message = DB.get_message_by_name(name)
+    payload = [s for s in message.signals if not s.name.endswith(("_CRC", "_Counter"))]
+    chosen = draw(st.lists(st.sampled_from(payload), unique_by=lambda s: s.name))
+    signals = {s.name: draw(value_strategy(s)) for s in chosen}
+    return name, signals, draw(st.integers(0, 15)), draw(st.booleans())
+
+
+@settings(max_examples=3000, deadline=None)
+@given(encodings())
+def test_encode_equals_cantools(case):
+    name, signals, counter, check_range = case
+    try:
+        expected = oracle_encode(name, signals, counter, check_range)
+    except Rejected:
+        with pytest.raises(E2EError) as info:
+            CODEC.encode(name, signals, counter=counter, check_range=check_range)
+        assert info.value.reason == "range"
+        return
+    msg = CODEC.encode(name, signals, counter=counter, check_range=check_range)
+    assert bytes(msg.data) == expected
+    assert msg.arbitration_id == DB.get_message_by_name(name).frame_id
+    assert not msg.is_extended_id and msg.dlc == 8
+
+
+@settings(max_examples=3000, deadline=None)
+@given(
+    st.sampled_from([m.frame_id for m in DB.messages] + [0x123]),
+    st.binary(min_size=0, max_size=9),
+    st.booleans(),
+)
+def test_decode_equals_cantools(frame_id, data, fix_crc):
+    if fix_crc and len(data) == 8 and frame_id != 0x123:
+        message = DB.get_message_by_frame_id(frame_id)
+        data = bytes([compute_profile2_crc(data, _data_id(message, data[1] & 0x0F))]) + data[1:]
+    msg = can.Message(arbitration_id=frame_id, data=data, is_extended_id=False)
+    try:
+        name, signals = oracle_decode(frame_id, data)
+    except Rejected as exc:
+        with pytest.raises(E2EError) as info:
+            CODEC.decode(msg)
+        assert info.value.reason == str(exc)
+        return
+    frame = CODEC.decode(msg)
+    assert frame.name == name and frame.counter == data[1] & 0x0F
+    assert frame.signals == signals
+    assert [type(v) for v in frame.signals.values()] == [type(v) for v in signals.values()]
+    assert list(frame.signals) == list(signals)
+
+
+@given(st.binary(min_size=8, max_size=8), st.integers(0, 255))
+def test_table_crc_equals_cantools_autosar(data, data_id):
+    assert crc8_profile2(data, data_id) == compute_profile2_crc(data, data_id)
