@@ -30,6 +30,7 @@ SAMPLES = {
     },
     "TCU_Status": {
         "Clock_Mode": 1,
+        "Sensor_Clamped": 1,
         "Plant_Time": 1234.56,
         "Oil_Temp": -20,
         "Jitter_P99": 0.42,
@@ -185,13 +186,27 @@ def test_counter_check_ok_repeated_skipped_and_wrap():
     assert check.check(frames[23]) == "skipped" and check.last_skipped == 3
     assert check.check(frames[24]) == "ok" and check.last_skipped == 0
     assert check.check(frames[24 + 15]) == "skipped" and check.last_skipped == 14
-    assert check.lost == 17 and check.counts == {"ok": 21, "repeated": 1, "skipped": 2}
+    assert check.lost == 17
+    assert check.counts == {"ok": 21, "repeated": 1, "skipped": 2, "jumped": 0}
     other = codec.decode(codec.encode("HIL_DutyCmd", SAMPLES["HIL_DutyCmd"], counter=7))
     assert check.check(other) == "ok"  # each message has its own reference
     check.reset("TCU_Pressure")
     assert check.check(frames[5]) == "ok"
     check.reset()
     assert check.check_counter("HIL_DutyCmd", 0) == "ok"
+
+
+def test_counter_check_rejects_jumps_beyond_max_delta_and_keeps_its_reference():
+    """AUTOSAR profile 2 MaxDeltaCounter: a jump beyond it is no new data (issue 16.8)."""
+    assert CODEC.max_delta_counter("HIL_DutyCmd") == 5  # E2E_MaxDeltaCounter in the DBC
+    assert CODEC.max_delta_counter("TCU_Pressure") == 15  # the attribute's default
+    check = CounterCheck(max_delta=5)
+    assert [check.check_counter("cmd", c) for c in (0, 1, 2, 3)] == ["ok"] * 4
+    assert check.check_counter("cmd", 1) == "jumped"  # 3 -> 1: a step of 14
+    assert check.check_counter("cmd", 4) == "ok"  # still checked against 3
+    assert check.check_counter("cmd", 9) == "skipped" and check.last_skipped == 4
+    assert check.check_counter("cmd", 15) == "jumped"  # a step of 6
+    assert check.counts == {"ok": 5, "repeated": 0, "skipped": 1, "jumped": 2}
 
 
 @pytest.mark.parametrize(

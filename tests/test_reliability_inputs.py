@@ -182,6 +182,10 @@ def files(tmp_path_factory) -> dict[str, Path]:
     f["negative.toml"] = text(d / "negative.toml", f"[{section}]\n{key} = -5.0\n")
     f["json.toml"] = text(d / "json.toml", json.dumps({section: {key: 1.0}}))
     f["missing.toml"] = d / "missing.toml"
+    f["deep.toml"] = text(d / "deep.toml", "x = " + "[" * 100_000 + "]" * 100_000 + "\n")
+    f["huge.toml"] = text(d / "huge.toml", f"[{section}]\n" + "# padding\n" * 200_000)
+    f["nan.toml"] = text(d / "nan.toml", f"[{section}]\n{key} = nan\n")
+    f["inf.toml"] = text(d / "inf.toml", f"[{section}]\n{key} = -inf\n")
 
     # profile CSV
     f["empty.csv"] = text(d / "empty.csv", "")
@@ -247,6 +251,10 @@ BAD_PARAMS = [
     "negative.toml",
     "json.toml",
     "missing.toml",
+    "deep.toml",
+    "huge.toml",
+    "nan.toml",
+    "inf.toml",
 ]
 BAD_PROFILES = [
     "empty.csv",

@@ -35,10 +35,13 @@ def command(
     codec: Codec,
     pcsv: float = 20.0,
     sol: float = 50.0,
-    tick: int = 0,
+    tick: int | None = None,
     counter: int | None = None,
     check_range: bool = True,
 ) -> can.Message:
+    """A ``HIL_DutyCmd``; its tick is ``counter`` unless given (0 without either)."""
+    if tick is None:
+        tick = counter or 0
     return codec.encode(
         COMMAND,
         {"PCSV_Duty": pcsv, "SOL_Duty": sol, "Cmd_Tick": tick},

@@ -116,6 +116,7 @@ class _Spec:
     frame_id: int
     message: Any  # cantools Message
     data_ids: tuple[int, ...]
+    max_delta_counter: int
     names: frozenset[str]  # every signal name encode accepts (payload, CRC, counter)
     payload: tuple[str, ...]
     fields: tuple[_Field, ...]
@@ -171,6 +172,13 @@ class Codec:
     def data_ids(self, name: str) -> tuple[int, ...]:
         """The 16 E2E profile 2 data IDs of message ``name``, indexed by counter."""
         return self._spec(name).data_ids
+
+    def max_delta_counter(self, name: str) -> int:
+        """E2E profile 2 MaxDeltaCounter of message ``name``: the largest counter step accepted.
+
+        From the message's ``E2E_MaxDeltaCounter`` DBC attribute; 15 (any step) without it.
+        """
+        return self._spec(name).max_delta_counter
 
     def encode(
         self,
@@ -298,6 +306,10 @@ class Codec:
             data_ids = ()
         if len(data_ids) != COUNTER_MODULUS or not all(0 <= d <= 0xFF for d in data_ids):
             raise ConfigError(f"{where}: E2E_DataIDList must list 16 byte values")
+        max_delta = attributes.get("E2E_MaxDeltaCounter")
+        max_delta_counter = COUNTER_MODULUS - 1 if max_delta is None else max_delta.value
+        if not isinstance(max_delta_counter, int) or not 1 <= max_delta_counter < COUNTER_MODULUS:
+            raise ConfigError(f"{where}: E2E_MaxDeltaCounter must be within 1..15")
         fields = [
             self._resolve_signal(where, signal)
             for signal in message.signals
@@ -308,6 +320,7 @@ class Codec:
             frame_id=message.frame_id,
             message=message,
             data_ids=data_ids,
+            max_delta_counter=max_delta_counter,
             names=frozenset(s.name for s in message.signals),
             payload=tuple(f.name for f in fields),
             fields=tuple(fields),

@@ -9,6 +9,7 @@ from pathlib import Path
 import cantools
 
 import rig
+from rig.errors import ConfigError
 
 
 def _overflow(signal) -> str:
@@ -21,8 +22,11 @@ def _number(value) -> str:
 
 
 def render(dbc_path: str | Path = rig.DBC_PATH) -> str:
-    """The CAN matrix as Markdown."""
-    db = cantools.database.load_file(str(dbc_path), strict=True)
+    """The CAN matrix as Markdown; :class:`ConfigError` if the DBC cannot be loaded."""
+    try:
+        db = cantools.database.load_file(str(dbc_path), strict=True)
+    except (OSError, cantools.database.UnsupportedDatabaseFormatError) as exc:
+        raise ConfigError(f"{dbc_path}: cannot load CAN matrix: {exc}") from None
     bus = db.buses[0] if db.buses else None
     lines = [
         "# CAN matrix",
@@ -82,7 +86,11 @@ def main(argv: list[str] | None = None) -> int:
         "--check", action="store_true", help="only check that the file is up to date"
     )
     args = parser.parse_args(argv)
-    text = render(args.dbc)
+    try:
+        text = render(args.dbc)
+    except ConfigError as exc:
+        print(f"python -m rig.codec.doc: error: {exc}", file=sys.stderr)
+        return exc.exit_code
     output = Path(args.output)
     if args.check:
         current = output.read_text(encoding="utf-8") if output.exists() else ""

@@ -10,14 +10,14 @@ bus round trip. ``realtime`` sends step ``k`` at
 it sees. ``Cmd_Tick`` is the step index (modulo the signal's range).
 
 :class:`Exciter` and :class:`ExciteResult` are imported lazily, so command lines
-read :data:`CLOCKS` and :data:`DEFAULT_WINDOW` without python-can and the codec.
+read :data:`DEFAULT_WINDOW` without python-can and the codec. ``CLOCKS`` is
+re-exported from :mod:`rig.vocab` for modules that still import it from here.
 """
 
 from __future__ import annotations
 
 from rig.lazy import lazy_exports
-
-CLOCKS = ("lockstep", "realtime")
+from rig.vocab import CLOCKS
 #: Lockstep: commands sent ahead of their answers. The TCU still advances exactly one
 #: step per command in order, so the experiment is the same as with a window of 1; a
 #: window only hides the bus round trip.

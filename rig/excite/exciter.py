@@ -11,9 +11,19 @@ from tqdm import tqdm
 
 from rig.codec import Codec
 from rig.errors import BusError, E2EError, ExperimentError
-from rig.excite import CLOCKS, DEFAULT_WINDOW
+from rig.excite import DEFAULT_WINDOW
 from rig.tcu.clock import DeadlineSchedule, JitterStats, JitterSummary
-from rig.tcu.core import CMD_STATS, COMMAND, PRESSURE, STATUS, STEP_S, signal_modulus
+from rig.vocab import (
+    CLOCKS,
+    CMD_STATS,
+    COMMAND,
+    PRESSURE,
+    STATUS,
+    STEP_S,
+    TICK_SIGNALS,
+    Clock,
+    tick_modulus,
+)
 
 
 @dataclass
@@ -21,12 +31,14 @@ class ExciteResult:
     """What one experiment sent and got back."""
 
     name: str
-    clock: str
+    clock: Clock
     steps: int
     answers: int
     bad_answers: int
     wall_s: float
     send_jitter: JitterSummary | None = None
+    #: ``HIL_DutyCmd`` frames seen on the bus during the run: another sender is on it.
+    foreign_commands: int = 0
 
     @property
     def simulated_s(self) -> float:
@@ -46,7 +58,17 @@ class ExciteResult:
             text += f", {self.bad_answers} answers failed their E2E check"
         if self.send_jitter is not None:
             text += f"; send {self.send_jitter}"
+        if self.foreign_commands:
+            text += f"; {another_sender(self.foreign_commands)}"
         return text
+
+
+def another_sender(frames: int) -> str:
+    """What ``frames`` foreign ``HIL_DutyCmd`` frames on the bus mean, for an error or a summary."""
+    return (
+        f"another sender is on the bus ({frames} {COMMAND} frames not sent by this run): "
+        "is a second campaign, demo or rig excite using the same bus?"
+    )
 
 
 class Exciter:
@@ -56,13 +78,15 @@ class Exciter:
         self.bus = bus
         self.codec = codec or Codec()
         self.pressure_id = self.codec.frame_id(PRESSURE)
+        self.command_id = self.codec.frame_id(COMMAND)
+        self.foreign_commands = 0
         self.tcu_ids = {self.codec.frame_id(name) for name in (PRESSURE, STATUS, CMD_STATS)}
-        self.tick_modulus = signal_modulus(self.codec, COMMAND, "Cmd_Tick")
+        self.tick_modulus = tick_modulus(self.codec, COMMAND)
 
     def run(
         self,
         profile,
-        clock: str = "lockstep",
+        clock: Clock | str = Clock.LOCKSTEP,
         timeout_s: float = 1.0,
         window: int = DEFAULT_WINDOW,
         progress: bool | None = None,
@@ -80,10 +104,11 @@ class Exciter:
         if window < 1:
             raise ValueError(f"window must be at least 1, not {window}")
         steps = len(profile.t)
+        self.foreign_commands = 0
         disable = None if progress is None else not progress
         bar = tqdm(total=steps, desc=profile.name, unit="step", disable=disable, mininterval=0.5)
         try:
-            if clock == "lockstep":
+            if clock == Clock.LOCKSTEP:
                 return self._lockstep(profile, timeout_s, window, bar, should_stop)
             return self._realtime(profile, bar, should_stop)
         finally:
@@ -113,7 +138,7 @@ class Exciter:
             {
                 "PCSV_Duty": float(profile.pcsv_duty[k]),
                 "SOL_Duty": float(profile.sol_duty[k]),
-                "Cmd_Tick": k % self.tick_modulus,
+                TICK_SIGNALS[COMMAND]: k % self.tick_modulus,
             },
         )
         try:
@@ -128,10 +153,16 @@ class Exciter:
             raise BusError(f"bus lost while receiving: {exc}") from exc
 
     def _answer_tick(self, msg: can.Message) -> int | None:
-        """``Step_Tick`` of a valid ``TCU_Pressure`` frame, ``None`` for any other frame."""
+        """``Step_Tick`` of a valid ``TCU_Pressure`` frame, ``None`` for any other frame.
+
+        A ``HIL_DutyCmd`` frame (never our own: the bus does not echo) is counted in
+        :attr:`foreign_commands`.
+        """
         if msg.arbitration_id != self.pressure_id or msg.is_extended_id:
+            if msg.arbitration_id == self.command_id and not msg.is_extended_id and msg.is_rx:
+                self.foreign_commands += 1
             return None
-        return int(self.codec.decode(msg).signals["Step_Tick"])
+        return int(self.codec.decode(msg).signals[TICK_SIGNALS[PRESSURE]])
 
     # -- clocks ---------------------------------------------------------------------
 
@@ -157,8 +188,13 @@ class Exciter:
                 msg = self._recv(remaining) if remaining > 0 else None
                 if msg is None:
                     raise ExperimentError(
-                        f"{profile.name}: no {PRESSURE} answer to step {answers} within {timeout_s:g} s: "
-                        "is rig tcu running with --clock lockstep?"
+                        f"{profile.name}: no {PRESSURE} answer to step {answers} within "
+                        f"{timeout_s:g} s: "
+                        + (
+                            another_sender(self.foreign_commands)
+                            if self.foreign_commands
+                            else "is rig tcu running with --clock lockstep?"
+                        )
                     )
                 try:
                     tick = self._answer_tick(msg)
@@ -168,15 +204,26 @@ class Exciter:
                 if tick == expected:
                     break
                 if tick in in_flight:
+                    answered = answers + (tick - expected) % modulus
                     raise ExperimentError(
-                        f"{profile.name}: the TCU answered step {answers + (tick - expected) % modulus} "
-                        f"but not step {answers}: it rejected that command (see its TCU_CmdStats)"
+                        f"{profile.name}: the TCU answered step {answered} but not step {answers}: "
+                        + (
+                            another_sender(self.foreign_commands)
+                            if self.foreign_commands
+                            else "it rejected that command (see its TCU_CmdStats)"
+                        )
                     )
             answers += 1
             progress_at = time.monotonic()
             bar.update()
         return ExciteResult(
-            profile.name, "lockstep", steps, answers, bad, time.perf_counter() - start
+            profile.name,
+            Clock.LOCKSTEP,
+            steps,
+            answers,
+            bad,
+            time.perf_counter() - start,
+            foreign_commands=self.foreign_commands,
         )
 
     def _realtime(self, profile, bar: tqdm, should_stop) -> ExciteResult:
@@ -214,10 +261,11 @@ class Exciter:
                     bad += 1
         return ExciteResult(
             profile.name,
-            "realtime",
+            Clock.REALTIME,
             steps,
             answers,
             bad,
             time.perf_counter() - start,
             jitter.summary(),
+            foreign_commands=self.foreign_commands,
         )

@@ -20,6 +20,8 @@ import tomllib
 from rig.errors import ConfigError
 
 DEFAULT_PARAMS_PATH = Path(__file__).with_name("default_params.toml")
+#: A parameter file larger than this is refused unread (the shipped one is a few kB).
+MAX_PARAMS_BYTES = 1 << 20
 
 
 @dataclass(frozen=True)
@@ -128,17 +130,28 @@ class PlantParams:
 
 
 def _read_toml(path: Path) -> dict:
+    """The TOML document in ``path``, read only if it is at most :data:`MAX_PARAMS_BYTES`."""
     try:
         with path.open("rb") as handle:
-            return tomllib.load(handle)
+            data = handle.read(MAX_PARAMS_BYTES + 1)
     except FileNotFoundError:
         raise ConfigError(f"{path}: no such plant parameter file") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{path}: is a directory, not a plant parameter file") from None
     except OSError as exc:
         raise ConfigError(f"{path}: cannot read: {exc.strerror}") from None
+    if len(data) > MAX_PARAMS_BYTES:
+        raise ConfigError(
+            f"{path}: larger than {MAX_PARAMS_BYTES >> 10} kB: not a plant parameter file"
+        )
+    try:
+        return tomllib.loads(data.decode("utf-8"))
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
     except UnicodeDecodeError:
         raise ConfigError(f"{path}: not a TOML text file (not UTF-8)") from None
+    except RecursionError:
+        raise ConfigError(f"{path}: nested too deeply: not a plant parameter file") from None
 
 
 def _merge(base: PlantParams, user: Mapping[str, object], source: str) -> PlantParams:

@@ -4,14 +4,30 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import sys
 
 from rig.bus import add_bus_arguments
 from rig.errors import ConfigError
-from rig.excite import CLOCKS, DEFAULT_WINDOW
+from rig.excite import DEFAULT_WINDOW
 from rig.profiles import add_profile_arguments, profile_from_args
+from rig.vocab import CLOCKS, Clock
 
 log = logging.getLogger("rig.excite")
+
+
+class _OwnErrorsParser(argparse.ArgumentParser):
+    """A subcommand parser that reports unknown options itself, with its own usage.
+
+    argparse hands a subparser's unknown words up to the top-level parser, whose
+    error shows ``rig``'s usage instead of the subcommand's.
+    """
+
+    def parse_known_args(self, args=None, namespace=None):  # type: ignore[override]
+        namespace, extras = super().parse_known_args(args, namespace)
+        if extras:
+            self.error(f"unrecognized arguments: {' '.join(extras)}")
+        return namespace, extras
 
 
 def add_subparser(subparsers: argparse._SubParsersAction) -> None:
@@ -24,12 +40,13 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
             "drift-free 10 ms schedule. Writes nothing but frames; a progress bar on stderr."
         ),
     )
+    parser.__class__ = _OwnErrorsParser
     add_profile_arguments(parser)
     add_bus_arguments(parser)
     parser.add_argument(
         "--clock",
         choices=CLOCKS,
-        default="lockstep",
+        default=Clock.LOCKSTEP.value,
         help="lockstep (wait for each answer) or realtime (default: %(default)s)",
     )
     parser.add_argument(
@@ -65,8 +82,8 @@ def run(args: argparse.Namespace) -> int:
     from rig.excite import Exciter
     from rig.tcu.clock import use_realtime_priority
 
-    if args.timeout <= 0:
-        raise ConfigError(f"--timeout {args.timeout}: must be positive")
+    if not 0 < args.timeout < math.inf:  # also refuses NaN
+        raise ConfigError(f"--timeout {args.timeout}: must be positive and finite")
     if args.window < 1:
         raise ConfigError(f"--window {args.window}: must be at least 1")
     profile = profile_from_args(args)

@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING
 
 from rig.errors import ConfigError
 from rig.profiles import add_profile_arguments, profile_from_args
+from rig.vocab import STEP_S
 
 if TYPE_CHECKING:
     from rig.plant import SimResult
@@ -22,7 +23,7 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
         help="simulate a profile or preset through the plant offline (CSV, optional plot)",
         description=(
             "Run PROFILE or PRESET through the first-principles plant and write the 10 ms "
-            "trajectory as CSV with columns t,pcsv_duty,sol_duty,p_line,p_eff (s, %%, %%, bar, bar). "
+            "trajectory as CSV with columns t,pcsv_duty,sol_duty,p_line,p_eff (s, %, %, bar, bar). "
             "Row k: the duties applied from t and the sensed pressures at the end of that step. "
             "--seed seeds both the profile's random draws and the sensor noise."
         ),
@@ -63,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
     except OSError as exc:
         raise ConfigError(f"{output}: cannot write: {exc.strerror}") from None
     log.info(
-        "%s: %d samples (%.2f s) of %s", output, len(result.t), len(result.t) * 0.01, profile.name
+        "%s: %d samples (%.2f s) of %s", output, len(result.t), len(result.t) * STEP_S, profile.name
     )
     if args.plot:
         plot(result, args.plot, title=f"{profile.name}, oil {args.oil_temp:g} C")

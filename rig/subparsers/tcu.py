@@ -3,14 +3,16 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import gc
 import logging
+import math
 import signal
 import sys
 
 from rig.bus import add_bus_arguments
 from rig.errors import ConfigError
-from rig.tcu.clock import CLOCKS
+from rig.vocab import CLOCKS, Clock
 
 log = logging.getLogger("rig.tcu")
 
@@ -21,19 +23,22 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
         help="run the emulated TCU (plant + E2E checks + failsafe) on the bus",
         description=(
             "Receive HIL_DutyCmd, run the plant and send TCU_Pressure every 10 ms step and "
-            "TCU_Status + TCU_CmdStats every 100 ms. Commands with a bad CRC, wrong DLC, out-of-range "
-            "duty or repeated counter are rejected and counted by reason; a skipped counter is counted "
-            "in Rej_Counter but the command is applied (it is authentic and the newest). After a "
-            "command timeout the counter re-synchronises. Prints a ready line on stdout when "
-            "listening and a summary on stderr at exit. SIGTERM/SIGINT stop it cleanly; a lost bus "
-            "ends it with exit code 3."
+            "TCU_Status + TCU_CmdStats every 100 ms. Commands with a bad CRC, wrong DLC, "
+            "out-of-range duty, repeated counter, a counter jump beyond the DBC's "
+            "E2E_MaxDeltaCounter or a Cmd_Tick already answered are rejected and counted by reason; "
+            "a skipped counter within it is counted in Rej_Counter but the command is applied (it is "
+            "authentic and the newest). After a command timeout counter and tick re-synchronise. "
+            "Pressures beyond the transducer's span (the signal range) are clamped, counted and "
+            "flagged in TCU_Status.Sensor_Clamped. Prints a ready line on stdout when listening and a "
+            "summary on stderr at exit. SIGTERM/SIGINT stop it cleanly; a lost bus ends it with "
+            "exit code 3."
         ),
     )
     add_bus_arguments(parser)
     parser.add_argument(
         "--clock",
         choices=CLOCKS,
-        default="realtime",
+        default=Clock.REALTIME.value,
         help="realtime: a 10 ms schedule on the monotonic clock; lockstep: one step per valid "
         "command, answered at once (default: %(default)s)",
     )
@@ -79,7 +84,25 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     parser.set_defaults(func=run)
 
 
+def plant_cache_is_cold() -> bool:
+    """Whether numba must compile the plant kernel first (no valid on-disk cache for it).
+
+    Reads numba's cache index of the kernel's entry points; if numba's internals do not
+    tell, assumes a compile.
+    """
+    from rig.plant import kernel
+
+    try:
+        return not all(
+            function._cache._cache_file._load_index()
+            for function in (kernel.run, kernel.advance)
+        )
+    except (AttributeError, OSError, ValueError):
+        return True
+
+
 def run(args: argparse.Namespace) -> int:
+    from rig import status
     from rig.bus import describe_bus, open_bus
     from rig.plant import Plant, load_params
     from rig.tcu import TcuConfig, TcuCore, TcuRunner
@@ -91,12 +114,18 @@ def run(args: argparse.Namespace) -> int:
             raise ConfigError(
                 f"--{option.replace('_', '-')} {value}: a duty must be within 0..100 %"
             )
-    if args.timeout_ms <= 0:
-        raise ConfigError(f"--timeout-ms {args.timeout_ms}: must be positive")
+    if not 0 < args.timeout_ms < math.inf:  # also refuses NaN
+        raise ConfigError(f"--timeout-ms {args.timeout_ms}: must be positive and finite")
     params = load_params(args.plant_params)
+    if plant_cache_is_cold():
+        print(
+            "rig tcu: compiling the plant model (numba, about 20 s, once: the result is cached)",
+            file=sys.stderr,
+            flush=True,
+        )
     plant = Plant(params, oil_temp_c=args.oil_temp, seed=args.seed, noise=not args.no_noise)
     config = TcuConfig(
-        clock=args.clock,
+        clock=Clock(args.clock),
         failsafe_pcsv=args.failsafe_pcsv,
         failsafe_sol=args.failsafe_sol,
         timeout_s=args.timeout_ms / 1e3,
@@ -119,10 +148,21 @@ def run(args: argparse.Namespace) -> int:
         }
         try:
             runner.announce()
-            print(f"rig tcu: ready on {describe_bus(bus)} (clock {args.clock})", flush=True)
+            where = describe_bus(bus)
+            print(f"rig tcu: ready on {where} (clock {args.clock})", flush=True)
+            status.report_ready(bus=where, clock=args.clock)
             runner.run()
         finally:
             for sig, handler in previous.items():
                 signal.signal(sig, handler)
-            print(runner.summary(), file=sys.stderr, flush=True)
+            summary = runner.summary()
+            print(summary, file=sys.stderr, flush=True)
+            status.report_result(
+                steps=summary.steps,
+                failsafe_steps=summary.failsafe_steps,
+                clamped_steps=summary.clamped_steps,
+                commands=dataclasses.asdict(summary.stats),
+                jitter=None if summary.jitter is None else dataclasses.asdict(summary.jitter),
+                summary=str(summary.stats),
+            )
     return 0

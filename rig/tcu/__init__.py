@@ -12,12 +12,12 @@ from __future__ import annotations
 from rig.lazy import lazy_exports
 
 _EXPORTS = {
-    "CLOCKS": "rig.tcu.clock",
+    "CLOCKS": "rig.vocab",
     "DeadlineSchedule": "rig.tcu.clock",
     "JitterStats": "rig.tcu.clock",
     "JitterSummary": "rig.tcu.clock",
-    "STATUS_EVERY": "rig.tcu.core",
-    "STEP_S": "rig.tcu.core",
+    "STATUS_EVERY": "rig.vocab",
+    "STEP_S": "rig.vocab",
     "Command": "rig.tcu.core",
     "CommandStats": "rig.tcu.core",
     "TcuConfig": "rig.tcu.core",

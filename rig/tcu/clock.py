@@ -13,8 +13,6 @@ import os
 import time
 from dataclasses import dataclass
 
-#: The TCU's clock modes: a 10 ms schedule on the monotonic clock, or one step per valid command.
-CLOCKS = ("realtime", "lockstep")
 #: Histogram resolution of :class:`JitterStats` (seconds per bin).
 JITTER_BIN_S = 10e-6
 #: Lateness above this lands in the overflow bin of the histogram.

@@ -12,8 +12,19 @@ Counter policy (AUTOSAR E2E profile 2 receiver):
   its CRC and range checks and carries the newest duties, so it is **applied**
   (holding the older duties instead would only add a second fault), and the gap is
   counted in ``Rej_Counter`` and flagged with ``Cmd_Rejected``;
+* a counter that jumped by more than the DBC's ``E2E_MaxDeltaCounter`` (5 for
+  ``HIL_DutyCmd``) is a stale, replayed or reordered frame: rejected, not applied
+  (counted in ``Rej_Counter`` and ``jumped``); the last good counter stays the
+  reference;
+* a ``Cmd_Tick`` that is not after the last applied command's tick (the same tick,
+  or up to half the tick range behind) would step the plant again on old duties:
+  rejected (``Rej_Counter`` and ``stale``);
 * after a command timeout the receiver re-synchronises: the next valid frame is
-  accepted whatever its counter (a restarted sender starts again at 0).
+  accepted whatever its counter and tick (a restarted sender starts again at 0).
+
+Pressures beyond their transducer's span, the ``P_Line``/``P_Eff`` signal range of
+the DBC, are sent clamped to it, as a real transducer saturates; such steps are
+counted (``clamped_steps``) and flagged by ``TCU_Status.Sensor_Clamped``.
 """
 
 from __future__ import annotations
@@ -23,21 +34,47 @@ from dataclasses import dataclass, field
 import can
 
 from rig.codec import Codec, CounterCheck
+from rig.codec.sequence import JUMPED, REPEATED, SKIPPED
 from rig.errors import E2EError
 
-COMMAND = "HIL_DutyCmd"
-PRESSURE = "TCU_Pressure"
-STATUS = "TCU_Status"
-CMD_STATS = "TCU_CmdStats"
-#: TCU step (s): one plant step and one ``TCU_Pressure`` frame.
-STEP_S = 0.01
-#: ``TCU_Status`` and ``TCU_CmdStats`` are sent every this many steps (100 ms).
-STATUS_EVERY = 10
+# CMD_STATS, COMMAND, PRESSURE, STATUS, STATUS_EVERY, STEP_S and signal_modulus are
+# re-exported for modules that still import them from here (rig.campaign).
+from rig.vocab import (
+    CMD_STATS,
+    COMMAND,
+    PRESSURE,
+    STATUS,
+    STATUS_EVERY,
+    STEP_S,
+    TICK_SIGNALS,
+    Clock,
+    signal_modulus,
+    tick_modulus,
+)
+
+__all__ = [
+    "CMD_STATS",
+    "COMMAND",
+    "PRESSURE",
+    "STATUS",
+    "STATUS_EVERY",
+    "STEP_S",
+    "Command",
+    "CommandStats",
+    "StepResult",
+    "TcuConfig",
+    "TcuCore",
+    "signal_modulus",
+]
 
 
 @dataclass
 class CommandStats:
-    """Commands seen by the TCU, by outcome. ``skipped`` is part of ``rej_counter``."""
+    """Commands seen by the TCU, by outcome.
+
+    ``rej_counter`` (``TCU_CmdStats.Rej_Counter``) is ``repeated + jumped + stale +
+    skipped``; all but ``skipped`` (a gap, applied) are rejected.
+    """
 
     accepted: int = 0
     rej_crc: int = 0
@@ -47,8 +84,11 @@ class CommandStats:
     repeated: int = 0
     skipped: int = 0
     other_frames: int = 0
+    jumped: int = 0
+    stale: int = 0
 
     def count_reject(self, reason: str) -> None:
+        """Count a command the codec refused, by its :class:`E2EError` reason."""
         if reason == "crc":
             self.rej_crc += 1
         elif reason == "range":
@@ -60,13 +100,15 @@ class CommandStats:
 
     @property
     def rejected(self) -> int:
-        return self.rej_crc + self.rej_dlc + self.rej_range + self.repeated
+        """Commands not applied, every reason."""
+        return self.rej_crc + self.rej_dlc + self.rej_range + self.rej_counter - self.skipped
 
     def __str__(self) -> str:
         return (
             f"commands accepted {self.accepted}, rejected {self.rejected} "
             f"(crc {self.rej_crc}, dlc {self.rej_dlc}, range {self.rej_range}, "
-            f"counter repeated {self.repeated}), counter gaps {self.skipped} (applied), "
+            f"counter repeated {self.repeated}, counter jumped {self.jumped}, "
+            f"tick already answered {self.stale}), counter gaps {self.skipped} (applied), "
             f"other frames {self.other_frames}"
         )
 
@@ -83,9 +125,9 @@ class Command:
 
 @dataclass
 class TcuConfig:
-    """``clock``: ``realtime`` or ``lockstep`` (reported in ``TCU_Status.Clock_Mode``)."""
+    """``clock``: realtime or lockstep (reported in ``TCU_Status.Clock_Mode``)."""
 
-    clock: str = "realtime"
+    clock: Clock = Clock.REALTIME
     failsafe_pcsv: float = 10.0
     failsafe_sol: float = 0.0
     timeout_s: float = 0.050
@@ -111,10 +153,20 @@ class TcuCore:
         self.command_id = self.codec.frame_id(COMMAND)
         self.stats = CommandStats()
         self.steps = 0
+        self.clamped_steps = 0
         self.last_command: Command | None = None
         self.failsafe = True
-        self._counter_check = CounterCheck()
+        self._counter_check = CounterCheck(self.codec.max_delta_counter(COMMAND))
+        self._tick_modulus = tick_modulus(self.codec, COMMAND)
+        self._tick_ref: int | None = None  # tick of the last applied command since a resync
         self._rejected_since_step = False
+        self._clamped_since_status = False
+        message = self.codec.message(PRESSURE)
+        self._span = {
+            name: (signal.minimum, signal.maximum)
+            for name in ("P_Line", "P_Eff")
+            for signal in [message.get_signal_by_name(name)]
+        }
 
     # -- commands -------------------------------------------------------------------
 
@@ -127,33 +179,51 @@ class TcuCore:
             self.last_command is not None
             and now - self.last_command.received_at > self.config.timeout_s
         ):
-            self._counter_check.reset()  # re-synchronise after a command timeout
+            # re-synchronise after a command timeout
+            self._counter_check.reset()
+            self._tick_ref = None
+        stats = self.stats
         try:
             frame = self.codec.decode(msg)
-            verdict = self._counter_check.check(frame)
         except E2EError as exc:
-            self.stats.count_reject(exc.reason)
+            stats.count_reject(exc.reason)
             self._rejected_since_step = True
             return None
-        if verdict == "repeated":
-            self.stats.rej_counter += 1
-            self.stats.repeated += 1
+        tick = int(frame.signals[TICK_SIGNALS[COMMAND]])
+        verdict = self._counter_check.classify(COMMAND, frame.counter)
+        if verdict in (REPEATED, JUMPED) or self._answered(tick):
+            stats.rej_counter += 1
+            if verdict == REPEATED:
+                stats.repeated += 1
+            elif verdict == JUMPED:
+                stats.jumped += 1
+            else:
+                stats.stale += 1
             self._rejected_since_step = True
             return None
-        if verdict == "skipped":
-            self.stats.rej_counter += 1
-            self.stats.skipped += 1
+        self._counter_check.check(frame)
+        if verdict == SKIPPED:
+            stats.rej_counter += 1
+            stats.skipped += 1
             self._rejected_since_step = True
-        self.stats.accepted += 1
+        stats.accepted += 1
         signals = frame.signals
         command = Command(
             pcsv_duty=float(signals["PCSV_Duty"]),
             sol_duty=float(signals["SOL_Duty"]),
-            tick=int(signals["Cmd_Tick"]),
+            tick=tick,
             received_at=now,
         )
         self.last_command = command
+        self._tick_ref = tick
         return command
+
+    def _answered(self, tick: int) -> bool:
+        """Whether ``tick`` is not after the last applied command's (same, or behind it)."""
+        if self._tick_ref is None:
+            return False
+        ahead = (tick - self._tick_ref) % self._tick_modulus
+        return ahead == 0 or ahead > self._tick_modulus // 2
 
     def command_timed_out(self, now: float) -> bool:
         return (
@@ -179,7 +249,7 @@ class TcuCore:
             pcsv, sol = self.config.failsafe_pcsv, self.config.failsafe_sol
         else:
             pcsv, sol = command.pcsv_duty, command.sol_duty
-        p_line, p_eff = self.plant.step(pcsv, sol)
+        p_line, p_eff = self._sensed(*self.plant.step(pcsv, sol))
         self.steps += 1
         tick = self.steps - 1 if step_tick is None else step_tick
         frames = [
@@ -200,14 +270,25 @@ class TcuCore:
             frames.extend(self.status_frames(jitter_p99_s, overruns))
         return StepResult(frames=frames, p_line=p_line, p_eff=p_eff)
 
+    def _sensed(self, p_line: float, p_eff: float) -> tuple[float, float]:
+        """The pressures as the transducers report them: clamped to their span."""
+        (line_lo, line_hi), (eff_lo, eff_hi) = self._span["P_Line"], self._span["P_Eff"]
+        if line_lo <= p_line <= line_hi and eff_lo <= p_eff <= eff_hi:
+            return p_line, p_eff
+        self.clamped_steps += 1
+        self._clamped_since_status = True
+        return min(max(p_line, line_lo), line_hi), min(max(p_eff, eff_lo), eff_hi)
+
     def status_frames(self, jitter_p99_s: float, overruns: int) -> list[can.Message]:
         """``TCU_Status`` and ``TCU_CmdStats``; the codec wraps the counts and saturates the jitter."""
         stats = self.stats
+        clamped, self._clamped_since_status = self._clamped_since_status, False
         return [
             self.codec.encode(
                 STATUS,
                 {
-                    "Clock_Mode": int(self.config.clock == "lockstep"),
+                    "Clock_Mode": int(self.config.clock == Clock.LOCKSTEP),
+                    "Sensor_Clamped": int(clamped),
                     "Plant_Time": self.steps * STEP_S,
                     "Oil_Temp": self.config.oil_temp_c,
                     "Jitter_P99": 1e3 * jitter_p99_s,
@@ -226,7 +307,3 @@ class TcuCore:
             ),
         ]
 
-
-def signal_modulus(codec: Codec, message: str, signal: str) -> int:
-    """``2 ** length`` of a wrapping unsigned signal (``Cmd_Tick``, ``Step_Tick``)."""
-    return 1 << codec.db.get_message_by_name(message).get_signal_by_name(signal).length

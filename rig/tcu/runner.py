@@ -18,8 +18,9 @@ from dataclasses import dataclass
 import can
 
 from rig.errors import BusError
-from rig.tcu.clock import CLOCKS, DeadlineSchedule, JitterStats, JitterSummary
-from rig.tcu.core import STEP_S, Command, CommandStats, TcuCore
+from rig.tcu.clock import DeadlineSchedule, JitterStats, JitterSummary
+from rig.tcu.core import Command, CommandStats, TcuCore
+from rig.vocab import CLOCKS, STEP_S, Clock
 
 #: How often blocking receives wake up to notice a stop request (s).
 POLL_S = 0.1
@@ -27,16 +28,20 @@ POLL_S = 0.1
 
 @dataclass
 class TcuSummary:
-    clock: str
+    """How a TCU run went: steps, failsafe and clamped steps, commands, step jitter (realtime)."""
+
+    clock: Clock
     steps: int
     failsafe_steps: int
     stats: CommandStats
     jitter: JitterSummary | None
+    clamped_steps: int = 0
 
     def __str__(self) -> str:
         lines = [
             f"rig tcu: {self.steps} steps ({self.steps * STEP_S:.2f} s plant time, {self.clock}), "
-            f"{self.failsafe_steps} in failsafe",
+            f"{self.failsafe_steps} in failsafe, {self.clamped_steps} with a pressure clamped "
+            "to its transducer's span",
             f"rig tcu: {self.stats}",
         ]
         if self.jitter is not None:
@@ -52,7 +57,7 @@ class TcuRunner:
             raise ValueError(f"clock must be one of {CLOCKS}, not {core.config.clock!r}")
         self.bus = bus
         self.core = core
-        self.clock = core.config.clock
+        self.clock = Clock(core.config.clock)
         self.jitter = JitterStats(STEP_S)
         self.failsafe_steps = 0
         self._stop = threading.Event()
@@ -73,7 +78,8 @@ class TcuRunner:
             steps=self.core.steps,
             failsafe_steps=self.failsafe_steps,
             stats=self.core.stats,
-            jitter=self.jitter.summary() if self.clock == "realtime" else None,
+            jitter=self.jitter.summary() if self.clock == Clock.REALTIME else None,
+            clamped_steps=self.core.clamped_steps,
         )
 
     def announce(self) -> None:
@@ -86,7 +92,7 @@ class TcuRunner:
 
     def run(self) -> TcuSummary:
         """Run until :meth:`stop`; raises :class:`BusError` when the bus is lost."""
-        if self.clock == "lockstep":
+        if self.clock == Clock.LOCKSTEP:
             self._run_lockstep()
         else:
             self._run_realtime()
