@@ -149,8 +149,8 @@ def run(args: argparse.Namespace) -> int:
         try:
             runner.announce()
             where = describe_bus(bus)
+            status.report_ready(bus=where, clock=args.clock)  # before the line some still read
             print(f"rig tcu: ready on {where} (clock {args.clock})", flush=True)
-            status.report_ready(bus=where, clock=args.clock)
             runner.run()
         finally:
             for sig, handler in previous.items():
