@@ -86,6 +86,16 @@ def test_a_counter_jump_beyond_max_delta_is_rejected_and_counted():
     assert core.steps == 2
 
 
+def test_a_new_experiment_from_the_same_sender_starts_again_at_tick_0():
+    codec = Codec()
+    core = TcuCore(RecordingPlant(), TcuConfig(clock=Clock.LOCKSTEP), codec)
+    first = [command(codec, tick) for tick in range(5)]
+    assert all(lockstep(core, frame) for frame in first)
+    assert lockstep(core, command(codec, 0))  # tick 0, counter 5: in sequence
+    assert not lockstep(core, first[0])  # the first run's tick 0, counter 0: a jump
+    assert core.steps == 6 and core.stats.rejected == 1
+
+
 def test_a_restarted_sender_is_accepted_after_the_command_timeout():
     codec = Codec()
     core = TcuCore(RecordingPlant(), TcuConfig(clock=Clock.LOCKSTEP, timeout_s=0.05), codec)

@@ -123,13 +123,6 @@ class _Spec:
     checked: tuple[_Field, ...]  # range-checked on decode
 
 
-def _to_raw(value: float, field: _Field) -> int:
-    """Physical to raw as cantools rounds it (``LinearIntegerConversion.numeric_scaled_to_raw``)."""
-    raw = value - field.offset
-    quotient, remainder = divmod(raw, field.scale)
-    return round(quotient if remainder == 0 else raw / field.scale)
-
-
 class Codec:
     """The CAN matrix of the rig: ``encode(name, signals) -> can.Message``, ``decode(msg) -> Frame``.
 
@@ -219,7 +212,9 @@ class Codec:
                     raise E2EError("range", f"{name}: {f.name} {value:g}{f.field_text}")
             if not isinstance(value, (int, float)):
                 value = float(value)
-            raw = round(value) if f.identity else _to_raw(value, f)
+            # cantools divides exactly when the scale divides the value; the quotient is then
+            # the same integer, so one rounded division gives cantools' raw value
+            raw = round(value) if f.identity else round((value - f.offset) / f.scale)
             if not f.raw_lo <= raw <= f.raw_hi:
                 raise E2EError("range", f"{name}: {f.name} {value:g}{f.field_text}")
             word |= (raw & f.mask) << f.start

@@ -181,7 +181,6 @@ class Exciter:
                 self._send_step(profile, sent)
                 sent += 1
             expected = answers % modulus
-            in_flight = {(answers + i) % modulus for i in range(1, sent - answers)}
             deadline = progress_at + timeout_s
             while True:
                 remaining = deadline - time.monotonic()
@@ -203,7 +202,7 @@ class Exciter:
                     continue
                 if tick == expected:
                     break
-                if tick in in_flight:
+                if tick is not None and 0 < (tick - expected) % modulus < sent - answers:
                     answered = answers + (tick - expected) % modulus
                     raise ExperimentError(
                         f"{profile.name}: the TCU answered step {answered} but not step {answers}: "

@@ -18,7 +18,8 @@ Counter policy (AUTOSAR E2E profile 2 receiver):
   reference;
 * a ``Cmd_Tick`` that is not after the last applied command's tick (the same tick,
   or up to half the tick range behind) would step the plant again on old duties:
-  rejected (``Rej_Counter`` and ``stale``);
+  rejected (``Rej_Counter`` and ``stale``), unless it is tick 0 with the next counter
+  (the sender starts a new experiment and numbers it from 0 again);
 * after a command timeout the receiver re-synchronises: the next valid frame is
   accepted whatever its counter and tick (a restarted sender starts again at 0).
 
@@ -34,7 +35,7 @@ from dataclasses import dataclass, field
 import can
 
 from rig.codec import Codec, CounterCheck
-from rig.codec.sequence import JUMPED, REPEATED, SKIPPED
+from rig.codec.sequence import JUMPED, OK, REPEATED, SKIPPED
 from rig.errors import E2EError
 
 # CMD_STATS, COMMAND, PRESSURE, STATUS, STATUS_EVERY, STEP_S and signal_modulus are
@@ -191,7 +192,8 @@ class TcuCore:
             return None
         tick = int(frame.signals[TICK_SIGNALS[COMMAND]])
         verdict = self._counter_check.classify(COMMAND, frame.counter)
-        if verdict in (REPEATED, JUMPED) or self._answered(tick):
+        restart = tick == 0 and verdict == OK  # a new experiment from the same sender
+        if verdict in (REPEATED, JUMPED) or (self._answered(tick) and not restart):
             stats.rej_counter += 1
             if verdict == REPEATED:
                 stats.repeated += 1
