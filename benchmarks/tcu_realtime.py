@@ -29,7 +29,8 @@ BAR_CPU = 0.25
 
 def cpu_seconds(pid: int) -> float:
     """User + system CPU time of a process, from /proc/PID/stat."""
-    fields = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
+    with open(f"/proc/{pid}/stat") as stat:
+        fields = stat.read().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
@@ -87,7 +88,8 @@ def main() -> int:
     cpu = (cpu1 - cpu0) / (wall1 - wall0)
     scheduling = f"SCHED_FIFO {args.rt_priority}" if args.rt_priority else "normal scheduling"
     print(
-        f"rig tcu with {scheduling}; profile {profile.name}, {result.steps} commands sent in {result.wall_s:.1f} s, "
+        f"rig tcu with {scheduling}; profile {profile.name}, "
+        f"{result.steps} commands sent in {result.wall_s:.1f} s, "
         f"{result.answers} TCU_Pressure frames seen; load average {load_before:.2f} -> "
         f"{os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs"
     )
@@ -95,7 +97,8 @@ def main() -> int:
     print(f"{'metric':<22} {'measured':>10} {'bar':>8}")
     print(f"{'step jitter p50 (ms)':<22} {p50:>10.3f} {'':>8}")
     print(
-        f"{'step jitter p99 (ms)':<22} {p99:>10.3f} {BAR_P99_MS:>8.2f}  {'ok' if p99 <= BAR_P99_MS else 'ABOVE BAR'}"
+        f"{'step jitter p99 (ms)':<22} {p99:>10.3f} {BAR_P99_MS:>8.2f}  "
+        f"{'ok' if p99 <= BAR_P99_MS else 'ABOVE BAR'}"
     )
     print(f"{'step jitter max (ms)':<22} {worst:>10.3f} {'':>8}")
     print(f"{'steps / overruns':<22} {steps:>5} / {overruns:<4}")

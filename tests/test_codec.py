@@ -1,4 +1,4 @@
-"""The codec: round trips, AUTOSAR E2E profile 2 protection, counters, DLC, ranges, unknown frames."""
+"""The codec: round trips, AUTOSAR E2E profile 2 protection, counters, DLC, ranges, unknowns."""
 
 from __future__ import annotations
 
@@ -172,7 +172,7 @@ def test_counter_sequence_wraps_and_is_per_message():
     explicit = codec.decode(codec.encode("HIL_DutyCmd", SAMPLES["HIL_DutyCmd"], counter=9))
     assert explicit.counter == 9
     assert codec.decode(codec.encode("HIL_DutyCmd", SAMPLES["HIL_DutyCmd"])).counter == 34 % 16
-    with pytest.raises(E2EError, match="counter 16 outside 0..15"):
+    with pytest.raises(E2EError, match=r"counter 16 outside 0\.\.15"):
         codec.encode("HIL_DutyCmd", SAMPLES["HIL_DutyCmd"], counter=16)
 
 
@@ -245,7 +245,7 @@ def test_out_of_range_duty(field):
 def test_range_limits_are_inclusive():
     frame = CODEC.decode(CODEC.encode("HIL_DutyCmd", {"PCSV_Duty": 0.0, "SOL_Duty": 100.0}))
     assert frame.signals["PCSV_Duty"] == 0.0 and frame.signals["SOL_Duty"] == 100.0
-    with pytest.raises(E2EError, match="P_Eff 40 bar outside -32.768..32.767"):
+    with pytest.raises(E2EError, match=r"P_Eff 40 bar outside -32\.768\.\.32\.767"):
         CODEC.encode("TCU_Pressure", {"P_Eff": 40.0})
 
 

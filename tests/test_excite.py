@@ -80,16 +80,21 @@ def test_lockstep_every_step_answered_in_order(tcu, window):
 def test_lockstep_names_the_lost_step(tcu):
     channel, _ = tcu
     profile = build_profile("const", duration=1.0)
-    with DroppingBus(can.Bus(interface="virtual", channel=channel), drop=6) as bus:
-        with pytest.raises(ExperimentError, match="answered step 6 but not step 5"):
-            Exciter(bus).run(profile, clock="lockstep", window=4, progress=False)
+    with (
+        DroppingBus(can.Bus(interface="virtual", channel=channel), drop=6) as bus,
+        pytest.raises(ExperimentError, match="answered step 6 but not step 5"),
+    ):
+        Exciter(bus).run(profile, clock="lockstep", window=4, progress=False)
 
 
 def test_lockstep_timeout_without_tcu():
-    with can.Bus(interface="virtual", channel=f"nobody-{uuid.uuid4()}") as bus, pytest.raises(
-        ExperimentError,
-        match=r"no TCU_Pressure answer to step 0 within 0.2 s: is rig tcu "
-        r"running with --clock lockstep\?",
+    with (
+        can.Bus(interface="virtual", channel=f"nobody-{uuid.uuid4()}") as bus,
+        pytest.raises(
+            ExperimentError,
+            match=r"no TCU_Pressure answer to step 0 within 0.2 s: is rig tcu "
+            r"running with --clock lockstep\?",
+        ),
     ):
         Exciter(bus).run(build_profile("const", duration=1.0), timeout_s=0.2, progress=False)
 

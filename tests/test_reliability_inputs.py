@@ -3,7 +3,8 @@
 Every case must end the command with a non-zero exit code, no traceback and one error
 line, ``rig CMD: error: ...`` naming the file, as the last line on stderr. Before it
 there may only be the command's journal-style progress lines (``INFO name: ...``);
-every case where the file is bad from its first byte has the error line alone. The commands run in this
+every case where the file is bad from its first byte has the error line alone. The commands run in
+this
 process through :func:`rig.cli.main` (a process start costs 5-15 s on a loaded
 machine with torch imported); :func:`test_bad_input_in_a_real_process` repeats
 one case per command as a separate process.
@@ -368,7 +369,8 @@ class _Timeout(Exception):
 
 
 def run_in_process(argv: list[str], timeout: float = CASE_TIMEOUT) -> tuple[int, str]:
-    """``rig ARGV`` through :func:`rig.cli.main`: (exit code, stderr); an escaping exception is a traceback."""
+    """``rig ARGV`` through :func:`rig.cli.main`: (exit code, stderr); an escaping exception is a
+    traceback."""
     stderr = io.StringIO()
     root = logging.getLogger()
     saved_handlers, saved_level = root.handlers[:], root.level
@@ -459,7 +461,7 @@ REAL_PROCESS_CASES = [
 
 
 def test_bad_input_in_a_real_process(files) -> None:
-    """One case per command as its own ``python -m rig`` process, all at once (bounded by a timeout)."""
+    """One case per command as its own ``python -m rig`` process, all at once (within a timeout)."""
     cases = [(c, b) for c, b in REAL_PROCESS_CASES if has_command(c.split()[0])]
     env = {**os.environ, "PYTHONWARNINGS": "ignore"}
     running = [

@@ -1,4 +1,4 @@
-"""Command-line slips of ``rig tcu``, ``rig excite``, ``rig simulate`` and ``rig.codec.doc`` (16.11, 16.15)."""
+"""Command-line slips of ``rig tcu``, ``rig excite``, ``rig simulate`` and ``rig.codec.doc``."""
 
 from __future__ import annotations
 

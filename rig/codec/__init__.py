@@ -1,4 +1,4 @@
-"""The CAN matrix (``dbc/transmission_hil.dbc``): the only code in the rig that packs or unpacks bytes.
+"""The CAN matrix (``dbc/transmission_hil.dbc``): the only code that packs and unpacks frames.
 
 >>> from rig.codec import Codec, CounterCheck
 >>> codec = Codec()

@@ -69,7 +69,7 @@ def crc8_profile2(data: bytes | bytearray, data_id: int) -> int:
 
 @dataclass(slots=True)
 class Frame:
-    """A decoded, E2E-checked frame: payload signals (physical values), E2E counter, bus timestamp."""
+    """A decoded, E2E-checked frame: payload signals (physical values), counter, bus timestamp."""
 
     name: str
     signals: dict[str, float | int]
@@ -124,7 +124,7 @@ class _Spec:
 
 
 class Codec:
-    """The CAN matrix of the rig: ``encode(name, signals) -> can.Message``, ``decode(msg) -> Frame``.
+    """The rig's CAN matrix: ``encode(name, signals) -> can.Message``, ``decode(msg) -> Frame``.
 
     One instance keeps one E2E sequence counter per message for encoding;
     it is not thread-safe (use one per sending thread).
@@ -133,9 +133,12 @@ class Codec:
     def __init__(self, dbc_path: str | Path = rig.DBC_PATH) -> None:
         self.dbc_path = Path(dbc_path)
         try:
-            self.db = cantools.database.load_file(str(self.dbc_path), strict=True)
+            db = cantools.database.load_file(str(self.dbc_path), strict=True)
         except (OSError, cantools.database.UnsupportedDatabaseFormatError) as exc:
             raise ConfigError(f"{self.dbc_path}: cannot load CAN matrix: {exc}") from None
+        if not isinstance(db, cantools.database.can.Database):
+            raise ConfigError(f"{self.dbc_path}: not a CAN database")
+        self.db = db
         self._by_name: dict[str, _Spec] = {}
         self._by_id: dict[int, _Spec] = {}
         for message in self.db.messages:
@@ -289,7 +292,8 @@ class Codec:
             "little_endian",
         ):
             raise ConfigError(
-                f"{where}: needs {crc_signal} at bit 0 (8 bits) and {counter_signal} at bit 8 (4 bits)"
+                f"{where}: needs {crc_signal} at bit 0 (8 bits) "
+                f"and {counter_signal} at bit 8 (4 bits)"
             )
         attributes = message.dbc.attributes if message.dbc else {}
         profile = attributes.get("E2E_Profile")

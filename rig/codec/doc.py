@@ -5,10 +5,10 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
-
-import cantools
+from typing import Any
 
 import rig
+from rig.codec import Codec
 from rig.errors import ConfigError
 
 
@@ -22,20 +22,22 @@ def _number(value) -> str:
 
 
 def render(dbc_path: str | Path = rig.DBC_PATH) -> str:
-    """The CAN matrix as Markdown; :class:`ConfigError` if the DBC cannot be loaded."""
-    try:
-        db = cantools.database.load_file(str(dbc_path), strict=True)
-    except (OSError, cantools.database.UnsupportedDatabaseFormatError) as exc:
-        raise ConfigError(f"{dbc_path}: cannot load CAN matrix: {exc}") from None
+    """The CAN matrix as Markdown; :class:`ConfigError` if the DBC cannot be loaded.
+
+    The DBC is loaded by :class:`Codec`, so a matrix the rig would refuse is refused here too.
+    """
+    db = Codec(dbc_path).db
+    dbc: Any = db.dbc
     bus = db.buses[0] if db.buses else None
     lines = [
         "# CAN matrix",
         "",
-        f"Generated from `dbc/{Path(dbc_path).name}` by `python -m rig.codec.doc`; do not edit by hand.",
+        f"Generated from `dbc/{Path(dbc_path).name}` by `python -m rig.codec.doc`; "
+        "do not edit by hand.",
         "",
         (bus.comment if bus and bus.comment else ""),
         "",
-        f"Baudrate: {db.dbc.attributes['Baudrate'].value} bit/s. Nodes:",
+        f"Baudrate: {dbc.attributes['Baudrate'].value} bit/s. Nodes:",
         "",
         *(f"- `{node.name}`: {node.comment}" for node in db.nodes),
         "",
@@ -43,20 +45,24 @@ def render(dbc_path: str | Path = rig.DBC_PATH) -> str:
         "|---|---|---|---|---|---|---|",
     ]
     for message in db.messages:
-        ids = message.dbc.attributes["E2E_DataIDList"].value.split(",")
+        specifics: Any = message.dbc
+        ids = specifics.attributes["E2E_DataIDList"].value.split(",")
         receivers = sorted({r for s in message.signals for r in s.receivers})
         lines.append(
-            f"| `{message.name}` | 0x{message.frame_id:03X} | {message.length} | {message.cycle_time} | "
+            f"| `{message.name}` | 0x{message.frame_id:03X} | {message.length} "
+            f"| {message.cycle_time} | "
             f"{', '.join(message.senders)} | {', '.join(receivers)} | {ids[0]}-{ids[-1]} |"
         )
     for message in db.messages:
         lines += [
             "",
-            f"## {message.name} (0x{message.frame_id:03X}, every {message.cycle_time} ms, from {', '.join(message.senders)})",
+            f"## {message.name} (0x{message.frame_id:03X}, every {message.cycle_time} ms, "
+            f"from {', '.join(message.senders)})",
             "",
             message.comment or "",
             "",
-            "| signal | start bit | length | order | signed | scale | offset | min | max | unit | overflow | values | comment |",
+            "| signal | start bit | length | order | signed | scale | offset | min | max | unit "
+            "| overflow | values | comment |",
             "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         e2e = (f"{message.name}_CRC", f"{message.name}_Counter")
@@ -65,9 +71,11 @@ def render(dbc_path: str | Path = rig.DBC_PATH) -> str:
                 ", ".join(f"{k}={v}" for k, v in sorted(s.choices.items())) if s.choices else ""
             )
             lines.append(
-                f"| `{s.name}` | {s.start} | {s.length} | {'Intel' if s.byte_order == 'little_endian' else 'Motorola'} | "
-                f"{'yes' if s.is_signed else 'no'} | {s.scale:g} | {s.offset:g} | {_number(s.minimum)} | "
-                f"{_number(s.maximum)} | {s.unit or ''} | {'E2E' if s.name in e2e else _overflow(s)} | "
+                f"| `{s.name}` | {s.start} | {s.length} "
+                f"| {'Intel' if s.byte_order == 'little_endian' else 'Motorola'} | "
+                f"{'yes' if s.is_signed else 'no'} | {s.scale:g} | {s.offset:g} "
+                f"| {_number(s.minimum)} | {_number(s.maximum)} | {s.unit or ''} "
+                f"| {'E2E' if s.name in e2e else _overflow(s)} | "
                 f"{values} | {s.comment or ''} |"
             )
     return "\n".join(lines) + "\n"

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from rig.codec.codec import COUNTER_MODULUS, Frame
 
-
 OK, REPEATED, SKIPPED, JUMPED = "ok", "repeated", "skipped", "jumped"
 
 
@@ -66,7 +65,7 @@ class CounterCheck:
 
 
 class Unwrapper:
-    """Turns a wrapping unsigned counter (``Step_Tick``, ``Cmd_Tick``, statistics) into a monotonic count.
+    """Turns a wrapping unsigned counter (``Step_Tick``, ``Cmd_Tick``, statistics) into a count.
 
     ``unwrap(raw)`` returns ``n`` with ``n % 2**bits == raw``, choosing the
     smallest forward step from the previous value: ``n += (raw - n) % 2**bits``.

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 from rig.lazy import lazy_exports
 from rig.vocab import CLOCKS
+
 #: Lockstep: commands sent ahead of their answers. The TCU still advances exactly one
 #: step per command in order, so the experiment is the same as with a window of 1; a
 #: window only hides the bus round trip.

@@ -51,7 +51,8 @@ class ExciteResult:
 
     def __str__(self) -> str:
         text = (
-            f"{self.name}: {self.steps} steps ({self.simulated_s:.2f} s) in {self.wall_s:.2f} s wall "
+            f"{self.name}: {self.steps} steps ({self.simulated_s:.2f} s) "
+            f"in {self.wall_s:.2f} s wall "
             f"({self.speed:.1f}x real time, {self.clock}), {self.answers} TCU_Pressure answers"
         )
         if self.bad_answers:

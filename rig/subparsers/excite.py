@@ -23,7 +23,7 @@ class _OwnErrorsParser(argparse.ArgumentParser):
     error shows ``rig``'s usage instead of the subcommand's.
     """
 
-    def parse_known_args(self, args=None, namespace=None):  # type: ignore[override]
+    def parse_known_args(self, args=None, namespace=None):
         namespace, extras = super().parse_known_args(args, namespace)
         if extras:
             self.error(f"unrecognized arguments: {' '.join(extras)}")
@@ -35,8 +35,9 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
         "excite",
         help="send a profile or preset to the TCU as HIL_DutyCmd frames",
         description=(
-            "Send a profile as one HIL_DutyCmd per 10 ms step (Cmd_Tick = step index). lockstep: wait "
-            "for the TCU_Pressure answer to each step (rig tcu --clock lockstep); realtime: send on a "
+            "Send a profile as one HIL_DutyCmd per 10 ms step (Cmd_Tick = step index). lockstep: "
+            "wait for the TCU_Pressure answer to each step (rig tcu --clock lockstep); realtime: "
+            "send on a "
             "drift-free 10 ms schedule. Writes nothing but frames; a progress bar on stderr."
         ),
     )
@@ -93,7 +94,8 @@ def run(args: argparse.Namespace) -> int:
             log.warning("%s; running with normal scheduling", problem)
     with sigterm_as_interrupt(), open_bus(args) as bus:
         print(
-            f"rig excite: {profile.name}, {len(profile.t)} steps on {describe_bus(bus)}, clock {args.clock}",
+            f"rig excite: {profile.name}, {len(profile.t)} steps on {describe_bus(bus)}, "
+            f"clock {args.clock}",
             file=sys.stderr,
             flush=True,
         )

@@ -9,6 +9,7 @@ import logging
 import math
 import signal
 import sys
+from typing import Any
 
 from rig.bus import add_bus_arguments
 from rig.errors import ConfigError
@@ -25,11 +26,13 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
             "Receive HIL_DutyCmd, run the plant and send TCU_Pressure every 10 ms step and "
             "TCU_Status + TCU_CmdStats every 100 ms. Commands with a bad CRC, wrong DLC, "
             "out-of-range duty, repeated counter, a counter jump beyond the DBC's "
-            "E2E_MaxDeltaCounter or a Cmd_Tick already answered are rejected and counted by reason; "
-            "a skipped counter within it is counted in Rej_Counter but the command is applied (it is "
+            "E2E_MaxDeltaCounter or a Cmd_Tick already answered are rejected and counted by "
+            "reason; a skipped counter within it is counted in Rej_Counter but the command is "
+            "applied (it is "
             "authentic and the newest). After a command timeout counter and tick re-synchronise. "
             "Pressures beyond the transducer's span (the signal range) are clamped, counted and "
-            "flagged in TCU_Status.Sensor_Clamped. Prints a ready line on stdout when listening and a "
+            "flagged in TCU_Status.Sensor_Clamped. Prints a ready line on stdout when listening "
+            "and a "
             "summary on stderr at exit. SIGTERM/SIGINT stop it cleanly; a lost bus ends it with "
             "exit code 3."
         ),
@@ -92,11 +95,9 @@ def plant_cache_is_cold() -> bool:
     """
     from rig.plant import kernel
 
+    entry_points: tuple[Any, ...] = (kernel.run, kernel.advance)
     try:
-        return not all(
-            function._cache._cache_file._load_index()
-            for function in (kernel.run, kernel.advance)
-        )
+        return not all(function._cache._cache_file._load_index() for function in entry_points)
     except (AttributeError, OSError, ValueError):
         return True
 

@@ -150,5 +150,8 @@ def use_realtime_priority(priority: int) -> str | None:
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
     except OSError as exc:
-        return f"cannot switch to SCHED_FIFO priority {priority}: {exc.strerror} (needs CAP_SYS_NICE or rtprio)"
+        return (
+            f"cannot switch to SCHED_FIFO priority {priority}: {exc.strerror} "
+            "(needs CAP_SYS_NICE or rtprio)"
+        )
     return None

@@ -282,7 +282,7 @@ class TcuCore:
         return min(max(p_line, line_lo), line_hi), min(max(p_eff, eff_lo), eff_hi)
 
     def status_frames(self, jitter_p99_s: float, overruns: int) -> list[can.Message]:
-        """``TCU_Status`` and ``TCU_CmdStats``; the codec wraps the counts and saturates the jitter."""
+        """``TCU_Status`` and ``TCU_CmdStats``; the codec wraps counts and saturates the jitter."""
         stats = self.stats
         clamped, self._clamped_since_status = self._clamped_since_status, False
         return [
@@ -308,4 +308,3 @@ class TcuCore:
                 },
             ),
         ]
-
