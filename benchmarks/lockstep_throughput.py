@@ -83,7 +83,7 @@ def main() -> int:
                     "tcu",
                     *bus_args,
                     "--clock",
-                    "lockstep",
+                    Clock.LOCKSTEP.value,
                     "--seed",
                     "1",
                     "--rt-priority",

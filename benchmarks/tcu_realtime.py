@@ -22,6 +22,7 @@ from rig.bus.hub import HubProcess
 from rig.campaign import Supervisor
 from rig.excite import Exciter
 from rig.profiles import build_profile
+from rig.vocab import Clock
 
 BAR_P99_MS = 1.0
 BAR_CPU = 0.25
@@ -61,7 +62,7 @@ def main() -> int:
                     "tcu",
                     *bus_args,
                     "--clock",
-                    "realtime",
+                    Clock.REALTIME.value,
                     "--seed",
                     "1",
                     "--rt-priority",
@@ -72,7 +73,7 @@ def main() -> int:
             exciter.wait_for_tcu(30.0)
             load_before = os.getloadavg()[0]
             cpu0, wall0 = cpu_seconds(tcu.pid), time.monotonic()
-            result = exciter.run(profile, clock="realtime", progress=False)
+            result = exciter.run(profile, clock=Clock.REALTIME, progress=False)
             cpu1, wall1 = cpu_seconds(tcu.pid), time.monotonic()
         code = sup.stop(tcu)
     summary = "\n".join(tcu.output())

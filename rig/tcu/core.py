@@ -260,7 +260,7 @@ class TcuCore:
                 {
                     "P_Eff": p_eff,
                     "P_Line": p_line,
-                    "Step_Tick": tick,
+                    TICK_SIGNALS[PRESSURE]: tick,
                     "Cmd_Timeout": int(self.failsafe),
                     "Failsafe_Active": int(self.failsafe),
                     "Cmd_Rejected": int(self._rejected_since_step),
