@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import random
 import re
 import socket
@@ -56,6 +57,8 @@ from rig.campaign import Supervisor  # noqa: E402
 from rig.codec import Codec  # noqa: E402
 from rig.ident import CombinedModel, DelayStructure, NarxModel, Normalisation, save_model  # noqa: E402
 from rig.logio import read_frames  # noqa: E402
+from rig.tcu import TcuConfig, TcuCore  # noqa: E402
+from rig.vocab import Clock  # noqa: E402
 
 COMMAND, PRESSURE, STATUS, CMD_STATS = "HIL_DutyCmd", "TCU_Pressure", "TCU_Status", "TCU_CmdStats"
 #: Flood commands carry ticks below this; the probes after the flood use ticks from here on.
@@ -115,6 +118,7 @@ class FloodPlan:
     observer: dict[str, int]
     answers: int
     last_counter: int | None
+    last_tick: int | None
 
 
 class _CounterModel:
@@ -131,19 +135,48 @@ class _CounterModel:
         return "ok" if delta == 1 else "repeated" if delta == 0 else "skipped"
 
 
-def build_flood(n: int, seed: int, codec: Codec, last_counter: int | None = None) -> FloodPlan:
-    """``n`` random frames; the expected counts follow from how each one was made."""
+class _NoPlant:
+    """The plant of the TCU model: the expected counts need no pressures."""
+
+    def step(self, pcsv: float, sol: float) -> tuple[float, float]:
+        return 0.0, 0.0
+
+
+def build_flood(
+    n: int,
+    seed: int,
+    codec: Codec,
+    last_counter: int | None = None,
+    last_tick: int | None = None,
+) -> FloodPlan:
+    """``n`` random frames; the expected counts follow from how each one was made.
+
+    Which valid commands the TCU applies (counter and tick rules) is decided by
+    :class:`rig.tcu.TcuCore` itself, fed the same commands after the last probe.
+    """
     rng = random.Random(seed)
     matrix = {name: codec.frame_id(name) for name in codec.message_names}
     command_id = matrix[COMMAND]
     observer_ids = {matrix[COMMAND], matrix[PRESSURE], matrix[STATUS]}
     foreign_ids = [i for i in range(0x800) if i not in matrix.values()]
     counters = _CounterModel(last_counter)
+    tcu_model = TcuCore(_NoPlant(), TcuConfig(clock=Clock.LOCKSTEP, timeout_s=math.inf), codec)
+    if last_counter is not None and last_tick is not None:
+        tcu_model.receive(
+            codec.encode(
+                COMMAND,
+                {"PCSV_Duty": 20.0, "SOL_Duty": 50.0, "Cmd_Tick": last_tick},
+                counter=last_counter,
+            ),
+            0.0,
+        )
+    applied = tcu_model.last_command
     tcu = dict.fromkeys(CMD_STATS_BITS, 0)
     observer = {"crc": 0, "dlc": 0, "range": 0, "counter": 0}
     kinds: Counter = Counter()
     frames: list[can.Message] = []
     answers = 0
+    last_applied_counter = last_counter
 
     def payload(size: int) -> bytes:
         return rng.randbytes(size)
@@ -227,15 +260,15 @@ def build_flood(n: int, seed: int, codec: Codec, last_counter: int | None = None
                     },
                     counter=counter,
                 )
-                verdict = counters.check(counter)
-                if verdict == "repeated":
-                    tcu["Rej_Counter"] += 1
+                if counters.check(counter) == "repeated":
                     observer["counter"] += 1
-                else:
+                before = tcu_model.stats.rej_counter
+                if tcu_model.receive(msg, 0.0) is not None:
                     tcu["Cmd_Accepted"] += 1
                     answers += 1
-                    if verdict == "skipped":
-                        tcu["Rej_Counter"] += 1
+                    applied = tcu_model.last_command
+                    last_applied_counter = counter
+                tcu["Rej_Counter"] += tcu_model.stats.rej_counter - before
                 reason = None
             frames.append(msg)
             if reason is not None:
@@ -244,7 +277,15 @@ def build_flood(n: int, seed: int, codec: Codec, last_counter: int | None = None
                 if frame_id in observer_ids:
                     observer[reason] += 1
         kinds[kind] += 1
-    return FloodPlan(frames, kinds, tcu, observer, answers, counters.last)
+    return FloodPlan(
+        frames,
+        kinds,
+        tcu,
+        observer,
+        answers,
+        last_applied_counter,
+        None if applied is None else applied.tick,
+    )
 
 
 def frame_key(msg: can.Message) -> tuple:
@@ -416,7 +457,9 @@ def run_flood(
             for _ in range(3):  # the TCU answers before the flood, and the observer answers those
                 probe.pump(10, probe.answered(probe.send()))
             probe.pump(10, lambda m: probe.obs_pressure >= probe.sent)
-            plan = build_flood(n, seed, codec, last_counter=(probe.counter - 1) % 16)
+            plan = build_flood(
+                n, seed, codec, last_counter=(probe.counter - 1) % 16, last_tick=probe.tick - 1
+            )
             report(f"flood of {n} frames: {dict(sorted(plan.kinds.items()))}")
             frames, send = plan.frames, bus.send
             start = time.monotonic()
@@ -432,6 +475,8 @@ def run_flood(
             probe.counter = (
                 (plan.last_counter + 1) % 16 if plan.last_counter is not None else probe.counter
             )
+            if plan.last_tick is not None:
+                probe.tick = plan.last_tick + 1
             answered = probe.answered(probe.send())
             answers_expected = probe.sent + plan.answers
             done: dict[str, float] = {}

@@ -58,18 +58,21 @@ def test_tcu_counts_every_reject_and_answers_afterwards(result):
     expected = result.plan.tcu
     summary = re.search(
         r"commands accepted (\d+), rejected \d+ \(crc (\d+), dlc (\d+), range (\d+), "
-        r"counter repeated (\d+)\), counter gaps (\d+)",
+        r"counter repeated (\d+), counter jumped (\d+), tick already answered (\d+)\), "
+        r"counter gaps (\d+)",
         result.tcu_summary,
     )
     assert summary, result.tcu_summary
-    accepted, crc, dlc, value_range, repeated, skipped = map(int, summary.groups())
+    accepted, crc, dlc, value_range, repeated, jumped, stale, skipped = map(
+        int, summary.groups()
+    )
     assert accepted == expected["Cmd_Accepted"] + result.probes  # unwrapped, from its exit summary
     assert (crc, dlc, value_range) == (
         expected["Rej_CRC"],
         expected["Rej_DLC"],
         expected["Rej_Range"],
     )
-    assert repeated + skipped == expected["Rej_Counter"]
+    assert repeated + jumped + stale + skipped == expected["Rej_Counter"]
 
 
 def test_observer_counts_every_reject_and_answers_afterwards(result):

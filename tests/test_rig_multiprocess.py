@@ -295,10 +295,13 @@ class FuzzSender:
                 return
             msg = self.last_valid
             self.expected["Rej_Counter"] += 1
-        else:  # skipped: applied and answered, but counted
+        else:  # skipped: counted; applied and answered within MaxDeltaCounter, else rejected
             self.expected["Rej_Counter"] += 1
-            self.valid((self.counter + skip) % 16)
-            return
+            counter = (self.counter + skip) % 16
+            if skip < self.codec.max_delta_counter("HIL_DutyCmd"):
+                self.valid(counter)
+                return
+            msg = self.frame(counter)
         self.bus.send(msg)
 
     def read_stats(self) -> dict:
