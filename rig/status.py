@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -91,3 +92,11 @@ def last_event(path: str | Path, event: str) -> StatusEvent | None:
     """The newest report of kind ``event`` in ``path``, or ``None``."""
     matching = [e for e in read_events(path) if e.event == event]
     return matching[-1] if matching else None
+
+
+def fields_text(fields: Mapping[str, Any]) -> str:
+    """A report's fields as ``key value, key value``, for one-line messages and reports."""
+    return ", ".join(
+        f"{key} {json.dumps(value) if isinstance(value, (dict, list)) else value}"
+        for key, value in fields.items()
+    )

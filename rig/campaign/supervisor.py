@@ -1,4 +1,4 @@
-"""Child-process supervision: start with a ready handshake, stop a whole process group.
+"""Child-process supervision: start, wait for a typed ready report, stop a whole process group.
 
 Every child runs in its own session (its own process group), so a Ctrl-C on the
 terminal reaches only the supervisor, which then stops the children in order:
@@ -8,6 +8,11 @@ If the supervisor itself is killed (``SIGKILL``, no exit path at all), Linux
 sends each rig child ``SIGTERM``: the child asks for it at start-up
 (:func:`die_with_supervisor`, ``prctl(PR_SET_PDEATHSIG)``), so it stops cleanly
 and keeps what it recorded.
+
+Readiness and results are typed reports (:mod:`rig.status`): each child gets
+its own status file in the supervisor's private directory through
+``RIG_STATUS_FILE``. Nothing is parsed out of a child's output; its last lines
+serve only as the reason in a one-line error.
 """
 
 from __future__ import annotations
@@ -17,15 +22,20 @@ import contextlib
 import ctypes
 import logging
 import os
-import re
+import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
+from pathlib import Path
+from types import FrameType
+from typing import IO, Any
 
 from rig.errors import ExperimentError
+from rig.status import READY, RESULT, STATUS_FILE_ENV, StatusEvent, read_events
 
 log = logging.getLogger(__name__)
 
@@ -33,6 +43,8 @@ log = logging.getLogger(__name__)
 TAIL_LINES = 40
 #: Each child's environment names its supervisor's pid, so the child can follow it.
 SUPERVISOR_PID_ENV = "RIG_SUPERVISOR_PID"
+#: How often a waiting supervisor looks for a child's ``ready`` report (s).
+READY_POLL_S = 0.05
 #: ``prctl`` option: the signal the kernel sends when the parent dies (linux/prctl.h).
 PR_SET_PDEATHSIG = 1
 
@@ -61,18 +73,26 @@ def die_with_supervisor() -> bool:
 class ChildProcess:
     """One supervised process; its stdout and stderr are read by background threads.
 
-    The child is ready once a line on either stream matches the ``ready`` regex.
+    The child reports through its status file (:mod:`rig.status`, named in its
+    environment): it is ready once it appends a ``ready`` event, and its ``result``
+    event holds its summary when it stops. Its output is kept only for error messages.
     """
 
     def __init__(
-        self, name: str, argv: Sequence[str], ready: str | None, env: dict | None, stop_signal: int
+        self,
+        name: str,
+        argv: Sequence[str],
+        status_file: Path,
+        env: Mapping[str, str] | None,
+        stop_signal: int,
+        ready: bool = True,
     ) -> None:
         self.name = name
         self.argv = list(argv)
         self.stop_signal = stop_signal
-        self._ready_re = re.compile(ready) if ready else None
-        self.ready_line: str | None = None
-        self._ready = threading.Event()
+        self.status_file = status_file
+        self.reports_ready = ready
+        self.ready_event: StatusEvent | None = None
         self._tail: collections.deque[str] = collections.deque(maxlen=TAIL_LINES)
         self.popen = subprocess.Popen(
             self.argv,
@@ -81,7 +101,11 @@ class ChildProcess:
             stderr=subprocess.PIPE,
             text=True,
             bufsize=1,
-            env={**(os.environ if env is None else env), SUPERVISOR_PID_ENV: str(os.getpid())},
+            env={
+                **(os.environ if env is None else env),
+                SUPERVISOR_PID_ENV: str(os.getpid()),
+                STATUS_FILE_ENV: str(status_file),
+            },
             start_new_session=True,
         )
         self._readers = [
@@ -99,18 +123,11 @@ class ChildProcess:
     def returncode(self) -> int | None:
         return self.popen.poll()
 
-    def _read(self, stream) -> None:
+    def _read(self, stream: IO[str]) -> None:
         for line in stream:
             line = line.rstrip("\n")
             self._tail.append(line)
             log.debug("%s: %s", self.name, line)
-            if (
-                self._ready_re is not None
-                and not self._ready.is_set()
-                and self._ready_re.search(line)
-            ):
-                self.ready_line = line
-                self._ready.set()
         stream.close()
 
     def output(self) -> list[str]:
@@ -121,26 +138,47 @@ class ChildProcess:
         return list(self._tail)
 
     def last_words(self) -> str:
-        """The child's last error line, else its last non-empty output line, for one-line error messages."""
+        """The child's last error line, else its last non-empty output line, for one-line errors."""
         lines = [line.strip() for line in self.output() if line.strip()]
         errors = [line for line in lines if " error: " in line or line.startswith("error: ")]
         return (errors or lines or ["no output"])[-1]
 
-    def wait_ready(self, timeout: float) -> str:
-        """Block until the ready line; raise :class:`ExperimentError` if the child dies or times out."""
-        if self._ready_re is None:
-            return ""
+    def events(self, kind: str) -> list[StatusEvent]:
+        """The child's own reports of ``kind``, oldest first (a grandchild's never count)."""
+        return [
+            e for e in read_events(self.status_file) if e.event == kind and e.pid == self.popen.pid
+        ]
+
+    def wait_ready(self, timeout: float) -> StatusEvent | None:
+        """Block until the child reports ``ready``; returns that report (``None`` if not awaited).
+
+        Raises :class:`ExperimentError`, one line with the child's last words, if it
+        exits first or does not report within ``timeout`` seconds.
+        """
+        if not self.reports_ready:
+            return None
         deadline = time.monotonic() + timeout
-        while not self._ready.wait(0.05):
+        while self.ready_event is None:
+            ready = self.events(READY)
+            if ready:
+                self.ready_event = ready[0]
+                break
             if self.popen.poll() is not None:
                 raise ExperimentError(
-                    f"{self.name} exited with code {self.popen.returncode} before it was ready: {self.last_words()}"
+                    f"{self.name} exited with code {self.popen.returncode} before it was ready: "
+                    f"{self.last_words()}"
                 )
             if time.monotonic() > deadline:
                 raise ExperimentError(
                     f"{self.name} not ready within {timeout:g} s: {self.last_words()}"
                 )
-        return self.ready_line or ""
+            time.sleep(READY_POLL_S)
+        return self.ready_event
+
+    def result(self) -> dict[str, Any] | None:
+        """The fields of the child's last ``result`` report, or ``None`` if it made none."""
+        results = self.events(RESULT)
+        return results[-1].fields if results else None
 
     def signal_group(self, sig: int) -> None:
         with contextlib.suppress(ProcessLookupError, PermissionError):
@@ -168,30 +206,44 @@ class ChildProcess:
 class Supervisor:
     """Starts rig processes and guarantees none outlives it.
 
+    Each child reports to its own status file in a private directory of the
+    supervisor's (mode 0700, removed when the supervisor stops).
+
     >>> with Supervisor() as sup:
     ...     tcu = sup.start_rig("rig tcu", ["tcu", "--clock", "lockstep"])
     ...     ...
+    ...     sup.stop(tcu)
+    ...     tcu.result()["steps"]
     """
 
     def __init__(self, ready_timeout: float = 30.0, stop_timeout: float = 5.0) -> None:
         self.ready_timeout = ready_timeout
         self.stop_timeout = stop_timeout
         self.children: list[ChildProcess] = []
+        self._status_dir: Path | None = None
+        self._started = 0
+
+    def _status_file(self, name: str) -> Path:
+        if self._status_dir is None:
+            self._status_dir = Path(tempfile.mkdtemp(prefix="rig-status-"))
+        self._started += 1
+        slug = "".join(c if c.isalnum() else "-" for c in name).strip("-")
+        return self._status_dir / f"{self._started:03d}-{slug}.jsonl"
 
     def start(
         self,
         name: str,
         argv: Sequence[str],
-        ready: str | None = r"\bready\b",
-        env: dict | None = None,
+        ready: bool = True,
+        env: Mapping[str, str] | None = None,
         stop_signal: int = signal.SIGTERM,
         wait: bool = True,
     ) -> ChildProcess:
-        """Start ``argv`` and wait for an output line matching ``ready`` (a regex; ``None``: no wait).
+        """Start ``argv``; with ``ready``, wait for its ``ready`` report (see :mod:`rig.status`).
 
         ``wait=False`` returns at once; call :meth:`wait_ready` later (to start several in parallel).
         """
-        child = ChildProcess(name, argv, ready, env, stop_signal)
+        child = ChildProcess(name, argv, self._status_file(name), env, stop_signal, ready)
         self.children.append(child)
         log.info("started %s (pid %d)", name, child.pid)
         log.debug("%s: %s", name, " ".join(argv))
@@ -199,11 +251,13 @@ class Supervisor:
             self.wait_ready(child)
         return child
 
-    def wait_ready(self, child: ChildProcess) -> None:
-        child.wait_ready(self.ready_timeout)
-        log.info("%s is ready", child.name)
+    def wait_ready(self, child: ChildProcess) -> StatusEvent | None:
+        event = child.wait_ready(self.ready_timeout)
+        if event is not None:
+            log.info("%s is ready", child.name)
+        return event
 
-    def start_rig(self, name: str, rig_args: Sequence[str], **kwargs) -> ChildProcess:
+    def start_rig(self, name: str, rig_args: Sequence[str], **kwargs: Any) -> ChildProcess:
         """Start ``python -m rig RIG_ARGS`` with this interpreter."""
         return self.start(name, [sys.executable, "-m", "rig", *rig_args], **kwargs)
 
@@ -222,7 +276,7 @@ class Supervisor:
                 )
 
     def stop_all(self) -> None:
-        """Stop every child, newest first; never raises, even when interrupted again."""
+        """Stop every child, newest first, and remove the status files; never raises."""
         while self.children:
             child = self.children[-1]
             try:
@@ -234,11 +288,14 @@ class Supervisor:
                 child.signal_group(signal.SIGKILL)
                 if child in self.children:
                     self.children.remove(child)
+        if self._status_dir is not None:
+            shutil.rmtree(self._status_dir, ignore_errors=True)
+            self._status_dir = None
 
     def __enter__(self) -> Supervisor:
         return self
 
-    def __exit__(self, *exc_info) -> None:
+    def __exit__(self, *exc_info: object) -> None:
         self.stop_all()
 
 
@@ -246,7 +303,7 @@ class Supervisor:
 def sigterm_as_interrupt() -> Iterator[None]:
     """Turn SIGTERM into :class:`KeyboardInterrupt` in the main thread, so ``finally`` blocks run."""
 
-    def interrupt(signum, frame):
+    def interrupt(signum: int, frame: FrameType | None) -> None:
         raise KeyboardInterrupt
 
     previous = signal.signal(signal.SIGTERM, interrupt)
