@@ -49,3 +49,12 @@ class ExperimentError(RigError):
     """An experiment, campaign or demo stage failed."""
 
     exit_code = 1
+
+
+class StageError(ExperimentError):
+    """A stage of ``rig demo`` failed; ``stage`` names it, the message says why."""
+
+    def __init__(self, stage: str, reason: str) -> None:
+        super().__init__(f"stage '{stage}' failed: {reason}")
+        self.stage = stage
+        self.reason = reason

@@ -65,6 +65,9 @@ def test_campaign_brings_up_the_bus_and_writes_logs(isolated):
         assert meta["experiment"]["preset"] == preset
         assert meta["experiment"]["profile"]["kind"] == preset.split("-")[0]
         assert meta["tcu"]["seed"] == 5 + index
+        config = meta["tcu"]["config"]  # the TCU's configuration as a document, no argv words
+        assert config["failsafe_pcsv"] == 10.0 and config["failsafe_sol"] == 0.0
+        assert config["clock"] == "lockstep" and "options" not in meta["tcu"]
         assert meta["plant"]
         assert re.search(rf"^{preset}\s+2000\s", done.stdout, re.M)
     hub_pid = int(re.search(r"brought up loopback hub \S+ \(pid (\d+)\)", done.stderr)[1])
@@ -74,7 +77,10 @@ def test_campaign_brings_up_the_bus_and_writes_logs(isolated):
 
 @pytest.fixture
 def running_campaign(isolated):
-    """A long campaign (mpc-id) on a private hub, returned once its TCU is ready."""
+    """A long campaign (mpc-id) on a private hub, returned once its logger and TCU are ready.
+
+    The campaign reports ``ready`` (with its children's pids) through rig.status.
+    """
     with HubProcess() as hub, Supervisor(ready_timeout=120.0, stop_timeout=60.0) as sup:
         campaign = sup.start(
             "rig campaign",
@@ -93,7 +99,6 @@ def running_campaign(isolated):
                 hub.channel,
                 "--no-progress",
             ],
-            ready=r"rig tcu \(mpc-id\) is ready",
             stop_signal=signal.SIGINT,  # what Ctrl-C sends
         )
         yield sup, campaign
@@ -101,7 +106,7 @@ def running_campaign(isolated):
 
 def test_campaign_ctrl_c_leaves_no_process(running_campaign):
     sup, campaign = running_campaign
-    children = started_pids(campaign.output())
+    children = campaign.ready_event.fields["pids"]
     assert {"rig log (mpc-id)", "rig tcu (mpc-id)"} <= children.keys()
     assert sup.stop(campaign) == 130
     assert "interrupted" in campaign.last_words()
@@ -110,8 +115,8 @@ def test_campaign_ctrl_c_leaves_no_process(running_campaign):
 
 
 def test_campaign_fails_clearly_when_the_tcu_dies(running_campaign):
-    sup, campaign = running_campaign
-    children = started_pids(campaign.output())
+    _, campaign = running_campaign
+    children = campaign.ready_event.fields["pids"]
     os.kill(children["rig tcu (mpc-id)"], signal.SIGKILL)
     assert campaign.popen.wait(120) == 1
     message = campaign.last_words()
@@ -124,7 +129,7 @@ def test_campaign_fails_clearly_when_the_tcu_dies(running_campaign):
 def test_campaign_killed_outright_takes_its_children_and_keeps_the_log(running_campaign, isolated):
     """SIGKILL gives the campaign no exit path: its children get SIGTERM from the kernel instead."""
     _, campaign = running_campaign
-    children = started_pids(campaign.output())
+    children = campaign.ready_event.fields["pids"]
     os.kill(campaign.pid, signal.SIGKILL)
     assert campaign.popen.wait(30) == -signal.SIGKILL
     deadline = time.monotonic() + 30.0
@@ -142,3 +147,58 @@ def alive(pid: int) -> bool:
     except ProcessLookupError:
         return False
     return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+
+
+def campaign_argv(out, *presets: str) -> list[str]:
+    return [
+        sys.executable,
+        "-m",
+        "rig",
+        "campaign",
+        "-o",
+        str(out),
+        "--presets",
+        *(presets or ["mpc-slow"]),
+        "--no-progress",
+    ]
+
+
+def test_two_campaigns_without_a_bus_each_get_a_private_one(isolated):
+    """The second starts once the first's bus is up and runs while the first does.
+
+    Neither joins the other's bus, and neither takes the other's down.
+    """
+    first_presets = ("mpc-slow", "apc-slow", "mpc-step")
+    with Supervisor(ready_timeout=120.0, stop_timeout=60.0) as sup:
+        first = sup.start("first campaign", campaign_argv(isolated / "a", *first_presets))
+        second = sup.start("second campaign", campaign_argv(isolated / "b"))
+        assert first.popen.wait(300) == 0, "\n".join(first.output())
+        assert second.popen.wait(300) == 0, "\n".join(second.output())
+        hubs = []
+        for campaign in (first, second):
+            said = "\n".join(campaign.output())
+            up = re.search(r"brought up loopback hub (\S+) \(pid (\d+)\)", said)
+            assert up and f"took down loopback hub {up[1]}" in said, said
+            hubs.append((up[1], int(up[2])))
+        assert [e["preset"] for e in first.result()["experiments"]] == list(first_presets)
+        assert [e["preset"] for e in second.result()["experiments"]] == ["mpc-slow"]
+    assert hubs[0][0] != hubs[1][0], "the second campaign joined the first one's hub"
+    for _, pid in hubs:
+        assert_gone(pid)
+    assert not (isolated / "state" / "bus.json").exists()
+
+
+def test_a_campaign_uses_a_bus_brought_up_by_hand_and_leaves_it_up(isolated):
+    rig = [sys.executable, "-m", "rig"]
+    up = subprocess.run([*rig, "bus", "up", "--kind", "hub"], capture_output=True, text=True)
+    assert up.returncode == 0, up.stderr
+    try:
+        done = subprocess.run(
+            campaign_argv(isolated / "out"), capture_output=True, text=True, timeout=300
+        )
+        assert done.returncode == 0, done.stderr
+        assert "brought up" not in done.stderr and "took down" not in done.stderr
+        status = subprocess.run([*rig, "bus", "status"], capture_output=True, text=True)
+        assert status.returncode == 0 and "loopback hub" in status.stdout + status.stderr
+    finally:
+        subprocess.run([*rig, "bus", "down"], capture_output=True, text=True)

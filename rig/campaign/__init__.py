@@ -1,9 +1,13 @@
 """Campaigns and process supervision.
 
-- :class:`Supervisor`: start rig processes with a ready handshake, stop whole process
-  groups (stop signal, then ``SIGKILL``) on every exit path.
-- :func:`run_campaign` / :func:`run_experiment`: presets through ``rig log``,
-  ``rig tcu`` and :class:`rig.excite.Exciter`, one checked log per experiment.
+- :class:`Supervisor`: start rig processes, wait for their typed ``ready`` report
+  and read their ``result`` (:mod:`rig.status`), stop whole process groups (stop
+  signal, then ``SIGKILL``) on every exit path.
+- :func:`run_campaign` / :func:`run_experiment`: presets (in
+  :data:`rig.vocab.CAMPAIGN_ORDER` by default) through ``rig log``, ``rig tcu`` and
+  :class:`rig.excite.Exciter`, one checked log per experiment.
+- :func:`private_bus_if_needed`: a bus of its own for a campaign or demo that has to
+  start one.
 
 Names are imported lazily: the supervisor needs neither python-can nor the plant.
 """
@@ -11,19 +15,6 @@ Names are imported lazily: the supervisor needs neither python-can nor the plant
 from __future__ import annotations
 
 from rig.lazy import lazy_exports
-
-#: The campaign's presets in order: identification first (the paper's two, and combined-id for
-#: the coupled combined model), then the paper's five validations.
-CAMPAIGN_PRESETS = (
-    "mpc-id",
-    "apc-id",
-    "combined-id",
-    "mpc-slow",
-    "mpc-step",
-    "apc-slow",
-    "apc-step",
-    "combined",
-)
 
 _EXPORTS = {
     "CampaignConfig": "rig.campaign.campaign",
@@ -33,12 +24,14 @@ _EXPORTS = {
     "namespace_from_bus_args": "rig.campaign.campaign",
     "run_campaign": "rig.campaign.campaign",
     "run_experiment": "rig.campaign.campaign",
+    "private_bus": "rig.campaign.privatebus",
+    "private_bus_if_needed": "rig.campaign.privatebus",
     "ChildProcess": "rig.campaign.supervisor",
     "Supervisor": "rig.campaign.supervisor",
     "sigterm_as_interrupt": "rig.campaign.supervisor",
 }
 
-__all__ = ["CAMPAIGN_PRESETS", *_EXPORTS]
+__all__ = list(_EXPORTS)
 
 
 __getattr__ = lazy_exports(__name__, globals(), _EXPORTS)

@@ -4,31 +4,37 @@ For each preset, :func:`run_experiment` starts ``rig log`` (writing the log and
 its sidecar metadata) and ``rig tcu`` as separate processes, sends the profile
 with :class:`rig.excite.Exciter` from this process, stops both and checks the log:
 in lockstep every command must have exactly one answer with contiguous ticks.
-:func:`run_campaign` brings the bus up when nothing is configured and tears down
-whatever it started, on every exit path.
+:func:`run_campaign` brings up a private bus when nothing is configured
+(:mod:`rig.campaign.privatebus`) and tears it down on every exit path. The
+children report readiness and results through :mod:`rig.status`.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
-from rig.bus import add_bus_arguments, describe_bus, open_bus, resolve_bus_config
-from rig.bus.service import bus_down, bus_up, describe_record
-from rig.campaign import CAMPAIGN_PRESETS
-from rig.campaign.supervisor import Supervisor
+import can
+
+from rig.bus import add_bus_arguments, describe_bus, open_bus
+from rig.campaign.privatebus import bus_args_of, private_bus_if_needed
+from rig.campaign.supervisor import ChildProcess, Supervisor
 from rig.codec import Codec
-from rig.errors import BusError, ConfigError, E2EError, ExperimentError
+from rig.errors import ConfigError, E2EError, ExperimentError
 from rig.excite import DEFAULT_WINDOW, Exciter, ExciteResult
 from rig.logio import read_frames
 from rig.plant import load_params
-from rig.profiles import PRESETS, build_profile
-from rig.tcu.core import COMMAND, PRESSURE, signal_modulus
+from rig.profiles import PRESETS, Profile, build_profile
+from rig.status import fields_text
+from rig.tcu.core import TcuConfig
+from rig.vocab import CAMPAIGN_ORDER, COMMAND, PRESSURE, TICK_SIGNALS, Clock, tick_modulus
 
 #: Time for the last frames to reach the logger before it is stopped (s).
 SETTLE_S = 0.3
@@ -39,23 +45,38 @@ class CampaignConfig:
     """What a campaign runs and where it writes."""
 
     out_dir: Path
-    clock: str = "lockstep"
-    presets: Sequence[str] = CAMPAIGN_PRESETS
+    clock: Clock = Clock.LOCKSTEP
+    presets: Sequence[str] = CAMPAIGN_ORDER
     suffix: str = ".log"
-    #: python-can flags handed to every child (``-i rig_hub -c 127.0.0.1:PORT``); empty: the default bus.
+    #: python-can flags handed to every child (``-i rig_hub -c 127.0.0.1:PORT``); empty: the
+    #: configured bus, else a private one started for this campaign.
     bus_args: Sequence[str] = ()
     plant_params: str | None = None
-    oil_temp_c: float = 40.0
+    oil_temp_c: float = TcuConfig.oil_temp_c
     #: Experiment ``i`` runs its TCU with ``seed + i``; ``None``: unseeded noise.
     seed: int | None = 0
     noise: bool = True
-    #: Further ``rig tcu`` options (failsafe duties, timeout).
-    tcu_args: Sequence[str] = ()
+    #: The TCU's duties on command timeout (%) and the timeout (ms).
+    failsafe_pcsv: float = TcuConfig.failsafe_pcsv
+    failsafe_sol: float = TcuConfig.failsafe_sol
+    timeout_ms: float = TcuConfig.timeout_s * 1e3
+    #: ``rig tcu --rt-priority``: SCHED_FIFO priority (0: normal scheduling).
+    rt_priority: int = 0
     answer_timeout_s: float = 1.0
     window: int = DEFAULT_WINDOW
     progress: bool | None = None
     #: Preset name -> duration (s) overriding the preset's own (short smoke runs).
     durations: Mapping[str, float] = field(default_factory=dict)
+
+    def tcu_config(self) -> TcuConfig:
+        """The configuration every ``rig tcu`` of this campaign runs with."""
+        return TcuConfig(
+            clock=str(self.clock),
+            failsafe_pcsv=self.failsafe_pcsv,
+            failsafe_sol=self.failsafe_sol,
+            timeout_s=self.timeout_ms / 1e3,
+            oil_temp_c=self.oil_temp_c,
+        )
 
 
 @dataclass
@@ -64,37 +85,64 @@ class ExperimentRecord:
     log_path: Path
     result: ExciteResult
     frames_logged: int
-    tcu_summary: list[str] = field(default_factory=list)
+    #: The TCU's ``result`` report: ``steps``, ``commands`` (counts by outcome), ``summary``.
+    tcu_result: dict[str, Any] = field(default_factory=dict)
 
 
 def tcu_argv(config: CampaignConfig, seed: int | None) -> list[str]:
-    argv = ["tcu", *config.bus_args, "--clock", config.clock, "--oil-temp", str(config.oil_temp_c)]
+    """``rig tcu`` with every option of :meth:`CampaignConfig.tcu_config` spelled out."""
+    argv = [
+        "tcu",
+        *config.bus_args,
+        "--clock",
+        str(config.clock),
+        "--oil-temp",
+        str(config.oil_temp_c),
+        "--failsafe-pcsv",
+        str(config.failsafe_pcsv),
+        "--failsafe-sol",
+        str(config.failsafe_sol),
+        "--timeout-ms",
+        str(config.timeout_ms),
+    ]
+    if config.rt_priority:
+        argv += ["--rt-priority", str(config.rt_priority)]
     if config.plant_params:
         argv += ["--plant-params", str(config.plant_params)]
     if seed is not None:
         argv += ["--seed", str(seed)]
     if not config.noise:
         argv.append("--no-noise")
-    return argv + list(config.tcu_args)
+    return argv
 
 
-def experiment_meta(config: CampaignConfig, profile, seed: int | None, index: int) -> dict:
-    """The sidecar metadata of one experiment (the logger adds bus and DBC hash)."""
+def experiment_meta(
+    config: CampaignConfig, profile: Profile, seed: int | None, index: int
+) -> dict[str, Any]:
+    """The sidecar metadata of one experiment (the logger adds bus and DBC hash).
+
+    ``tcu.config`` is the TCU's configuration as a document (the fields of
+    :class:`rig.tcu.core.TcuConfig`), for readers such as the identifier.
+    """
     params = load_params(config.plant_params)
+    tcu_config = {
+        key: value
+        for key, value in dataclasses.asdict(config.tcu_config()).items()
+        if isinstance(value, (str, int, float, bool, type(None)))
+    }
     return {
         "experiment": {
             "preset": profile.name,
             "index": index,
-            "clock": config.clock,
+            "clock": str(config.clock),
             "steps": len(profile.t),
             "profile": profile.meta,
         },
         "tcu": {
             "seed": seed,
-            "oil_temp_c": config.oil_temp_c,
             "noise": config.noise,
             "plant_params_file": str(config.plant_params) if config.plant_params else None,
-            "options": list(config.tcu_args),
+            "config": tcu_config,
         },
         "plant": params.as_dict(),
     }
@@ -104,7 +152,8 @@ def check_log(path: Path, result: ExciteResult, clock: str, codec: Codec) -> int
     """Check the recorded log against what was sent; returns the number of frames in it.
 
     Lockstep: one ``HIL_DutyCmd`` and exactly one ``TCU_Pressure`` per step, ticks contiguous.
-    Realtime: every command recorded.
+    Realtime: every command recorded. More frames than this campaign sent means that
+    another sender shares the bus, and the error says so.
     """
     command_id, pressure_id = codec.frame_id(COMMAND), codec.frame_id(PRESSURE)
     commands: list[int] = []
@@ -121,26 +170,43 @@ def check_log(path: Path, result: ExciteResult, clock: str, codec: Codec) -> int
                 f"{path}: a recorded {frame_name(msg, codec)} frame fails its check: {exc}"
             ) from None
         if msg.arbitration_id == command_id:
-            commands.append(int(frame.signals["Cmd_Tick"]))
+            commands.append(int(frame.signals[TICK_SIGNALS[COMMAND]]))
         else:
-            answers.append(int(frame.signals["Step_Tick"]))
-    modulus = signal_modulus(codec, COMMAND, "Cmd_Tick")
+            answers.append(int(frame.signals[TICK_SIGNALS[PRESSURE]]))
+    modulus = tick_modulus(codec, COMMAND)
     expected = [k % modulus for k in range(result.steps)]
-    if commands != expected:
+    for name, got, check in (
+        (COMMAND, commands, True),
+        (PRESSURE, answers, clock == Clock.LOCKSTEP),
+    ):
+        if not check or got == expected:
+            continue
+        what = "answers" if name == PRESSURE else "frames"
+        if len(got) > result.steps:
+            raise ExperimentError(
+                f"{path}: recorded {len(got)} {name} {what} for {result.steps} steps sent: "
+                f"another sender is on the bus"
+            )
         raise ExperimentError(
-            f"{path}: recorded {len(commands)} {COMMAND} frames for {result.steps} steps sent"
-            + ("" if len(commands) != result.steps else " (ticks out of order)")
-        )
-    if clock == "lockstep" and answers != expected:
-        raise ExperimentError(
-            f"{path}: recorded {len(answers)} {PRESSURE} answers for {result.steps} steps"
-            + ("" if len(answers) != result.steps else " (ticks not contiguous)")
+            f"{path}: recorded {len(got)} {name} {what} for {result.steps} steps"
+            + (" sent" if name == COMMAND else "")
+            + ("" if len(got) != result.steps else " (ticks out of order)")
         )
     return frames
 
 
-def frame_name(msg, codec: Codec) -> str:
+def frame_name(msg: can.Message, codec: Codec) -> str:
     return COMMAND if msg.arbitration_id == codec.frame_id(COMMAND) else PRESSURE
+
+
+def reported_result(child: ChildProcess) -> dict[str, Any]:
+    """The ``result`` report of a stopped child; a child that made none is an error."""
+    result = child.result()
+    if result is None:
+        raise ExperimentError(
+            f"{child.name} stopped without its result report: {child.last_words()}"
+        )
+    return result
 
 
 def run_experiment(
@@ -149,14 +215,19 @@ def run_experiment(
     preset: str,
     index: int,
     config: CampaignConfig,
+    ready: Callable[[dict[str, Any]], None] | None = None,
 ) -> ExperimentRecord:
-    """Run one preset: logger and TCU up, profile sent, both stopped, log checked."""
+    """Run one preset: logger and TCU up, profile sent, both stopped, log checked.
+
+    ``ready``, if given, is called with ``{"preset", "pids"}`` once the logger and
+    the TCU have reported ready.
+    """
     profile = build_profile(preset, duration=config.durations.get(preset))
     seed = None if config.seed is None else config.seed + index
     log_path = Path(config.out_dir) / f"{preset}{config.suffix}"
     meta = experiment_meta(config, profile, seed, index)
     exciter.drain()  # nothing left over from the previous experiment
-    # both start in parallel; a ready line comes once the process is on the bus and receiving
+    # both start in parallel; each reports ready once it is on the bus and receiving
     logger = supervisor.start_rig(
         f"rig log ({preset})",
         ["log", *config.bus_args, "-o", str(log_path), "--meta", json.dumps(meta)],
@@ -165,10 +236,12 @@ def run_experiment(
     tcu = supervisor.start_rig(f"rig tcu ({preset})", tcu_argv(config, seed), wait=False)
     supervisor.wait_ready(logger)
     supervisor.wait_ready(tcu)
+    if ready is not None:
+        ready({"preset": preset, "pids": {logger.name: logger.pid, tcu.name: tcu.pid}})
     try:
         result = exciter.run(
             profile,
-            clock=config.clock,
+            clock=str(config.clock),
             timeout_s=config.answer_timeout_s,
             window=config.window,
             progress=config.progress,
@@ -176,32 +249,39 @@ def run_experiment(
     except ExperimentError as exc:
         supervisor.check_alive()  # a dead TCU or logger is the better explanation
         supervisor.stop(tcu)
-        said = [
-            line.removeprefix("rig tcu: ")
-            for line in tcu.output()
-            if line.startswith("rig tcu: commands")
-        ]
-        raise ExperimentError(
-            f"{exc} (rig tcu: {said[-1] if said else tcu.last_words()})"
-        ) from None
+        said = tcu.result()
+        reason = fields_text(said["commands"]) if said else tcu.last_words()
+        raise ExperimentError(f"{exc} (rig tcu: commands {reason})") from None
     supervisor.check_alive()
     tcu_code = supervisor.stop(tcu)
-    tcu_summary = [line for line in tcu.output() if line.startswith("rig tcu:")]
     if tcu_code != 0:
         raise ExperimentError(f"{tcu.name} exited with code {tcu_code}: {tcu.last_words()}")
+    tcu_result = reported_result(tcu)
     time.sleep(SETTLE_S)
     log_code = supervisor.stop(logger)
     if log_code != 0:
         raise ExperimentError(f"{logger.name} exited with code {log_code}: {logger.last_words()}")
-    frames = check_log(log_path, result, config.clock, exciter.codec)
-    return ExperimentRecord(preset, log_path, result, frames, tcu_summary)
+    recorded = reported_result(logger)["frames_recorded"]
+    frames = check_log(log_path, result, str(config.clock), exciter.codec)
+    if recorded != frames:
+        raise ExperimentError(
+            f"{log_path}: {logger.name} reported {recorded} frames recorded, the file holds {frames}"
+        )
+    return ExperimentRecord(preset, log_path, result, frames, tcu_result)
 
 
 def run_campaign(
     config: CampaignConfig,
     report: Callable[[str], None] = lambda line: print(line, file=sys.stderr, flush=True),
+    ready: Callable[[dict[str, Any]], None] | None = None,
 ) -> list[ExperimentRecord]:
-    """Run every preset of ``config``; bring the bus up (and down again) if none is configured."""
+    """Run every preset of ``config``.
+
+    Without ``config.bus_args`` the campaign uses the configured bus, or, if none
+    is, brings up a private one for itself and its children and takes it down
+    again on every exit path; it never touches a bus it did not start.
+    ``ready`` is called once, when the first experiment's logger and TCU are ready.
+    """
     unknown = [name for name in config.presets if name not in PRESETS]
     if unknown:
         raise ExperimentError(
@@ -209,39 +289,38 @@ def run_campaign(
         )
     out_dir = Path(config.out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    started_bus = None
-    if not config.bus_args:
-        try:
-            resolve_bus_config()
-        except BusError:
-            started_bus = bus_up()
-            for note in started_bus.notes:
-                report(f"rig campaign: {note}")
-            report(f"rig campaign: brought up {describe_record(started_bus.record)}")
     records: list[ExperimentRecord] = []
-    try:
+    with private_bus_if_needed(config.bus_args, lambda line: report(f"rig campaign: {line}")) as up:
+        if up is not None:
+            config = dataclasses.replace(config, bus_args=bus_args_of(up))
         bus = open_bus(namespace_from_bus_args(config.bus_args))
         try:
             report(
-                f"rig campaign: {len(config.presets)} experiments on {describe_bus(bus)}, clock {config.clock}"
+                f"rig campaign: {len(config.presets)} experiments on {describe_bus(bus)}, "
+                f"clock {config.clock}"
             )
             exciter = Exciter(bus)
             with Supervisor() as supervisor:
                 for index, preset in enumerate(config.presets):
                     report(f"rig campaign: [{index + 1}/{len(config.presets)}] {preset}")
                     try:
-                        record = run_experiment(supervisor, exciter, preset, index, config)
+                        record = run_experiment(
+                            supervisor,
+                            exciter,
+                            preset,
+                            index,
+                            config,
+                            ready if index == 0 else None,
+                        )
                     except ExperimentError as exc:
                         raise ExperimentError(f"experiment {preset}: {exc}") from None
                     records.append(record)
                     report(
-                        f"rig campaign: {record.result}; {record.frames_logged} frames in {record.log_path}"
+                        f"rig campaign: {record.result}; {record.frames_logged} frames in "
+                        f"{record.log_path}"
                     )
         finally:
             bus.shutdown()
-    finally:
-        if started_bus is not None and not started_bus.already_up:
-            report(f"rig campaign: took down {bus_down()}")
     return records
 
 

@@ -8,11 +8,11 @@ import os
 import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
+from types import TracebackType
+from typing import Any
 
-from rig.bus import describe_bus, open_bus, resolve_bus_config
-from rig.bus.service import bus_down, bus_up, describe_record
+from rig.bus import describe_bus, open_bus
 from rig.campaign import (
     CampaignConfig,
     ExperimentRecord,
@@ -20,10 +20,15 @@ from rig.campaign import (
     namespace_from_bus_args,
     run_campaign,
 )
-from rig.demo.live import LiveObserverRun, read_live_run
-from rig.errors import BusError, ExperimentError, RigError
+from rig.campaign.privatebus import bus_args_of, private_bus_if_needed
+from rig.demo.live import read_live_run
+from rig.demo.report import write_demo_report
+from rig.demo.result import DemoConfig, DemoResult
+from rig.errors import ExperimentError, RigError, StageError
 from rig.ident.dataset import read_log
-from rig.ident.pipeline import Identified, default_config, evaluate, identify, save
+from rig.ident.pipeline import default_config, evaluate, identify, save
+from rig.status import fields_text
+from rig.vocab import CAMPAIGN_ORDER, Clock, ModelKind, PresetName
 
 log = logging.getLogger("rig.demo")
 
@@ -36,20 +41,22 @@ STAGES = (
     "evaluation",
     "report",
 )
-ID_PRESETS = ("mpc-id", "apc-id", "combined-id")
-VALIDATION_PRESETS = ("mpc-slow", "mpc-step", "apc-slow", "apc-step", "combined")
+#: The training sets (the paper's two and combined-id), recorded first.
+ID_PRESETS = tuple(str(p) for p in (PresetName.MPC_ID, PresetName.APC_ID, PresetName.COMBINED_ID))
+#: The paper's validations 1-5, recorded with the observer live.
+VALIDATION_PRESETS = tuple(p for p in CAMPAIGN_ORDER if p not in ID_PRESETS)
 #: ``--quick``: shorter experiments and one small network per model, for a smoke run.
 QUICK_DURATIONS = {
-    "mpc-id": 40.0,
-    "apc-id": 40.0,
-    "combined-id": 40.0,
-    "mpc-slow": 8.0,
-    "mpc-step": 8.0,
-    "apc-slow": 8.0,
-    "apc-step": 8.0,
-    "combined": 10.0,
+    PresetName.MPC_ID: 40.0,
+    PresetName.APC_ID: 40.0,
+    PresetName.COMBINED_ID: 40.0,
+    PresetName.MPC_SLOW: 8.0,
+    PresetName.MPC_STEP: 8.0,
+    PresetName.APC_SLOW: 8.0,
+    PresetName.APC_STEP: 8.0,
+    PresetName.COMBINED: 10.0,
 }
-QUICK_TRAINING = {
+QUICK_TRAINING: dict[str, Any] = {
     "hidden": (6,),
     "restarts": 1,
     "max_iter": 10,
@@ -61,36 +68,12 @@ QUICK_TRAINING_COUPLED = {**QUICK_TRAINING, "max_iter": 3}
 #: ``--clock realtime``: the TCU and the sender run under SCHED_FIFO at this priority where
 #: allowed (root or CAP_SYS_NICE), so a busy machine does not push the TCU into failsafe.
 REALTIME_PRIORITY = 50
-#: Longest wait for the observer's ready line (s): it loads torch and the models.
+#: Longest wait for the observer's ready report (s): it loads torch and the models.
 OBSERVER_READY_S = 60.0
 
 
-@dataclass
-class DemoConfig:
-    out_dir: Path = Path("out")
-    clock: str = "lockstep"
-    quick: bool = False
-    #: python-can flags for every process; empty: vcan0 where possible, else the loopback hub.
-    bus_args: Sequence[str] = ()
-    seed: int = 0
-    progress: bool | None = None
-
-
-@dataclass
-class DemoResult:
-    bus: str = ""
-    bus_note: str = ""
-    clock: str = ""
-    stage_seconds: dict[str, float] = field(default_factory=dict)
-    experiments: list[ExperimentRecord] = field(default_factory=list)
-    identified: Identified | None = None
-    live: list[LiveObserverRun] = field(default_factory=list)
-    observer_summary: str = ""
-    report: Path | None = None
-
-
 class Stage:
-    """Times one stage and names it in any error raised inside it."""
+    """Times one stage and names it in any error raised inside it (as :class:`StageError`)."""
 
     def __init__(self, name: str, result: DemoResult, say: Callable[[str], None]) -> None:
         self.name, self.result, self.say = name, result, say
@@ -100,20 +83,24 @@ class Stage:
         self.t0 = time.perf_counter()
         return self
 
-    def __exit__(self, exc_type, exc, tb) -> bool:
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
         seconds = time.perf_counter() - self.t0
         self.result.stage_seconds[self.name] = seconds
         if exc is None:
             self.say(f"      {self.name}: done in {seconds:.1f} s")
-        elif (isinstance(exc, RigError) and not isinstance(exc, ExperimentError)) or (isinstance(exc, ExperimentError) and not str(exc).startswith("stage '")):
-            raise ExperimentError(f"stage '{self.name}' failed: {exc}") from None
-        return False
+        elif isinstance(exc, RigError) and not isinstance(exc, StageError):
+            raise StageError(self.name, str(exc)) from None
 
 
 @contextlib.contextmanager
-def realtime_sender(clock: str, say: Callable[[str], None]) -> Iterator[None]:
+def realtime_sender(clock: Clock, say: Callable[[str], None]) -> Iterator[None]:
     """Realtime experiments: the sender (this thread) under SCHED_FIFO while they run, where allowed."""
-    if clock != "realtime":
+    if clock != Clock.REALTIME:
         yield
         return
     from rig.tcu.clock import use_realtime_priority
@@ -132,16 +119,20 @@ def _say(line: str) -> None:
     print(f"rig demo: {line}", file=sys.stderr, flush=True)
 
 
-def run_demo(config: DemoConfig, say: Callable[[str], None] = _say) -> DemoResult:
-    """Run every stage; raises :class:`ExperimentError` naming the stage that failed."""
-    from rig.demo.report import write_demo_report
+def run_demo(
+    config: DemoConfig,
+    say: Callable[[str], None] = _say,
+    ready: Callable[[dict[str, Any]], None] | None = None,
+) -> DemoResult:
+    """Run every stage; raises :class:`StageError` naming the stage that failed.
 
+    ``ready`` is called once, when the first experiment's logger and TCU are ready.
+    """
     out = Path(config.out_dir)
     logs_dir, models_dir = out / "logs", out / "models"
     result = DemoResult(clock=config.clock)
     durations = QUICK_DURATIONS if config.quick else {}
-    started_bus = None
-    tcu_args = ["--rt-priority", str(REALTIME_PRIORITY)] if config.clock == "realtime" else []
+    bus_args = list(config.bus_args)
 
     def campaign(presets: Sequence[str]) -> list[ExperimentRecord]:
         with realtime_sender(config.clock, say):
@@ -150,26 +141,27 @@ def run_demo(config: DemoConfig, say: Callable[[str], None] = _say) -> DemoResul
                     out_dir=logs_dir,
                     clock=config.clock,
                     presets=presets,
-                    bus_args=config.bus_args,
+                    bus_args=bus_args,
                     seed=config.seed + (0 if presets[0] in ID_PRESETS else len(ID_PRESETS)),
                     progress=config.progress,
                     durations=durations,
-                    tcu_args=tcu_args,
+                    rt_priority=REALTIME_PRIORITY if config.clock == Clock.REALTIME else 0,
                 ),
                 report=lambda line: say("      " + line.removeprefix("rig campaign: ")),
+                ready=ready if presets[0] in ID_PRESETS else None,
             )
 
-    try:
+    with contextlib.ExitStack() as private:
         with Stage("bus", result, say):
-            if not config.bus_args:
-                try:
-                    resolve_bus_config()
-                    result.bus_note = "the bus already configured"
-                except BusError:
-                    started_bus = bus_up()
-                    result.bus_note = "; ".join(started_bus.notes) or "brought up by rig demo"
-                    say(f"      brought up {describe_record(started_bus.record)}")
-            bus = open_bus(namespace_from_bus_args(config.bus_args))
+            up = private.enter_context(
+                private_bus_if_needed(bus_args, lambda line: say(f"      {line}"))
+            )
+            if up is not None:
+                bus_args = bus_args_of(up)
+                result.bus_note = "; ".join(up.notes) or "a private bus brought up by rig demo"
+            elif not config.bus_args:
+                result.bus_note = "the bus already configured"
+            bus = open_bus(namespace_from_bus_args(bus_args))
             result.bus = describe_bus(bus)
             bus.shutdown()
             say(f"      bus: {result.bus} ({result.bus_note or 'given on the command line'})")
@@ -180,12 +172,12 @@ def run_demo(config: DemoConfig, say: Callable[[str], None] = _say) -> DemoResul
         with Stage("identification", result, say):
             records = [read_log(rec.log_path) for rec in result.experiments]
             quick = {
-                "mpc": QUICK_TRAINING,
-                "apc": QUICK_TRAINING,
-                "combined": QUICK_TRAINING_COUPLED,
+                ModelKind.MPC: QUICK_TRAINING,
+                ModelKind.APC: QUICK_TRAINING,
+                ModelKind.COMBINED: QUICK_TRAINING_COUPLED,
             }
             configs = {
-                kind: default_config(
+                str(kind): default_config(
                     kind,
                     seed=config.seed,
                     progress=config.progress is not False,
@@ -201,29 +193,25 @@ def run_demo(config: DemoConfig, say: Callable[[str], None] = _say) -> DemoResul
         with Supervisor(ready_timeout=OBSERVER_READY_S) as supervisor:
             with Stage("observer", result, say):
                 observer = supervisor.start_rig(
-                    "rig observe",
-                    ["observe", *config.bus_args, "--models", str(models_dir)],
-                    ready=r"observing on",
+                    "rig observe", ["observe", *bus_args, "--models", str(models_dir)]
                 )
                 say(f"      rig observe running (pid {observer.pid}) with {models_dir}")
             with Stage("validation experiments", result, say):
                 validation = campaign(VALIDATION_PRESETS)
                 supervisor.check_alive()
                 result.experiments += validation
-            code = supervisor.stop(observer)
-            result.observer_summary = next(
-                (
-                    line.split("stopped: ", 1)[1]
-                    for line in reversed(observer.output())
-                    if "stopped: " in line
-                ),
-                "",
-            )
-            if code != 0:
-                raise ExperimentError(
-                    f"stage 'validation experiments' failed: rig observe exited with code "
-                    f"{code}: {observer.last_words()}"
-                )
+                code = supervisor.stop(observer)
+                if code != 0:
+                    raise ExperimentError(
+                        f"rig observe exited with code {code}: {observer.last_words()}"
+                    )
+                stopped = observer.result()
+                if stopped is None:
+                    raise ExperimentError(
+                        f"rig observe stopped without its result report: {observer.last_words()}"
+                    )
+                result.observer_stats = stopped["stats"]
+                say(f"      rig observe stopped: {fields_text(result.observer_stats)}")
 
         with Stage("evaluation", result, say):
             identified.records += [read_log(rec.log_path) for rec in validation]
@@ -240,7 +228,4 @@ def run_demo(config: DemoConfig, say: Callable[[str], None] = _say) -> DemoResul
         with Stage("report", result, say):
             result.report = write_demo_report(result, out)
             say(f"      wrote {result.report} and {out / 'metrics.json'}")
-    finally:
-        if started_bus is not None and not started_bus.already_up:
-            say(f"took down {bus_down()}")
     return result

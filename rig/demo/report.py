@@ -15,11 +15,11 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from rig import __version__
-from rig.demo.demo import DemoResult
 from rig.demo.live import LiveObserverRun
+from rig.demo.result import DemoResult
 from rig.ident.report import write_report
-
-STEP_S = 0.01
+from rig.status import fields_text
+from rig.vocab import STEP_S
 
 
 def plot_live(run: LiveObserverRun, path: Path) -> Path:
@@ -69,6 +69,8 @@ def _ms(values: np.ndarray) -> str:
 
 def write_demo_report(result: DemoResult, out: Path) -> Path:
     """Write ``report.md``, ``metrics.json``, the figures and ``observer_live.json`` into ``out``."""
+    if result.identified is None:
+        raise ValueError("write_demo_report needs the identification's result")
     out.mkdir(parents=True, exist_ok=True)
     path = write_report(
         result.identified, out, title="rig demo: You & Hahn (2012) reproduced on the rig"
@@ -112,7 +114,7 @@ def write_demo_report(result: DemoResult, out: Path) -> Path:
         "observer's own measurement from `TCU_Pressure` arrival to `OBS_Pressure` sent, the largest "
         "value its `OBS_Status` frames reported during the experiment.",
         "",
-        f"Observer summary at stop: {result.observer_summary or '-'}",
+        f"Observer summary at stop: {fields_text(result.observer_stats) or '-'}",
         "",
         "| experiment | answered | valid % | one-step RMSE / p99 (bar) | free-run RMSE / max (bar) | "
         "latency p50 / p99 (ms) |",

@@ -7,31 +7,35 @@ import sys
 from pathlib import Path
 
 from rig.bus import add_bus_arguments
-from rig.campaign import CAMPAIGN_PRESETS
 from rig.errors import ConfigError
-from rig.excite import CLOCKS, DEFAULT_WINDOW
+from rig.excite import DEFAULT_WINDOW
+from rig.vocab import CAMPAIGN_ORDER, CLOCKS, Clock
 
 
 def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "campaign",
-        help="run the seven presets through TCU, logger and sender, one log per experiment",
+        help="run the eight presets through TCU, logger and sender, one log per experiment",
         description=(
-            "Bring the bus up if none is configured, then for each preset start rig log and rig tcu as "
-            "processes, send the preset, stop both and check the log (lockstep: one answer per command). "
-            "Writes DIR/<preset><format> and its sidecar metadata. Leaves no process behind."
+            "If no bus is configured, bring up a private one (a loopback hub of its own, or a vcan "
+            "where SocketCAN allows) and take it down at the end; a bus it did not start is never "
+            "touched. For each preset start rig log and rig tcu as processes, send the preset, stop "
+            "both and check the log (lockstep: one answer per command). Writes "
+            "DIR/<preset><format> and its sidecar metadata. Leaves no process behind."
         ),
     )
     parser.add_argument(
         "-o", "--output", required=True, type=Path, metavar="DIR", help="output directory"
     )
-    parser.add_argument("--clock", choices=CLOCKS, default="lockstep", help="default: %(default)s")
+    parser.add_argument(
+        "--clock", choices=CLOCKS, default=str(Clock.LOCKSTEP), help="default: %(default)s"
+    )
     parser.add_argument(
         "--presets",
         nargs="+",
-        default=list(CAMPAIGN_PRESETS),
+        default=list(CAMPAIGN_ORDER),
         metavar="PRESET",
-        help=f"presets to run, in order (default: {' '.join(CAMPAIGN_PRESETS)})",
+        help=f"presets to run, in order (default: {' '.join(CAMPAIGN_ORDER)})",
     )
     parser.add_argument(
         "--format",
@@ -71,16 +75,29 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     )
     tcu.add_argument("--no-noise", action="store_true", help="noise-free plant")
     tcu.add_argument(
-        "--failsafe-pcsv", type=float, metavar="PCT", help="PCSV duty on command timeout"
+        "--failsafe-pcsv",
+        type=float,
+        metavar="PCT",
+        help="PCSV duty on command timeout (default: rig tcu's)",
     )
     tcu.add_argument(
-        "--failsafe-sol", type=float, metavar="PCT", help="SOL duty on command timeout"
+        "--failsafe-sol",
+        type=float,
+        metavar="PCT",
+        help="SOL duty on command timeout (default: rig tcu's)",
     )
     tcu.add_argument(
-        "--timeout-ms", type=float, metavar="MS", help="command timeout before failsafe"
+        "--timeout-ms",
+        type=float,
+        metavar="MS",
+        help="command timeout before failsafe (default: rig tcu's)",
     )
     tcu.add_argument(
-        "--rt-priority", type=int, metavar="N", help="run rig tcu under SCHED_FIFO at priority N"
+        "--rt-priority",
+        type=int,
+        default=0,
+        metavar="N",
+        help="run rig tcu under SCHED_FIFO at priority N (default: 0, normal scheduling)",
     )
     parser.set_defaults(func=run)
 
@@ -92,20 +109,16 @@ def run(args: argparse.Namespace) -> int:
         run_campaign,
         sigterm_as_interrupt,
     )
+    from rig.status import report_ready, report_result
 
     suffix = args.format if args.format.startswith(".") else f".{args.format}"
     if args.timeout <= 0:
         raise ConfigError(f"--timeout {args.timeout}: must be positive")
     if args.window < 1:
         raise ConfigError(f"--window {args.window}: must be at least 1")
-    tcu_args: list[str] = []
-    for option in ("failsafe_pcsv", "failsafe_sol", "timeout_ms", "rt_priority"):
-        value = getattr(args, option)
-        if value is not None:
-            tcu_args += [f"--{option.replace('_', '-')}", str(value)]
     config = CampaignConfig(
         out_dir=args.output,
-        clock=args.clock,
+        clock=Clock(args.clock),
         presets=args.presets,
         suffix=suffix,
         bus_args=bus_args_from_namespace(args),
@@ -113,13 +126,30 @@ def run(args: argparse.Namespace) -> int:
         oil_temp_c=args.oil_temp,
         seed=args.seed,
         noise=not args.no_noise,
-        tcu_args=tcu_args,
+        rt_priority=args.rt_priority,
+        # options not given keep CampaignConfig's defaults, which are rig tcu's
+        **{
+            option: getattr(args, option)
+            for option in ("failsafe_pcsv", "failsafe_sol", "timeout_ms")
+            if getattr(args, option) is not None
+        },
         answer_timeout_s=args.timeout,
         window=args.window,
         progress=False if args.no_progress else None,
     )
     with sigterm_as_interrupt():
-        records = run_campaign(config)
+        records = run_campaign(config, ready=lambda fields: report_ready(**fields))
+    report_result(
+        experiments=[
+            {
+                "preset": record.preset,
+                "steps": record.result.steps,
+                "frames_logged": record.frames_logged,
+                "log": str(record.log_path),
+            }
+            for record in records
+        ]
+    )
     print(f"{'experiment':<10} {'steps':>7} {'wall s':>7} {'speed':>7} {'frames':>8}  log")
     for record in records:
         result = record.result

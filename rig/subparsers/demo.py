@@ -4,19 +4,26 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from rig.demo import DemoResult
 
 
 def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     from rig.bus import add_bus_arguments
+    from rig.vocab import CLOCKS, Clock
 
     parser = subparsers.add_parser(
         "demo",
         help="the main job: bus, TCU, experiments, logs, identification, live observer, report",
         description=(
-            "Bring up the bus (vcan0 where it can, else the loopback hub), record the identification "
-            "experiments through the emulated TCU, identify the MPC and APC RNNs and baselines from the logs, "
-            "start the observer with them, run the five validation experiments with the observer live, and "
-            "write OUT/report.md, OUT/metrics.json and the figures. Leaves no process behind."
+            "Use the configured bus, else bring up a private one (a loopback hub of its own, or a "
+            "vcan where SocketCAN allows) and take it down at the end; record the three "
+            "identification experiments through the emulated TCU, identify the MPC, APC and "
+            "combined RNNs and the baselines from the logs, start the observer with them, run the "
+            "five validation experiments with the observer live, and write OUT/report.md, "
+            "OUT/metrics.json and the figures. Leaves no process behind."
         ),
     )
     parser.add_argument(
@@ -29,8 +36,8 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument(
         "--clock",
-        choices=("lockstep", "realtime"),
-        default="lockstep",
+        choices=CLOCKS,
+        default=str(Clock.LOCKSTEP),
         help="lockstep: as fast as the bus allows, deterministic (default); realtime: true time",
     )
     parser.add_argument(
@@ -49,25 +56,30 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from rig.campaign import bus_args_from_namespace, sigterm_as_interrupt
     from rig.demo import DemoConfig, run_demo
+    from rig.status import report_ready, report_result
+    from rig.vocab import Clock
 
     config = DemoConfig(
         out_dir=args.output,
-        clock=args.clock,
+        clock=Clock(args.clock),
         quick=args.quick,
         bus_args=bus_args_from_namespace(args),
         seed=args.seed,
         progress=False if args.no_progress else None,
     )
     with sigterm_as_interrupt():
-        result = run_demo(config)
+        result = run_demo(config, ready=lambda fields: report_ready(**fields))
+    report_result(report=str(result.report), experiments=len(result.experiments))
     print_summary(result)
     return 0
 
 
-def print_summary(result) -> None:
+def print_summary(result: DemoResult) -> None:
     """The final table: the paper's figure beside ours, per data set."""
     from rig.ident.report import PAPER
 
+    if result.identified is None:
+        raise ValueError("print_summary needs the identification's result")
     metrics = result.identified.metrics
     live = {run.name: run.metrics() for run in result.live}
     print(f"bus: {result.bus}; clock: {result.clock}; report: {result.report}")
