@@ -91,7 +91,7 @@ class PlainDbc:
 
 
 def test_lockstep_experiment_over_the_bus(hub, supervisor, isolated):
-    """TCU, logger and sender as processes: nothing lost, CRCs verify, result equals `rig simulate`."""
+    """TCU, logger and sender as processes: nothing lost, CRCs verify, result equals simulate's."""
     log_path = isolated / "exp.log"
     profile = build_profile("multisine", duration=3.0, seed=4, n_sines=8)
     logger = supervisor.start_rig("rig log", ["log", *hub_args(hub), "-o", str(log_path)])
@@ -154,7 +154,7 @@ def test_excite_without_tcu_fails_clearly(hub):
 
 
 def test_failsafe_engages_after_timeout_and_recovers(hub, supervisor):
-    """Realtime: failsafe before the first command, off while commands flow, on after 50 ms without."""
+    """Realtime: failsafe before the first command, off while commands flow, on 50 ms after."""
     codec = Codec()
     received: list[can.Message] = []
     with open_bus(None, interface="rig_hub", channel=hub.channel) as bus:
@@ -189,7 +189,7 @@ def test_failsafe_engages_after_timeout_and_recovers(hub, supervisor):
     assert all(p["Cmd_Timeout"] == p["Failsafe_Active"] for _, p in pressure)
     states = [int(p["Failsafe_Active"]) for _, p in pressure]
     runs = [state for i, state in enumerate(states) if i == 0 or state != states[i - 1]]
-    # failsafe before any command, off while commands flow, on in the pause, recovered, on at the end
+    # failsafe before any command, off while commands flow, on in the pause, off, on at the end
     assert is_subsequence([1, 0, 1, 0, 1], runs), runs
     ticks = [int(p["Step_Tick"]) for _, p in pressure]
     assert ticks == list(range(ticks[0], ticks[0] + len(ticks)))  # one frame per step, none skipped
@@ -366,7 +366,12 @@ def test_lockstep_over_socketcan_vcan0(supervisor, tmp_path):
 def test_no_child_left_behind(supervisor):
     """The fixtures' Supervisor kills what it started (sanity check of the helper itself)."""
     child = supervisor.start(
-        "sleeper", [sys.executable, "-c", "import time; print('ready', flush=True); time.sleep(60)"]
+        "sleeper",
+        [
+            sys.executable,
+            "-c",
+            "import time; from rig.status import report_ready; report_ready(); time.sleep(60)",
+        ],
     )
     pid = child.pid
     supervisor.stop_all()

@@ -6,10 +6,19 @@ experiments run with the observer live, and a report that sets the rig beside
 the paper. :func:`run_demo` (:mod:`rig.demo.demo`) is the whole job; its
 configuration and result are in :mod:`rig.demo.result`, which
 :mod:`rig.demo.report` writes out; :mod:`rig.demo.live` reads the live
-observer's frames back from the logs. Imports go one way: result <- report <- demo.
+observer's frames back from the logs. Imports go one way (result <- report <-
+demo), and names are exported lazily, so importing one module loads no other.
 """
 
-from rig.demo.demo import STAGES, run_demo
-from rig.demo.result import DemoConfig, DemoResult
+from rig.lazy import lazy_exports
 
-__all__ = ["STAGES", "DemoConfig", "DemoResult", "run_demo"]
+_EXPORTS = {
+    "STAGES": "rig.demo.demo",
+    "run_demo": "rig.demo.demo",
+    "DemoConfig": "rig.demo.result",
+    "DemoResult": "rig.demo.result",
+}
+
+__all__ = list(_EXPORTS)
+
+__getattr__ = lazy_exports(__name__, globals(), _EXPORTS)
