@@ -1,4 +1,4 @@
-"""rig.cli: a command imports only its own subcommand module, and that imports its heavy modules when run."""
+"""rig.cli: a command imports only its subcommand module, which imports its heavy ones when run."""
 
 from __future__ import annotations
 
@@ -74,3 +74,21 @@ def test_parsing_a_bus_command_loads_none_of_the_heavy_modules(argv: list[str]) 
 
 def test_bus_up_and_down_parse_without_python_can() -> None:
     assert loaded_when_parsing(["bus", "up"], ("can", *HEAVY)) == []
+
+
+@pytest.mark.parametrize("name", ["campaign", "demo"])
+def test_help_texts_print_no_doubled_percent(name: str, capsys: pytest.CaptureFixture[str]) -> None:
+    """argparse leaves ``%%`` in a description as it is: help texts must say ``%``."""
+    with pytest.raises(SystemExit):
+        build_parser(only=name).parse_args([name, "--help"])
+    assert "%%" not in capsys.readouterr().out
+
+
+def test_the_campaign_summary_counts_the_presets(capsys: pytest.CaptureFixture[str]) -> None:
+    from rig.vocab import CAMPAIGN_ORDER
+
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["--help"])
+    listing = " ".join(capsys.readouterr().out.split())
+    words = {7: "seven", 8: "eight", 9: "nine"}
+    assert f"campaign run the {words[len(CAMPAIGN_ORDER)]} presets" in listing
