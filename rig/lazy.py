@@ -10,7 +10,7 @@ from typing import Any
 def lazy_exports(
     package: str, namespace: dict[str, Any], exports: Mapping[str, str]
 ) -> Callable[[str], Any]:
-    """A module ``__getattr__`` for ``package`` that imports ``exports[name]`` on first use of ``name``."""
+    """A module ``__getattr__`` for ``package``: imports ``exports[name]`` when first used."""
 
     def __getattr__(name: str) -> Any:
         if name not in exports:

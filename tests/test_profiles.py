@@ -10,7 +10,6 @@ import pytest
 
 from rig.errors import ProfileError
 from rig.profiles import (
-    DT,
     PRESETS,
     TYPES,
     Profile,
@@ -19,12 +18,13 @@ from rig.profiles import (
     profile_from_args,
 )
 from rig.profiles.multisine import crest_factor, frequency_bins
+from rig.vocab import STEP_S
 
 
 def check_grid(profile: Profile) -> None:
     n = len(profile)
     assert n >= 2
-    np.testing.assert_allclose(profile.t, DT * np.arange(n), atol=1e-12)
+    np.testing.assert_allclose(profile.t, STEP_S * np.arange(n), atol=1e-12)
     for duty in (profile.pcsv_duty, profile.sol_duty):
         assert duty.dtype == float and duty.shape == (n,)
         assert duty.min() >= 0.0 and duty.max() <= 100.0
@@ -90,7 +90,7 @@ def test_sine_frequency():
     profile = build_profile("sine", freq=2.0, duration=5.0, pcsv_range=(10, 30))
     check_grid(profile)
     spectrum = np.abs(np.fft.rfft(profile.pcsv_duty - profile.pcsv_duty.mean()))
-    assert np.fft.rfftfreq(len(profile), DT)[np.argmax(spectrum)] == pytest.approx(2.0)
+    assert np.fft.rfftfreq(len(profile), STEP_S)[np.argmax(spectrum)] == pytest.approx(2.0)
     assert profile.pcsv_duty[0] == 10.0
 
 
@@ -99,7 +99,7 @@ def test_multisine_is_the_papers_fifty_sines_below_10_hz():
     check_grid(profile)
     x = profile.sol_duty - profile.sol_duty.mean()
     spectrum = np.abs(np.fft.rfft(x))
-    freqs = np.fft.rfftfreq(len(x), DT)
+    freqs = np.fft.rfftfreq(len(x), STEP_S)
     lines = freqs[spectrum > 1e-3 * spectrum.max()]
     assert len(lines) == 50 and lines.max() <= 10.0 and lines.min() >= 0.05
     assert profile.sol_duty.min() == 20.0 and profile.sol_duty.max() == 100.0
@@ -121,7 +121,7 @@ def test_multisine_seed_reproduces_and_inputs_are_independent():
 def test_multisine_band_and_count_options():
     profile = build_profile("multisine", duration=20.0, seed=1, band=(1.0, 4.0), n_sines=10)
     spectrum = np.abs(np.fft.rfft(profile.pcsv_duty - profile.pcsv_duty.mean()))
-    freqs = np.fft.rfftfreq(len(profile), DT)[spectrum > 1e-3 * spectrum.max()]
+    freqs = np.fft.rfftfreq(len(profile), STEP_S)[spectrum > 1e-3 * spectrum.max()]
     assert len(freqs) == 10 and freqs.min() >= 1.0 and freqs.max() <= 4.0
     bins = frequency_bins(2000, 50, (0.05, 10.0), "linear")
     assert np.all(bins % bins[0] == 0) and len(set(bins)) == 50  # harmonics of one base
@@ -158,7 +158,7 @@ def test_csv_reads_back_a_simulate_output(tmp_path):
     path = tmp_path / "sim.csv"
     rows = [
         f"{t:.2f},{p:.2f},{s:.2f},7.1,7.0"
-        for t, p, s in zip(original.t, original.pcsv_duty, original.sol_duty)
+        for t, p, s in zip(original.t, original.pcsv_duty, original.sol_duty, strict=True)
     ]
     path.write_text("t,pcsv_duty,sol_duty,p_line,p_eff\n" + "\n".join(rows) + "\n")
     again = build_profile("csv", file=str(path))
@@ -295,11 +295,11 @@ def test_csv_errors_name_file_and_line(tmp_path, text, match):
 
 
 def test_csv_missing_file_and_too_long_duration(tmp_path):
-    with pytest.raises(ProfileError, match="missing.csv: cannot read"):
+    with pytest.raises(ProfileError, match=r"missing\.csv: cannot read"):
         build_profile("csv", file=str(tmp_path / "missing.csv"))
     path = tmp_path / "short.csv"
     path.write_text("t,pcsv_duty,sol_duty\n0,10,100\n1,10,100\n")
-    with pytest.raises(ProfileError, match="duration 5 s exceeds the 1.01 s in the file"):
+    with pytest.raises(ProfileError, match=r"duration 5 s exceeds the 1\.01 s in the file"):
         build_profile("csv", file=str(path), duration=5.0)
 
 
@@ -351,3 +351,13 @@ def test_cli_rejects_malformed_values(capsys):
     assert "expected HI or LO:HI in Hz" in capsys.readouterr().err
     with pytest.raises(ProfileError, match="takes no option freq"):
         parse(["step", "--freq", "2"])
+
+
+def test_the_presets_are_the_vocabulary_s_in_campaign_order():
+    from rig.vocab import CAMPAIGN_ORDER, PresetName, RecordKind
+
+    assert tuple(PRESETS) == CAMPAIGN_ORDER == tuple(p.value for p in PresetName)
+    for preset in PRESETS.values():
+        assert isinstance(preset.kind, RecordKind)
+        profile = build_profile(preset.name, duration=10.0)
+        assert profile.kind is preset.kind and type(profile.meta["kind"]) is str

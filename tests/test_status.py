@@ -124,13 +124,16 @@ def test_a_child_dying_before_ready_is_one_line_with_its_last_words():
 def test_a_grandchild_report_does_not_count_as_the_child_ready():
     """A process the child starts inherits RIG_STATUS_FILE; only the child's own report counts."""
     body = """
-        subprocess.run([sys.executable, "-c", "from rig.status import report_ready; report_ready()"])
+        grandchild = "from rig.status import report_ready; report_ready()"
+        subprocess.run([sys.executable, "-c", grandchild])
         print("grandchild reported", flush=True)
         time.sleep(60)
     """
-    with Supervisor(ready_timeout=3.0) as sup:
-        with pytest.raises(ExperimentError, match="not ready within 3 s: grandchild reported"):
-            sup.start("parent", stand_in(body))
+    with (
+        Supervisor(ready_timeout=3.0) as sup,
+        pytest.raises(ExperimentError, match="not ready within 3 s: grandchild reported"),
+    ):
+        sup.start("parent", stand_in(body))
 
 
 def test_a_child_started_without_ready_is_not_waited_for():

@@ -265,7 +265,8 @@ def run_experiment(
     frames = check_log(log_path, result, str(config.clock), exciter.codec)
     if recorded != frames:
         raise ExperimentError(
-            f"{log_path}: {logger.name} reported {recorded} frames recorded, the file holds {frames}"
+            f"{log_path}: {logger.name} reported {recorded} frames recorded, "
+            f"the file holds {frames}"
         )
     return ExperimentRecord(preset, log_path, result, frames, tcu_result)
 

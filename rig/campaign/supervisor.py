@@ -50,7 +50,7 @@ PR_SET_PDEATHSIG = 1
 
 
 def die_with_supervisor() -> bool:
-    """In a supervised child on Linux: get ``SIGTERM`` when the supervisor dies. Returns whether it applies.
+    """In a supervised child on Linux: get ``SIGTERM`` when the supervisor dies; whether it applies.
 
     Only a direct child of the supervisor named in the environment asks (a stale
     value inherited further down is ignored). If the supervisor died before the
@@ -185,7 +185,7 @@ class ChildProcess:
             os.killpg(self.popen.pid, sig)
 
     def stop(self, timeout: float = 5.0) -> int:
-        """Send the stop signal, wait up to ``timeout``, then kill the group. Returns the exit code."""
+        """Stop signal, wait up to ``timeout``, then kill the group; returns the exit code."""
         if self.popen.poll() is None:
             self.signal_group(self.stop_signal)
             try:
@@ -241,7 +241,7 @@ class Supervisor:
     ) -> ChildProcess:
         """Start ``argv``; with ``ready``, wait for its ``ready`` report (see :mod:`rig.status`).
 
-        ``wait=False`` returns at once; call :meth:`wait_ready` later (to start several in parallel).
+        ``wait=False`` returns at once; call :meth:`wait_ready` later (to start several at once).
         """
         child = ChildProcess(name, argv, self._status_file(name), env, stop_signal, ready)
         self.children.append(child)
@@ -301,7 +301,7 @@ class Supervisor:
 
 @contextlib.contextmanager
 def sigterm_as_interrupt() -> Iterator[None]:
-    """Turn SIGTERM into :class:`KeyboardInterrupt` in the main thread, so ``finally`` blocks run."""
+    """SIGTERM as :class:`KeyboardInterrupt` in the main thread, so ``finally`` blocks run."""
 
     def interrupt(signum: int, frame: FrameType | None) -> None:
         raise KeyboardInterrupt

@@ -99,7 +99,7 @@ class Stage:
 
 @contextlib.contextmanager
 def realtime_sender(clock: Clock, say: Callable[[str], None]) -> Iterator[None]:
-    """Realtime experiments: the sender (this thread) under SCHED_FIFO while they run, where allowed."""
+    """Realtime: the sender (this thread) under SCHED_FIFO while experiments run, where allowed."""
     if clock != Clock.REALTIME:
         yield
         return

@@ -1,4 +1,4 @@
-"""``out/report.md``: the identifier's report plus how the run was made and what the live observer did."""
+"""``out/report.md``: the identifier's report, how the run was made, what the live observer did."""
 
 from __future__ import annotations
 
@@ -68,7 +68,7 @@ def _ms(values: np.ndarray) -> str:
 
 
 def write_demo_report(result: DemoResult, out: Path) -> Path:
-    """Write ``report.md``, ``metrics.json``, the figures and ``observer_live.json`` into ``out``."""
+    """Write ``report.md``, ``metrics.json``, the figures and ``observer_live.json`` to ``out``."""
     if result.identified is None:
         raise ValueError("write_demo_report needs the identification's result")
     out.mkdir(parents=True, exist_ok=True)
@@ -83,8 +83,8 @@ def write_demo_report(result: DemoResult, out: Path) -> Path:
         f"- clock: **{result.clock}**",
         f"- rig {__version__}, python-can {can.__version__}, Python {platform.python_version()}, "
         f"{platform.system()} {platform.release()}, {time.strftime('%Y-%m-%d %H:%M:%S')}",
-        "- every experiment ran `rig tcu` and `rig log` as separate processes, the sender in `rig demo`; "
-        "`rig observe` ran through all validation experiments",
+        "- every experiment ran `rig tcu` and `rig log` as separate processes, the sender in "
+        "`rig demo`; `rig observe` ran through all validation experiments",
         "",
         "| stage | seconds |",
         "|---|---|",
@@ -96,28 +96,29 @@ def write_demo_report(result: DemoResult, out: Path) -> Path:
         "|---|---|---|---|---|---|",
     ]
     for rec in result.experiments:
+        shown = rec.log_path.relative_to(out) if rec.log_path.is_relative_to(out) else rec.log_path
         lines.append(
-            f"| {rec.preset} | {rec.result.steps} | {rec.result.wall_s:.2f} | {rec.result.speed:.1f}x | "
-            f"{rec.frames_logged} | `{rec.log_path.relative_to(out) if rec.log_path.is_relative_to(out) else rec.log_path}` |"
+            f"| {rec.preset} | {rec.result.steps} | {rec.result.wall_s:.2f} | "
+            f"{rec.result.speed:.1f}x | {rec.frames_logged} | `{shown}` |"
         )
     lines += [
         "",
         "## The live observer",
         "",
-        "`rig observe` ran as its own process on the bus with the models identified above and answered "
-        "every `TCU_Pressure` with an `OBS_Pressure`. Errors below are computed from the frames it "
-        "published, as recorded in the logs. The models were trained on data low-passed at 10 Hz "
-        "(zero-phase, offline); live, the observer runs the same Butterworth causally on the duties "
-        "and the pressure, so its estimates and residuals are of the low-passed pressure, and the "
-        "errors are against the measurement low-passed that way (one-step from the published "
-        "residuals, free run from the published virtual-sensor estimate). Latency is the "
-        "observer's own measurement from `TCU_Pressure` arrival to `OBS_Pressure` sent, the largest "
-        "value its `OBS_Status` frames reported during the experiment.",
+        "`rig observe` ran as its own process on the bus with the models identified above and "
+        "answered every `TCU_Pressure` with an `OBS_Pressure`. Errors below are computed from the "
+        "frames it published, as recorded in the logs. The models were trained on data low-passed "
+        "at 10 Hz (zero-phase, offline); live, the observer runs the same Butterworth causally on "
+        "the duties and the pressure, so its estimates and residuals are of the low-passed "
+        "pressure, and the errors are against the measurement low-passed that way (one-step from "
+        "the published residuals, free run from the published virtual-sensor estimate). Latency "
+        "is the observer's own measurement from `TCU_Pressure` arrival to `OBS_Pressure` sent, the "
+        "largest value its `OBS_Status` frames reported during the experiment.",
         "",
         f"Observer summary at stop: {fields_text(result.observer_stats) or '-'}",
         "",
-        "| experiment | answered | valid % | one-step RMSE / p99 (bar) | free-run RMSE / max (bar) | "
-        "latency p50 / p99 (ms) |",
+        "| experiment | answered | valid % | one-step RMSE / p99 (bar) | "
+        "free-run RMSE / max (bar) | latency p50 / p99 (ms) |",
         "|---|---|---|---|---|---|",
     ]
     live_json = {}

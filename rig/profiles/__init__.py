@@ -9,10 +9,9 @@
 from rig.profiles.arguments import add_profile_arguments, profile_from_args
 from rig.profiles.builder import TYPES, ProfileType, build_profile
 from rig.profiles.presets import PCSV_HOLD, PCSV_RANGE, PRESETS, SOL_HOLD, SOL_RANGE, Preset
-from rig.profiles.profile import DT, NYQUIST, Profile
+from rig.profiles.profile import NYQUIST, Profile
 
 __all__ = [
-    "DT",
     "NYQUIST",
     "PCSV_HOLD",
     "PCSV_RANGE",

@@ -13,7 +13,8 @@ import numpy as np
 from rig.errors import ProfileError
 from rig.profiles import csvfile, multisine, shapes
 from rig.profiles.presets import PCSV_HOLD, PCSV_RANGE, PRESETS, SOL_HOLD
-from rig.profiles.profile import DT, NYQUIST, Profile, n_samples, quantise_duty, time_grid
+from rig.profiles.profile import NYQUIST, Profile, n_samples, quantise_duty, time_grid
+from rig.vocab import STEP_S
 
 INPUTS = ("pcsv", "sol")
 INPUT_OPTIONS = ("pcsv", "sol", "pcsv_range", "sol_range")
@@ -89,7 +90,7 @@ def build_profile(
             preset.seed if seed is None else seed,
             merged,
         )
-        profile.meta.update(preset=name, kind=preset.kind)
+        profile.meta.update(preset=name, kind=str(preset.kind))
         return profile
     if name not in TYPES:
         raise ProfileError(
@@ -115,11 +116,11 @@ def _build_type(
         duration = _positive("duration", duration)
     random = type_name == "multisine" or (type_name == "step" and opts["order"] == "random")
     if random and seed is None:
-        seed = int(np.random.SeedSequence().entropy % 2**32)
+        seed = int(np.random.SeedSequence().generate_state(1)[0])  # 32 bits of OS entropy
     elif seed is not None and (not isinstance(seed, (int, np.integer)) or seed < 0):
         raise ProfileError(f"seed must be a non-negative integer, got {seed!r}")
     rng = np.random.default_rng(seed)
-    meta: dict[str, Any] = {"type": type_name, "seed": seed if random else None, "dt": DT}
+    meta: dict[str, Any] = {"type": type_name, "seed": seed if random else None, "dt": STEP_S}
 
     if type_name == "csv":
         t, pcsv, sol, parameters = _from_csv(opts, duration)
@@ -143,7 +144,7 @@ def _build_type(
                 parameters[key] = float(spec)
         pcsv, sol = duty["pcsv"], duty["sol"]
     meta["parameters"] = parameters
-    meta["duration"] = round(len(t) * DT, 10)
+    meta["duration"] = round(len(t) * STEP_S, 10)
     return Profile(
         t=t, pcsv_duty=quantise_duty(pcsv), sol_duty=quantise_duty(sol), name=name, meta=meta
     )
@@ -201,13 +202,14 @@ def _check_type_options(type_name: str, opts: dict[str, Any]) -> None:
         levels = opts["levels"]
         if not isinstance(levels, (int, np.integer)) or levels < 2:
             raise ProfileError(f"levels must be an integer of at least 2, got {levels!r}")
-        if _positive("period", opts["period"]) < DT:
-            raise ProfileError(f"period must be at least {DT:g} s, got {opts['period']:g}")
+        if _positive("period", opts["period"]) < STEP_S:
+            raise ProfileError(f"period must be at least {STEP_S:g} s, got {opts['period']:g}")
         _choice("order", opts["order"], ("updown", "random"))
     elif type_name == "sine":
         if _positive("freq", opts["freq"]) >= NYQUIST:
             raise ProfileError(
-                f"freq {opts['freq']:g} Hz is not below the {NYQUIST:g} Hz Nyquist frequency of the 10 ms grid"
+                f"freq {opts['freq']:g} Hz is not below the {NYQUIST:g} Hz Nyquist frequency "
+                "of the 10 ms grid"
             )
     elif type_name == "multisine":
         n_sines = opts["n_sines"]
@@ -232,14 +234,14 @@ def _from_csv(opts: dict[str, Any], duration: float | None):
     n = available if duration is None else n_samples(duration)
     if n > available:
         raise ProfileError(
-            f"{path}: duration {duration:g} s exceeds the {available * DT:g} s in the file"
+            f"{path}: duration {duration:g} s exceeds the {available * STEP_S:g} s in the file"
         )
     if n < 2:
         raise ProfileError(f"{path}: spans less than two 10 ms steps")
     pcsv = csvfile.resample(t_file, pcsv_file, n, opts["interp"])
     sol = csvfile.resample(t_file, sol_file, n, opts["interp"])
     parameters = {"file": str(path), "interp": opts["interp"], "t0": float(t_file[0])}
-    return DT * np.arange(n), pcsv, sol, parameters
+    return STEP_S * np.arange(n), pcsv, sol, parameters
 
 
 def _duty(label: str, value: Any) -> float:
@@ -269,7 +271,8 @@ def _band(value: Any) -> tuple[float, float]:
         raise ProfileError(f"band must be HI or (LO, HI) in Hz, got {value!r}") from None
     if hi > NYQUIST:
         raise ProfileError(
-            f"band {lo:g}-{hi:g} Hz reaches above the {NYQUIST:g} Hz Nyquist frequency of the 10 ms grid"
+            f"band {lo:g}-{hi:g} Hz reaches above the {NYQUIST:g} Hz Nyquist frequency "
+            "of the 10 ms grid"
         )
     if not 0.0 <= lo < hi:
         raise ProfileError(f"band {lo:g}-{hi:g} Hz: need 0 <= LO < HI")

@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 
 from rig.errors import ProfileError
-from rig.profiles.profile import DT, DUTY_MAX, DUTY_MIN
+from rig.profiles.profile import DUTY_MAX, DUTY_MIN
+from rig.vocab import STEP_S
 
 COLUMNS = ("t", "pcsv_duty", "sol_duty")
 
@@ -42,12 +43,14 @@ def read_trajectory(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarra
             f"(expected '{','.join(COLUMNS)}')"
         )
     index = [names.index(column) for column in COLUMNS]
-    data: list[tuple[float, float, float]] = []
+    data: list[tuple[float, ...]] = []
     for number, row in rows:
         if len(row) != len(names):
             raise ProfileError(f"{path}:{number}: expected {len(names)} fields, got {len(row)}")
-        values = tuple(_number(path, number, column, row[i]) for column, i in zip(COLUMNS, index))
-        for column, value in zip(COLUMNS[1:], values[1:]):
+        values = tuple(
+            _number(path, number, column, row[i]) for column, i in zip(COLUMNS, index, strict=True)
+        )
+        for column, value in zip(COLUMNS[1:], values[1:], strict=True):
             if not DUTY_MIN <= value <= DUTY_MAX:
                 raise ProfileError(f"{path}:{number}: {column} {value:g} is outside 0-100 %")
         if data and values[0] <= data[-1][0]:
@@ -57,7 +60,7 @@ def read_trajectory(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarra
         data.append(values)
     if len(data) < 2:
         raise ProfileError(f"{path}: needs at least 2 data rows, found {len(data)}")
-    t, pcsv, sol = (np.array(column) for column in zip(*data))
+    t, pcsv, sol = (np.array(column) for column in zip(*data, strict=True))
     return t, pcsv, sol
 
 
@@ -72,8 +75,11 @@ def _number(path: Path, line: int, column: str, text: str) -> float:
 
 
 def resample(t: np.ndarray, values: np.ndarray, n: int, interp: str) -> np.ndarray:
-    """``values(t)`` on ``n`` samples of the 10 ms grid from ``t[0]``: ``linear`` or ``hold`` (zero order)."""
-    grid = t[0] + DT * np.arange(n)
+    """``values(t)`` on ``n`` samples of the 10 ms grid from ``t[0]``.
+
+    ``interp`` is ``linear`` or ``hold`` (zero order).
+    """
+    grid = t[0] + STEP_S * np.arange(n)
     if interp == "linear":
         return np.interp(grid, t, values)
     return values[np.searchsorted(t, grid + 1e-9, side="right") - 1]
@@ -81,4 +87,4 @@ def resample(t: np.ndarray, values: np.ndarray, n: int, interp: str) -> np.ndarr
 
 def span_samples(t: np.ndarray) -> int:
     """Number of 10 ms samples from ``t[0]`` to ``t[-1]`` inclusive."""
-    return int(math.floor((t[-1] - t[0]) / DT + 1e-6)) + 1
+    return math.floor((t[-1] - t[0]) / STEP_S + 1e-6) + 1

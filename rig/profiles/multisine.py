@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from rig.errors import ProfileError
-from rig.profiles.profile import DT
+from rig.vocab import STEP_S
 
 #: Magnitudes are drawn uniformly from this interval (relative units).
 MAGNITUDE_RANGE = (0.1, 1.0)
@@ -26,7 +26,7 @@ def frequency_bins(n: int, n_sines: int, band: tuple[float, float], spacing: str
     (consecutive harmonics of one base frequency, which allows the lowest
     crest factors).
     """
-    duration = n * DT
+    duration = n * STEP_S
     k_lo = max(1, int(np.ceil(band[0] * duration - 1e-9)))
     k_hi = min(n // 2 - 1, int(np.floor(band[1] * duration + 1e-9)))
     if k_hi - k_lo + 1 < n_sines:

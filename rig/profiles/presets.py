@@ -16,6 +16,8 @@ from dataclasses import dataclass, field
 from types import MappingProxyType
 from typing import Any
 
+from rig.vocab import PresetName, RecordKind
+
 PCSV_RANGE = (10.0, 30.0)
 SOL_RANGE = (20.0, 100.0)
 PCSV_HOLD = 10.0
@@ -26,10 +28,13 @@ HOLD_TOLERANCE = 0.5
 
 @dataclass(frozen=True)
 class Preset:
-    """A named profile: a type with fixed options, a duration and a seed."""
+    """A named profile: a type with fixed options, a duration and a seed.
+
+    ``name`` is a :class:`rig.vocab.PresetName` value; ``kind`` says what it excites.
+    """
 
     name: str
-    kind: str
+    kind: RecordKind
     description: str
     type: str
     options: MappingProxyType = field(default_factory=lambda: MappingProxyType({}))
@@ -38,23 +43,24 @@ class Preset:
 
 
 def _preset(
-    name: str,
-    kind: str,
+    name: PresetName,
+    kind: RecordKind,
     description: str,
     type_: str,
     duration: float | None,
     seed: int | None = None,
     **options: Any,
 ) -> Preset:
-    return Preset(name, kind, description, type_, MappingProxyType(options), duration, seed)
+    return Preset(name.value, kind, description, type_, MappingProxyType(options), duration, seed)
 
 
+#: The presets by name, in :data:`rig.vocab.CAMPAIGN_ORDER`.
 PRESETS: dict[str, Preset] = {
     p.name: p
     for p in (
         _preset(
-            "mpc-id",
-            "mpc",
+            PresetName.MPC_ID,
+            RecordKind.MPC,
             "MPC training: 50-sine multisine (<= 10 Hz) on PCSV 10-30 %, SOL 100 %, 120 s",
             "multisine",
             120.0,
@@ -63,8 +69,8 @@ PRESETS: dict[str, Preset] = {
             sol=SOL_HOLD,
         ),
         _preset(
-            "apc-id",
-            "apc",
+            PresetName.APC_ID,
+            RecordKind.APC,
             "APC training: 50-sine multisine (<= 10 Hz) on SOL 20-100 %, PCSV 10 %, 120 s",
             "multisine",
             120.0,
@@ -73,8 +79,8 @@ PRESETS: dict[str, Preset] = {
             pcsv=PCSV_HOLD,
         ),
         _preset(
-            "combined-id",
-            "combined",
+            PresetName.COMBINED_ID,
+            RecordKind.COMBINED,
             "coupled-model training (beyond the paper): independent 50-sine "
             "multisines (<= 10 Hz) on PCSV 10-30 % and SOL 20-100 %, 120 s",
             "multisine",
@@ -84,8 +90,8 @@ PRESETS: dict[str, Preset] = {
             sol_range=SOL_RANGE,
         ),
         _preset(
-            "mpc-slow",
-            "mpc",
+            PresetName.MPC_SLOW,
+            RecordKind.MPC,
             "validation 1: slow PCSV ramp 10 -> 30 -> 10 %, SOL 100 %, 20 s",
             "ramp",
             20.0,
@@ -93,8 +99,8 @@ PRESETS: dict[str, Preset] = {
             sol=SOL_HOLD,
         ),
         _preset(
-            "mpc-step",
-            "mpc",
+            PresetName.MPC_STEP,
+            RecordKind.MPC,
             "validation 2: PCSV steps 10/15/20/25/30 % up and down, 2.5 s each, SOL 100 %",
             "step",
             None,
@@ -104,8 +110,8 @@ PRESETS: dict[str, Preset] = {
             period=2.5,
         ),
         _preset(
-            "apc-slow",
-            "apc",
+            PresetName.APC_SLOW,
+            RecordKind.APC,
             "validation 3: slow SOL ramp 20 -> 100 -> 20 %, PCSV 10 %, 20 s",
             "ramp",
             20.0,
@@ -113,8 +119,8 @@ PRESETS: dict[str, Preset] = {
             pcsv=PCSV_HOLD,
         ),
         _preset(
-            "apc-step",
-            "apc",
+            PresetName.APC_STEP,
+            RecordKind.APC,
             "validation 4: SOL steps 20/40/60/80/100 % up and down, 2.5 s each, PCSV 10 %",
             "step",
             None,
@@ -124,8 +130,8 @@ PRESETS: dict[str, Preset] = {
             period=2.5,
         ),
         _preset(
-            "combined",
-            "combined",
+            PresetName.COMBINED,
+            RecordKind.COMBINED,
             "validation 5: independent multisines on PCSV 10-30 % and SOL 20-100 %, 30 s",
             "multisine",
             30.0,

@@ -8,11 +8,10 @@ from typing import Any
 import numpy as np
 
 from rig.errors import ProfileError
+from rig.vocab import STEP_S, RecordKind
 
-#: Step of the TCU's control loop and of every profile, in seconds.
-DT = 0.01
 #: Nyquist frequency of the 10 ms grid, in Hz.
-NYQUIST = 0.5 / DT
+NYQUIST = 0.5 / STEP_S
 #: Duty resolution of ``HIL_DutyCmd`` (the CAN matrix), in %.
 DUTY_RESOLUTION = 0.01
 #: Duty limits, in %.
@@ -29,15 +28,15 @@ def quantise_duty(duty: np.ndarray) -> np.ndarray:
 
 
 def time_grid(duration: float) -> np.ndarray:
-    """Sample times ``0, DT, 2 DT, ...`` covering ``duration`` seconds (end excluded)."""
-    return np.arange(n_samples(duration)) * DT
+    """Sample times ``0, STEP_S, 2 STEP_S, ...`` covering ``duration`` seconds (end excluded)."""
+    return np.arange(n_samples(duration)) * STEP_S
 
 
 def n_samples(duration: float) -> int:
     """Number of 10 ms samples in ``duration`` seconds (at least 2)."""
-    if not np.isfinite(duration) or duration < 2 * DT:
-        raise ProfileError(f"duration must be at least {2 * DT:g} s, got {duration:g}")
-    return int(round(duration / DT))
+    if not np.isfinite(duration) or duration < 2 * STEP_S:
+        raise ProfileError(f"duration must be at least {2 * STEP_S:g} s, got {duration:g}")
+    return round(float(duration) / STEP_S)
 
 
 @dataclass
@@ -72,10 +71,11 @@ class Profile:
 
     @property
     def duration(self) -> float:
-        """Length in seconds (number of samples times :data:`DT`)."""
-        return len(self.t) * DT
+        """Length in seconds (number of samples times :data:`rig.vocab.STEP_S`)."""
+        return len(self.t) * STEP_S
 
     @property
-    def kind(self) -> str | None:
-        """``mpc``, ``apc`` or ``combined`` for presets, else ``None``."""
-        return self.meta.get("kind")
+    def kind(self) -> RecordKind | None:
+        """What a preset excites (``mpc``, ``apc`` or ``combined``), else ``None``."""
+        kind = self.meta.get("kind")
+        return None if kind is None else RecordKind(kind)

@@ -17,10 +17,10 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
         "campaign",
         help="run the eight presets through TCU, logger and sender, one log per experiment",
         description=(
-            "If no bus is configured, bring up a private one (a loopback hub of its own, or a vcan "
-            "where SocketCAN allows) and take it down at the end; a bus it did not start is never "
-            "touched. For each preset start rig log and rig tcu as processes, send the preset, stop "
-            "both and check the log (lockstep: one answer per command). Writes "
+            "If no bus is configured, bring up a private one (a loopback hub of its own, or a "
+            "vcan where SocketCAN allows) and take it down at the end; a bus it did not start is "
+            "never touched. For each preset start rig log and rig tcu as processes, send the "
+            "preset, stop both and check the log (lockstep: one answer per command). Writes "
             "DIR/<preset><format> and its sidecar metadata. Leaves no process behind."
         ),
     )

@@ -84,8 +84,8 @@ def print_summary(result: DemoResult) -> None:
     live = {run.name: run.metrics() for run in result.live}
     print(f"bus: {result.bus}; clock: {result.clock}; report: {result.report}")
     header = (
-        f"{'data set':<10} {'paper (one-step)':<21} {'1-step p99':>10} {'free fit%':>9} {'free max':>8} "
-        f"{'ARX rmse':>8} {'Ham rmse':>8} {'RNN rmse':>8} {'live p99':>8}"
+        f"{'data set':<10} {'paper (one-step)':<21} {'1-step p99':>10} {'free fit%':>9} "
+        f"{'free max':>8} {'ARX rmse':>8} {'Ham rmse':>8} {'RNN rmse':>8} {'live p99':>8}"
     )
     print(header)
     for name, per_model in metrics.items():
@@ -93,7 +93,8 @@ def print_summary(result: DemoResult) -> None:
         live_one = live.get(name, {}).get("one_step")
         print(
             f"{name:<10} {PAPER.get(name, (None, None, '-'))[2]:<21} {one['p99_abs']:>10.3f} "
-            f"{free['fit_percent']:>9.1f} {free['max_abs']:>8.3f} {per_model['arx']['one_step']['rmse']:>8.3f} "
+            f"{free['fit_percent']:>9.1f} {free['max_abs']:>8.3f} "
+            f"{per_model['arx']['one_step']['rmse']:>8.3f} "
             f"{per_model['hammerstein']['one_step']['rmse']:>8.3f} {one['rmse']:>8.3f} "
             f"{live_one['p99_abs'] if live_one else float('nan'):>8.3f}"
         )
