@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -92,3 +94,61 @@ def test_the_campaign_summary_counts_the_presets(capsys: pytest.CaptureFixture[s
     listing = " ".join(capsys.readouterr().out.split())
     words = {7: "seven", 8: "eight", 9: "nine"}
     assert f"campaign run the {words[len(CAMPAIGN_ORDER)]} presets" in listing
+
+
+STUB_PYTHON = """#!/usr/bin/env bash
+# stands in for the venv's python: logs `-m TOOL ARGS`, exits with the code in rc/TOOL
+echo "$*" >> "$(dirname "$0")/../calls"
+tool=$2
+exit "$(cat "$(dirname "$0")/../rc/$tool" 2>/dev/null || echo 0)"
+"""
+
+
+def run_tests_with(tmp_path, rc: dict[str, int], *args: str) -> tuple[int, list[str], str]:
+    """``scripts/run-tests ARGS`` on a stand-in venv whose tools exit with ``rc``."""
+    root = Path(__file__).resolve().parent.parent
+    venv = tmp_path / "venv"
+    (venv / "bin").mkdir(parents=True)
+    (venv / "rc").mkdir()
+    python = venv / "bin" / "python"
+    python.write_text(STUB_PYTHON)
+    python.chmod(0o755)
+    for tool, code in rc.items():
+        (venv / "rc" / tool).write_text(f"{code}\n")
+    stamp = venv / ".rig-installed"
+    stamp.touch()
+    later = (root / "pyproject.toml").stat().st_mtime + 10
+    os.utime(stamp, (later, later))  # bootstrap: already installed
+    done = subprocess.run(
+        ["bash", str(root / "scripts" / "run-tests"), *args],
+        env={**os.environ, "RIG_VENV": str(venv)},
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    calls = (venv / "calls").read_text().splitlines() if (venv / "calls").exists() else []
+    return done.returncode, calls, done.stderr
+
+
+def test_run_tests_checks_style_then_runs_pytest(tmp_path):
+    code, calls, _ = run_tests_with(tmp_path, {}, "-q", "tests/test_cli.py")
+    assert code == 0
+    assert calls == [
+        "-m ruff check .",
+        "-m ruff format --check .",
+        "-m mypy",
+        "-m pytest -q tests/test_cli.py",
+    ]
+
+
+@pytest.mark.parametrize("tool", ["ruff", "mypy"])
+def test_run_tests_fails_on_a_style_finding_before_any_test(tmp_path, tool):
+    code, calls, _ = run_tests_with(tmp_path, {tool: 1})
+    assert code != 0
+    assert not any("pytest" in call for call in calls)
+
+
+def test_run_tests_fails_when_no_test_ran(tmp_path):
+    code, calls, stderr = run_tests_with(tmp_path, {"pytest": 5}, "-k", "no_such_test")
+    assert code != 0 and calls[-1] == "-m pytest -k no_such_test"
+    assert "pytest collected no tests" in stderr
