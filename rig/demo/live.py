@@ -9,6 +9,7 @@ import numpy as np
 
 from rig.export import step_table
 from rig.ident.metrics import error_metrics
+from rig.vocab import OBS_STATUS, OBSERVED, PRESSURE
 
 
 @dataclass(frozen=True)
@@ -58,20 +59,20 @@ def read_live_run(path: Path) -> LiveObserverRun:
     table = step_table(path)
     nan = np.full(len(table), np.nan)
 
-    def col(signal: str, message: str = "OBS_Pressure") -> np.ndarray:
+    def col(signal: str, message: str = OBSERVED) -> np.ndarray:
         return table.columns.get(f"{message}.{signal}", nan)
 
     pred_valid, sim_valid = col("Pred_Valid") == 1, col("Sim_Valid") == 1
     measured = (
-        col("Latency_P99", "OBS_Status") > 0
+        col("Latency_P99", OBS_STATUS) > 0
     )  # 0: no TCU_Pressure answered yet (NaN: no status)
     return LiveObserverRun(
         name=Path(path).stem,
-        p_eff=table.column("TCU_Pressure", "P_Eff"),
+        p_eff=table.column(PRESSURE, "P_Eff"),
         p_eff_pred=np.where(pred_valid, col("P_Eff_Pred"), np.nan),
         p_eff_sim=np.where(sim_valid, col("P_Eff_Sim"), np.nan),
         residual=np.where(sim_valid, col("Residual"), np.nan),
-        latency_p50_ms=col("Latency_P50", "OBS_Status")[measured],
-        latency_p99_ms=col("Latency_P99", "OBS_Status")[measured],
+        latency_p50_ms=col("Latency_P50", OBS_STATUS)[measured],
+        latency_p99_ms=col("Latency_P99", OBS_STATUS)[measured],
         answered=int(np.isfinite(col("Pred_Valid")).sum()),
     )
