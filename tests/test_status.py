@@ -140,3 +140,18 @@ def test_a_child_started_without_ready_is_not_waited_for():
     with Supervisor(ready_timeout=60.0) as sup:
         child = sup.start("quiet", stand_in("time.sleep(60)"), ready=False)
         assert child.ready_event is None and child.returncode is None
+
+
+def test_a_result_report_without_a_required_field_is_one_line_naming_it():
+    from rig.campaign.campaign import reported_result
+
+    with Supervisor(ready_timeout=60.0) as sup:
+        child = sup.start("rig log (x)", stand_in("report_ready()\nreport_result(path='x.log')"))
+        child.popen.wait(60)
+        with pytest.raises(ExperimentError) as failed:
+            reported_result(child, "frames_recorded")
+        assert str(failed.value) == "rig log (x)'s result report lacks frames_recorded"
+        silent = sup.start("rig tcu (x)", stand_in("report_ready()"))
+        silent.popen.wait(60)
+        with pytest.raises(ExperimentError, match=r"rig tcu \(x\) stopped without its result"):
+            reported_result(silent, "steps")

@@ -199,13 +199,19 @@ def frame_name(msg: can.Message, codec: Codec) -> str:
     return COMMAND if msg.arbitration_id == codec.frame_id(COMMAND) else PRESSURE
 
 
-def reported_result(child: ChildProcess) -> dict[str, Any]:
-    """The ``result`` report of a stopped child; a child that made none is an error."""
+def reported_result(child: ChildProcess, *required: str) -> dict[str, Any]:
+    """The ``result`` report of a stopped child, holding the ``required`` fields.
+
+    A child that made no such report is an :class:`ExperimentError` naming it.
+    """
     result = child.result()
     if result is None:
         raise ExperimentError(
             f"{child.name} stopped without its result report: {child.last_words()}"
         )
+    missing = [name for name in required if name not in result]
+    if missing:
+        raise ExperimentError(f"{child.name}'s result report lacks {', '.join(missing)}")
     return result
 
 
@@ -249,19 +255,19 @@ def run_experiment(
     except ExperimentError as exc:
         supervisor.check_alive()  # a dead TCU or logger is the better explanation
         supervisor.stop(tcu)
-        said = tcu.result()
-        reason = fields_text(said["commands"]) if said else tcu.last_words()
+        said = (tcu.result() or {}).get("commands")
+        reason = fields_text(said) if isinstance(said, dict) else tcu.last_words()
         raise ExperimentError(f"{exc} (rig tcu: commands {reason})") from None
     supervisor.check_alive()
     tcu_code = supervisor.stop(tcu)
     if tcu_code != 0:
         raise ExperimentError(f"{tcu.name} exited with code {tcu_code}: {tcu.last_words()}")
-    tcu_result = reported_result(tcu)
+    tcu_result = reported_result(tcu, "steps", "commands")
     time.sleep(SETTLE_S)
     log_code = supervisor.stop(logger)
     if log_code != 0:
         raise ExperimentError(f"{logger.name} exited with code {log_code}: {logger.last_words()}")
-    recorded = reported_result(logger)["frames_recorded"]
+    recorded = reported_result(logger, "frames_recorded")["frames_recorded"]
     frames = check_log(log_path, result, str(config.clock), exciter.codec)
     if recorded != frames:
         raise ExperimentError(
