@@ -202,3 +202,38 @@ def test_a_campaign_uses_a_bus_brought_up_by_hand_and_leaves_it_up(isolated):
         assert status.returncode == 0 and "loopback hub" in status.stdout + status.stderr
     finally:
         subprocess.run([*rig, "bus", "down"], capture_output=True, text=True)
+
+
+def write_commands(path: Path, ticks: list[int]) -> Path:
+    from rig.codec import Codec
+    from rig.logio import open_writer
+
+    codec, writer = Codec(), open_writer(path)
+    for k, tick in enumerate(ticks):
+        for name, signals in (
+            ("HIL_DutyCmd", {"PCSV_Duty": 10.0, "SOL_Duty": 100.0, "Cmd_Tick": tick}),
+            ("TCU_Pressure", {"P_Eff": 1.0, "P_Line": 6.0, "Step_Tick": tick}),
+        ):
+            msg = codec.encode(name, signals)
+            msg.timestamp = 100.0 + 0.01 * k
+            writer.on_message_received(msg)
+    writer.stop()
+    return path
+
+
+def test_check_log_says_when_another_sender_is_on_the_bus(tmp_path):
+    from rig.campaign import check_log
+    from rig.codec import Codec
+    from rig.errors import ExperimentError
+    from rig.excite import ExciteResult
+
+    sent = ExciteResult("mpc-slow", "lockstep", steps=3, answers=3, bad_answers=0, wall_s=0.1)
+    own = write_commands(tmp_path / "own.log", [0, 1, 2])
+    assert check_log(own, sent, "lockstep", Codec()) == 6  # frames in the log
+    shared = write_commands(tmp_path / "shared.log", [0, 0, 1, 1, 2, 2])  # a second campaign's
+    with pytest.raises(ExperimentError, match="another sender is on the bus"):
+        check_log(shared, sent, "lockstep", Codec())
+    short = write_commands(tmp_path / "short.log", [0, 1])
+    with pytest.raises(ExperimentError) as failed:
+        check_log(short, sent, "lockstep", Codec())
+    assert "another sender" not in str(failed.value)
