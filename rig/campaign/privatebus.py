@@ -5,7 +5,8 @@ A campaign (or the demo) run with no bus configured brings up a bus of its own:
 mode 0700), so the bus is recorded nowhere another rig process looks, and a
 loopback hub on a free port of 127.0.0.1 (or, where SocketCAN works and may be
 created, a vcan interface named after this process). Its children get the bus as
-explicit python-can flags. On the way out only that bus is taken down: a second
+explicit python-can flags and inherit the private state directory, where the
+hub's token is. On the way out only that bus is taken down: a second
 campaign started meanwhile has its own, and a bus the user brought up is used
 as it is and never touched.
 """
@@ -54,22 +55,23 @@ def _state_dir(directory: Path) -> Iterator[None]:
 def private_bus(say: Callable[[str], None]) -> Iterator[UpResult]:
     """Bring up a bus of this process's own, yield it, and take it (only it) down again.
 
-    ``say`` gets one line each for what was brought up and taken down. If the bus
-    cannot be brought up, the private directory stays (its hub log tells why).
+    While it is up, ``RIG_STATE_DIR`` names the private directory, so this process
+    and the children it starts meanwhile find the bus's record there (with the
+    hub's token, which is never put on a command line). ``say`` gets one line each
+    for what was brought up and taken down. If the bus cannot be brought up, the
+    private directory stays (its hub log tells why).
     """
     directory = Path(tempfile.mkdtemp(prefix="rig-bus-"))
     with _state_dir(directory):
         up = bus_up(vcan=private_vcan_name())
-    for note in up.notes:
-        say(note)
-    say(f"brought up {describe_record(up.record)}")
-    try:
-        yield up
-    finally:
-        with _state_dir(directory):
-            taken_down = bus_down()
-        say(f"took down {taken_down}")
-        shutil.rmtree(directory, ignore_errors=True)
+        for note in up.notes:
+            say(note)
+        say(f"brought up {describe_record(up.record)}")
+        try:
+            yield up
+        finally:
+            say(f"took down {bus_down()}")
+            shutil.rmtree(directory, ignore_errors=True)
 
 
 @contextlib.contextmanager
