@@ -89,13 +89,13 @@ def print_summary(result: DemoResult) -> None:
     )
     print(header)
     for name, per_model in metrics.items():
-        one, free = per_model["rnn"]["one_step"], per_model["rnn"]["free_run"]
+        one, free = per_model["rnn"].one_step, per_model["rnn"].free_run
         live_one = live.get(name, {}).get("one_step")
         print(
-            f"{name:<10} {PAPER.get(name, (None, None, '-'))[2]:<21} {one['p99_abs']:>10.3f} "
-            f"{free['fit_percent']:>9.1f} {free['max_abs']:>8.3f} "
-            f"{per_model['arx']['one_step']['rmse']:>8.3f} "
-            f"{per_model['hammerstein']['one_step']['rmse']:>8.3f} {one['rmse']:>8.3f} "
+            f"{name:<10} {PAPER.get(name, (None, None, '-'))[2]:<21} {one.p99_abs:>10.3f} "
+            f"{free.fit_percent:>9.1f} {free.max_abs:>8.3f} "
+            f"{per_model['arx'].one_step.rmse:>8.3f} "
+            f"{per_model['hammerstein'].one_step.rmse:>8.3f} {one.rmse:>8.3f} "
             f"{live_one['p99_abs'] if live_one else float('nan'):>8.3f}"
         )
     total = sum(result.stage_seconds.values())
