@@ -437,19 +437,14 @@ def run_flood(
         bus_args = ["-i", "rig_hub", "-c", hub.channel]
         # The logger joins first: every frame the hub relays from now on is on the bus while it
         # listens.
-        logger = sup.start_rig(
-            "rig log", ["log", *bus_args, "-o", str(log_path)], ready=r"rig log: ready"
-        )
-        observer = sup.start_rig(
-            "rig observe", ["observe", *bus_args, "--models", str(models)], ready=r"observing on"
-        )
+        logger = sup.start_rig("rig log", ["log", *bus_args, "-o", str(log_path)])
+        observer = sup.start_rig("rig observe", ["observe", *bus_args, "--models", str(models)])
         _wait(lambda: hub_stats(hub.channel)["clients"] >= 2, "the observer on the hub", 30)
         with HubBus(hub.channel) as bus:
             _wait(lambda: hub_stats(hub.channel)["clients"] >= 3, "the flood sender on the hub", 30)
             tcu = sup.start_rig(
                 "rig tcu",
                 ["tcu", *bus_args, "--clock", "lockstep", "--timeout-ms", "600000"],
-                ready=r"rig tcu: ready",
             )
             status_id = codec.frame_id(STATUS)
             probe = _Probe(bus, codec, None)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from rig.errors import ProfileError
-from rig.profiles import DT, PRESETS
+from rig.profiles import PRESETS
 from rig.profiles.aprbs import (
     OPTIONS,
     PROPOSED_PRESETS,
@@ -17,6 +17,7 @@ from rig.profiles.aprbs import (
     dwell_steps,
     waveform,
 )
+from rig.vocab import STEP_S
 
 
 def runs(x: np.ndarray) -> np.ndarray:
@@ -76,7 +77,7 @@ def test_reproducible_by_seed_and_on_the_grid():
     np.testing.assert_array_equal(a.sol_duty, b.sol_duty)
     assert not np.array_equal(a.sol_duty, c.sol_duty)
     assert len(a) == 2000
-    np.testing.assert_allclose(a.t, DT * np.arange(2000), atol=1e-12)
+    np.testing.assert_allclose(a.t, STEP_S * np.arange(2000), atol=1e-12)
     assert on_grid(a.pcsv_duty) and on_grid(a.sol_duty)
     assert a.meta["seed"] == 5 and a.meta["type"] == "aprbs"
     json.dumps(a.meta)

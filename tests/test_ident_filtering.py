@@ -1,4 +1,4 @@
-"""rig.ident.filtering: the zero-phase low-pass of identification and its causal twin for live data."""
+"""rig.ident.filtering: the zero-phase low-pass of identification and its causal twin live."""
 
 from __future__ import annotations
 
@@ -8,8 +8,7 @@ from scipy import signal
 
 from rig.errors import ConfigError
 from rig.ident.filtering import CausalLowpass, butter_sos, prefilter_header
-
-DT = 0.01
+from rig.vocab import STEP_S as DT
 
 
 def test_causal_lowpass_equals_scipy_sosfilt_started_at_steady_state():

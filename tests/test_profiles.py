@@ -202,7 +202,7 @@ def test_preset_options_override():
 
 
 def test_every_type_and_preset_is_known():
-    assert set(TYPES) == {"const", "ramp", "step", "sine", "multisine", "csv"}
+    assert set(TYPES) == {"const", "ramp", "step", "sine", "multisine", "aprbs", "csv"}
     assert set(PRESETS) == {
         "mpc-id",
         "apc-id",

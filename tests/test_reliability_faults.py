@@ -91,15 +91,13 @@ def test_tcu_killed_and_restarted_mid_experiment(hub, supervisor, isolated):
     codec = Codec()
     log_path = isolated / "restart.log"
     models = flood.write_models(isolated / "models")
-    logger = supervisor.start_rig(
-        "rig log", ["log", *hub_args(hub), "-o", str(log_path)], ready=r"rig log: ready"
-    )
+    logger = supervisor.start_rig("rig log", ["log", *hub_args(hub), "-o", str(log_path)])
     observer = supervisor.start_rig(
-        "rig observe", ["observe", *hub_args(hub), "--models", str(models)], ready=r"observing on"
+        "rig observe", ["observe", *hub_args(hub), "--models", str(models)]
     )
     tcu_argv = ["tcu", *hub_args(hub), "--clock", "realtime", "--seed", "3"]
     with open_bus(None, interface="rig_hub", channel=hub.channel) as bus:
-        tcu = supervisor.start_rig("rig tcu", tcu_argv, ready=r"rig tcu: ready")
+        tcu = supervisor.start_rig("rig tcu", tcu_argv)
         wait_for(bus, STATUS_ID)
         excite = supervisor.start_rig(
             "rig excite",
@@ -115,7 +113,7 @@ def test_tcu_killed_and_restarted_mid_experiment(hub, supervisor, isolated):
                 "--no-progress",
                 *hub_args(hub),
             ],
-            ready=r"rig excite: multisine",
+            ready=False,
             stop_signal=signal.SIGINT,
         )
         watch = ObserverWatch(bus, codec)
@@ -123,7 +121,7 @@ def test_tcu_killed_and_restarted_mid_experiment(hub, supervisor, isolated):
         tcu.signal_group(signal.SIGKILL)
         assert tcu.popen.wait(10) == -signal.SIGKILL
         supervisor.stop(tcu)
-        restarted = supervisor.start_rig("rig tcu (restarted)", tcu_argv, ready=r"rig tcu: ready")
+        restarted = supervisor.start_rig("rig tcu (restarted)", tcu_argv)
         watch.until_valid(50, timeout=60)
         assert excite.returncode is None  # the sender never noticed: realtime needs no answers
         assert supervisor.stop(excite) == 130
@@ -192,7 +190,6 @@ def test_campaign_on_its_own_bus_fails_clearly_when_the_tcu_dies(isolated):
                 "mpc-id",
                 "--no-progress",
             ],
-            ready=r"rig tcu \(mpc-id\) is ready",
             stop_signal=signal.SIGINT,
         )
         lines = campaign.output()
@@ -234,23 +231,18 @@ def test_hub_killed_every_daemon_notices(isolated, supervisor):
     log_path = isolated / "hub.log"
     models = flood.write_models(isolated / "models")
     with HubProcess() as hub:
-        logger = supervisor.start_rig(
-            "rig log", ["log", *hub_args(hub), "-o", str(log_path)], ready=r"rig log: ready"
-        )
+        logger = supervisor.start_rig("rig log", ["log", *hub_args(hub), "-o", str(log_path)])
         observer = supervisor.start_rig(
             "rig observe",
             ["observe", *hub_args(hub), "--models", str(models)],
-            ready=r"observing on",
         )
         with open_bus(None, interface="rig_hub", channel=hub.channel) as bus:
-            tcu = supervisor.start_rig(
-                "rig tcu", ["tcu", *hub_args(hub), "--clock", "lockstep"], ready=r"rig tcu: ready"
-            )
+            tcu = supervisor.start_rig("rig tcu", ["tcu", *hub_args(hub), "--clock", "lockstep"])
             wait_for(bus, STATUS_ID)
         excite = supervisor.start_rig(
             "rig excite",
             ["excite", "multisine", "--duration", "3000", "--no-progress", *hub_args(hub)],
-            ready=r"rig excite: multisine",
+            ready=False,
         )
         wait_until(lambda: log_path.stat().st_size > 200_000, "the experiment under way", 60)
         hub.kill()
@@ -339,7 +331,7 @@ def test_full_disk_under_the_campaign_logger(isolated, small_disk):
                 "--no-progress",
                 *hub_args(hub),
             ],
-            ready=None,
+            ready=False,
         )
         assert campaign.popen.wait(180) == 1
         lines = campaign.output()
@@ -370,9 +362,7 @@ def test_full_disk_under_a_blf_recording_leaves_a_valid_log(isolated, small_disk
     valid for python-can itself; the sidecar counts the frames it holds."""
     log_path = small_disk / "x.blf"
     with HubProcess() as hub:
-        logger = supervisor.start_rig(
-            "rig log", ["log", *hub_args(hub), "-o", str(log_path)], ready=r"rig log: ready"
-        )
+        logger = supervisor.start_rig("rig log", ["log", *hub_args(hub), "-o", str(log_path)])
         with open_bus(None, interface="rig_hub", channel=hub.channel) as bus:
             for k in range(80_000):  # random data: compresses badly, fills 320 kB quickly
                 bus.send(

@@ -233,10 +233,12 @@ def run_experiment(
     log_path = Path(config.out_dir) / f"{preset}{config.suffix}"
     meta = experiment_meta(config, profile, seed, index)
     exciter.drain()  # nothing left over from the previous experiment
-    # both start in parallel; each reports ready once it is on the bus and receiving
+    # both start in parallel; each reports ready once it is on the bus and receiving.
+    # --force: a campaign regenerates its logs on purpose, and rig log keeps the old
+    # file until the new recording has ended cleanly
     logger = supervisor.start_rig(
         f"rig log ({preset})",
-        ["log", *config.bus_args, "-o", str(log_path), "--meta", json.dumps(meta)],
+        ["log", *config.bus_args, "-o", str(log_path), "--force", "--meta", json.dumps(meta)],
         wait=False,
     )
     tcu = supervisor.start_rig(f"rig tcu ({preset})", tcu_argv(config, seed), wait=False)

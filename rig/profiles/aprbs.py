@@ -34,7 +34,6 @@ from rig.errors import ProfileError
 from rig.profiles import multisine
 from rig.profiles.presets import PCSV_HOLD, PCSV_RANGE, SOL_HOLD, SOL_RANGE
 from rig.profiles.profile import (
-    DT,
     DUTY_MAX,
     DUTY_MIN,
     Profile,
@@ -42,6 +41,7 @@ from rig.profiles.profile import (
     quantise_duty,
     time_grid,
 )
+from rig.vocab import STEP_S
 
 TYPE_NAME = "aprbs"
 #: Shortest and longest dwell (s): two TCU steps up to the slowest settling of the clutch.
@@ -84,8 +84,8 @@ def check_options(opts: dict[str, Any]) -> None:
         lo, hi = (float(v) for v in opts["dwell"])
     except (TypeError, ValueError):
         raise ProfileError(f"dwell must be a (LO, HI) pair in s, got {opts['dwell']!r}") from None
-    if not (math.isfinite(lo) and math.isfinite(hi)) or not DT <= lo <= hi:
-        raise ProfileError(f"dwell {lo:g}:{hi:g} s: need {DT:g} <= LO <= HI, both finite")
+    if not (math.isfinite(lo) and math.isfinite(hi)) or not STEP_S <= lo <= hi:
+        raise ProfileError(f"dwell {lo:g}:{hi:g} s: need {STEP_S:g} <= LO <= HI, both finite")
     opts["dwell"] = (lo, hi)
     if opts["dwell_dist"] not in DWELL_DISTRIBUTIONS:
         raise ProfileError(
@@ -109,8 +109,8 @@ def check_options(opts: dict[str, Any]) -> None:
         segment = float(segment)
     except (TypeError, ValueError):
         raise ProfileError(f"segment must be a number of seconds, got {segment!r}") from None
-    if not math.isfinite(segment) or segment < 2 * DT:
-        raise ProfileError(f"segment must be at least {2 * DT:g} s, got {segment:g}")
+    if not math.isfinite(segment) or segment < 2 * STEP_S:
+        raise ProfileError(f"segment must be at least {2 * STEP_S:g} s, got {segment:g}")
     opts["segment"] = segment
 
 
@@ -121,8 +121,8 @@ def dwell_steps(
 
     Only the last one may be shorter than ``dwell[0]``: the end of the record cuts it.
     """
-    lo = max(1, round(dwell[0] / DT))
-    hi = max(lo, round(dwell[1] / DT))
+    lo = max(1, round(dwell[0] / STEP_S))
+    hi = max(lo, round(dwell[1] / STEP_S))
     lengths: list[int] = []
     total = 0
     while total < n:
@@ -147,7 +147,7 @@ def aprbs(
 
 
 def _segment_multisine(n: int, rng: np.random.Generator) -> np.ndarray:
-    duration = n * DT
+    duration = n * STEP_S
     band = (max(SEGMENT_BAND[0], 1.0 / duration), SEGMENT_BAND[1])
     bins = math.floor(band[1] * duration) - math.ceil(band[0] * duration) + 1
     n_sines = min(SEGMENT_SINES, bins)
@@ -162,7 +162,7 @@ def waveform(n: int, rng: np.random.Generator, opts: dict[str, Any]) -> tuple[np
     dwell, distribution, mix = opts["dwell"], opts["dwell_dist"], np.asarray(opts["mix"], float)
     if mix[1] == 0 and mix[2] == 0:
         return aprbs(n, rng, dwell, distribution), {}
-    per = max(2, round(opts["segment"] / DT))
+    per = max(2, round(opts["segment"] / STEP_S))
     out = np.empty(n)
     kinds = []
     level = rng.uniform()
@@ -243,7 +243,7 @@ def aprbs_profile(
     parameters: dict[str, Any] = {
         k: list(v) if isinstance(v, tuple) else v for k, v in opts.items()
     }
-    meta: dict[str, Any] = {"type": TYPE_NAME, "seed": int(seed), "dt": DT}
+    meta: dict[str, Any] = {"type": TYPE_NAME, "seed": int(seed), "dt": STEP_S}
     duty: dict[str, np.ndarray] = {}
     for key, spec in specs.items():
         if isinstance(spec, tuple):
@@ -255,7 +255,7 @@ def aprbs_profile(
             duty[key] = np.full(n, spec)
             parameters[key] = spec
     meta["parameters"] = parameters
-    meta["duration"] = round(n * DT, 10)
+    meta["duration"] = round(n * STEP_S, 10)
     return Profile(
         t=time_grid(duration),
         pcsv_duty=quantise_duty(duty["pcsv"]),

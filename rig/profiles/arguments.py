@@ -21,6 +21,10 @@ _OPTIONS = (
     ("cycles", "cycles"),
     ("file", "file"),
     ("interp", "interp"),
+    ("dwell", "dwell"),
+    ("dwell_dist", "dwell_dist"),
+    ("mix", "mix"),
+    ("segment", "segment"),
 )
 
 
@@ -43,6 +47,23 @@ def _duty_spec(text: str) -> float | tuple[float, float]:
 def _band_spec(text: str) -> float | tuple[float, float]:
     """``HI`` or ``LO:HI`` in Hz."""
     return _value_or_range(text, "HI or LO:HI in Hz")
+
+
+def _dwell_spec(text: str) -> tuple[float, float]:
+    """``LO:HI`` in seconds."""
+    value = _value_or_range(text, "a dwell range LO:HI in s")
+    if not isinstance(value, tuple):
+        raise argparse.ArgumentTypeError(f"expected a dwell range LO:HI in s, got {text!r}")
+    return value
+
+
+def _mix_spec(text: str) -> tuple[float, float, float]:
+    """``A:M:R``: shares of APRBS, multisine and ramp segments."""
+    try:
+        a, m, r = (float(part) for part in text.split(":"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected shares A:M:R, got {text!r}") from None
+    return a, m, r
 
 
 def add_profile_arguments(parser: argparse.ArgumentParser) -> None:
@@ -103,6 +124,21 @@ def add_profile_arguments(parser: argparse.ArgumentParser) -> None:
     )
     group.add_argument(
         "--interp", choices=("linear", "hold"), help="csv: resampling to 10 ms (default linear)"
+    )
+    group.add_argument(
+        "--dwell", type=_dwell_spec, metavar="LO:HI", help="aprbs: dwell range in s (0.02:2)"
+    )
+    group.add_argument(
+        "--dwell-dist", choices=("log", "uniform"), help="aprbs: dwell distribution (default log)"
+    )
+    group.add_argument(
+        "--mix",
+        type=_mix_spec,
+        metavar="A:M:R",
+        help="aprbs: shares of APRBS, multisine and ramp segments (default 1:0:0)",
+    )
+    group.add_argument(
+        "--segment", type=float, metavar="S", help="aprbs: length of mixed segments (default 10)"
     )
 
 

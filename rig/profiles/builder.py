@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from rig.errors import ProfileError
-from rig.profiles import csvfile, multisine, shapes
+from rig.profiles import aprbs, csvfile, multisine, shapes
 from rig.profiles.presets import PCSV_HOLD, PCSV_RANGE, PRESETS, SOL_HOLD
 from rig.profiles.profile import NYQUIST, Profile, n_samples, quantise_duty, time_grid
 from rig.vocab import STEP_S
@@ -54,6 +54,7 @@ TYPES: dict[str, ProfileType] = {
             {"n_sines": 50, "band": (0.05, 10.0), "crest": "random", "spacing": "log"},
             120.0,
         ),
+        ProfileType(aprbs.TYPE_NAME, aprbs.DESCRIPTION, dict(aprbs.OPTIONS), aprbs.DURATION),
         ProfileType(
             "csv",
             "a duty trajectory from FILE (columns t,pcsv_duty,sol_duty)",
@@ -114,7 +115,9 @@ def _build_type(
     _check_type_options(type_name, opts)
     if duration is not None:
         duration = _positive("duration", duration)
-    random = type_name == "multisine" or (type_name == "step" and opts["order"] == "random")
+    random = type_name in ("multisine", aprbs.TYPE_NAME) or (
+        type_name == "step" and opts["order"] == "random"
+    )
     if random and seed is None:
         seed = int(np.random.SeedSequence().generate_state(1)[0])  # 32 bits of OS entropy
     elif seed is not None and (not isinstance(seed, (int, np.integer)) or seed < 0):
@@ -162,6 +165,7 @@ WAVEFORMS: dict[str, Callable[[int, np.random.Generator, dict], tuple[np.ndarray
     "step": lambda n, rng, o: (shapes.step(n, o["levels"], o["period"], o["order"], rng), {}),
     "sine": lambda n, rng, o: (shapes.sine(n, o["freq"]), {}),
     "multisine": _multisine,
+    aprbs.TYPE_NAME: aprbs.waveform,
 }
 
 
@@ -218,6 +222,8 @@ def _check_type_options(type_name: str, opts: dict[str, Any]) -> None:
         opts["band"] = _band(opts["band"])
         _choice("crest", opts["crest"], ("random", "low"))
         _choice("spacing", opts["spacing"], ("log", "linear"))
+    elif type_name == aprbs.TYPE_NAME:
+        aprbs.check_options(opts)
     elif type_name == "csv":
         if opts["file"] is None:
             raise ProfileError("profile 'csv' needs a file (--file CSV)")

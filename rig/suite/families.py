@@ -23,8 +23,8 @@ import numpy as np
 from rig.errors import ConfigError
 from rig.profiles import PCSV_HOLD, PCSV_RANGE, PRESETS, SOL_HOLD, SOL_RANGE, Profile
 from rig.profiles.aprbs import PROPOSED_PRESETS, aprbs_profile
-from rig.profiles.profile import DT, n_samples, quantise_duty, time_grid
-from rig.vocab import RecordKind
+from rig.profiles.profile import n_samples, quantise_duty, time_grid
+from rig.vocab import STEP_S, RecordKind
 
 #: Chirps sweep log-uniformly over this band (Hz).
 CHIRP_BAND = (0.1, 10.0)
@@ -83,16 +83,16 @@ def check_seeds(seeds: Iterable[tuple[str, int]]) -> None:
 
 def _profile(name: str, pcsv: np.ndarray, sol: np.ndarray, seed: int, parameters: dict) -> Profile:
     return Profile(
-        t=time_grid(len(pcsv) * DT),
+        t=time_grid(len(pcsv) * STEP_S),
         pcsv_duty=quantise_duty(pcsv),
         sol_duty=quantise_duty(sol),
         name=name,
         meta={
             "type": name,
             "seed": seed,
-            "dt": DT,
+            "dt": STEP_S,
             "parameters": parameters,
-            "duration": round(len(pcsv) * DT, 10),
+            "duration": round(len(pcsv) * STEP_S, 10),
         },
     )
 
@@ -104,8 +104,8 @@ def _span(unit: np.ndarray, bounds: tuple[float, float]) -> np.ndarray:
 def chirp_unit(n: int, phase0: float, band: tuple[float, float] = CHIRP_BAND) -> np.ndarray:
     """Log sweep ``band[0] -> band[1]`` Hz over ``n`` steps, ``0.5 - 0.5 cos(phase + phase0)``."""
     f0, f1 = band
-    duration = n * DT
-    t = np.arange(n) * DT
+    duration = n * STEP_S
+    t = np.arange(n) * STEP_S
     k = math.log(f1 / f0)
     phase = 2 * np.pi * f0 * duration / k * (np.exp(k * t / duration) - 1.0)
     return 0.5 - 0.5 * np.cos(phase + phase0)
@@ -147,7 +147,7 @@ def _multisine(duration: float, seed: int) -> Profile:
 
     n = n_samples(duration)
     lo, hi = TYPES["multisine"].options["band"]
-    bins = min(n // 2 - 1, int(hi * n * DT)) - max(1, math.ceil(lo * n * DT)) + 1
+    bins = min(n // 2 - 1, int(hi * n * STEP_S)) - max(1, math.ceil(lo * n * STEP_S)) + 1
     profile = build_profile(
         "multisine",
         duration=duration,
@@ -195,7 +195,7 @@ def _shift(duration: float, seed: int) -> Profile:
     total = 0
 
     def steps(lo: float, hi: float) -> int:
-        return max(2, round(rng.uniform(lo, hi) / DT))
+        return max(2, round(rng.uniform(lo, hi) / STEP_S))
 
     while total < n:
         margin = rng.uniform(0.0, 0.25)
