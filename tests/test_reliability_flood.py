@@ -63,9 +63,7 @@ def test_tcu_counts_every_reject_and_answers_afterwards(result):
         result.tcu_summary,
     )
     assert summary, result.tcu_summary
-    accepted, crc, dlc, value_range, repeated, jumped, stale, skipped = map(
-        int, summary.groups()
-    )
+    accepted, crc, dlc, value_range, repeated, jumped, stale, skipped = map(int, summary.groups())
     assert accepted == expected["Cmd_Accepted"] + result.probes  # unwrapped, from its exit summary
     assert (crc, dlc, value_range) == (
         expected["Rej_CRC"],

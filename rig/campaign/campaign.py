@@ -71,7 +71,7 @@ class CampaignConfig:
     def tcu_config(self) -> TcuConfig:
         """The configuration every ``rig tcu`` of this campaign runs with."""
         return TcuConfig(
-            clock=str(self.clock),
+            clock=Clock(self.clock),
             failsafe_pcsv=self.failsafe_pcsv,
             failsafe_sol=self.failsafe_sol,
             timeout_s=self.timeout_ms / 1e3,
