@@ -1,0 +1,286 @@
+"""Controllers behind one interface, and their registry (``rig control --controller NAME``).
+
+A controller is built on the identified model (:class:`~rig.control.model.ControlModel`),
+started from the held duties and pressure before step 0 (:meth:`Controller.start`), and
+then called once per step with an :class:`Observation` of step k; it returns the SOL
+duty of step k + 1. PCSV follows the line-pressure rule and is given to it. Add a
+controller by subclassing :class:`Controller` and decorating it with :func:`register`.
+
+- ``pi``: PI with anti-windup on the measured (or virtual-sensor) pressure plus the
+  static feedforward of the identified steady-state map, SIMC-tuned on the model.
+- ``mpc``: model predictive control on the identified model: the model's free run on
+  the commanded duties, an output-disturbance estimate from the feedback, one
+  damped Gauss-Newton iteration per step on the network's analytic Jacobian
+  (real-time iteration), warm-started from the previous solution, box and rate
+  constraints by projection.
+"""
+
+from __future__ import annotations
+
+import time
+from abc import ABC, abstractmethod
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import ClassVar
+
+import numpy as np
+
+from rig.control.model import SOL_LIMITS, ControlModel, NarxState, Prefilter
+from rig.errors import ConfigError
+from rig.vocab import STEP_S
+
+#: Largest SOL change per step either controller commands (%/step).
+SOL_RATE = 15.0
+#: Steps of reference preview a controller is given (the MPC's horizon).
+PREVIEW = 20
+
+
+@dataclass(frozen=True)
+class Observation:
+    """Step k as a controller sees it.
+
+    ``pcsv``/``sol``: the duties applied at k; ``pressure``: the feedback for k (bar),
+    the measured ``P_Eff`` or, with ``filtered``, the model's low-passed virtual-sensor
+    value; ``reference``: the request for k + 1 .. k + 1 + PREVIEW (bar);
+    ``pcsv_plan``: the rule's PCSV duties for k + 1 .. k + PREVIEW (%).
+    """
+
+    pcsv: float
+    sol: float
+    pressure: float
+    filtered: bool
+    reference: np.ndarray
+    pcsv_plan: np.ndarray
+
+
+class Controller(ABC):
+    """One SOL duty per step from an :class:`Observation`; see the module doc."""
+
+    name: ClassVar[str]
+    description: ClassVar[str]
+
+    def __init__(self, model: ControlModel) -> None:
+        self.model = model
+        self.sol_limits = SOL_LIMITS
+        self.rate = SOL_RATE
+
+    @abstractmethod
+    def start(self, pcsv: float, sol: float, pressure: float) -> None:
+        """Begin from duties and a pressure held before step 0 (also after a failsafe)."""
+
+    @abstractmethod
+    def update(self, obs: Observation) -> float:
+        """The SOL duty (%) for step k + 1."""
+
+    def settings(self) -> dict:
+        """What the controller was configured with (for the run's metadata)."""
+        return {"sol_limits_pct": list(self.sol_limits), "sol_rate_pct_per_step": self.rate}
+
+    def _limit(self, sol: float, previous: float) -> float:
+        sol = min(max(sol, previous - self.rate), previous + self.rate)
+        return min(max(sol, self.sol_limits[0]), self.sol_limits[1])
+
+
+CONTROLLERS: dict[str, type[Controller]] = {}
+
+
+def register(cls: type[Controller]) -> type[Controller]:
+    """Class decorator: make ``cls`` selectable as ``--controller cls.name``."""
+    if cls.name in CONTROLLERS:
+        raise ValueError(f"controller {cls.name!r} is registered twice")
+    CONTROLLERS[cls.name] = cls
+    return cls
+
+
+def make_controller(name: str, model: ControlModel, **options) -> Controller:
+    """The registered controller ``name`` on ``model``; :class:`ConfigError` for an unknown name."""
+    try:
+        cls = CONTROLLERS[name]
+    except KeyError:
+        raise ConfigError(
+            f"unknown controller {name!r}; registered: {', '.join(sorted(CONTROLLERS))}"
+        ) from None
+    return cls(model, **options)
+
+
+@register
+class PiController(Controller):
+    """PI with anti-windup plus the identified steady-state map as feedforward.
+
+    ``u = FF(pcsv, r) + Kc (e + I)``, ``I += e dt / tau_I``. Gains by the SIMC rule
+    (Skogestad 2003) on a first-order-plus-dead-time fit of the model's step response
+    in the torque-phase range (2 -> 4 bar at the rule's PCSV for those requests):
+    ``tau_c = theta``, ``Kc = tau / (K (tau_c + theta))``, ``tau_I = min(tau, 4 (tau_c + theta))``.
+    Anti-windup by conditional integration: the integral does not grow while the
+    duty is at a limit (box or rate) in the direction of the error.
+    """
+
+    name = "pi"
+    description = "PI with anti-windup + steady-state-map feedforward, SIMC-tuned on the model"
+
+    #: Torque-phase operating range the gains are tuned on (bar).
+    TUNE_FROM, TUNE_TO = 2.0, 4.0
+
+    def __init__(self, model: ControlModel) -> None:
+        super().__init__(model)
+        pcsv = model.line_pressure_duty(self.TUNE_TO)
+        self.fit = model.fopdt(pcsv, self.TUNE_FROM, self.TUNE_TO)
+        tau_c = max(self.fit.dead_s, STEP_S)
+        self.kc = self.fit.tau_s / (self.fit.gain * (tau_c + self.fit.dead_s))
+        self.tau_i = min(self.fit.tau_s, 4 * (tau_c + self.fit.dead_s))
+        self.integral = 0.0
+        self.sol = SOL_LIMITS[0]
+
+    def settings(self) -> dict:
+        return {
+            **super().settings(),
+            "tuning": "SIMC on the model's FOPDT step response",
+            "fopdt": self.fit.to_dict(),
+            "kc_pct_per_bar": self.kc,
+            "tau_i_s": self.tau_i,
+        }
+
+    def start(self, pcsv: float, sol: float, pressure: float) -> None:
+        self.integral = 0.0
+        self.sol = sol
+
+    def update(self, obs: Observation) -> float:
+        r = float(obs.reference[0])
+        pcsv = float(obs.pcsv_plan[0])
+        e = r - obs.pressure
+        ff = self.model.feedforward(pcsv, r)
+        unlimited = ff + self.kc * (e + self.integral)
+        sol = self._limit(unlimited, obs.sol)
+        at_limit = (sol < unlimited and e > 0) or (sol > unlimited and e < 0)
+        if not at_limit:
+            self.integral += e * STEP_S / self.tau_i
+            sol = self._limit(ff + self.kc * (e + self.integral), obs.sol)
+        self.sol = sol
+        return sol
+
+
+@register
+class MpcController(Controller):
+    """Model predictive control on the identified model; see the module doc.
+
+    Cost over the horizon of ``horizon`` steps: the squared error of the predicted
+    low-passed pressure against the low-passed reference (the model predicts the
+    pressure as its training data were filtered, so the reference passes the same
+    filter), plus ``move_weight`` times the squared SOL moves. The SOL sequence is
+    ``blocks`` values, each held ``horizon / blocks`` steps.
+    """
+
+    name = "mpc"
+    description = "MPC on the identified NARX model: Gauss-Newton real-time iteration"
+
+    def __init__(
+        self,
+        model: ControlModel,
+        horizon: int = PREVIEW,
+        blocks: int = 5,
+        move_weight: float = 2e-3,
+        disturbance_gain: float = 0.1,
+        iterations: int = 1,
+    ) -> None:
+        super().__init__(model)
+        if horizon < 10 or horizon > PREVIEW or horizon % blocks:
+            raise ConfigError(
+                f"MPC horizon {horizon}: must be 10..{PREVIEW} steps and a multiple of {blocks} blocks"
+            )
+        self.horizon, self.blocks = horizon, blocks
+        self.move_weight, self.disturbance_gain, self.iterations = (
+            move_weight,
+            disturbance_gain,
+            iterations,
+        )
+        self.lowpass: Prefilter = model.prefilter(horizon + 1)
+        #: the blocked sequence: u[k+1+j] = theta[j // block]
+        size = horizon // blocks
+        self.expand = np.kron(np.eye(blocks), np.ones((size, 1)))
+        # moves: u[k+1] - u[k], u[k+1+j] - u[k+j]
+        self.moves = np.eye(horizon) - np.eye(horizon, k=-1)
+        self.state: NarxState = model.state()
+        self.theta = np.zeros(blocks)
+        self.last_solve_s = 0.0
+
+    def settings(self) -> dict:
+        return {
+            **super().settings(),
+            "horizon_steps": self.horizon,
+            "blocks": self.blocks,
+            "move_weight": self.move_weight,
+            "disturbance_gain": self.disturbance_gain,
+            "gauss_newton_iterations_per_step": self.iterations,
+        }
+
+    def start(self, pcsv: float, sol: float, pressure: float) -> None:
+        # the model's free run from a steady state at the held duties
+        self.y_model = self.model.steady_pressure(pcsv, sol)
+        self.state.reset_to(pcsv, sol, self.y_model)
+        self.xp = self.lowpass.settled(pcsv)
+        self.xs = self.lowpass.settled(sol)
+        self.xy = self.lowpass.settled(pressure)
+        self.xr: np.ndarray | None = None
+        self.disturbance = 0.0
+        self.theta = np.full(self.blocks, sol)
+
+    def _solve_step(self, obs: Observation, sol_now: float) -> float:
+        n = self.horizon
+        pf = self.lowpass.predict(self.xp, np.asarray(obs.pcsv_plan[:n], dtype=float))
+        assert self.xr is not None
+        rf = self.lowpass.predict(self.xr, np.asarray(obs.reference[: n + 1], dtype=float))
+        toeplitz = self.lowpass.toeplitz[:n, :n]
+        free_s = self.lowpass.free[:n] @ self.xs
+        lam = np.sqrt(self.move_weight)
+        theta = self.theta
+        lo, hi = self.sol_limits
+        for _ in range(self.iterations):
+            u = self.expand @ theta
+            sf = free_s + toeplitz @ u
+            y, jac = self.model.rollout(self.state, pf, sf, jacobian=True)
+            assert jac is not None
+            err = y + self.disturbance - rf
+            j_theta = jac @ toeplitz @ self.expand
+            moves = self.moves @ u
+            moves[0] -= sol_now
+            d_theta = self.moves @ self.expand
+            hess = j_theta.T @ j_theta + lam**2 * d_theta.T @ d_theta
+            grad = j_theta.T @ err + lam**2 * d_theta.T @ moves
+            hess += (1e-6 + 1e-3 * np.trace(hess) / self.blocks) * np.eye(self.blocks)
+            step = np.linalg.solve(hess, -grad)
+            theta = np.clip(theta + step, lo, hi)
+        # the rate constraint, by projection along the sequence
+        previous = sol_now
+        for i in range(self.blocks):
+            theta[i] = self._limit(theta[i], previous)
+            previous = theta[i]
+        self.theta = theta
+        return float(theta[0])
+
+    def update(self, obs: Observation) -> float:
+        # step k through the filters and the model's free run
+        self.xp, pf_k = self.lowpass.step(self.xp, obs.pcsv)
+        self.xs, sf_k = self.lowpass.step(self.xs, obs.sol)
+        if obs.filtered:
+            yf_k = obs.pressure
+        else:
+            self.xy, yf_k = self.lowpass.step(self.xy, obs.pressure)
+        if self.xr is None:
+            self.xr = self.lowpass.settled(float(obs.reference[0]))
+        # the reference filter's state before r[k+1]
+        self.disturbance += self.disturbance_gain * (yf_k - self.y_model - self.disturbance)
+        self.state.push(pf_k, sf_k, self.y_model)
+        self.y_model = self.model.next_output(self.state)
+        start = time.perf_counter()
+        sol = self._solve_step(obs, obs.sol)
+        self.last_solve_s = time.perf_counter() - start
+        # warm start: the solution shifted one step (the first block shortened)
+        self.xr, _ = self.lowpass.step(self.xr, float(obs.reference[0]))
+        return sol
+
+
+def describe_controllers() -> str:
+    return "; ".join(f"{name}: {cls.description}" for name, cls in sorted(CONTROLLERS.items()))
+
+
+ControllerFactory = Callable[[ControlModel], Controller]
