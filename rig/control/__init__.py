@@ -20,6 +20,9 @@ from __future__ import annotations
 
 from rig.lazy import lazy_exports
 
+#: Feedback sources: the TCU's pressure sensor, or the model's own free run (sensorless).
+FEEDBACKS = ("sensor", "observer")
+
 _EXPORTS = {
     "ControlModel": "rig.control.model",
     "VirtualSensor": "rig.control.model",
@@ -38,6 +41,6 @@ _EXPORTS = {
     "run_control_stage": "rig.control.stage",
 }
 
-__all__ = list(_EXPORTS)
+__all__ = ["FEEDBACKS", *_EXPORTS]
 
 __getattr__ = lazy_exports(__name__, globals(), _EXPORTS)

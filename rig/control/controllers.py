@@ -185,7 +185,7 @@ class MpcController(Controller):
         super().__init__(model)
         if horizon < 10 or horizon > PREVIEW or horizon % blocks:
             raise ConfigError(
-                f"MPC horizon {horizon}: must be 10..{PREVIEW} steps and a multiple of {blocks} blocks"
+                f"MPC horizon {horizon}: must be 10..{PREVIEW} steps, a multiple of {blocks} blocks"
             )
         self.horizon, self.blocks = horizon, blocks
         self.move_weight, self.disturbance_gain, self.iterations = (

@@ -40,10 +40,11 @@ import numpy as np
 from tqdm import tqdm
 
 from rig.codec import Codec
+from rig.control import FEEDBACKS
 from rig.control.controllers import PREVIEW, Controller, Observation
 from rig.control.model import SOL_LIMITS, ControlModel, VirtualSensor
 from rig.control.reference import Reference
-from rig.errors import BusError, E2EError, ExperimentError
+from rig.errors import BusError, E2EError
 from rig.tcu.clock import DeadlineSchedule
 from rig.tcu.core import TcuConfig
 from rig.vocab import COMMAND, PRESSURE, STEP_S, Clock, tick_modulus
@@ -54,7 +55,6 @@ FEEDBACK_TIMEOUT_S = 0.050
 LOST_ABORT_STEPS = 20
 #: The safe duty (%): the TCU's own failsafe duties (SOL 0 %: clutch open; PCSV 10 %).
 SAFE_PCSV, SAFE_SOL = TcuConfig().failsafe_pcsv, TcuConfig().failsafe_sol
-FEEDBACKS = ("sensor", "observer")
 
 
 @dataclass
@@ -221,12 +221,13 @@ class ControlLoop:
                     fresh = p is not None
                     lost_in_row = 0 if fresh else lost_in_row + 1
                     if lost_in_row >= LOST_ABORT_STEPS:
-                        run.aborted = f"no {PRESSURE} answer for {LOST_ABORT_STEPS} steps"
-                        raise ExperimentError(
-                            f"{reference.name}: no {PRESSURE} answer to steps {k - LOST_ABORT_STEPS + 1}"
-                            f"..{k} (timeout {timeout_s:g} s each): is rig tcu running with "
+                        run.aborted = (
+                            f"no {PRESSURE} answer to steps {k - LOST_ABORT_STEPS + 1}..{k} "
+                            f"(timeout {timeout_s:g} s each): is rig tcu running with "
                             "--clock lockstep?"
                         )
+                        say(f"stopping: {run.aborted}")
+                        break
                     if fresh:
                         last_valid_k = k
                     lost = (k - last_valid_k) * STEP_S >= FEEDBACK_TIMEOUT_S - 1e-9
@@ -300,7 +301,7 @@ class ControlLoop:
             raise BusError(f"bus lost while receiving: {exc}") from exc
 
     def _pressure(self, msg: can.Message, run: ControlRun) -> tuple[float, int] | None:
-        """``(P_Eff, Step_Tick)`` of a valid ``TCU_Pressure``; ``None`` for others (bad ones counted)."""
+        """``(P_Eff, Step_Tick)`` of a valid ``TCU_Pressure``, else ``None`` (bad ones counted)."""
         if msg.arbitration_id != self.pressure_id or msg.is_extended_id or msg.is_error_frame:
             return None
         try:

@@ -89,7 +89,9 @@ class Prefilter:
             x = self.A @ x + self.B * u
             u = 0.0
         impulse_arr = np.array(impulse)
-        return float(np.sum(np.arange(len(impulse_arr)) * impulse_arr) / np.sum(impulse_arr)) * STEP_S
+        return (
+            float(np.sum(np.arange(len(impulse_arr)) * impulse_arr) / np.sum(impulse_arr)) * STEP_S
+        )
 
     def settled(self, value: float) -> np.ndarray:
         """The state of the filter held at ``value`` (a held signal passes unchanged)."""
@@ -178,7 +180,10 @@ class ControlModel:
         norm = coupled.norm
         self.y_mean, self.y_std = norm.y_mean, norm.y_std
         self.u_mean, self.u_std = norm.u_mean.astype(float), norm.u_std.astype(float)
-        limits = coupled.output_limits or (self.y_mean - 1e3 * self.y_std, self.y_mean + 1e3 * self.y_std)
+        limits = coupled.output_limits or (
+            self.y_mean - 1e3 * self.y_std,
+            self.y_mean + 1e3 * self.y_std,
+        )
         self.lo_n = (limits[0] - self.y_mean) / self.y_std
         self.hi_n = (limits[1] - self.y_mean) / self.y_std
         self.W1, self.b1, self.w2, self.b2 = coupled.W1, coupled.b1, coupled.w2, coupled.b2
@@ -274,13 +279,17 @@ class ControlModel:
         sol = np.asarray(sol, dtype=float).reshape(-1)
         zp = (pcsv - self.u_mean[0]) / self.u_std[0]
         zs = (sol - self.u_mean[1]) / self.u_std[1]
-        taps = np.hstack([np.repeat(zp[:, None], self.nb + 1, 1), np.repeat(zs[:, None], self.nb + 1, 1)])
+        taps = np.hstack(
+            [np.repeat(zp[:, None], self.nb + 1, 1), np.repeat(zs[:, None], self.nb + 1, 1)]
+        )
         # from the open clutch (the bottom of the output range): a network's steady state can
         # depend on where it starts, and a clutch is filled from open
         ylags = np.full((len(pcsv), self.na), self.lo_n)
         for _ in range(steps):
             x = np.hstack([ylags, taps])
-            yn = np.clip(_sigmoid(x @ self.W1.T + self.b1) @ self.w2 + self.b2, self.lo_n, self.hi_n)
+            yn = np.clip(
+                _sigmoid(x @ self.W1.T + self.b1) @ self.w2 + self.b2, self.lo_n, self.hi_n
+            )
             ylags[:, 1:] = ylags[:, :-1]
             ylags[:, 0] = yn
         return ylags[:, 0] * self.y_std + self.y_mean
@@ -288,7 +297,7 @@ class ControlModel:
     # -- static maps -------------------------------------------------------------------
 
     def steady_state(self) -> tuple[np.ndarray, np.ndarray]:
-        """``(PCSV_GRID, P)``: P[i, j] the steady P_eff at PCSV_GRID[i], SOL_GRID[j], made monotone in SOL."""
+        """``(PCSV_GRID, P)``: P[i, j] the steady P_eff at PCSV_GRID[i] and SOL_GRID[j]."""
         if self._ss is None:
             pp, ss = np.meshgrid(PCSV_GRID, SOL_GRID, indexing="ij")
             p = self.free_run(pp.ravel(), ss.ravel()).reshape(pp.shape)
@@ -351,7 +360,7 @@ class ControlModel:
         """
         u0, u1 = self.feedforward(pcsv, p_from), self.feedforward(pcsv, p_to)
         state = self.state()
-        y0 = self.free_run([pcsv], [u0])[0]
+        y0 = float(self.free_run(np.array([pcsv]), np.array([u0]))[0])
         state.reset_to(pcsv, u0, y0)
         steps = SETTLE_STEPS
         # the model maps low-passed duties to low-passed pressure: step the filtered duty and
@@ -375,7 +384,13 @@ class ControlModel:
             change / (u1 - u0),
             tau,
             dead,
-            {"pcsv_pct": pcsv, "sol_from_pct": u0, "sol_to_pct": u1, "p_from_bar": y0, "p_to_bar": float(y[-1])},
+            {
+                "pcsv_pct": pcsv,
+                "sol_from_pct": u0,
+                "sol_to_pct": u1,
+                "p_from_bar": y0,
+                "p_to_bar": float(y[-1]),
+            },
         )
 
 

@@ -88,12 +88,12 @@ class _Segments:
         self.length = 0
 
     def hold(self, name: str, level: float, seconds: float) -> None:
-        n = int(round(seconds / STEP_S))
+        n = round(seconds / STEP_S)
         self._add(name, np.full(n, level))
         self.level = level
 
     def ramp(self, name: str, level: float, seconds: float) -> None:
-        n = int(round(seconds / STEP_S))
+        n = round(seconds / STEP_S)
         self._add(name, np.linspace(self.level, level, n + 1)[1:])
         self.level = level
 
@@ -160,7 +160,7 @@ def build_reference(
     cycles: float = 1.0,
     file: str | Path | None = None,
 ) -> Reference:
-    """The reference type or preset ``name`` (see the module doc); :class:`ProfileError` on bad input.
+    """The reference type or preset ``name`` (see the module doc); bad input: :class:`ProfileError`.
 
     ``const``: ``level`` bar; ``step``: a staircase of ``levels`` levels over
     ``low``..``high``, each ``period`` s, up and down; ``ramp``: ``cycles``
@@ -189,7 +189,7 @@ def build_reference(
             total = (2 * levels - 1) * period if duration is None else duration
             n = len(time_grid(total))
             unit = shapes.step(n, levels, period, "updown", np.random.default_rng(0))
-            per = int(round(period / STEP_S))
+            per = round(period / STEP_S)
             phases = [("step", s, min(s + per, n)) for s in range(0, n, per)]
         else:
             n = n_samples(10.0 if duration is None else duration)
@@ -235,7 +235,7 @@ def read_reference(path: str | Path) -> Reference:
         if len(row) != len(names):
             raise ProfileError(f"{path}:{number}: expected {len(names)} fields, got {len(row)}")
         values = []
-        for column, i in zip(CSV_COLUMNS, index):
+        for column, i in zip(CSV_COLUMNS, index, strict=True):
             try:
                 value = float(row[i])
             except ValueError:
@@ -260,6 +260,4 @@ def read_reference(path: str | Path) -> Reference:
     ta, pa = np.array(t), np.array(p)
     n = span_samples(ta)
     values_on_grid = resample(ta, pa, n, "linear")
-    return Reference(
-        values_on_grid, path.stem, [("csv", 0, n)], {"type": "csv", "file": str(path)}
-    )
+    return Reference(values_on_grid, path.stem, [("csv", 0, n)], {"type": "csv", "file": str(path)})
