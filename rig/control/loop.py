@@ -230,13 +230,14 @@ class ControlLoop:
                         break
                     if fresh:
                         last_valid_k = k
-                    lost = (k - last_valid_k) * STEP_S >= FEEDBACK_TIMEOUT_S - 1e-9
+                    # the next command goes out one step on: by then the feedback is that much older
+                    lost = (k + 1 - last_valid_k) * STEP_S >= FEEDBACK_TIMEOUT_S - 1e-9
                 else:
                     p, tick = self._newest(run)
                     if p is not None and tick != newest_tick:
                         newest_tick = tick
                         last_valid_t = time.monotonic()
-                    lost = time.monotonic() - last_valid_t > FEEDBACK_TIMEOUT_S
+                    lost = time.monotonic() + STEP_S - last_valid_t > FEEDBACK_TIMEOUT_S
                 if p is not None:
                     run.p_meas[k] = last_p = p
                 estimate = sensor.update(pcsv_k, sol_k) if sensor is not None else None

@@ -1,0 +1,357 @@
+"""``rig control``: references, the registry, metrics, feedback loss (in process), and each
+controller as a separate process against a real ``rig tcu`` over the loopback hub.
+
+The controllers run on the shipped models: these tests check the controllers' behaviour,
+not the identifier's accuracy, so the tracking bounds are generous.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import threading
+import uuid
+
+import can
+import numpy as np
+import pytest
+
+import rig
+from rig.bus.hub import HubProcess
+from rig.campaign import Supervisor
+from rig.codec import Codec
+from rig.control.controllers import (
+    CONTROLLERS,
+    Controller,
+    Observation,
+    make_controller,
+    register,
+)
+from rig.control.loop import SAFE_SOL, ControlLoop, ControlRun
+from rig.control.metrics import run_metrics
+from rig.control.model import ControlModel
+from rig.control.reference import OPEN_BAR, build_reference, read_reference
+from rig.errors import ConfigError, ProfileError
+from rig.plant import Plant, load_params
+from rig.tcu import TcuConfig, TcuCore, TcuRunner
+from rig.vocab import PRESSURE
+
+
+@pytest.fixture(scope="module")
+def model():
+    return ControlModel.load(rig.MODELS_DIR)
+
+
+class RecordingPlant:
+    """The real plant, recording the duties of every step it ran."""
+
+    def __init__(self) -> None:
+        self.plant = Plant(load_params(), seed=5)
+        self.applied: list[tuple[float, float]] = []
+
+    def step(self, pcsv: float, sol: float) -> tuple[float, float]:
+        self.applied.append((pcsv, sol))
+        return self.plant.step(pcsv, sol)
+
+    def reset(self, *args) -> None:
+        self.plant.reset(*args)
+
+
+class CorruptingBus(can.BusABC):
+    """The controller's view of the bus: TCU_Pressure frames from tick ``bad_from`` on fail their CRC."""
+
+    def __init__(self, inner: can.BusABC, bad_from: int) -> None:
+        self.inner, self.bad_from = inner, bad_from
+        self.codec = Codec()
+        self.pressure_id = self.codec.frame_id(PRESSURE)
+        super().__init__(channel=inner.channel_info)
+
+    def send(self, msg, timeout=None):
+        self.inner.send(msg, timeout)
+
+    def _recv_internal(self, timeout):
+        msg = self.inner.recv(timeout)
+        if msg is not None and msg.arbitration_id == self.pressure_id:
+            tick = self.codec.decode(msg).signals["Step_Tick"]
+            if tick >= self.bad_from:
+                data = bytearray(msg.data)
+                data[0] ^= 0xFF
+                msg.data = data
+        return msg, False
+
+    def shutdown(self):
+        self.inner.shutdown()
+        super().shutdown()
+
+
+@pytest.fixture
+def tcu():
+    """A lockstep TCU with the real plant in a thread on a private virtual channel."""
+    channel = f"control-{uuid.uuid4()}"
+    bus = can.Bus(interface="virtual", channel=channel)
+    runner = TcuRunner(bus, TcuCore(RecordingPlant(), TcuConfig(clock="lockstep")))
+    thread = threading.Thread(target=runner.run, daemon=True)
+    thread.start()
+    try:
+        yield channel, runner
+    finally:
+        runner.stop()
+        thread.join(5)
+        bus.shutdown()
+
+
+# -- references ------------------------------------------------------------------------
+
+
+def test_shift_presets_have_their_phases():
+    up = build_reference("upshift")
+    names = [name for name, _, _ in up.phases]
+    assert names == ["open", "fill-pulse", "fill-hold", "torque-ramp", "hold", "release", "open"]
+    assert up.p_ref[0] == OPEN_BAR and up.p_ref.max() == 4.5
+    down = build_reference("downshift")
+    assert "release" in [name for name, _, _ in down.phases]
+    shifts = build_reference("shifts", duration=12.0)
+    assert len(shifts) == 1200 and [n for n, _, _ in shifts.phases].count("fill-pulse") >= 2
+
+
+def test_reference_csv_reads_and_resamples(tmp_path):
+    path = tmp_path / "ref.csv"
+    path.write_text("# a ramp\nt,p_ref\n0,0\n1,2\n")
+    ref = read_reference(path)
+    assert len(ref) == 101 and ref.p_ref[50] == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("t,p_ref\n0,1\n0.5,x\n", r"bad\.csv:3: column p_ref: 'x' is not a finite number"),
+        ("t,p_ref\n0,1\n0.5,12\n", r"bad\.csv:3: column p_ref: 12 bar is outside"),
+        ("t,p_ref\n0,1\n0,2\n", r"bad\.csv:3: column t: 0 does not increase"),
+        ("t,pressure\n0,1\n", r"bad\.csv:1: header lacks column\(s\) p_ref"),
+    ],
+)
+def test_bad_reference_file_names_file_line_and_column(tmp_path, text, message):
+    path = tmp_path / "bad.csv"
+    path.write_text(text)
+    with pytest.raises(ProfileError, match=message):
+        read_reference(path)
+
+
+def test_bad_reference_file_is_a_one_line_error_of_the_command(tmp_path, isolated):
+    path = tmp_path / "bad.csv"
+    path.write_text("t,p_ref\n0,1\n0.5,x\n")
+    done = subprocess.run(
+        [sys.executable, "-m", "rig", "control", "csv", "--file", str(path)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert done.returncode != 0
+    assert done.stderr.strip().splitlines() == [
+        f"rig control: error: {path}:3: column p_ref: 'x' is not a finite number"
+    ]
+
+
+# -- registry and model ------------------------------------------------------------------
+
+
+def test_registry_has_pi_and_mpc_and_takes_new_controllers(model):
+    assert {"pi", "mpc"} <= set(CONTROLLERS)
+    with pytest.raises(ConfigError, match="unknown controller 'lqr'; registered: .*mpc, pi"):
+        make_controller("lqr", model)
+
+    class Hold(Controller):
+        name = "hold-test"
+        description = "holds the SOL duty"
+
+        def start(self, pcsv, sol, pressure):
+            self.sol = sol
+
+        def update(self, obs: Observation) -> float:
+            return self.sol
+
+    try:
+        register(Hold)
+        assert isinstance(make_controller("hold-test", model), Hold)
+        with pytest.raises(ValueError, match="registered twice"):
+            register(Hold)
+    finally:
+        CONTROLLERS.pop("hold-test", None)
+
+
+def test_rollout_jacobian_matches_finite_differences(model):
+    state = model.state()
+    state.reset_to(30.0, 55.0, model.steady_pressure(30.0, 55.0))
+    sol = np.linspace(55.0, 66.0, 20)
+    pcsv = np.full(20, 30.0)
+    y, jac = model.rollout(state, pcsv, sol, jacobian=True)
+    for m in (0, 7, 19):
+        bumped = sol.copy()
+        bumped[m] += 1e-4
+        y2, _ = model.rollout(state, pcsv, bumped)
+        np.testing.assert_allclose((y2 - y) / 1e-4, jac[:, m], atol=1e-3)
+    assert np.all(jac[:1] == 0.0)  # y[k+1] does not depend on the commands still to come
+
+
+def test_line_pressure_rule_keeps_the_margin(model):
+    assert model.line_pressure_duty(-1.5) == 30.0  # low requests: the lowest line pressure
+    high = model.line_pressure_duty(5.5)
+    assert 11.0 <= high < 25.0  # a high request raises the line pressure (lower PCSV duty)
+
+
+def test_pi_gains_come_from_the_models_step_response(model):
+    pi = make_controller("pi", model)
+    fit = pi.fit
+    assert fit.gain > 0 and fit.tau_s > 0
+    assert pi.kc == pytest.approx(fit.tau_s / (fit.gain * 2 * max(fit.dead_s, 0.01)), rel=0.01)
+
+
+# -- the loop in process -----------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "name, feedback", [("pi", "sensor"), ("mpc", "sensor"), ("mpc", "observer")]
+)
+def test_each_controller_tracks_an_upshift(tcu, model, name, feedback):
+    channel, _ = tcu
+    with can.Bus(interface="virtual", channel=channel) as bus:
+        run = ControlLoop(bus, model).run(
+            build_reference("upshift"),
+            make_controller(name, model),
+            feedback=feedback,
+            progress=False,
+        )
+    metrics = run_metrics(run)
+    assert run.aborted is None and metrics["failsafe_steps"] == 0 and metrics["lost_steps"] == 0
+    assert metrics["rmse_bar"] < 1.5  # an open loop (SOL held) errs by over 2.5 bar
+    hold = [(s, e) for n, s, e in run.reference.phases if n == "hold"][0]
+    assert np.abs(run.p_meas[hold[0] + 50 : hold[1]] - 4.5).mean() < 0.5
+
+
+def test_bad_crc_feedback_drives_the_safe_duty_within_50_ms(tcu, model):
+    channel, runner = tcu
+    events: list[str] = []
+    bad_from = 80
+    with CorruptingBus(can.Bus(interface="virtual", channel=channel), bad_from) as bus:
+        run = ControlLoop(bus, model).run(
+            build_reference("upshift"),
+            make_controller("mpc", model),
+            timeout_s=0.05,
+            progress=False,
+            on_event=events.append,
+        )
+    # the last valid feedback is step 79; the safe duty goes out within 5 steps (50 ms)
+    first = int(np.flatnonzero(run.failsafe)[0])
+    assert bad_from < first <= bad_from - 1 + 5
+    assert np.all(run.sol[first : len(run.failsafe)][run.failsafe[first:]] == SAFE_SOL)
+    assert run.bad_frames >= first - bad_from
+    assert run.failsafe_events == 1 and any("safe duty" in text for text in events)
+    assert run.aborted is not None and "no TCU_Pressure answer" in run.aborted
+    applied = np.array(runner.core.plant.applied)
+    assert (applied[first:, 1] == SAFE_SOL).all()  # the TCU ran on the safe duty
+    assert run_metrics(run)["failsafe_steps"] == run.failsafe_steps > 0
+
+
+def test_stopped_tcu_drives_the_safe_duty(tcu, model):
+    channel, runner = tcu
+    stop_at = 60
+
+    class StopTcu(Controller):
+        """Wraps the MPC and stops the TCU after ``stop_at`` steps."""
+
+        name = "stop-tcu"
+        description = ""
+
+        def __init__(self, model):
+            super().__init__(model)
+            self.inner, self.steps = make_controller("mpc", model), 0
+
+        def start(self, *args):
+            self.inner.start(*args)
+
+        def update(self, obs):
+            self.steps += 1
+            if self.steps == stop_at:
+                runner.stop()
+            return self.inner.update(obs)
+
+    with can.Bus(interface="virtual", channel=channel) as bus:
+        run = ControlLoop(bus, model).run(
+            build_reference("upshift"),
+            StopTcu(model),
+            timeout_s=0.05,
+            progress=False,
+            on_event=lambda text: None,
+        )
+    answered = int(np.flatnonzero(np.isfinite(run.p_meas))[-1])
+    first = int(np.flatnonzero(run.failsafe)[0])
+    assert 0 < first - answered <= 5 and run.sol[first] == SAFE_SOL
+    assert run.lost_steps >= 5
+
+
+def test_metrics_of_a_known_run():
+    ref = build_reference("upshift")
+    n = len(ref)
+    p_meas = ref.p_ref + 0.1
+    fill = [(s, e) for name, s, e in ref.phases if name == "fill-hold"][0]
+    p_meas[fill[0] + 3] = ref.p_ref[fill[0] + 3] + 0.4
+    result = ControlRun(
+        ref,
+        "x",
+        "sensor",
+        "lockstep",
+        ref.p_ref.copy(),
+        p_meas,
+        p_meas.copy(),
+        np.full(n, 30.0),
+        np.linspace(20, 60, n),
+        np.zeros(n, dtype=bool),
+        np.full(n, 1e-3),
+    )
+    metrics = run_metrics(result)
+    assert metrics["max_error_bar"] == pytest.approx(0.4)
+    assert metrics["fill_overshoot_bar"] == pytest.approx(0.4)
+    assert metrics["rmse_bar"] == pytest.approx(np.sqrt((0.01 * (n - 1) + 0.16) / n), rel=1e-3)
+    assert metrics["sol_tv_pct"] == pytest.approx(40.0)
+    assert metrics["compute_ms_p99"] == pytest.approx(1.0)
+
+
+# -- as processes over the loopback hub ----------------------------------------------------
+
+
+@pytest.mark.slow
+def test_controllers_as_processes_against_rig_tcu(isolated):
+    """``rig control`` runs with each controller against a real ``rig tcu`` child process."""
+    with HubProcess() as hub, Supervisor(ready_timeout=60.0) as sup:
+        bus_args = ["-i", "rig_hub", "-c", hub.channel]
+        tcu = sup.start_rig("rig tcu", ["tcu", *bus_args, "--clock", "lockstep", "--seed", "3"])
+        for name, feedback in (("pi", "sensor"), ("mpc", "sensor"), ("mpc", "observer")):
+            out = isolated / f"{name}-{feedback}.json"
+            done = subprocess.run(
+                [
+                    sys.executable,
+                    "-m",
+                    "rig",
+                    "control",
+                    "upshift",
+                    "--controller",
+                    name,
+                    "--feedback",
+                    feedback,
+                    "-o",
+                    str(out),
+                    *bus_args,
+                    "--no-progress",
+                ],
+                capture_output=True,
+                text=True,
+                timeout=180,
+            )
+            assert done.returncode == 0, done.stderr
+            doc = json.loads(out.read_text())
+            assert doc["controller"] == name and doc["feedback"] == feedback
+            assert doc["bus"].startswith("loopback hub") and len(doc["dbc"]["sha256"]) == 64
+            assert doc["metrics"]["failsafe_steps"] == 0 and doc["metrics"]["rmse_bar"] < 1.5
+            assert len(doc["per_step"]["p_meas"]) == doc["steps"]
+        assert sup.stop(tcu) == 0
