@@ -59,7 +59,7 @@ class RecordingPlant:
 
 
 class CorruptingBus(can.BusABC):
-    """The controller's view of the bus: TCU_Pressure frames from tick ``bad_from`` on fail their CRC."""
+    """The controller's bus: TCU_Pressure frames from tick ``bad_from`` on fail their CRC."""
 
     def __init__(self, inner: can.BusABC, bad_from: int) -> None:
         self.inner, self.bad_from = inner, bad_from
@@ -158,7 +158,7 @@ def test_bad_reference_file_is_a_one_line_error_of_the_command(tmp_path, isolate
 
 def test_registry_has_pi_and_mpc_and_takes_new_controllers(model):
     assert {"pi", "mpc"} <= set(CONTROLLERS)
-    with pytest.raises(ConfigError, match="unknown controller 'lqr'; registered: .*mpc, pi"):
+    with pytest.raises(ConfigError, match=r"unknown controller 'lqr'; registered: .*mpc, pi"):
         make_controller("lqr", model)
 
     class Hold(Controller):
@@ -225,7 +225,7 @@ def test_each_controller_tracks_an_upshift(tcu, model, name, feedback):
     metrics = run_metrics(run)
     assert run.aborted is None and metrics["failsafe_steps"] == 0 and metrics["lost_steps"] == 0
     assert metrics["rmse_bar"] < 1.5  # an open loop (SOL held) errs by over 2.5 bar
-    hold = [(s, e) for n, s, e in run.reference.phases if n == "hold"][0]
+    hold = next((s, e) for n, s, e in run.reference.phases if n == "hold")
     assert np.abs(run.p_meas[hold[0] + 50 : hold[1]] - 4.5).mean() < 0.5
 
 
@@ -294,7 +294,7 @@ def test_metrics_of_a_known_run():
     ref = build_reference("upshift")
     n = len(ref)
     p_meas = ref.p_ref + 0.1
-    fill = [(s, e) for name, s, e in ref.phases if name == "fill-hold"][0]
+    fill = next((s, e) for name, s, e in ref.phases if name == "fill-hold")
     p_meas[fill[0] + 3] = ref.p_ref[fill[0] + 3] + 0.4
     result = ControlRun(
         ref,
