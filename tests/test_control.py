@@ -308,6 +308,7 @@ def test_metrics_of_a_known_run():
         np.linspace(20, 60, n),
         np.zeros(n, dtype=bool),
         np.full(n, 1e-3),
+        np.full(n, 5e-4),
     )
     metrics = run_metrics(result)
     assert metrics["max_error_bar"] == pytest.approx(0.4)
@@ -315,6 +316,7 @@ def test_metrics_of_a_known_run():
     assert metrics["rmse_bar"] == pytest.approx(np.sqrt((0.01 * (n - 1) + 0.16) / n), rel=1e-3)
     assert metrics["sol_tv_pct"] == pytest.approx(40.0)
     assert metrics["compute_ms_p99"] == pytest.approx(1.0)
+    assert metrics["compute_cpu_ms_p99"] == pytest.approx(0.5)
 
 
 # -- as processes over the loopback hub ----------------------------------------------------

@@ -17,7 +17,6 @@ controller by subclassing :class:`Controller` and decorating it with :func:`regi
 
 from __future__ import annotations
 
-import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -201,7 +200,7 @@ class MpcController(Controller):
         self.moves = np.eye(horizon) - np.eye(horizon, k=-1)
         self.state: NarxState = model.state()
         self.theta = np.zeros(blocks)
-        self.last_solve_s = 0.0
+        self.ff_starts = 0
 
     def settings(self) -> dict:
         return {
@@ -224,6 +223,41 @@ class MpcController(Controller):
         self.disturbance = 0.0
         self.theta = np.full(self.blocks, sol)
 
+    def _costs(self, thetas: np.ndarray, free_s, toeplitz, pf, rf, sol_now) -> np.ndarray:
+        """The cost of each row of ``thetas`` (one batched rollout)."""
+        u = thetas @ self.expand.T
+        y = self.model.rollout_batch(self.state, pf, free_s + u @ toeplitz.T)
+        moves = u @ self.moves.T
+        moves[:, 0] -= sol_now
+        tracking = np.sum((y + self.disturbance - rf) ** 2, axis=1)
+        return tracking + self.move_weight * np.sum(moves**2, axis=1)
+
+    def _start_point(self, obs, free_s, toeplitz, pf, rf, sol_now) -> np.ndarray:
+        """The better of the previous solution and the feedforward of the coming requests.
+
+        Where the clutch is open the model's pressure does not move with SOL, so its
+        Jacobian is zero and Gauss-Newton alone would never leave; the steady-state
+        map's duties for the requests (each block's at the block's end, when its
+        pressure shows) are a start from which it can.
+        """
+        size = self.horizon // self.blocks
+        ff = np.array(
+            [
+                self.model.feedforward(
+                    float(obs.pcsv_plan[min((i + 1) * size, len(obs.pcsv_plan)) - 1]),
+                    float(obs.reference[min((i + 1) * size, len(obs.reference) - 1)]),
+                )
+                for i in range(self.blocks)
+            ]
+        )
+        ff = np.clip(ff, *self.sol_limits)
+        warm = self.theta
+        costs = self._costs(np.vstack([warm, ff]), free_s, toeplitz, pf, rf, sol_now)
+        if costs[1] < costs[0]:
+            self.ff_starts += 1
+            return ff
+        return warm.copy()
+
     def _solve_step(self, obs: Observation, sol_now: float) -> float:
         n = self.horizon
         pf = self.lowpass.predict(self.xp, np.asarray(obs.pcsv_plan[:n], dtype=float))
@@ -232,8 +266,8 @@ class MpcController(Controller):
         toeplitz = self.lowpass.toeplitz[:n, :n]
         free_s = self.lowpass.free[:n] @ self.xs
         lam = np.sqrt(self.move_weight)
-        theta = self.theta
         lo, hi = self.sol_limits
+        theta = self._start_point(obs, free_s, toeplitz, pf, rf, sol_now)
         for _ in range(self.iterations):
             u = self.expand @ theta
             sf = free_s + toeplitz @ u
@@ -271,10 +305,7 @@ class MpcController(Controller):
         self.disturbance += self.disturbance_gain * (yf_k - self.y_model - self.disturbance)
         self.state.push(pf_k, sf_k, self.y_model)
         self.y_model = self.model.next_output(self.state)
-        start = time.perf_counter()
         sol = self._solve_step(obs, obs.sol)
-        self.last_solve_s = time.perf_counter() - start
-        # warm start: the solution shifted one step (the first block shortened)
         self.xr, _ = self.lowpass.step(self.xr, float(obs.reference[0]))
         return sol
 

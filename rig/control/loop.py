@@ -71,7 +71,8 @@ class ControlRun:
     pcsv: np.ndarray  # duties applied at step k
     sol: np.ndarray
     failsafe: np.ndarray  # bool: step k commanded the safe duty
-    compute_s: np.ndarray  # controller time for step k (NaN: not called)
+    compute_s: np.ndarray  # controller wall time for step k (NaN: not called)
+    compute_cpu_s: np.ndarray  # controller CPU time (this thread) for step k
     missed_deadlines: int = 0
     bad_frames: int = 0
     lost_steps: int = 0
@@ -120,6 +121,7 @@ class ControlRun:
             "sol_duty": self.sol,
             "failsafe": self.failsafe.astype(float),
             "compute_ms": self.compute_s * 1e3,
+            "compute_cpu_ms": self.compute_cpu_s * 1e3,
         }
 
 
@@ -176,6 +178,7 @@ class ControlLoop:
             np.zeros(n),
             np.zeros(n),
             np.zeros(n, dtype=bool),
+            np.full(n, np.nan),
             np.full(n, np.nan),
         )
         run.settings = {
@@ -268,9 +271,10 @@ class ControlLoop:
                         reference=reference.preview(k + 1, PREVIEW + 1),
                         pcsv_plan=plan[np.minimum(np.arange(k + 1, k + 1 + PREVIEW), n - 1)],
                     )
-                    began = time.perf_counter()
+                    began, began_cpu = time.perf_counter(), time.thread_time()
                     sol_k = controller.update(obs)
                     run.compute_s[k] = time.perf_counter() - began
+                    run.compute_cpu_s[k] = time.thread_time() - began_cpu
                     pcsv_k = float(plan[min(k + 1, n - 1)])
                     if schedule is not None and time.monotonic() > schedule.deadline():
                         run.missed_deadlines += 1

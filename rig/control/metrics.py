@@ -11,7 +11,8 @@ Errors are measured ``P_Eff`` minus request over the steps with a measurement.
   within :data:`SETTLE_BAND` of the change (at least :data:`SETTLE_MIN_BAR`) for the
   rest of the phase; ``None`` for a step never reached or never settled;
 - ``sol_tv_pct``, ``pcsv_tv_pct``: total variation of the duties (sum of absolute moves);
-- ``compute_ms_p50/p99/max``: the controller's own time per step;
+- ``compute_ms_p50/p99/max``: the controller's time per step (wall, so on a loaded
+  machine it includes preemption); ``compute_cpu_ms_p99``: its CPU time per step;
 - ``missed_deadlines``, ``failsafe_steps``, ``lost_steps``, ``bad_frames``.
 """
 
@@ -74,6 +75,7 @@ def run_metrics(run: ControlRun) -> dict[str, Any]:
             settling.append(None)
     compute = run.compute_s[np.isfinite(run.compute_s)] * 1e3
     quant = np.percentile(compute, [50, 99]) if len(compute) else [np.nan, np.nan]
+    cpu = run.compute_cpu_s[np.isfinite(run.compute_cpu_s)] * 1e3
     done_t90 = [v for v in t90 if v is not None]
     done_settle = [v for v in settling if v is not None]
     return {
@@ -95,6 +97,7 @@ def run_metrics(run: ControlRun) -> dict[str, Any]:
         "compute_ms_p50": _rounded(quant[0], 4),
         "compute_ms_p99": _rounded(quant[1], 4),
         "compute_ms_max": _rounded(float(compute.max()) if len(compute) else None, 4),
+        "compute_cpu_ms_p99": _rounded(float(np.percentile(cpu, 99)) if len(cpu) else None, 4),
         "missed_deadlines": run.missed_deadlines,
         "failsafe_steps": run.failsafe_steps,
         "lost_steps": run.lost_steps,
@@ -115,6 +118,7 @@ TABLE_COLUMNS = (
     ("compute_ms_p50", "compute p50 (ms)", "{:.3f}"),
     ("compute_ms_p99", "compute p99 (ms)", "{:.3f}"),
     ("compute_ms_max", "compute max (ms)", "{:.2f}"),
+    ("compute_cpu_ms_p99", "CPU p99 (ms)", "{:.3f}"),
     ("missed_deadlines", "missed deadlines", "{}"),
     ("failsafe_steps", "failsafe steps", "{}"),
 )

@@ -273,6 +273,29 @@ class ControlModel:
             jac *= y_std / self.u_std[1]
         return y, jac
 
+    def rollout_batch(self, state: NarxState, pcsv: np.ndarray, sols: np.ndarray) -> np.ndarray:
+        """:meth:`rollout` without Jacobian for each row of ``sols`` (B, N): outputs (B, N + 1)."""
+        sols = np.atleast_2d(np.asarray(sols, dtype=float))
+        b, n = sols.shape
+        na, nb, nk = self.na, self.nb, self.nk
+        zp = (np.asarray(pcsv, dtype=float) - self.u_mean[0]) / self.u_std[0]
+        zs = (sols - self.u_mean[1]) / self.u_std[1]
+        hp = np.concatenate([zp[::-1], state.uhist[:, 0]])
+        hs = np.hstack([zs[:, ::-1], np.repeat(state.uhist[None, :, 1], b, 0)])
+        x = np.empty((b, na + 2 * (nb + 1)))
+        x[:, :na] = state.ylags
+        out = np.empty((b, n + 1))
+        w1t = self.W1.T
+        for j in range(n + 1):
+            start = n - j + nk - 1
+            x[:, na : na + nb + 1] = hp[start : start + nb + 1]
+            x[:, na + nb + 1 :] = hs[:, start : start + nb + 1]
+            yn = np.clip(_sigmoid(x @ w1t + self.b1) @ self.w2 + self.b2, self.lo_n, self.hi_n)
+            out[:, j] = yn
+            x[:, 1:na] = x[:, : na - 1]
+            x[:, 0] = yn
+        return out * self.y_std + self.y_mean
+
     def free_run(self, pcsv: np.ndarray, sol: np.ndarray, steps: int = SETTLE_STEPS) -> np.ndarray:
         """Steady-state outputs for held duty pairs (batched free run of ``steps`` steps)."""
         pcsv = np.asarray(pcsv, dtype=float).reshape(-1)

@@ -1,0 +1,215 @@
+"""Closed-loop control bars of issue 12, side by side in one run over the loopback hub.
+
+1. Lockstep, default unit: PI+feedforward (sensor), MPC (sensor) and MPC (observer,
+   sensorless) on the shift presets (upshift, downshift, 10 s of repeated shifts).
+   Bars: MPC RMSE <= 0.6 x PI's; MPC fill overshoot <= 0.3 bar; MPC observer RMSE
+   within 1.5 x MPC sensor's; controller compute p99 <= 2 ms.
+2. Lockstep, model mismatch: the same cases on a second unit (``rig tcu
+   --plant-params``, :data:`UNIT_B`: parameters moved within +-8 %, entrained air
+   1.5 %), controlled with the default unit's shipped models. Bar: MPC still <= 0.6 x PI.
+3. Realtime (``--realtime S``, default 60; 0 skips it): MPC with sensor feedback on
+   repeated shifts at 100 Hz against ``rig tcu --clock realtime``. Bar: 0 failsafe
+   steps and 0 missed deadlines; the load average before the run is reported,
+   since the bar is for a quiet machine.
+
+Every figure is printed as measured, with PASS or FALL SHORT per bar; ``--out DIR``
+also gets the figures and a JSON of every metrics row.
+
+    .venv/bin/python benchmarks/control.py --out out/control-bench
+    .venv/bin/python benchmarks/control.py --realtime 0        # lockstep parts only
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+import rig
+from rig.bus import open_bus
+from rig.bus.hub import HubProcess
+from rig.campaign import Supervisor
+from rig.control.metrics import metrics_table, run_metrics
+from rig.control.reference import build_reference
+from rig.control.stage import CASES, run_control_stage
+from rig.vocab import Clock
+
+#: The second unit: coil resistances, spring preloads, an orifice and entrained air moved
+#: within the production band (parameter names and ranges: rig/plant/default_params.toml).
+UNIT_B = """\
+# a second unit: warm SOL coil, cooler PCSV coil, weaker return spring, stiffer
+# feedback-valve spring, a smaller signal supply orifice and more entrained air
+[oil]
+entrained_air_percent = 1.5       # default 0.5
+[mpc]
+pcsv_coil_resistance_ohm = 4.7    # -6 %
+regulator_spring_preload_n = 15.2 # +5 %
+[apc]
+sol_coil_resistance_ohm = 3.4     # +6 %
+return_spring_preload_n = 600.0   # -6 %
+feedback_valve_spring_preload_n = 2.6  # +4 %
+signal_supply_orifice_mm = 0.40   # -5 %
+"""
+
+PRESETS = ("upshift", "downshift", "shifts")
+
+
+def pooled_rmse(stage, controller: str, feedback: str) -> float:
+    """RMSE over every step of every preset of one case."""
+    errors = [
+        run.p_meas - run.p_ref
+        for run in stage.runs
+        if run.controller == controller and run.feedback == feedback
+    ]
+    e = np.concatenate(errors)
+    e = e[np.isfinite(e)]
+    return float(np.sqrt(np.mean(e**2)))
+
+
+def case_max(stage, controller: str, feedback: str, key: str) -> float:
+    values = [
+        row[key]
+        for row in stage.rows
+        if row["controller"] == controller and row["feedback"] == feedback and row[key] is not None
+    ]
+    return max(values) if values else float("nan")
+
+
+def verdict(ok: bool) -> str:
+    return "PASS" if ok else "FALL SHORT"
+
+
+def lockstep_part(hub, sup, tcu_args, out: Path | None, label: str):
+    bus_args = ["-i", "rig_hub", "-c", hub.channel]
+    tcu = sup.start_rig("rig tcu", ["tcu", *bus_args, "--clock", "lockstep", *tcu_args])
+    try:
+        with open_bus(None, interface="rig_hub", channel=hub.channel) as bus:
+            stage = run_control_stage(
+                bus,
+                presets=PRESETS,
+                cases=CASES,
+                out_dir=None if out is None else out / label,
+                progress=False,
+            )
+    finally:
+        sup.stop(tcu)
+    for row in stage.rows:
+        row["unit"] = label
+    return stage
+
+
+def realtime_part(hub, sup, seconds: float, out: Path | None) -> dict:
+    from rig.control.controllers import make_controller
+    from rig.control.loop import ControlLoop
+    from rig.control.model import ControlModel
+
+    load_before = os.getloadavg()
+    bus_args = ["-i", "rig_hub", "-c", hub.channel]
+    tcu = sup.start_rig("rig tcu", ["tcu", *bus_args, "--clock", "realtime", "--seed", "11"])
+    try:
+        model = ControlModel.load(rig.MODELS_DIR)
+        with open_bus(None, interface="rig_hub", channel=hub.channel) as bus:
+            run = ControlLoop(bus, model).run(
+                build_reference("shifts", duration=seconds),
+                make_controller("mpc", model),
+                clock=Clock.REALTIME,
+                progress=False,
+            )
+    finally:
+        sup.stop(tcu)
+    row = run_metrics(run)
+    row["unit"] = "default (realtime)"
+    row["load_average_before"] = [round(v, 2) for v in load_before]
+    if out is not None:
+        from rig.control.plot import plot_runs
+
+        plot_runs([run], out / "realtime-shifts.png", title=f"{seconds:g} s of shifts, realtime")
+    return row
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--out", type=Path, help="directory for figures and metrics JSON")
+    parser.add_argument(
+        "--realtime", type=float, default=60.0, metavar="S", help="realtime run (0: skip)"
+    )
+    args = parser.parse_args(argv)
+    if args.out is not None:
+        args.out.mkdir(parents=True, exist_ok=True)
+    started = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="rig-control-bench-") as tmp:
+        unit_b = Path(tmp) / "unit_b.toml"
+        unit_b.write_text(UNIT_B)
+        with HubProcess() as hub, Supervisor(ready_timeout=120.0) as sup:
+            default = lockstep_part(hub, sup, ["--seed", "7"], args.out, "default")
+            second = lockstep_part(
+                hub, sup, ["--seed", "8", "--plant-params", str(unit_b)], args.out, "unit-b"
+            )
+            realtime = realtime_part(hub, sup, args.realtime, args.out) if args.realtime else None
+    rows = default.rows + second.rows + ([realtime] if realtime else [])
+    for row in rows:
+        row["reference"] = f"{row['reference']} ({row['unit']})"
+    print(metrics_table(rows))
+    print()
+    pi, mpc, obs = (pooled_rmse(default, c, f) for c, f in CASES)
+    pi_b, mpc_b, obs_b = (pooled_rmse(second, c, f) for c, f in CASES)
+    overshoot = case_max(default, "mpc", "sensor", "fill_overshoot_bar")
+    overshoot_obs = case_max(default, "mpc", "observer", "fill_overshoot_bar")
+    overshoot_pi = case_max(default, "pi", "sensor", "fill_overshoot_bar")
+    p99 = max(case_max(default, c, f, "compute_ms_p99") for c, f in CASES if c == "mpc")
+    p99_pi = case_max(default, "pi", "sensor", "compute_ms_p99")
+    cpu99 = max(case_max(default, c, f, "compute_cpu_ms_p99") for c, f in CASES if c == "mpc")
+    load = os.getloadavg()
+    bars = [
+        (
+            f"MPC/PI RMSE (shift presets, pooled): {mpc:.3f} / {pi:.3f} = {mpc / pi:.2f} (bar <= 0.6)",
+            mpc / pi <= 0.6,
+        ),
+        (
+            f"MPC fill overshoot: {overshoot:.3f} bar (observer {overshoot_obs:.3f}, "
+            f"PI {overshoot_pi:.3f}) (bar <= 0.3)",
+            overshoot <= 0.3,
+        ),
+        (
+            f"MPC observer/sensor RMSE: {obs:.3f} / {mpc:.3f} = {obs / mpc:.2f} (bar <= 1.5)",
+            obs / mpc <= 1.5,
+        ),
+        (
+            f"unit B, default models: MPC/PI RMSE {mpc_b:.3f} / {pi_b:.3f} = {mpc_b / pi_b:.2f}"
+            f" (observer {obs_b:.3f}) (bar <= 0.6)",
+            mpc_b / pi_b <= 0.6,
+        ),
+        (
+            f"MPC compute p99: {p99:.3f} ms wall, {cpu99:.3f} ms CPU (PI {p99_pi:.3f} ms wall; "
+            f"load average {load[0]:.2f} on {os.cpu_count()} cores) (bar <= 2 ms, on wall time)",
+            p99 <= 2.0,
+        ),
+    ]
+    if realtime is not None:
+        load = realtime["load_average_before"]
+        bars.append(
+            (
+                f"realtime {args.realtime:g} s of shifts: {realtime['failsafe_steps']} failsafe "
+                f"steps, {realtime['missed_deadlines']} missed deadlines, compute p99 "
+                f"{realtime['compute_ms_p99']} ms (load average before {load[0]:.2f} on "
+                f"{os.cpu_count()} cores{': loaded' if load[0] > 0.5 * (os.cpu_count() or 1) else ''})"
+                " (bar 0 and 0)",
+                realtime["failsafe_steps"] == 0 and realtime["missed_deadlines"] == 0,
+            )
+        )
+    for text, ok in bars:
+        print(f"- {verdict(ok)}: {text}")
+    print(f"\n({time.perf_counter() - started:.0f} s wall)")
+    if args.out is not None:
+        (args.out / "metrics.json").write_text(json.dumps(rows, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
