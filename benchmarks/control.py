@@ -168,7 +168,8 @@ def main(argv=None) -> int:
     load = os.getloadavg()
     bars = [
         (
-            f"MPC/PI RMSE (shift presets, pooled): {mpc:.3f} / {pi:.3f} = {mpc / pi:.2f} (bar <= 0.6)",
+            f"MPC/PI RMSE (shift presets, pooled): {mpc:.3f} / {pi:.3f} = {mpc / pi:.2f} "
+            "(bar <= 0.6)",
             mpc / pi <= 0.6,
         ),
         (
@@ -193,12 +194,13 @@ def main(argv=None) -> int:
     ]
     if realtime is not None:
         load = realtime["load_average_before"]
+        busy = ": loaded" if load[0] > 0.5 * (os.cpu_count() or 1) else ""
         bars.append(
             (
                 f"realtime {args.realtime:g} s of shifts: {realtime['failsafe_steps']} failsafe "
                 f"steps, {realtime['missed_deadlines']} missed deadlines, compute p99 "
                 f"{realtime['compute_ms_p99']} ms (load average before {load[0]:.2f} on "
-                f"{os.cpu_count()} cores{': loaded' if load[0] > 0.5 * (os.cpu_count() or 1) else ''})"
+                f"{os.cpu_count()} cores{busy})"
                 " (bar 0 and 0)",
                 realtime["failsafe_steps"] == 0 and realtime["missed_deadlines"] == 0,
             )

@@ -9,7 +9,7 @@ controller by subclassing :class:`Controller` and decorating it with :func:`regi
 - ``pi``: PI with anti-windup on the measured (or virtual-sensor) pressure plus the
   static feedforward of the identified steady-state map, SIMC-tuned on the model.
 - ``mpc``: model predictive control on the identified model: the model's free run on
-  the commanded duties, an output-disturbance estimate from the feedback, one
+  the commanded duties plus a SOL offset estimated from the feedback, one
   damped Gauss-Newton iteration per step on the network's analytic Jacobian
   (real-time iteration), warm-started from the previous solution, box and rate
   constraints by projection.
@@ -30,6 +30,11 @@ from rig.vocab import STEP_S
 
 #: Largest SOL change per step either controller commands (%/step).
 SOL_RATE = 15.0
+#: The MPC's SOL offset estimate is updated only where the map's gain exceeds this (bar/%):
+#: where the clutch is open or saturated the pressure says nothing about the offset.
+OFFSET_MIN_GAIN = 0.1
+#: The largest SOL offset (%) the MPC attributes to the unit (a tolerance band, not a fault).
+OFFSET_MAX = 10.0
 #: Steps of reference preview a controller is given (the MPC's horizon).
 PREVIEW = 20
 
@@ -166,7 +171,11 @@ class MpcController(Controller):
     low-passed pressure against the low-passed reference (the model predicts the
     pressure as its training data were filtered, so the reference passes the same
     filter), plus ``move_weight`` times the squared SOL moves. The SOL sequence is
-    ``blocks`` values, each held ``horizon / blocks`` steps.
+    ``blocks`` values, each held ``horizon / blocks`` steps. With sensor feedback, the
+    low-passed measurement corrects a SOL offset the model runs with (``offset_gain``;
+    see :meth:`_estimate_offset`); with the virtual sensor there is nothing to correct.
+    The weights (``move_weight``, ``offset_gain``) were chosen on the upshift preset of
+    the default unit (docs/control.md).
     """
 
     name = "mpc"
@@ -178,7 +187,7 @@ class MpcController(Controller):
         horizon: int = PREVIEW,
         blocks: int = 5,
         move_weight: float = 2e-3,
-        disturbance_gain: float = 0.1,
+        offset_gain: float = 0.05,
         iterations: int = 1,
     ) -> None:
         super().__init__(model)
@@ -187,9 +196,9 @@ class MpcController(Controller):
                 f"MPC horizon {horizon}: must be 10..{PREVIEW} steps, a multiple of {blocks} blocks"
             )
         self.horizon, self.blocks = horizon, blocks
-        self.move_weight, self.disturbance_gain, self.iterations = (
+        self.move_weight, self.offset_gain, self.iterations = (
             move_weight,
-            disturbance_gain,
+            offset_gain,
             iterations,
         )
         self.lowpass: Prefilter = model.prefilter(horizon + 1)
@@ -208,7 +217,7 @@ class MpcController(Controller):
             "horizon_steps": self.horizon,
             "blocks": self.blocks,
             "move_weight": self.move_weight,
-            "disturbance_gain": self.disturbance_gain,
+            "offset_gain": self.offset_gain,
             "gauss_newton_iterations_per_step": self.iterations,
         }
 
@@ -220,7 +229,7 @@ class MpcController(Controller):
         self.xs = self.lowpass.settled(sol)
         self.xy = self.lowpass.settled(pressure)
         self.xr: np.ndarray | None = None
-        self.disturbance = 0.0
+        self.offset = 0.0
         self.theta = np.full(self.blocks, sol)
 
     def _costs(self, thetas: np.ndarray, free_s, toeplitz, pf, rf, sol_now) -> np.ndarray:
@@ -229,7 +238,7 @@ class MpcController(Controller):
         y = self.model.rollout_batch(self.state, pf, free_s + u @ toeplitz.T)
         moves = u @ self.moves.T
         moves[:, 0] -= sol_now
-        tracking = np.sum((y + self.disturbance - rf) ** 2, axis=1)
+        tracking = np.sum((y - rf) ** 2, axis=1)
         return tracking + self.move_weight * np.sum(moves**2, axis=1)
 
     def _start_point(self, obs, free_s, toeplitz, pf, rf, sol_now) -> np.ndarray:
@@ -264,7 +273,7 @@ class MpcController(Controller):
         assert self.xr is not None
         rf = self.lowpass.predict(self.xr, np.asarray(obs.reference[: n + 1], dtype=float))
         toeplitz = self.lowpass.toeplitz[:n, :n]
-        free_s = self.lowpass.free[:n] @ self.xs
+        free_s = self.lowpass.free[:n] @ self.xs + self.offset
         lam = np.sqrt(self.move_weight)
         lo, hi = self.sol_limits
         theta = self._start_point(obs, free_s, toeplitz, pf, rf, sol_now)
@@ -273,7 +282,7 @@ class MpcController(Controller):
             sf = free_s + toeplitz @ u
             y, jac = self.model.rollout(self.state, pf, sf, jacobian=True)
             assert jac is not None
-            err = y + self.disturbance - rf
+            err = y - rf
             j_theta = jac @ toeplitz @ self.expand
             moves = self.moves @ u
             moves[0] -= sol_now
@@ -291,6 +300,21 @@ class MpcController(Controller):
         self.theta = theta
         return float(theta[0])
 
+    def _estimate_offset(self, pcsv: float, sol: float, pressure: float) -> None:
+        """Move the SOL offset by ``offset_gain`` of the duty that explains the error.
+
+        A unit from the tolerance band (coil resistance, spring preloads, orifices)
+        mostly shifts its SOL characteristic; the error of the model's free run, divided
+        by the map's local gain, is the duty offset that would explain it.
+        """
+        s = sol + self.offset
+        gain = (
+            self.model.steady_pressure(pcsv, s + 1.0) - self.model.steady_pressure(pcsv, s - 1.0)
+        ) / 2
+        if gain > OFFSET_MIN_GAIN:
+            self.offset += self.offset_gain * (pressure - self.y_model) / gain
+            self.offset = min(max(self.offset, -OFFSET_MAX), OFFSET_MAX)
+
     def update(self, obs: Observation) -> float:
         # step k through the filters and the model's free run
         self.xp, pf_k = self.lowpass.step(self.xp, obs.pcsv)
@@ -302,8 +326,8 @@ class MpcController(Controller):
         if self.xr is None:
             self.xr = self.lowpass.settled(float(obs.reference[0]))
         # the reference filter's state before r[k+1]
-        self.disturbance += self.disturbance_gain * (yf_k - self.y_model - self.disturbance)
-        self.state.push(pf_k, sf_k, self.y_model)
+        self._estimate_offset(pf_k, sf_k, yf_k)
+        self.state.push(pf_k, sf_k + self.offset, self.y_model)
         self.y_model = self.model.next_output(self.state)
         sol = self._solve_step(obs, obs.sol)
         self.xr, _ = self.lowpass.step(self.xr, float(obs.reference[0]))
