@@ -176,8 +176,8 @@ class MpcController(Controller):
     ``blocks`` values, each held ``horizon / blocks`` steps. With sensor feedback, the
     low-passed measurement corrects a SOL offset the model runs with (``offset_gain``;
     see :meth:`_estimate_offset`); with the virtual sensor there is nothing to correct.
-    The weights (``move_weight``, ``offset_gain``) were chosen on the upshift preset of
-    the default unit (docs/control.md).
+    The weights (``move_weight``, ``offset_gain``) were chosen on the upshift and
+    downshift presets of both benchmark units (docs/control.md).
     """
 
     name = "mpc"
