@@ -8,9 +8,12 @@ not the identifier's accuracy, so the tracking bounds are generous.
 from __future__ import annotations
 
 import json
+import os
+import signal
 import subprocess
 import sys
 import threading
+import time
 import uuid
 
 import can
@@ -34,6 +37,7 @@ from rig.control.model import ControlModel
 from rig.control.reference import OPEN_BAR, build_reference, read_reference
 from rig.errors import ConfigError, ProfileError
 from rig.plant import Plant, load_params
+from rig.status import STATUS_FILE_ENV, last_event
 from rig.tcu import TcuConfig, TcuCore, TcuRunner
 from rig.vocab import PRESSURE
 
@@ -357,3 +361,46 @@ def test_controllers_as_processes_against_rig_tcu(isolated):
             assert doc["metrics"]["failsafe_steps"] == 0 and doc["metrics"]["rmse_bar"] < 1.5
             assert len(doc["per_step"]["p_meas"]) == doc["steps"]
         assert sup.stop(tcu) == 0
+
+
+@pytest.mark.slow
+def test_realtime_loss_of_a_stopped_tcu_process_is_the_safe_duty(isolated):
+    """A realtime ``rig tcu`` stopped (SIGSTOP) mid-run: safe duty, said and counted, resumed."""
+    status = isolated / "status.jsonl"
+    out = isolated / "rt.json"
+    with HubProcess() as hub, Supervisor(ready_timeout=60.0) as sup:
+        bus_args = ["-i", "rig_hub", "-c", hub.channel]
+        tcu = sup.start_rig("rig tcu", ["tcu", *bus_args, "--clock", "realtime", "--seed", "3"])
+        control = sup.start_rig(
+            "rig control",
+            [
+                "control",
+                "shifts",
+                "--duration",
+                "4",
+                "--clock",
+                "realtime",
+                "-o",
+                str(out),
+                *bus_args,
+                "--no-progress",
+            ],
+            env={**os.environ, STATUS_FILE_ENV: str(status)},
+        )
+        time.sleep(1.5)
+        tcu.signal_group(signal.SIGSTOP)
+        time.sleep(0.5)
+        tcu.signal_group(signal.SIGCONT)
+        assert control.popen.wait(60) == 0, control.output()
+        assert sup.stop(tcu) == 0
+    said = "\n".join(control.output())
+    assert "safe duty SOL 0 %" in said and "feedback back, control resumes" in said
+    doc = json.loads(out.read_text())
+    failsafe = np.array(doc["per_step"]["failsafe"]) > 0
+    sol = np.array(doc["per_step"]["sol_duty"])
+    assert doc["failsafe_events"] >= 1 and failsafe.sum() == doc["metrics"]["failsafe_steps"] > 0
+    assert np.all(sol[failsafe] == SAFE_SOL)
+    assert not failsafe[-50:].any()  # control resumed
+    result = last_event(status, "result")
+    assert result is not None and result.fields["failsafe_steps"] == doc["failsafe_steps"]
+    assert last_event(status, "ready") is not None

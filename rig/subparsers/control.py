@@ -130,7 +130,7 @@ def run(args: argparse.Namespace) -> int:
     with sigterm_as_interrupt(), open_bus(args) as bus:
         where = describe_bus(bus)
         print(
-            f"rig control: {reference.name}, {len(reference)} steps, {args.controller} with "
+            f"rig control: ready: {reference.name}, {len(reference)} steps, {args.controller} with "
             f"{args.feedback} feedback on {where}, clock {args.clock}",
             file=sys.stderr,
             flush=True,
