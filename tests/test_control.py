@@ -233,6 +233,20 @@ def test_each_controller_tracks_an_upshift(tcu, model, name, feedback):
     assert np.abs(run.p_meas[hold[0] + 50 : hold[1]] - 4.5).mean() < 0.5
 
 
+def test_mpc_leaves_the_open_clutch_on_repeated_shifts(tcu, model):
+    """Open, the model's Jacobian is zero: the MPC must still fill the clutch on every shift."""
+    channel, _ = tcu
+    reference = build_reference("shifts")
+    with can.Bus(interface="virtual", channel=channel) as bus:
+        run = ControlLoop(bus, model).run(reference, make_controller("mpc", model), progress=False)
+    assert run_metrics(run)["rmse_bar"] < 1.5  # stuck open after a release: 1.9-2.7 bar
+    for name, start, end in reference.phases:
+        if name == "hold" and end - start > 40:
+            assert np.nanmean(run.p_meas[start + 30 : end]) > reference.p_ref[start] - 1.0, (
+                f"the clutch stayed open in the hold at step {start}"
+            )
+
+
 def test_bad_crc_feedback_drives_the_safe_duty_within_50_ms(tcu, model):
     channel, runner = tcu
     events: list[str] = []
