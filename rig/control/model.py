@@ -226,74 +226,37 @@ class ControlModel:
         their analytic derivatives with respect to the SOL duties (N + 1, N) in bar/%,
         by forward sensitivities through the output feedback.
         """
+        from rig.control import kernel  # numba loads when a controller runs, not for --help
+
         n = len(sol)
-        na, nb, nk = self.na, self.nb, self.nk
-        W1, b1, w2, b2 = self.W1, self.b1, self.w2, self.b2
-        y_std = self.y_std
         zp = (np.asarray(pcsv, dtype=float) - self.u_mean[0]) / self.u_std[0]
         zs = (np.asarray(sol, dtype=float) - self.u_mean[1]) / self.u_std[1]
         # input histories newest first, extended by the future inputs
         hp = np.concatenate([zp[::-1], state.uhist[:, 0]])
         hs = np.concatenate([zs[::-1], state.uhist[:, 1]])
-        ylags = state.ylags.copy()
-        out = np.empty(n + 1)
-        jac = np.zeros((n + 1, n)) if jacobian else None
-        s_lags = np.zeros((na, n)) if jacobian else None  # d ylags / d zs
-        sol_tap0 = na + nb + 1
-        x = np.empty(na + 2 * (nb + 1))
-        for j in range(n + 1):
-            # y[k+1+j] uses taps u[k+1+j-nk-i], i = 0..nb: index n - j + nk - 1 + i in the history
-            start = n - j + nk - 1
-            x[:na] = ylags
-            x[na : na + nb + 1] = hp[start : start + nb + 1]
-            x[sol_tap0:] = hs[start : start + nb + 1]
-            h = _sigmoid(W1 @ x + b1)
-            yn = float(np.dot(w2, h)) + b2
-            clipped = not (self.lo_n <= yn <= self.hi_n)
-            yn = min(max(yn, self.lo_n), self.hi_n)
-            out[j] = yn
-            if jac is not None and s_lags is not None:
-                if clipped:
-                    dy = np.zeros(n)
-                else:
-                    g = (w2 * h * (1.0 - h)) @ W1
-                    dy = g[:na] @ s_lags
-                    # tap i holds future input m = j - nk - i where 0 <= m < n
-                    hi = j - nk
-                    if hi >= 0:
-                        lo = max(hi - nb, 0)
-                        dy[lo : hi + 1] += g[sol_tap0 : sol_tap0 + hi - lo + 1][::-1]
-                jac[j] = dy
-                s_lags[1:] = s_lags[:-1]
-                s_lags[0] = dy
-            ylags[1:] = ylags[:-1]
-            ylags[0] = yn
-        y = out * y_std + self.y_mean
-        if jac is not None:
-            jac *= y_std / self.u_std[1]
-        return y, jac
+        out, jac = kernel.rollout(
+            state.ylags, hp, hs, self.W1, self.b1, self.w2, self.b2,
+            self.lo_n, self.hi_n, self.na, self.nb, self.nk, n, jacobian,
+        )  # fmt: skip
+        y = out * self.y_std + self.y_mean
+        if not jacobian:
+            return y, None
+        return y, jac * (self.y_std / self.u_std[1])
 
     def rollout_batch(self, state: NarxState, pcsv: np.ndarray, sols: np.ndarray) -> np.ndarray:
         """:meth:`rollout` without Jacobian for each row of ``sols`` (B, N): outputs (B, N + 1)."""
+        from rig.control import kernel
+
         sols = np.atleast_2d(np.asarray(sols, dtype=float))
         b, n = sols.shape
-        na, nb, nk = self.na, self.nb, self.nk
         zp = (np.asarray(pcsv, dtype=float) - self.u_mean[0]) / self.u_std[0]
         zs = (sols - self.u_mean[1]) / self.u_std[1]
         hp = np.concatenate([zp[::-1], state.uhist[:, 0]])
         hs = np.hstack([zs[:, ::-1], np.repeat(state.uhist[None, :, 1], b, 0)])
-        x = np.empty((b, na + 2 * (nb + 1)))
-        x[:, :na] = state.ylags
-        out = np.empty((b, n + 1))
-        w1t = self.W1.T
-        for j in range(n + 1):
-            start = n - j + nk - 1
-            x[:, na : na + nb + 1] = hp[start : start + nb + 1]
-            x[:, na + nb + 1 :] = hs[:, start : start + nb + 1]
-            yn = np.clip(_sigmoid(x @ w1t + self.b1) @ self.w2 + self.b2, self.lo_n, self.hi_n)
-            out[:, j] = yn
-            x[:, 1:na] = x[:, : na - 1]
-            x[:, 0] = yn
+        out = kernel.rollout_rows(
+            state.ylags, hp, np.ascontiguousarray(hs), self.W1, self.b1, self.w2, self.b2,
+            self.lo_n, self.hi_n, self.na, self.nb, self.nk, n,
+        )  # fmt: skip
         return out * self.y_std + self.y_mean
 
     def free_run(self, pcsv: np.ndarray, sol: np.ndarray, steps: int = SETTLE_STEPS) -> np.ndarray:
