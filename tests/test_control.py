@@ -198,6 +198,21 @@ def test_rollout_jacobian_matches_finite_differences(model):
     assert np.all(jac[:1] == 0.0)  # y[k+1] does not depend on the commands still to come
 
 
+def test_mpc_compiles_its_rollouts_before_the_first_step():
+    """In realtime a first-step compile (seconds on a clean checkout) would lose the feedback."""
+    code = (
+        "import rig\n"
+        "from rig.control import kernel\n"
+        "from rig.control.controllers import make_controller\n"
+        "from rig.control.model import ControlModel\n"
+        "make_controller('mpc', ControlModel.load(rig.MODELS_DIR))\n"
+        "print(len(kernel.rollout.signatures), len(kernel.rollout_rows.signatures))\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert all(int(v) >= 1 for v in done.stdout.split())
+
+
 def test_line_pressure_rule_keeps_the_margin(model):
     assert model.line_pressure_duty(-1.5) == 30.0  # low requests: the lowest line pressure
     high = model.line_pressure_duty(5.5)

@@ -214,6 +214,11 @@ class MpcController(Controller):
         self.state: NarxState = model.state()
         self.theta = np.zeros(blocks)
         self.ff_starts = 0
+        # compile (or load from numba's cache) the rollouts now, not in the first step: on a
+        # clean checkout that takes seconds, which in realtime would lose the feedback
+        warm = model.state()
+        model.rollout(warm, np.full(horizon, 20.0), np.full(horizon, 50.0), jacobian=True)
+        model.rollout_batch(warm, np.full(horizon, 20.0), np.full((2, horizon), 50.0))
 
     def settings(self) -> dict:
         return {
