@@ -27,7 +27,7 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
             "so that P_Eff tracks REFERENCE (bar); PCSV follows the line-pressure rule. lockstep: "
             "one step per TCU answer (rig tcu --clock lockstep); realtime: a drift-free 10 ms "
             "schedule. "
-            "Without valid feedback for 50 ms it commands the safe duty (SOL 0 %%, PCSV 10 %%). "
+            "Without valid feedback for 50 ms it commands the safe duty (SOL 0 %, PCSV 10 %). "
             "Prints the run's metrics; -o writes them with the per-step data."
         ),
     )
