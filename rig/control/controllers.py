@@ -18,7 +18,6 @@ controller by subclassing :class:`Controller` and decorating it with :func:`regi
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -283,7 +282,6 @@ class MpcController(Controller):
         rf = np.concatenate([self.past_ref, obs.reference])[: n + 1]
         toeplitz = self.lowpass.toeplitz[:n, :n]
         free_s = self.lowpass.free[:n] @ self.xs + self.offset
-        lam = np.sqrt(self.move_weight)
         lo, hi = self.sol_limits
         theta = self._start_point(obs, free_s, toeplitz, pf, rf, sol_now)
         for _ in range(self.iterations):
@@ -296,8 +294,8 @@ class MpcController(Controller):
             moves = self.moves @ u
             moves[0] -= sol_now
             d_theta = self.moves @ self.expand
-            hess = j_theta.T @ j_theta + lam**2 * d_theta.T @ d_theta
-            grad = j_theta.T @ err + lam**2 * d_theta.T @ moves
+            hess = j_theta.T @ j_theta + self.move_weight * d_theta.T @ d_theta
+            grad = j_theta.T @ err + self.move_weight * d_theta.T @ moves
             hess += (1e-6 + 1e-3 * np.trace(hess) / self.blocks) * np.eye(self.blocks)
             step = np.linalg.solve(hess, -grad)
             theta = np.clip(theta + step, lo, hi)
@@ -346,6 +344,3 @@ class MpcController(Controller):
 
 def describe_controllers() -> str:
     return "; ".join(f"{name}: {cls.description}" for name, cls in sorted(CONTROLLERS.items()))
-
-
-ControllerFactory = Callable[[ControlModel], Controller]

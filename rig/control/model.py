@@ -1,4 +1,4 @@
-"""The controller's copy of the identified combined model, as fast numpy rollouts.
+"""The controller's copy of the identified combined model: rollouts, maps, the virtual sensor.
 
 The controller runs the combined model's *coupled* part, the NARX network on both
 duties that is the combined model's prediction wherever both duties move
@@ -8,9 +8,11 @@ line-pressure rule, and keeps SOL below its 100 % hold and PCSV above its 10 % h
 entered. The MPC part (SOL held at 100 %) gives the clutch's saturation level per
 PCSV duty, which the line-pressure rule uses.
 
-The model was trained on data low-passed at 10 Hz with a zero-phase filter, which
-shifts no timing, so the controller feeds it the raw duties it commands and
-compares its output with the raw measured pressure.
+The model was trained on data low-passed at 10 Hz (zero-phase). Fed raw duty steps,
+which it never saw, its free run chatters; so the controllers pass the duties they
+command, and the measured pressure they compare with its output, through the same
+Butterworth run causally (:class:`Prefilter`). Its output is then the low-passed
+pressure, which lags the pressure by the filter's group delay.
 
 Everything here is computed from the model file, never from the plant: the
 steady-state map (:meth:`ControlModel.steady_state`, a batched free run to

@@ -136,7 +136,10 @@ def _shift_preset(name: str, duration: float | None, target: float | None) -> Re
         i = 0
         while seg.length < steps:
             level = targets[i % len(targets)]
-            seg.upshift(level) if i % 2 == 0 else seg.downshift(level)
+            if i % 2 == 0:
+                seg.upshift(level)
+            else:
+                seg.downshift(level)
             i += 1
         p = seg.array()[:steps]
         phases = [(n, s, min(e, steps)) for n, s, e in seg.phases if s < steps]
