@@ -8,7 +8,6 @@ not the identifier's accuracy, so the tracking bounds are generous.
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -37,7 +36,6 @@ from rig.control.model import ControlModel
 from rig.control.reference import OPEN_BAR, build_reference, read_reference
 from rig.errors import ConfigError, ProfileError
 from rig.plant import Plant, load_params
-from rig.status import STATUS_FILE_ENV, last_event
 from rig.tcu import TcuConfig, TcuCore, TcuRunner
 from rig.vocab import PRESSURE
 
@@ -395,7 +393,6 @@ def test_controllers_as_processes_against_rig_tcu(isolated):
 @pytest.mark.slow
 def test_realtime_loss_of_a_stopped_tcu_process_is_the_safe_duty(isolated):
     """A realtime ``rig tcu`` stopped (SIGSTOP) mid-run: safe duty, said and counted, resumed."""
-    status = isolated / "status.jsonl"
     out = isolated / "rt.json"
     with HubProcess() as hub, Supervisor(ready_timeout=60.0) as sup:
         bus_args = ["-i", "rig_hub", "-c", hub.channel]
@@ -414,13 +411,13 @@ def test_realtime_loss_of_a_stopped_tcu_process_is_the_safe_duty(isolated):
                 *bus_args,
                 "--no-progress",
             ],
-            env={**os.environ, STATUS_FILE_ENV: str(status)},
         )
         time.sleep(1.5)
         tcu.signal_group(signal.SIGSTOP)
         time.sleep(0.5)
         tcu.signal_group(signal.SIGCONT)
         assert control.popen.wait(60) == 0, control.output()
+        results = control.events("result")
         assert sup.stop(tcu) == 0
     said = "\n".join(control.output())
     assert "safe duty SOL 0 %" in said and "feedback back, control resumes" in said
@@ -430,6 +427,5 @@ def test_realtime_loss_of_a_stopped_tcu_process_is_the_safe_duty(isolated):
     assert doc["failsafe_events"] >= 1 and failsafe.sum() == doc["metrics"]["failsafe_steps"] > 0
     assert np.all(sol[failsafe] == SAFE_SOL)
     assert not failsafe[-50:].any()  # control resumed
-    result = last_event(status, "result")
-    assert result is not None and result.fields["failsafe_steps"] == doc["failsafe_steps"]
-    assert last_event(status, "ready") is not None
+    assert control.ready_event is not None  # started through its rig.status ready report
+    assert results and results[-1].fields["failsafe_steps"] == doc["failsafe_steps"]
