@@ -1,0 +1,92 @@
+"""The fleet's only contact with the identifier (:mod:`rig.ident`): records, scoring, training.
+
+Every call into the identification pipeline's API goes through this module, so a
+restructured :mod:`rig.ident` needs changes here only. Nothing here computes a metric
+or loads a model file itself: it calls the identifier's functions.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from functools import lru_cache
+from pathlib import Path
+
+from rig.errors import ModelFileError
+from rig.ident.combined import CombinedModel
+from rig.ident.dataset import Record, record_from_arrays
+from rig.ident.metrics import METRIC_KEYS, error_metrics
+from rig.ident.modelfile import load_model
+from rig.ident.pipeline import MODES, default_config, identify
+from rig.observer.models import load_observer_model
+from rig.vocab import ModelKind, PresetName, RecordKind
+
+__all__ = [
+    "METRIC_KEYS",
+    "MODES",
+    "TRAINING_PRESETS",
+    "Record",
+    "identify_unit",
+    "load_models",
+    "make_record",
+    "score",
+]
+
+#: What identification from scratch trains on: the MPC and APC sets and the coupled part's.
+TRAINING_PRESETS = (PresetName.MPC_ID.value, PresetName.APC_ID.value, PresetName.COMBINED_ID.value)
+
+
+def make_record(name: str, pcsv, sol, p_eff, p_line, kind: str | None) -> Record:
+    """A record as the identifier builds one from a simulation (10 Hz zero-phase low-pass)."""
+    return record_from_arrays(name, pcsv, sol, p_eff, p_line, kind=kind)
+
+
+def score(model, record: Record) -> dict[str, dict[str, float]]:
+    """One-step and free-run metrics of ``model`` on ``record``, as in ``metrics.json``."""
+    u, y = record.inputs(), record.p_eff
+    return {
+        "one_step": error_metrics(y, model.predict(u, y), model.n0),
+        "free_run": error_metrics(y, model.simulate(u, y), model.n0),
+    }
+
+
+@lru_cache(maxsize=8)
+def _load(models_dir: str, family: str, stamp: tuple) -> dict[str, object]:
+    root = Path(models_dir)
+    if family == "rnn":
+        combined = load_observer_model(root)
+        parts = {}
+        for kind in (ModelKind.MPC, ModelKind.APC):
+            path = root / f"{kind.value}.npz"
+            parts[kind.value] = (
+                load_model(path) if path.is_file() else getattr(combined, kind.value)
+            )
+        return {**parts, RecordKind.COMBINED.value: combined}
+    mpc, apc = (load_model(root / "baselines" / f"{k}_{family}.npz") for k in ("mpc", "apc"))
+    if isinstance(mpc, CombinedModel) or isinstance(apc, CombinedModel):
+        raise ModelFileError(f"{root}/baselines: a combined model where an MPC/APC one belongs")
+    return {"mpc": mpc, "apc": apc, RecordKind.COMBINED.value: CombinedModel(mpc, apc)}
+
+
+def load_models(models_dir: str, family: str) -> dict[str, object]:
+    """``{record kind: model}`` of one family from a models directory, as the identifier
+    evaluates them: the MPC and APC models on their records, the combined one on combined
+    records. Cached per process; a changed file is read again."""
+    root = Path(models_dir)
+    if not root.is_dir():
+        raise ModelFileError(f"{root}: not a models directory")
+    stamp = tuple(
+        (str(p), p.stat().st_mtime_ns) for p in sorted(root.rglob("*.npz")) if p.is_file()
+    )
+    return _load(str(root), family, stamp)
+
+
+def identify_unit(records: list[Record], seed: int, baselines: bool) -> dict:
+    """Identify one unit from scratch; ``{record name: {family: {mode: metrics}}}`` on every record.
+
+    The identifier's default training settings, training seed ``seed``, no progress bars.
+    """
+    configs = {
+        kind: replace(default_config(kind), seed=seed, progress=False) for kind in ("mpc", "apc")
+    }
+    result = identify(records, configs, baselines=baselines)
+    return result.metrics
