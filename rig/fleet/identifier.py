@@ -16,7 +16,6 @@ from rig.ident.combined import CombinedModel
 from rig.ident.dataset import Record, record_from_arrays
 from rig.ident.metrics import METRIC_KEYS, error_metrics
 from rig.ident.modelfile import load_model
-from rig.ident.pipeline import MODES, default_config, identify
 from rig.observer.models import load_observer_model
 from rig.vocab import ModelKind, PresetName, RecordKind
 
@@ -31,6 +30,8 @@ __all__ = [
     "score",
 ]
 
+#: The metric modes of ``metrics.json`` (``rig.ident.pipeline.MODES``, which imports torch).
+MODES = ("one_step", "free_run")
 #: What identification from scratch trains on: the MPC and APC sets and the coupled part's.
 TRAINING_PRESETS = (PresetName.MPC_ID.value, PresetName.APC_ID.value, PresetName.COMBINED_ID.value)
 
@@ -85,6 +86,8 @@ def identify_unit(records: list[Record], seed: int, baselines: bool) -> dict:
 
     The identifier's default training settings, training seed ``seed``, no progress bars.
     """
+    from rig.ident.pipeline import default_config, identify  # torch: only when training
+
     configs = {
         kind: replace(default_config(kind), seed=seed, progress=False) for kind in ("mpc", "apc")
     }
