@@ -79,13 +79,15 @@ def main() -> int:
         victims = workers_of(proc)
         victim = victims[0]
         print(
-            f"killing worker pid {victim.pid} ({len(victims)} workers) after {len(parts(out))} parts"
+            f"killing worker pid {victim.pid} ({len(victims)} workers) "
+            f"after {len(parts(out))} parts"
         )
         victim.send_signal(signal.SIGKILL)
         rc = proc.wait()
         same = rc == 0 and (out / "results.parquet").read_bytes() == reference
         print(
-            f"killed worker: rc {rc}, {len(parts(out))} of {args.units} parts, table equals serial: {same}"
+            f"killed worker: rc {rc}, {len(parts(out))} of {args.units} parts, "
+            f"table equals serial: {same}"
         )
         ok &= same
 

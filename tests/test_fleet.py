@@ -42,7 +42,7 @@ def write_fleet(tmp_path, units=3, text=None):
     """A small fleet: a 3 s SOL staircase (an APC experiment), two temperatures."""
     t = np.arange(300) * 0.01
     sol = np.where((t // 0.5) % 2 == 0, 30.0, 80.0)
-    rows = ["t,pcsv_duty,sol_duty"] + [f"{a:.2f},10.0,{b:.1f}" for a, b in zip(t, sol)]
+    rows = ["t,pcsv_duty,sol_duty"] + [f"{a:.2f},10.0,{b:.1f}" for a, b in zip(t, sol, strict=True)]
     (tmp_path / "short.csv").write_text("\n".join(rows) + "\n")
     path = tmp_path / "fleet.toml"
     path.write_text(text if text is not None else SPEC.format(units=units))
