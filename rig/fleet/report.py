@@ -20,13 +20,19 @@ import numpy as np
 import pyarrow as pa
 from scipy.stats import spearmanr
 
-#: The identification issue's one-step bar (bar).
+from rig.vocab import PresetName
+
+#: The identification issue's bars: one-step p99 (bar) on every experiment, and the free-run
+#: fit (%) on validation 5 (the ``combined`` preset).
 P99_BAR_BAR = 0.2
+FIT_BAR_PERCENT = 90.0
+VALIDATION_5 = PresetName.COMBINED.value
 WORST = 5
 
 
 def per_unit(results: pa.Table):
-    """``(model, temp) -> DataFrame`` indexed by unit: worst one-step p99, worst free-run fit."""
+    """``(model, temp) -> DataFrame`` indexed by unit: worst one-step p99, worst free-run fit,
+    and the free-run fit on validation 5 (NaN without it)."""
     df = results.to_pandas()
     out = {}
     for (model, temp), group in df.groupby(["model", "oil_temp_c"], sort=True):
@@ -35,6 +41,8 @@ def per_unit(results: pa.Table):
             fit=("free_run_fit_percent", "min"),
             free_max=("free_run_max_abs", "max"),
         )
+        val5 = group[group["experiment"] == VALIDATION_5].set_index("unit")
+        agg["fit_val5"] = val5["free_run_fit_percent"].reindex(agg.index)
         out[(model, float(temp))] = agg
     return out
 
@@ -79,7 +87,16 @@ def write_report(results: pa.Table, units: pa.Table, out_dir: Path, title: str) 
             n: _spearman(params.loc[agg.index, n].to_numpy(), agg["fit"].to_numpy()) for n in names
         }
         worst = agg.sort_values("p99", ascending=False).head(WORST)
+        has_val5 = bool(agg["fit_val5"].notna().all())
+        fit_ok = float((agg["fit_val5"] >= FIT_BAR_PERCENT).mean() * 100.0) if has_val5 else None
+        both = (
+            float(((agg["p99"] <= P99_BAR_BAR) & (agg["fit_val5"] >= FIT_BAR_PERCENT)).mean() * 100)
+            if has_val5
+            else None
+        )
         summary[label] = {
+            "meets_val5_fit_percent": fit_ok,
+            "meets_both_percent": both,
             "units": len(agg),
             "meets_one_step_p99_percent": meets,
             "one_step_p99_median": float(agg["p99"].median()),
@@ -98,6 +115,15 @@ def write_report(results: pa.Table, units: pa.Table, out_dir: Path, title: str) 
             f"{agg['p99'].median():.3f}, max {agg['p99'].max():.3f} bar; worst free-run fit: "
             f"median {agg['fit'].median():.1f} %, min {agg['fit'].min():.1f} %).",
             "",
+            *(
+                [
+                    f"Validation 5 free-run fit >= {FIT_BAR_PERCENT:g} %: {fit_ok:.1f} % of units; "
+                    f"both bars: {both:.1f} % of units.",
+                    "",
+                ]
+                if has_val5
+                else []
+            ),
             f"![histograms]({png.name})",
             "",
         ]
