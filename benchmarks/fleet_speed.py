@@ -59,14 +59,15 @@ def noop(task):
     return task
 
 
-def timed(spec, out: Path, workers: int) -> float:
+def timed(spec, out: Path, workers: int) -> tuple[float, float]:
+    """Wall seconds of the run, and CPU seconds of this process (all the work when serial)."""
     store = RunDir(out, spec, "evaluate", resume=False)
     tasks = make_tasks(spec, "evaluate")
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     run_tasks(tasks, [task_key(t) for t in tasks], run_task, store.write_part, workers=workers)
-    seconds = time.perf_counter() - t0
+    seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
     store.collect()
-    return seconds
+    return seconds, cpu
 
 
 def main() -> int:
@@ -95,9 +96,9 @@ def main() -> int:
     )
 
     with tempfile.TemporaryDirectory(prefix="fleet-bench-") as tmp:
-        t_serial = timed(spec, Path(tmp) / "serial", 0)
-        t_one = timed(spec, Path(tmp) / "one", 1)
-        t_two = timed(spec, Path(tmp) / "two", 2)
+        t_serial, cpu_serial = timed(spec, Path(tmp) / "serial", 0)
+        t_one, _ = timed(spec, Path(tmp) / "one", 1)
+        t_two, _ = timed(spec, Path(tmp) / "two", 2)
         same = all(
             (Path(tmp) / d / RESULTS).read_bytes() == (Path(tmp) / "serial" / RESULTS).read_bytes()
             for d in ("one", "two")
@@ -107,11 +108,18 @@ def main() -> int:
     per_unit = t_two / args.units
     print(f"load average after: {os.getloadavg()[0]:.2f}")
     print(f"{args.units} units x 5 validations at 40 C, shipped models:")
-    print(f"  serial, one process   {t_serial:8.1f} s  ({t_serial / args.units:.2f} s/unit)")
+    print(
+        f"  serial, one process   {t_serial:8.1f} s  ({t_serial / args.units:.2f} s/unit wall, "
+        f"{cpu_serial / args.units:.2f} s/unit CPU)"
+    )
     print(f"  embedded, 1 worker    {t_one:8.1f} s  engine overhead {100 * overhead:+.1f} %")
     print(f"  embedded, 2 workers   {t_two:8.1f} s  1->2 scaling loss {100 * loss:+.1f} %")
     print(f"  result tables byte-identical: {same}")
     projected = per_unit * 1000
+    print(
+        f"1,000 units on 2 idle cores from the serial CPU time: "
+        f"{cpu_serial / args.units * 1000 / 2 / 60:.1f} min"
+    )
     print(
         f"1,000 units at the 2-worker rate: {projected / 60:.1f} min "
         f"(bar {TIME_BAR_S / 60:.0f} min: {'met' if projected <= TIME_BAR_S else 'NOT met'})"

@@ -49,7 +49,7 @@ def timed_run(params, oil_temp_c: float, pcsv: np.ndarray, sol: np.ndarray, per_
     plant.reset(pcsv[0], sol[0])
     start = time.process_time()
     if per_step:
-        out = np.array([plant.step(a, b) for a, b in zip(pcsv.tolist(), sol.tolist())])
+        out = np.array([plant.step(a, b) for a, b in zip(pcsv.tolist(), sol.tolist(), strict=True)])
         p_line, p_eff = out[:, 0], out[:, 1]
     else:
         p_line, p_eff = plant.run(pcsv, sol)
@@ -79,7 +79,7 @@ def main() -> int:
     )
     parser.add_argument("--plain-child", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
-    n_plain = max(1, int(round(args.plain_seconds / STEP_S)))
+    n_plain = max(1, round(args.plain_seconds / STEP_S))
     if args.plain_child:
         plain_child(args.oil_temp, n_plain)
         return 0
@@ -127,7 +127,7 @@ def main() -> int:
         f"oil {args.oil_temp:g} C, noise off"
     )
     print(
-        f"integration: RK4, substep {substep_ms:g} ms ({int(round(10 / substep_ms))} per 10 ms step), "
+        f"integration: RK4, substep {substep_ms:g} ms ({round(10 / substep_ms)} per 10 ms step), "
         "segments split at SOL PWM edges and hard-stop contacts"
     )
     print(
@@ -143,7 +143,8 @@ def main() -> int:
         f"max |dp_line| = {err_line:.4f} bar, max |dp_eff| = {err_eff:.4f} bar"
     )
     print(
-        f"plain CPython, same code (NUMBA_DISABLE_JIT=1): {plain['steps'] * STEP_S:.2f} s simulated in "
+        f"plain CPython, same code (NUMBA_DISABLE_JIT=1): "
+        f"{plain['steps'] * STEP_S:.2f} s simulated in "
         f"{plain['cpu']:.2f} s CPU = {speed_plain:.3f}x real time"
     )
     print(
@@ -152,7 +153,8 @@ def main() -> int:
     )
     ok = min(speed_run, speed_step) >= SPEED_BAR and max(err_line, err_eff) <= ERROR_BAR
     print(
-        f"bar: >= {SPEED_BAR:g}x real time with <= {ERROR_BAR:g} bar error: {'PASS' if ok else 'FAIL'}"
+        f"bar: >= {SPEED_BAR:g}x real time with <= {ERROR_BAR:g} bar error: "
+        f"{'PASS' if ok else 'FAIL'}"
     )
     return 0 if ok else 1
 

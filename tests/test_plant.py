@@ -6,7 +6,9 @@ TCU samples it; horizons are short so the whole file runs in seconds.
 
 from __future__ import annotations
 
+import itertools
 import math
+import re
 
 import numpy as np
 import pytest
@@ -34,7 +36,7 @@ def phase_lag_deg(which: str, freq: float, lo: float, hi: float, hold: float) ->
     """Phase lag of P_eff behind the input (sign-corrected for PCSV's inverse action)."""
     n_settle = int(max(1.0, 1.0 / freq) / STEP_S)
     periods = 1 if freq < 0.5 else 3
-    n = n_settle + int(round(periods / freq / STEP_S))
+    n = n_settle + round(periods / freq / STEP_S)
     t = np.arange(n) * STEP_S
     u = (lo + hi) / 2 - (hi - lo) / 2 * np.cos(2 * np.pi * freq * t)
     if which == "pcsv":
@@ -106,7 +108,9 @@ def test_missing_file_and_dict_overrides():
     with pytest.raises(ConfigError, match="no such plant parameter file"):
         load_params("/nonexistent/plant.toml")
     assert load_params(overrides={"sensor.noise_rms_bar": 0.05})["sensor.noise_rms_bar"] == 0.05
-    with pytest.raises(ConfigError, match="overrides: sensor.lag_ms = 0: must be >= 0.01"):
+    with pytest.raises(
+        ConfigError, match=re.escape("overrides: sensor.lag_ms = 0: must be >= 0.01")
+    ):
         load_params(overrides={"sensor.lag_ms": 0})
 
 
@@ -142,7 +146,8 @@ def test_every_shipped_parameter_reaches_the_kernel():
             except ConfigError:
                 params = base.replace({dotted: value * 0.9})
             changed = [
-                not np.array_equal(derive(params, t), ref) for t, ref in zip(temps, reference)
+                not np.array_equal(derive(params, t), ref)
+                for t, ref in zip(temps, reference, strict=True)
             ]
             assert any(changed), dotted
 
@@ -170,7 +175,7 @@ def test_seeded_noise_repeats_and_step_equals_run_equals_simulate():
     sol = rng.uniform(20, 100, 300)
     stepped = Plant(seed=11)
     stepped.reset(pcsv[0], sol[0])
-    by_step = np.array([stepped.step(a, b) for a, b in zip(pcsv, sol)])
+    by_step = np.array([stepped.step(a, b) for a, b in zip(pcsv, sol, strict=True)])
     batch = Plant(seed=11)
     batch.reset(pcsv[0], sol[0])
     by_run = np.column_stack(batch.run(pcsv, sol))
@@ -244,7 +249,7 @@ def test_sensor_is_sampled_and_held_at_the_step_end():
 
 def test_item1_pcsv_map_at_sol_100():
     p_eff = [steady(d, 100) for d in PCSV_LEVELS]
-    assert all(a > b for a, b in zip(p_eff, p_eff[1:])), p_eff
+    assert all(a > b for a, b in itertools.pairwise(p_eff)), p_eff
     assert p_eff[0] == pytest.approx(7.4, abs=0.2)
     assert p_eff[-1] == pytest.approx(5.5, abs=0.2)
 
@@ -256,13 +261,15 @@ def test_item2_sol_maps_independent_of_pcsv_below_saturation():
     duties = np.arange(30, 101, 5)
     maps = {pcsv: np.array([steady(pcsv, d) for d in duties]) for pcsv in (10, 20, 30)}
     saturation = {pcsv: steady(pcsv, 100) for pcsv in (10, 20, 30)}
-    item1 = dict(zip((10, 20, 30), (steady(10, 100), steady(20, 100), steady(30, 100))))
+    item1 = dict(
+        zip((10, 20, 30), (steady(10, 100), steady(20, 100), steady(30, 100)), strict=True)
+    )
     unsaturated = np.ones(duties.size, bool)
     for pcsv in maps:
         unsaturated &= maps[pcsv] < saturation[pcsv] - 0.1
     assert unsaturated.sum() >= 6
     spread = np.ptp(np.array([maps[p][unsaturated] for p in maps]), axis=0)
-    assert spread.max() <= 0.15, dict(zip(duties[unsaturated], spread))
+    assert spread.max() <= 0.15, dict(zip(duties[unsaturated], spread, strict=True))
     for pcsv in maps:
         plateau = maps[pcsv][duties >= 85].mean()
         assert plateau == pytest.approx(item1[pcsv], abs=0.2)
@@ -294,7 +301,7 @@ def test_item4_sol_sweep_lags_more_and_grows(lags):
     freqs = sorted(sol)
     for f in freqs:
         assert sol[f] > pcsv[f], (f, sol[f], pcsv[f])
-    assert all(sol[a] < sol[b] for a, b in zip(freqs, freqs[1:])), sol
+    assert all(sol[a] < sol[b] for a, b in itertools.pairwise(freqs)), sol
     assert max(sol[f] for f in (5.0, 7.0, 10.0)) >= 90.0
 
 

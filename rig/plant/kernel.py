@@ -308,9 +308,9 @@ def stop_force(x, lo, hi, v, force):
 
 
 @njit(cache=True, inline="always")
-def coil_di(v, r, l, i):
+def coil_di(v, r, inductance, i):
     """Coil current derivative; the freewheel diode keeps the current non-negative."""
-    di = (v - r * i) / l
+    di = (v - r * i) / inductance
     if i <= 0.0 and di < 0.0:
         return 0.0
     return di
@@ -580,7 +580,7 @@ def rk4_segment(x, prm, pcsv_u, sol_on, duration, h_max, work):
     """
     if duration <= 0.0:
         return
-    n = int(math.ceil(duration / h_max - 1e-9))
+    n = int(math.ceil(duration / h_max - 1e-9))  # noqa: RUF046 - an int under numba too
     h = duration / n
     before = work[5]
     m = x.shape[0]
@@ -634,7 +634,7 @@ def advance(x, prm, pwm, pcsv_duty, sol_duty, t0, step, h_max, work):
 
 @njit(cache=True)
 def run(x, prm, pwm, pcsv_duty, sol_duty, t0, step, h_max, out):
-    """Advance ``len(pcsv_duty)`` steps; ``out[k]`` = transducer outputs (Pa) at the end of step k."""
+    """Advance ``len(pcsv_duty)`` steps; ``out[k]``: the transducer outputs (Pa) after step k."""
     work = np.empty((6, x.shape[0]))
     for k in range(pcsv_duty.shape[0]):
         yl, ye = advance(x, prm, pwm, pcsv_duty[k], sol_duty[k], t0 + k * step, step, h_max, work)

@@ -19,8 +19,8 @@ from rig.errors import ConfigError
 from rig.plant import kernel
 from rig.plant.kernel import APC_STATE_NAMES, MPC_STATE_NAMES
 from rig.plant.params import PlantParams, load_params
+from rig.vocab import STEP_S
 
-STEP_S = 0.01
 OIL_TEMP_RANGE_C = (-20.0, 90.0)
 STATE_NAMES = MPC_STATE_NAMES + APC_STATE_NAMES
 SETTLE_S = 3.0
@@ -210,7 +210,9 @@ class SimResult:
         with open(path, "w", newline="") as handle:
             writer = csv.writer(handle)
             writer.writerow(self.COLUMNS)
-            for row in zip(self.t, self.pcsv_duty, self.sol_duty, self.p_line, self.p_eff):
+            for row in zip(
+                self.t, self.pcsv_duty, self.sol_duty, self.p_line, self.p_eff, strict=True
+            ):
                 writer.writerow(
                     (
                         f"{row[0]:.2f}",
@@ -272,7 +274,7 @@ class Plant:
     def _settle(self, pcsv_duty: float, sol_duty: float) -> np.ndarray:
         x = np.zeros(kernel.N_STATES)
         pwm = np.array([self._period, -SETTLE_S - self._period, 0.0])
-        n = int(round(SETTLE_S / STEP_S))
+        n = round(SETTLE_S / STEP_S)
         out = np.empty((n, 2))
         kernel.run(
             x,
@@ -297,7 +299,7 @@ class Plant:
     @property
     def state(self) -> dict[str, float]:
         """The 19 physical states by name (SI units)."""
-        return dict(zip(STATE_NAMES, self._x[: len(STATE_NAMES)].tolist()))
+        return dict(zip(STATE_NAMES, self._x[: len(STATE_NAMES)].tolist(), strict=True))
 
     # --- stepping ---
     def _noise(self, n: int) -> np.ndarray:
@@ -342,7 +344,7 @@ class Plant:
         return y_l / BAR, y_e / BAR
 
     def run(self, pcsv_duty: np.ndarray, sol_duty: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Advance ``len(pcsv_duty)`` steps in one compiled loop; same result as repeated :meth:`step`."""
+        """Advance ``len(pcsv_duty)`` steps in one compiled loop, as repeated :meth:`step` would."""
         u_p = check_duties("pcsv_duty", pcsv_duty)
         u_s = check_duties("sol_duty", sol_duty)
         if u_p.shape != u_s.shape:
