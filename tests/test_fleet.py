@@ -81,6 +81,21 @@ def test_small_fleet_on_the_embedded_cluster_equals_the_serial_run(tmp_path):
     assert (tmp_path / "cluster" / "hist_rnn_40C.png").stat().st_size > 0
 
 
+def test_the_same_tasks_run_on_an_existing_cluster(tmp_path):
+    from distributed import LocalCluster
+
+    spec = read_fleet(write_fleet(tmp_path, units=1))
+    serial = run_fleet(spec, tmp_path / "serial", workers=0)
+    with LocalCluster(
+        n_workers=1, threads_per_worker=1, host="127.0.0.1", dashboard_address="127.0.0.1:0"
+    ) as cluster:
+        remote = run_fleet(spec, tmp_path / "remote", scheduler=cluster.scheduler_address)
+    assert remote.stats.ran == serial.stats.ran == 2
+    assert (tmp_path / "remote" / RESULTS).read_bytes() == (
+        tmp_path / "serial" / RESULTS
+    ).read_bytes()
+
+
 def test_resume_repeats_no_finished_task(tmp_path):
     spec = read_fleet(write_fleet(tmp_path))
     out = tmp_path / "run"

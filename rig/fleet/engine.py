@@ -53,7 +53,8 @@ def local_cluster(workers: int):
         threads_per_worker=1,
         processes=True,
         host="127.0.0.1",
-        dashboard_address=None,
+        # the scheduler always serves HTTP; a free loopback port, not 8787, so runs coexist
+        dashboard_address="127.0.0.1:0",
         silence_logs=logging.ERROR,
         # numba and torch run one thread per worker: the workers are the parallelism
         env={"OMP_NUM_THREADS": "1", "NUMBA_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"},
