@@ -10,9 +10,11 @@ models, the default fleet's tolerances):
 * engine overhead = t(1 worker) / t(serial) - 1; scaling loss = 1 - t(1) / (2 t(2)); the
   2-worker rate projected to 1,000 units (bar: <= 15 min), or measured with ``--units 1000``.
 
-Wall times include starting and closing the embedded cluster. Bars (issue 14): overhead
-and scaling loss <= 5 %. On a machine whose other jobs use the cores, the scaling loss
-measures their load, not the engine's: the script prints the load average beside it.
+Each cluster is started and warmed up (one task's imports and compiled code on every
+worker) before the timed tasks; its start is printed apart. CPU seconds count every
+process involved (the scheduler runs in this one), so the CPU overhead holds on a busy
+machine, where wall times measure the other jobs too (the load average is printed).
+Bars (issue 14): overhead and scaling loss <= 5 %.
 
     .venv/bin/python benchmarks/fleet_speed.py [--units N] [--noop N]
 """
@@ -26,7 +28,10 @@ import tempfile
 import time
 from pathlib import Path
 
-from rig.fleet.engine import run_tasks
+import psutil
+from distributed import Client
+
+from rig.fleet.engine import local_cluster, run_tasks
 from rig.fleet.spec import parse_fleet
 from rig.fleet.store import RESULTS, RunDir
 from rig.fleet.tasks import make_tasks, run_task, task_key
@@ -59,15 +64,41 @@ def noop(task):
     return task
 
 
+def _cpu(pids: list[int]) -> float:
+    return sum(sum(psutil.Process(p).cpu_times()[:2]) for p in pids)
+
+
 def timed(spec, out: Path, workers: int) -> tuple[float, float]:
-    """Wall seconds of the run, and CPU seconds of this process (all the work when serial)."""
+    """Wall seconds of the tasks, and CPU seconds spent on them by every process involved.
+
+    Serial: this process. Cluster: a started, warmed-up embedded cluster (its start is timed
+    apart), run through the ``--scheduler`` path; CPU = this process (scheduler, client,
+    writing the parts) + the worker processes.
+    """
     store = RunDir(out, spec, "evaluate", resume=False)
     tasks = make_tasks(spec, "evaluate")
-    t0, c0 = time.perf_counter(), time.process_time()
-    run_tasks(tasks, [task_key(t) for t in tasks], run_task, store.write_part, workers=workers)
-    seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
+    keys = [task_key(t) for t in tasks]
+    if workers == 0:
+        t0, c0 = time.perf_counter(), time.process_time()
+        run_tasks(tasks, keys, run_task, store.write_part, workers=0)
+        seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
+    else:
+        t0 = time.perf_counter()
+        with local_cluster(workers) as cluster, Client(cluster) as client:
+            pids = list(client.run(os.getpid).values())
+            client.run(warm_up, tasks[0])  # imports and compiled-code loading, on every worker
+            started = time.perf_counter() - t0
+            w0, c0, t0 = _cpu(pids), time.process_time(), time.perf_counter()
+            run_tasks(tasks, keys, run_task, store.write_part, scheduler=cluster.scheduler_address)
+            seconds = time.perf_counter() - t0
+            cpu = time.process_time() - c0 + _cpu(pids) - w0
+        print(f"  ({workers} worker(s): cluster start and warm-up {started:.1f} s)")
     store.collect()
     return seconds, cpu
+
+
+def warm_up(task) -> None:
+    run_task({**task, "experiments": task["experiments"][:1]})
 
 
 def main() -> int:
@@ -96,9 +127,10 @@ def main() -> int:
     )
 
     with tempfile.TemporaryDirectory(prefix="fleet-bench-") as tmp:
+        warm_up(make_tasks(spec, "evaluate")[0])
         t_serial, cpu_serial = timed(spec, Path(tmp) / "serial", 0)
-        t_one, _ = timed(spec, Path(tmp) / "one", 1)
-        t_two, _ = timed(spec, Path(tmp) / "two", 2)
+        t_one, cpu_one = timed(spec, Path(tmp) / "one", 1)
+        t_two, cpu_two = timed(spec, Path(tmp) / "two", 2)
         same = all(
             (Path(tmp) / d / RESULTS).read_bytes() == (Path(tmp) / "serial" / RESULTS).read_bytes()
             for d in ("one", "two")
@@ -112,8 +144,14 @@ def main() -> int:
         f"  serial, one process   {t_serial:8.1f} s  ({t_serial / args.units:.2f} s/unit wall, "
         f"{cpu_serial / args.units:.2f} s/unit CPU)"
     )
-    print(f"  embedded, 1 worker    {t_one:8.1f} s  engine overhead {100 * overhead:+.1f} %")
-    print(f"  embedded, 2 workers   {t_two:8.1f} s  1->2 scaling loss {100 * loss:+.1f} %")
+    print(
+        f"  embedded, 1 worker    {t_one:8.1f} s  engine overhead {100 * overhead:+.1f} % wall, "
+        f"{100 * (cpu_one / cpu_serial - 1):+.1f} % CPU"
+    )
+    print(
+        f"  embedded, 2 workers   {t_two:8.1f} s  1->2 scaling loss {100 * loss:+.1f} % wall, "
+        f"CPU {100 * (cpu_two / cpu_serial - 1):+.1f} % over serial"
+    )
     print(f"  result tables byte-identical: {same}")
     projected = per_unit * 1000
     print(

@@ -55,9 +55,17 @@ def local_cluster(workers: int):
         host="127.0.0.1",
         # the scheduler always serves HTTP; a free loopback port, not 8787, so runs coexist
         dashboard_address="127.0.0.1:0",
-        silence_logs=logging.ERROR,
-        # numba and torch run one thread per worker: the workers are the parallelism
-        env={"OMP_NUM_THREADS": "1", "NUMBA_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"},
+        # a worker heartbeat racing the scheduler's close logs a traceback: tasks report their own
+        silence_logs=logging.CRITICAL,
+        env={
+            # numba and torch run one thread per worker: the workers are the parallelism
+            "OMP_NUM_THREADS": "1",
+            "NUMBA_NUM_THREADS": "1",
+            "MKL_NUM_THREADS": "1",
+            # the worker's statistical profiler samples every thread every 10 ms: CPU for a
+            # dashboard nobody watches here
+            "DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED": "False",
+        },
     )
 
 
