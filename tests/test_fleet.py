@@ -197,10 +197,3 @@ def test_the_file_is_bounded_before_parsing(tmp_path, capsys):
     deep = "units = 1\nseed = 1\nparams = " + "[" * 10 + "]" * 10 + "\n"
     with pytest.raises(ConfigError, match="deeper"):
         parse_fleet(deep)
-
-
-def test_the_metric_modes_are_the_identifiers():
-    from rig.fleet import identifier
-    from rig.ident import pipeline
-
-    assert identifier.MODES == pipeline.MODES

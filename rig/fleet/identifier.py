@@ -14,7 +14,8 @@ from pathlib import Path
 from rig.errors import ModelFileError
 from rig.ident.combined import CombinedModel
 from rig.ident.dataset import Record, record_from_arrays
-from rig.ident.metrics import METRIC_KEYS, error_metrics
+from rig.ident.evaluation import evaluate_model
+from rig.ident.metrics import METRIC_KEYS, MODES, Evaluation
 from rig.ident.modelfile import load_model
 from rig.observer.models import load_observer_model
 from rig.vocab import ModelKind, PresetName, RecordKind
@@ -23,6 +24,7 @@ __all__ = [
     "METRIC_KEYS",
     "MODES",
     "TRAINING_PRESETS",
+    "Evaluation",
     "Record",
     "identify_unit",
     "load_models",
@@ -30,8 +32,6 @@ __all__ = [
     "score",
 ]
 
-#: The metric modes of ``metrics.json`` (``rig.ident.pipeline.MODES``, which imports torch).
-MODES = ("one_step", "free_run")
 #: What identification from scratch trains on: the MPC and APC sets and the coupled part's.
 TRAINING_PRESETS = (PresetName.MPC_ID.value, PresetName.APC_ID.value, PresetName.COMBINED_ID.value)
 
@@ -41,13 +41,10 @@ def make_record(name: str, pcsv, sol, p_eff, p_line, kind: str | None) -> Record
     return record_from_arrays(name, pcsv, sol, p_eff, p_line, kind=kind)
 
 
-def score(model, record: Record) -> dict[str, dict[str, float]]:
-    """One-step and free-run metrics of ``model`` on ``record``, as in ``metrics.json``."""
-    u, y = record.inputs(), record.p_eff
-    return {
-        "one_step": error_metrics(y, model.predict(u, y), model.n0),
-        "free_run": error_metrics(y, model.simulate(u, y), model.n0),
-    }
+def score(model, record: Record) -> Evaluation:
+    """One-step and free-run metrics of ``model`` on ``record``, as the identifier evaluates."""
+    evaluation, _ = evaluate_model(model, record.inputs(), record.p_eff)
+    return evaluation
 
 
 @lru_cache(maxsize=8)
@@ -81,12 +78,13 @@ def load_models(models_dir: str, family: str) -> dict[str, object]:
     return _load(str(root), family, stamp)
 
 
-def identify_unit(records: list[Record], seed: int, baselines: bool) -> dict:
-    """Identify one unit from scratch; ``{record name: {family: {mode: metrics}}}`` on every record.
+def identify_unit(records: list[Record], seed: int, baselines: bool) -> dict[str, dict]:
+    """Identify one unit from scratch; ``{record name: {family: Evaluation}}`` on every record.
 
     The identifier's default training settings, training seed ``seed``, no progress bars.
     """
-    from rig.ident.pipeline import default_config, identify  # torch: only when training
+    from rig.ident.pipeline import identify  # torch: only when training
+    from rig.ident.recipe import default_config
 
     configs = {
         kind: replace(default_config(kind), seed=seed, progress=False) for kind in ("mpc", "apc")

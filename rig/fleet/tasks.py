@@ -93,7 +93,7 @@ def simulate_records(task: Task, names_and_csv: list[dict]) -> list[identifier.R
     return records
 
 
-def _row(task: Task, record, model: str, metrics: dict) -> Row:
+def _row(task: Task, record, model: str, metrics: identifier.Evaluation) -> Row:
     row: Row = {
         "task": task["task"],
         "unit": task["unit"],
