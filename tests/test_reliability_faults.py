@@ -194,10 +194,18 @@ def test_campaign_on_its_own_bus_fails_clearly_when_the_tcu_dies(isolated):
         )
         lines = campaign.output()
         hub_pid = int(re.search(r"brought up loopback hub \S+ \(pid (\d+)\)", "\n".join(lines))[1])
-        children = started_pids(lines)
+        broken_log = out / "mpc-id.log"
         wait_until(
-            lambda: (out / "mpc-id.log").stat().st_size > 0, "the first mpc-id frames on disk", 30
+            # the campaign reports ready with its first experiment, mpc-slow: mpc-id comes next
+            lambda: (
+                "rig tcu (mpc-id)" in started_pids(campaign.output())
+                and broken_log.exists()
+                and broken_log.stat().st_size > 0
+            ),
+            "the first mpc-id frames on disk",
+            60,
         )
+        children = started_pids(campaign.output())
         os.kill(children["rig tcu (mpc-id)"], signal.SIGKILL)
         assert campaign.popen.wait(120) == 1
         lines = campaign.output()

@@ -5,7 +5,6 @@ Core cases run without a bus; one case runs ``rig tcu`` as a process on a privat
 
 from __future__ import annotations
 
-import os
 import uuid
 
 import can
@@ -148,21 +147,18 @@ def test_the_exciter_names_another_sender_on_the_bus():
 
 def test_rig_tcu_reports_ready_and_its_result_and_survives_a_44_bar_plant(tmp_path):
     from rig.bus import open_bus
-    from rig.bus.hub import HubProcess
+    from rig.bus.hub_process import HubProcess
     from rig.campaign import Supervisor
-    from rig.status import STATUS_FILE_ENV, last_event
 
     params = tmp_path / "stiff.toml"
     params.write_text("[mpc]\nregulator_spring_preload_n = 300\n")
-    status_file = tmp_path / "status.jsonl"
-    env = {**os.environ, STATUS_FILE_ENV: str(status_file)}
     profile = build_profile("multisine", duration=5.0)
     with HubProcess() as hub, Supervisor(ready_timeout=120.0) as sup:
         bus_args = ["-i", "rig_hub", "-c", hub.channel]
         argv = ["tcu", *bus_args, "--clock", "lockstep", "--plant-params", str(params)]
         with open_bus(None, interface="rig_hub", channel=hub.channel) as bus:
-            tcu = sup.start_rig("rig tcu", argv, env=env)
-            ready = last_event(status_file, "ready")
+            tcu = sup.start_rig("rig tcu", argv)
+            ready = tcu.ready_event
             assert ready is not None and ready.fields["clock"] == "lockstep"
             assert ready.fields["bus"]
             exciter = Exciter(bus)
@@ -170,9 +166,8 @@ def test_rig_tcu_reports_ready_and_its_result_and_survives_a_44_bar_plant(tmp_pa
             result = exciter.run(profile, window=8, progress=False)
         assert result.answers == len(profile.t)
         assert sup.stop(tcu) == 0
-    report = last_event(status_file, "result")
-    assert report is not None
-    fields = report.fields
+        fields = tcu.result()
+    assert fields is not None
     assert fields["steps"] == len(profile.t) and fields["clamped_steps"] > 0
     assert fields["commands"]["accepted"] == len(profile.t)
     assert fields["summary"].startswith("commands accepted ")

@@ -39,6 +39,8 @@ STAGES = (
     "observer",
     "validation experiments",
     "evaluation",
+    "generalization suite",
+    "control",
     "report",
 )
 #: The training sets (the paper's two and combined-id), recorded first.
@@ -68,8 +70,12 @@ QUICK_TRAINING_COUPLED = {**QUICK_TRAINING, "max_iter": 3}
 #: ``--clock realtime``: the TCU and the sender run under SCHED_FIFO at this priority where
 #: allowed (root or CAP_SYS_NICE), so a busy machine does not push the TCU into failsafe.
 REALTIME_PRIORITY = 50
-#: Longest wait for the observer's ready report (s): it loads torch and the models.
+#: Longest wait for the observer's ready report (s): it loads and compiles the models.
 OBSERVER_READY_S = 60.0
+#: ``--quick``: the generalization suite on the shipped unit and one drawn unit, 8 s each.
+QUICK_SUITE = {"units": 2, "duration": 8.0}
+#: ``--quick``: the control stage on the up-shift only.
+QUICK_CONTROL_PRESETS = ("upshift",)
 
 
 class Stage:
@@ -224,6 +230,41 @@ def run_demo(
                 raise ExperimentError(
                     f"the live observer published nothing during {', '.join(silent)}"
                 )
+
+        with Stage("generalization suite", result, say):
+            from rig.suite import suite_report
+
+            result.suite_section = suite_report(
+                models_dir,
+                out,
+                records=identified.records,
+                **(QUICK_SUITE if config.quick else {}),
+            )
+            say(f"      wrote {out / 'suite'}")
+
+        with Stage("control", result, say), Supervisor() as supervisor:
+            from rig.control.reference import PRESETS as CONTROL_PRESETS
+            from rig.control.stage import run_control_stage
+
+            supervisor.start_rig(
+                "rig tcu (control)", ["tcu", *bus_args, "--clock", str(config.clock)]
+            )
+            bus = open_bus(namespace_from_bus_args(bus_args))
+            try:
+                stage = run_control_stage(
+                    bus,
+                    models=models_dir,
+                    presets=QUICK_CONTROL_PRESETS if config.quick else CONTROL_PRESETS,
+                    clock=config.clock,
+                    out_dir=out / "control",
+                    progress=config.progress,
+                )
+            finally:
+                bus.shutdown()
+            supervisor.check_alive()
+            result.control_rows, result.control_table = stage.rows, stage.table
+            result.control_figures = stage.figures
+            say(f"      {len(stage.rows)} closed-loop runs; figures in {out / 'control'}")
 
         with Stage("report", result, say):
             result.report = write_demo_report(result, out)

@@ -150,6 +150,22 @@ def write_demo_report(result: DemoResult, out: Path) -> Path:
         figure = plot_live(run, out / f"live_{run.name}.png")
         lines += [f"![live {run.name}]({figure.name})", ""]
     (out / "observer_live.json").write_text(json.dumps(live_json, indent=2) + "\n")
+    if result.suite_section:
+        lines += [result.suite_section, ""]
+    if result.control_rows:
+        lines += [
+            "## Closed-loop control",
+            "",
+            "`rig control` on the shift presets, over the bus against its own `rig tcu`: PI with "
+            "feedforward and MPC on the identified combined model, with the pressure sensor, and "
+            "MPC with the model's own free run as a virtual sensor (docs/control.md).",
+            "",
+            result.control_table,
+            "",
+        ]
+        for figure in result.control_figures:
+            shown = figure.relative_to(out) if figure.is_relative_to(out) else figure
+            lines += [f"![{figure.stem}]({shown})", ""]
     with path.open("a") as report:
         report.write("\n".join(lines) + "\n")
     return path

@@ -35,4 +35,10 @@ class DemoResult:
     live: list[LiveObserverRun] = field(default_factory=list)
     #: The live observer's ``result`` report at stop: ``stats`` (its counts and latencies).
     observer_stats: dict[str, Any] = field(default_factory=dict)
+    #: The generalization suite's report section (markdown), run on the identified models.
+    suite_section: str = ""
+    #: The control stage's metrics rows (rig.control.metrics) and its figures.
+    control_rows: list[dict[str, Any]] = field(default_factory=list)
+    control_table: str = ""
+    control_figures: list[Path] = field(default_factory=list)
     report: Path | None = None
