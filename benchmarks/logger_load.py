@@ -90,7 +90,7 @@ def main() -> int:
         tmpdir = Path(tmp)
         ready = tmpdir / "hub.ready"
         hub = subprocess.Popen(
-            [python, "-m", "rig.bus.hub", "--port", "0", "--ready-file", str(ready)],
+            [python, "-m", "rig", "bus", "serve", "--port", "0", "--ready-file", str(ready)],
             stderr=subprocess.DEVNULL,
         )
         processes = [hub]

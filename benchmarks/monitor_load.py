@@ -29,7 +29,7 @@ from pathlib import Path
 
 import can
 
-from rig.bus.hub import HubProcess
+from rig.bus.hub_process import HubProcess
 from rig.codec import Codec
 from rig.status import STATUS_FILE_ENV, last_event
 from rig.vocab import (

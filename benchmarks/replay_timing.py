@@ -29,7 +29,7 @@ from pathlib import Path
 import can
 import numpy as np
 
-from rig.bus.hub import HubProcess
+from rig.bus.hub_process import HubProcess
 from rig.codec import Codec
 from rig.replay.timing import MIN_DRIFT_SPAN_S
 from rig.vocab import (

@@ -18,7 +18,7 @@ import re
 import time
 
 from rig.bus import open_bus
-from rig.bus.hub import HubProcess
+from rig.bus.hub_process import HubProcess
 from rig.campaign import Supervisor
 from rig.excite import Exciter
 from rig.profiles import build_profile

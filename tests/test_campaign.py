@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from rig.bus.hub import HubProcess
+from rig.bus.hub_process import HubProcess
 from rig.campaign import Supervisor
 from rig.logio import read_sidecar
 

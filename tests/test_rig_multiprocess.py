@@ -24,7 +24,7 @@ from hypothesis import strategies as st
 
 import rig
 from rig.bus import open_bus
-from rig.bus.hub import HubProcess
+from rig.bus.hub_process import HubProcess
 from rig.bus.socketcan import interface_exists, socketcan_supported
 from rig.campaign import Supervisor
 from rig.codec import Codec
