@@ -15,7 +15,9 @@ import pytest
 
 from rig.bus.hub import MAX_UNJOINED_REPLY_BYTES, Hub, _Client
 from rig.bus.protocol import (
+    CLIENT_PROVES,
     CTRL_HELLO,
+    CTRL_NONCE,
     CTRL_REFUSED,
     CTRL_STATS,
     FLAG_CONTROL,
@@ -26,7 +28,8 @@ from rig.bus.protocol import (
     RECORD,
     RECORD_SIZE,
     control_record,
-    token_records,
+    proof,
+    proof_records,
 )
 
 
@@ -122,6 +125,17 @@ def frame(seq: int, arbitration_id: int = 0x123, flags: int = 0, dlc: int = 8) -
     return RECORD.pack(0.0, arbitration_id, flags, dlc, seq.to_bytes(4, "little") + bytes(4))
 
 
+def answer(client: _Client, transport: FakeTransport, token: bytes) -> bytes:
+    """What a client holding ``token`` sends before its hello: nothing without a token, else
+    its challenge (sent here) and then its proof (returned)."""
+    if not token:
+        return b""
+    client_nonce = b"12345678"
+    client.data_received(control_record(CTRL_NONCE, client_nonce))
+    hub_nonce = next(r[4] for r in transport.records() if r[1] == CTRL_NONCE)
+    return proof_records(proof(token, CLIENT_PROVES, client_nonce, hub_nonce))
+
+
 class Bench:
     """A hub on a fake loop and a fake monotonic clock, and its clients."""
 
@@ -136,7 +150,9 @@ class Bench:
         client, transport = _Client(self.hub), FakeTransport(self.count)
         client.connection_made(transport)
         if hello:
-            client.data_received(token_records(token) + control_record(CTRL_HELLO, b"\x00"))
+            client.data_received(
+                answer(client, transport, token) + control_record(CTRL_HELLO, b"\x00")
+            )
             assert client.joined
             transport.sent.clear()
             self.clock.now += 1.0  # the hello's share of the client's rate is back
@@ -216,9 +232,11 @@ def test_a_hub_with_a_token_admits_only_clients_presenting_it() -> None:
     token = bytes(range(16))
     bench = Bench(token=token)
     intruder, intruder_transport = bench.connect(hello=False)
-    intruder.data_received(token_records(bytes(16)) + control_record(CTRL_HELLO, b"\x00"))
+    intruder.data_received(
+        answer(intruder, intruder_transport, bytes(16)) + control_record(CTRL_HELLO, b"\x00")
+    )
     assert not intruder.joined and intruder_transport.closed
-    assert intruder_transport.records()[0][1:3] == (CTRL_REFUSED, FLAG_CONTROL)
+    assert intruder_transport.records()[-1][1:3] == (CTRL_REFUSED, FLAG_CONTROL)
     bare, bare_transport = bench.connect(hello=False)
     bare.data_received(control_record(CTRL_HELLO, b"\x00") + frame(1))
     assert not bare.joined and bare_transport.closed

@@ -21,8 +21,15 @@ What the hub bounds, so that no client can exhaust it or starve the others:
   standard ids <= 0x7FF, extended ids <= 0x1FFFFFFF. Others are counted by reason
   in the statistics and dropped.
 
-With a ``token`` (``rig bus up`` always sets one and keeps it in the bus record),
-a client joins only after presenting it (:data:`~rig.bus.protocol.CTRL_TOKEN`).
+- at most ``max_unjoined`` connections may wait unjoined (by default a quarter of the
+  hub's descriptor limit); a new one beyond that drops the oldest, so idle connections
+  cannot use up the hub's descriptors and keep clients out;
+- errors of the event loop (a failed ``accept``) are logged at most
+  :data:`LOOP_ERRORS_PER_MINUTE` times a minute, with the count of those left out.
+
+With a ``token`` (``rig bus up`` always sets one and keeps it in the bus record), a client
+joins only after a challenge and response in which the hub proves first that it holds the
+token, then the client (:data:`~rig.bus.protocol.CTRL_NONCE`); the token itself is never sent.
 
 Timestamps come from a monotonic clock anchored once to the wall clock at start,
 so a wall-clock step neither squeezes nor stretches the spacing of frames.
@@ -35,33 +42,40 @@ import hmac
 import json
 import logging
 import os
+import resource
+import secrets
 import signal
 import socket
 import struct
 import time
 from collections.abc import Callable
-from pathlib import Path
 from typing import Any
 
 from rig.bus.protocol import (
+    CLIENT_PROVES,
     CTRL_HELLO,
+    CTRL_NONCE,
+    CTRL_PROOF,
     CTRL_REFUSED,
     CTRL_STATS,
-    CTRL_TOKEN,
     FLAG_CONTROL,
     FLAG_ERROR,
     FLAG_EXTENDED,
     FLAG_OWN,
     FLAG_REMOTE,
+    HUB_PROVES,
+    NONCE_SIZE,
     OFFSET_FLAGS,
+    PROOF_SIZE,
     RECORD,
     RECORD_SIZE,
     REFUSED_TOKEN,
     TOKEN_SIZE,
     control_record,
     is_loopback,
+    proof,
+    proof_records,
 )
-from rig.bus.state import write_atomically
 
 log = logging.getLogger("rig.bus.hub")
 
@@ -81,6 +95,15 @@ DEFAULT_MAX_RATE = 20_000.0
 DEFAULT_BURST = 256
 #: Replies a connection that has not joined may leave unread before it is dropped.
 MAX_UNJOINED_REPLY_BYTES = 64 * 1024
+#: Event-loop errors (failed accepts ...) logged a minute at most; the others are counted.
+LOOP_ERRORS_PER_MINUTE = 10
+
+
+def default_max_unjoined() -> int:
+    """A quarter of this process's descriptor limit: unjoined connections never exhaust it."""
+    soft, _ = resource.getrlimit(resource.RLIMIT_NOFILE)
+    return max(4, (soft if soft != resource.RLIM_INFINITY else 4096) // 4)
+
 
 _CLIENT_FLAGS = FLAG_EXTENDED | FLAG_REMOTE | FLAG_ERROR
 
@@ -111,6 +134,7 @@ class Hub:
         max_rate: float = DEFAULT_MAX_RATE,
         burst: int = DEFAULT_BURST,
         token: bytes | None = None,
+        max_unjoined: int | None = None,
         clock: Callable[[], float] = time.monotonic,
         wall_clock: Callable[[], float] = time.time,
         loop: asyncio.AbstractEventLoop | None = None,
@@ -122,10 +146,13 @@ class Hub:
         self.max_rate = max_rate
         self.burst = burst
         self.token = token
+        self.max_unjoined = default_max_unjoined() if max_unjoined is None else max_unjoined
         self.clock = clock
         self.loop = loop
         #: Clients on the bus: connections that sent their hello (a statistics query never does).
         self.clients: list[_Client] = []
+        #: Connections not (yet) joined, oldest first (a dict keeps insertion order).
+        self.unjoined: dict[_Client, None] = {}
         self.started = wall_clock()
         self._epoch = self.started - clock()
         self.frames_relayed = 0
@@ -137,6 +164,8 @@ class Hub:
         self.request_floods = 0
         self.auth_failures = 0
         self.throttled = 0
+        self.unjoined_evictions = 0
+        self.loop_errors = 0
         self._last_timestamp = 0.0
 
     def stats(self) -> dict[str, object]:
@@ -154,6 +183,8 @@ class Hub:
             "request_floods": self.request_floods,
             "auth_failures": self.auth_failures,
             "throttled": self.throttled,
+            "unjoined_evictions": self.unjoined_evictions,
+            "loop_errors": self.loop_errors,
             "authenticated": self.token is not None,
         }
 
@@ -235,16 +266,23 @@ class Hub:
     def _control(self, client: _Client, record: bytearray) -> None:
         _, command, _, dlc, payload = RECORD.unpack(record)
         if command == CTRL_HELLO:
-            if self.token is not None and not hmac.compare_digest(
-                bytes(client.token_presented), self.token
-            ):
+            if self.token is not None and not client.proved(self.token):
                 self.auth_failures += 1
-                log.warning("client %s refused: it did not present the hub's token", client.peer)
+                log.warning("client %s refused: it did not prove it holds the token", client.peer)
                 client.refuse(REFUSED_TOKEN)
                 return
             client.join(bool(payload[0] & 1))
-        elif command == CTRL_TOKEN and len(client.token_presented) < TOKEN_SIZE:
-            client.token_presented += payload[: min(dlc, 8)]
+        elif command == CTRL_NONCE and self.token is not None and client.hub_nonce is None:
+            client.client_nonce = bytes(payload[: min(dlc, NONCE_SIZE)])
+            client.hub_nonce = secrets.token_bytes(NONCE_SIZE)
+            client.deliver(
+                control_record(CTRL_NONCE, client.hub_nonce)
+                + proof_records(
+                    proof(self.token, HUB_PROVES, client.client_nonce, client.hub_nonce)
+                )
+            )
+        elif command == CTRL_PROOF and len(client.proof_presented) < PROOF_SIZE:
+            client.proof_presented += payload[: min(dlc, 8)]
         elif command == CTRL_STATS:
             document = json.dumps(self.stats()).encode()
             client.deliver(
@@ -262,7 +300,10 @@ class _Client(asyncio.Protocol):
         self.joined = False
         self.closing = False
         self.peer = "?"
-        self.token_presented = bytearray()
+        #: The challenges of this connection (set by its :data:`CTRL_NONCE`) and its proof.
+        self.client_nonce = b""
+        self.hub_nonce: bytes | None = None
+        self.proof_presented = bytearray()
         self.transport: asyncio.Transport
         self._buffer = bytearray()
         #: Records this client may still send now (refilled at ``max_rate`` up to ``burst``).
@@ -282,10 +323,22 @@ class _Client(asyncio.Protocol):
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         peer = transport.get_extra_info("peername")
         self.peer = f"{peer[0]}:{peer[1]}" if peer else "?"
-        self.hub.connections_total += 1
+        hub = self.hub
+        hub.connections_total += 1
+        if len(hub.unjoined) >= hub.max_unjoined:
+            hub.unjoined_evictions += 1
+            next(iter(hub.unjoined)).abort()  # the oldest waiting: a new client gets its turn
+        hub.unjoined[self] = None
         loop = self.hub.loop
         if loop is not None:
             self._hello_timer = loop.call_later(self.hub.hello_timeout, self._hello_expired)
+
+    def proved(self, token: bytes) -> bool:
+        """Whether this client answered the hub's challenge with the proof ``token`` gives."""
+        if self.hub_nonce is None:
+            return False
+        expected = proof(token, CLIENT_PROVES, self.client_nonce, self.hub_nonce)
+        return hmac.compare_digest(bytes(self.proof_presented), expected)
 
     def _hello_expired(self) -> None:
         if not self.joined and not self.closing:
@@ -301,6 +354,7 @@ class _Client(asyncio.Protocol):
             if self._hello_timer is not None:
                 self._hello_timer.cancel()
             self.hub.clients.append(self)
+            self.hub.unjoined.pop(self, None)
             log.info("client %s joined the bus (%d clients)", self.peer, len(self.hub.clients))
         self.deliver(control_record(CTRL_HELLO))
 
@@ -384,6 +438,7 @@ class _Client(asyncio.Protocol):
     def abort(self) -> None:
         """Reset the connection: the client sees "connection reset", not a hub shutdown."""
         self.closing = True
+        self.hub.unjoined.pop(self, None)
         sock = self.transport.get_extra_info("socket")
         if sock is not None:
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
@@ -400,6 +455,7 @@ class _Client(asyncio.Protocol):
                 del self._buffer[:whole]
                 self.hub.relay(self, chunk)
         self.closing = True
+        self.hub.unjoined.pop(self, None)
         if self._buffer and len(self._buffer) % RECORD_SIZE:
             self.hub.partial_records += 1
         if self in self.hub.clients:
@@ -412,31 +468,60 @@ class _Client(asyncio.Protocol):
             )
 
 
+class _LoopErrorLog:
+    """The event loop's exception handler: every error counted, at most
+    :data:`LOOP_ERRORS_PER_MINUTE` logged a minute (one line each, no traceback), so a
+    client provoking errors (exhausting descriptors) cannot flood the hub's log."""
+
+    def __init__(self, hub: Hub) -> None:
+        self.hub = hub
+        self.window_start = -60.0
+        self.logged = 0
+        self.left_out = 0
+
+    def __call__(self, loop: asyncio.AbstractEventLoop, context: dict[str, Any]) -> None:
+        self.hub.loop_errors += 1
+        now = self.hub.clock()
+        if now - self.window_start >= 60.0:
+            if self.left_out:
+                log.error("%d more event-loop errors in the last minute, not logged", self.left_out)
+            self.window_start, self.logged, self.left_out = now, 0, 0
+        if self.logged >= LOOP_ERRORS_PER_MINUTE:
+            self.left_out += 1
+            return
+        self.logged += 1
+        exception = context.get("exception")
+        log.error(
+            "%s%s", context.get("message", "event-loop error"), f": {exception}" * bool(exception)
+        )
+
+
 async def serve(
     host: str = "127.0.0.1",
     port: int = 0,
     *,
-    ready_file: Path | None = None,
+    ready: Callable[[dict[str, object]], None] | None = None,
     stop: asyncio.Event | None = None,
     **options: Any,
 ) -> None:
     """Run a hub on ``host:port`` (loopback only) until ``stop`` is set (or SIGTERM/SIGINT).
 
-    ``options`` are :class:`Hub`'s. ``ready_file`` receives ``{host, port, pid}`` once
-    listening (and ``token``, hex, if the hub has one), mode 0600.
+    ``options`` are :class:`Hub`'s. ``ready`` is called with ``{host, port, pid}`` once
+    listening (and ``token``, hex, if the hub has one).
     """
     if not is_loopback(host):
         raise ValueError(f"the hub binds loopback only, not {host!r}")
     loop = asyncio.get_running_loop()
     hub = Hub(loop=loop, **options)
+    loop.set_exception_handler(_LoopErrorLog(hub))
     server = await loop.create_server(lambda: _Client(hub), host, port, reuse_address=True)
     bound_host, bound_port = server.sockets[0].getsockname()[:2]
     log.info("loopback hub listening on %s:%d (pid %d)", bound_host, bound_port, os.getpid())
-    if ready_file is not None:
-        ready: dict[str, object] = {"host": bound_host, "port": bound_port, "pid": os.getpid()}
+    if ready is not None:
+        info: dict[str, object] = {"host": bound_host, "port": bound_port, "pid": os.getpid()}
         if hub.token is not None:
-            ready["token"] = hub.token.hex()
-        write_atomically(ready_file, json.dumps(ready))
+            info["token"] = hub.token.hex()
+        ready(info)
     stop = stop or asyncio.Event()
     for signum in (signal.SIGTERM, signal.SIGINT):
         loop.add_signal_handler(signum, stop.set)

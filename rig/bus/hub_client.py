@@ -3,40 +3,54 @@
 Any python-can tool works against the hub, e.g.
 ``python -m can.logger -i rig_hub -c 127.0.0.1:PORT``; without a channel it
 connects to the hub that ``rig bus up`` started. A hub started by ``rig bus up``
-admits only clients presenting its token: ``token`` (hex), else the token of the
-bus record when the channel is the recorded hub's, so python-can users need
-nothing more. The constructor returns once the
+admits only clients that prove they hold its token: ``token`` (hex), else the token of
+the bus record when the channel is the recorded hub's, so python-can users need
+nothing more. The hub proves first that it holds the token too, and the token itself
+is never sent: a process listening on the port of a hub that died is refused before
+it learns anything. The constructor returns once the
 hub has acknowledged the client's hello, so every frame sent on the bus after
 that reaches it. A closed or reset connection
 raises :class:`can.CanOperationError` on the next ``send`` and, once the frames
-already received have been delivered, on ``recv``.
+already received have been delivered, on ``recv``; so does a frame the hub would drop
+(FD, DLC over 8, an id beyond its format's range). Every failure to open the bus is a
+:class:`can.CanInitializationError` (:class:`HubInitializationError`).
 """
 
 from __future__ import annotations
 
+import hmac
+import secrets
 import select
 import socket
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from typing import Any
 
 import can
 
 from rig.bus.protocol import (
+    CLIENT_PROVES,
     CTRL_HELLO,
+    CTRL_NONCE,
+    CTRL_PROOF,
     CTRL_REFUSED,
     FLAG_CONTROL,
     FLAG_ERROR,
     FLAG_EXTENDED,
     FLAG_OWN,
     FLAG_REMOTE,
+    HUB_PROVES,
     INTERFACE_NAME,
+    NONCE_SIZE,
+    PROOF_SIZE,
     RECORD,
     RECORD_SIZE,
     control_record,
     parse_address,
-    token_records,
+    proof,
+    proof_records,
 )
 from rig.bus.state import read_recorded_bus
 from rig.errors import BusError
@@ -47,11 +61,17 @@ _RECV_BYTES = 256 * 1024
 SHUTDOWN_DRAIN_S = 1.0
 
 
+class HubInitializationError(can.CanInitializationError, BusError):
+    """The loopback hub bus cannot be opened: python-can's initialization error (what
+    python-can users catch) and a :class:`~rig.errors.BusError` (one line in rig's CLI)."""
+
+
 class HubBus(can.BusABC):
     """A client of the loopback hub (classic CAN frames, DLC 0..8).
 
     ``connect_timeout``: seconds to connect and to be acknowledged by the hub;
-    either failure raises :class:`can.CanInitializationError`.
+    either failure raises :class:`HubInitializationError` (a
+    :class:`can.CanInitializationError`).
     """
 
     def __init__(
@@ -71,7 +91,7 @@ class HubBus(can.BusABC):
         try:
             sock = socket.create_connection((host, port), timeout=connect_timeout)
         except OSError as exc:
-            raise can.CanInitializationError(
+            raise HubInitializationError(
                 f"cannot connect to the loopback hub at {self.address}: {exc} "
                 "(is it running? see `rig bus status`)"
             ) from None
@@ -91,6 +111,8 @@ class HubBus(can.BusABC):
         self.channel_info = f"loopback hub {self.address}"
         self._joined = False
         self._refused: int | None = None
+        self._hub_nonce: bytes | None = None
+        self._hub_proof = bytearray()
         try:
             self._join(receive_own_messages, connect_timeout, secret)
         except BaseException:
@@ -99,40 +121,66 @@ class HubBus(can.BusABC):
         super().__init__(channel=self.address, can_filters=can_filters, **kwargs)
 
     def _join(self, receive_own_messages: bool, timeout: float, token: bytes) -> None:
-        """Send the hello (after the token) and wait for the hub's acknowledgement: from then on
-        no frame misses us."""
+        """Join the bus: with a token, challenge the hub and check its proof before proving
+        ours; then send the hello and wait for the hub's acknowledgement, from which on no
+        frame misses us."""
         deadline = time.monotonic() + timeout
+        hello = control_record(CTRL_HELLO, bytes([1 if receive_own_messages else 0]))
         try:
-            self._sock.sendall(
-                token_records(token)
-                + control_record(CTRL_HELLO, bytes([1 if receive_own_messages else 0]))
-            )
-            while not self._joined:
-                if self._refused is not None:
-                    raise can.CanInitializationError(
-                        f"the loopback hub at {self.address} refused to let us join: "
-                        + ("wrong token" if token else "it requires a token")
-                        + " (python-can users: use the channel recorded by `rig bus up`, "
-                        "or pass its token)"
+            if token:
+                client_nonce = secrets.token_bytes(NONCE_SIZE)
+                self._sock.sendall(control_record(CTRL_NONCE, client_nonce))
+                self._wait(
+                    lambda: self._hub_nonce is not None and len(self._hub_proof) >= PROOF_SIZE,
+                    deadline,
+                    timeout,
+                    token,
+                )
+                assert self._hub_nonce is not None
+                expected = proof(token, HUB_PROVES, client_nonce, self._hub_nonce)
+                if not hmac.compare_digest(bytes(self._hub_proof[:PROOF_SIZE]), expected):
+                    raise HubInitializationError(
+                        f"the loopback hub at {self.address} does not prove it holds our token, "
+                        "so we refused to join: wrong token, or not the rig hub recorded (another "
+                        "process may listen on the port of a hub that died; run `rig bus up`)"
                     )
-                remaining = deadline - time.monotonic()
-                if remaining <= 0 or not self._rx_poll.poll(int(remaining * 1000) + 1):
-                    raise can.CanInitializationError(
-                        f"the loopback hub at {self.address} did not acknowledge joining within "
-                        f"{timeout:g} s (is it a rig hub of this version? restart it with "
-                        "`rig bus down` and `rig bus up`)"
-                    )
-                data = self._sock.recv(_RECV_BYTES)
-                if not data and self._refused is None:
-                    raise can.CanInitializationError(
-                        f"the loopback hub at {self.address} closed the connection before "
-                        "acknowledging joining"
-                    )
-                self._feed(data)
+                hello = (
+                    proof_records(proof(token, CLIENT_PROVES, client_nonce, self._hub_nonce))
+                    + hello
+                )
+            self._sock.sendall(hello)
+            self._wait(lambda: self._joined, deadline, timeout, token)
         except OSError as exc:
-            raise can.CanInitializationError(
+            raise HubInitializationError(
                 f"lost the loopback hub at {self.address} while joining: {exc}"
             ) from None
+
+    def _wait(
+        self, done: Callable[[], bool], deadline: float, timeout: float, token: bytes
+    ) -> None:
+        """Read the hub's replies until ``done()``, a refusal, end of file or ``deadline``."""
+        while not done():
+            if self._refused is not None:
+                raise HubInitializationError(
+                    f"the loopback hub at {self.address} refused to let us join: "
+                    + ("wrong token" if token else "it requires a token")
+                    + " (python-can users: use the channel recorded by `rig bus up`, "
+                    "or pass its token)"
+                )
+            remaining = deadline - time.monotonic()
+            if remaining <= 0 or not self._rx_poll.poll(int(remaining * 1000) + 1):
+                raise HubInitializationError(
+                    f"the loopback hub at {self.address} did not acknowledge joining within "
+                    f"{timeout:g} s (is it a rig hub of this version? restart it with "
+                    "`rig bus down` and `rig bus up`)"
+                )
+            data = self._sock.recv(_RECV_BYTES)
+            if not data and self._refused is None:
+                raise HubInitializationError(
+                    f"the loopback hub at {self.address} closed the connection before "
+                    "acknowledging joining"
+                )
+            self._feed(data)
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         rx = self._rx
@@ -181,6 +229,10 @@ class HubBus(can.BusABC):
                 self._joined = self._joined or arbitration_id == CTRL_HELLO
                 if arbitration_id == CTRL_REFUSED:
                     self._refused = payload[0]
+                elif arbitration_id == CTRL_NONCE and self._hub_nonce is None:
+                    self._hub_nonce = payload[: min(dlc, NONCE_SIZE)]
+                elif arbitration_id == CTRL_PROOF and len(self._hub_proof) < PROOF_SIZE:
+                    self._hub_proof += payload[: min(dlc, 8)]
                 continue
             append(
                 message(
@@ -198,9 +250,16 @@ class HubBus(can.BusABC):
         del buffer[:whole]
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        if msg.is_fd or msg.dlc > 8:
+        if msg.is_fd or msg.dlc > 8 or len(msg.data) > 8:
             raise can.CanOperationError(
                 "the loopback hub carries classic CAN frames only (DLC 0..8)"
+            )
+        limit = 0x1FFFFFFF if msg.is_extended_id or msg.is_error_frame else 0x7FF
+        if not 0 <= msg.arbitration_id <= limit:
+            raise can.CanOperationError(
+                f"arbitration id 0x{msg.arbitration_id:X} is beyond the "
+                f"{'extended' if msg.is_extended_id else 'standard'} range (0..0x{limit:X}); "
+                "the loopback hub would drop it"
             )
         flags = (
             (FLAG_EXTENDED if msg.is_extended_id else 0)
@@ -248,13 +307,16 @@ def _resolve_address(channel: str | None, host: str | None, port: int | None) ->
         try:
             return parse_address(str(channel))
         except ValueError as exc:
-            raise can.CanInitializationError(str(exc)) from None
+            raise HubInitializationError(str(exc)) from None
     if port:
         return host or "127.0.0.1", int(port)
-    recorded = read_recorded_bus()
-    if recorded and recorded.get("interface") == INTERFACE_NAME:
-        return parse_address(str(recorded["channel"]))
-    raise can.CanInitializationError(
+    try:
+        recorded = read_recorded_bus()
+        if recorded and recorded.get("interface") == INTERFACE_NAME:
+            return parse_address(str(recorded["channel"]))
+    except (BusError, ValueError) as exc:
+        raise HubInitializationError(f"rig_hub without a channel: {exc}") from None
+    raise HubInitializationError(
         "rig_hub needs a channel HOST:PORT (or run `rig bus up` to start and record a hub)"
     )
 
@@ -277,7 +339,7 @@ def _token_for(host: str, port: int, token: str | None) -> bytes:
     try:
         return bytes.fromhex(str(token))
     except ValueError:
-        raise can.CanInitializationError("rig_hub token is not hexadecimal") from None
+        raise HubInitializationError("rig_hub token is not hexadecimal") from None
 
 
 def _same_address(channel: str, host: str, port: int) -> bool:

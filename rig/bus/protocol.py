@@ -15,6 +15,8 @@ client and the hub; its arbitration id holds the ``CTRL_*`` command.
 
 from __future__ import annotations
 
+import hashlib
+import hmac
 import struct
 
 #: The python-can interface name of :class:`rig.bus.hub_client.HubBus`.
@@ -38,15 +40,26 @@ CTRL_HELLO = 1
 #: (u64) of the JSON document that follows the record.
 CTRL_STATS = 2
 
-#: Client -> hub, before its hello when the hub has a token: the next ``dlc`` bytes of the
-#: token (two records carry the :data:`TOKEN_SIZE` bytes).
-CTRL_TOKEN = 3
+#: Client -> hub, before its hello when the hub has a token: ``data`` holds the client's
+#: :data:`NONCE_SIZE`-byte challenge. Hub -> client, the answer: ``data`` holds the hub's own
+#: challenge, and :data:`CTRL_PROOF` records follow with the hub's proof that it holds the
+#: token. The client checks that proof *before* it proves anything itself, so the token is
+#: never sent, and a process listening on a dead hub's port learns nothing from a client.
+CTRL_NONCE = 3
 #: Hub -> client, instead of the hello acknowledgement: ``data[0]`` holds the reason
 #: (:data:`REFUSED_TOKEN`); the hub closes the connection after it.
 CTRL_REFUSED = 4
 REFUSED_TOKEN = 1
-#: Bytes of the secret a client of an authenticated hub presents.
+#: Either way, after the challenges: the next ``dlc`` bytes of a :data:`PROOF_SIZE`-byte proof
+#: (:func:`proof`); the client sends its proof just before its hello.
+CTRL_PROOF = 5
+#: Bytes of the secret shared by an authenticated hub and its clients.
 TOKEN_SIZE = 16
+NONCE_SIZE = 8
+PROOF_SIZE = hashlib.sha256().digest_size
+#: Who proves: the proofs of hub and client differ, so neither can replay the other's.
+HUB_PROVES = b"rig hub"
+CLIENT_PROVES = b"rig client"
 
 #: Byte offsets inside a record, for in-place edits by the hub.
 OFFSET_FLAGS = 12
@@ -60,9 +73,15 @@ def control_record(command: int, payload: bytes = b"") -> bytes:
     return RECORD.pack(0.0, command, FLAG_CONTROL, len(payload), payload)
 
 
-def token_records(token: bytes) -> bytes:
-    """The :data:`CTRL_TOKEN` records presenting ``token``."""
-    return b"".join(control_record(CTRL_TOKEN, token[i : i + 8]) for i in range(0, len(token), 8))
+def proof(token: bytes, who: bytes, client_nonce: bytes, hub_nonce: bytes) -> bytes:
+    """What ``who`` (:data:`HUB_PROVES` or :data:`CLIENT_PROVES`) sends to show it holds ``token``:
+    HMAC-SHA256 of both challenges, so it is new on every connection and reveals nothing."""
+    return hmac.new(token, who + client_nonce + hub_nonce, hashlib.sha256).digest()
+
+
+def proof_records(data: bytes) -> bytes:
+    """The :data:`CTRL_PROOF` records carrying ``data`` (8 bytes a record)."""
+    return b"".join(control_record(CTRL_PROOF, data[i : i + 8]) for i in range(0, len(data), 8))
 
 
 def parse_address(channel: str) -> tuple[str, int]:

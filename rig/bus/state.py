@@ -3,7 +3,7 @@
 The state directory is ``$RIG_STATE_DIR`` if set, else ``$XDG_RUNTIME_DIR/rig``,
 else ``/tmp/rig-$UID``. It holds ``bus.json`` (the recorded bus: python-can
 ``interface`` and ``channel`` plus what started it, and the hub's token),
-``hub.pid`` and ``hub.log``.
+``hub.pid``, ``hub.log`` and ``bus.lock`` (held by ``rig bus up`` and ``rig bus down``).
 
 The directory is trusted only if it is a real directory (not a symlink) owned by
 this user with no group or world access (mode 0700; it is created so). Any other
@@ -16,6 +16,7 @@ written with mode 0600, and replaced atomically through an ``O_EXCL`` temporary.
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import stat
@@ -30,6 +31,8 @@ from rig.errors import BusError
 BUS_FILE = "bus.json"
 HUB_PID_FILE = "hub.pid"
 HUB_LOG_FILE = "hub.log"
+LOCK_FILE = "bus.lock"
+#: Written by hubs of earlier versions; removed with the bus record.
 HUB_READY_FILE = "hub.ready"
 
 _NOFOLLOW = os.O_NOFOLLOW | os.O_CLOEXEC
@@ -138,6 +141,23 @@ def write_atomically(path: Path, text: str) -> None:
     with open(fd, "w", encoding="utf-8") as file:
         file.write(text)
     os.replace(tmp, path)
+
+
+@contextmanager
+def state_lock() -> Iterator[None]:
+    """Hold the state directory's lock (``flock`` on its lock file, opened without following a
+    symlink), waiting for whoever holds it: bringing a bus up or down is one at a time."""
+    with _open_dir(create=True) as dir_fd:
+        assert dir_fd is not None
+        try:
+            fd = os.open(LOCK_FILE, os.O_RDWR | os.O_CREAT | _NOFOLLOW, 0o600, dir_fd=dir_fd)
+        except OSError as exc:
+            raise BusError(f"cannot open {state_dir() / LOCK_FILE}: {exc.strerror}") from None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)
 
 
 def open_state_log(name: str) -> IO[bytes]:

@@ -7,7 +7,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from rig.bus import HUB_INTERFACE, hub, service, socketcan
+from rig.bus import HUB_INTERFACE, hub, service, socketcan, state
 from rig.errors import BusError
 
 
@@ -53,7 +53,10 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
         help="write {host, port, pid[, token]} (or {error}) here once listening (mode 0600)",
     )
     serve.add_argument(
-        "--daemon", action="store_true", help="fork into the background (used by `rig bus up`)"
+        "--ready-fd",
+        type=int,
+        help="write the same as one line to this inherited descriptor, then close it "
+        "(how `rig bus up` starts the hub)",
     )
     serve.add_argument(
         "--auth",
@@ -92,8 +95,8 @@ def _up(args: argparse.Namespace) -> int:
     result = service.bus_up(args.kind, port=args.port)
     for note in result.notes:
         print(f"rig bus: {note}", file=sys.stderr)
-    state = "already up" if result.already_up else "up"
-    print(f"{service.describe_record(result.record)}: {state}")
+    condition = "already up" if result.already_up else "up"
+    print(f"{service.describe_record(result.record)}: {condition}")
     if result.record["interface"] == HUB_INTERFACE:
         print(f"python-can tools: -i {HUB_INTERFACE} -c {result.record['channel']}")
     return 0
@@ -110,7 +113,7 @@ def _serve(args: argparse.Namespace) -> int:
         args.host,
         args.port,
         ready_file=args.ready_file,
-        daemon=args.daemon,
+        ready_fd=args.ready_fd,
         auth=args.auth,
         max_queue_frames=args.max_queue_frames,
         hello_timeout=args.hello_timeout,
@@ -133,7 +136,11 @@ def _status(args: argparse.Namespace) -> int:
     print(f"bus: {interface} {channel} (from {source})")
     if interface == HUB_INTERFACE:
         try:
-            stats = service.hub_stats(str(channel))
+            recorded = state.read_recorded_bus() if source == "rig bus up" else None
+            if recorded is not None and recorded["channel"] == channel:
+                stats = service.recorded_hub_stats(recorded)
+            else:
+                stats = service.hub_stats(str(channel))
         except BusError as exc:
             print(f"not running: {exc}; run `rig bus up`")
             return 1
