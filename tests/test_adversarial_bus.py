@@ -125,23 +125,23 @@ def test_a_bus_record_with_a_bad_channel_is_one_line_not_a_traceback(
     assert "Traceback" not in result.stderr, result.stderr
 
 
-def _hubs_with_ready_file(ready: Path) -> list[int]:
-    """Pids of running hubs told to write their ready file at ``ready``."""
+def _hubs_of(state: Path) -> list[int]:
+    """Pids of running hubs (``rig bus serve``) started with ``state`` as their state directory.
+
+    Found by their environment, not by a ready-file path in their arguments: a hub that
+    reports readiness through a pipe has none."""
     found = []
+    wanted = f"RIG_STATE_DIR={state}".encode()
     for entry in Path("/proc").iterdir():
         if entry.name.isdigit():
             try:
                 argv = (entry / "cmdline").read_bytes().split(b"\0")
+                environ = (entry / "environ").read_bytes().split(b"\0")
             except OSError:
                 continue
-            if b"serve" in argv and str(ready).encode() in argv:
+            if b"serve" in argv and wanted in environ:
                 found.append(int(entry.name))
     return found
-
-
-def _hubs_of(state: Path) -> list[int]:
-    """Pids of running hubs whose ready file is in ``state``."""
-    return _hubs_with_ready_file(state / "hub.ready")
 
 
 def test_two_concurrent_bus_ups_leave_no_hub_that_bus_down_cannot_stop(isolated: Path) -> None:
@@ -243,9 +243,9 @@ def test_the_hubs_ready_file_is_not_written_through_a_swapped_state_directory(
         state.symlink_to(target)
         up.wait(60)
         assert not (target / "hub.ready").exists(), "the hub wrote its ready file through the swap"
-        assert not _hubs_with_ready_file(state / "hub.ready"), "a hub runs on, unrecorded"
+        assert not _hubs_of(state), "a hub runs on, unrecorded"
     finally:
         if up.poll() is None:
             up.kill()
-        for pid in _hubs_with_ready_file(state / "hub.ready"):
+        for pid in _hubs_of(state):
             os.kill(pid, signal.SIGTERM)

@@ -514,7 +514,12 @@ async def serve(
     loop = asyncio.get_running_loop()
     hub = Hub(loop=loop, **options)
     loop.set_exception_handler(_LoopErrorLog(hub))
-    server = await loop.create_server(lambda: _Client(hub), host, port, reuse_address=True)
+    # asyncio accepts up to ``backlog`` connections at a time before the evicted ones are
+    # closed: kept small, the descriptors in flight stay well under the limit.
+    backlog = min(100, max(8, hub.max_unjoined // 4))
+    server = await loop.create_server(
+        lambda: _Client(hub), host, port, reuse_address=True, backlog=backlog
+    )
     bound_host, bound_port = server.sockets[0].getsockname()[:2]
     log.info("loopback hub listening on %s:%d (pid %d)", bound_host, bound_port, os.getpid())
     if ready is not None:

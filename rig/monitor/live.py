@@ -22,6 +22,9 @@ from rig.monitor.view import BusView
 
 #: Default redraws per second.
 DEFAULT_RATE_HZ = 10.0
+#: Fewest redraws per second: one in 1000 s. The wait between redraws must stay a time the
+#: event's timer can take (1e-300 Hz is a 1e300 s wait, an OverflowError).
+MIN_RATE_HZ = 0.001
 #: Frames held between two redraws before the receive thread drops (and counts) them:
 #: 100 s of the rig's traffic, so only a stalled main thread ever reaches it.
 MAX_INBOX = 32_768
@@ -94,7 +97,10 @@ def monitor(
     Ends after ``duration`` seconds, when ``stop`` is set, or when ``draw`` returns
     ``False``; the view then holds every frame received. Raises :class:`BusError`
     if the bus connection is lost. ``on_ready`` is called once the receive thread runs.
+    ``rate`` below :data:`MIN_RATE_HZ` is a :class:`ValueError`.
     """
+    if not rate >= MIN_RATE_HZ:
+        raise ValueError(f"rate {rate!r}: at least {MIN_RATE_HZ:g} redraws per second")
     stop = stop if stop is not None else threading.Event()
     receiver = Receiver(bus)
     receiver.start()

@@ -8,6 +8,7 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Callable
 from typing import Any
 
 log = logging.getLogger("rig.monitor")
@@ -18,7 +19,7 @@ PLAIN_WIDTH = 120
 
 def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     from rig.bus import add_bus_arguments
-    from rig.monitor.live import DEFAULT_RATE_HZ
+    from rig.monitor.live import DEFAULT_RATE_HZ, MIN_RATE_HZ
 
     parser = subparsers.add_parser(
         "monitor",
@@ -42,10 +43,10 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument(
         "--rate",
-        type=_positive_float,
+        type=_at_least(MIN_RATE_HZ),
         default=DEFAULT_RATE_HZ,
         metavar="HZ",
-        help="redraws per second at most (default %(default)g)",
+        help=f"redraws per second at most, {MIN_RATE_HZ:g} or more (default %(default)g)",
     )
     parser.add_argument(
         "--plain",
@@ -63,6 +64,18 @@ def _positive_float(text: str) -> float:
     if not value > 0 or value == float("inf"):
         raise argparse.ArgumentTypeError(f"must be a positive number, got {text!r}")
     return value
+
+
+def _at_least(smallest: float) -> Callable[[str], float]:
+    """An argparse type: a finite number no smaller than ``smallest``."""
+
+    def parse(text: str) -> float:
+        value = _positive_float(text)
+        if value < smallest:
+            raise argparse.ArgumentTypeError(f"must be at least {smallest:g}, got {text!r}")
+        return value
+
+    return parse
 
 
 def _can_encode(text: str) -> bool:

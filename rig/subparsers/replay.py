@@ -9,7 +9,7 @@ import signal
 import threading
 from pathlib import Path
 
-from rig.errors import ConfigError, LogFormatError
+from rig.errors import BusError, ConfigError, LogFormatError
 
 log = logging.getLogger("rig.replay")
 
@@ -157,4 +157,9 @@ def run(args: argparse.Namespace) -> int:
     report_result(**report.as_dict())
     if stopped_by:
         return 128 + stopped_by[0]
+    if report.frames == 0 and report.skipped_fd:
+        raise BusError(
+            f"{path}: nothing replayed: every frame ({report.skipped_fd}) is CAN FD and the "
+            "bus is classic CAN (open it with --fd)"
+        )
     return 0
