@@ -18,7 +18,7 @@ import pytest
 
 from rig.bus import HubBus, describe_bus
 from rig.bus.hub import HubProcess
-from rig.bus.protocol import CTRL_HELLO, RECORD_SIZE, control_record
+from rig.bus.protocol import CTRL_HELLO, RECORD, RECORD_SIZE, control_record
 from rig.bus.service import hub_stats
 
 pytestmark = pytest.mark.slow
@@ -281,9 +281,13 @@ def test_a_connection_without_hello_is_dropped_and_counted() -> None:
 
 
 def test_a_standard_id_beyond_11_bits_is_not_relayed(hub: HubProcess) -> None:
-    with HubBus(hub.channel) as receiver, HubBus(hub.channel) as sender:
-        sender.send(can.Message(arbitration_id=0xFFFFFFFF, is_extended_id=False, check=False))
-        sender.send(frame(5))
+    # A raw client: HubBus itself refuses to send such a frame (tests/test_bus_defects.py).
+    with HubBus(hub.channel) as receiver, socket.create_connection(("127.0.0.1", hub.port)) as raw:
+        raw.sendall(
+            control_record(CTRL_HELLO, b"\x00")
+            + RECORD.pack(0.0, 0xFFFFFFFF, 0, 0, bytes(8))
+            + RECORD.pack(0.0, 0x123, 0, 8, bytes([5]) + bytes(7))
+        )
         received = receiver.recv(5)
         assert received.arbitration_id == 0x123 and received.data[0] == 5
     stats = hub_stats(hub.channel)

@@ -347,6 +347,18 @@ def test_cli_fd_frame_on_the_classic_hub_is_skipped_and_counted_not_fatal(tmp_pa
     assert "drift not measured" in proc.stderr
 
 
+def test_cli_a_log_of_only_fd_frames_on_the_classic_hub_is_one_line_and_non_zero(tmp_path, hub):
+    """It used to print "replayed 0 frames ... p50 0 us" and exit 0, as if it had worked."""
+    log = [
+        can.Message(arbitration_id=0x123, is_fd=True, data=bytes(16), timestamp=i * 0.001)
+        for i in range(5)
+    ]
+    path = write_candump(tmp_path / "fd.log", log)
+    proc = run_rig("replay", path, "-i", "rig_hub", "-c", hub.channel)
+    assert proc.returncode != 0 and "Traceback" not in proc.stderr, proc.stderr
+    assert "nothing replayed: every frame (5) is CAN FD" in proc.stderr.strip().splitlines()[-1]
+
+
 def test_a_long_idle_gap_is_announced_not_silent(virtual_pair, monkeypatch, caplog):
     from rig.replay import player
 

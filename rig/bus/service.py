@@ -255,7 +255,7 @@ def bus_down() -> str | None:
         description = describe_record(recorded)
         if recorded["interface"] == INTERFACE_NAME:
             if not _stop_hub(recorded):
-                description += " was not running (whatever listens on its port is not it); record"
+                log.warning("%s was not running; its record is removed", description)
         elif recorded["interface"] == "socketcan" and recorded.get("created"):
             socketcan.delete_vcan(str(recorded["channel"]))
         forget_recorded_bus()
