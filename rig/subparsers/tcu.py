@@ -56,6 +56,15 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--no-noise", action="store_true", help="noise-free plant")
     parser.add_argument(
+        "--fault",
+        action="append",
+        default=[],
+        metavar="SPEC",
+        help="inject a fault, KIND[:onset=S,magnitude=M,ramp=S,duration=S] (repeatable), e.g. "
+        "leak:onset=5,magnitude=2,ramp=1; onset in plant time from start. Kinds, units and "
+        "significant magnitudes: docs/faults.md. Faults can also be sent at run time (rig fault)",
+    )
+    parser.add_argument(
         "--failsafe-pcsv",
         type=float,
         default=10.0,
@@ -105,6 +114,7 @@ def plant_cache_is_cold() -> bool:
 def run(args: argparse.Namespace) -> int:
     from rig import status
     from rig.bus import describe_bus, open_bus
+    from rig.faults import FaultInjector, parse_spec
     from rig.plant import Plant, load_params
     from rig.tcu import TcuConfig, TcuCore, TcuRunner
     from rig.tcu.clock import use_realtime_priority
@@ -117,6 +127,7 @@ def run(args: argparse.Namespace) -> int:
             )
     if not 0 < args.timeout_ms < math.inf:  # also refuses NaN
         raise ConfigError(f"--timeout-ms {args.timeout_ms}: must be positive and finite")
+    specs = [parse_spec(text) for text in args.fault]
     params = load_params(args.plant_params)
     if plant_cache_is_cold():
         print(
@@ -132,7 +143,10 @@ def run(args: argparse.Namespace) -> int:
         timeout_s=args.timeout_ms / 1e3,
         oil_temp_c=args.oil_temp,
     )
-    core = TcuCore(plant, config)
+    faults = FaultInjector(plant, seed=args.seed)
+    for spec in specs:
+        faults.schedule(spec)
+    core = TcuCore(plant, config, faults=faults)
     # Everything loaded so far lives until exit: keep the collector from walking it again, in the
     # step loop (pauses) and at interpreter exit (0.5-2 s of CPU for python-can's, asammdf's and
     # numba's modules, which made a stopped TCU miss its supervisor's deadline on a busy machine).
@@ -150,7 +164,9 @@ def run(args: argparse.Namespace) -> int:
         try:
             runner.announce()
             where = describe_bus(bus)
-            status.report_ready(bus=where, clock=args.clock)  # before the line some still read
+            status.report_ready(
+                bus=where, clock=args.clock, faults=[str(spec) for spec in specs]
+            )  # before the line some still read
             print(f"rig tcu: ready on {where} (clock {args.clock})", flush=True)
             runner.run()
         finally:
@@ -165,5 +181,6 @@ def run(args: argparse.Namespace) -> int:
                 commands=dataclasses.asdict(summary.stats),
                 jitter=None if summary.jitter is None else dataclasses.asdict(summary.jitter),
                 summary=str(summary.stats),
+                **faults.summary(),
             )
     return 0

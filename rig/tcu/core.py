@@ -23,6 +23,12 @@ Counter policy (AUTOSAR E2E profile 2 receiver):
 * after a command timeout the receiver re-synchronises: the next valid frame is
   accepted whatever its counter and tick (a restarted sender starts again at 0).
 
+Faults (:mod:`rig.faults`): every step runs through the core's
+:class:`~rig.faults.injector.FaultInjector` (physical faults set the plant's parameters
+before the step, sensor faults change ``P_Eff`` before the clamp, bus faults change the
+``TCU_Pressure`` frames sent); ``HIL_FaultCmd`` frames schedule faults at run time and
+``TCU_FaultStatus`` reports the active faults with ``TCU_Status``.
+
 Pressures beyond their transducer's span, the ``P_Line``/``P_Eff`` signal range of
 the DBC, are sent clamped to it, as a real transducer saturates; such steps are
 counted (``clamped_steps``) and flagged by ``TCU_Status.Sensor_Clamped``.
@@ -37,6 +43,7 @@ import can
 from rig.codec import Codec, CounterCheck
 from rig.codec.sequence import JUMPED, OK, REPEATED, SKIPPED
 from rig.errors import E2EError
+from rig.faults.injector import FAULT_STATUS, FaultInjector
 
 # CMD_STATS, COMMAND, PRESSURE, STATUS, STATUS_EVERY, STEP_S and signal_modulus are
 # re-exported for modules that still import them from here (rig.campaign).
@@ -147,10 +154,17 @@ class StepResult:
 class TcuCore:
     """Command checks, failsafe and frame building around one :class:`rig.plant.Plant`."""
 
-    def __init__(self, plant, config: TcuConfig, codec: Codec | None = None) -> None:
+    def __init__(
+        self,
+        plant,
+        config: TcuConfig,
+        codec: Codec | None = None,
+        faults: FaultInjector | None = None,
+    ) -> None:
         self.plant = plant
         self.config = config
         self.codec = codec or Codec()
+        self.faults = faults if faults is not None else FaultInjector(plant, self.codec)
         self.command_id = self.codec.frame_id(COMMAND)
         self.stats = CommandStats()
         self.steps = 0
@@ -172,7 +186,13 @@ class TcuCore:
     # -- commands -------------------------------------------------------------------
 
     def receive(self, msg: can.Message, now: float) -> Command | None:
-        """Check one received frame; return the command if it is valid and applied."""
+        """Check one received frame; return the command if it is valid and applied.
+
+        A ``HIL_FaultCmd`` is handed to the fault injector (scheduled from the current step).
+        """
+        if msg.arbitration_id == self.faults.command_id and not msg.is_extended_id:
+            self.faults.receive(msg, self.steps)
+            return None
         if msg.arbitration_id != self.command_id or msg.is_extended_id or msg.is_error_frame:
             self.stats.other_frames += 1
             return None
@@ -251,10 +271,14 @@ class TcuCore:
             pcsv, sol = self.config.failsafe_pcsv, self.config.failsafe_sol
         else:
             pcsv, sol = command.pcsv_duty, command.sol_duty
-        p_line, p_eff = self._sensed(*self.plant.step(pcsv, sol))
-        self.steps += 1
-        tick = self.steps - 1 if step_tick is None else step_tick
-        frames = [
+        faults = self.faults
+        faults.before_step(self.steps)
+        p_line, p_eff = self.plant.step(pcsv, sol)
+        p_line, p_eff = self._sensed(p_line, faults.sense(self.steps, p_eff))
+        tick = self.steps if step_tick is None else step_tick
+        faults.mark_sent(self.steps, tick)
+        frames = faults.transmit(
+            self.steps,
             self.codec.encode(
                 PRESSURE,
                 {
@@ -265,8 +289,9 @@ class TcuCore:
                     "Failsafe_Active": int(self.failsafe),
                     "Cmd_Rejected": int(self._rejected_since_step),
                 },
-            )
-        ]
+            ),
+        )
+        self.steps += 1
         self._rejected_since_step = False
         if self.steps % STATUS_EVERY == 0:
             frames.extend(self.status_frames(jitter_p99_s, overruns))
@@ -282,7 +307,8 @@ class TcuCore:
         return min(max(p_line, line_lo), line_hi), min(max(p_eff, eff_lo), eff_hi)
 
     def status_frames(self, jitter_p99_s: float, overruns: int) -> list[can.Message]:
-        """``TCU_Status`` and ``TCU_CmdStats``; the codec wraps counts and saturates the jitter."""
+        """``TCU_Status``, ``TCU_CmdStats`` and ``TCU_FaultStatus``; the codec wraps counts and
+        saturates the jitter."""
         stats = self.stats
         clamped, self._clamped_since_status = self._clamped_since_status, False
         return [
@@ -307,4 +333,5 @@ class TcuCore:
                     "Rej_Range": stats.rej_range,
                 },
             ),
+            self.codec.encode(FAULT_STATUS, self.faults.status_signals()),
         ]
