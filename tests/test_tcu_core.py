@@ -148,7 +148,9 @@ def test_failsafe_duties_and_timeout(codec):
 def test_status_every_ten_steps(core, codec):
     cmd = core.receive(command(codec), 0.0)
     names = [[codec.decode(f).name for f in core.step(cmd, step_tick=k).frames] for k in range(20)]
-    assert names[9] == names[19] == ["TCU_Pressure", "TCU_Status", "TCU_CmdStats", "TCU_FaultStatus"]
+    assert (
+        names[9] == names[19] == ["TCU_Pressure", "TCU_Status", "TCU_CmdStats", "TCU_FaultStatus"]
+    )
     assert all(n == ["TCU_Pressure"] for i, n in enumerate(names) if i not in (9, 19))
     status = core.status_frames(jitter_p99_s=0.0004, overruns=2)
     signals = codec.decode(status[0]).signals

@@ -23,8 +23,7 @@ from dataclasses import dataclass, field
 import can
 import numpy as np
 
-from rig.codec import Codec, CounterCheck
-from rig.codec.sequence import REPEATED
+from rig.codec import Codec
 from rig.errors import ConfigError, E2EError
 from rig.faults.spec import BY_CODE, CLEAR_ALL, FaultClass, FaultSpec
 from rig.plant.model import derive
@@ -47,7 +46,7 @@ def set_plant_params(plant, params) -> None:
 
 def steps_of(seconds: float) -> int:
     """Plant steps in ``seconds`` (rounded)."""
-    return int(round(seconds / STEP_S))
+    return round(seconds / STEP_S)
 
 
 @dataclass
@@ -95,7 +94,6 @@ class FaultInjector:
         self.records: list[dict] = []
         self.stats = FaultCommandStats()
         self.command_id = self.codec.frame_id(FAULT_COMMAND)
-        self._counters = CounterCheck(self.codec.max_delta_counter(FAULT_COMMAND))
         self._rng = np.random.default_rng(seed)
         self._factors: dict[str, float] = {}
         self._delayed: list[tuple[int, can.Message]] = []
@@ -129,7 +127,12 @@ class FaultInjector:
         self.faults.clear()
 
     def receive(self, msg: can.Message, now_step: int) -> FaultSpec | None:
-        """Check one ``HIL_FaultCmd`` frame and schedule its fault; rejected frames are counted."""
+        """Check one ``HIL_FaultCmd`` frame and schedule its fault; rejected frames are counted.
+
+        CRC (with the data ID), DLC, code and magnitude limits are checked. The counter
+        is not: the message is sent on event, each ``rig fault`` a new sender starting
+        at 0, so a repeated counter is the normal case, not a stale frame.
+        """
         stats = self.stats
         try:
             frame = self.codec.decode(msg)
@@ -138,9 +141,6 @@ class FaultInjector:
                 stats.rej_crc += 1
             else:
                 stats.rej_other += 1
-            return None
-        if self._counters.check(frame) == REPEATED:
-            stats.rej_other += 1
             return None
         signals = frame.signals
         code = int(signals["Fault_Code"])
@@ -234,7 +234,7 @@ class FaultInjector:
                 continue
             m = fault.spec.value
             if kind.name == "delay":
-                delay = max(delay, int(round(m)))
+                delay = max(delay, round(m))
             elif self._rng.random() < m * fault.level(step):
                 if kind.name == "drop":
                     out = []
@@ -290,4 +290,3 @@ def _bad_crc(frame: can.Message) -> can.Message:
         is_extended_id=frame.is_extended_id,
         timestamp=frame.timestamp,
     )
-
