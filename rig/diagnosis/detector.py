@@ -1,16 +1,22 @@
-"""Residual evaluation: CUSUM on the observer's one-step and free-run residuals, and isolation.
+"""Residual evaluation: windowed GLR tests on the observer's one-step and free-run residuals,
+and isolation.
 
 Per step the observer gives the one-step residual ``r1`` (``OBS_Pressure.Residual``), the
 free-run residual ``r2`` (measured, low-passed, minus ``P_Eff_Sim``) and an operating
-point (``P_Eff_Sim``, the model's own pressure, so a sensor fault does not move it). Both
-residuals are normalised by the mean and standard deviation of healthy training data in
-the operating point's bin (:class:`Calibration`), then
+point: ``P_Eff_Sim`` (the model's own pressure, so a sensor fault does not move it) and
+the oil temperature. Both residuals are normalised by the mean and standard deviation of
+healthy training data in the operating point's bin (:class:`Calibration`), then
 
-* ``g1 = max(0, g1 + |z1| - k1)``: one-step CUSUM (abrupt changes of the measurement);
-* ``g2 = max(0, g2 + e - k2)``, ``e`` = ``|EWMA(z2)|``: free-run CUSUM (slow deviations of
-  the plant from the model).
+* ``g1`` = mean of ``z1 ** 2`` over the last ``w1`` steps: the GLR of a variance change of
+  the one-step residual (abrupt changes of the measurement: jumps, noise, stuck or lost
+  sensor);
+* ``g2`` = ``|mean of z2|`` over the last ``w2`` steps: the GLR of a mean change of the
+  free-run residual (the plant deviating from the model).
 
-An alarm is raised when ``g1 > h1`` or ``g2 > h2``; the thresholds come from healthy
+The windows bound the detection delay (``w2`` = 0.25 s); a CUSUM on the free-run residual,
+whose healthy model error is strongly autocorrelated, needed thresholds that no fault
+crossed within 0.5 s (docs/faults.md). An alarm is raised when ``g1 > h1`` or
+``g2 > h2``; the thresholds come from healthy
 training data (:func:`calibrate`). Isolation: a bus fault when the E2E checks or the step
 ticks reported a bus event (bad CRC, lost, repeated or late frame) within the last
 :data:`BUS_WINDOW` steps (never a plant fault then); otherwise a sensor fault when the
@@ -22,6 +28,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections import deque
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -31,13 +38,12 @@ from rig.errors import ConfigError
 from rig.faults.spec import FaultClass
 from rig.vocab import STEP_S
 
-#: Operating-point bin edges (bar of ``P_Eff_Sim``); bins are between consecutive edges.
+#: Operating-point bin edges: bar of ``P_Eff_Sim``, and degC of ``TCU_Status.Oil_Temp``.
 OP_EDGES = (0.5, 2.0, 4.0, 6.0)
-#: CUSUM reference values (in standard deviations of the normalised residuals).
-K1 = 2.0
-K2 = 1.0
-#: EWMA weight of the free-run residual.
-EWMA = 0.1
+TEMP_EDGES = (30.0, 50.0, 70.0)
+#: GLR windows (steps) of the one-step and free-run tests.
+W1 = 10
+W2 = 25
 #: Steps a bus event keeps the bus class (1 s).
 BUS_WINDOW = 100
 #: Threshold margin over the largest healthy statistic.
@@ -58,21 +64,24 @@ class Calibration:
     """
 
     edges: list[float]
+    temp_edges: list[float]
     mean1: list[float]
     std1: list[float]
     mean2: list[float]
     std2: list[float]
     h1: float = math.inf
     h2: float = math.inf
-    k1: float = K1
-    k2: float = K2
-    ewma: float = EWMA
+    w1: int = W1
+    w2: int = W2
     training_hours: float = 0.0
     target_per_hour: float = math.inf
     sources: list[str] = field(default_factory=list)
 
-    def bin(self, op: float) -> int:
-        return int(np.searchsorted(self.edges, op))
+    def bin(self, pressure: float, oil_temp_c: float) -> int:
+        """Index of the operating point's bin in the statistics lists."""
+        return int(np.searchsorted(self.temp_edges, oil_temp_c)) * (len(self.edges) + 1) + int(
+            np.searchsorted(self.edges, pressure)
+        )
 
     def save(self, path: str | Path) -> Path:
         """Write the calibration as JSON (atomically)."""
@@ -98,7 +107,7 @@ class Calibration:
             calibration = cls(**raw)
         except (ValueError, TypeError) as exc:
             raise ConfigError(f"{path}: not a diagnosis calibration: {exc}") from None
-        bins = len(calibration.edges) + 1
+        bins = (len(calibration.edges) + 1) * (len(calibration.temp_edges) + 1)
         lists = (calibration.mean1, calibration.std1, calibration.mean2, calibration.std2)
         if any(len(values) != bins for values in lists) or min(calibration.std1) <= 0:
             raise ConfigError(f"{path}: needs {bins} positive statistics per residual")
@@ -133,7 +142,7 @@ class Alarm:
 
 
 class Detector:
-    """CUSUM detector and isolator; :meth:`update` once per observer step."""
+    """GLR detector and isolator; :meth:`update` once per observer step."""
 
     def __init__(self, calibration: Calibration) -> None:
         self.cal = calibration
@@ -146,19 +155,21 @@ class Detector:
     def reset(self) -> None:
         """Forget the statistics (after a gap: the observer re-initialised its model)."""
         self.g1 = self.g2 = 0.0
-        self._ewma = 0.0
-        self._start1 = self._start2 = self.step
+        self._z1: deque[float] = deque(maxlen=self.cal.w1)
+        self._z2: deque[float] = deque(maxlen=self.cal.w2)
+        self._sum1 = self._sum2 = 0.0
 
     def update(
         self,
         one_step_residual: float | None,
         free_run_residual: float | None,
-        operating_point: float,
+        operating_point: tuple[float, float],
         bus_events: int = 0,
     ) -> Alarm | None:
         """Advance one step; returns the alarm in force, if any (``new`` on the step raised).
 
-        Residuals are ``None`` while the observer's estimates are invalid; ``bus_events``
+        ``operating_point`` is ``(P_Eff_Sim, oil temperature)``. Residuals are ``None``
+        while the observer's estimates are invalid; ``bus_events``
         counts the E2E rejects, tick gaps, repeated and late frames since the last call.
         """
         cal = self.cal
@@ -172,23 +183,29 @@ class Detector:
         if one_step_residual is None or free_run_residual is None:
             self.reset()
             return self._clear()
-        b = cal.bin(operating_point)
+        b = cal.bin(*operating_point)
         z1 = (one_step_residual - cal.mean1[b]) / cal.std1[b]
         z2 = (free_run_residual - cal.mean2[b]) / cal.std2[b]
-        self._ewma += cal.ewma * (z2 - self._ewma)
-        if self.g1 == 0.0:
-            self._start1 = step
-        if self.g2 == 0.0:
-            self._start2 = step
-        self.g1 = max(0.0, self.g1 + abs(z1) - cal.k1)
-        self.g2 = max(0.0, self.g2 + abs(self._ewma) - cal.k2)
+        z1 *= z1
+        if len(self._z1) == self._z1.maxlen:
+            self._sum1 -= self._z1[0]
+        if len(self._z2) == self._z2.maxlen:
+            self._sum2 -= self._z2[0]
+        self._z1.append(z1)
+        self._z2.append(z2)
+        self._sum1 += z1
+        self._sum2 += z2
+        if len(self._z2) < cal.w2:  # windows still filling after a (re)start
+            return self._clear()
+        self.g1 = self._sum1 / cal.w1
+        self.g2 = abs(self._sum2) / cal.w2
         e1, e2 = self.g1 / cal.h1, self.g2 / cal.h2
         if max(e1, e2) <= 1.0:
             return self._clear()
         if e1 >= e2:
-            fault_class, onset = FaultClass.SENSOR, self._start1
+            fault_class, onset = FaultClass.SENSOR, step - cal.w1 + 1
         else:
-            fault_class, onset = FaultClass.ACTUATOR, self._start2
+            fault_class, onset = FaultClass.ACTUATOR, step - cal.w2 + 1
         confidence = max(e1, e2) / (e1 + e2)
         return self._raise(step, fault_class, confidence, onset)
 
@@ -209,39 +226,44 @@ class Detector:
 
 
 def fit_statistics(
-    one_step: np.ndarray, free_run: np.ndarray, operating_point: np.ndarray
+    one_step: np.ndarray, free_run: np.ndarray, pressure: np.ndarray, oil_temp: np.ndarray
 ) -> Calibration:
     """Per-bin mean and standard deviation of healthy residuals (thresholds still infinite)."""
-    bins = np.searchsorted(OP_EDGES, operating_point)
+    width = len(OP_EDGES) + 1
+    bins = np.searchsorted(TEMP_EDGES, oil_temp) * width + np.searchsorted(OP_EDGES, pressure)
     stats: dict[str, list[float]] = {"mean1": [], "std1": [], "mean2": [], "std2": []}
-    for b in range(len(OP_EDGES) + 1):
+    for b in range(width * (len(TEMP_EDGES) + 1)):
         mask = bins == b
         if mask.sum() < 100:  # too few samples: fall back to all of them
             mask = np.ones_like(mask)
         for key, values in (("1", one_step[mask]), ("2", free_run[mask])):
             stats["mean" + key].append(float(values.mean()))
             stats["std" + key].append(max(float(values.std()), 1e-6))
-    return Calibration(edges=list(OP_EDGES), **stats)
+    return Calibration(edges=list(OP_EDGES), temp_edges=list(TEMP_EDGES), **stats)
 
 
 def calibrate(
-    runs: list[tuple[np.ndarray, np.ndarray, np.ndarray]], sources: list[str] | None = None
+    runs: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]],
+    sources: list[str] | None = None,
 ) -> Calibration:
-    """Calibrate on healthy ``runs`` of ``(one_step, free_run, operating_point)`` (NaN invalid).
+    """Calibrate on healthy ``runs`` of ``(one_step, free_run, pressure, oil_temp)`` arrays
+    (residuals NaN where invalid).
 
-    The statistics are fitted on every valid sample; each threshold is the largest CUSUM
-    value any run reached, times :data:`MARGIN`.
+    The statistics are fitted on every valid sample; each threshold is the largest test
+    statistic any run reached, times :data:`MARGIN`.
     """
-    valid = [np.isfinite(r1) & np.isfinite(r2) for r1, r2, _ in runs]
+    valid = [np.isfinite(r1) & np.isfinite(r2) for r1, r2, *_ in runs]
     cal = fit_statistics(
-        *(np.concatenate([run[i][v] for run, v in zip(runs, valid, strict=True)]) for i in range(3))
+        *(np.concatenate([run[i][v] for run, v in zip(runs, valid, strict=True)]) for i in range(4))
     )
     peak1 = peak2 = 0.0
     steps = 0
-    for r1, r2, op in runs:
+    for r1, r2, pressure, oil_temp in runs:
         detector = Detector(cal)
-        for a, b, c in zip(r1, r2, op, strict=True):
-            detector.update(None if not math.isfinite(a) else a, None if not math.isfinite(b) else b, c)
+        for a, b, c, d in zip(r1, r2, pressure, oil_temp, strict=True):
+            detector.update(
+                None if not math.isfinite(a) else a, None if not math.isfinite(b) else b, (c, d)
+            )
             peak1, peak2 = max(peak1, detector.g1), max(peak2, detector.g2)
         steps += len(r1)
     cal.h1, cal.h2 = MARGIN * max(peak1, 1e-6), MARGIN * max(peak2, 1e-6)

@@ -20,7 +20,7 @@ import numpy as np
 
 from rig.codec import Codec, CounterCheck
 from rig.codec.sequence import REPEATED
-from rig.diagnosis.detector import CLASS_CODES, Alarm, Calibration, Detector
+from rig.diagnosis.detector import CLASS_CODES, Alarm, Calibration, Detector, calibrate
 from rig.errors import E2EError
 from rig.observer.core import StepModel
 from rig.observer.offline import OfflineRun, observe_frames
@@ -44,6 +44,8 @@ class BusMonitor:
         self._pending = 0
         self._sent_at: dict[int, float] = {}
         self.lockstep = False
+        #: The oil temperature of the last ``TCU_Status`` (degC).
+        self.oil_temp_c = 40.0
         self.events = 0
 
     def feed(self, msg: can.Message) -> int | None:
@@ -61,9 +63,11 @@ class BusMonitor:
             return None
         if msg.arbitration_id == self.status_id:
             try:
-                self.lockstep = bool(self.codec.decode(msg).signals["Clock_Mode"])
+                signals = self.codec.decode(msg).signals
             except E2EError:
-                pass
+                return None
+            self.lockstep = bool(signals["Clock_Mode"])
+            self.oil_temp_c = float(signals["Oil_Temp"])
             return None
         if msg.arbitration_id != self.pressure_id:
             return None
@@ -98,6 +102,7 @@ class Diagnosis:
     one_step: np.ndarray
     free_run: np.ndarray
     operating_point: np.ndarray
+    oil_temp: np.ndarray
     bus_events: np.ndarray
     g1: np.ndarray
     g2: np.ndarray
@@ -122,6 +127,42 @@ def residuals(run: OfflineRun) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return one_step, free_run, np.where(valid, run.p_eff_sim, 0.0)
 
 
+def observe_with_bus(
+    frames: Sequence[can.Message], model: StepModel, codec: Codec, source: str = "frames"
+) -> tuple[OfflineRun, np.ndarray, np.ndarray]:
+    """The offline observer run over ``frames`` with, per estimate, the bus events since the
+    previous one and the oil temperature then."""
+    run = observe_frames(frames, model, codec, source)
+    monitor = BusMonitor(codec)
+    events: list[int] = []
+    oil_temp: list[float] = []
+    for msg in frames:
+        n = monitor.feed(msg)
+        if n is not None:
+            events.append(n)
+            oil_temp.append(monitor.oil_temp_c)
+    if len(events) != len(run.step_tick):
+        raise AssertionError(f"{source}: bus monitor and observer disagree on the estimates")
+    return run, np.array(events, dtype=np.int64), np.array(oil_temp)
+
+
+def calibrate_frames(
+    experiments: Iterable[tuple[str, Sequence[can.Message]]],
+    model: StepModel,
+    codec: Codec | None = None,
+) -> Calibration:
+    """A :class:`Calibration` from healthy ``(name, frames)`` experiments."""
+    codec = codec or Codec()
+    runs = []
+    names = []
+    for name, frames in experiments:
+        run, _, oil_temp = observe_with_bus(frames, model, codec, name)
+        one_step, free_run, op = residuals(run)
+        runs.append((one_step, free_run, op, oil_temp))
+        names.append(name)
+    return calibrate(runs, names)
+
+
 def diagnose_frames(
     frames: Sequence[can.Message],
     model: StepModel,
@@ -131,25 +172,26 @@ def diagnose_frames(
 ) -> Diagnosis:
     """Run the offline observer and the detector over ``frames``."""
     codec = codec or Codec()
-    run = observe_frames(frames, model, codec, source)
-    monitor = BusMonitor(codec)
-    events = [n for n in (monitor.feed(msg) for msg in frames) if n is not None]
-    if len(events) != len(run.step_tick):
-        raise AssertionError(f"{source}: bus monitor and observer disagree on the estimates")
+    run, events, oil_temp = observe_with_bus(frames, model, codec, source)
     one_step, free_run, op = residuals(run)
     detector = Detector(calibration)
-    g1 = np.empty(len(events))
-    g2 = np.empty(len(events))
-    classes = np.zeros(len(events), dtype=np.int8)
-    for i, (a, b, c, n) in enumerate(zip(one_step, free_run, op, events, strict=True)):
+    n = len(events)
+    g1 = np.empty(n)
+    g2 = np.empty(n)
+    classes = np.zeros(n, dtype=np.int8)
+    for i in range(n):
+        a, b = one_step[i], free_run[i]
         alarm = detector.update(
-            None if np.isnan(a) else float(a), None if np.isnan(b) else float(b), float(c), n
+            None if np.isnan(a) else float(a),
+            None if np.isnan(b) else float(b),
+            (float(op[i]), float(oil_temp[i])),
+            int(events[i]),
         )
         g1[i], g2[i] = detector.g1, detector.g2
         if alarm is not None:
             classes[i] = CLASS_CODES[alarm.fault_class]
     return Diagnosis(
-        run, one_step, free_run, op, np.array(events), g1, g2, classes, detector.alarms,
+        run, one_step, free_run, op, oil_temp, events, g1, g2, classes, detector.alarms,
         calibration,
     )
 
