@@ -10,7 +10,8 @@ from rig.lazy import lazy_exports
 
 _EXPORTS = {
     "Alarm": "rig.diagnosis.detector",
-    "BusMonitor": "rig.diagnosis.evaluate",
+    "bus_events": "rig.diagnosis.evaluate",
+    "calibrate_frames": "rig.diagnosis.evaluate",
     "Calibration": "rig.diagnosis.detector",
     "Detector": "rig.diagnosis.detector",
     "Diagnosis": "rig.diagnosis.evaluate",

@@ -27,6 +27,7 @@ actuator fault (the plant drifted from the model while the measurement stayed sm
 from __future__ import annotations
 
 import json
+from bisect import bisect_left
 import math
 from collections import deque
 from dataclasses import asdict, dataclass, field
@@ -79,8 +80,8 @@ class Calibration:
 
     def bin(self, pressure: float, oil_temp_c: float) -> int:
         """Index of the operating point's bin in the statistics lists."""
-        return int(np.searchsorted(self.temp_edges, oil_temp_c)) * (len(self.edges) + 1) + int(
-            np.searchsorted(self.edges, pressure)
+        return bisect_left(self.temp_edges, oil_temp_c) * (len(self.edges) + 1) + bisect_left(
+            self.edges, pressure
         )
 
     def save(self, path: str | Path) -> Path:

@@ -1,16 +1,16 @@
-"""Diagnosis over recorded frames: the offline observer (:mod:`rig.observer.offline`), the bus
-monitor and the :class:`~rig.diagnosis.detector.Detector`, step by step.
+"""Diagnosis over recorded frames: the offline observer (:mod:`rig.observer.offline`) and the
+:class:`~rig.diagnosis.detector.Detector`, step by step.
 
-:class:`BusMonitor` sees the same frames as the observer and tells, for each
-``TCU_Pressure`` the observer turns into an estimate (valid E2E, counter not repeated),
-how many bus events came since the previous one: frames failing their E2E check, repeated
-counters, ``Step_Tick`` gaps, and frames answered more than :data:`LATE_S` after their
-command (lockstep ticks on the 10 ms grid). The live observer would run the same two
-objects on the frames it receives.
+Bus events are what the observer's E2E receiver already counts (:func:`bus_events`):
+frames failing their CRC, DLC or range check, repeated or skipped counters, ``Step_Tick``
+gaps, and stale command pairings. The detector gets, with each estimate, how many came
+since the previous one; the live observer would pass the same count (see docs/faults.md
+for the hook).
 """
 
 from __future__ import annotations
 
+import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,80 +18,18 @@ from pathlib import Path
 import can
 import numpy as np
 
-from rig.codec import Codec, CounterCheck
-from rig.codec.sequence import REPEATED
+from rig.codec import Codec
 from rig.diagnosis.detector import CLASS_CODES, Alarm, Calibration, Detector, calibrate
-from rig.errors import E2EError
-from rig.observer.core import StepModel
-from rig.observer.offline import OfflineRun, observe_frames
-from rig.vocab import COMMAND, PRESSURE, STATUS, STEP_S, tick_modulus
-
-#: A lockstep answer later than this after its command is a delayed frame (s).
-LATE_S = 2.5 * STEP_S
+from rig.errors import E2EError, LogFormatError
+from rig.observer.core import Estimate, Observer, StepModel
+from rig.observer.offline import OfflineRun
+from rig.observer.stats import ObserverStats
+from rig.vocab import STATUS
 
 
-class BusMonitor:
-    """Counts bus events per observer estimate; see the module docstring."""
-
-    def __init__(self, codec: Codec | None = None) -> None:
-        self.codec = codec or Codec()
-        self.pressure_id = self.codec.frame_id(PRESSURE)
-        self.command_id = self.codec.frame_id(COMMAND)
-        self.status_id = self.codec.frame_id(STATUS)
-        self._modulus = tick_modulus(self.codec, PRESSURE)
-        self._counters = CounterCheck()
-        self._last_tick: int | None = None
-        self._pending = 0
-        self._sent_at: dict[int, float] = {}
-        self.lockstep = False
-        #: The oil temperature of the last ``TCU_Status`` (degC).
-        self.oil_temp_c = 40.0
-        self.events = 0
-
-    def feed(self, msg: can.Message) -> int | None:
-        """Bus events since the last estimate if ``msg`` gives the observer an estimate."""
-        if msg.is_extended_id or msg.is_error_frame:
-            return None
-        if msg.arbitration_id == self.command_id:
-            try:
-                tick = int(self.codec.decode(msg).signals["Cmd_Tick"])
-            except E2EError:
-                return None
-            self._sent_at[tick] = msg.timestamp
-            if len(self._sent_at) > 1024:
-                self._sent_at.pop(next(iter(self._sent_at)))
-            return None
-        if msg.arbitration_id == self.status_id:
-            try:
-                signals = self.codec.decode(msg).signals
-            except E2EError:
-                return None
-            self.lockstep = bool(signals["Clock_Mode"])
-            self.oil_temp_c = float(signals["Oil_Temp"])
-            return None
-        if msg.arbitration_id != self.pressure_id:
-            return None
-        try:
-            frame = self.codec.decode(msg)
-        except E2EError:
-            self._event()
-            return None
-        if self._counters.check(frame) == REPEATED:
-            self._event()
-            return None
-        tick = int(frame.signals["Step_Tick"])
-        if self._last_tick is not None and tick != (self._last_tick + 1) % self._modulus:
-            self._event()
-        self._last_tick = tick
-        sent = self._sent_at.get(tick)
-        if self.lockstep and sent is not None and msg.timestamp - sent > LATE_S:
-            self._event()
-        events, self._pending = self._pending, 0
-        return events
-
-    def _event(self) -> None:
-        self._pending += 1
-        self.events += 1
+def bus_events(stats: ObserverStats) -> int:
+    """Bus events the observer has counted since start (rejects, counter skips, gaps, stale)."""
+    return sum(stats.rejected.values()) + stats.counter_skips + stats.gaps + stats.stale
 
 
 @dataclass
@@ -128,21 +66,39 @@ def residuals(run: OfflineRun) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def observe_with_bus(
-    frames: Sequence[can.Message], model: StepModel, codec: Codec, source: str = "frames"
+    frames: Iterable[can.Message], model: StepModel, codec: Codec, source: str = "frames"
 ) -> tuple[OfflineRun, np.ndarray, np.ndarray]:
-    """The offline observer run over ``frames`` with, per estimate, the bus events since the
-    previous one and the oil temperature then."""
-    run = observe_frames(frames, model, codec, source)
-    monitor = BusMonitor(codec)
+    """The offline observer run over ``frames`` (as :func:`rig.observer.offline.observe_frames`)
+    with, per estimate, the bus events since the previous one and the oil temperature of the
+    last ``TCU_Status`` (40 C before the first)."""
+    observer = Observer(model, codec)
+    status_id = codec.frame_id(STATUS)
+    estimates: list[Estimate] = []
     events: list[int] = []
     oil_temp: list[float] = []
+    temp = 40.0
+    counted = 0
+    n = 0
+    started = time.perf_counter()
     for msg in frames:
-        n = monitor.feed(msg)
-        if n is not None:
-            events.append(n)
-            oil_temp.append(monitor.oil_temp_c)
-    if len(events) != len(run.step_tick):
-        raise AssertionError(f"{source}: bus monitor and observer disagree on the estimates")
+        n += 1
+        estimate = observer.feed(msg)
+        if estimate is None:
+            if msg.arbitration_id == status_id and not msg.is_extended_id:
+                try:
+                    temp = float(codec.decode(msg).signals["Oil_Temp"])
+                except E2EError:
+                    pass  # counted by the observer
+            continue
+        now = bus_events(observer.stats)
+        estimates.append(estimate)
+        events.append(now - counted)
+        oil_temp.append(temp)
+        counted = now
+    seconds = time.perf_counter() - started
+    if not estimates:
+        raise LogFormatError(f"{source}: no valid TCU_Pressure frames to observe")
+    run = OfflineRun.from_estimates(source, estimates, observer.stats, n, seconds)
     return run, np.array(events, dtype=np.int64), np.array(oil_temp)
 
 
@@ -179,14 +135,12 @@ def diagnose_frames(
     g1 = np.empty(n)
     g2 = np.empty(n)
     classes = np.zeros(n, dtype=np.int8)
-    for i in range(n):
-        a, b = one_step[i], free_run[i]
-        alarm = detector.update(
-            None if np.isnan(a) else float(a),
-            None if np.isnan(b) else float(b),
-            (float(op[i]), float(oil_temp[i])),
-            int(events[i]),
-        )
+    columns = zip(
+        one_step.tolist(), free_run.tolist(), op.tolist(), oil_temp.tolist(), events.tolist(),
+        strict=True,
+    )
+    for i, (a, b, p, temp, count) in enumerate(columns):
+        alarm = detector.update(None if a != a else a, None if b != b else b, (p, temp), count)
         g1[i], g2[i] = detector.g1, detector.g2
         if alarm is not None:
             classes[i] = CLASS_CODES[alarm.fault_class]
