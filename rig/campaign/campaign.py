@@ -24,11 +24,14 @@ from typing import Any
 import can
 
 from rig.bus import add_bus_arguments, describe_bus, open_bus
+from rig.campaign.faultplan import FaultExperiment
 from rig.campaign.privatebus import bus_args_of, private_bus_if_needed
 from rig.campaign.supervisor import ChildProcess, Supervisor
 from rig.codec import Codec
 from rig.errors import ConfigError, E2EError, ExperimentError
 from rig.excite import DEFAULT_WINDOW, Exciter, ExciteResult
+from rig.faults.injector import steps_of
+from rig.faults.spec import FaultSpec
 from rig.logio import read_frames
 from rig.plant import load_params
 from rig.profiles import PRESETS, Profile, build_profile
@@ -67,6 +70,8 @@ class CampaignConfig:
     progress: bool | None = None
     #: Preset name -> duration (s) overriding the preset's own (short smoke runs).
     durations: Mapping[str, float] = field(default_factory=dict)
+    #: ``rig campaign --faults``: these experiments (preset and faults) instead of ``presets``.
+    fault_plan: Sequence[FaultExperiment] = ()
 
     def tcu_config(self) -> TcuConfig:
         """The configuration every ``rig tcu`` of this campaign runs with."""
@@ -117,12 +122,18 @@ def tcu_argv(config: CampaignConfig, seed: int | None) -> list[str]:
 
 
 def experiment_meta(
-    config: CampaignConfig, profile: Profile, seed: int | None, index: int
+    config: CampaignConfig,
+    profile: Profile,
+    seed: int | None,
+    index: int,
+    faults: Sequence[FaultSpec] = (),
 ) -> dict[str, Any]:
     """The sidecar metadata of one experiment (the logger adds bus and DBC hash).
 
     ``tcu.config`` is the TCU's configuration as a document (the fields of
-    :class:`rig.tcu.core.TcuConfig`), for readers such as the identifier.
+    :class:`rig.tcu.core.TcuConfig`), for readers such as the identifier. ``faults`` is
+    the ground truth of the scheduled faults: each spec with its ``onset_step`` (the TCU's
+    step count, which in lockstep is the ``Step_Tick`` of the experiment).
     """
     params = load_params(config.plant_params)
     tcu_config = {
@@ -145,6 +156,10 @@ def experiment_meta(
             "config": tcu_config,
         },
         "plant": params.as_dict(),
+        "faults": [
+            {**spec.as_dict(), "code": spec.definition.code, "onset_step": steps_of(spec.onset)}
+            for spec in faults
+        ],
     }
 
 
@@ -222,16 +237,19 @@ def run_experiment(
     index: int,
     config: CampaignConfig,
     ready: Callable[[dict[str, Any]], None] | None = None,
+    faults: Sequence[FaultSpec] = (),
+    name: str | None = None,
 ) -> ExperimentRecord:
     """Run one preset: logger and TCU up, profile sent, both stopped, log checked.
 
     ``ready``, if given, is called with ``{"preset", "pids"}`` once the logger and
-    the TCU have reported ready.
+    the TCU have reported ready. ``faults`` are given to the TCU (``--fault``) and
+    recorded in the sidecar; ``name`` names the log (default: the preset).
     """
     profile = build_profile(preset, duration=config.durations.get(preset))
     seed = None if config.seed is None else config.seed + index
-    log_path = Path(config.out_dir) / f"{preset}{config.suffix}"
-    meta = experiment_meta(config, profile, seed, index)
+    log_path = Path(config.out_dir) / f"{name or preset}{config.suffix}"
+    meta = experiment_meta(config, profile, seed, index, faults)
     exciter.drain()  # nothing left over from the previous experiment
     # both start in parallel; each reports ready once it is on the bus and receiving.
     # --force: a campaign regenerates its logs on purpose, and rig log keeps the old
@@ -241,7 +259,8 @@ def run_experiment(
         ["log", *config.bus_args, "-o", str(log_path), "--force", "--meta", json.dumps(meta)],
         wait=False,
     )
-    tcu = supervisor.start_rig(f"rig tcu ({preset})", tcu_argv(config, seed), wait=False)
+    argv = tcu_argv(config, seed) + [f"--fault={spec}" for spec in faults]
+    tcu = supervisor.start_rig(f"rig tcu ({preset})", argv, wait=False)
     supervisor.wait_ready(logger)
     supervisor.wait_ready(tcu)
     if ready is not None:
@@ -291,8 +310,9 @@ def run_campaign(
     again on every exit path; it never touches a bus it did not start.
     ``ready`` is called once, when the first experiment's logger and TCU are ready.
     """
+    plan = list(config.fault_plan) or [FaultExperiment(preset, ()) for preset in config.presets]
     unknown = [name for name in config.presets if name not in PRESETS]
-    if unknown:
+    if unknown and not config.fault_plan:
         raise ExperimentError(
             f"unknown preset(s) {', '.join(unknown)}; known: {', '.join(PRESETS)}"
         )
@@ -305,13 +325,15 @@ def run_campaign(
         bus = open_bus(namespace_from_bus_args(config.bus_args))
         try:
             report(
-                f"rig campaign: {len(config.presets)} experiments on {describe_bus(bus)}, "
+                f"rig campaign: {len(plan)} experiments on {describe_bus(bus)}, "
                 f"clock {config.clock}"
             )
             exciter = Exciter(bus)
             with Supervisor() as supervisor:
-                for index, preset in enumerate(config.presets):
-                    report(f"rig campaign: [{index + 1}/{len(config.presets)}] {preset}")
+                for index, experiment in enumerate(plan):
+                    preset = experiment.preset
+                    name = f"{index:03d}-{experiment.name}" if config.fault_plan else preset
+                    report(f"rig campaign: [{index + 1}/{len(plan)}] {name}")
                     try:
                         record = run_experiment(
                             supervisor,
@@ -320,9 +342,11 @@ def run_campaign(
                             index,
                             config,
                             ready if index == 0 else None,
+                            experiment.faults,
+                            name,
                         )
                     except ExperimentError as exc:
-                        raise ExperimentError(f"experiment {preset}: {exc}") from None
+                        raise ExperimentError(f"experiment {name}: {exc}") from None
                     records.append(record)
                     report(
                         f"rig campaign: {record.result}; {record.frames_logged} frames in "

@@ -208,3 +208,32 @@ def plot_trace(diagnosis: Diagnosis, path: str | Path, title: str, onset_tick: i
     fig.savefig(path, dpi=90)
     plt.close(fig)
     return path
+
+
+def campaign_report(
+    logs: list[Path], models: str | Path, calibration: str | Path, figures: Path | None = None
+) -> DiagnosisReport:
+    """Score the logs of ``rig campaign --faults`` against their sidecars' ground truth.
+
+    A log whose sidecar lists no fault is healthy: its alarms are false alarms. Each
+    listed fault is scored from its ``onset_step`` (the experiment's ``Step_Tick`` in
+    lockstep). With ``figures``, a PNG per log is written there.
+    """
+    from rig.diagnosis.evaluate import evaluate_log
+    from rig.logio.sidecar import read_sidecar
+
+    report = DiagnosisReport()
+    for log in logs:
+        faults = read_sidecar(log).get("faults", [])
+        diagnosis = evaluate_log(log, models, calibration)
+        if not faults:
+            report.false_alarms += len(diagnosis.alarms)
+            report.healthy_hours += len(diagnosis.g1) * STEP_S / 3600.0
+        for record in faults:
+            report.trials.append(
+                score(diagnosis, {**record, "onset_tick": record["onset_step"]}, log.name)
+            )
+        if figures is not None:
+            onset = faults[0]["onset_step"] if faults else None
+            plot_trace(diagnosis, figures / f"{log.name}.png", log.name, onset)
+    return report

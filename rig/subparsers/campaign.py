@@ -57,6 +57,28 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
         metavar="N",
         help="lockstep: commands sent ahead of their answers (default: %(default)s)",
     )
+    parser.add_argument(
+        "--faults",
+        type=Path,
+        metavar="FILE",
+        help="fault plan (TOML, [[experiment]] tables of preset, faults = [SPEC...], repeat): "
+        "run these experiments instead of --presets, each TCU with its faults, the ground "
+        "truth in each log's sidecar; logs DIR/NNN-<preset>-<faults><format> (docs/faults.md)",
+    )
+    parser.add_argument(
+        "--calibration",
+        type=Path,
+        metavar="FILE",
+        help="with --faults: diagnose every log with this detector calibration (JSON, "
+        "benchmarks/diagnosis.py writes one) and the --models, and write DIR/diagnosis.md, "
+        "DIR/diagnosis.json and a figure per log",
+    )
+    parser.add_argument(
+        "--models",
+        type=Path,
+        metavar="DIR",
+        help="observer models for --calibration (default: the shipped ones)",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     add_bus_arguments(parser)
     tcu = parser.add_argument_group("tcu options", "passed to every rig tcu")
@@ -109,6 +131,7 @@ def run(args: argparse.Namespace) -> int:
         run_campaign,
         sigterm_as_interrupt,
     )
+    from rig.campaign.faultplan import load_fault_plan
     from rig.status import report_ready, report_result
 
     suffix = args.format if args.format.startswith(".") else f".{args.format}"
@@ -116,6 +139,9 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--timeout {args.timeout}: must be positive")
     if args.window < 1:
         raise ConfigError(f"--window {args.window}: must be at least 1")
+    if args.calibration is not None and args.faults is None:
+        raise ConfigError("--calibration needs --faults")
+    plan = () if args.faults is None else load_fault_plan(args.faults, Clock(args.clock))
     config = CampaignConfig(
         out_dir=args.output,
         clock=Clock(args.clock),
@@ -136,6 +162,7 @@ def run(args: argparse.Namespace) -> int:
         answer_timeout_s=args.timeout,
         window=args.window,
         progress=False if args.no_progress else None,
+        fault_plan=plan,
     )
     with sigterm_as_interrupt():
         records = run_campaign(config, ready=lambda fields: report_ready(**fields))
@@ -143,6 +170,7 @@ def run(args: argparse.Namespace) -> int:
         experiments=[
             {
                 "preset": record.preset,
+                "faults": record.tcu_result.get("faults", []),
                 "steps": record.result.steps,
                 "frames_logged": record.frames_logged,
                 "log": str(record.log_path),
@@ -158,4 +186,22 @@ def run(args: argparse.Namespace) -> int:
             f"{record.frames_logged:>8}  {record.log_path}"
         )
     print(f"rig campaign: {len(records)} experiments in {args.output}", file=sys.stderr)
+    if args.calibration is not None:
+        write_diagnosis(args, [record.log_path for record in records])
     return 0
+
+
+def write_diagnosis(args: argparse.Namespace, logs: list[Path]) -> None:
+    """The diagnosis report of a fault campaign's logs, in the output directory."""
+    import json
+
+    import rig
+    from rig.diagnosis.report import campaign_report
+
+    models = args.models or Path(rig.__file__).parent / "models"
+    report = campaign_report(logs, models, args.calibration, figures=args.output)
+    (args.output / "diagnosis.md").write_text(report.markdown())
+    (args.output / "diagnosis.json").write_text(
+        json.dumps(report.as_dict(), indent=2, default=float) + "\n"
+    )
+    print(report.markdown(), end="")
