@@ -23,6 +23,7 @@ Writes ``report.md``, ``report.json``, ``calibration.json`` and PNG figures to `
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import sys
 import threading
@@ -30,7 +31,6 @@ import time
 from pathlib import Path
 
 import can
-import numpy as np
 from tqdm import tqdm
 
 import rig
@@ -58,10 +58,7 @@ def magnitudes(kind, scales: list[float]) -> list[float]:
     lo, hi = kind.limits
     out = []
     for s in scales:
-        if kind.unit == "x":
-            m = 1.0 + (kind.significant - 1.0) * s
-        else:
-            m = kind.significant * s
+        m = 1.0 + (kind.significant - 1.0) * s if kind.unit == "x" else kind.significant * s
         out.append(round(min(max(m, lo), hi), 4))
     return sorted(set(out))
 
@@ -154,21 +151,29 @@ def main(argv: list[str] | None = None) -> int:
     quiet = not sys.stderr.isatty()
 
     deviation = bus_sample(codec, args.bus_sample_s, seed=5)
-    print(f"bus sample ({args.bus_sample_s:g} s, virtual bus vs in-process): max |dP_Eff| "
-          f"{deviation:.4f} bar", file=sys.stderr)
+    print(
+        f"bus sample ({args.bus_sample_s:g} s, virtual bus vs in-process): max |dP_Eff| "
+        f"{deviation:.4f} bar",
+        file=sys.stderr,
+    )
 
     names = list(VALIDATION) if args.envelope == "validation" else [*FAMILIES, *VALIDATION]
     n_train = len(names) * (1 if args.envelope == "validation" else len(temps))
     training = []
     for name, profile, temp in tqdm(
-        (x for _, x in zip(range(n_train), healthy_experiments(args.envelope, temps, args.train_s, 0))),
-        total=n_train, desc="training", disable=quiet,
+        itertools.islice(healthy_experiments(args.envelope, temps, args.train_s, 0), n_train),
+        total=n_train,
+        desc="training",
+        disable=quiet,
     ):
         training.append((name, lockstep_frames(profile, oil_temp_c=temp, seed=len(training))[0]))
     calibration = calibrate_frames(training, model, codec)
     calibration.save(args.out / "calibration.json")
-    print(f"calibration: h1 {calibration.h1:.3g}, h2 {calibration.h2:.3g} over "
-          f"{calibration.training_hours:.2f} h", file=sys.stderr)
+    print(
+        f"calibration: h1 {calibration.h1:.3g}, h2 {calibration.h2:.3g} over "
+        f"{calibration.training_hours:.2f} h",
+        file=sys.stderr,
+    )
 
     report = DiagnosisReport()
     healthy_steps = 0
@@ -198,8 +203,10 @@ def main(argv: list[str] | None = None) -> int:
         report.trials.append(score(diagnosis, records[0], preset))
         if preset == "combined" and magnitude == kind.significant:
             plot_trace(
-                diagnosis, args.out / f"fault_{kind.name}.png",
-                f"{kind.name} {magnitude:g} {kind.unit} on {preset}", records[0]["onset_tick"],
+                diagnosis,
+                args.out / f"fault_{kind.name}.png",
+                f"{kind.name} {magnitude:g} {kind.unit} on {preset}",
+                records[0]["onset_tick"],
             )
 
     sample, _ = lockstep_frames(build_profile("combined"), seed=3)
@@ -217,8 +224,17 @@ def main(argv: list[str] | None = None) -> int:
     )
     (args.out / "report.md").write_text(text)
     (args.out / "report.json").write_text(
-        json.dumps({**report.as_dict(), "cost": costs, "bus_sample_max_dp_bar": deviation,
-                    "envelope": args.envelope, "argv": sys.argv[1:]}, indent=2, default=float)
+        json.dumps(
+            {
+                **report.as_dict(),
+                "cost": costs,
+                "bus_sample_max_dp_bar": deviation,
+                "envelope": args.envelope,
+                "argv": sys.argv[1:],
+            },
+            indent=2,
+            default=float,
+        )
         + "\n"
     )
     print(text)

@@ -121,9 +121,8 @@ def test_fault_plan_parses_and_refuses_bad_plans(tmp_path):
         '[[experiment]]\npreset = "apc-step"\nfaults = []\nrepeat = 2\n'
     )
     experiments = load_fault_plan(plan)
-    assert [e.name for e in experiments] == ["combined-leak", "apc-step-healthy"] + [
-        "apc-step-healthy"
-    ]
+    names = [e.name for e in experiments]
+    assert names == ["combined-leak", "apc-step-healthy", "apc-step-healthy"]
     assert experiments[0].faults[0].value == 2.0
     for text, message in (
         ('[[experiment]]\npreset = "nope"\n', "preset 'nope' unknown"),

@@ -16,9 +16,10 @@ optionally ``repeat`` (run it this many times, seeds advancing), e.g.::
 
 from __future__ import annotations
 
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
+
+import tomllib
 
 from rig.errors import ConfigError
 from rig.faults import FaultClass, FaultSpec, parse_spec

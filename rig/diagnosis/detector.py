@@ -27,8 +27,8 @@ actuator fault (the plant drifted from the model while the measurement stayed sm
 from __future__ import annotations
 
 import json
-from bisect import bisect_left
 import math
+from bisect import bisect_left
 from collections import deque
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -213,15 +213,21 @@ class Detector:
     def _raise(self, step: int, fault_class: FaultClass, confidence: float, onset: int) -> Alarm:
         new = self._active is None
         alarm = Alarm(
-            step, fault_class, confidence, onset if new else self._active.onset_step,  # type: ignore[union-attr]
-            self.g1, self.g2, new,
+            step,
+            fault_class,
+            confidence,
+            onset if new else self._active.onset_step,  # type: ignore[union-attr]
+            self.g1,
+            self.g2,
+            new,
         )
         if new:
             self.alarms.append(alarm)
         self._active = alarm
         return alarm
 
-    def _clear(self) -> None:
+    def _clear(self) -> Alarm | None:
+        """End the alarm in force; returns ``None`` (no alarm) for :meth:`update`."""
         self._active = None
         return None
 
@@ -232,15 +238,18 @@ def fit_statistics(
     """Per-bin mean and standard deviation of healthy residuals (thresholds still infinite)."""
     width = len(OP_EDGES) + 1
     bins = np.searchsorted(TEMP_EDGES, oil_temp) * width + np.searchsorted(OP_EDGES, pressure)
-    stats: dict[str, list[float]] = {"mean1": [], "std1": [], "mean2": [], "std2": []}
+    mean1: list[float] = []
+    std1: list[float] = []
+    mean2: list[float] = []
+    std2: list[float] = []
     for b in range(width * (len(TEMP_EDGES) + 1)):
         mask = bins == b
         if mask.sum() < 100:  # too few samples: fall back to all of them
             mask = np.ones_like(mask)
-        for key, values in (("1", one_step[mask]), ("2", free_run[mask])):
-            stats["mean" + key].append(float(values.mean()))
-            stats["std" + key].append(max(float(values.std()), 1e-6))
-    return Calibration(edges=list(OP_EDGES), temp_edges=list(TEMP_EDGES), **stats)
+        for means, stds, values in ((mean1, std1, one_step[mask]), (mean2, std2, free_run[mask])):
+            means.append(float(values.mean()))
+            stds.append(max(float(values.std()), 1e-6))
+    return Calibration(list(OP_EDGES), list(TEMP_EDGES), mean1, std1, mean2, std2)
 
 
 def calibrate(

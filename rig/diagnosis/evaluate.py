@@ -10,6 +10,7 @@ for the hook).
 
 from __future__ import annotations
 
+import contextlib
 import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
@@ -85,10 +86,8 @@ def observe_with_bus(
         estimate = observer.feed(msg)
         if estimate is None:
             if msg.arbitration_id == status_id and not msg.is_extended_id:
-                try:
+                with contextlib.suppress(E2EError):  # a bad one is counted by the observer
                     temp = float(codec.decode(msg).signals["Oil_Temp"])
-                except E2EError:
-                    pass  # counted by the observer
             continue
         now = bus_events(observer.stats)
         estimates.append(estimate)
@@ -136,7 +135,11 @@ def diagnose_frames(
     g2 = np.empty(n)
     classes = np.zeros(n, dtype=np.int8)
     columns = zip(
-        one_step.tolist(), free_run.tolist(), op.tolist(), oil_temp.tolist(), events.tolist(),
+        one_step.tolist(),
+        free_run.tolist(),
+        op.tolist(),
+        oil_temp.tolist(),
+        events.tolist(),
         strict=True,
     )
     for i, (a, b, p, temp, count) in enumerate(columns):
@@ -145,7 +148,16 @@ def diagnose_frames(
         if alarm is not None:
             classes[i] = CLASS_CODES[alarm.fault_class]
     return Diagnosis(
-        run, one_step, free_run, op, oil_temp, events, g1, g2, classes, detector.alarms,
+        run,
+        one_step,
+        free_run,
+        op,
+        oil_temp,
+        events,
+        g1,
+        g2,
+        classes,
+        detector.alarms,
         calibration,
     )
 

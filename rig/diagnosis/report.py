@@ -127,7 +127,7 @@ class DiagnosisReport:
         return sum(t.isolated == t.fault_class for t in detected) / len(detected)
 
     def as_dict(self) -> dict[str, object]:
-        return {
+        out: dict[str, object] = {
             "healthy_hours": self.healthy_hours,
             "false_alarms": self.false_alarms,
             "false_alarms_per_hour": self.false_alarms_per_hour,
@@ -138,6 +138,7 @@ class DiagnosisReport:
             "isolation_accuracy": self.isolation_accuracy,
             "trials": [asdict(t) for t in self.trials],
         }
+        return out
 
     def markdown(self) -> str:
         """The report's tables in Markdown."""
@@ -159,12 +160,18 @@ class DiagnosisReport:
         lines += ["", "Isolation (rows: true class, columns: isolated as):", ""]
         lines += ["| true \\ isolated | " + " | ".join(CLASSES) + " |"]
         lines += ["| --- |" + " ---: |" * len(CLASSES)]
-        for true, row in self.confusion().items():
-            lines.append(f"| {true} | " + " | ".join(str(row[c]) for c in CLASSES) + " |")
-        lines += ["", f"Isolation accuracy of detected faults: {100 * self.isolation_accuracy:.0f} %"]
+        for true, counts in self.confusion().items():
+            lines.append(f"| {true} | " + " | ".join(str(counts[c]) for c in CLASSES) + " |")
+        lines += [
+            "",
+            f"Isolation accuracy of detected faults: {100 * self.isolation_accuracy:.0f} %",
+        ]
         smallest = self.smallest_detectable()
         lines += ["", "Smallest magnitude detected in >= 95 % within 0.5 s, as measured:", ""]
-        lines += [f"- {kind}: {'none of those tried' if m is None else f'{m:g}'}" for kind, m in smallest.items()]
+        lines += [
+            f"- {kind}: {'none of those tried' if m is None else f'{m:g}'}"
+            for kind, m in smallest.items()
+        ]
         return "\n".join(lines) + "\n"
 
 

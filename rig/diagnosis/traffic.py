@@ -44,9 +44,7 @@ def lockstep_frames(
     injector = FaultInjector(plant, codec, seed=seed)
     for spec in faults:
         injector.schedule(spec)
-    core = TcuCore(
-        plant, TcuConfig(clock=Clock.LOCKSTEP, oil_temp_c=oil_temp_c), codec, injector
-    )
+    core = TcuCore(plant, TcuConfig(clock=Clock.LOCKSTEP, oil_temp_c=oil_temp_c), codec, injector)
     modulus = tick_modulus(codec, COMMAND)
     frames: list[can.Message] = []
     for status in core.status_frames(0.0, 0):  # rig tcu announces itself

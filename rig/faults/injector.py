@@ -257,7 +257,7 @@ class FaultInjector:
             if fault.record["onset_tick"] is None and fault.level(step) > 0.0:
                 fault.record["onset_tick"] = tick
 
-    def status_signals(self) -> dict[str, int]:
+    def status_signals(self) -> dict[str, float | int]:
         """The ``TCU_FaultStatus`` signals."""
         stats = self.stats
         return {

@@ -303,4 +303,4 @@ def parse_spec(text: str) -> FaultSpec:
         if not math.isfinite(number):
             raise ConfigError(f"fault {text!r}: {key}={raw!r} must be finite")
         values[key] = number
-    return FaultSpec(kind=kind.strip(), **values)  # type: ignore[arg-type]
+    return FaultSpec(kind=kind.strip(), **values)
