@@ -152,3 +152,19 @@ def test_run_tests_fails_when_no_test_ran(tmp_path):
     code, calls, stderr = run_tests_with(tmp_path, {"pytest": 5}, "-k", "no_such_test")
     assert code != 0 and calls[-1] == "-m pytest -k no_such_test"
     assert "pytest collected no tests" in stderr
+
+
+def test_the_full_parser_loads_no_heavy_package():
+    """``rig --help`` builds every subcommand's parser; none may pull in the codec, the
+    plant compiler, torch, scipy, matplotlib or Dask (seconds each, minutes under emulation)."""
+    code = (
+        "import sys\n"
+        "from rig.cli import build_parser\n"
+        "build_parser()\n"
+        "heavy = ('cantools', 'numba', 'torch', 'scipy', 'matplotlib', 'dask')\n"
+        "print(' '.join(sorted(m for m in heavy if m in sys.modules)))\n"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True
+    )
+    assert done.stdout.strip() == ""

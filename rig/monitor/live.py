@@ -18,13 +18,9 @@ from typing import Any
 import can
 
 from rig.errors import BusError
+from rig.monitor import DEFAULT_RATE_HZ, MIN_RATE_HZ
 from rig.monitor.view import BusView
 
-#: Default redraws per second.
-DEFAULT_RATE_HZ = 10.0
-#: Fewest redraws per second: one in 1000 s. The wait between redraws must stay a time the
-#: event's timer can take (1e-300 Hz is a 1e300 s wait, an OverflowError).
-MIN_RATE_HZ = 0.001
 #: Frames held between two redraws before the receive thread drops (and counts) them:
 #: 100 s of the rig's traffic, so only a stalled main thread ever reaches it.
 MAX_INBOX = 32_768

@@ -19,7 +19,7 @@ PLAIN_WIDTH = 120
 
 def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     from rig.bus import add_bus_arguments
-    from rig.monitor.live import DEFAULT_RATE_HZ, MIN_RATE_HZ
+    from rig.monitor import DEFAULT_RATE_HZ, MIN_RATE_HZ
 
     parser = subparsers.add_parser(
         "monitor",
