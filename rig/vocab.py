@@ -27,6 +27,12 @@ CMD_STATS = "TCU_CmdStats"
 OBSERVED = "OBS_Pressure"
 #: Observer -> bus, every second: validity, counts, latency.
 OBS_STATUS = "OBS_Status"
+#: Observer -> bus, one per ``OBS_Pressure``: the diagnosis (detected, class, confidence).
+OBS_FAULT = "OBS_Fault"
+#: Host -> TCU, on event (``rig fault``): inject or clear a fault.
+FAULT_COMMAND = "HIL_FaultCmd"
+#: TCU -> host, with ``TCU_Status``: active faults and fault-command counts.
+FAULT_STATUS = "TCU_FaultStatus"
 
 #: The signal that numbers each message's steps (wrapping, width from the DBC).
 TICK_SIGNALS = {COMMAND: "Cmd_Tick", PRESSURE: "Step_Tick", OBSERVED: "Step_Tick"}

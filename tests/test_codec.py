@@ -20,6 +20,27 @@ PLAIN = cantools.database.load_file(str(rig.DBC_PATH))
 
 SAMPLES = {
     "HIL_DutyCmd": {"PCSV_Duty": 12.34, "SOL_Duty": 100.0, "Cmd_Tick": 65535},
+    "HIL_FaultCmd": {
+        "Fault_Code": 18,
+        "Fault_Magnitude": -1.25,
+        "Fault_Onset_Delay": 409.5,
+        "Fault_Ramp": 0.5,
+        "Fault_Duration": 51.1,
+    },
+    "TCU_FaultStatus": {
+        "Active_Faults": 0x20001,
+        "Fault_Cmd_Accepted": 255,
+        "Fault_Rej_CRC": 1,
+        "Fault_Rej_Code": 2,
+        "Fault_Rej_Other": 15,
+    },
+    "OBS_Fault": {
+        "Fault_Detected": 1,
+        "Fault_Class": 2,
+        "Fault_Confidence": 99.6,
+        "Time_Since_Onset": 0.42,
+        "Step_Tick": 777,
+    },
     "TCU_Pressure": {
         "Cmd_Timeout": 1,
         "Failsafe_Active": 0,
@@ -332,8 +353,11 @@ def test_error_messages_are_one_line():
 def test_frame_ids_and_data_ids():
     assert {name: CODEC.frame_id(name) for name in CODEC.message_names} == {
         "HIL_DutyCmd": 0x100,
+        "HIL_FaultCmd": 0x101,
         "TCU_Pressure": 0x200,
         "OBS_Pressure": 0x210,
+        "OBS_Fault": 0x211,
+        "TCU_FaultStatus": 0x302,
         "TCU_Status": 0x300,
         "TCU_CmdStats": 0x301,
         "OBS_Status": 0x310,

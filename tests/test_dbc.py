@@ -13,6 +13,28 @@ from rig.codec import doc
 
 REQUIRED = {
     "HIL_DutyCmd": (0x100, 10, {"PCSV_Duty", "SOL_Duty", "Cmd_Tick"}),
+    # sent on event (rig fault): no cycle
+    "HIL_FaultCmd": (
+        0x101,
+        None,
+        {"Fault_Code", "Fault_Magnitude", "Fault_Onset_Delay", "Fault_Ramp", "Fault_Duration"},
+    ),
+    "TCU_FaultStatus": (
+        0x302,
+        100,
+        {
+            "Active_Faults",
+            "Fault_Cmd_Accepted",
+            "Fault_Rej_CRC",
+            "Fault_Rej_Code",
+            "Fault_Rej_Other",
+        },
+    ),
+    "OBS_Fault": (
+        0x211,
+        10,
+        {"Fault_Detected", "Fault_Class", "Fault_Confidence", "Time_Since_Onset", "Step_Tick"},
+    ),
     "TCU_Pressure": (
         0x200,
         10,
@@ -106,7 +128,8 @@ def test_cantools_and_canmatrix_agree_on_every_signal(cantools_db, canmatrix_db)
         assert frame.arbitration_id.id == message.frame_id
         assert frame.arbitration_id.extended is False
         assert frame.size == message.length == 8
-        assert int(frame.attributes["GenMsgCycleTime"]) == message.cycle_time
+        # cantools reads an explicit cycle time of 0 (an event message) as None
+        assert int(frame.attributes["GenMsgCycleTime"]) == (message.cycle_time or 0)
         assert frame.attributes["E2E_DataIDList"] == message.dbc.attributes["E2E_DataIDList"].value
         assert frame.transmitters == message.senders
         assert {s.name for s in frame.signals} == {s.name for s in message.signals}

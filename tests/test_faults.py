@@ -11,13 +11,12 @@ from rig.cli import main
 from rig.codec import Codec
 from rig.errors import ConfigError, E2EError
 from rig.faults import BY_NAME, KINDS, FaultClass, FaultSpec, parse_spec
-from rig.faults.injector import FAULT_COMMAND, FAULT_STATUS
 from rig.plant import Plant, load_params
 from rig.plant import kernel as plant_kernel
 from rig.plant.model import derive
 from rig.subparsers.fault import fault_command_signals
 from rig.tcu import TcuConfig, TcuCore
-from rig.vocab import COMMAND, PRESSURE, STATUS_EVERY
+from rig.vocab import COMMAND, FAULT_COMMAND, FAULT_STATUS, PRESSURE, STATUS_EVERY
 
 
 class ConstantPlant:

@@ -11,8 +11,6 @@ _EXPORTS = {
     "BY_CODE": "rig.faults.spec",
     "BY_NAME": "rig.faults.spec",
     "CLEAR_ALL": "rig.faults.spec",
-    "FAULT_COMMAND": "rig.faults.injector",
-    "FAULT_STATUS": "rig.faults.injector",
     "KINDS": "rig.faults.spec",
     "FaultClass": "rig.faults.spec",
     "FaultCommandStats": "rig.faults.injector",

@@ -27,11 +27,7 @@ from rig.codec import Codec
 from rig.errors import ConfigError, E2EError
 from rig.faults.spec import BY_CODE, CLEAR_ALL, FaultClass, FaultSpec
 from rig.plant.model import derive
-from rig.vocab import STEP_S
-
-#: Run-time fault command and fault status messages (not yet in rig.vocab).
-FAULT_COMMAND = "HIL_FaultCmd"
-FAULT_STATUS = "TCU_FaultStatus"
+from rig.vocab import FAULT_COMMAND, STEP_S
 
 
 def set_plant_params(plant, params) -> None:

@@ -44,7 +44,7 @@ def run(args: argparse.Namespace) -> int:
     from rig.bus import describe_bus, open_bus
     from rig.codec import Codec
     from rig.errors import BusError, ConfigError, E2EError
-    from rig.faults import FAULT_COMMAND
+    from rig.vocab import FAULT_COMMAND
 
     signals = fault_command_signals(args.spec)
     codec = Codec()

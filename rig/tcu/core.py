@@ -43,13 +43,14 @@ import can
 from rig.codec import Codec, CounterCheck
 from rig.codec.sequence import JUMPED, OK, REPEATED, SKIPPED
 from rig.errors import E2EError
-from rig.faults.injector import FAULT_STATUS, FaultInjector
+from rig.faults.injector import FaultInjector
 
 # CMD_STATS, COMMAND, PRESSURE, STATUS, STATUS_EVERY, STEP_S and signal_modulus are
 # re-exported for modules that still import them from here (rig.campaign).
 from rig.vocab import (
     CMD_STATS,
     COMMAND,
+    FAULT_STATUS,
     PRESSURE,
     STATUS,
     STATUS_EVERY,
