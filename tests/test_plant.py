@@ -6,6 +6,7 @@ TCU samples it; horizons are short so the whole file runs in seconds.
 
 from __future__ import annotations
 
+import hashlib
 import itertools
 import math
 import re
@@ -242,6 +243,94 @@ def test_sensor_is_sampled_and_held_at_the_step_end():
     true_line = plant.state["line_pressure_pa"] / 1e5
     assert first[0] != true_line  # the transducer lags
     assert abs(first[0] - true_line) < 0.5
+
+
+# --- bit-for-bit reference ------------------------------------------------------------------
+
+# SHA-256 of the float64 bytes of the outputs (bar) and the final physical state, and every
+# 60th output row, as the kernel before its speed-up produced them (x86-64, glibc libm).
+# The inputs come from PCG64 and linspace only, which are bit-exact on every platform.
+KERNEL_REFERENCE = {
+    "held-40C-seed7-step": (
+        "55588d8328e2277034975b844e3beeb00c9a583167618b5c49cb1bdfc3b7573c",
+        [
+            7.754924090312055,
+            6.957713214754649,
+            7.087821294747899,
+            1.73063966320143,
+            6.597375287443668,
+            -0.8890792432342255,
+            6.445753075458878,
+            0.6393282445625118,
+            6.561360392012179,
+            2.1446193842644647,
+            7.399820268157335,
+            -1.324895013183193,
+            6.478100011338249,
+            -0.9437124622491728,
+        ],
+    ),
+    "toggled-cold-noisefree-run": (
+        "d0a51e748370d08667ba05eef64989146fc3b91b02f2c7030f2b9d3c4ee3681a",
+        [
+            6.198703381792521,
+            -1.4999999999999896,
+            6.353491977258951,
+            2.6989393340470578,
+            6.540708784422804,
+            2.3648849747171465,
+            7.2470540941937545,
+            0.5583561392100991,
+            7.78419508278019,
+            0.763685421542802,
+        ],
+    ),
+    "ramps-hot-seed3-run": (
+        "55276e4f89b595f25ba9ac1676a4858ddd7aa5341c19cbe7c3ebbd9aa74a18fa",
+        [
+            8.032978450887326,
+            -1.5511133006262834,
+            7.630210549249518,
+            -1.5160234402156234,
+            7.335344015226309,
+            -1.5114517876126443,
+            7.023888640429176,
+            -1.4809078439142087,
+            6.712551821717597,
+            4.900540346849512,
+        ],
+    ),
+}
+
+
+def reference_case(name: str) -> tuple[np.ndarray, np.ndarray]:
+    """Outputs (n x 2, bar) and final physical state of one reference case."""
+    rng = np.random.default_rng(2012)
+    held = np.repeat(rng.uniform(10.0, 30.0, 80), 5), np.repeat(rng.uniform(0.0, 100.0, 80), 5)
+    toggled = np.linspace(30.0, 10.0, 300), np.tile(np.repeat([0.0, 100.0, 37.5], 25), 4)
+    ramps = np.linspace(10.0, 30.0, 300), np.linspace(0.0, 100.0, 300)
+    cases = {  # duties, oil temperature, noise seed (None: noise off), one call per step
+        "held-40C-seed7-step": (held, 40.0, 7, True),
+        "toggled-cold-noisefree-run": (toggled, -20.0, None, False),
+        "ramps-hot-seed3-run": (ramps, 90.0, 3, False),
+    }
+    (pcsv, sol), oil_temp_c, seed, by_step = cases[name]
+    plant = Plant(oil_temp_c=oil_temp_c, seed=seed, noise=seed is not None)
+    plant.reset(pcsv[0], sol[0])
+    if by_step:
+        out = np.array([plant.step(a, b) for a, b in zip(pcsv.tolist(), sol.tolist(), strict=True)])
+    else:
+        out = np.column_stack(plant.run(pcsv, sol))
+    return out, np.array(list(plant.state.values()))
+
+
+@pytest.mark.parametrize("name", sorted(KERNEL_REFERENCE))
+def test_kernel_reproduces_the_reference_bit_for_bit(name):
+    """Speed-ups of the kernel keep every float: same outputs, same noise stream, same state."""
+    out, state = reference_case(name)
+    digest, rows = KERNEL_REFERENCE[name]
+    np.testing.assert_array_equal(out[::60].ravel(), np.array(rows))
+    assert hashlib.sha256(np.concatenate([out.ravel(), state]).tobytes()).hexdigest() == digest
 
 
 # --- item 1: SOL 100 %, PCSV 10 -> 30 % -------------------------------------------------------
