@@ -263,14 +263,14 @@ PACK_CONTACT_M = 2e-5  # m, rounding of the piston's contact with the clutch pac
 
 
 # --- shared laws ----------------------------------------------------------------------------
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def orifice(prm, area, dp):
     """Regularised orifice: turbulent sqrt law, laminar (linear) below ``pcr``."""
     pcr = prm[P_PCR]
     return prm[P_K_ORIFICE] * area * dp / math.sqrt(math.sqrt(dp * dp + pcr * pcr))
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def compliance(prm, volume, extra, p):
     """Chamber capacitance V/E(p) + C_extra with the aerated-oil bulk modulus."""
     pabs = max(p + ATM_PA, 0.02 * ATM_PA)
@@ -280,24 +280,24 @@ def compliance(prm, volume, extra, p):
     return volume / e + extra
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def series(a1, a2):
     """Effective area of two orifices in series."""
     return a1 * a2 / math.sqrt(a1 * a1 + a2 * a2 + 1e-30)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def smooth_ramp(x, width):
     """max(x, 0) with the kink rounded over ``width``."""
     return 0.5 * (x + math.sqrt(x * x + width * width))
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def clip(x, lo, hi):
     return lo if x < lo else (hi if x > hi else x)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def stop_force(x, lo, hi, v, force):
     """Contact with a hard stop carries the force pushing into it."""
     if x <= lo and v <= 0.0 and force < 0.0:
@@ -307,7 +307,7 @@ def stop_force(x, lo, hi, v, force):
     return force
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def coil_di(v, r, inductance, i):
     """Coil current derivative; the freewheel diode keeps the current non-negative."""
     di = (v - r * i) / inductance
@@ -317,7 +317,7 @@ def coil_di(v, r, inductance, i):
 
 
 # --- MPC: PCSV, bleed poppet, pilot, main regulator, line, feed reducing valve ---------------
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def mpc_derivatives(x, prm, pcsv_u, q_feed_out, q_line_out, dx):
     """Fill ``dx`` for the MPC states. ``q_*_out`` are the APC's draws on feed and line."""
     ff = prm[P_FLOW_FORCE]
@@ -396,7 +396,7 @@ def mpc_derivatives(x, prm, pcsv_u, q_feed_out, q_line_out, dx):
 
 
 # --- APC: SOL coil, 3-way ball, signal, pressure-feedback valve, clutch ----------------------
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def apc_derivatives(x, prm, sol_on, dx):
     """Fill ``dx`` for the APC states; return (feed draw, line draw) in m3/s."""
     ff = prm[P_FLOW_FORCE]
@@ -480,7 +480,7 @@ def apc_derivatives(x, prm, sol_on, dx):
     return q_sin, q_vin
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def derivatives(x, prm, pcsv_u, sol_on, dx):
     q_feed, q_line = apc_derivatives(x, prm, sol_on, dx)
     mpc_derivatives(x, prm, pcsv_u, q_feed, q_line, dx)
@@ -490,7 +490,7 @@ def derivatives(x, prm, pcsv_u, sol_on, dx):
 
 
 # --- integrator -----------------------------------------------------------------------------
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def _stop(x, ix, iv, lo, hi):
     if x[ix] <= lo:
         x[ix] = lo
@@ -502,7 +502,7 @@ def _stop(x, ix, iv, lo, hi):
             x[iv] = 0.0
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def project(x, prm):
     """Hard stops by projection: clamp positions, zero outward velocities, floor pressures."""
     x[X_IP] = max(x[X_IP], 0.0)
@@ -519,7 +519,7 @@ def project(x, prm):
             x[k] = p_min
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def rk4_step(x, prm, pcsv_u, sol_on, h, work):
     """One classical RK4 step of size ``h`` (no projection)."""
     k1 = work[0]
@@ -542,7 +542,7 @@ def rk4_step(x, prm, pcsv_u, sol_on, h, work):
         x[j] += h / 6.0 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def _fraction(before, after, lo, hi):
     """Fraction of a step at which a coordinate moving from ``before`` to ``after`` meets a stop."""
     if before > lo and after < lo:
@@ -552,7 +552,7 @@ def _fraction(before, after, lo, hi):
     return 1.0
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def crossing(before, after, prm):
     """Earliest fraction of the step at which any body reaches a hard stop (1.0: none)."""
     big = 1e30
@@ -570,7 +570,7 @@ def crossing(before, after, prm):
 MAX_SPLITS = 4
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def rk4_segment(x, prm, pcsv_u, sol_on, duration, h_max, work):
     """Integrate ``duration`` seconds with constant inputs in equal RK4 substeps <= ``h_max``.
 
@@ -604,7 +604,7 @@ def rk4_segment(x, prm, pcsv_u, sol_on, duration, h_max, work):
             project(x, prm)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def advance(x, prm, pwm, pcsv_duty, sol_duty, t0, step, h_max, work):
     """Advance one TCU step [t0, t0+step) and return the transducer outputs (Pa).
 
@@ -632,7 +632,7 @@ def advance(x, prm, pwm, pcsv_duty, sol_duty, t0, step, h_max, work):
     return x[X_YL], x[X_YE]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def run(x, prm, pwm, pcsv_duty, sol_duty, t0, step, h_max, out):
     """Advance ``len(pcsv_duty)`` steps; ``out[k]``: the transducer outputs (Pa) after step k."""
     work = np.empty((6, x.shape[0]))
