@@ -520,15 +520,12 @@ def project(x, prm):
 
 
 @njit(cache=True, error_model="numpy")
-def rk4_step(x, prm, pcsv_u, sol_on, h, work):
-    """One classical RK4 step of size ``h`` (no projection)."""
-    k1 = work[0]
-    k2 = work[1]
-    k3 = work[2]
-    k4 = work[3]
-    xt = work[4]
+def rk4_step(x, prm, pcsv_u, sol_on, h, k1, k2, k3, k4, xt, k1_ready):
+    """One classical RK4 step of size ``h`` (no projection); ``k1_ready``: ``k1`` already
+    holds the derivatives at ``x`` with these inputs."""
     m = x.shape[0]
-    derivatives(x, prm, pcsv_u, sol_on, k1)
+    if not k1_ready:
+        derivatives(x, prm, pcsv_u, sol_on, k1)
     for j in range(m):
         xt[j] = x[j] + 0.5 * h * k1[j]
     derivatives(xt, prm, pcsv_u, sol_on, k2)
@@ -571,18 +568,19 @@ MAX_SPLITS = 4
 
 
 @njit(cache=True, error_model="numpy")
-def rk4_segment(x, prm, pcsv_u, sol_on, duration, h_max, work):
+def rk4_segment(x, prm, pcsv_u, sol_on, duration, h_max, k1, k2, k3, k4, xt, before):
     """Integrate ``duration`` seconds with constant inputs in equal RK4 substeps <= ``h_max``.
 
     A substep that carries a body into a hard stop is redone up to the (linearly
     interpolated) moment of contact, projected, and continued from there, so impacts
     do not cost the first-order error of projecting at the end of the whole substep.
+    The redone substep starts from the same state as the rejected one and reuses its
+    first stage. ``k1`` .. ``before``: work vectors of the state's length.
     """
     if duration <= 0.0:
         return
     n = int(math.ceil(duration / h_max - 1e-9))  # noqa: RUF046 - an int under numba too
     h = duration / n
-    before = work[5]
     m = x.shape[0]
     for _ in range(n):
         left = h
@@ -590,13 +588,13 @@ def rk4_segment(x, prm, pcsv_u, sol_on, duration, h_max, work):
         while left > 0.0:
             for j in range(m):
                 before[j] = x[j]
-            rk4_step(x, prm, pcsv_u, sol_on, left, work)
+            rk4_step(x, prm, pcsv_u, sol_on, left, k1, k2, k3, k4, xt, False)
             theta = crossing(before, x, prm)
             if theta < 1.0 and splits < MAX_SPLITS and theta * left > 1e-3 * h:
                 for j in range(m):
                     x[j] = before[j]
                 dt = theta * left
-                rk4_step(x, prm, pcsv_u, sol_on, dt, work)
+                rk4_step(x, prm, pcsv_u, sol_on, dt, k1, k2, k3, k4, xt, True)
                 left -= dt
                 splits += 1
             else:
@@ -613,6 +611,7 @@ def advance(x, prm, pwm, pcsv_duty, sol_duty, t0, step, h_max, work):
     and switches the coil on for duty*period. Segments end exactly at the edges.
     """
     pcsv_u = pcsv_duty / 100.0
+    k1, k2, k3, k4, xt, before = work[0], work[1], work[2], work[3], work[4], work[5]
     t = t0
     t_end = t0 + step
     eps = 1e-12
@@ -622,12 +621,9 @@ def advance(x, prm, pwm, pcsv_duty, sol_duty, t0, step, h_max, work):
             pwm[1] += period
             pwm[2] = sol_duty / 100.0
         on_end = pwm[1] + pwm[2] * period
-        if t < on_end - eps:
-            seg_end = min(on_end, t_end)
-            rk4_segment(x, prm, pcsv_u, True, seg_end - t, h_max, work)
-        else:
-            seg_end = min(pwm[1] + period, t_end)
-            rk4_segment(x, prm, pcsv_u, False, seg_end - t, h_max, work)
+        sol_on = t < on_end - eps
+        seg_end = min(on_end, t_end) if sol_on else min(pwm[1] + period, t_end)
+        rk4_segment(x, prm, pcsv_u, sol_on, seg_end - t, h_max, k1, k2, k3, k4, xt, before)
         t = seg_end
     return x[X_YL], x[X_YE]
 
