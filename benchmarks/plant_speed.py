@@ -6,26 +6,35 @@ Measures, in one run and on the same input (a 50-sine multisine plus steps):
   (one call per 10 ms step, as the emulated TCU drives it);
 * its error (max abs, bar) against the same plant integrated with a 10x finer substep;
 * the very same right-hand side and integrator in plain CPython (``NUMBA_DISABLE_JIT=1``
-  in a child process), on a short stretch of the input, so the ratio is side by side.
+  in a child process), on a short stretch of the input, so the ratio is side by side;
+* with ``--baseline REF``: the kernel of git revision REF (``git show REF:rig/plant/kernel.py``
+  into a temporary module, compiled without cache) against the current one, both through
+  ``kernel.run`` and ``kernel.advance`` (one call per step) on the same settled state,
+  interleaved, best of ``--repeat``; the outputs and final states must be bit-identical.
 
 CPU time is ``time.process_time`` of the measuring process. Bar (issue 2): at least
 50x real time with at most 0.05 bar error.
 
     .venv/bin/python benchmarks/plant_speed.py [--oil-temp C] [--plain-seconds S]
+        [--baseline main --repeat 3]
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import os
 import subprocess
 import sys
+import tempfile
 import time
+from pathlib import Path
+from types import ModuleType
 
 import numpy as np
 
-from rig.plant import STEP_S, Plant, load_params
+from rig.plant import STEP_S, Plant, kernel, load_params
 from rig.profiles import build_profile
 
 SPEED_BAR = 50.0
@@ -57,6 +66,70 @@ def timed_run(params, oil_temp_c: float, pcsv: np.ndarray, sol: np.ndarray, per_
     return cpu, p_line, p_eff
 
 
+def baseline_kernel(ref: str) -> ModuleType:
+    """The plant kernel of git revision ``ref`` as a module of its own (numba cache off)."""
+    root = Path(__file__).resolve().parent.parent
+    source = subprocess.run(
+        ["git", "-C", str(root), "show", f"{ref}:rig/plant/kernel.py"],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
+    path = Path(tempfile.mkdtemp(prefix="plant-baseline-")) / "baseline_kernel.py"
+    path.write_text(source.replace("cache=True", "cache=False"))
+    spec = importlib.util.spec_from_file_location("baseline_kernel", path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def kernel_times(module: ModuleType, plant: Plant, pcsv: np.ndarray, sol: np.ndarray):
+    """CPU seconds of ``module.run`` and of one ``module.advance`` call per step, from the
+    plant's settled state; returns (run s, advance s, outputs, final state)."""
+    x, pwm = plant._x.copy(), plant._pwm.copy()
+    out = np.empty((pcsv.size, 2))
+    start = time.process_time()
+    module.run(x, plant._prm, pwm, pcsv, sol, 0.0, STEP_S, plant._h_max, out)
+    cpu_run = time.process_time() - start
+    x2, pwm2, work = plant._x.copy(), plant._pwm.copy(), np.empty((6, kernel.N_STATES))
+    out2 = np.empty_like(out)
+    start = time.process_time()
+    for k, (a, b) in enumerate(zip(pcsv.tolist(), sol.tolist(), strict=True)):
+        out2[k] = module.advance(x2, plant._prm, pwm2, a, b, k * STEP_S, STEP_S, plant._h_max, work)
+    cpu_advance = time.process_time() - start
+    assert np.array_equal(out, out2) and np.array_equal(x, x2)
+    return cpu_run, cpu_advance, out, x
+
+
+def compare_baseline(ref: str, params, oil_temp_c: float, pcsv, sol, repeat: int) -> bool:
+    """Print the baseline and current kernel side by side; return whether they agree bit for bit."""
+    old = baseline_kernel(ref)
+    plant = Plant(params, oil_temp_c=oil_temp_c, noise=False)
+    plant.reset(pcsv[0], sol[0])
+    for module in (old, kernel):  # compile (baseline) or load from cache (current)
+        kernel_times(module, plant, pcsv[:5], sol[:5])
+    best = {name: [np.inf, np.inf] for name in ("baseline", "current")}
+    results = {}
+    for _ in range(repeat):
+        for name, module in (("baseline", old), ("current", kernel)):
+            cpu_run, cpu_advance, out, x = kernel_times(module, plant, pcsv, sol)
+            best[name] = [min(best[name][0], cpu_run), min(best[name][1], cpu_advance)]
+            results[name] = (out, x)
+    same = all(
+        np.array_equal(a, b) for a, b in zip(results["baseline"], results["current"], strict=True)
+    )
+    us = {name: [1e6 * c / pcsv.size for c in cpu] for name, cpu in best.items()}
+    print(f"kernel {ref} vs current, best of {repeat}, load average {os.getloadavg()[0]:.2f}:")
+    for i, how in enumerate(("kernel.run", "kernel.advance per step")):
+        print(
+            f"  {how:24s}: {ref} {us['baseline'][i]:6.1f} us/step, current "
+            f"{us['current'][i]:6.1f} us/step, {us['baseline'][i] / us['current'][i]:.2f}x faster"
+        )
+    print(f"  outputs and final state bit-identical: {'yes' if same else 'NO'}")
+    return same
+
+
 def plain_child(oil_temp_c: float, n_steps: int) -> None:
     """In the child (numba disabled): time ``n_steps`` of the benchmark input, print JSON."""
     pcsv, sol = benchmark_input()
@@ -77,6 +150,12 @@ def main() -> int:
         metavar="S",
         help="simulated seconds for the plain-CPython run (default 0.2)",
     )
+    parser.add_argument(
+        "--baseline",
+        metavar="REF",
+        help="also time the kernel of git revision REF side by side (e.g. main)",
+    )
+    parser.add_argument("--repeat", type=int, default=3, help="runs per kernel for --baseline")
     parser.add_argument("--plain-child", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     n_plain = max(1, round(args.plain_seconds / STEP_S))
@@ -152,6 +231,8 @@ def main() -> int:
         f"compiled / plain = {speed_short / speed_plain:,.0f}x"
     )
     ok = min(speed_run, speed_step) >= SPEED_BAR and max(err_line, err_eff) <= ERROR_BAR
+    if args.baseline:
+        ok = compare_baseline(args.baseline, params, args.oil_temp, pcsv, sol, args.repeat) and ok
     print(
         f"bar: >= {SPEED_BAR:g}x real time with <= {ERROR_BAR:g} bar error: "
         f"{'PASS' if ok else 'FAIL'}"
