@@ -3,6 +3,10 @@
 Every numba function lives in this one module on purpose: numba's on-disk
 cache (``cache=True``) only notices edits to the file that defines a cached
 function, so a kernel split over several files could silently run stale code.
+Every function compiles with ``error_model="numpy"``: a zero divisor gives inf or NaN (which
+:class:`rig.plant.Plant` reports as a plant that does not settle) instead of a
+ZeroDivisionError, and the right-hand side carries no divisor checks. No ``fastmath``: it
+would change the floats.
 
 Units are SI throughout (Pa gauge, m, m/s, A, m3/s). The state vector holds the
 10 MPC states, the 9 APC states and the two transducer states; the derived
