@@ -321,7 +321,7 @@ def coil_di(v, r, inductance, i):
 
 
 # --- MPC: PCSV, bleed poppet, pilot, main regulator, line, feed reducing valve ---------------
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, inline="always", error_model="numpy")
 def mpc_derivatives(x, prm, pcsv_u, q_feed_out, q_line_out, dx):
     """Fill ``dx`` for the MPC states. ``q_*_out`` are the APC's draws on feed and line."""
     ff = prm[P_FLOW_FORCE]
@@ -400,7 +400,7 @@ def mpc_derivatives(x, prm, pcsv_u, q_feed_out, q_line_out, dx):
 
 
 # --- APC: SOL coil, 3-way ball, signal, pressure-feedback valve, clutch ----------------------
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, inline="always", error_model="numpy")
 def apc_derivatives(x, prm, sol_on, dx):
     """Fill ``dx`` for the APC states; return (feed draw, line draw) in m3/s."""
     ff = prm[P_FLOW_FORCE]
