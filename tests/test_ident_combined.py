@@ -232,7 +232,7 @@ def test_coupled_training_record_is_never_a_validation():
     chosen = training_records(
         [mpc, apc, validation, rec(PresetName.COMBINED_ID, RecordKind.COMBINED, u[:, 0], u[:, 1])]
     )
-    assert chosen[RecordKind.COMBINED].name == PresetName.COMBINED_ID
+    assert [r.name for r in chosen[RecordKind.COMBINED]] == [PresetName.COMBINED_ID]
     assert PRESETS[PresetName.COMBINED_ID].seed != PRESETS[PresetName.COMBINED].seed
 
 

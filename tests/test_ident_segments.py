@@ -91,3 +91,49 @@ def test_one_segment_is_train_narx(teacher):
     a = train_narx(u, y, cfg)
     b = train_narx_segments([(u, y)], cfg)
     np.testing.assert_array_equal(a.theta, b.theta)
+
+
+def test_identify_trains_one_kind_on_several_records_at_once(teacher):
+    """`identify` trains each kind on every record of its training set (several logs, several
+    oil temperatures) as one problem: the engine's segments, nothing joined."""
+    from rig.ident.dataset import record_from_arrays
+    from rig.ident.pipeline import identify, training_range, training_records
+    from rig.ident.recipe import default_config
+    from rig.vocab import ModelKind, PresetName, RecordKind
+
+    (u1, y1), (u2, y2) = _segments(teacher)
+    sol = lambda u: 60.0 + 30.0 * u  # noqa: E731
+    records = []
+    for (u, y), temp in (((u1, y1), -20.0), ((u2, y2), 90.0)):
+        rec = record_from_arrays(
+            f"{PresetName.APC_ID}@{temp:g}C", np.full(len(u), 10.0), sol(u), y, cutoff_hz=None
+        )
+        rec.meta["oil_temp_c"] = temp
+        records.append(rec)
+    n = 200
+    mpc = record_from_arrays(
+        PresetName.MPC_ID,
+        15 + 5 * np.sin(np.arange(n) / 9),
+        np.full(n, 100.0),
+        np.sin(np.arange(n) / 9),
+    )
+    validation = record_from_arrays(PresetName.APC_SLOW, np.full(len(u1), 10.0), sol(u1), y1)
+    assert [r.name for r in training_records([mpc, *records, validation])[RecordKind.APC]] == [
+        r.name for r in records
+    ]
+    fast = {"na": 2, "nb": 1, "hidden": (HIDDEN,), "mode": "one_step", "max_iter": 5}
+    configs = {kind: default_config(kind, progress=False, **fast) for kind in ModelKind}
+    result = identify([mpc, *records, validation], configs, baselines=False)
+    apc = result.models[RecordKind.APC]["rnn"]
+    assert apc.meta["trained_on"] == "apc-id@-20C, apc-id@90C"
+    assert apc.meta["oil_temps_c"] == [-20.0, 90.0]
+    assert apc.meta["n_train"] == len(y1) + len(y2)
+    cfg = default_config(
+        ModelKind.APC,
+        progress=False,
+        output_limits=training_range(np.concatenate([records[0].p_eff, records[1].p_eff])),
+        **fast,
+    )
+    alone = train_narx_segments([(r.inputs(RecordKind.APC), r.p_eff) for r in records], cfg)
+    np.testing.assert_array_equal(apc.theta, alone.theta)
+    assert "apc-slow" in result.metrics

@@ -9,6 +9,7 @@ import pytest
 from rig.codec import Codec
 from rig.ident import CombinedModel, DelayStructure, NarxModel, Normalisation
 from rig.observer import Observer, observe_frames
+from rig.observer.models import ScheduledModel
 from rig.vocab import STEP_S
 
 
@@ -328,3 +329,72 @@ def test_a_model_file_with_a_bad_prefilter_is_refused_at_load(tmp_path):
         ModelFileError, match=r"combined\.npz: prefilter: 'sos' must be rows of six"
     ):
         load_observer_model(tmp_path)
+
+
+def oil_status(codec: Codec, oil_temp_c: float, t: float):
+    msg = codec.encode("TCU_Status", {"Clock_Mode": 0, "Oil_Temp": oil_temp_c})
+    msg.timestamp = t
+    return msg
+
+
+def scheduled(temps=(-20.0, 40.0, 90.0)):
+    bands = []
+    for i, t in enumerate(temps):
+        mpc, apc = narx(10 + i, 3, 2, 7.0), narx(20 + i, 2, 1, 3.0)
+        for part in (mpc, apc):
+            part.meta["oil_temps_c"] = [t]
+        bands.append((t, CombinedModel(mpc, apc)))
+    return ScheduledModel(tuple(bands))
+
+
+def test_the_observer_runs_the_band_nearest_the_bus_oil_temperature(codec):
+    schedule = scheduled()
+    u, y = signals(120)
+    frames = traffic(codec, u, y)
+    # the oil warms from -20 to 85 C half way through (TCU_Status every 10 steps)
+    temps = [-20.0] * 6 + [85.0] * 6
+    with_status = []
+    for k, frame in enumerate(frames):
+        with_status.append(frame)
+        if k > 0 and k % 20 == 0:
+            with_status.append(oil_status(codec, temps[k // 20 - 1], frame.timestamp + 1e-4))
+    observer = Observer(schedule, codec)
+    est = [e for e in map(observer.feed, with_status) if e is not None]
+    hot = schedule.for_oil_temp(90.0)
+    assert observer.oil_temp_c == 85.0 and observer.active_model is hot
+    assert not observer.oil_temp_warned  # 85 C is within the trained -20..90 C
+    # after the switch the estimates are the hot band's, warmed up on the steps since the start
+    y_q = np.array([e.p_eff for e in est])
+    one_step = hot.predict(u, y_q)
+    for k in range(80, 119):
+        assert est[k - 1].p_eff_pred == pytest.approx(one_step[k], abs=1e-9)
+    cold = schedule.for_oil_temp(-20.0)
+    assert cold is not hot and cold.predict(u, y_q)[100] != pytest.approx(one_step[100])
+
+
+def test_the_observer_warns_once_outside_the_trained_oil_temperatures(model, codec, caplog):
+    trained = CombinedModel(narx(1, 3, 2, 7.0), narx(2, 2, 1, 3.0))
+    for part in (trained.mpc, trained.apc):
+        part.meta["oil_temps_c"] = [40.0]
+    observer = Observer(trained, codec)
+    with caplog.at_level("WARNING", logger="rig.observer.core"):
+        observer.feed(oil_status(codec, 45.0, 1.0))  # within the margin
+        assert not observer.oil_temp_warned and not caplog.records
+        for t in (2.0, 3.0, 4.0):
+            observer.feed(oil_status(codec, 90.0, t))
+    warnings = [r for r in caplog.records if "trained at 40 C" in r.getMessage()]
+    assert observer.oil_temp_warned and len(warnings) == 1
+    assert observer.active_model is trained
+
+
+def test_a_models_directory_of_temperature_bands_loads_as_a_schedule(tmp_path):
+    from rig.ident import save_model
+    from rig.observer.models import band_dir_name, load_observer_model, trained_oil_temps
+
+    schedule = scheduled((90.0, -20.0))
+    for t, band in schedule.bands:
+        save_model(band, tmp_path / band_dir_name(t) / "combined.npz")
+    loaded = load_observer_model(tmp_path)
+    assert isinstance(loaded, ScheduledModel)
+    assert [t for t, _ in loaded.bands] == [-20.0, 90.0]
+    assert trained_oil_temps(loaded) == [-20.0, 90.0]

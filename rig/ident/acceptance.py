@@ -18,6 +18,7 @@ carries ``"rejected": {"check": ..., "reason": ...}`` in its header
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -52,17 +53,41 @@ def check_network(
     floor_percent: float = ACCEPT_FIT_PERCENT,
 ) -> Rejection | None:
     """``None`` when ``model`` (trained on ``u``, ``y``) passes every check, else the failure."""
-    if not settles_at_held_inputs(model, u, y):
+    return check_segments(model, [(u, y)], val_fraction, floor_percent)
+
+
+def check_segments(
+    model: NarxModel,
+    segments: Sequence[tuple[np.ndarray, np.ndarray]],
+    val_fraction: float,
+    floor_percent: float = ACCEPT_FIT_PERCENT,
+) -> Rejection | None:
+    """:func:`check_network` for a model trained on several records or segments ``(u, y)``.
+
+    It must settle over the inputs and outputs of all of them, and reach the floor on each
+    one's held-out segment (the failure names the worst).
+    """
+    u_all = np.concatenate([np.asarray(u, dtype=float).reshape(len(y), -1) for u, y in segments])
+    y_all = np.concatenate([np.asarray(y, dtype=float) for _, y in segments])
+    if not settles_at_held_inputs(model, u_all, y_all):
         return Rejection("settles", "its free run does not settle at held inputs")
-    part = held_out_segment(len(y), val_fraction)
-    u_seg, y_seg = np.asarray(u)[part], np.asarray(y)[part]
-    fit = ErrorMetrics.of(y_seg, model.simulate(u_seg, y_seg), model.n0).fit_percent
+    worst: tuple[float, int, bool] | None = None
+    for i, (u, y) in enumerate(segments):
+        part = held_out_segment(len(y), val_fraction)
+        u_seg, y_seg = np.asarray(u)[part], np.asarray(y)[part]
+        fit = ErrorMetrics.of(y_seg, model.simulate(u_seg, y_seg), model.n0).fit_percent
+        fit = fit if math.isfinite(fit) else -math.inf
+        if worst is None or fit < worst[0]:
+            worst = (fit, i, part.start > 0)
+    assert worst is not None, "at least one training segment"
+    fit, i, held = worst
+    record = "record" if len(segments) == 1 else f"record {i + 1} of {len(segments)}"
     where = (
-        f"the held-out last {100 * val_fraction:g} % of its training record"
-        if part.start > 0
-        else "its training record"
+        f"the held-out last {100 * val_fraction:g} % of its training {record}"
+        if held
+        else f"its training {record}"
     )
-    if not math.isfinite(fit) or fit < floor_percent:
+    if fit < floor_percent:
         return Rejection(
             "held_out_fit",
             f"its free-run fit on {where} is {fit:.1f} %, below the {floor_percent:g} % floor",

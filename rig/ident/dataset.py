@@ -29,7 +29,7 @@ from rig.ident.filtering import PAPER_CUTOFF_HZ, lowpass
 from rig.logio import read_sidecar, sidecar_path
 from rig.profiles import PRESETS
 from rig.profiles.presets import HOLD_TOLERANCE, PCSV_HOLD, SOL_HOLD
-from rig.vocab import COMMAND, PRESSURE, STEP_S, RecordKind
+from rig.vocab import COMMAND, PRESSURE, STATUS, STEP_S, RecordKind
 
 log = logging.getLogger(__name__)
 
@@ -60,7 +60,9 @@ class Record:
 
     @property
     def is_training(self) -> bool:
-        return self.name.endswith("-id")
+        """Named as a training set: ``<preset>-id``, also with a run (``#k``) or oil temperature
+        (``@<T>C``) suffix."""
+        return self.name.split("@")[0].split("#")[0].endswith("-id")
 
     def inputs(self, kind: str | None = None) -> np.ndarray:
         """Inputs for a model of ``kind``: PCSV (mpc), SOL (apc), or both (combined)."""
@@ -218,6 +220,9 @@ def _segment_record(
             *failsafe_u,
         )
     extra: dict[str, Any] = {"e2e_rejected": aligned.rejected, "aligned_by": aligned.aligned_by}
+    oil = [float(row.carried[STATUS]["Oil_Temp"]) for row in rows if STATUS in row.carried]
+    if oil:  # the temperature the TCU reported over the run
+        extra["oil_temp_c"] = float(np.median(oil))
     if several:
         extra.update(
             segment=segment.index + 1, segments=len(aligned.segments), t_start=segment.t_start

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from rig.errors import ConfigError
-from rig.ident.acceptance import check_network, gate_error
+from rig.ident.acceptance import check_network, check_segments, gate_error
 from rig.ident.baselines import fit_arx, fit_hammerstein, refit_output_error
 from rig.ident.combined import CombinedModel
 from rig.ident.dataset import Record
@@ -31,7 +31,7 @@ from rig.ident.narx import NarxModel
 from rig.ident.persistence import save
 from rig.ident.recipe import LIMIT_MARGIN, default_config
 from rig.ident.simulation import simulate_campaign
-from rig.ident.train import TrainConfig, train_narx
+from rig.ident.train import TrainConfig, train_narx, train_narx_segments
 from rig.ident.warmstart import apc_warm_start
 from rig.profiles.presets import PCSV_HOLD, SOL_HOLD
 from rig.vocab import CAMPAIGN_ORDER, PAPER_ORDER, PresetName, RecordKind
@@ -54,6 +54,7 @@ __all__ = [
     "model_for",
     "save",
     "simulate_campaign",
+    "trained_on",
     "training_range",
     "training_records",
 ]
@@ -70,23 +71,22 @@ def training_range(y: np.ndarray, margin: float = LIMIT_MARGIN) -> tuple[float, 
     return lo - margin * (hi - lo), hi + margin * (hi - lo)
 
 
-def training_records(records: list[Record]) -> dict[str, Record]:
-    """The MPC and APC training records, and the coupled model's (key ``combined``) if there is one.
+def training_records(records: list[Record]) -> dict[str, list[Record]]:
+    """The MPC and APC training records, and the coupled model's (key ``combined``) if any.
 
-    A clear error if the MPC or APC record is missing, or any is ambiguous. The coupled
-    model trains only on a record named as a training set (``combined-id``), never on a
+    Each kind trains on every record named as its training set (``mpc-id``, ``apc-id``,
+    ``combined-id``, also at several oil temperatures or from several logs), as one training
+    problem with no joins between them (:func:`rig.ident.train.train_narx_segments`); for logs
+    without presets, on the first record of the kind. A clear error if the MPC or APC record is
+    missing. The coupled model trains only on records named as training sets, never on a
     combined validation.
     """
-    chosen: dict[str, Record] = {}
+    chosen: dict[str, list[Record]] = {}
     for kind in (RecordKind.MPC, RecordKind.APC):
         of_kind = [r for r in records if r.kind == kind]
         named = [r for r in of_kind if r.is_training]
-        if len(named) > 1:
-            raise ConfigError(
-                f"more than one {kind.upper()} training log: {', '.join(r.source for r in named)}"
-            )
-        pick = named[0] if named else (of_kind[0] if of_kind else None)
-        if pick is None:
+        pick = named or of_kind[:1]
+        if not pick:
             hold = (
                 f"SOL at {SOL_HOLD:g} %" if kind == RecordKind.MPC else f"PCSV at {PCSV_HOLD:g} %"
             )
@@ -95,13 +95,22 @@ def training_records(records: list[Record]) -> dict[str, Record]:
             )
         chosen[kind] = pick
     coupled = [r for r in records if r.kind == RecordKind.COMBINED and r.is_training]
-    if len(coupled) > 1:
-        raise ConfigError(
-            f"more than one combined training log: {', '.join(r.source for r in coupled)}"
-        )
     if coupled:
-        chosen[RecordKind.COMBINED] = coupled[0]
+        chosen[RecordKind.COMBINED] = coupled
     return chosen
+
+
+def trained_on(records: list[Record]) -> dict[str, Any]:
+    """The header fields naming a model's training records and their oil temperatures (deg C)."""
+    temps = sorted({float(r.meta["oil_temp_c"]) for r in records if "oil_temp_c" in r.meta})
+    fields: dict[str, Any] = {"trained_on": ", ".join(r.name for r in records)}
+    if temps:
+        fields["oil_temps_c"] = temps
+    return fields
+
+
+def _segments(records: list[Record], kind: str) -> list[tuple[np.ndarray, np.ndarray]]:
+    return [(r.inputs(kind), r.p_eff) for r in records]
 
 
 def fit_baselines(u: np.ndarray, y: np.ndarray, cfg: TrainConfig, dt: float) -> dict[str, Any]:
@@ -126,50 +135,63 @@ def identify(
     seconds: dict[str, float] = {}
     rejected: dict[str, Rejection] = {}
     for kind in (RecordKind.MPC, RecordKind.APC):
-        rec, cfg = train[kind], configs[kind]
-        u, y = rec.inputs(kind), rec.p_eff
+        recs, cfg = train[kind], configs[kind]
+        segments = _segments(recs, kind)
+        y_all = np.concatenate([y for _, y in segments])
         if cfg.output_limits is None:
-            cfg = replace(cfg, output_limits=training_range(y))
+            cfg = replace(cfg, output_limits=training_range(y_all))
         log.info(
-            "training the %s RNN on %s (%d steps, %s)", kind.upper(), rec.name, rec.n, cfg.mode
+            "training the %s RNN on %s (%d steps, %s)",
+            kind.upper(),
+            ", ".join(r.name for r in recs),
+            len(y_all),
+            cfg.mode,
         )
         t0, c0 = time.perf_counter(), time.process_time()
-        rnn = train_narx(u, y, cfg, dt=rec.dt)
+        rnn = train_narx_segments(segments, cfg, dt=recs[0].dt)
         seconds[kind] = time.perf_counter() - t0
         seconds[f"{kind}_cpu"] = time.process_time() - c0
         # the low-pass the training data passed, on duties and pressures
-        rnn.meta["prefilter"] = prefilter_header(rec.dt, rec.meta.get("cutoff_hz"))
-        rejection = check_network(rnn, u, y, cfg.val_fraction)
+        rnn.meta["prefilter"] = prefilter_header(recs[0].dt, recs[0].meta.get("cutoff_hz"))
+        rejection = check_segments(rnn, segments, cfg.val_fraction)
         if rejection is not None:
             rejected[kind] = rejection
         found: dict[str, Any] = {"rnn": rnn}
-        if baselines:
-            found.update(fit_baselines(u, y, cfg, rec.dt))
-        for model in found.values():
-            model.meta["trained_on"] = rec.name
+        if baselines:  # least squares has no segments: the first training record
+            found.update(fit_baselines(*segments[0], cfg, recs[0].dt))
+        for family, model in found.items():
+            model.meta.update(trained_on(recs if family == "rnn" else recs[:1]))
         models[kind] = found
     coupled = None
     if RecordKind.COMBINED in train:
-        rec = train[RecordKind.COMBINED]
+        recs = train[RecordKind.COMBINED]
         apc_cfg = configs[RecordKind.APC]
         cfg = configs.get(RecordKind.COMBINED) or default_config(
             RecordKind.COMBINED, seed=apc_cfg.seed, progress=apc_cfg.progress
         )
-        u, y = rec.inputs(RecordKind.COMBINED), rec.p_eff
+        segments = _segments(recs, RecordKind.COMBINED)
+        y_all = np.concatenate([y for _, y in segments])
         if cfg.output_limits is None:
-            cfg = replace(cfg, output_limits=training_range(y))
-        log.info("training the coupled RNN on %s (%d steps, %s)", rec.name, rec.n, cfg.mode)
+            cfg = replace(cfg, output_limits=training_range(y_all))
+        log.info(
+            "training the coupled RNN on %s (%d steps, %s)",
+            ", ".join(r.name for r in recs),
+            len(y_all),
+            cfg.mode,
+        )
         t0, c0 = time.perf_counter(), time.process_time()
         apc = models[RecordKind.APC]["rnn"]
         warm = isinstance(apc, NarxModel) and min(cfg.hidden) >= apc.hidden
-        coupled = train_narx(u, y, cfg, dt=rec.dt, init=apc_warm_start(apc) if warm else None)
+        coupled = train_narx_segments(
+            segments, cfg, dt=recs[0].dt, init=apc_warm_start(apc) if warm else None
+        )
         seconds[RecordKind.COMBINED] = time.perf_counter() - t0
         seconds[f"{RecordKind.COMBINED}_cpu"] = time.process_time() - c0
-        coupled.meta["trained_on"] = rec.name
-        rejection = check_network(coupled, u, y, cfg.val_fraction)
+        coupled.meta.update(trained_on(recs))
+        rejection = check_segments(coupled, segments, cfg.val_fraction)
         if rejection is not None:
             rejected[RecordKind.COMBINED] = rejection
-        coupled.meta["prefilter"] = prefilter_header(rec.dt, rec.meta.get("cutoff_hz"))
+        coupled.meta["prefilter"] = prefilter_header(recs[0].dt, recs[0].meta.get("cutoff_hz"))
     combined = {
         family: CombinedModel(
             models[RecordKind.MPC][family],

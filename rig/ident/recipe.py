@@ -40,15 +40,30 @@ COUPLED_ONE_STEP_ITER = 3
 RESTARTS = 3
 ACCEPT_FIT_PERCENT = 50.0
 
+#: The recipes: ``robust`` (the default) holds on units and oil temperatures it was not tuned
+#: on; ``paper`` is the recipe the paper reproduction was tuned with on the default unit at
+#: 40 C, kept unchanged (docs/benchmarks.md, "Identification across units and temperatures").
+ROBUST, PAPER = "robust", "paper"
+RECIPES = (ROBUST, PAPER)
+#: Robust recipe, MPC and APC: a short one-step stage (a network trained fully one step ahead
+#: on zero-phase filtered data extrapolates, and on other units runs away in free run where
+#: the free-run stages cannot bring it back), then longer free-run stages.
+ROBUST_ONE_STEP_ITER = 3
+ROBUST_SIM_MAX_ITER = 80
+ROBUST_PATIENCE = 25
 
-def default_config(kind: str, **overrides) -> TrainConfig:
+
+def default_config(kind: str, recipe: str = ROBUST, **overrides) -> TrainConfig:
     """The recipe's training settings for a model kind (``mpc``, ``apc``, ``combined``).
 
     ``overrides`` replace fields of the result. The coupled part (``combined``) has one start,
     the trained APC network, and its short one-step stage unless ``mode="one_step"``.
+    ``recipe`` is one of :data:`RECIPES`.
     """
     from rig.ident.train import TrainConfig
 
+    if recipe not in RECIPES:
+        raise ConfigError(f"no training recipe {recipe!r} (recipes: {', '.join(RECIPES)})")
     if kind not in ONE_STEP_WEIGHT:
         raise ConfigError(
             f"no training defaults for model kind {kind!r} (kinds: {', '.join(ONE_STEP_WEIGHT)})"
@@ -75,6 +90,14 @@ def default_config(kind: str, **overrides) -> TrainConfig:
         val_fraction=0.2,
         one_step_weight=ONE_STEP_WEIGHT[kind],
     )
+    if recipe == ROBUST:
+        one_step_only = overrides.get("mode") == "one_step"
+        base = replace(
+            base,
+            max_iter=base.max_iter if coupled or one_step_only else ROBUST_ONE_STEP_ITER,
+            sim_max_iter=ROBUST_SIM_MAX_ITER,
+            patience=ROBUST_PATIENCE,
+        )
     return replace(base, **overrides)
 
 

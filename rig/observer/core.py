@@ -19,6 +19,12 @@ causally (:class:`rig.ident.filtering.CausalLowpass`) before they reach it: the
 estimates and the residual are of the low-passed pressure, the signal the model
 predicts.
 
+The observer follows the oil temperature ``TCU_Status.Oil_Temp``: with models scheduled by
+temperature (:class:`rig.observer.models.ScheduledModel`) it runs the band trained nearest
+to it, switching (warmed up like a reloaded model) when another band becomes nearer; and it
+warns once when the temperature is more than :data:`OIL_TEMP_MARGIN_C` outside every
+temperature the model was trained at (the model header's ``oil_temps_c``).
+
 Input checks follow the TCU's E2E receiver policy (:mod:`rig.tcu.core`): a bad
 CRC, DLC or range, or a repeated counter, is counted and the frame ignored. A
 skipped counter means frames were lost in between; the frame itself is intact,
@@ -32,6 +38,7 @@ timeout or failsafe, since the plant then ran on inputs the observer does not kn
 
 from __future__ import annotations
 
+import logging
 import math
 from collections import deque
 from collections.abc import Sequence
@@ -44,6 +51,7 @@ from rig.codec import Codec, CounterCheck
 from rig.errors import E2EError
 from rig.ident.filtering import CausalLowpass
 from rig.observer.kernel import compiled_predictor
+from rig.observer.models import ScheduledModel, trained_oil_temps
 from rig.observer.stats import ObserverStats
 from rig.vocab import COMMAND, PRESSURE, STATUS, tick_modulus
 
@@ -55,6 +63,11 @@ HISTORY = 256
 PENDING_COMMANDS = 256
 #: ``OBS_Pressure`` pressures are 16-bit signed at 0.001 bar.
 PRESSURE_LIMIT = 32.767
+#: The bus oil temperature may lie this far outside the model's trained temperatures (deg C)
+#: before the observer warns that the model was not trained there.
+OIL_TEMP_MARGIN_C = 10.0
+
+log = logging.getLogger(__name__)
 
 
 class StepPredictor(Protocol):
@@ -152,8 +165,12 @@ class Observer:
         self._tick_modulus = tick_modulus(self.codec, PRESSURE)
         self._counters = CounterCheck()
         self._model = model
-        self._predictor = _predictor(model)
-        self._prefilter = _causal_prefilter(model)
+        #: The oil temperature of the last ``TCU_Status`` (deg C), ``None`` before the first.
+        self.oil_temp_c: float | None = None
+        self.oil_temp_warned = False
+        self._active = _band(model, None)
+        self._predictor = _predictor(self._active)
+        self._prefilter = _causal_prefilter(self._active)
         self._history: deque[tuple[tuple[float, float], float]] = deque(maxlen=HISTORY)
         self.lockstep: bool | None = None  # the TCU's clock mode, once a TCU_Status told it
         self._command: tuple[float, float] | None = None
@@ -206,6 +223,7 @@ class Observer:
             if self.lockstep is not None and lockstep != self.lockstep:
                 self._reinitialise()  # the TCU restarted with the other clock
             self.lockstep = lockstep
+            self._on_oil_temp(float(signals["Oil_Temp"]))
             return None
         failsafe = bool(signals["Cmd_Timeout"]) or bool(signals["Failsafe_Active"])
         return self.on_pressure(
@@ -263,19 +281,53 @@ class Observer:
             residual=y - pred if pred is not None else 0.0,
         )
 
+    @property
+    def active_model(self) -> StepModel:
+        """The model running now: ``model``, or its band for the bus oil temperature."""
+        return self._active
+
     def swap_model(self, model: StepModel) -> None:
         """Use ``model`` from the next step on, warmed up on the steps seen since the last gap.
 
         The new model is built and warmed up aside: if anything fails on the way the
         exception propagates and the observer keeps running the old model, untouched.
         """
-        predictor = _predictor(model)
-        prefilter = _causal_prefilter(model)
+        self._install(_band(model, self.oil_temp_c))
+        self._model = model
+        self._check_oil_temp()
+
+    def _install(self, active: StepModel) -> None:
+        predictor = _predictor(active)
+        prefilter = _causal_prefilter(active)
         pred = sim = None
         for u, y in self._history:
             pred, sim, _ = _advance(predictor, prefilter, u, y)
-        self._model, self._predictor, self._prefilter = model, predictor, prefilter
+        self._active, self._predictor, self._prefilter = active, predictor, prefilter
         self._pred, self._sim = pred, sim
+
+    def _on_oil_temp(self, oil_temp_c: float) -> None:
+        self.oil_temp_c = oil_temp_c
+        band = _band(self._model, oil_temp_c)
+        if band is not self._active:
+            log.info("oil at %.1f C: switching to the model trained nearest it", oil_temp_c)
+            self._install(band)
+        self._check_oil_temp()
+
+    def _check_oil_temp(self) -> None:
+        """Warn once when the bus oil temperature is outside what the model was trained at."""
+        temps = trained_oil_temps(self._model)
+        t = self.oil_temp_c
+        if self.oil_temp_warned or t is None or not temps:
+            return
+        if min(temps) - OIL_TEMP_MARGIN_C <= t <= max(temps) + OIL_TEMP_MARGIN_C:
+            return
+        self.oil_temp_warned = True
+        log.warning(
+            "oil at %.1f C on the bus, but the model was trained at %s C only: "
+            "its estimates there are not validated",
+            t,
+            ", ".join(f"{x:g}" for x in temps),
+        )
 
     def _step(self, u: tuple[float, float], y: float) -> float:
         """Push one step into the model; returns the measurement as the model saw it."""
@@ -288,6 +340,11 @@ class Observer:
             self._prefilter.reset()
         self._history.clear()
         self._pred = self._sim = None
+
+
+def _band(model: StepModel, oil_temp_c: float | None) -> StepModel:
+    """The model to run at ``oil_temp_c``: a schedule's nearest band, else ``model`` itself."""
+    return model.for_oil_temp(oil_temp_c) if isinstance(model, ScheduledModel) else model
 
 
 def _predictor(model: StepModel) -> StepPredictor:

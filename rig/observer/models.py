@@ -1,7 +1,15 @@
-"""Load the model the observer runs: the identifier's combined MPC+APC model."""
+"""Load the model the observer runs: the identifier's combined MPC+APC model.
+
+A models directory holds one combined model, or one per oil temperature band in
+subdirectories ``oil<T>C`` (for example ``oil-20C``, ``oil40C``, ``oil90C``, as
+``rig identify --simulate --oil-temp T ...`` writes them): a :class:`ScheduledModel`, which
+the observer runs at the trained temperature nearest the ``TCU_Status.Oil_Temp`` it reads.
+"""
 
 from __future__ import annotations
 
+import re
+from dataclasses import dataclass
 from pathlib import Path
 
 from rig.errors import ConfigError, ModelFileError
@@ -11,19 +19,75 @@ from rig.ident.filtering import CausalLowpass
 #: In a models directory: the combined model, or else its two parts.
 COMBINED_FILE = "combined.npz"
 PART_FILES = ("mpc.npz", "apc.npz")
+#: A temperature band's subdirectory of a models directory: ``oil<T>C``.
+BAND_DIR = re.compile(r"^oil(-?\d+(?:\.\d+)?)C$")
 
 
-def load_observer_model(models: Path) -> CombinedModel:
+def band_dir_name(oil_temp_c: float) -> str:
+    """The subdirectory name of the band trained at ``oil_temp_c`` (``oil-20C``, ``oil40C``)."""
+    return f"oil{oil_temp_c:g}C"
+
+
+def trained_oil_temps(model: object) -> list[float]:
+    """The oil temperatures (deg C) a model was trained at, from its parts' headers (``[]`` when
+    none says)."""
+    if isinstance(model, ScheduledModel):
+        return sorted({t for _, band in model.bands for t in trained_oil_temps(band)})
+    parts = [model]
+    if isinstance(model, CombinedModel):
+        parts = [model.mpc, model.apc] + ([] if model.coupled is None else [model.coupled])
+    temps = {float(t) for part in parts for t in getattr(part, "meta", {}).get("oil_temps_c", [])}
+    return sorted(temps)
+
+
+@dataclass(frozen=True)
+class ScheduledModel:
+    """Combined models scheduled by oil temperature: ``bands`` ``(T, model)``, ascending in T."""
+
+    bands: tuple[tuple[float, CombinedModel], ...]
+
+    def __post_init__(self) -> None:
+        if not self.bands:
+            raise ConfigError("a temperature schedule needs at least one model")
+
+    def for_oil_temp(self, oil_temp_c: float | None) -> CombinedModel:
+        """The band nearest ``oil_temp_c`` (the coldest one while the temperature is unknown)."""
+        if oil_temp_c is None:
+            return self.bands[0][1]
+        return min(self.bands, key=lambda band: abs(band[0] - oil_temp_c))[1]
+
+    def predictor(self):
+        return self.for_oil_temp(None).predictor()
+
+    @property
+    def prefilter(self) -> dict | None:
+        return self.for_oil_temp(None).prefilter
+
+
+def load_observer_model(models: Path) -> CombinedModel | ScheduledModel:
     """The combined model from ``models`` (a directory or one ``.npz`` file).
 
     A directory must hold ``combined.npz``, or ``mpc.npz`` and ``apc.npz``,
-    which are combined as in the paper's Fig. 6. A model the identifier marked
+    which are combined as in the paper's Fig. 6; or only ``oil<T>C`` subdirectories, each
+    holding one of those, which give a :class:`ScheduledModel`. A model the identifier marked
     rejected is refused. Raises
     :class:`~rig.errors.ModelFileError` naming what is missing or bad (its
     ``prefilter`` too, so a reload never swaps in a model the observer cannot
     run); loading never executes code from the file (:func:`rig.ident.load_model`).
     """
     models = Path(models)
+    if models.is_dir() and not (models / COMBINED_FILE).is_file():
+        bands = sorted(
+            (float(match.group(1)), sub)
+            for sub in models.iterdir()
+            if not sub.is_symlink() and sub.is_dir() and (match := BAND_DIR.match(sub.name))
+        )
+        if bands:
+            return ScheduledModel(tuple((t, _load_one(sub)) for t, sub in bands))
+    return _load_one(models)
+
+
+def _load_one(models: Path) -> CombinedModel:
     if models.is_dir():
         combined = models / COMBINED_FILE
         if combined.is_file():

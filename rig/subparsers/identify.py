@@ -18,7 +18,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from rig.errors import ConfigError
-from rig.ident.recipe import ACCEPT_FIT_PERCENT, PAPER_DELAYS
+from rig.ident.recipe import ACCEPT_FIT_PERCENT, PAPER_DELAYS, RECIPES, ROBUST
+from rig.ident.simulation import DEFAULT_OIL_TEMP_C
 
 if TYPE_CHECKING:
     from rig.ident.train import TrainConfig
@@ -93,7 +94,29 @@ def add_subparser(subparsers) -> None:
     src.add_argument(
         "--limits", type=float, nargs=2, metavar=("LO", "HI"), help="CSV model: sensor range of y"
     )
+    p.add_argument(
+        "--oil-temp",
+        type=float,
+        action="append",
+        metavar="C",
+        help="with --simulate: the oil temperature of the campaign (default 40); given several "
+        "times, one model set per temperature into MODELS_DIR/oil<C>C/, which the observer "
+        "schedules by the TCU_Status oil temperature",
+    )
+    p.add_argument(
+        "--plant-params",
+        type=Path,
+        metavar="TOML",
+        help="with --simulate: the unit's plant parameters (see rig/plant/default_params.toml)",
+    )
     tr = p.add_argument_group("training")
+    tr.add_argument(
+        "--recipe",
+        choices=RECIPES,
+        default=ROBUST,
+        help="robust: holds on other units and oil temperatures (default); paper: the recipe "
+        "the paper reproduction was tuned with on the default unit at 40 C",
+    )
     tr.add_argument(
         "--mode",
         choices=("simulation", "one_step"),
@@ -156,37 +179,79 @@ def run(args: argparse.Namespace) -> int:
     if args.csv:
         return _run_csv(args)
     from rig.ident.dataset import read_log
-    from rig.ident.pipeline import default_config, gate_error, identify, save, simulate_campaign
+    from rig.ident.pipeline import simulate_campaign
 
     cutoff = args.cutoff or None
+    temps = args.oil_temp or [DEFAULT_OIL_TEMP_C]
     if args.simulate:
         if args.logs:
             raise ConfigError("give either LOG files or --simulate, not both")
-        records = simulate_campaign(seed=args.seed, cutoff_hz=cutoff)
+        from rig.plant import load_params
+
+        params = load_params(args.plant_params) if args.plant_params else None
+        if len(temps) > 1:
+            from rig.observer.models import band_dir_name
+
+            if len(set(temps)) < len(temps):
+                raise ConfigError(f"--oil-temp given twice: {', '.join(f'{t:g}' for t in temps)}")
+            trained = []
+            for temp in temps:  # every band passes the gate before anything is written
+                print(f"rig identify: oil {temp:g} C", flush=True)
+                records = simulate_campaign(
+                    seed=args.seed, cutoff_hz=cutoff, params=params, oil_temp_c=temp
+                )
+                band = band_dir_name(temp)
+                trained.append((band, _train(args, records, args.report and args.report / band)))
+            for band, (result, t0) in trained:
+                _write(args, result, t0, args.output / band, args.report and args.report / band)
+            return 0
+        records = simulate_campaign(
+            seed=args.seed, cutoff_hz=cutoff, params=params, oil_temp_c=temps[0]
+        )
     else:
+        if args.oil_temp or args.plant_params:
+            raise ConfigError(
+                "--oil-temp and --plant-params go with --simulate (a log carries its own)"
+            )
         if not args.logs:
             raise ConfigError("no logs given (or use --simulate, or --csv FILE)")
         from rig.codec import Codec
 
         codec = Codec()
         records = [read_log(path, codec, cutoff_hz=cutoff) for path in args.logs]
+    return _write(args, *_train(args, records, args.report), args.output, args.report)
+
+
+def _train(args, records, report: Path | None):
+    """Train on ``records`` and gate: ``(result, start time)``, or the gate's error."""
+    from rig.ident.pipeline import default_config, gate_error, identify
+
     configs: dict[str, TrainConfig] = {}
     for kind, delays in ((ModelKind.MPC, args.mpc_delays), (ModelKind.APC, args.apc_delays)):
         extra = _overrides(args)
         if delays:
             extra.update(na=delays[0], nb=delays[1])
-        configs[kind] = default_config(kind, **extra)
+        configs[kind] = default_config(kind, recipe=args.recipe, **extra)
     # the coupled part, trained when combined-id is among the logs
-    configs[ModelKind.COMBINED] = default_config(ModelKind.COMBINED, **_overrides(args))
+    configs[ModelKind.COMBINED] = default_config(
+        ModelKind.COMBINED, recipe=args.recipe, **_overrides(args)
+    )
     for rec in records:
         log.info("%s: %s, %d steps (%s)", rec.name, rec.kind, rec.n, rec.source)
     t0 = time.perf_counter()
     result = identify(records, configs, baselines=not args.no_baselines)
     if result.rejected and not args.keep_rejects:
         _print_summary(result.metrics)
-        _report(result, args.report)
+        _report(result, report)
         raise gate_error(result.rejected, kept=False)
-    written = save(result, args.output, keep_rejects=args.keep_rejects)
+    return result, t0
+
+
+def _write(args, result, t0: float, output: Path, report: Path | None) -> int:
+    """Write the models into ``output`` and report; 0, or the gate's error for kept rejects."""
+    from rig.ident.pipeline import gate_error, save
+
+    written = save(result, output, keep_rejects=args.keep_rejects)
     sec = result.seconds
     parts = [
         f"{name} ({sec[kind]:.1f} s, CPU {sec[f'{kind}_cpu']:.1f} s)"
@@ -202,10 +267,10 @@ def run(args: argparse.Namespace) -> int:
         f"rig identify: trained {', '.join(parts[:-1])} and {parts[-1]} RNNs: "
         f"{training:.1f} s of training, {time.perf_counter() - t0:.1f} s with baselines and "
         f"evaluation (load average {os.getloadavg()[0]:.1f}); "
-        f"wrote {len(written)} model files to {args.output}"
+        f"wrote {len(written)} model files to {output}"
     )
     _print_summary(result.metrics)
-    _report(result, args.report)
+    _report(result, report)
     if result.rejected:
         raise gate_error(result.rejected, kept=True)
     return 0
