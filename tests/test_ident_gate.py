@@ -158,3 +158,19 @@ def test_save_refuses_rejected_networks_unless_asked(tmp_path):
     with pytest.raises(QualityGateError, match=r"the APC RNN \(apc.npz\) failed the 'settles'"):
         persistence.save(result, tmp_path / "models")
     assert not list(tmp_path.iterdir())
+
+
+def test_a_network_with_a_second_fixed_point_fails_the_unique_steady_state_check():
+    """y+ = 2 sigmoid(8 y - 4) - 1 settles at about -1 from below and +1 from above."""
+    structure = DelayStructure(1, 1, 1, 1)
+    identity = Normalisation(np.array([0.0]), np.array([1.0]), 0.0, 1.0)
+    theta = np.array([8.0, 0.0, 0.0, -4.0, 2.0, -1.0])  # W1 (lag, two input taps), b1, w2, b2
+    bistable = NarxModel.from_theta(theta, 1, structure, identity, STEP_S, None)
+    rng = np.random.default_rng(0)
+    u = rng.uniform(-1.0, 1.0, 400)
+    y = bistable.simulate(u, np.array([1.0, 1.0]))
+    y = np.concatenate([y, -y])  # the record visits both levels
+    u = np.concatenate([u, u])
+    assert check_network(bistable, u, y, 0.0, floor_percent=-1e9) is None  # it settles
+    rejection = check_network(bistable, u, y, 0.0, floor_percent=-1e9, unique=True)
+    assert rejection is not None and rejection.check == "unique_steady_state"

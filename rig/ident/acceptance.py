@@ -5,6 +5,9 @@ The checks use the training data only, never a validation set:
 ``settles``
     its free run settles at inputs held at quantiles of the training inputs, from the lowest
     and the highest training output (:func:`rig.ident.train.settles_at_held_inputs`);
+``unique_steady_state`` (when its training asked for it, ``TrainConfig.unique_steady_state``)
+    from both ends it settles at the same level at every one of those held inputs: no spurious
+    second fixed point;
 ``held_out_fit``
     its free-run fit on the training record's held-out segment (the last ``val_fraction``
     that training held out for early stopping; the whole record when nothing was held out)
@@ -30,7 +33,7 @@ from rig.ident.recipe import ACCEPT_FIT_PERCENT
 from rig.ident.train import settles_at_held_inputs
 from rig.vocab import ModelKind
 
-CHECKS = ("settles", "held_out_fit")
+CHECKS = ("settles", "unique_steady_state", "held_out_fit")
 
 
 class QualityGateError(RigError):
@@ -51,9 +54,12 @@ def check_network(
     y: np.ndarray,
     val_fraction: float,
     floor_percent: float = ACCEPT_FIT_PERCENT,
+    unique: bool = False,
 ) -> Rejection | None:
-    """``None`` when ``model`` (trained on ``u``, ``y``) passes every check, else the failure."""
-    return check_segments(model, [(u, y)], val_fraction, floor_percent)
+    """``None`` when ``model`` (trained on ``u``, ``y``) passes every check, else the failure.
+
+    ``unique`` adds the ``unique_steady_state`` check."""
+    return check_segments(model, [(u, y)], val_fraction, floor_percent, unique)
 
 
 def check_segments(
@@ -61,6 +67,7 @@ def check_segments(
     segments: Sequence[tuple[np.ndarray, np.ndarray]],
     val_fraction: float,
     floor_percent: float = ACCEPT_FIT_PERCENT,
+    unique: bool = False,
 ) -> Rejection | None:
     """:func:`check_network` for a model trained on several records or segments ``(u, y)``.
 
@@ -71,6 +78,12 @@ def check_segments(
     y_all = np.concatenate([np.asarray(y, dtype=float) for _, y in segments])
     if not settles_at_held_inputs(model, u_all, y_all):
         return Rejection("settles", "its free run does not settle at held inputs")
+    if unique and not settles_at_held_inputs(model, u_all, y_all, unique=True):
+        return Rejection(
+            "unique_steady_state",
+            "its free run settles at different levels from the lowest and the highest output "
+            "at a held input (a spurious fixed point)",
+        )
     worst: tuple[float, int, bool] | None = None
     for i, (u, y) in enumerate(segments):
         part = held_out_segment(len(y), val_fraction)

@@ -153,7 +153,7 @@ def identify(
         seconds[f"{kind}_cpu"] = time.process_time() - c0
         # the low-pass the training data passed, on duties and pressures
         rnn.meta["prefilter"] = prefilter_header(recs[0].dt, recs[0].meta.get("cutoff_hz"))
-        rejection = check_segments(rnn, segments, cfg.val_fraction)
+        rejection = check_segments(rnn, segments, cfg.val_fraction, unique=cfg.unique_steady_state)
         if rejection is not None:
             rejected[kind] = rejection
         found: dict[str, Any] = {"rnn": rnn}
@@ -188,7 +188,9 @@ def identify(
         seconds[RecordKind.COMBINED] = time.perf_counter() - t0
         seconds[f"{RecordKind.COMBINED}_cpu"] = time.process_time() - c0
         coupled.meta.update(trained_on(recs))
-        rejection = check_segments(coupled, segments, cfg.val_fraction)
+        rejection = check_segments(
+            coupled, segments, cfg.val_fraction, unique=cfg.unique_steady_state
+        )
         if rejection is not None:
             rejected[RecordKind.COMBINED] = rejection
         coupled.meta["prefilter"] = prefilter_header(recs[0].dt, recs[0].meta.get("cutoff_hz"))

@@ -49,8 +49,11 @@ RECIPES = (ROBUST, PAPER)
 #: on zero-phase filtered data extrapolates, and on other units runs away in free run where
 #: the free-run stages cannot bring it back), then longer free-run stages.
 ROBUST_ONE_STEP_ITER = 3
-ROBUST_SIM_MAX_ITER = 80
+ROBUST_SIM_MAX_ITER = 60
 ROBUST_PATIENCE = 25
+#: Robust recipe: further restarts until one that settles reaches this held-out free-run fit
+#: (%); the best that settles is kept, selected on the training records' held-out segments.
+ROBUST_RESTART_FIT_PERCENT = 90.0
 
 
 def default_config(kind: str, recipe: str = ROBUST, **overrides) -> TrainConfig:
@@ -97,6 +100,8 @@ def default_config(kind: str, recipe: str = ROBUST, **overrides) -> TrainConfig:
             max_iter=base.max_iter if coupled or one_step_only else ROBUST_ONE_STEP_ITER,
             sim_max_iter=ROBUST_SIM_MAX_ITER,
             patience=ROBUST_PATIENCE,
+            accept_fit_percent=ROBUST_RESTART_FIT_PERCENT,
+            unique_steady_state=True,
         )
     return replace(base, **overrides)
 

@@ -54,6 +54,9 @@ class TrainConfig:
     one_step_weight: float = 0.0
     val_fraction: float = 0.2
     output_limits: tuple[float, float] | None = None
+    #: Reject candidates whose free run settles at two levels at one held input (a spurious
+    #: fixed point), as well as those that do not settle.
+    unique_steady_state: bool = False
     seed: int = 0
     progress: bool = True
     extra: dict = field(default_factory=dict)
@@ -269,10 +272,19 @@ def _train(
             if not math.isfinite(crit):
                 crit = math.inf
             if not _settles(
-                theta.numpy(), hidden, structure, norm, u_all, y_all, dt, cfg.output_limits
+                theta.numpy(),
+                hidden,
+                structure,
+                norm,
+                u_all,
+                y_all,
+                dt,
+                cfg.output_limits,
+                cfg.unique_steady_state,
             ):
                 log.info(
-                    "H=%d restart %d: its free run does not settle at held inputs; rejected",
+                    "H=%d restart %d: its free run does not settle (at one level) at held inputs;"
+                    " rejected",
                     hidden,
                     restart,
                 )
@@ -327,20 +339,29 @@ def _settles(
     y: np.ndarray,
     dt: float,
     limits: tuple[float, float] | None,
+    unique: bool = False,
 ) -> bool:
     """:func:`settles_at_held_inputs` for a candidate's parameter vector."""
     return settles_at_held_inputs(
-        NarxModel.from_theta(theta, hidden, structure, norm, dt, limits), u, y
+        NarxModel.from_theta(theta, hidden, structure, norm, dt, limits), u, y, unique
     )
 
 
-def settles_at_held_inputs(model: NarxModel, u: np.ndarray, y: np.ndarray) -> bool:
+#: With ``unique``: the levels settled from both ends may differ by this share of the range.
+UNIQUE_TOLERANCE = 0.02
+
+
+def settles_at_held_inputs(
+    model: NarxModel, u: np.ndarray, y: np.ndarray, unique: bool = False
+) -> bool:
     """Whether ``model``'s free run settles at held inputs, from the lowest and highest output.
 
     A network can fit its training record ``u``, ``y`` in free run and still run away, or
     oscillate, where the record only passed through: at steady duties. Each held input (every
     input at the same quantile of its training values) is run from both ends of the output range;
     the last 20 steps must move less than 1 % of that range and stay off the output limits.
+    With ``unique``, both runs must also end within :data:`UNIQUE_TOLERANCE` of the range of
+    each other: one steady state per held input, no spurious second fixed point.
     """
     u = np.asarray(u, dtype=float)
     u = u[:, None] if u.ndim == 1 else u
@@ -349,6 +370,7 @@ def settles_at_held_inputs(model: NarxModel, u: np.ndarray, y: np.ndarray) -> bo
     span = hi - lo or 1.0
     for q in np.linspace(0.0, 1.0, SETTLE_LEVELS):
         held = np.tile(np.quantile(u, q, axis=0), (SETTLE_STEPS, 1))
+        ends = []
         for start in (lo, hi):
             run = model.simulate(held, np.full(structure.n0, start))
             tail = run[-20:]
@@ -358,6 +380,9 @@ def settles_at_held_inputs(model: NarxModel, u: np.ndarray, y: np.ndarray) -> bo
                 np.min(tail) <= limits[0] + 1e-9 or np.max(tail) >= limits[1] - 1e-9
             ):
                 return False
+            ends.append(float(tail[-1]))
+        if unique and abs(ends[0] - ends[1]) > UNIQUE_TOLERANCE * span:
+            return False
     return True
 
 

@@ -219,7 +219,8 @@ def run(args: argparse.Namespace) -> int:
 
         codec = Codec()
         records = [read_log(path, codec, cutoff_hz=cutoff) for path in args.logs]
-    return _write(args, *_train(args, records, args.report), args.output, args.report)
+    result, t0 = _train(args, records, args.report)
+    return _write(args, result, t0, args.output, args.report)
 
 
 def _train(args, records, report: Path | None):
