@@ -11,7 +11,11 @@ from rig.ident import CombinedModel, load_model
 from rig.profiles.presets import PCSV_HOLD, SOL_HOLD
 from rig.vocab import PresetName, RecordKind
 
+#: Small toy networks, one step ahead, on the paper recipe (the robust recipe's extra checks
+#: are exercised by test_ident_gate and test_ident_segments).
 FAST = [
+    "--recipe",
+    "paper",
     "--mode",
     "one_step",
     "--hidden",
