@@ -254,3 +254,26 @@ def test_identify_help_names_the_logs_it_needs(capsys):
     text = " ".join(capsys.readouterr().out.split())
     assert "MPC log and an APC log" in text and "mpc-id and apc-id" in text
     assert "eight presets" in text and "seven" not in text and "%%" not in text
+
+
+def test_oil_temperature_and_unit_flags_need_simulate_and_distinct_bands(tmp_path, capsys):
+    log = tmp_path / "x.log"
+    log.write_text("")
+    code = main(["identify", str(log), "-o", str(tmp_path / "m"), "--oil-temp", "90"])
+    err = capsys.readouterr().err.strip()
+    assert code != 0 and "--oil-temp and --plant-params go with --simulate" in err
+    code = main(
+        [
+            "identify",
+            "--simulate",
+            "-o",
+            str(tmp_path / "m"),
+            "--oil-temp",
+            "40",
+            "--oil-temp",
+            "40",
+        ]
+    )
+    err = capsys.readouterr().err.strip()
+    assert code != 0 and "--oil-temp given twice" in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "m").exists()

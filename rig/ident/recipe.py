@@ -40,23 +40,24 @@ COUPLED_ONE_STEP_ITER = 3
 RESTARTS = 3
 ACCEPT_FIT_PERCENT = 50.0
 
-#: The recipes: ``robust`` (the default) holds on units and oil temperatures it was not tuned
-#: on; ``paper`` is the recipe the paper reproduction was tuned with on the default unit at
-#: 40 C, kept unchanged (docs/benchmarks.md, "Identification across units and temperatures").
-ROBUST, PAPER = "robust", "paper"
-RECIPES = (ROBUST, PAPER)
-#: Robust recipe, MPC and APC: a short one-step stage (a network trained fully one step ahead
-#: on zero-phase filtered data extrapolates, and on other units runs away in free run where
-#: the free-run stages cannot bring it back), then longer free-run stages.
+#: The recipes: ``paper`` (the default) is the recipe the paper reproduction was tuned with
+#: on the default unit at 40 C, unchanged; ``robust`` is the candidate for units and oil
+#: temperatures it was not tuned on (docs/benchmarks.md, "Identification across units and
+#: oil temperatures" has what each gives).
+PAPER, ROBUST = "paper", "robust"
+RECIPES = (PAPER, ROBUST)
+#: Robust recipe, MPC and APC: a 3-iteration one-step stage (a network trained fully one step
+#: ahead on zero-phase filtered data extrapolates, and on other units runs away in free run
+#: where the free-run stages cannot bring it back); the free-run stages as in the paper
+#: recipe (longer ones, 60-80 iterations with patience 25, fitted better and left limit
+#: cycles at held inputs).
 ROBUST_ONE_STEP_ITER = 3
-ROBUST_SIM_MAX_ITER = 60
-ROBUST_PATIENCE = 25
 #: Robust recipe: further restarts until one that settles reaches this held-out free-run fit
 #: (%); the best that settles is kept, selected on the training records' held-out segments.
 ROBUST_RESTART_FIT_PERCENT = 90.0
 
 
-def default_config(kind: str, recipe: str = ROBUST, **overrides) -> TrainConfig:
+def default_config(kind: str, recipe: str = PAPER, **overrides) -> TrainConfig:
     """The recipe's training settings for a model kind (``mpc``, ``apc``, ``combined``).
 
     ``overrides`` replace fields of the result. The coupled part (``combined``) has one start,
@@ -98,8 +99,6 @@ def default_config(kind: str, recipe: str = ROBUST, **overrides) -> TrainConfig:
         base = replace(
             base,
             max_iter=base.max_iter if coupled or one_step_only else ROBUST_ONE_STEP_ITER,
-            sim_max_iter=ROBUST_SIM_MAX_ITER,
-            patience=ROBUST_PATIENCE,
             accept_fit_percent=ROBUST_RESTART_FIT_PERCENT,
             unique_steady_state=True,
         )

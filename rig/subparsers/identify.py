@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from rig.errors import ConfigError
-from rig.ident.recipe import ACCEPT_FIT_PERCENT, PAPER_DELAYS, RECIPES, ROBUST
+from rig.ident.recipe import ACCEPT_FIT_PERCENT, PAPER, PAPER_DELAYS, RECIPES
 from rig.ident.simulation import DEFAULT_OIL_TEMP_C
 
 if TYPE_CHECKING:
@@ -113,9 +113,10 @@ def add_subparser(subparsers) -> None:
     tr.add_argument(
         "--recipe",
         choices=RECIPES,
-        default=ROBUST,
-        help="robust: holds on other units and oil temperatures (default); paper: the recipe "
-        "the paper reproduction was tuned with on the default unit at 40 C",
+        default=PAPER,
+        help="paper: the recipe the paper reproduction was tuned with on the default unit at "
+        "40 C (default); robust: short one-step stage, restarts until 90 %% held-out free-run "
+        "fit, one steady state per held input (docs/benchmarks.md)",
     )
     tr.add_argument(
         "--mode",
