@@ -46,12 +46,11 @@ ACCEPT_FIT_PERCENT = 50.0
 #: oil temperatures" has what each gives).
 PAPER, ROBUST = "paper", "robust"
 RECIPES = (PAPER, ROBUST)
-#: Robust recipe, MPC and APC: the first restart is the paper recipe's (40 one-step LM
-#: iterations), the others have a 3-iteration one-step stage: a network trained fully one step
+#: Robust recipe, MPC and APC: a 3-iteration one-step stage (a network trained fully one step
 #: ahead on zero-phase filtered data extrapolates, and on other units runs away in free run
-#: where the free-run stages cannot bring it back. The free-run stages are the paper recipe's
-#: (longer ones, 60-80 iterations with patience 25, fitted better and left limit cycles at
-#: held inputs).
+#: where the free-run stages cannot bring it back); the free-run stages as in the paper
+#: recipe (longer ones, 60-80 iterations with patience 25, fitted better and left limit
+#: cycles at held inputs).
 ROBUST_ONE_STEP_ITER = 3
 #: Robust recipe: further restarts until one that settles reaches this held-out free-run fit
 #: (%); the best that settles is kept, selected on the training records' held-out segments.
@@ -100,7 +99,6 @@ def default_config(kind: str, recipe: str = PAPER, **overrides) -> TrainConfig:
         base = replace(
             base,
             max_iter=base.max_iter if coupled or one_step_only else ROBUST_ONE_STEP_ITER,
-            restart_max_iter=() if coupled or one_step_only else (base.max_iter,),
             accept_fit_percent=ROBUST_RESTART_FIT_PERCENT,
             unique_steady_state=True,
         )

@@ -47,8 +47,6 @@ class TrainConfig:
     accept_fit_percent: float | None = None
     mode: str = "one_step"
     max_iter: int = 150
-    #: One-step LM iterations of the first restarts, in order (later restarts: ``max_iter``).
-    restart_max_iter: tuple[int, ...] = ()
     sim_max_iter: int = 60
     horizons: tuple[int, ...] = (100,)
     patience: int = 8
@@ -233,15 +231,10 @@ def _train(
                         f"init gave {tuple(theta0.shape)} parameters, a {hidden}-unit network on "
                         f"{structure.d} regressors has {n_params(hidden, structure.d)}"
                     )
-            one_step_iter = (
-                cfg.restart_max_iter[restart]
-                if restart < len(cfg.restart_max_iter)
-                else cfg.max_iter
-            )
             res = levenberg_marquardt(
                 _regularise(one_problem, cfg.l2),
                 theta0,
-                max_iter=one_step_iter,
+                max_iter=cfg.max_iter,
                 validate=v_one,
                 patience=cfg.patience,
                 progress=cfg.progress,
