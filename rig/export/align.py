@@ -135,12 +135,15 @@ class AlignedLog:
         return "tick" if self.lockstep else "time"
 
 
-def align_log(path: str | Path, codec: Codec | None = None) -> AlignedLog:
+def align_log(
+    path: str | Path, codec: Codec | None = None, *, allow_torn_tail: bool = False
+) -> AlignedLog:
     """Decode ``path`` (any format ``rig log`` writes, or candump) onto the step grid.
 
     An unreadable file raises :class:`~rig.errors.LogFormatError` naming it (from
     :func:`rig.logio.read_frames`); a log without steps gives no rows (the caller says
-    what it needs).
+    what it needs). ``allow_torn_tail``: a text log's torn last record is dropped with a
+    warning (see :func:`~rig.logio.read_frames`).
     """
     path = Path(path)
     codec = codec or Codec()
@@ -156,7 +159,7 @@ def align_log(path: str | Path, codec: Codec | None = None) -> AlignedLog:
     names: dict[str, list[str]] = {}
     clock_modes: list[int] = []
     rejected = 0
-    for msg in read_frames(path):
+    for msg in read_frames(path, allow_torn_tail=allow_torn_tail):
         try:
             frame = codec.decode(msg)
         except E2EError as exc:

@@ -42,9 +42,12 @@ class StepTable:
         return self.columns[f"{message}.{signal}"]
 
 
-def step_table(path: str | Path, codec: Codec | None = None) -> StepTable:
-    """Decode ``path`` (any format ``rig log`` writes, or candump) into a :class:`StepTable`."""
-    aligned = align_log(path, codec)
+def step_table(
+    path: str | Path, codec: Codec | None = None, *, allow_torn_tail: bool = False
+) -> StepTable:
+    """Decode ``path`` (any format ``rig log`` writes, or candump) into a :class:`StepTable`;
+    ``allow_torn_tail`` as for :func:`~rig.export.align.align_log`."""
+    aligned = align_log(path, codec, allow_torn_tail=allow_torn_tail)
     if not aligned.rows:
         raise LogFormatError(
             f"{path}: no valid {PRESSURE} frames to align on"

@@ -4,17 +4,24 @@ from __future__ import annotations
 
 import contextlib
 import gc
+import io
+import locale
+import logging
 import re
 import struct
 import sys
 import zlib
 from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
-from typing import BinaryIO
+from typing import Any, BinaryIO, TextIO
 
 import can
+from can.io import MESSAGE_READERS
 
 from rig.errors import LogFormatError
+
+log = logging.getLogger("rig.log")
 
 READ_SUFFIXES = (".log", ".asc", ".blf", ".csv", ".mf4")
 
@@ -29,12 +36,18 @@ _CANDUMP_PLAIN = re.compile(
 )
 
 
-def read_frames(path: str | Path) -> Iterator[can.Message]:
+def read_frames(path: str | Path, *, allow_torn_tail: bool = False) -> Iterator[can.Message]:
     """Iterate the frames of a ``.log`` (candump ``-l`` or plain candump), ``.asc``, ``.blf``,
     ``.csv`` or ``.mf4`` log.
 
     A missing, unreadable, truncated or unknown-suffix file raises
     :class:`~rig.errors.LogFormatError` naming the file (when opened, or while iterating).
+
+    ``allow_torn_tail``: in a text log (``.log .asc .csv``) the bytes after the last end of
+    line are a torn record (every writer ends a record with one): what a SIGKILL mid-write or
+    a power cut (a NUL-filled tail) leaves. They are not read, and once the frames before
+    them are all read a one-line warning (logger ``rig.log``) names the file, the bytes
+    dropped and the frames kept. Without it such a tail is read like the rest.
     """
     path = Path(path)
     suffix = path.suffix.lower()
@@ -51,14 +64,20 @@ def read_frames(path: str | Path) -> Iterator[can.Message]:
                 f"recording: rig log --recover {path}"
             )
         raise LogFormatError(f"{path}: no such log file")
-    if suffix in (".log", ".asc", ".csv"):
-        first = _first_line(path)
+    size = _file_size(path)
+    torn = _TornTail(path, size, size)
+    if suffix in _TEXT_SUFFIXES:
+        if allow_torn_tail:
+            torn.whole = _whole_lines_size(path, size)
+            if not torn.whole:
+                return torn.warned(iter(()))
+        first = _first_line(path, torn.whole)
         if suffix == ".log" and first and not _CANDUMP_LOG.match(first):
             if not _CANDUMP_PLAIN.match(first):
                 raise LogFormatError(
                     f"{path}: line 1 is neither candump -l nor candump output: {first[:60]!r}"
                 )
-            return _read_plain_candump(path)
+            return torn.warned(_read_plain_candump(path, torn.whole))
         if suffix == ".asc" and first and not first.lower().startswith(("date", "base", "//")):
             raise LogFormatError(f"{path}: not a Vector ASC log (line 1: {first[:60]!r})")
         if suffix == ".csv" and first and not first.startswith("timestamp,arbitration_id"):
@@ -70,14 +89,111 @@ def read_frames(path: str | Path) -> Iterator[can.Message]:
         try:
             # ASC: absolute timestamps (from the header's date), like every other format.
             options = {"relative_timestamp": False} if suffix == ".asc" else {}
-            reader = can.LogReader(path, **options)
+            if torn.dropped:
+                reader = MESSAGE_READERS[suffix](file=_head(path, torn.whole), **options)
+            else:
+                reader = can.LogReader(path, **options)
         except Exception as exc:  # each reader fails its own way (struct.error, BLFParseError ...)
             failure = _reason(exc)
         if failure is not None:
             gc.collect()  # the half-built reader goes now, while its destructor's noise is muted
     if failure is not None:
         raise LogFormatError(f"{path}: unreadable {suffix} log: {failure}")
-    return _guarded(path, reader)
+    return torn.warned(_guarded(path, reader))
+
+
+_TEXT_SUFFIXES = (".log", ".asc", ".csv")
+_SCAN_CHUNK = 1 << 16
+
+
+@dataclass
+class _TornTail:
+    """A text log of ``size`` bytes whose records end at byte ``whole``."""
+
+    path: Path
+    whole: int
+    size: int
+
+    @property
+    def dropped(self) -> int:
+        return self.size - self.whole
+
+    def warned(self, frames: Iterator[can.Message]) -> Iterator[can.Message]:
+        """``frames``, then the warning that the torn tail was dropped (if it was)."""
+        if not self.dropped:
+            return frames
+        return self._warn_after(frames)
+
+    def _warn_after(self, frames: Iterator[can.Message]) -> Iterator[can.Message]:
+        count = 0
+        for message in frames:
+            count += 1
+            yield message
+        log.warning(
+            "%s: its last %d bytes are a torn record (no end of line, as a SIGKILL or a power "
+            "cut leaves): dropped; the %d frames before them are kept",
+            self.path,
+            self.dropped,
+            count,
+        )
+
+
+def _file_size(path: Path) -> int:
+    try:
+        return path.stat().st_size
+    except OSError as exc:
+        raise LogFormatError(f"{path}: cannot read: {exc.strerror}") from None
+
+
+def _whole_lines_size(path: Path, size: int) -> int:
+    """The size of ``path`` up to and with its last end of line (searched from the end)."""
+    try:
+        with path.open("rb") as file:
+            end = size
+            while end > 0:
+                start = max(0, end - _SCAN_CHUNK)
+                file.seek(start)
+                newline = file.read(end - start).rfind(b"\n")
+                if newline >= 0:
+                    return start + newline + 1
+                end = start
+    except OSError as exc:
+        raise LogFormatError(f"{path}: cannot read: {exc.strerror}") from None
+    return 0
+
+
+class _Head(io.RawIOBase):
+    """The first ``limit`` bytes of a binary file, as a readable stream that closes it."""
+
+    def __init__(self, file: BinaryIO, limit: int) -> None:
+        self._file, self._left = file, limit
+
+    def readable(self) -> bool:
+        return True
+
+    def readinto(self, buffer: Any) -> int:
+        view = memoryview(buffer)[: self._left]
+        count = self._file.readinto(view)
+        self._left -= count
+        return count
+
+    def close(self) -> None:
+        self._file.close()
+        super().close()
+
+
+def _head(path: Path, limit: int, encoding: str | None = None, errors: str | None = None) -> TextIO:
+    """The first ``limit`` bytes of ``path`` as text (by default decoded as python-can decodes
+    logs)."""
+    try:
+        raw = path.open("rb", buffering=0)
+    except OSError as exc:
+        raise LogFormatError(f"{path}: cannot read: {exc.strerror}") from None
+    return io.TextIOWrapper(
+        io.BufferedReader(_Head(raw, limit)),
+        encoding=encoding or locale.getpreferredencoding(False),
+        errors=errors,
+    )
 
 
 def journal_path(path: str | Path) -> Path:
@@ -132,8 +248,9 @@ def _guarded(path: Path, reader: Iterable[can.Message]) -> Iterator[can.Message]
             stop()
 
 
-def _read_plain_candump(path: Path) -> Iterator[can.Message]:
-    with path.open(encoding="ascii", errors="replace") as file:
+def _read_plain_candump(path: Path, limit: int) -> Iterator[can.Message]:
+    """The frames of the first ``limit`` bytes of the plain candump log ``path``."""
+    with _head(path, limit, encoding="ascii", errors="replace") as file:
         for number, line in enumerate(file, start=1):
             if not line.strip():
                 continue
@@ -241,9 +358,10 @@ def _check_container(path: Path, position: int, file: BinaryIO, size: int) -> No
         ) from None
 
 
-def _first_line(path: Path) -> str:
+def _first_line(path: Path, limit: int) -> str:
+    """The first line of ``path`` that is not blank, within its first ``limit`` bytes."""
     try:
-        with path.open("rb") as file:
+        with path.open("rb") as whole, io.BufferedReader(_Head(whole, limit)) as file:
             for raw in file:
                 line = raw.decode("ascii", errors="replace").strip()
                 if line:

@@ -4,9 +4,11 @@ Frames are received on a dedicated thread into a queue, so a slow disk never
 stalls the socket, and written on the calling thread. The file is flushed at
 least every ``flush_interval`` seconds in whole records (see
 :mod:`rig.logio.writers`), so a SIGKILL loses at most that much. A write error
-(disk full) cuts the file back to its last good flush, which is a valid log (for
-``.blf``: whole log containers), with :attr:`Recorder.frames` the frames it holds,
-and raises :class:`~rig.errors.LogFormatError`; a lost bus ends the recording with
+(disk full) cuts the file being written back to its own last good flush (or to
+nothing), which is a valid log (for ``.blf``: whole log containers), with
+:attr:`Recorder.frames` the frames all the files hold (a rotation closes a file
+whole, and is a flush of the new one), and raises :class:`~rig.errors.LogFormatError`;
+a lost bus ends the recording with
 the queue drained and flushed, then re-raises the :class:`can.CanError`.
 
 A stop records every frame that reached the bus before it, then ends, even
@@ -68,6 +70,8 @@ class Recorder:
         self._target = target
         self._good_size = 0
         self._good_frames = 0
+        self._rotations = 0
+        self._closed_frames = 0  # the frames of the rotated (closed, complete) files
         self._queue: queue.SimpleQueue[object] = queue.SimpleQueue()
         self._bus_error: can.CanError | None = None
         self._closed = False
@@ -117,6 +121,7 @@ class Recorder:
         write = self.writer.on_message_received
         hook = self.frame_hook
         interval = self.flush_interval
+        rotated: list[str] = getattr(self.writer, "rotated_files", [])
         next_flush = time.monotonic() + interval
         try:
             while True:
@@ -131,12 +136,25 @@ class Recorder:
                     self.frames += 1
                     if hook is not None:
                         hook(message)  # type: ignore[arg-type]
+                    if len(rotated) != self._rotations:
+                        self._rotated(self.frames - 1)
+                        self.flush()  # the new file's header and first frame
                 if time.monotonic() >= next_flush:
                     self.flush()
                     next_flush = time.monotonic() + interval
             self.flush()
         except OSError as exc:
+            if len(rotated) != self._rotations:  # the new file could not be written
+                self._rotated(self.frames)
             self._fail(exc)
+
+    def _rotated(self, closed_frames: int) -> None:
+        """The writer rotated: the closed file holds ``closed_frames`` in all (python-can
+        closes it, flushing it whole, before renaming it); the new file holds nothing good
+        until its first flush."""
+        self._rotations = len(self.writer.rotated_files)  # type: ignore[attr-defined]
+        self._closed_frames = self._good_frames = closed_frames
+        self._good_size = 0
 
     def flush(self) -> None:
         flush_writer(self.writer)
@@ -165,13 +183,19 @@ class Recorder:
         current = self._target
         try:
             os.truncate(current, self._good_size)
+        except FileNotFoundError:
+            pass  # the rotation's new file was never created: nothing to cut
         except OSError as truncate_error:
             log.error("cannot truncate %s to its last good flush: %s", current, truncate_error)
         self.frames = self._good_frames
-        raise LogFormatError(
-            f"writing {current} failed: {exc.strerror or exc}; the log keeps the "
-            f"{self._good_frames} frames flushed before ({self._good_size} bytes)"
-        ) from None
+        kept = (
+            f"it keeps the {self._good_frames - self._closed_frames} frames flushed before "
+            f"({self._good_size} bytes), and the log {self.frames} frames in "
+            f"{len(self.files)} files"
+            if self._rotations
+            else f"the log keeps the {self.frames} frames flushed before ({self._good_size} bytes)"
+        )
+        raise LogFormatError(f"writing {current} failed: {exc.strerror or exc}; {kept}") from None
 
     def close(self) -> None:
         """Flush and close the log (and build the ``.mf4`` from its journal)."""
@@ -193,21 +217,26 @@ class Recorder:
 def convert_journal(journal: Path, path: Path) -> int:
     """Write the frames of the candump ``journal`` as the ``.mf4`` ``path``; returns their count.
 
-    The ``.mf4`` is built in a temporary next to ``path`` and renamed over it only once
-    complete; the journal is deleted only then. A failure leaves the journal and raises
+    The ``.mf4`` is built in a temporary next to ``path`` and given the name ``path`` only
+    once complete, never over an existing file (a hard link, where the filesystem has them);
+    the journal is deleted only then. A torn last record of the journal (a SIGKILL or power
+    cut while it was written) is dropped with a warning saying how many bytes, the frames
+    before it kept. A failure leaves the journal and raises
     :class:`~rig.errors.LogFormatError` naming it.
     """
     partial = path.with_name(f".{path.stem}.partial{path.suffix}")
     count = 0
     try:
+        with contextlib.suppress(FileNotFoundError):
+            partial.unlink()  # left by a conversion that was interrupted: the journal is whole
         writer = open_writer(partial)
         try:
-            for message in read_frames(journal):
+            for message in read_frames(journal, allow_torn_tail=True):
                 writer.on_message_received(message)
                 count += 1
         finally:
             writer.stop()
-        os.replace(partial, path)
+        _publish(partial, path)
     except (OSError, ValueError, LogFormatError) as exc:
         with contextlib.suppress(OSError):
             partial.unlink()
@@ -216,6 +245,20 @@ def convert_journal(journal: Path, path: Path) -> int:
         ) from None
     journal.unlink()
     return count
+
+
+def _publish(partial: Path, path: Path) -> None:
+    """Give the complete ``partial`` the name ``path``, unless something already has it."""
+    try:
+        os.link(partial, path)
+    except FileExistsError:
+        raise LogFormatError(f"{path}: exists (created meanwhile); not overwritten") from None
+    except OSError:  # no hard links here (FAT): a rename, after the check it cannot make atomic
+        if path.exists():
+            raise LogFormatError(f"{path}: exists (created meanwhile); not overwritten") from None
+        os.replace(partial, path)
+    else:
+        partial.unlink()
 
 
 def recover_journal(path: str | Path) -> int:

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
+import secrets
 from pathlib import Path
 from typing import Any
 
@@ -14,12 +17,29 @@ def sidecar_path(log_path: str | Path) -> Path:
     return log_path.with_name(log_path.name + ".json")
 
 
-def write_sidecar(log_path: str | Path, meta: dict[str, Any]) -> Path:
-    """Write ``meta`` (JSON-serialisable) atomically to ``<log>.json``."""
+def write_sidecar(log_path: str | Path, meta: dict[str, Any], *, exclusive: bool = False) -> Path:
+    """Write ``meta`` (JSON-serialisable) atomically to ``<log>.json``.
+
+    The JSON goes to a temporary of a unique name first, deleted if writing it fails (a
+    full disk leaves nothing behind), then is renamed over the sidecar; with ``exclusive``
+    it is linked to the sidecar's name instead, so an existing sidecar (one written meanwhile
+    by another recording) is never replaced: :class:`FileExistsError`. Raises
+    :class:`OSError` when the sidecar cannot be written.
+    """
     path = sidecar_path(log_path)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(meta, indent=2, sort_keys=True, default=str) + "\n")
-    tmp.replace(path)
+    text = json.dumps(meta, indent=2, sort_keys=True, default=str) + "\n"
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
+    descriptor = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+    try:
+        with os.fdopen(descriptor, "w") as file:
+            file.write(text)
+        if exclusive:
+            os.link(tmp, path)
+        else:
+            os.replace(tmp, path)
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            tmp.unlink()
     return path
 
 

@@ -26,7 +26,10 @@ BUFFER_BYTES = 16 * 1024 * 1024
 
 
 def open_writer(path: str | Path, **kwargs: Any) -> MessageWriter:
-    """python-can's writer for the suffix of ``path`` (``.log .asc .blf .csv .mf4``)."""
+    """python-can's writer for the suffix of ``path`` (``.log .asc .blf .csv .mf4``), on a file
+    this call creates: an existing ``path`` (even one created a moment ago by another process)
+    is refused with :class:`~rig.errors.LogFormatError`, never truncated (``O_EXCL``).
+    """
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix not in WRITE_SUFFIXES:
@@ -37,11 +40,18 @@ def open_writer(path: str | Path, **kwargs: Any) -> MessageWriter:
     writer_class = MESSAGE_WRITERS[suffix]
     try:
         if suffix == ".mf4":
+            # asammdf opens the file by name: it is created here first, exclusively, so the
+            # name is ours when asammdf writes to it.
+            os.close(os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
             return writer_class(path, **kwargs)
         if suffix in _TEXT_SUFFIXES:
-            file: Any = path.open("w", buffering=BUFFER_BYTES, encoding="ascii")
+            file: Any = path.open("x", buffering=BUFFER_BYTES, encoding="ascii")
         else:
-            file = path.open("wb", buffering=BUFFER_BYTES)
+            file = path.open("xb", buffering=BUFFER_BYTES)
+    except FileExistsError:
+        raise LogFormatError(
+            f"{path}: exists (created by someone else meanwhile?); not overwritten"
+        ) from None
     except OSError as exc:
         raise LogFormatError(f"{path}: cannot create: {exc.strerror}") from None
     return writer_class(file, **kwargs)

@@ -17,7 +17,8 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
             "TCU_Pressure step: commands matched by tick (lockstep) or as the latest before the "
             "step (realtime), observer answers paired with the step they answer, status messages "
             "carried forward. E2E failures are counted and left out. A log of several runs (the "
-            "TCU's tick restarting) gets a segment column numbering them."
+            "TCU's tick restarting) gets a segment column numbering them. A torn last line of a "
+            ".log, .asc or .csv (a recording killed mid-write) is dropped with a warning."
         ),
     )
     parser.add_argument("log", type=Path, metavar="LOG", help="recorded log")
@@ -30,7 +31,9 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from rig.export import step_table, write_csv
 
-    table = step_table(args.log)
+    # A torn last line is what a SIGKILL or a power cut leaves of a recording: the frames
+    # before it are exported, with a one-line warning.
+    table = step_table(args.log, allow_torn_tail=True)
     write_csv(table, args.output)
     runs = f"; {table.segments} runs, numbered in column segment" if table.segments > 1 else ""
     print(

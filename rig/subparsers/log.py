@@ -184,7 +184,8 @@ def run(args: argparse.Namespace) -> int:
         "error": str(failure) if failure else None,
     }
     try:
-        write_sidecar(output, sidecar)
+        # Exclusive: --force set the old sidecar aside, and one written meanwhile is another's.
+        write_sidecar(output, sidecar, exclusive=True)
     except OSError as exc:
         print(f"rig log: cannot write the sidecar of {output}: {exc.strerror}", file=sys.stderr)
         failure = failure or LogFormatError(f"{output}: cannot write its sidecar: {exc.strerror}")
