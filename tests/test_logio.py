@@ -6,6 +6,7 @@ from __future__ import annotations
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import can
 import pytest
@@ -263,3 +264,60 @@ def test_a_big_valid_blf_still_reads(tmp_path: Path) -> None:
         for msg in sent:
             writer.on_message_received(msg)
     assert [m.data for m in read_frames(path)] == [m.data for m in sent]
+
+
+def test_many_small_blf_containers_inflating_beyond_the_file_bound_are_refused_early(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A .blf of identical frames (one timestamp) compresses 270x, every container under
+    the 4 MiB bound: the total is bounded against the file's size, refused in one line naming
+    the file, at the first container that crosses the bound, before the rest is inflated."""
+    from rig.logio import readers
+
+    path = tmp_path / "many.blf"
+    same = can.Message(arbitration_id=0x123, data=bytes(8), timestamp=1.0, is_extended_id=False)
+    with can.Logger(str(path)) as writer:
+        for _ in range(60_000):  # 60,000 x 48-byte objects: 22 containers of 128 KiB
+            writer.on_message_received(same)
+    size = path.stat().st_size
+    assert readers.blf_inflated_bound(size) < 48 * 60_000
+    checked: list[int] = []
+    real_check = readers._check_container
+
+    def counting_check(*args: Any) -> int:
+        checked.append(args[1])
+        return real_check(*args)
+
+    monkeypatch.setattr(readers, "_check_container", counting_check)
+    with pytest.raises(LogFormatError) as refused:
+        list(read_frames(path))
+    message = str(refused.value)
+    assert "\n" not in message and message.startswith(f"{path}: the BLF log containers up to ")
+    assert f"more than {readers.MAX_BLF_EXPANSION} times the file's size" in message
+    assert f"byte {checked[-1]} " in message
+    stopped_after = len(checked)
+
+    checked.clear()  # the same walk without the file bound reaches every container
+    monkeypatch.setattr(readers, "MIN_BLF_INFLATED_BOUND", 1 << 40)
+    assert sum(1 for _ in read_frames(path)) == 60_000
+    assert stopped_after < len(checked)
+
+
+def test_a_blf_of_rig_traffic_is_far_inside_the_file_bound(tmp_path: Path) -> None:
+    """The bound leaves the rig's own recordings readable: a quiet bus (one constant frame every
+    10 ms, the most compressible traffic the rig records) inflates 11x."""
+    from rig.logio import readers
+
+    path = tmp_path / "quiet.blf"
+    with can.Logger(str(path)) as writer:
+        for k in range(40_000):
+            writer.on_message_received(
+                can.Message(
+                    arbitration_id=0x123,
+                    data=bytes(8),
+                    timestamp=1 + 0.01 * k,
+                    is_extended_id=False,
+                )
+            )
+    assert readers.MAX_BLF_EXPANSION * path.stat().st_size / 4 > 48 * 40_000
+    assert sum(1 for _ in read_frames(path)) == 40_000

@@ -7,6 +7,7 @@ import gc
 import io
 import locale
 import logging
+import os
 import re
 import struct
 import sys
@@ -286,15 +287,30 @@ _BLF_LOG_CONTAINER, _BLF_ZLIB = 10, 2
 #: Largest uncompressed BLF log container read (python-can and Vector write 128 KiB ones): a
 #: container inflating beyond it is refused before anything holds its data.
 MAX_BLF_CONTAINER_BYTES = 4 << 20
+#: Largest ratio of a BLF file's inflated log containers, all together, to the file's size.
+#: CAN traffic compresses 5x (the rig's frames, with counters and CRCs) to 11x (one constant
+#: frame every 10 ms); a file of identical frames with one timestamp, whose every frame costs
+#: the reader (and ``rig export``) memory, reaches 270x, and zlib allows 1000x.
+MAX_BLF_EXPANSION = 64
+#: A file inflating to at most this many bytes is never refused, whatever its ratio.
+MIN_BLF_INFLATED_BOUND = 1 << 20
 _INFLATE_CHUNK = 1 << 16
+
+
+def blf_inflated_bound(size: int) -> int:
+    """The most a BLF file of ``size`` bytes may inflate to, all its log containers together."""
+    return max(MIN_BLF_INFLATED_BOUND, MAX_BLF_EXPANSION * size)
 
 
 def _check_blf_objects(path: Path) -> None:
     """Walk the objects of a BLF file before python-can reads it.
 
     python-can's reader yields a truncated last container without complaint, and inflates
-    each log container whole, so a cut file, and a container that inflates (or says it
-    inflates) beyond :data:`MAX_BLF_CONTAINER_BYTES`, are caught here, in bounded memory.
+    each log container whole, so a cut file, a container that inflates (or says it
+    inflates) beyond :data:`MAX_BLF_CONTAINER_BYTES`, and containers that inflate to more
+    than :func:`blf_inflated_bound` of the file's size all together (many small bombs, each
+    under the container bound: memory grows with the frames read), are caught here, in
+    bounded memory, at the first container that crosses the bound.
     """
     try:
         with path.open("rb") as file:
@@ -304,6 +320,7 @@ def _check_blf_objects(path: Path) -> None:
             if len(start) < _BLF_FILE_START.size or _BLF_FILE_START.unpack(start)[0] != b"LOGG":
                 raise LogFormatError(f"{path}: not a BLF file (no LOGG header)")
             position = _BLF_FILE_START.unpack(start)[1]
+            budget = blf_inflated_bound(size)
             while position < size:
                 file.seek(position)
                 header = file.read(_BLF_OBJECT.size)
@@ -319,14 +336,18 @@ def _check_blf_objects(path: Path) -> None:
                     )
                 if object_type == _BLF_LOG_CONTAINER:
                     file.seek(position + header_size)
-                    _check_container(path, position, file, object_size - header_size)
+                    budget -= _check_container(
+                        path, position, file, object_size - header_size, budget
+                    )
                 position += object_size + object_size % 4
     except OSError as exc:
         raise LogFormatError(f"{path}: cannot read: {exc.strerror}") from None
 
 
-def _check_container(path: Path, position: int, file: BinaryIO, size: int) -> None:
-    """Refuse a log container at byte ``position`` that inflates beyond the bound."""
+def _check_container(path: Path, position: int, file: BinaryIO, size: int, budget: int) -> int:
+    """The bytes the log container at byte ``position`` inflates to; refused beyond
+    :data:`MAX_BLF_CONTAINER_BYTES`, or beyond the ``budget`` the file's earlier containers
+    left (:func:`blf_inflated_bound`)."""
     head = file.read(_BLF_CONTAINER.size)
     if len(head) < _BLF_CONTAINER.size:
         raise LogFormatError(f"{path}: corrupt BLF log container at byte {position}")
@@ -335,10 +356,18 @@ def _check_container(path: Path, position: int, file: BinaryIO, size: int) -> No
         f"{path}: the BLF log container at byte {position} inflates to more than "
         f"{MAX_BLF_CONTAINER_BYTES} bytes: refused (corrupt, or a decompression bomb)"
     )
+    over_budget = (
+        f"{path}: the BLF log containers up to byte {position} inflate to more than "
+        f"{MAX_BLF_EXPANSION} times the file's size (at most "
+        f"{blf_inflated_bound(os.fstat(file.fileno()).st_size)} "
+        "bytes): refused (a decompression bomb, or corrupt)"
+    )
     if declared > MAX_BLF_CONTAINER_BYTES:
         raise LogFormatError(too_big)
     if method != _BLF_ZLIB:
-        return
+        if size - _BLF_CONTAINER.size > budget:
+            raise LogFormatError(over_budget)
+        return size - _BLF_CONTAINER.size
     inflater = zlib.decompressobj()
     remaining, inflated = size - _BLF_CONTAINER.size, 0
     try:
@@ -351,11 +380,14 @@ def _check_container(path: Path, position: int, file: BinaryIO, size: int) -> No
                 inflated += len(inflater.decompress(chunk, _INFLATE_CHUNK))
                 if inflated > MAX_BLF_CONTAINER_BYTES:
                     raise LogFormatError(too_big)
+                if inflated > budget:
+                    raise LogFormatError(over_budget)
                 chunk = inflater.unconsumed_tail
     except zlib.error as exc:
         raise LogFormatError(
             f"{path}: corrupt BLF log container at byte {position}: {exc}"
         ) from None
+    return inflated
 
 
 def _first_line(path: Path, limit: int) -> str:
