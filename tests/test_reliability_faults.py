@@ -390,3 +390,39 @@ def test_full_disk_under_a_blf_recording_leaves_a_valid_log(isolated, small_disk
     )
     assert read_sidecar(log_path)["frames_recorded"] == len(frames) == frames_recorded(logger)
     print(f"\nmeasured: {error}")
+
+
+def test_full_disk_after_rotations_leaves_every_file_valid(isolated, small_disk, supervisor):
+    """A real ENOSPC under ``rig log -o r.asc --file-size 60000`` after some rotations: the
+    current file is cut to its own last good flush (no NUL bytes), every file reads, the frame
+    count said (message, sidecar if it fits, result report) is what the files hold, and no
+    temporary of the sidecar is left on the full disk."""
+    log_path = small_disk / "r.asc"
+    with HubProcess() as hub:
+        logger = supervisor.start_rig(
+            "rig log", ["log", *hub_args(hub), "-o", str(log_path), "--file-size", "60000"]
+        )
+        with open_bus(None, interface="rig_hub", channel=hub.channel) as bus:
+            for k in range(80_000):
+                bus.send(
+                    can.Message(arbitration_id=0x123, is_extended_id=False, data=os.urandom(8))
+                )
+                if k % 1000 == 0 and logger.returncode is not None:
+                    break
+                if k % 1000 == 0:
+                    time.sleep(0.05)
+        assert logger.popen.wait(60) == 2
+    (error,) = error_lines(logger.output())
+    assert "No space left on device" in error and str(log_path) in error
+    files = sorted(small_disk.glob("r*.asc"))
+    assert len(files) > 1, f"no rotation before the disk was full: {files}"
+    assert log_path.read_bytes().count(0) == 0
+    held = sum(len(list(read_frames(name))) for name in files)
+    assert f"the log {held} frames in {len(files)} files" in error
+    assert frames_recorded(logger) == held
+    sidecar = read_sidecar(log_path)
+    if sidecar:  # written if the cut freed enough space
+        assert sidecar["frames_recorded"] == held
+        assert sorted(sidecar["files"]) == [str(name) for name in files]
+    assert not list(small_disk.glob("*.tmp")) and not list(small_disk.glob(".*.tmp"))
+    print(f"\nmeasured: {error}; sidecar written: {bool(sidecar)}")
