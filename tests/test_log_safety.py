@@ -179,3 +179,44 @@ def test_a_log_that_cannot_be_created_puts_the_replaced_one_back(tmp_path: Path)
     replaced.restore()
     assert path.read_bytes() == before and read_sidecar(path)["frames_recorded"] == 5000
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run.log", "run.log.json"]
+
+
+@pytest.mark.parametrize("suffix", [".blf", ".mf4"])
+def test_two_rig_logs_to_one_name_the_second_fails_in_one_line(
+    hub, loggers: list[Logger], tmp_path: Path, suffix: str
+) -> None:
+    """Two ``rig log -o same`` at once, both past their existence check: the one that creates
+    the file records; the other fails in one line and leaves the file and sidecar alone (for
+    .mf4: the journal, created exclusively too)."""
+    from test_adversarial_log import RIG_LOG, _SlowHub
+
+    path = tmp_path / f"same{suffix}"
+    slow = _SlowHub()
+    try:
+        second = subprocess.Popen(
+            [*RIG_LOG, "-o", str(path), "-i", "rig_hub", "-c", slow.channel],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        try:
+            assert slow.hello_received.wait(90), "the second rig log never connected"
+            loggers.append(first := Logger(hub, path))  # checked after the second, created first
+            slow.acknowledge.set()
+            _, err = second.communicate(timeout=60)
+        finally:
+            if second.poll() is None:
+                second.kill()
+                second.communicate()
+    finally:
+        slow.close()
+    created = tmp_path / f"same{suffix}{'.journal.log' if suffix == '.mf4' else ''}"
+    assert second.returncode == 2 and "Traceback" not in err
+    assert error_lines(err) == [
+        f"rig log: error: {created}: exists (created by someone else meanwhile?); not overwritten"
+    ]
+    send(hub, 0, 500)
+    settle(hub, 500)
+    code, _, err = first.finish(signal.SIGTERM)
+    assert code == 0, err
+    assert sequence(path) == [*range(500), 500] and read_sidecar(path)["frames_recorded"] == 501

@@ -174,6 +174,46 @@ def test_open_writer_errors(tmp_path: Path) -> None:
         open_writer(tmp_path / "no" / "dir.log")
 
 
+@pytest.mark.parametrize("suffix", FORMATS)
+def test_open_writer_never_truncates_an_existing_file(tmp_path: Path, suffix: str) -> None:
+    """The file is created exclusively (``O_EXCL``): one that exists, however recently it was
+    made, is refused in one line and left as it was."""
+    path = tmp_path / f"taken{suffix}"
+    precious = b"".join(b"%d\n" % k for k in range(1000))
+    path.write_bytes(precious)
+    with pytest.raises(LogFormatError) as refused:
+        open_writer(path)
+    assert (
+        str(refused.value)
+        == f"{path}: exists (created by someone else meanwhile?); not overwritten"
+    )
+    assert path.read_bytes() == precious
+
+
+def test_an_exclusive_sidecar_never_replaces_one_and_leaves_no_temporary(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import errno
+    import os
+
+    log = tmp_path / "run.log"
+    write_sidecar(log, {"frames_recorded": 1})
+    with pytest.raises(FileExistsError):
+        write_sidecar(log, {"frames_recorded": 2}, exclusive=True)
+    assert read_sidecar(log) == {"frames_recorded": 1}
+    write_sidecar(log, {"frames_recorded": 3})  # not exclusive (--recover): replaced
+    assert read_sidecar(log) == {"frames_recorded": 3}
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run.log.json"]
+
+    def full_disk(*args: object) -> None:
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(os, "replace", full_disk)  # the last step of the write fails
+    with pytest.raises(OSError, match="No space left on device"):
+        write_sidecar(tmp_path / "other.log", {"frames_recorded": 4})
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run.log.json"]
+
+
 class EndlessBus(can.BusABC):
     """A bus busier than any recorder: a frame, stamped now, on every receive."""
 
