@@ -219,3 +219,63 @@ def test_two_runs_in_one_log_are_numbered_as_segments(tmp_path):
     _write(single, first)
     with write_csv(step_table(single), tmp_path / "o.csv").open() as handle:
         assert "segment" not in next(csv.reader(handle))
+
+
+def _killed_mid_write(path, frames, tail: bytes | None = None):
+    """``path`` as a recording killed while writing the record after ``frames`` leaves it:
+    the records flushed so far (no footer), then half of the next record, or ``tail``."""
+    from rig.logio import flush_writer, open_writer
+
+    writer = open_writer(path)
+    for msg in frames[:-1]:
+        writer.on_message_received(msg)
+    flush_writer(writer)
+    whole = path.stat().st_size
+    writer.on_message_received(frames[-1])
+    flush_writer(writer)
+    record = path.read_bytes()[whole:]
+    writer.stop()
+    torn = path.read_bytes()[:whole] + (record[: len(record) // 2] if tail is None else tail)
+    path.write_bytes(torn)
+    return len(record)
+
+
+@pytest.mark.parametrize("suffix", [".log", ".asc", ".csv"])
+@pytest.mark.parametrize("tail", [None, b"\0" * 4096], ids=["torn record", "NUL tail"])
+def test_a_torn_last_record_is_dropped_with_a_warning(tmp_path, caplog, suffix, tail):
+    """What a SIGKILL or a power cut leaves of a text log: the frames before it are exported."""
+    codec = Codec()
+    frames = lockstep_frames(codec, 60)
+    path = tmp_path / f"torn{suffix}"
+    record = _killed_mid_write(path, frames, tail)
+    whole = tmp_path / f"whole{suffix}"
+    _write(whole, frames[:-1])
+    expected = step_table(whole)
+    with caplog.at_level("WARNING", logger="rig.log"):
+        table = step_table(path, allow_torn_tail=True)
+    assert len(table) == len(expected) > 0
+    assert table.columns.keys() == expected.columns.keys()
+    for name, values in expected.columns.items():
+        np.testing.assert_array_equal(table.columns[name], values)
+    (warning,) = [r.getMessage() for r in caplog.records if r.name == "rig.log"]
+    dropped = len(tail) if tail is not None else record // 2
+    assert warning == (
+        f"{path}: its last {dropped} bytes are a torn record (no end of line, as a SIGKILL or a "
+        f"power cut leaves): dropped; the {len(frames) - 1} frames before them are kept"
+    )
+
+
+def test_cli_exports_a_torn_log_with_one_warning_line(tmp_path):
+    path = tmp_path / "killed.asc"
+    _killed_mid_write(path, lockstep_frames(Codec(), 60))
+    out = tmp_path / "killed.csv"
+    done = subprocess.run(
+        [sys.executable, "-m", "rig", "export", str(path), "-o", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert done.returncode == 0, done.stderr
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 2 and lines[0].startswith(f"WARNING rig.log: {path}: its last ")
+    assert lines[1].startswith(f"rig export: {out}: 60 steps")
