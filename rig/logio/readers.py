@@ -90,8 +90,9 @@ def read_frames(path: str | Path, *, allow_torn_tail: bool = False) -> Iterator[
         try:
             # ASC: absolute timestamps (from the header's date), like every other format.
             options = {"relative_timestamp": False} if suffix == ".asc" else {}
-            if torn.dropped:
-                reader = MESSAGE_READERS[suffix](file=_head(path, torn.whole), **options)
+            if torn.dropped:  # the text readers take an open file too (python-can's stubs say not)
+                text_reader: Any = MESSAGE_READERS[suffix]
+                reader = text_reader(file=_head(path, torn.whole), **options)
             else:
                 reader = can.LogReader(path, **options)
         except Exception as exc:  # each reader fails its own way (struct.error, BLFParseError ...)
@@ -166,7 +167,7 @@ def _whole_lines_size(path: Path, size: int) -> int:
 class _Head(io.RawIOBase):
     """The first ``limit`` bytes of a binary file, as a readable stream that closes it."""
 
-    def __init__(self, file: BinaryIO, limit: int) -> None:
+    def __init__(self, file: io.FileIO | io.BufferedReader, limit: int) -> None:
         self._file, self._left = file, limit
 
     def readable(self) -> bool:
@@ -174,7 +175,7 @@ class _Head(io.RawIOBase):
 
     def readinto(self, buffer: Any) -> int:
         view = memoryview(buffer)[: self._left]
-        count = self._file.readinto(view)
+        count = self._file.readinto(view) or 0
         self._left -= count
         return count
 
