@@ -48,7 +48,8 @@ def read_frames(path: str | Path, *, allow_torn_tail: bool = False) -> Iterator[
     line are a torn record (every writer ends a record with one): what a SIGKILL mid-write or
     a power cut (a NUL-filled tail) leaves. They are not read, and once the frames before
     them are all read a one-line warning (logger ``rig.log``) names the file, the bytes
-    dropped and the frames kept. Without it such a tail is read like the rest.
+    dropped and the frames kept. A file without a whole line, and any file without it, is
+    read to its end.
     """
     path = Path(path)
     suffix = path.suffix.lower()
@@ -69,9 +70,9 @@ def read_frames(path: str | Path, *, allow_torn_tail: bool = False) -> Iterator[
     torn = _TornTail(path, size, size)
     if suffix in _TEXT_SUFFIXES:
         if allow_torn_tail:
-            torn.whole = _whole_lines_size(path, size)
-            if not torn.whole:
-                return torn.warned(iter(()))
+            # A file without one whole line holds no record to keep: it is read as it is, so
+            # a file that is no log at all gets the error that says so.
+            torn.whole = _whole_lines_size(path, size) or size
         first = _first_line(path, torn.whole)
         if suffix == ".log" and first and not _CANDUMP_LOG.match(first):
             if not _CANDUMP_PLAIN.match(first):
