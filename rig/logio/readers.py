@@ -4,17 +4,25 @@ from __future__ import annotations
 
 import contextlib
 import gc
+import io
+import locale
+import logging
+import os
 import re
 import struct
 import sys
 import zlib
 from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
-from typing import BinaryIO
+from typing import Any, BinaryIO, TextIO
 
 import can
+from can.io import MESSAGE_READERS
 
 from rig.errors import LogFormatError
+
+log = logging.getLogger("rig.log")
 
 READ_SUFFIXES = (".log", ".asc", ".blf", ".csv", ".mf4")
 
@@ -29,12 +37,19 @@ _CANDUMP_PLAIN = re.compile(
 )
 
 
-def read_frames(path: str | Path) -> Iterator[can.Message]:
+def read_frames(path: str | Path, *, allow_torn_tail: bool = False) -> Iterator[can.Message]:
     """Iterate the frames of a ``.log`` (candump ``-l`` or plain candump), ``.asc``, ``.blf``,
     ``.csv`` or ``.mf4`` log.
 
     A missing, unreadable, truncated or unknown-suffix file raises
     :class:`~rig.errors.LogFormatError` naming the file (when opened, or while iterating).
+
+    ``allow_torn_tail``: in a text log (``.log .asc .csv``) the bytes after the last end of
+    line are a torn record (every writer ends a record with one): what a SIGKILL mid-write or
+    a power cut (a NUL-filled tail) leaves. They are not read, and once the frames before
+    them are all read a one-line warning (logger ``rig.log``) names the file, the bytes
+    dropped and the frames kept. A file without a whole line, and any file without it, is
+    read to its end.
     """
     path = Path(path)
     suffix = path.suffix.lower()
@@ -51,14 +66,20 @@ def read_frames(path: str | Path) -> Iterator[can.Message]:
                 f"recording: rig log --recover {path}"
             )
         raise LogFormatError(f"{path}: no such log file")
-    if suffix in (".log", ".asc", ".csv"):
-        first = _first_line(path)
+    size = _file_size(path)
+    torn = _TornTail(path, size, size)
+    if suffix in _TEXT_SUFFIXES:
+        if allow_torn_tail:
+            # A file without one whole line holds no record to keep: it is read as it is, so
+            # a file that is no log at all gets the error that says so.
+            torn.whole = _whole_lines_size(path, size) or size
+        first = _first_line(path, torn.whole)
         if suffix == ".log" and first and not _CANDUMP_LOG.match(first):
             if not _CANDUMP_PLAIN.match(first):
                 raise LogFormatError(
                     f"{path}: line 1 is neither candump -l nor candump output: {first[:60]!r}"
                 )
-            return _read_plain_candump(path)
+            return torn.warned(_read_plain_candump(path, torn.whole))
         if suffix == ".asc" and first and not first.lower().startswith(("date", "base", "//")):
             raise LogFormatError(f"{path}: not a Vector ASC log (line 1: {first[:60]!r})")
         if suffix == ".csv" and first and not first.startswith("timestamp,arbitration_id"):
@@ -70,14 +91,112 @@ def read_frames(path: str | Path) -> Iterator[can.Message]:
         try:
             # ASC: absolute timestamps (from the header's date), like every other format.
             options = {"relative_timestamp": False} if suffix == ".asc" else {}
-            reader = can.LogReader(path, **options)
+            if torn.dropped:  # the text readers take an open file too (python-can's stubs say not)
+                text_reader: Any = MESSAGE_READERS[suffix]
+                reader = text_reader(file=_head(path, torn.whole), **options)
+            else:
+                reader = can.LogReader(path, **options)
         except Exception as exc:  # each reader fails its own way (struct.error, BLFParseError ...)
             failure = _reason(exc)
         if failure is not None:
             gc.collect()  # the half-built reader goes now, while its destructor's noise is muted
     if failure is not None:
         raise LogFormatError(f"{path}: unreadable {suffix} log: {failure}")
-    return _guarded(path, reader)
+    return torn.warned(_guarded(path, reader))
+
+
+_TEXT_SUFFIXES = (".log", ".asc", ".csv")
+_SCAN_CHUNK = 1 << 16
+
+
+@dataclass
+class _TornTail:
+    """A text log of ``size`` bytes whose records end at byte ``whole``."""
+
+    path: Path
+    whole: int
+    size: int
+
+    @property
+    def dropped(self) -> int:
+        return self.size - self.whole
+
+    def warned(self, frames: Iterator[can.Message]) -> Iterator[can.Message]:
+        """``frames``, then the warning that the torn tail was dropped (if it was)."""
+        if not self.dropped:
+            return frames
+        return self._warn_after(frames)
+
+    def _warn_after(self, frames: Iterator[can.Message]) -> Iterator[can.Message]:
+        count = 0
+        for message in frames:
+            count += 1
+            yield message
+        log.warning(
+            "%s: its last %d bytes are a torn record (no end of line, as a SIGKILL or a power "
+            "cut leaves): dropped; the %d frames before them are kept",
+            self.path,
+            self.dropped,
+            count,
+        )
+
+
+def _file_size(path: Path) -> int:
+    try:
+        return path.stat().st_size
+    except OSError as exc:
+        raise LogFormatError(f"{path}: cannot read: {exc.strerror}") from None
+
+
+def _whole_lines_size(path: Path, size: int) -> int:
+    """The size of ``path`` up to and with its last end of line (searched from the end)."""
+    try:
+        with path.open("rb") as file:
+            end = size
+            while end > 0:
+                start = max(0, end - _SCAN_CHUNK)
+                file.seek(start)
+                newline = file.read(end - start).rfind(b"\n")
+                if newline >= 0:
+                    return start + newline + 1
+                end = start
+    except OSError as exc:
+        raise LogFormatError(f"{path}: cannot read: {exc.strerror}") from None
+    return 0
+
+
+class _Head(io.RawIOBase):
+    """The first ``limit`` bytes of a binary file, as a readable stream that closes it."""
+
+    def __init__(self, file: io.FileIO | io.BufferedReader, limit: int) -> None:
+        self._file, self._left = file, limit
+
+    def readable(self) -> bool:
+        return True
+
+    def readinto(self, buffer: Any) -> int:
+        view = memoryview(buffer)[: self._left]
+        count = self._file.readinto(view) or 0
+        self._left -= count
+        return count
+
+    def close(self) -> None:
+        self._file.close()
+        super().close()
+
+
+def _head(path: Path, limit: int, encoding: str | None = None, errors: str | None = None) -> TextIO:
+    """The first ``limit`` bytes of ``path`` as text (by default decoded as python-can decodes
+    logs)."""
+    try:
+        raw = path.open("rb", buffering=0)
+    except OSError as exc:
+        raise LogFormatError(f"{path}: cannot read: {exc.strerror}") from None
+    return io.TextIOWrapper(
+        io.BufferedReader(_Head(raw, limit)),
+        encoding=encoding or locale.getpreferredencoding(False),
+        errors=errors,
+    )
 
 
 def journal_path(path: str | Path) -> Path:
@@ -132,8 +251,9 @@ def _guarded(path: Path, reader: Iterable[can.Message]) -> Iterator[can.Message]
             stop()
 
 
-def _read_plain_candump(path: Path) -> Iterator[can.Message]:
-    with path.open(encoding="ascii", errors="replace") as file:
+def _read_plain_candump(path: Path, limit: int) -> Iterator[can.Message]:
+    """The frames of the first ``limit`` bytes of the plain candump log ``path``."""
+    with _head(path, limit, encoding="ascii", errors="replace") as file:
         for number, line in enumerate(file, start=1):
             if not line.strip():
                 continue
@@ -169,15 +289,30 @@ _BLF_LOG_CONTAINER, _BLF_ZLIB = 10, 2
 #: Largest uncompressed BLF log container read (python-can and Vector write 128 KiB ones): a
 #: container inflating beyond it is refused before anything holds its data.
 MAX_BLF_CONTAINER_BYTES = 4 << 20
+#: Largest ratio of a BLF file's inflated log containers, all together, to the file's size.
+#: CAN traffic compresses 5x (the rig's frames, with counters and CRCs) to 11x (one constant
+#: frame every 10 ms); a file of identical frames with one timestamp, whose every frame costs
+#: the reader (and ``rig export``) memory, reaches 270x, and zlib allows 1000x.
+MAX_BLF_EXPANSION = 64
+#: A file inflating to at most this many bytes is never refused, whatever its ratio.
+MIN_BLF_INFLATED_BOUND = 1 << 20
 _INFLATE_CHUNK = 1 << 16
+
+
+def blf_inflated_bound(size: int) -> int:
+    """The most a BLF file of ``size`` bytes may inflate to, all its log containers together."""
+    return max(MIN_BLF_INFLATED_BOUND, MAX_BLF_EXPANSION * size)
 
 
 def _check_blf_objects(path: Path) -> None:
     """Walk the objects of a BLF file before python-can reads it.
 
     python-can's reader yields a truncated last container without complaint, and inflates
-    each log container whole, so a cut file, and a container that inflates (or says it
-    inflates) beyond :data:`MAX_BLF_CONTAINER_BYTES`, are caught here, in bounded memory.
+    each log container whole, so a cut file, a container that inflates (or says it
+    inflates) beyond :data:`MAX_BLF_CONTAINER_BYTES`, and containers that inflate to more
+    than :func:`blf_inflated_bound` of the file's size all together (many small bombs, each
+    under the container bound: memory grows with the frames read), are caught here, in
+    bounded memory, at the first container that crosses the bound.
     """
     try:
         with path.open("rb") as file:
@@ -187,6 +322,7 @@ def _check_blf_objects(path: Path) -> None:
             if len(start) < _BLF_FILE_START.size or _BLF_FILE_START.unpack(start)[0] != b"LOGG":
                 raise LogFormatError(f"{path}: not a BLF file (no LOGG header)")
             position = _BLF_FILE_START.unpack(start)[1]
+            budget = blf_inflated_bound(size)
             while position < size:
                 file.seek(position)
                 header = file.read(_BLF_OBJECT.size)
@@ -202,14 +338,18 @@ def _check_blf_objects(path: Path) -> None:
                     )
                 if object_type == _BLF_LOG_CONTAINER:
                     file.seek(position + header_size)
-                    _check_container(path, position, file, object_size - header_size)
+                    budget -= _check_container(
+                        path, position, file, object_size - header_size, budget
+                    )
                 position += object_size + object_size % 4
     except OSError as exc:
         raise LogFormatError(f"{path}: cannot read: {exc.strerror}") from None
 
 
-def _check_container(path: Path, position: int, file: BinaryIO, size: int) -> None:
-    """Refuse a log container at byte ``position`` that inflates beyond the bound."""
+def _check_container(path: Path, position: int, file: BinaryIO, size: int, budget: int) -> int:
+    """The bytes the log container at byte ``position`` inflates to; refused beyond
+    :data:`MAX_BLF_CONTAINER_BYTES`, or beyond the ``budget`` the file's earlier containers
+    left (:func:`blf_inflated_bound`)."""
     head = file.read(_BLF_CONTAINER.size)
     if len(head) < _BLF_CONTAINER.size:
         raise LogFormatError(f"{path}: corrupt BLF log container at byte {position}")
@@ -218,10 +358,18 @@ def _check_container(path: Path, position: int, file: BinaryIO, size: int) -> No
         f"{path}: the BLF log container at byte {position} inflates to more than "
         f"{MAX_BLF_CONTAINER_BYTES} bytes: refused (corrupt, or a decompression bomb)"
     )
+    over_budget = (
+        f"{path}: the BLF log containers up to byte {position} inflate to more than "
+        f"{MAX_BLF_EXPANSION} times the file's size (at most "
+        f"{blf_inflated_bound(os.fstat(file.fileno()).st_size)} "
+        "bytes): refused (a decompression bomb, or corrupt)"
+    )
     if declared > MAX_BLF_CONTAINER_BYTES:
         raise LogFormatError(too_big)
     if method != _BLF_ZLIB:
-        return
+        if size - _BLF_CONTAINER.size > budget:
+            raise LogFormatError(over_budget)
+        return size - _BLF_CONTAINER.size
     inflater = zlib.decompressobj()
     remaining, inflated = size - _BLF_CONTAINER.size, 0
     try:
@@ -234,16 +382,20 @@ def _check_container(path: Path, position: int, file: BinaryIO, size: int) -> No
                 inflated += len(inflater.decompress(chunk, _INFLATE_CHUNK))
                 if inflated > MAX_BLF_CONTAINER_BYTES:
                     raise LogFormatError(too_big)
+                if inflated > budget:
+                    raise LogFormatError(over_budget)
                 chunk = inflater.unconsumed_tail
     except zlib.error as exc:
         raise LogFormatError(
             f"{path}: corrupt BLF log container at byte {position}: {exc}"
         ) from None
+    return inflated
 
 
-def _first_line(path: Path) -> str:
+def _first_line(path: Path, limit: int) -> str:
+    """The first line of ``path`` that is not blank, within its first ``limit`` bytes."""
     try:
-        with path.open("rb") as file:
+        with path.open("rb") as whole, io.BufferedReader(_Head(whole, limit)) as file:
             for raw in file:
                 line = raw.decode("ascii", errors="replace").strip()
                 if line:
