@@ -231,6 +231,7 @@ BAD_LOGS = [
     "dir.log",
     "json.log",
 ]
+TORN_TEXT_LOGS = ("truncated.log", "truncated.asc", "truncated.csv")
 BAD_MODELS = [
     "empty.npz",
     "random.npz",
@@ -344,6 +345,9 @@ CASES = (
         (command, bad)
         for command in ("identify", "observe --log", "replay", "export")
         for bad in BAD_LOGS
+        # rig export keeps the frames before a torn last record of a text log (what a
+        # SIGKILL or a power cut leaves), with one warning: see the test below
+        if not (command == "export" and bad in TORN_TEXT_LOGS)
     ]
     + [("identify", "foreign_only.log"), ("observe --log", "foreign_only.log")]
     + [
@@ -448,11 +452,21 @@ def test_bad_input_is_a_one_line_error(files, command: str, bad: str) -> None:
     check_one_line_error(command, path, code, stderr)
 
 
+@pytest.mark.parametrize("bad", TORN_TEXT_LOGS)
+def test_export_keeps_the_frames_before_a_torn_record_with_one_warning(files, bad: str) -> None:
+    code, stderr = run_in_process(COMMANDS["export"](files, files[bad]))
+    warnings = [line for line in stderr.splitlines() if line.startswith("WARNING")]
+    assert code == 0, stderr
+    assert len(warnings) == 1 and "torn record" in warnings[0], stderr
+    assert str(files[bad]) in warnings[0], stderr
+    assert "Traceback" not in stderr
+
+
 REAL_PROCESS_CASES = [
     ("identify", "truncated.log"),
     ("observe --log", "random.blf"),
     ("replay", "truncated.blf"),
-    ("export", "truncated.log"),
+    ("export", "truncated.blf"),
     ("observe --models (live)", "wrong_shapes.npz"),
     ("simulate --plant-params", "truncated.toml"),
     ("tcu --plant-params", "negative.toml"),
