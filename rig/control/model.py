@@ -195,11 +195,15 @@ class ControlModel:
         self._sat: np.ndarray | None = None
 
     @classmethod
-    def load(cls, models: Path) -> ControlModel:
-        """Load through the observer's loader (:func:`rig.observer.models.load_observer_model`)."""
-        from rig.observer.models import load_observer_model
+    def load(cls, models: Path, oil_temp_c: float | None = None) -> ControlModel:
+        """Load through the observer's loader (:func:`rig.observer.models.load_observer_model`);
+        of models scheduled by oil temperature, the one nearest ``oil_temp_c``."""
+        from rig.observer.models import ScheduledModel, load_observer_model
 
-        return cls(load_observer_model(models), str(models))
+        model = load_observer_model(models)
+        if isinstance(model, ScheduledModel):
+            model = model.for_oil_temp(oil_temp_c)
+        return cls(model, str(models))
 
     def prefilter(self, horizon: int) -> Prefilter:
         """The model's training low-pass, with prediction matrices over ``horizon`` steps."""

@@ -7,7 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-from rig.codec import Codec, Unwrapper
+from rig.codec import Codec
+from rig.export.align import SegmentedTicks
 from rig.logio import read_sidecar
 from rig.observer.offline import MODEL_NAME, OfflineRun
 from rig.vocab import PRESSURE, STEP_S, tick_modulus
@@ -36,12 +37,29 @@ def write_report(run: OfflineRun, out_dir: Path) -> Path:
     return metrics_path
 
 
-def plant_time(step_tick: np.ndarray, modulus: int, step: float = STEP_S) -> np.ndarray:
+def plant_time(
+    step_tick: np.ndarray,
+    modulus: int,
+    step: float = STEP_S,
+    timestamp: np.ndarray | None = None,
+) -> np.ndarray:
     """Seconds of plant time from the ``Step_Tick`` that wraps at ``modulus`` (lockstep logs
-    run faster than real time)."""
-    ticks = Unwrapper(modulus.bit_length() - 1)
-    steps = np.array([ticks.unwrap(int(t)) for t in step_tick], dtype=float)
-    return (steps - steps[0]) * step if steps.size else steps
+    run faster than real time).
+
+    A run that restarts the tick (the log aligner's segment rule, with the frames'
+    ``timestamp`` where given) continues the axis one step after the previous run ends,
+    so the runs of one log sit side by side instead of 655 s apart.
+    """
+    ticks = SegmentedTicks(modulus)
+    out = np.empty(len(step_tick), dtype=float)
+    segment, first, offset = -1, 0, 0.0
+    for i, raw in enumerate(step_tick):
+        seg, n = ticks.feed(raw, 0.0 if timestamp is None else float(timestamp[i]))
+        if seg != segment:
+            offset = out[i - 1] + step if i else 0.0
+            segment, first = seg, n
+        out[i] = offset + (n - first) * step
+    return out
 
 
 def plot_run(run: OfflineRun, path: Path, title: str) -> Path:
@@ -51,7 +69,7 @@ def plot_run(run: OfflineRun, path: Path, title: str) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    t = plant_time(run.step_tick, tick_modulus(Codec(), PRESSURE))
+    t = plant_time(run.step_tick, tick_modulus(Codec(), PRESSURE), timestamp=run.timestamp)
     valid = run.sim_valid
     one_step = np.where(valid, run.one_step_prediction(), np.nan)
     free_run = np.where(valid, run.p_eff_sim, np.nan)

@@ -92,14 +92,28 @@ def run_live(args: argparse.Namespace) -> int:
     from rig.bus import open_bus
     from rig.observer import ObserverDaemon, load_observer_model
 
-    daemon = ObserverDaemon(lambda: open_bus(args), load_observer_model, args.models)
-    handlers = {
-        signal.SIGTERM: lambda *_: daemon.stop(),
-        signal.SIGINT: lambda *_: daemon.stop(),
-        signal.SIGHUP: lambda *_: daemon.request_reload(),
+    # The handlers are in place before the models load (seconds, more with a cold numba
+    # cache): a signal meanwhile is remembered, never the default action that kills us.
+    pending: list[int] = []
+    daemon: ObserverDaemon | None = None
+
+    def on_signal(signum: int, frame: object) -> None:
+        if daemon is None:
+            pending.append(signum)
+        elif signum == signal.SIGHUP:
+            daemon.request_reload()
+        else:
+            daemon.stop()
+
+    previous = {
+        sig: signal.signal(sig, on_signal) for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)
     }
-    previous = {sig: signal.signal(sig, handler) for sig, handler in handlers.items()}
     try:
+        daemon = ObserverDaemon(lambda: open_bus(args), load_observer_model, args.models)
+        if any(sig != signal.SIGHUP for sig in pending):
+            return 0  # asked to stop while loading
+        if pending:
+            daemon.request_reload()  # the files may have changed while they loaded
         daemon.run()
     finally:
         for sig, handler in previous.items():
