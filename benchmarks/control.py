@@ -33,7 +33,7 @@ import numpy as np
 
 import rig
 from rig.bus import open_bus
-from rig.bus.hub import HubProcess
+from rig.bus.hub_process import HubProcess
 from rig.campaign import Supervisor
 from rig.control.metrics import metrics_table, run_metrics
 from rig.control.reference import build_reference

@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 
 from rig.bus import open_bus
-from rig.bus.hub import HubProcess
+from rig.bus.hub_process import HubProcess
 from rig.campaign import Supervisor
 from rig.excite import DEFAULT_WINDOW, Exciter
 from rig.profiles import build_profile

@@ -36,7 +36,7 @@ import can
 import numpy as np
 
 import rig
-from rig.bus.hub import HubProcess
+from rig.bus.hub_process import HubProcess
 from rig.codec import Codec
 from rig.errors import ModelFileError
 from rig.ident import CombinedModel, DelayStructure, NarxModel, Normalisation, save_model

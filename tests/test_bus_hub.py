@@ -17,7 +17,7 @@ import can
 import pytest
 
 from rig.bus import HubBus, describe_bus
-from rig.bus.hub import HubProcess
+from rig.bus.hub_process import HubProcess
 from rig.bus.protocol import CTRL_HELLO, RECORD, RECORD_SIZE, control_record
 from rig.bus.service import hub_stats
 
@@ -234,7 +234,7 @@ def test_hub_listens_on_loopback_only(hub: HubProcess) -> None:
             listening.append(socket.inet_ntoa(bytes.fromhex(address)[::-1]))
     assert listening == ["127.0.0.1"]
     refused = subprocess.run(
-        [sys.executable, "-m", "rig.bus.hub", "--host", "0.0.0.0"],
+        [sys.executable, "-m", "rig", "bus", "serve", "--host", "0.0.0.0"],
         capture_output=True,
         text=True,
         timeout=30,

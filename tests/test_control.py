@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 import rig
-from rig.bus.hub import HubProcess
+from rig.bus.hub_process import HubProcess
 from rig.campaign import Supervisor
 from rig.codec import Codec
 from rig.control.controllers import (

@@ -18,7 +18,7 @@ import pytest
 
 from rig import status
 from rig.bus import HubBus
-from rig.bus.hub import HubProcess
+from rig.bus.hub_process import HubProcess
 from rig.bus.service import hub_stats
 from rig.errors import LogFormatError
 from rig.logio import read_frames, read_sidecar

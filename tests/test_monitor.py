@@ -147,7 +147,7 @@ def signal_value(text, message, signal):
 
 @pytest.fixture(scope="module")
 def hub():
-    from rig.bus.hub import HubProcess
+    from rig.bus.hub_process import HubProcess
 
     with HubProcess() as process:
         yield process

@@ -16,7 +16,7 @@ import can
 import numpy as np
 import pytest
 
-from rig.bus.hub import HubProcess
+from rig.bus.hub_process import HubProcess
 from rig.codec import Codec
 from rig.ident import CombinedModel, DelayStructure, NarxModel, Normalisation, save_model
 from rig.observer import load_observer_model, observe_frames

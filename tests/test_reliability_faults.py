@@ -24,7 +24,7 @@ from test_campaign import assert_gone, started_pids
 from test_rig_multiprocess import STATUS_ID, hub_args, wait_for
 
 from rig.bus import open_bus
-from rig.bus.hub import HubProcess
+from rig.bus.hub_process import HubProcess
 from rig.campaign import Supervisor
 from rig.codec import Codec
 from rig.logio import read_frames, read_sidecar

@@ -305,7 +305,7 @@ def run_rig(*argv, timeout=60.0, status=None):
 
 @pytest.fixture(scope="module")
 def hub():
-    from rig.bus.hub import HubProcess
+    from rig.bus.hub_process import HubProcess
 
     with HubProcess() as process:
         yield process

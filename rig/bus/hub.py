@@ -536,21 +536,3 @@ async def serve(
         for client in list(hub.clients):
             client.transport.close()
     log.info("loopback hub stopped: %s", json.dumps(hub.stats()))
-
-
-def __getattr__(name: str) -> object:
-    # HubProcess moved to rig.bus.hub_process; importers of the old place keep working.
-    if name == "HubProcess":
-        from rig.bus.hub_process import HubProcess
-
-        return HubProcess
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-if __name__ == "__main__":
-    # `python -m rig.bus.hub ARGS` is `rig bus serve ARGS`, for callers of the old entry point.
-    import sys
-
-    from rig.cli import main
-
-    raise SystemExit(main(["bus", "serve", *sys.argv[1:]]))

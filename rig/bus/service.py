@@ -420,7 +420,7 @@ def _is_hub_process(pid: int) -> bool:
         cmdline = Path(f"/proc/{pid}/cmdline").read_bytes()
     except OSError:
         return False
-    started_by_rig = b"rig\0bus\0serve" in cmdline or b"rig.bus.hub" in cmdline
+    started_by_rig = b"rig\0bus\0serve" in cmdline
     return owner == os.geteuid() and started_by_rig and _pid_alive(pid)
 
 
