@@ -33,26 +33,11 @@ import numpy as np
 from rig.ident.dataset import Record, record_from_arrays
 from rig.ident.pipeline import identify
 from rig.ident.recipe import RECIPES, default_config
-from rig.plant import PlantParams, load_params, simulate
+from rig.plant import PlantParams, simulate
 from rig.profiles import PRESETS, build_profile
+from rig.suite.units import draw_unit
 from rig.vocab import CAMPAIGN_ORDER, ModelKind, PresetName
 
-#: Parameters scaled by the production band, and the band.
-BAND_KEYS = (
-    "mpc.pcsv_coil_resistance_ohm",
-    "apc.sol_coil_resistance_ohm",
-    "mpc.poppet_spring_preload_n",
-    "mpc.regulator_spring_preload_n",
-    "mpc.feed_valve_spring_preload_n",
-    "apc.ball_spring_preload_n",
-    "apc.feedback_valve_spring_preload_n",
-    "apc.return_spring_preload_n",
-    "mpc.pilot_feed_orifice_mm",
-    "apc.signal_supply_orifice_mm",
-    "apc.signal_exhaust_orifice_mm",
-)
-BAND = 0.08
-AIR_PERCENT = (0.2, 2.0)
 VALIDATIONS = (
     PresetName.MPC_SLOW,
     PresetName.MPC_STEP,
@@ -65,14 +50,8 @@ BARS = {"one_p99": 0.15, "fit": 92.0, "free_p99": 0.5}
 
 
 def unit_params(unit: int) -> PlantParams:
-    """Unit 0: the shipped parameters; unit k: a draw from the production band."""
-    base = load_params()
-    if unit == 0:
-        return base
-    rng = np.random.default_rng(1000 + unit)
-    overrides = {key: base[key] * (1.0 + rng.uniform(-BAND, BAND)) for key in BAND_KEYS}
-    overrides["oil.entrained_air_percent"] = rng.uniform(*AIR_PERCENT)
-    return base.replace(overrides)
+    """Unit 0: the shipped parameters; unit k: the production band's draw k (rig.suite.units)."""
+    return draw_unit(unit).params
 
 
 def campaign(unit: int, oil_temp_c: float, seed: int, cache: Path | None) -> list[Record]:
