@@ -127,9 +127,9 @@ def test_reference_csv_reads_and_resamples(tmp_path):
 @pytest.mark.parametrize(
     "text, message",
     [
-        ("t,p_ref\n0,1\n0.5,x\n", r"bad\.csv:3: column p_ref: 'x' is not a finite number"),
-        ("t,p_ref\n0,1\n0.5,12\n", r"bad\.csv:3: column p_ref: 12 bar is outside"),
-        ("t,p_ref\n0,1\n0,2\n", r"bad\.csv:3: column t: 0 does not increase"),
+        ("t,p_ref\n0,1\n0.5,x\n", r"bad\.csv:3: p_ref 'x' is not a finite number"),
+        ("t,p_ref\n0,1\n0.5,12\n", r"bad\.csv:3: p_ref 12 is outside -2\.\.7 bar"),
+        ("t,p_ref\n0,1\n0,2\n", r"bad\.csv:3: t 0 does not increase"),
         ("t,pressure\n0,1\n", r"bad\.csv:1: header lacks column\(s\) p_ref"),
     ],
 )
@@ -151,7 +151,7 @@ def test_bad_reference_file_is_a_one_line_error_of_the_command(tmp_path, isolate
     )
     assert done.returncode != 0
     assert done.stderr.strip().splitlines() == [
-        f"rig control: error: {path}:3: column p_ref: 'x' is not a finite number"
+        f"rig control: error: {path}:3: p_ref 'x' is not a finite number"
     ]
 
 

@@ -20,8 +20,6 @@ piston strokes at about 0.5-1.5 bar, near 58-64 % SOL, and engages beyond):
 
 from __future__ import annotations
 
-import csv
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -30,7 +28,7 @@ import numpy as np
 
 from rig.errors import ProfileError
 from rig.profiles import shapes
-from rig.profiles.csvfile import resample, span_samples
+from rig.profiles.csvfile import read_columns, resample, span_samples
 from rig.profiles.profile import n_samples, time_grid
 from rig.vocab import STEP_S
 
@@ -40,8 +38,6 @@ OPEN_BAR = -1.5
 KISS_BAR = 1.0
 #: Requests outside this range are refused (bar): the model's trained output range.
 REFERENCE_RANGE = (-2.0, 7.0)
-#: A reference file larger than this is refused before it is read (bytes).
-MAX_REFERENCE_BYTES = 16 << 20
 #: Columns of a reference CSV.
 CSV_COLUMNS = ("t", "p_ref")
 
@@ -208,59 +204,12 @@ def build_reference(
 def read_reference(path: str | Path) -> Reference:
     """A reference from CSV: header ``t,p_ref`` (other columns ignored), ``#`` comments skipped.
 
-    Every problem is one :class:`ProfileError` naming the file, line and column.
+    Read by the profiles' CSV reader; every problem is one :class:`ProfileError`
+    naming the file, line and column.
     """
     path = Path(path)
-    try:
-        size = path.stat().st_size
-        if size > MAX_REFERENCE_BYTES:
-            raise ProfileError(f"{path}: {size} bytes, more than {MAX_REFERENCE_BYTES} allowed")
-        text = path.read_text(encoding="utf-8-sig")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ProfileError(f"{path}: cannot read: {exc}") from None
-    rows = (
-        (number, row)
-        for number, row in enumerate(csv.reader(text.splitlines()), start=1)
-        if row and "".join(row).strip() and not row[0].lstrip().startswith("#")
-    )
-    header_line, header = next(rows, (0, None))
-    if header is None:
-        raise ProfileError(f"{path}: empty file, expected a header '{','.join(CSV_COLUMNS)}'")
-    names = [n.strip().lower() for n in header]
-    missing = [c for c in CSV_COLUMNS if c not in names]
-    if missing:
-        raise ProfileError(f"{path}:{header_line}: header lacks column(s) {', '.join(missing)}")
-    index = [names.index(c) for c in CSV_COLUMNS]
-    t: list[float] = []
-    p: list[float] = []
     lo, hi = REFERENCE_RANGE
-    for number, row in rows:
-        if len(row) != len(names):
-            raise ProfileError(f"{path}:{number}: expected {len(names)} fields, got {len(row)}")
-        values = []
-        for column, i in zip(CSV_COLUMNS, index, strict=True):
-            try:
-                value = float(row[i])
-            except ValueError:
-                value = math.nan
-            if not math.isfinite(value):
-                raise ProfileError(
-                    f"{path}:{number}: column {column}: {row[i].strip()!r} is not a finite number"
-                )
-            values.append(value)
-        if not lo <= values[1] <= hi:
-            raise ProfileError(
-                f"{path}:{number}: column p_ref: {values[1]:g} bar is outside {lo:g}..{hi:g} bar"
-            )
-        if t and values[0] <= t[-1]:
-            raise ProfileError(
-                f"{path}:{number}: column t: {values[0]:g} does not increase (previous {t[-1]:g})"
-            )
-        t.append(values[0])
-        p.append(values[1])
-    if len(t) < 2:
-        raise ProfileError(f"{path}: needs at least 2 data rows, found {len(t)}")
-    ta, pa = np.array(t), np.array(p)
-    n = span_samples(ta)
-    values_on_grid = resample(ta, pa, n, "linear")
+    t, p_ref = read_columns(path, CSV_COLUMNS, {"p_ref": (lo, hi, f"{lo:g}..{hi:g} bar")})
+    n = span_samples(t)
+    values_on_grid = resample(t, p_ref, n, "linear")
     return Reference(values_on_grid, path.stem, [("csv", 0, n)], {"type": "csv", "file": str(path)})

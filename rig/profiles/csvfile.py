@@ -15,15 +15,27 @@ from rig.vocab import STEP_S
 COLUMNS = ("t", "pcsv_duty", "sol_duty")
 
 
-def read_trajectory(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Read ``t, pcsv_duty, sol_duty`` from a CSV file with a header line.
+#: A trajectory file larger than this is refused before it is read.
+MAX_CSV_BYTES = 16 << 20
 
-    Other columns are ignored (a ``rig simulate`` output reads back as is);
-    blank lines and lines starting with ``#`` are skipped.  ``t`` must
-    increase strictly and duties must lie in 0-100 %.
+
+def read_columns(
+    path: str | Path,
+    columns: tuple[str, ...],
+    ranges: dict[str, tuple[float, float, str]],
+) -> list[np.ndarray]:
+    """``columns`` of a CSV file with a header line, as arrays, the first strictly increasing.
+
+    Other columns are ignored (a ``rig simulate`` output reads back as is); blank
+    lines and lines starting with ``#`` are skipped. ``ranges`` bounds columns as
+    ``{name: (lo, hi, text)}``, ``text`` naming the range in the error. Every problem
+    is one :class:`ProfileError` naming the file, the line and the column.
     """
     path = Path(path)
     try:
+        size = path.stat().st_size
+        if size > MAX_CSV_BYTES:
+            raise ProfileError(f"{path}: {size} bytes, more than {MAX_CSV_BYTES} allowed")
         text = path.read_text(encoding="utf-8-sig")
     except (OSError, UnicodeDecodeError) as exc:
         raise ProfileError(f"{path}: cannot read: {exc}") from None
@@ -34,33 +46,42 @@ def read_trajectory(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarra
     )
     header_line, header = next(rows, (0, None))
     if header is None:
-        raise ProfileError(f"{path}: empty file, expected a header '{','.join(COLUMNS)}'")
+        raise ProfileError(f"{path}: empty file, expected a header '{','.join(columns)}'")
     names = [name.strip().lower() for name in header]
-    missing = [column for column in COLUMNS if column not in names]
+    missing = [column for column in columns if column not in names]
     if missing:
         raise ProfileError(
             f"{path}:{header_line}: header lacks column(s) {', '.join(missing)} "
-            f"(expected '{','.join(COLUMNS)}')"
+            f"(expected '{','.join(columns)}')"
         )
-    index = [names.index(column) for column in COLUMNS]
+    index = [names.index(column) for column in columns]
     data: list[tuple[float, ...]] = []
     for number, row in rows:
         if len(row) != len(names):
             raise ProfileError(f"{path}:{number}: expected {len(names)} fields, got {len(row)}")
         values = tuple(
-            _number(path, number, column, row[i]) for column, i in zip(COLUMNS, index, strict=True)
+            _number(path, number, column, row[i]) for column, i in zip(columns, index, strict=True)
         )
-        for column, value in zip(COLUMNS[1:], values[1:], strict=True):
-            if not DUTY_MIN <= value <= DUTY_MAX:
-                raise ProfileError(f"{path}:{number}: {column} {value:g} is outside 0-100 %")
+        for column, value in zip(columns, values, strict=True):
+            if column in ranges and not ranges[column][0] <= value <= ranges[column][1]:
+                raise ProfileError(
+                    f"{path}:{number}: {column} {value:g} is outside {ranges[column][2]}"
+                )
         if data and values[0] <= data[-1][0]:
             raise ProfileError(
-                f"{path}:{number}: t {values[0]:g} does not increase (previous {data[-1][0]:g})"
+                f"{path}:{number}: {columns[0]} {values[0]:g} does not increase "
+                f"(previous {data[-1][0]:g})"
             )
         data.append(values)
     if len(data) < 2:
         raise ProfileError(f"{path}: needs at least 2 data rows, found {len(data)}")
-    t, pcsv, sol = (np.array(column) for column in zip(*data, strict=True))
+    return [np.array(column) for column in zip(*data, strict=True)]
+
+
+def read_trajectory(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Read ``t, pcsv_duty, sol_duty`` (duties in 0-100 %) with :func:`read_columns`."""
+    duty = (DUTY_MIN, DUTY_MAX, "0-100 %")
+    t, pcsv, sol = read_columns(path, COLUMNS, {"pcsv_duty": duty, "sol_duty": duty})
     return t, pcsv, sol
 
 
