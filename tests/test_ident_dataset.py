@@ -272,8 +272,8 @@ def test_rejects_are_counted_the_same_way_as_export(tmp_path, signals):
     from rig.export import step_table
 
     pcsv, sol, p = signals
-    path = write_log(tmp_path / "r.log", pcsv, sol, p)
-    frames = list(read_frames(path))
+    frames = list(read_frames(write_log(tmp_path / "clean.log", pcsv, sol, p)))
+    path = tmp_path / "r.log"
     answer = CODEC.encode(
         "OBS_Pressure",
         {"Pred_Valid": 1, "Sim_Valid": 1, "P_Eff_Pred": 1.0, "P_Eff_Sim": 1.0, "Residual": 0.0},

@@ -12,6 +12,9 @@ from typing import TYPE_CHECKING
 from rig.errors import ConfigError
 from rig.vocab import ModelKind
 
+#: Oil temperature of the campaign when none is given (the plant's default), deg C.
+DEFAULT_OIL_TEMP_C = 40.0
+
 if TYPE_CHECKING:  # training loads torch; the CLI reads the defaults below without it
     from rig.ident.train import TrainConfig
 

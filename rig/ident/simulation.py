@@ -6,13 +6,11 @@ from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
 from rig.ident.dataset import Record, record_from_arrays
+from rig.ident.recipe import DEFAULT_OIL_TEMP_C
 from rig.vocab import CAMPAIGN_ORDER
 
 if TYPE_CHECKING:
     from rig.plant import PlantParams
-
-#: Oil temperature of the campaign when none is given (the plant's default), deg C.
-DEFAULT_OIL_TEMP_C = 40.0
 
 
 def simulate_campaign(

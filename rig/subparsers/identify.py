@@ -18,8 +18,13 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from rig.errors import ConfigError
-from rig.ident.recipe import ACCEPT_FIT_PERCENT, PAPER, PAPER_DELAYS, RECIPES
-from rig.ident.simulation import DEFAULT_OIL_TEMP_C
+from rig.ident.recipe import (
+    ACCEPT_FIT_PERCENT,
+    DEFAULT_OIL_TEMP_C,
+    PAPER,
+    PAPER_DELAYS,
+    RECIPES,
+)
 
 if TYPE_CHECKING:
     from rig.ident.train import TrainConfig
