@@ -200,9 +200,10 @@ def test_campaign_on_its_own_bus_fails_clearly_when_the_tcu_dies(isolated):
             lambda: (
                 "rig tcu (mpc-id)" in started_pids(campaign.output())
                 and broken_log.exists()
-                and broken_log.stat().st_size > 0
+                # a few hundred frames: past the first window of commands, so answered ones
+                and broken_log.stat().st_size > 16_384
             ),
-            "the first mpc-id frames on disk",
+            "the first answered mpc-id steps on disk",
             60,
         )
         children = started_pids(campaign.output())
