@@ -84,9 +84,11 @@ COUPLED_PART = "coupled"
 
 
 class PresetName(str, Enum):
-    """The eight presets: the paper's two training sets, ``combined-id``, and validations 1-5.
+    """The presets: the paper's two training sets, ``combined-id``, validations 1-5, and the
+    three APRBS training sets that cover the operating envelope (beyond the paper).
 
-    Declaration order is campaign order: training sets first, then validations 1-5.
+    Declaration order is campaign order: the paper's training sets, validations 1-5, then the
+    APRBS training sets (last, so that the paper's eight keep their campaign seeds).
     """
 
     MPC_ID = "mpc-id"
@@ -97,12 +99,15 @@ class PresetName(str, Enum):
     APC_SLOW = "apc-slow"
     APC_STEP = "apc-step"
     COMBINED = "combined"
+    APRBS_MPC_ID = "aprbs-mpc-id"
+    APRBS_APC_ID = "aprbs-apc-id"
+    APRBS_ID = "aprbs-id"
 
     def __str__(self) -> str:
         return self.value
 
 
-#: Campaign order: every preset, training sets first.
+#: Campaign order: every preset (:class:`PresetName`).
 CAMPAIGN_ORDER = tuple(p.value for p in PresetName)
 #: The paper's Table order: MPC training and validations, APC ones, then validation 5.
 PAPER_ORDER = ("mpc-id", "mpc-slow", "mpc-step", "apc-id", "apc-slow", "apc-step", "combined")

@@ -8,10 +8,9 @@ import numpy as np
 import pytest
 
 from rig.errors import ProfileError
-from rig.profiles import PRESETS
+from rig.profiles import PCSV_RANGE, PRESETS, SOL_RANGE
 from rig.profiles.aprbs import (
     OPTIONS,
-    PROPOSED_PRESETS,
     aprbs_profile,
     check_options,
     dwell_steps,
@@ -136,11 +135,29 @@ def test_bad_options_are_one_clear_error(options, message):
         aprbs_profile(duration=2, **options)
 
 
-def test_proposed_presets_do_not_reuse_a_preset_seed():
-    seeds = [seed for *_, seed in PROPOSED_PRESETS.values()]
+def test_envelope_presets_are_training_sets_with_their_own_seeds_and_a_rest_lead_in():
+    from rig.profiles import build_profile
+    from rig.profiles.presets import ENVELOPE_REST_S, ENVELOPE_TRAINING, TRAINING_PRESETS
+
+    seeds = [p.seed for p in PRESETS.values() if p.seed is not None]
     assert len(set(seeds)) == len(seeds)
-    assert not set(seeds) & {p.seed for p in PRESETS.values()}
-    for name, (_kind, options, _duration, seed) in PROPOSED_PRESETS.items():
-        assert name.endswith("-id")  # the identifier treats them as training sets
-        profile = aprbs_profile(duration=5, seed=seed, name=name, **options)
-        assert profile.name == name
+    for kind, name in ENVELOPE_TRAINING.items():
+        preset = PRESETS[name]
+        assert name in TRAINING_PRESETS and preset.kind == kind and preset.type == "aprbs"
+        profile = build_profile(name)
+        rest = round(ENVELOPE_REST_S / 0.01)
+        assert len(profile) == 12000
+        for duty, (lo, _hi) in (("pcsv_duty", PCSV_RANGE), ("sol_duty", SOL_RANGE)):
+            values = getattr(profile, duty)
+            if np.ptp(values) > 0:  # a varying duty: at its low end, then over its range
+                assert np.all(values[:rest] == lo) and np.ptp(values[rest:]) > 0.5 * (_hi - lo)
+
+
+def test_rest_lead_in_keeps_the_sequence_of_a_record_without_one():
+    plain = aprbs_profile(duration=20, seed=4, sol_range=SOL_RANGE, pcsv=10.0)
+    rested = aprbs_profile(duration=20, seed=4, sol_range=SOL_RANGE, pcsv=10.0, rest=0.0)
+    assert np.array_equal(plain.sol_duty, rested.sol_duty)
+    lead = aprbs_profile(duration=20, seed=4, sol_range=SOL_RANGE, pcsv=10.0, rest=1.5)
+    assert np.all(lead.sol_duty[:150] == SOL_RANGE[0]) and len(lead) == len(plain)
+    with pytest.raises(ProfileError, match="rest"):
+        aprbs_profile(duration=2, rest=-1)

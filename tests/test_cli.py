@@ -92,7 +92,7 @@ def test_the_campaign_summary_counts_the_presets(capsys: pytest.CaptureFixture[s
     with pytest.raises(SystemExit):
         build_parser().parse_args(["--help"])
     listing = " ".join(capsys.readouterr().out.split())
-    words = {7: "seven", 8: "eight", 9: "nine"}
+    words = {8: "eight", 11: "eleven"}
     assert f"campaign run the {words[len(CAMPAIGN_ORDER)]} presets" in listing
 
 

@@ -253,7 +253,7 @@ def test_identify_help_names_the_logs_it_needs(capsys):
         main(["identify", "--help"])
     text = " ".join(capsys.readouterr().out.split())
     assert "MPC log and an APC log" in text and "mpc-id and apc-id" in text
-    assert "eight presets" in text and "seven" not in text and "%%" not in text
+    assert "eleven presets" in text and "eight" not in text and "%%" not in text
 
 
 def test_oil_temperature_and_unit_flags_need_simulate_and_distinct_bands(tmp_path, capsys):

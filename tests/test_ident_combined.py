@@ -252,7 +252,7 @@ def test_identify_trains_the_coupled_part_and_reports_the_min_rule(tmp_path):
         for name, (p, s, kind) in sets.items()
     ]
     fast = {"na": 2, "nb": 1, "hidden": (2,), "mode": "one_step", "max_iter": 5, "progress": False}
-    configs = {kind: default_config(kind, **fast) for kind in ModelKind}
+    configs = {kind: default_config(kind, recipe="paper", **fast) for kind in ModelKind}
     result = identify(records, configs, baselines=False)
     rnn = result.combined["rnn"]
     assert rnn.coupled is not None and rnn.coupled.meta["trained_on"] == PresetName.COMBINED_ID

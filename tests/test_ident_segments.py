@@ -122,7 +122,9 @@ def test_identify_trains_one_kind_on_several_records_at_once(teacher):
         r.name for r in records
     ]
     fast = {"na": 2, "nb": 1, "hidden": (HIDDEN,), "mode": "one_step", "max_iter": 5}
-    configs = {kind: default_config(kind, progress=False, **fast) for kind in ModelKind}
+    configs = {
+        kind: default_config(kind, recipe="paper", progress=False, **fast) for kind in ModelKind
+    }
     result = identify([mpc, *records, validation], configs, baselines=False)
     apc = result.models[RecordKind.APC]["rnn"]
     assert apc.meta["trained_on"] == "apc-id@-20C, apc-id@90C"
@@ -130,6 +132,7 @@ def test_identify_trains_one_kind_on_several_records_at_once(teacher):
     assert apc.meta["n_train"] == len(y1) + len(y2)
     cfg = default_config(
         ModelKind.APC,
+        recipe="paper",
         progress=False,
         output_limits=training_range(np.concatenate([records[0].p_eff, records[1].p_eff])),
         **fast,
@@ -137,3 +140,52 @@ def test_identify_trains_one_kind_on_several_records_at_once(teacher):
     alone = train_narx_segments([(r.inputs(RecordKind.APC), r.p_eff) for r in records], cfg)
     np.testing.assert_array_equal(apc.theta, alone.theta)
     assert "apc-slow" in result.metrics
+
+
+def test_each_recipe_trains_on_its_own_sets_and_a_missing_one_is_a_clear_error():
+    """The paper recipe trains on the paper's sets only, the robust one also on the APRBS
+    envelope sets; logs that lack a set the recipe trains on are refused in one line."""
+    from rig.errors import ConfigError
+    from rig.ident.dataset import record_from_arrays
+    from rig.ident.pipeline import training_records
+    from rig.ident.recipe import default_config
+    from rig.vocab import ModelKind, PresetName, RecordKind
+
+    n = 300
+    wave = np.sin(np.arange(n) / 7)
+
+    def rec(name, pcsv, sol):
+        return record_from_arrays(str(name), pcsv, sol, wave, cutoff_hz=None)
+
+    held_sol, held_pcsv = np.full(n, 100.0), np.full(n, 10.0)
+    moving = 20 + 5 * wave
+    records = [
+        rec(PresetName.MPC_ID, moving, held_sol),
+        rec(PresetName.APC_ID, held_pcsv, 60 + 20 * wave),
+        rec(PresetName.COMBINED_ID, moving, 60 + 20 * wave),
+        rec(PresetName.APRBS_MPC_ID, moving, held_sol),
+        rec(f"{PresetName.APRBS_APC_ID}@90C", held_pcsv, 60 + 20 * wave),
+        rec(PresetName.APRBS_ID, moving, 60 + 20 * wave),
+        rec(PresetName.COMBINED, moving, 60 + 20 * wave),
+    ]
+
+    def chosen(recipe, recs):
+        configs = {kind: default_config(kind, recipe=recipe) for kind in ModelKind}
+        return {k: [r.name for r in v] for k, v in training_records(recs, configs).items()}
+
+    assert chosen("paper", records) == {
+        RecordKind.MPC: ["mpc-id"],
+        RecordKind.APC: ["apc-id"],
+        RecordKind.COMBINED: ["combined-id"],
+    }
+    assert chosen("robust", records) == {
+        RecordKind.MPC: ["mpc-id", "aprbs-mpc-id"],
+        RecordKind.APC: ["apc-id", "aprbs-apc-id@90C"],
+        RecordKind.COMBINED: ["combined-id", "aprbs-id"],
+    }
+    without = [r for r in records if r.preset != PresetName.APRBS_APC_ID]
+    with pytest.raises(
+        ConfigError, match=r"APC network trains on apc-id, aprbs-apc-id.*no aprbs-apc-id"
+    ):
+        chosen("robust", without)
+    assert chosen("paper", without)[RecordKind.APC] == ["apc-id"]

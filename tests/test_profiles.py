@@ -212,6 +212,9 @@ def test_every_type_and_preset_is_known():
         "apc-slow",
         "apc-step",
         "combined",
+        "aprbs-mpc-id",
+        "aprbs-apc-id",
+        "aprbs-id",
     }
 
 

@@ -7,7 +7,6 @@ or loads a model file itself: it calls the identifier's functions.
 
 from __future__ import annotations
 
-from dataclasses import replace
 from functools import lru_cache
 from pathlib import Path
 
@@ -18,22 +17,33 @@ from rig.ident.evaluation import evaluate_model
 from rig.ident.metrics import METRIC_KEYS, MODES, Evaluation
 from rig.ident.modelfile import load_model
 from rig.observer.models import load_observer_model
-from rig.vocab import ModelKind, PresetName, RecordKind
+from rig.vocab import ModelKind, RecordKind
 
 __all__ = [
     "METRIC_KEYS",
     "MODES",
-    "TRAINING_PRESETS",
     "Evaluation",
     "Record",
     "identify_unit",
     "load_models",
     "make_record",
     "score",
+    "training_presets",
 ]
 
-#: What identification from scratch trains on: the MPC and APC sets and the coupled part's.
-TRAINING_PRESETS = (PresetName.MPC_ID.value, PresetName.APC_ID.value, PresetName.COMBINED_ID.value)
+
+def _configs(recipe: str, seed: int) -> dict:
+    from rig.ident.recipe import default_config
+
+    return {
+        kind: default_config(kind, recipe=recipe, seed=seed, progress=False) for kind in ModelKind
+    }
+
+
+def training_presets(recipe: str) -> list[str]:
+    """What identification from scratch with ``recipe`` trains on, every model kind's sets."""
+    configs = _configs(recipe, 0)
+    return list(dict.fromkeys(name for kind in ModelKind for name in configs[kind].training_sets))
 
 
 def make_record(name: str, pcsv, sol, p_eff, p_line, kind: str | None) -> Record:
@@ -78,16 +88,16 @@ def load_models(models_dir: str, family: str) -> dict[str, object]:
     return _load(str(root), family, stamp)
 
 
-def identify_unit(records: list[Record], seed: int, baselines: bool) -> dict[str, dict]:
-    """Identify one unit from scratch; ``{record name: {family: Evaluation}}`` on every record.
+def identify_unit(
+    records: list[Record], seed: int, baselines: bool, recipe: str
+) -> tuple[dict[str, dict], str]:
+    """Identify one unit from scratch with ``recipe`` at training seed ``seed``.
 
-    The identifier's default training settings, training seed ``seed``, no progress bars.
+    Returns ``{record name: {family: Evaluation}}`` on every record, and the quality gate's
+    verdict: ``""`` when every network passed, else ``"kind: check"`` for each refused one.
     """
     from rig.ident.pipeline import identify  # torch: only when training
-    from rig.ident.recipe import default_config
 
-    configs = {
-        kind: replace(default_config(kind), seed=seed, progress=False) for kind in ("mpc", "apc")
-    }
-    result = identify(records, configs, baselines=baselines)
-    return result.metrics
+    result = identify(records, _configs(recipe, seed), baselines=baselines)
+    verdict = ", ".join(f"{kind}: {r.check}" for kind, r in sorted(result.rejected.items()))
+    return result.metrics, verdict

@@ -2,8 +2,10 @@
 
 Per unit, model and temperature the report takes the unit's worst experiment: its largest
 one-step p99 error and its lowest free-run fit. ``report.md`` states on what share of units
-the model meets one-step p99 <= :data:`P99_BAR_BAR` on every experiment; ``summary.json``
-holds the same figures as numbers.
+the model meets one-step p99 <= :data:`P99_BAR_BAR` on every experiment, on what share it
+meets every bar of the identification issue (:data:`rig.suite.run.BARS`) on every experiment,
+and for ``identify`` tasks on what share the quality gate passed; ``summary.json`` holds the
+same figures as numbers.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ import numpy as np
 import pyarrow as pa
 from scipy.stats import spearmanr
 
+from rig.suite.run import BARS
 from rig.vocab import PresetName
 
 #: The identification issue's bars: one-step p99 (bar) on every experiment, and the free-run
@@ -39,7 +42,10 @@ def per_unit(results: pa.Table):
         agg = group.groupby("unit").agg(
             p99=("one_step_p99_abs", "max"),
             fit=("free_run_fit_percent", "min"),
+            free_p99=("free_run_p99_abs", "max"),
             free_max=("free_run_max_abs", "max"),
+            gate=("gate", "first"),
+            task=("task", "first"),
         )
         val5 = group[group["experiment"] == VALIDATION_5].set_index("unit")
         agg["fit_val5"] = val5["free_run_fit_percent"].reindex(agg.index)
@@ -79,6 +85,13 @@ def write_report(results: pa.Table, units: pa.Table, out_dir: Path, title: str) 
     for (model, temp), agg in per_unit(results).items():
         label = f"{model} @ {temp:g} C"
         meets = float((agg["p99"] <= P99_BAR_BAR).mean() * 100.0)
+        every_bar = (
+            (agg["p99"] <= BARS["one_step_p99"])
+            & (agg["fit"] >= BARS["free_run_fit"])
+            & (agg["free_p99"] <= BARS["free_run_p99"])
+        )
+        meets_all = float(every_bar.mean() * 100.0)
+        gate_passed = float((agg["gate"] == "").mean() * 100.0)
         png = _histogram(agg, model, temp, out_dir / f"hist_{model}_{temp:g}C.png")
         sens = {
             n: _spearman(params.loc[agg.index, n].to_numpy(), agg["p99"].to_numpy()) for n in names
@@ -99,6 +112,9 @@ def write_report(results: pa.Table, units: pa.Table, out_dir: Path, title: str) 
             "meets_both_percent": both,
             "units": len(agg),
             "meets_one_step_p99_percent": meets,
+            "meets_every_bar_percent": meets_all,
+            "gate_passed_percent": gate_passed,
+            "free_run_p99_max": float(agg["free_p99"].max()),
             "one_step_p99_median": float(agg["p99"].median()),
             "one_step_p99_max": float(agg["p99"].max()),
             "free_run_fit_median": float(agg["fit"].median()),
@@ -114,6 +130,15 @@ def write_report(results: pa.Table, units: pa.Table, out_dir: Path, title: str) 
             f"on {meets:.1f} % of {len(agg)} units** at {temp:g} C (worst p99 per unit: median "
             f"{agg['p99'].median():.3f}, max {agg['p99'].max():.3f} bar; worst free-run fit: "
             f"median {agg['fit'].median():.1f} %, min {agg['fit'].min():.1f} %).",
+            "",
+            f"Every bar of the identification issue on every experiment (one-step p99 <= "
+            f"{BARS['one_step_p99']:g} bar, free-run fit >= {BARS['free_run_fit']:g} %, "
+            f"free-run p99 <= {BARS['free_run_p99']:g} bar): **{meets_all:.1f} % of units**"
+            + (
+                f"; the quality gate passed every network on {gate_passed:.1f} % of units."
+                if (agg["task"] == "identify").any()
+                else "."
+            ),
             "",
             *(
                 [

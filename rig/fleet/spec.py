@@ -7,6 +7,7 @@ temperatures, the experiments, the number of units and the seed::
     seed = 7
     oil_temps_c = [40.0]
     experiments = ["mpc-slow", "mpc-step", "apc-slow", "apc-step", "combined"]
+    recipe = "robust"          # identify tasks: the training recipe (default: the identifier's)
 
     [params."apc.sol_coil_resistance_ohm"]
     tolerance = 0.2            # normal: 3 sigma; uniform: half-width (the TOML's units)
@@ -32,9 +33,11 @@ import tomllib
 
 from rig import MODELS_DIR
 from rig.errors import ConfigError
+from rig.ident.recipe import DEFAULT_RECIPE, RECIPES
 from rig.plant import OIL_TEMP_RANGE_C, PlantParams, load_params
 from rig.plant.params import ORDERED, POSITIVE, RANGES
 from rig.profiles import PRESETS
+from rig.suite.families import FAMILIES as SUITE_FAMILIES
 from rig.vocab import PresetName
 
 #: A fleet file is read only up to this size (bytes) and nesting depth.
@@ -57,7 +60,17 @@ VALIDATIONS = tuple(
         PresetName.COMBINED,
     )
 )
-TOP_KEYS = {"units", "seed", "oil_temps_c", "experiments", "noise", "models", "families", "params"}
+TOP_KEYS = {
+    "units",
+    "seed",
+    "oil_temps_c",
+    "experiments",
+    "noise",
+    "models",
+    "families",
+    "recipe",
+    "params",
+}
 PARAM_KEYS = {"nominal", "tolerance", "tolerance_percent", "distribution"}
 FAMILIES = ("rnn", "arx", "hammerstein", "arx_oe", "hammerstein_oe")
 
@@ -110,6 +123,8 @@ class FleetSpec:
     models: str = str(MODELS_DIR)
     families: tuple[str, ...] = ("rnn",)
     text: str = field(default="", repr=False)
+    #: The training recipe of ``identify`` tasks (rig.ident.recipe.RECIPES).
+    recipe: str = DEFAULT_RECIPE
 
     def unit_overrides(self, unit: int) -> dict[str, float]:
         """Unit ``unit``'s parameter values ``{"section.key": value}``, the same on every call."""
@@ -254,6 +269,11 @@ def parse_fleet(text: str, source: str = "fleet", base: Path | None = None) -> F
                 f"{source}: families[{i}] = {fam!r}: unknown model family "
                 f"(known: {', '.join(FAMILIES)})"
             )
+    recipe = raw.get("recipe", DEFAULT_RECIPE)
+    if recipe not in RECIPES:
+        raise ConfigError(
+            f"{source}: recipe = {recipe!r}: unknown training recipe (known: {', '.join(RECIPES)})"
+        )
     params = raw.get("params", {})
     if not isinstance(params, dict):
         raise ConfigError(f"{source}: params must be a table of parameter tables")
@@ -269,6 +289,7 @@ def parse_fleet(text: str, source: str = "fleet", base: Path | None = None) -> F
         str(models_path),
         tuple(dict.fromkeys(families)),
         text,
+        recipe,
     )
     nominal = {v.key: v.nominal for v in variations}
     if not _ordered(nominal):
@@ -288,9 +309,10 @@ def _experiments(source: str, value: Any, base: Path | None) -> tuple[Experiment
     for i, item in enumerate(value):
         where = f"experiments[{i}]"
         if isinstance(item, str):
-            if item not in PRESETS:
+            if item not in PRESETS and item not in SUITE_FAMILIES:
                 raise ConfigError(
-                    f"{source}: {where} = {item!r}: unknown preset (presets: {', '.join(PRESETS)}; "
+                    f"{source}: {where} = {item!r}: unknown preset or suite family (presets: "
+                    f"{', '.join(PRESETS)}; families: {', '.join(SUITE_FAMILIES)}; "
                     'a CSV profile is {name = "...", csv = "FILE"})'
                 )
             exp = Experiment(item)
@@ -299,8 +321,10 @@ def _experiments(source: str, value: Any, base: Path | None) -> tuple[Experiment
             if extra:
                 raise ConfigError(f"{source}: {where}: unknown key {extra[0]} (known: name, csv)")
             name, csv = item.get("name"), item.get("csv")
-            if not isinstance(name, str) or not name or name in PRESETS:
-                raise ConfigError(f"{source}: {where}.name must be a new name (not a preset's)")
+            if not isinstance(name, str) or not name or name in PRESETS or name in SUITE_FAMILIES:
+                raise ConfigError(
+                    f"{source}: {where}.name must be a new name (not a preset's or a family's)"
+                )
             if not isinstance(csv, str) or not csv:
                 raise ConfigError(f"{source}: {where}.csv must be a CSV file path")
             path = Path(csv)

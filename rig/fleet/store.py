@@ -26,7 +26,7 @@ import pyarrow.parquet as pq
 
 from rig.errors import ConfigError
 from rig.fleet.spec import FleetSpec
-from rig.fleet.tasks import COLUMNS, KEY_COLUMNS, Row
+from rig.fleet.tasks import GATE_COLUMN, KEY_COLUMNS, METRIC_COLUMNS, Row
 
 RUN_FILE = "run.json"
 PARTS = "parts"
@@ -40,7 +40,8 @@ SCHEMA = pa.schema(
         ("experiment", pa.string()),
         ("kind", pa.string()),
         ("model", pa.string()),
-        *((c, pa.float64()) for c in COLUMNS[len(KEY_COLUMNS) :]),
+        *((c, pa.float64()) for c in METRIC_COLUMNS),
+        (GATE_COLUMN, pa.string()),
     ]
 )
 

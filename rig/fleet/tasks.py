@@ -13,6 +13,7 @@ from rig.fleet import identifier
 from rig.fleet.spec import FleetSpec
 from rig.plant import load_params, simulate
 from rig.profiles import PRESETS, build_profile
+from rig.suite.families import FAMILIES as SUITE_FAMILIES
 
 TASK_KINDS = ("evaluate", "identify")
 #: The columns of a result row, in table order.
@@ -20,7 +21,10 @@ KEY_COLUMNS = ("task", "unit", "oil_temp_c", "experiment", "kind", "model")
 METRIC_COLUMNS = tuple(
     f"{mode}_{metric}" for mode in identifier.MODES for metric in identifier.METRIC_KEYS
 )
-COLUMNS = KEY_COLUMNS + METRIC_COLUMNS
+#: ``identify`` tasks: the quality gate's verdict on the unit's networks, ``""`` if it passed
+#: them all, else ``"kind: check"`` per refused one (``evaluate`` tasks: ``""``).
+GATE_COLUMN = "gate"
+COLUMNS = KEY_COLUMNS + METRIC_COLUMNS + (GATE_COLUMN,)
 
 Task = dict[str, Any]
 Row = dict[str, Any]
@@ -35,10 +39,9 @@ def make_tasks(spec: FleetSpec, kind: str) -> list[Task]:
     """Every unit x temperature task of ``kind``, unit-major."""
     experiments = [{"name": e.name, "csv": e.csv} for e in spec.experiments]
     names = [e.name for e in spec.experiments]
+    training = identifier.training_presets(spec.recipe)
     if kind == "identify":
-        names = list(identifier.TRAINING_PRESETS) + [
-            n for n in names if n not in identifier.TRAINING_PRESETS
-        ]
+        names = training + [n for n in names if n not in training]
     tasks = []
     for unit in range(spec.units):
         overrides = spec.unit_overrides(unit)
@@ -55,15 +58,28 @@ def make_tasks(spec: FleetSpec, kind: str) -> list[Task]:
                     "models": spec.models,
                     "families": list(spec.families),
                     "train_seed": spec.seed,
+                    "recipe": spec.recipe,
+                    "training": training,
                 }
             )
     return tasks
 
 
 def _profile(exp: dict):
-    return (
-        build_profile(exp["name"]) if exp["csv"] is None else build_profile("csv", file=exp["csv"])
-    )
+    """A preset, a suite family (at its own held-out seed) or a CSV trajectory."""
+    if exp["csv"] is not None:
+        return build_profile("csv", file=exp["csv"])
+    if exp["name"] in SUITE_FAMILIES:
+        return SUITE_FAMILIES[exp["name"]].profile()
+    return build_profile(exp["name"])
+
+
+def _kind(name: str) -> str | None:
+    if name in PRESETS:
+        return PRESETS[name].kind
+    if name in SUITE_FAMILIES:
+        return str(SUITE_FAMILIES[name].kind)
+    return None
 
 
 def simulate_records(task: Task, names_and_csv: list[dict]) -> list[identifier.Record]:
@@ -79,7 +95,6 @@ def simulate_records(task: Task, names_and_csv: list[dict]) -> list[identifier.R
             seed=task["noise_seeds"][exp["name"]],
             noise=task["noise"],
         )
-        preset = PRESETS.get(exp["name"])
         records.append(
             identifier.make_record(
                 exp["name"],
@@ -87,13 +102,13 @@ def simulate_records(task: Task, names_and_csv: list[dict]) -> list[identifier.R
                 sim.sol_duty,
                 sim.p_eff,
                 sim.p_line,
-                kind=None if preset is None else preset.kind,
+                kind=_kind(exp["name"]),
             )
         )
     return records
 
 
-def _row(task: Task, record, model: str, metrics: identifier.Evaluation) -> Row:
+def _row(task: Task, record, model: str, metrics: identifier.Evaluation, gate: str = "") -> Row:
     row: Row = {
         "task": task["task"],
         "unit": task["unit"],
@@ -105,6 +120,7 @@ def _row(task: Task, record, model: str, metrics: identifier.Evaluation) -> Row:
     for mode in identifier.MODES:
         for key in identifier.METRIC_KEYS:
             row[f"{mode}_{key}"] = float(metrics[mode][key])
+    row[GATE_COLUMN] = gate
     return row
 
 
@@ -120,16 +136,17 @@ def evaluate(task: Task) -> list[Row]:
 
 
 def identify(task: Task) -> list[Row]:
-    """Identify this unit from scratch (training presets), score it on its own experiments."""
-    train = [{"name": n, "csv": None} for n in identifier.TRAINING_PRESETS]
-    wanted = [e for e in task["experiments"] if e["name"] not in identifier.TRAINING_PRESETS]
+    """Identify this unit from scratch (the recipe's training presets), score it on its own
+    experiments; every row carries the quality gate's verdict."""
+    train = [{"name": n, "csv": None} for n in task["training"]]
+    wanted = [e for e in task["experiments"] if e["name"] not in task["training"]]
     records = simulate_records(task, train + wanted)
     baselines = any(f != "rnn" for f in task["families"])
-    metrics = identifier.identify_unit(records, task["train_seed"], baselines)
+    metrics, gate = identifier.identify_unit(records, task["train_seed"], baselines, task["recipe"])
     rows = []
     for family in task["families"]:
         for rec in records[len(train) :]:
-            rows.append(_row(task, rec, family, metrics[rec.name][family]))
+            rows.append(_row(task, rec, family, metrics[rec.name][family], gate))
     return rows
 
 

@@ -59,10 +59,14 @@ class Record:
         return len(self.p_eff)
 
     @property
+    def preset(self) -> str:
+        """The record's name without its run (``#k``) or oil temperature (``@<T>C``) suffix."""
+        return self.name.split("@")[0].split("#")[0]
+
+    @property
     def is_training(self) -> bool:
-        """Named as a training set: ``<preset>-id``, also with a run (``#k``) or oil temperature
-        (``@<T>C``) suffix."""
-        return self.name.split("@")[0].split("#")[0].endswith("-id")
+        """Named as a training set: ``<preset>-id``, also with a run or temperature suffix."""
+        return self.preset.endswith("-id")
 
     def inputs(self, kind: str | None = None) -> np.ndarray:
         """Inputs for a model of ``kind``: PCSV (mpc), SOL (apc), or both (combined)."""

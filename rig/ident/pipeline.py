@@ -71,20 +71,40 @@ def training_range(y: np.ndarray, margin: float = LIMIT_MARGIN) -> tuple[float, 
     return lo - margin * (hi - lo), hi + margin * (hi - lo)
 
 
-def training_records(records: list[Record]) -> dict[str, list[Record]]:
+def training_records(
+    records: list[Record], configs: dict[str, TrainConfig] | None = None
+) -> dict[str, list[Record]]:
     """The MPC and APC training records, and the coupled model's (key ``combined``) if any.
 
-    Each kind trains on every record named as its training set (``mpc-id``, ``apc-id``,
-    ``combined-id``, also at several oil temperatures or from several logs), as one training
-    problem with no joins between them (:func:`rig.ident.train.train_narx_segments`); for logs
-    without presets, on the first record of the kind. A clear error if the MPC or APC record is
-    missing. The coupled model trains only on records named as training sets, never on a
-    combined validation.
+    Each kind trains on the records named as its training sets, as one training problem with
+    no joins between them (:func:`rig.ident.train.train_narx_segments`): those of
+    ``configs[kind].training_sets`` (also at several oil temperatures, ``@<T>C``, or runs of
+    one log, ``#k``), or without that list every record named ``*-id`` of the kind; for logs
+    without presets, the first record of the kind. A clear error if the MPC or APC record is
+    missing, or if named training records lack a set the recipe trains on. The coupled model
+    trains only on records named as training sets, never on a combined validation.
     """
+    configs = configs or {}
     chosen: dict[str, list[Record]] = {}
-    for kind in (RecordKind.MPC, RecordKind.APC):
+    for kind in (RecordKind.MPC, RecordKind.APC, RecordKind.COMBINED):
         of_kind = [r for r in records if r.kind == kind]
         named = [r for r in of_kind if r.is_training]
+        cfg = configs.get(kind)
+        wanted = cfg.training_sets if cfg is not None else ()
+        if named and wanted:
+            missing = [w for w in wanted if not any(r.preset == w for r in named)]
+            if missing:
+                have = ", ".join(sorted({r.preset for r in named}))
+                raise ConfigError(
+                    f"the {kind.upper()} network trains on {', '.join(wanted)}, and the logs "
+                    f"have no {', '.join(missing)} (training logs: {have}); record it with "
+                    f"rig campaign --presets {' '.join(missing)}, or choose --recipe paper"
+                )
+            named = [r for r in named if r.preset in wanted]
+        if kind == RecordKind.COMBINED:
+            if named:
+                chosen[kind] = named
+            continue
         pick = named or of_kind[:1]
         if not pick:
             hold = (
@@ -94,9 +114,6 @@ def training_records(records: list[Record]) -> dict[str, list[Record]]:
                 f"no {kind.upper()} training log (preset {kind}-id, or a log with {hold})"
             )
         chosen[kind] = pick
-    coupled = [r for r in records if r.kind == RecordKind.COMBINED and r.is_training]
-    if coupled:
-        chosen[RecordKind.COMBINED] = coupled
     return chosen
 
 
@@ -130,7 +147,7 @@ def identify(
 ) -> Identified:
     """Train on the training records, evaluate on all of them."""
     configs = configs or {kind: default_config(kind) for kind in (RecordKind.MPC, RecordKind.APC)}
-    train = training_records(records)
+    train = training_records(records, configs)
     models: dict[str, dict[str, Any]] = {}
     seconds: dict[str, float] = {}
     rejected: dict[str, Rejection] = {}

@@ -10,6 +10,7 @@ from dataclasses import replace
 from typing import TYPE_CHECKING
 
 from rig.errors import ConfigError
+from rig.profiles.presets import ENVELOPE_TRAINING, PAPER_TRAINING
 from rig.vocab import ModelKind
 
 #: Oil temperature of the campaign when none is given (the plant's default), deg C.
@@ -43,12 +44,17 @@ COUPLED_ONE_STEP_ITER = 3
 RESTARTS = 3
 ACCEPT_FIT_PERCENT = 50.0
 
-#: The recipes: ``paper`` (the default) is the recipe the paper reproduction was tuned with
-#: on the default unit at 40 C, unchanged; ``robust`` is the candidate for units and oil
-#: temperatures it was not tuned on (docs/benchmarks.md, "Identification across units and
-#: oil temperatures" has what each gives).
+#: The recipes: ``paper`` is the recipe the paper reproduction was tuned with on the default
+#: unit at 40 C, on the paper's training sets, unchanged (the shipped models); ``robust``
+#: is made for units and oil temperatures it was not tuned on (docs/benchmarks.md,
+#: "Identification across units and oil temperatures" has what each gives).
 PAPER, ROBUST = "paper", "robust"
 RECIPES = (PAPER, ROBUST)
+#: What ``rig identify`` (and every caller that names no recipe) trains with: the recipe made
+#: for units and oil temperatures nobody tuned it on.
+DEFAULT_RECIPE = ROBUST
+#: Robust recipe: every network trains on the paper's training set of its kind and the APRBS
+#: set that covers the operating envelope (rig.profiles.presets), as one problem.
 #: Robust recipe, MPC and APC: a 3-iteration one-step stage (a network trained fully one step
 #: ahead on zero-phase filtered data extrapolates, and on other units runs away in free run
 #: where the free-run stages cannot bring it back); the free-run stages as in the paper
@@ -60,7 +66,7 @@ ROBUST_ONE_STEP_ITER = 3
 ROBUST_RESTART_FIT_PERCENT = 90.0
 
 
-def default_config(kind: str, recipe: str = PAPER, **overrides) -> TrainConfig:
+def default_config(kind: str, recipe: str = DEFAULT_RECIPE, **overrides) -> TrainConfig:
     """The recipe's training settings for a model kind (``mpc``, ``apc``, ``combined``).
 
     ``overrides`` replace fields of the result. The coupled part (``combined``) has one start,
@@ -96,6 +102,7 @@ def default_config(kind: str, recipe: str = PAPER, **overrides) -> TrainConfig:
         patience=8,
         val_fraction=0.2,
         one_step_weight=ONE_STEP_WEIGHT[kind],
+        training_sets=(PAPER_TRAINING[kind],),
     )
     if recipe == ROBUST:
         one_step_only = overrides.get("mode") == "one_step"
@@ -104,6 +111,7 @@ def default_config(kind: str, recipe: str = PAPER, **overrides) -> TrainConfig:
             max_iter=base.max_iter if coupled or one_step_only else ROBUST_ONE_STEP_ITER,
             accept_fit_percent=ROBUST_RESTART_FIT_PERCENT,
             unique_steady_state=True,
+            training_sets=(PAPER_TRAINING[kind], ENVELOPE_TRAINING[kind]),
         )
     return replace(base, **overrides)
 

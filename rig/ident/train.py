@@ -57,6 +57,9 @@ class TrainConfig:
     #: Reject candidates whose free run settles at two levels at one held input (a spurious
     #: fixed point), as well as those that do not settle.
     unique_steady_state: bool = False
+    #: The presets this network trains on (bare names, e.g. ``apc-id``); empty: every record
+    #: named as a training set of its kind (rig.ident.pipeline.training_records).
+    training_sets: tuple[str, ...] = ()
     seed: int = 0
     progress: bool = True
     extra: dict = field(default_factory=dict)

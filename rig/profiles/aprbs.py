@@ -32,7 +32,7 @@ import numpy as np
 
 from rig.errors import ProfileError
 from rig.profiles import multisine
-from rig.profiles.presets import PCSV_HOLD, PCSV_RANGE, SOL_HOLD, SOL_RANGE
+from rig.profiles.presets import PCSV_HOLD, PCSV_RANGE, SOL_HOLD
 from rig.profiles.profile import (
     DUTY_MAX,
     DUTY_MIN,
@@ -54,28 +54,14 @@ SEGMENT_SINES = 20
 SEGMENT_BAND = (0.05, 10.0)
 #: The options of the ``aprbs`` type with their defaults (for ``rig.profiles.builder.TYPES``).
 OPTIONS: MappingProxyType = MappingProxyType(
-    {"dwell": DWELL_S, "dwell_dist": "log", "mix": (1.0, 0.0, 0.0), "segment": 10.0}
+    {"dwell": DWELL_S, "dwell_dist": "log", "mix": (1.0, 0.0, 0.0), "segment": 10.0, "rest": 0.0}
 )
 DESCRIPTION = (
     "APRBS: random levels over the range held for random dwells in DWELL s "
-    "(log-uniform), optionally mixed with multisine and ramp segments"
+    "(log-uniform), optionally mixed with multisine and ramp segments, after REST s at "
+    "the ranges' low ends"
 )
 DURATION = 120.0
-
-#: Proposed identification presets on APRBS (name: kind, options, duration, seed). Their
-#: seeds are training seeds: the generalization suite (:mod:`rig.suite`) refuses them.
-PROPOSED_PRESETS: MappingProxyType = MappingProxyType(
-    {
-        "aprbs-id": (
-            "combined",
-            {"pcsv_range": PCSV_RANGE, "sol_range": SOL_RANGE, "mix": (0.6, 0.2, 0.2)},
-            120.0,
-            7,
-        ),
-        "aprbs-mpc-id": ("mpc", {"pcsv_range": PCSV_RANGE, "sol": SOL_HOLD}, 120.0, 8),
-        "aprbs-apc-id": ("apc", {"sol_range": SOL_RANGE, "pcsv": PCSV_HOLD}, 120.0, 9),
-    }
-)
 
 
 def check_options(opts: dict[str, Any]) -> None:
@@ -112,6 +98,13 @@ def check_options(opts: dict[str, Any]) -> None:
     if not math.isfinite(segment) or segment < 2 * STEP_S:
         raise ProfileError(f"segment must be at least {2 * STEP_S:g} s, got {segment:g}")
     opts["segment"] = segment
+    try:
+        rest = float(opts["rest"])
+    except (TypeError, ValueError):
+        raise ProfileError(f"rest must be a number of seconds, got {opts['rest']!r}") from None
+    if not math.isfinite(rest) or rest < 0:
+        raise ProfileError(f"rest must be a non-negative number of seconds, got {rest:g}")
+    opts["rest"] = rest
 
 
 def dwell_steps(
@@ -158,7 +151,14 @@ def _segment_multisine(n: int, rng: np.random.Generator) -> np.ndarray:
 
 
 def waveform(n: int, rng: np.random.Generator, opts: dict[str, Any]) -> tuple[np.ndarray, dict]:
-    """The unit waveform (0..1) of ``n`` samples and its metadata (segment kinds if mixed)."""
+    """The unit waveform (0..1) of ``n`` samples and its metadata (segment kinds if mixed):
+    ``opts["rest"]`` seconds at 0, then the sequence."""
+    # The lead-in at rest: every experiment starts from the plant at rest, and cold oil may
+    # never bring the clutch back there once filled, so a record must hold that start.
+    n_rest = min(n, round(opts.get("rest", 0.0) / STEP_S))
+    if n_rest:
+        unit, extra = waveform(n - n_rest, rng, {**opts, "rest": 0.0})
+        return np.concatenate([np.zeros(n_rest), unit]), extra
     dwell, distribution, mix = opts["dwell"], opts["dwell_dist"], np.asarray(opts["mix"], float)
     if mix[1] == 0 and mix[2] == 0:
         return aprbs(n, rng, dwell, distribution), {}

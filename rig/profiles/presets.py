@@ -1,5 +1,8 @@
 """The paper's seven data sets as named presets (two training sets, validations 1-5),
-and ``combined-id``, a third training set beyond the paper for the coupled combined model.
+``combined-id``, a third training set beyond the paper for the coupled combined model, and
+three APRBS training sets that cover the operating envelope (``aprbs-mpc-id``,
+``aprbs-apc-id``, ``aprbs-id``: every duty level, dwells from 20 ms to 2 s, mixed with
+multisine and ramp segments, each after a 2 s rest; docs/suite.md).
 
 Defaults: PCSV works over 10-30 % (line pressure about 8 -> 5 bar). SOL works
 over 20-100 %: from the negative-pressure region (clutch disengaged, about
@@ -24,6 +27,11 @@ PCSV_HOLD = 10.0
 SOL_HOLD = 100.0
 #: A duty within this of its hold value (%) counts as held (MPC: SOL, APC: PCSV).
 HOLD_TOLERANCE = 0.5
+#: APRBS training sets: shares of APRBS, multisine and ramp segments (rig.profiles.aprbs).
+ENVELOPE_MIX = (0.6, 0.2, 0.2)
+#: APRBS training sets start with this long at the ranges' low ends (s): every experiment starts
+#: from rest, and at -20 C oil a filled clutch does not come back there within the record.
+ENVELOPE_REST_S = 2.0
 
 
 @dataclass(frozen=True)
@@ -139,5 +147,58 @@ PRESETS: dict[str, Preset] = {
             pcsv_range=PCSV_RANGE,
             sol_range=SOL_RANGE,
         ),
+        _preset(
+            PresetName.APRBS_MPC_ID,
+            RecordKind.MPC,
+            "envelope training (beyond the paper): APRBS/multisine/ramp on PCSV 10-30 %, "
+            "SOL 100 %, 120 s",
+            "aprbs",
+            120.0,
+            seed=8,
+            pcsv_range=PCSV_RANGE,
+            sol=SOL_HOLD,
+            mix=ENVELOPE_MIX,
+            rest=ENVELOPE_REST_S,
+        ),
+        _preset(
+            PresetName.APRBS_APC_ID,
+            RecordKind.APC,
+            "envelope training (beyond the paper): APRBS/multisine/ramp on SOL 20-100 %, "
+            "PCSV 10 %, 120 s",
+            "aprbs",
+            120.0,
+            seed=9,
+            sol_range=SOL_RANGE,
+            pcsv=PCSV_HOLD,
+            mix=ENVELOPE_MIX,
+            rest=ENVELOPE_REST_S,
+        ),
+        _preset(
+            PresetName.APRBS_ID,
+            RecordKind.COMBINED,
+            "envelope training (beyond the paper): APRBS/multisine/ramp on PCSV 10-30 % and "
+            "SOL 20-100 %, 120 s",
+            "aprbs",
+            120.0,
+            seed=7,
+            pcsv_range=PCSV_RANGE,
+            sol_range=SOL_RANGE,
+            mix=ENVELOPE_MIX,
+            rest=ENVELOPE_REST_S,
+        ),
     )
 }
+#: The training sets of each model kind: the paper's (and combined-id), then the APRBS ones.
+PAPER_TRAINING: dict[str, str] = {
+    RecordKind.MPC: PresetName.MPC_ID.value,
+    RecordKind.APC: PresetName.APC_ID.value,
+    RecordKind.COMBINED: PresetName.COMBINED_ID.value,
+}
+ENVELOPE_TRAINING: dict[str, str] = {
+    RecordKind.MPC: PresetName.APRBS_MPC_ID.value,
+    RecordKind.APC: PresetName.APRBS_APC_ID.value,
+    RecordKind.COMBINED: PresetName.APRBS_ID.value,
+}
+#: Every training set, and the validations (the paper's 1-5) in campaign order.
+TRAINING_PRESETS = tuple(name for name in PRESETS if name.endswith("-id"))
+VALIDATION_PRESETS = tuple(name for name in PRESETS if not name.endswith("-id"))

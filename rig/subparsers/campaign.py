@@ -15,7 +15,7 @@ from rig.vocab import CAMPAIGN_ORDER, CLOCKS, Clock
 def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "campaign",
-        help="run the eight presets through TCU, logger and sender, one log per experiment",
+        help="run the eleven presets through TCU, logger and sender, one log per experiment",
         description=(
             "If no bus is configured, bring up a private one (a loopback hub of its own, or a "
             "vcan where SocketCAN allows) and take it down at the end; a bus it did not start is "

@@ -21,7 +21,7 @@ from rig.errors import ConfigError
 from rig.ident.recipe import (
     ACCEPT_FIT_PERCENT,
     DEFAULT_OIL_TEMP_C,
-    PAPER,
+    DEFAULT_RECIPE,
     PAPER_DELAYS,
     RECIPES,
 )
@@ -39,8 +39,10 @@ def add_subparser(subparsers) -> None:
         help="identify the MPC/APC RNN models from logs (or a CSV) by Levenberg-Marquardt",
         description=(
             "Needs at least an MPC log and an APC log: the presets mpc-id and apc-id make them "
-            "(rig excite mpc-id / apc-id while rig log records, or rig campaign for all eight "
-            "presets); --simulate makes the eight offline instead. "
+            "(rig excite mpc-id / apc-id while rig log records, or rig campaign for all eleven "
+            "presets); the default robust recipe also needs aprbs-mpc-id, aprbs-apc-id (and "
+            "aprbs-id beside combined-id for the coupled part); --simulate makes the eleven "
+            "offline instead. "
             "Decodes the logs with the DBC, aligns commands and pressures on the 10 ms step grid, "
             "low-passes the pressures at 10 Hz (zero-phase), trains the paper's NARX networks for "
             "MPC and APC plus ARX and Hammerstein baselines, and writes models (mpc.npz, apc.npz, "
@@ -67,7 +69,7 @@ def add_subparser(subparsers) -> None:
     p.add_argument(
         "--simulate",
         action="store_true",
-        help="instead of logs: run the campaign's eight presets offline through the plant "
+        help="instead of logs: run the campaign's eleven presets offline through the plant "
         "(rig.plant.simulate)",
     )
     p.add_argument(
@@ -118,10 +120,12 @@ def add_subparser(subparsers) -> None:
     tr.add_argument(
         "--recipe",
         choices=RECIPES,
-        default=PAPER,
-        help="paper: the recipe the paper reproduction was tuned with on the default unit at "
-        "40 C (default); robust: short one-step stage, restarts until 90 %% held-out free-run "
-        "fit, one steady state per held input (docs/benchmarks.md)",
+        default=DEFAULT_RECIPE,
+        help=f"robust: trains on the paper's sets and the APRBS envelope sets, short one-step "
+        f"stage, restarts until 90 %% held-out free-run fit, one steady state per held input; "
+        f"paper: the paper's sets and the recipe its reproduction was tuned with on the "
+        f"default unit at 40 C, the shipped models' (default: {DEFAULT_RECIPE}; "
+        f"docs/benchmarks.md)",
     )
     tr.add_argument(
         "--mode",

@@ -4,9 +4,8 @@ Every family is a :class:`Family`: a name, a base seed and a generator
 ``make(duration, seed) -> Profile``. A family's seed in a suite run is its
 base seed plus the run's seed. **These seeds are never used for training or
 selection:** :func:`check_seeds` refuses any that equals the seed of a preset
-(training sets and validations, :data:`rig.profiles.PRESETS`) or of a proposed
-APRBS identification preset (:data:`rig.profiles.aprbs.PROPOSED_PRESETS`), and
-:func:`rig.suite.run_suite` calls it before it simulates anything.
+(training sets, the APRBS ones among them, and validations, :data:`rig.profiles.PRESETS`),
+and :func:`rig.suite.run_suite` calls it before it simulates anything.
 
 Duties stay inside the presets' working ranges (PCSV 10-30 %, SOL 20-100 %) and
 are rounded to the CAN matrix's 0.01 % steps, like every profile.
@@ -22,7 +21,7 @@ import numpy as np
 
 from rig.errors import ConfigError
 from rig.profiles import PCSV_HOLD, PCSV_RANGE, PRESETS, SOL_HOLD, SOL_RANGE, Profile
-from rig.profiles.aprbs import PROPOSED_PRESETS, aprbs_profile
+from rig.profiles.aprbs import aprbs_profile
 from rig.profiles.profile import n_samples, quantise_duty, time_grid
 from rig.vocab import STEP_S, RecordKind
 
@@ -60,10 +59,7 @@ class Family:
 
 def training_seeds() -> dict[int, str]:
     """``{seed: preset}`` of every seed used for training or selection."""
-    seeds = {p.seed: name for name, p in PRESETS.items() if p.seed is not None}
-    for name, (_kind, _options, _duration, seed) in PROPOSED_PRESETS.items():
-        seeds.setdefault(seed, name)
-    return seeds
+    return {p.seed: name for name, p in PRESETS.items() if p.seed is not None}
 
 
 def check_seeds(seeds: Iterable[tuple[str, int]]) -> None:
