@@ -29,13 +29,13 @@ import os, signal, sys
 import rig.observer
 from rig.cli import main
 
-real_load = rig.observer.load_observer_model
+real_load = rig.observer.load_observer
 
 def load_during_a_sighup(path):
     os.kill(os.getpid(), signal.SIGHUP)
     return real_load(path)
 
-rig.observer.load_observer_model = load_during_a_sighup
+rig.observer.load_observer = load_during_a_sighup
 sys.exit(main(["observe", "--models", sys.argv[1], "-i", "virtual", "-c", "adversarial"]))
 """
 

@@ -3,8 +3,11 @@ the same alarms from a recorded log as from its frames, and the campaign's fault
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 import rig
@@ -12,15 +15,24 @@ from rig.campaign.faultplan import load_fault_plan
 from rig.diagnosis import Calibration, Detector, diagnose_frames, evaluate_log, lockstep_frames
 from rig.diagnosis.evaluate import calibrate_frames
 from rig.diagnosis.report import DiagnosisReport, score
-from rig.errors import ConfigError
+from rig.errors import ConfigError, ModelFileError
 from rig.faults import FaultClass, FaultSpec
+from rig.ident import CombinedModel, DelayStructure, NarxModel, Normalisation, save_model
 from rig.logio.sidecar import write_sidecar
 from rig.logio.writers import open_writer
 from rig.observer.models import load_observer_model
 from rig.profiles import build_profile
-from rig.vocab import Clock
+from rig.vocab import STEP_S, Clock
 
 MODELS = Path(rig.__file__).parent / "models"
+
+
+def narx(seed: int) -> NarxModel:
+    rng = np.random.default_rng(seed)
+    structure = DelayStructure(2, 2, 1, 1)
+    norm = Normalisation(np.array([50.0]), np.array([20.0]), 3.0, 2.0)
+    w1 = rng.normal(0, 0.3, (3, structure.d))
+    return NarxModel(structure, norm, STEP_S, w1, rng.normal(0, 0.1, 3), rng.normal(0, 0.5, 3), 0)
 
 
 @pytest.fixture(scope="module")
@@ -48,15 +60,45 @@ def write_log(path: Path, frames, meta: dict | None = None) -> Path:
 
 
 def test_calibration_round_trip_and_bad_files(calibration, tmp_path):
-    path = calibration.save(tmp_path / "cal.json")
+    calibration.model_sha256 = "0" * 64
+    path = calibration.save(tmp_path / "diagnosis.npz")
     loaded = Calibration.load(path)
     assert loaded == calibration and loaded.training_hours > 0
     assert loaded.target_per_hour == pytest.approx(1.0 / loaded.training_hours)
-    (tmp_path / "bad.json").write_text('{"edges": [1]}')
-    with pytest.raises(ConfigError, match=r"bad\.json: not a diagnosis calibration"):
-        Calibration.load(tmp_path / "bad.json")
-    with pytest.raises(ConfigError, match="cannot read"):
-        Calibration.load(tmp_path / "missing.json")
+    (tmp_path / "bad.npz").write_text('{"edges": [1]}')
+    with pytest.raises(ModelFileError, match=r"bad\.npz: not a readable model file"):
+        Calibration.load(tmp_path / "bad.npz")
+    with pytest.raises(ModelFileError, match="not found"):
+        Calibration.load(tmp_path / "missing.npz")
+    save_model(CombinedModel(narx(1), narx(2)), tmp_path / "combined.npz")
+    with pytest.raises(ModelFileError, match="combined.npz: a combined model file, not a diag"):
+        Calibration.load(tmp_path / "combined.npz")
+
+
+@pytest.mark.parametrize(
+    ("change", "field"),
+    [
+        ({"h1": math.inf}, "field h1: must be finite"),
+        ({"h2": -1.0}, "field h2: must be positive"),
+        ({"w1": 0}, "field w1: must be in 1..10000"),
+        ({"edges": [2.0, 1.0]}, "field edges: must be strictly increasing"),
+        ({"model_sha256": "x"}, "field model_sha256: must be the sha256"),
+        ({"sources": [1]}, "field sources: must be a list"),
+    ],
+)
+def test_a_calibration_with_a_bad_field_is_refused_naming_the_file_and_field(
+    calibration, tmp_path, change, field
+):
+    bad = dataclasses.replace(calibration, **{"model_sha256": "0" * 64, **change})
+    if "edges" in change:  # the arrays keep their size: only the field is wrong
+        bad = dataclasses.replace(bad, temp_edges=list(calibration.temp_edges[:2]))
+        bins = (len(bad.edges) + 1) * (len(bad.temp_edges) + 1)
+        bad = dataclasses.replace(
+            bad, mean1=[0.0] * bins, std1=[1.0] * bins, mean2=[0.0] * bins, std2=[1.0] * bins
+        )
+    path = bad.save(tmp_path / "diagnosis.npz")
+    with pytest.raises(ModelFileError, match=f"{path}: {field}"):
+        Calibration.load(path)
 
 
 def test_healthy_log_raises_no_alarm(model, profile, calibration, tmp_path):

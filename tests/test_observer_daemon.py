@@ -19,7 +19,7 @@ import pytest
 from rig.bus.hub_process import HubProcess
 from rig.codec import Codec
 from rig.ident import CombinedModel, DelayStructure, NarxModel, Normalisation, save_model
-from rig.observer import load_observer_model, observe_frames
+from rig.observer import load_observer, load_observer_model, observe_frames
 from rig.vocab import STEP_S
 
 pytestmark = pytest.mark.slow
@@ -439,7 +439,7 @@ def test_an_exception_while_handling_a_frame_is_counted_and_the_daemon_goes_on(
     from rig.observer import ObserverDaemon
 
     daemon = ObserverDaemon(
-        lambda: can.Bus(interface="rig_hub", channel=hub.channel), load_observer_model, models_dir
+        lambda: can.Bus(interface="rig_hub", channel=hub.channel), load_observer, models_dir
     )
     feed, calls = daemon.observer.feed, []
 
@@ -556,7 +556,7 @@ def test_a_rejected_model_stops_rig_observe_with_one_line(tmp_path, hub):
 
 def test_a_swap_that_fails_keeps_the_old_model_and_logs_one_line(models_dir, caplog):
     """Whatever a loaded model does wrong while it is swapped in, the daemon keeps its model."""
-    from rig.observer import ObserverDaemon
+    from rig.observer import ObserverDaemon, ObserverModels
 
     class Broken:
         prefilter = None
@@ -564,10 +564,10 @@ def test_a_swap_that_fails_keeps_the_old_model_and_logs_one_line(models_dir, cap
         def predictor(self):
             raise ZeroDivisionError("float division by zero")
 
-    daemon = ObserverDaemon(lambda: None, load_observer_model, models_dir)
+    daemon = ObserverDaemon(lambda: None, load_observer, models_dir)
     before = daemon.observer.model
     with caplog.at_level("ERROR", logger="rig.observer"):
-        daemon._swap(Broken())
+        daemon._swap(ObserverModels(Broken(), None, ""))  # type: ignore[arg-type]
     assert daemon.observer.model is before and daemon.failed_swaps == 1
     (record,) = caplog.records
     assert "keeping the current ones: ZeroDivisionError" in record.getMessage()

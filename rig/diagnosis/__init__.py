@@ -10,12 +10,13 @@ from rig.lazy import lazy_exports
 
 _EXPORTS = {
     "Alarm": "rig.diagnosis.detector",
-    "bus_events": "rig.diagnosis.evaluate",
     "calibrate_frames": "rig.diagnosis.evaluate",
     "Calibration": "rig.diagnosis.detector",
     "Detector": "rig.diagnosis.detector",
     "Diagnosis": "rig.diagnosis.evaluate",
     "calibrate": "rig.diagnosis.detector",
+    "load_calibration": "rig.diagnosis.calfile",
+    "save_calibration": "rig.diagnosis.calfile",
     "diagnose_frames": "rig.diagnosis.evaluate",
     "evaluate_log": "rig.diagnosis.evaluate",
     "lockstep_frames": "rig.diagnosis.traffic",

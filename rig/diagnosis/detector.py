@@ -26,16 +26,13 @@ actuator fault (the plant drifted from the model while the measurement stayed sm
 
 from __future__ import annotations
 
-import json
 import math
-from bisect import bisect_left
-from collections import deque
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from numba import njit
 
-from rig.errors import ConfigError
 from rig.faults.spec import FaultClass
 from rig.vocab import STEP_S
 
@@ -49,20 +46,25 @@ W2 = 25
 BUS_WINDOW = 100
 #: Threshold margin over the largest healthy statistic.
 MARGIN = 1.25
-#: A calibration file larger than this is refused unread.
-MAX_CALIBRATION_BYTES = 1 << 20
 #: ``OBS_Fault.Fault_Class`` codes.
 CLASS_CODES = {None: 0, FaultClass.ACTUATOR: 1, FaultClass.SENSOR: 2, FaultClass.BUS: 3}
+#: The ``kind`` of a calibration file in the model file format (:mod:`rig.diagnosis.calfile`).
+CALIBRATION_KIND = "diagnosis"
 
 
 @dataclass
 class Calibration:
-    """Per operating-point bin residual statistics and the two CUSUM thresholds.
+    """Per operating-point bin residual statistics and the two GLR thresholds.
 
     ``training_hours`` of healthy data gave no alarm at ``h1``/``h2`` (the largest
     statistic seen times :data:`MARGIN`): the false-alarm rate it states is
-    ``target_per_hour`` = 1 / ``training_hours``.
+    ``target_per_hour`` = 1 / ``training_hours``. ``model_sha256`` names the models whose
+    residuals it was fitted on (:func:`rig.observer.models.models_fingerprint`); the
+    observer refuses it beside other models. It is stored as ``diagnosis.npz`` in the
+    models directory, in the model file format (:mod:`rig.diagnosis.calfile`).
     """
+
+    kind = CALIBRATION_KIND
 
     edges: list[float]
     temp_edges: list[float]
@@ -77,42 +79,26 @@ class Calibration:
     training_hours: float = 0.0
     target_per_hour: float = math.inf
     sources: list[str] = field(default_factory=list)
+    model_sha256: str = ""
 
-    def bin(self, pressure: float, oil_temp_c: float) -> int:
-        """Index of the operating point's bin in the statistics lists."""
-        return bisect_left(self.temp_edges, oil_temp_c) * (len(self.edges) + 1) + bisect_left(
-            self.edges, pressure
-        )
+    @property
+    def bins(self) -> int:
+        """Number of operating-point bins (pressure bins times temperature bins)."""
+        return (len(self.edges) + 1) * (len(self.temp_edges) + 1)
 
     def save(self, path: str | Path) -> Path:
-        """Write the calibration as JSON (atomically)."""
-        path = Path(path)
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text(json.dumps(asdict(self), indent=2) + "\n")
-        tmp.replace(path)
-        return path
+        """Write the calibration as a model-format file (atomically); returns its path."""
+        from rig.diagnosis.calfile import save_calibration
+
+        return save_calibration(self, path)
 
     @classmethod
     def load(cls, path: str | Path) -> Calibration:
-        """Read a calibration file; a bad one raises :class:`ConfigError` naming it."""
-        path = Path(path)
-        try:
-            with path.open("rb") as handle:
-                data = handle.read(MAX_CALIBRATION_BYTES + 1)
-        except OSError as exc:
-            raise ConfigError(f"{path}: cannot read the calibration: {exc.strerror}") from None
-        if len(data) > MAX_CALIBRATION_BYTES:
-            raise ConfigError(f"{path}: larger than 1 MB: not a diagnosis calibration")
-        try:
-            raw = json.loads(data)
-            calibration = cls(**raw)
-        except (ValueError, TypeError) as exc:
-            raise ConfigError(f"{path}: not a diagnosis calibration: {exc}") from None
-        bins = (len(calibration.edges) + 1) * (len(calibration.temp_edges) + 1)
-        lists = (calibration.mean1, calibration.std1, calibration.mean2, calibration.std2)
-        if any(len(values) != bins for values in lists) or min(calibration.std1) <= 0:
-            raise ConfigError(f"{path}: needs {bins} positive statistics per residual")
-        return calibration
+        """Read a calibration file through the model loader; a bad one raises
+        :class:`~rig.errors.ModelFileError` naming the file and the field."""
+        from rig.diagnosis.calfile import load_calibration
+
+        return load_calibration(path)
 
 
 @dataclass(frozen=True)
@@ -142,23 +128,105 @@ class Alarm:
         }
 
 
+# The packed detector state: scalars, then the calibration's lists and the two windows.
+(S_W1, S_W2, S_NE, S_NT, S_H1, S_H2, S_SUM1, S_SUM2, S_COUNT, S_G1, S_G2, S_E1, S_E2) = range(13)
+N_SCALARS = 13
+# Offsets into the state (the layout array).
+L_EDGES, L_TEMPS, L_MEAN1, L_STD1, L_MEAN2, L_STD2, L_BUF1, L_BUF2 = range(8)
+#: :func:`_glr_step` results: windows still filling, no alarm, alarm by one test.
+FILLING, QUIET, SENSOR_LEADS, ACTUATOR_LEADS = range(4)
+
+
+@njit(cache=True)
+def _glr_step(S, L, r1, r2, pressure, oil_temp):  # pragma: no cover - compiled
+    """One step of both windowed tests on the packed state ``S``; see :class:`Detector`."""
+    ne, nt = int(S[S_NE]), int(S[S_NT])
+    ip = 0
+    while ip < ne and S[L[L_EDGES] + ip] < pressure:
+        ip += 1
+    it = 0
+    while it < nt and S[L[L_TEMPS] + it] < oil_temp:
+        it += 1
+    b = it * (ne + 1) + ip
+    z1 = (r1 - S[L[L_MEAN1] + b]) / S[L[L_STD1] + b]
+    z2 = (r2 - S[L[L_MEAN2] + b]) / S[L[L_STD2] + b]
+    z1 *= z1
+    w1, w2 = int(S[S_W1]), int(S[S_W2])
+    n = int(S[S_COUNT])
+    i1, i2 = L[L_BUF1] + n % w1, L[L_BUF2] + n % w2
+    if n >= w1:
+        S[S_SUM1] -= S[i1]
+    if n >= w2:
+        S[S_SUM2] -= S[i2]
+    S[i1] = z1
+    S[i2] = z2
+    S[S_SUM1] += z1
+    S[S_SUM2] += z2
+    n += 1
+    S[S_COUNT] = n
+    if n < w2:  # windows still filling after a (re)start
+        return FILLING
+    g1 = S[S_SUM1] / w1
+    g2 = abs(S[S_SUM2]) / w2
+    S[S_G1], S[S_G2] = g1, g2
+    e1, e2 = g1 / S[S_H1], g2 / S[S_H2]
+    S[S_E1], S[S_E2] = e1, e2
+    if max(e1, e2) <= 1.0:
+        return QUIET
+    return SENSOR_LEADS if e1 >= e2 else ACTUATOR_LEADS
+
+
+def _pack(cal: Calibration) -> tuple[np.ndarray, np.ndarray]:
+    """The detector state for ``cal``: the float64 state and its int64 layout."""
+    parts = [cal.edges, cal.temp_edges, cal.mean1, cal.std1, cal.mean2, cal.std2]
+    parts += [[0.0] * cal.w1, [0.0] * cal.w2]
+    layout = np.cumsum([N_SCALARS] + [len(p) for p in parts[:-1]]).astype(np.int64)
+    state = np.zeros(N_SCALARS + sum(len(p) for p in parts))
+    for offset, values in zip(layout, parts, strict=True):
+        state[offset : offset + len(values)] = values
+    state[[S_W1, S_W2, S_NE, S_NT, S_H1, S_H2]] = (
+        cal.w1,
+        cal.w2,
+        len(cal.edges),
+        len(cal.temp_edges),
+        cal.h1,
+        cal.h2,
+    )
+    return state, layout
+
+
 class Detector:
-    """GLR detector and isolator; :meth:`update` once per observer step."""
+    """Windowed GLR detector and isolator; :meth:`update` once per observer step.
+
+    Its state is one preallocated float64 array stepped by one compiled function, so a
+    step allocates nothing but the :class:`Alarm` in force. The kernel is compiled (or
+    loaded from numba's cache) when the detector is made, never on a live step.
+    """
 
     def __init__(self, calibration: Calibration) -> None:
         self.cal = calibration
         self.step = 0
         self.alarms: list[Alarm] = []
-        self.reset()
+        self._state, self._layout = _pack(calibration)
         self._bus_until = -1
         self._active: Alarm | None = None
+        _glr_step(self._state.copy(), self._layout, 0.0, 0.0, 0.0, 0.0)  # compile aside
+
+    @property
+    def g1(self) -> float:
+        """The one-step test statistic (0 while the windows fill)."""
+        return float(self._state[S_G1])
+
+    @property
+    def g2(self) -> float:
+        """The free-run test statistic (0 while the windows fill)."""
+        return float(self._state[S_G2])
 
     def reset(self) -> None:
         """Forget the statistics (after a gap: the observer re-initialised its model)."""
-        self.g1 = self.g2 = 0.0
-        self._z1: deque[float] = deque(maxlen=self.cal.w1)
-        self._z2: deque[float] = deque(maxlen=self.cal.w2)
-        self._sum1 = self._sum2 = 0.0
+        state = self._state
+        state[S_SUM1] = state[S_SUM2] = state[S_COUNT] = 0.0
+        state[S_G1] = state[S_G2] = 0.0
 
     def update(
         self,
@@ -173,7 +241,6 @@ class Detector:
         while the observer's estimates are invalid; ``bus_events``
         counts the E2E rejects, tick gaps, repeated and late frames since the last call.
         """
-        cal = self.cal
         step = self.step
         self.step += 1
         if bus_events:
@@ -184,39 +251,31 @@ class Detector:
         if one_step_residual is None or free_run_residual is None:
             self.reset()
             return self._clear()
-        b = cal.bin(*operating_point)
-        z1 = (one_step_residual - cal.mean1[b]) / cal.std1[b]
-        z2 = (free_run_residual - cal.mean2[b]) / cal.std2[b]
-        z1 *= z1
-        if len(self._z1) == self._z1.maxlen:
-            self._sum1 -= self._z1[0]
-        if len(self._z2) == self._z2.maxlen:
-            self._sum2 -= self._z2[0]
-        self._z1.append(z1)
-        self._z2.append(z2)
-        self._sum1 += z1
-        self._sum2 += z2
-        if len(self._z2) < cal.w2:  # windows still filling after a (re)start
+        verdict = _glr_step(
+            self._state,
+            self._layout,
+            one_step_residual,
+            free_run_residual,
+            operating_point[0],
+            operating_point[1],
+        )
+        if verdict <= QUIET:
             return self._clear()
-        self.g1 = self._sum1 / cal.w1
-        self.g2 = abs(self._sum2) / cal.w2
-        e1, e2 = self.g1 / cal.h1, self.g2 / cal.h2
-        if max(e1, e2) <= 1.0:
-            return self._clear()
-        if e1 >= e2:
-            fault_class, onset = FaultClass.SENSOR, step - cal.w1 + 1
+        e1, e2 = self._state[S_E1], self._state[S_E2]
+        if verdict == SENSOR_LEADS:
+            fault_class, onset = FaultClass.SENSOR, step - self.cal.w1 + 1
         else:
-            fault_class, onset = FaultClass.ACTUATOR, step - cal.w2 + 1
-        confidence = max(e1, e2) / (e1 + e2)
-        return self._raise(step, fault_class, confidence, onset)
+            fault_class, onset = FaultClass.ACTUATOR, step - self.cal.w2 + 1
+        return self._raise(step, fault_class, float(max(e1, e2) / (e1 + e2)), onset)
 
     def _raise(self, step: int, fault_class: FaultClass, confidence: float, onset: int) -> Alarm:
-        new = self._active is None
+        active = self._active
+        new = active is None
         alarm = Alarm(
             step,
             fault_class,
             confidence,
-            onset if new else self._active.onset_step,  # type: ignore[union-attr]
+            onset if active is None else active.onset_step,
             self.g1,
             self.g2,
             new,

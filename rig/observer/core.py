@@ -25,6 +25,15 @@ to it, switching (warmed up like a reloaded model) when another band becomes nea
 warns once when the temperature is more than :data:`OIL_TEMP_MARGIN_C` outside every
 temperature the model was trained at (the model header's ``oil_temps_c``).
 
+Diagnosis: given a detector calibration (:class:`rig.diagnosis.detector.Calibration`, the
+models directory's ``diagnosis.npz``), every estimate also passes the
+:class:`~rig.diagnosis.detector.Detector`: its one-step residual, its free-run residual
+(``p_eff_model - p_eff_sim``), the operating point ``(p_eff_sim, oil temperature)`` and the
+bus events counted since the previous estimate (E2E rejects, counter skips, step gaps, stale
+command pairings: see below). The alarm in force is the estimate's ``alarm``, whose
+``OBS_Fault`` signals :meth:`Estimate.fault_signals` gives; bus events give the bus class,
+never a plant fault. Without a calibration there is no diagnosis and ``alarm`` is ``None``.
+
 Input checks follow the TCU's E2E receiver policy (:mod:`rig.tcu.core`): a bad
 CRC, DLC or range, or a repeated counter, is counted and the frame ignored. A
 skipped counter means frames were lost in between; the frame itself is intact,
@@ -48,6 +57,7 @@ from typing import Protocol
 import can
 
 from rig.codec import Codec, CounterCheck
+from rig.diagnosis.detector import Alarm, Calibration, Detector
 from rig.errors import E2EError
 from rig.ident.filtering import CausalLowpass
 from rig.observer.kernel import compiled_predictor
@@ -66,6 +76,15 @@ PRESSURE_LIMIT = 32.767
 #: The bus oil temperature may lie this far outside the model's trained temperatures (deg C)
 #: before the observer warns that the model was not trained there.
 OIL_TEMP_MARGIN_C = 10.0
+#: The detector's oil temperature (deg C) before the first ``TCU_Status`` (the TCU's default).
+DEFAULT_OIL_TEMP_C = 40.0
+#: ``OBS_Fault`` while no alarm is in force (``Step_Tick`` is added per frame).
+NO_FAULT: dict[str, float | int] = {
+    "Fault_Detected": 0,
+    "Fault_Class": 0,
+    "Fault_Confidence": 0.0,
+    "Time_Since_Onset": 0.0,
+}
 
 log = logging.getLogger(__name__)
 
@@ -110,7 +129,8 @@ class Estimate:
     (virtual-sensor) estimate for this step, and ``residual`` this step's
     ``p_eff_model`` minus the prediction made for it one step earlier; each is
     ``0.0`` when its flag is cleared (``residual`` is valid exactly when
-    ``sim_valid`` is).
+    ``sim_valid`` is). ``alarm`` is the diagnosis' alarm in force at this step (``None``
+    without one, and always without a calibration).
     """
 
     step_tick: int
@@ -122,6 +142,7 @@ class Estimate:
     sim_valid: bool
     p_eff_sim: float
     residual: float
+    alarm: Alarm | None = None
 
     def signals(self) -> dict[str, float | int]:
         """The ``OBS_Pressure`` signal values (pressures clamped to the DBC range)."""
@@ -132,6 +153,13 @@ class Estimate:
             "P_Eff_Sim": _clamp(self.p_eff_sim),
             "Residual": _clamp(self.residual),
         }
+
+    def fault_signals(self) -> dict[str, float | int]:
+        """The ``OBS_Fault`` signal values for this step (the alarm in force, if any)."""
+        alarm = self.alarm
+        if alarm is None:
+            return {**NO_FAULT, "Step_Tick": self.step_tick}
+        return alarm.signals(self.step_tick)
 
 
 def _clamp(bar: float) -> float:
@@ -149,10 +177,15 @@ class Observer:
     :param model: the combined MPC+APC model (anything with ``predictor()``).
     :param codec: the rig's codec (decodes and checks E2E protection).
     :param stale_after: command timeout in seconds, on frame timestamps.
+    :param calibration: the detector's calibration for ``model``; ``None``: no diagnosis.
     """
 
     def __init__(
-        self, model: StepModel, codec: Codec | None = None, stale_after: float = STALE_AFTER
+        self,
+        model: StepModel,
+        codec: Codec | None = None,
+        stale_after: float = STALE_AFTER,
+        calibration: Calibration | None = None,
     ) -> None:
         self.codec = codec or Codec()
         self.stale_after = stale_after
@@ -181,6 +214,11 @@ class Observer:
         self._last_tick: int | None = None
         self._pred: float | None = None  # prediction for the coming step
         self._sim: float | None = None  # free-run estimate for the coming step
+        #: The diagnosis, ``None`` without a calibration.
+        self.detector = None if calibration is None else Detector(calibration)
+        #: Bus events counted so far, and up to the last estimate (the detector's input).
+        self.bus_events = 0
+        self._bus_events_seen = 0
 
     @property
     def model(self) -> StepModel:
@@ -202,12 +240,15 @@ class Observer:
             verdict = self._counters.check(frame)
         except E2EError as exc:
             self.stats.rejected[exc.reason] += 1
+            self.bus_events += 1
             return None
         if verdict == "repeated":
             self.stats.rejected["counter"] += 1
+            self.bus_events += 1
             return None
         if verdict == "skipped":
             self.stats.counter_skips += 1
+            self.bus_events += 1
         self.stats.processed += 1
         signals = frame.signals
         if arbitration_id == self.command_id:
@@ -256,19 +297,29 @@ class Observer:
         self.stats.estimates += 1
         if self._last_tick is not None and tick != (self._last_tick + 1) % self._tick_modulus:
             self.stats.gaps += 1
+            self.bus_events += 1
             self._reinitialise()
         self._last_tick = tick
         u = None if failsafe else self._input_for(tick, timestamp)
         if u is None:
             if not self._stale:
                 self.stats.stale += 1
+                self.bus_events += 1
                 self._reinitialise()
             self._stale = True
-            return Estimate(tick, timestamp, p_eff, p_eff, False, 0.0, False, 0.0, 0.0)
+            alarm = None if self.detector is None else self._diagnose(None, None, 0.0)
+            return Estimate(tick, timestamp, p_eff, p_eff, False, 0.0, False, 0.0, 0.0, alarm)
         self._stale = False
         sim, pred = self._sim, self._pred
         self._history.append((u, p_eff))
         y = self._step(u, p_eff)
+        alarm = None
+        if self.detector is not None:
+            alarm = self._diagnose(
+                None if pred is None else y - pred,
+                None if sim is None else y - sim,
+                0.0 if sim is None else sim,
+            )
         return Estimate(
             step_tick=tick,
             timestamp=timestamp,
@@ -279,21 +330,43 @@ class Observer:
             sim_valid=sim is not None,
             p_eff_sim=sim if sim is not None else 0.0,
             residual=y - pred if pred is not None else 0.0,
+            alarm=alarm,
         )
+
+    def _diagnose(
+        self, one_step: float | None, free_run: float | None, p_eff_sim: float
+    ) -> Alarm | None:
+        """One detector step on this estimate's residuals and the bus events since the last."""
+        detector = self.detector
+        assert detector is not None  # called only with a calibration
+        events = self.bus_events - self._bus_events_seen
+        self._bus_events_seen = self.bus_events
+        oil = DEFAULT_OIL_TEMP_C if self.oil_temp_c is None else self.oil_temp_c
+        return detector.update(one_step, free_run, (p_eff_sim, oil), events)
 
     @property
     def active_model(self) -> StepModel:
         """The model running now: ``model``, or its band for the bus oil temperature."""
         return self._active
 
-    def swap_model(self, model: StepModel) -> None:
-        """Use ``model`` from the next step on, warmed up on the steps seen since the last gap.
+    @property
+    def calibration(self) -> Calibration | None:
+        """The detector's calibration, ``None`` when the observer runs without diagnosis."""
+        return None if self.detector is None else self.detector.cal
 
-        The new model is built and warmed up aside: if anything fails on the way the
-        exception propagates and the observer keeps running the old model, untouched.
+    def swap_model(self, model: StepModel, calibration: Calibration | None = None) -> None:
+        """Use ``model``, and a fresh detector on ``calibration`` (no diagnosis when it is
+        ``None``), from the next step on; the model is warmed up on the steps seen since the
+        last gap.
+
+        Both are built and warmed up aside: if anything fails on the way the exception
+        propagates and the observer keeps running the old model and detector, untouched.
         """
+        detector = None if calibration is None else Detector(calibration)
         self._install(_band(model, self.oil_temp_c))
         self._model = model
+        self.detector = detector
+        self._bus_events_seen = self.bus_events
         self._check_oil_temp()
 
     def _install(self, active: StepModel) -> None:

@@ -1,4 +1,5 @@
-"""The live observer on the bus: ``OBS_Pressure`` per ``TCU_Pressure``, ``OBS_Status`` every second.
+"""The live observer on the bus: ``OBS_Pressure`` (and, with a detector calibration,
+``OBS_Fault``) per ``TCU_Pressure``, ``OBS_Status`` every second.
 
 One thread receives and processes inline: the bus filters on the two input ids,
 so other traffic never reaches Python-level decoding, and one step of the
@@ -6,12 +7,15 @@ observer costs well under a millisecond. Latency is measured from ``recv``
 returning the ``TCU_Pressure`` to ``send`` of its ``OBS_Pressure`` returning.
 An exception while handling a frame is caught, counted and logged; it never
 ends the loop. Bus loss reconnects with back-off (:func:`rig.bus.recovery.supervise`).
-SIGHUP reloads the models on a helper thread and swaps them in between two
-frames, or keeps the old ones if the new files are bad or the swap fails.
+SIGHUP reloads the models and the calibration on a helper thread and swaps them in
+together between two frames, or keeps the old ones if a new file is bad or the swap fails.
+Without a calibration (no ``diagnosis.npz`` in the models directory) the daemon says so
+once on stderr and publishes no ``OBS_Fault``.
 
 Under a supervisor (``$RIG_STATUS_FILE``, :mod:`rig.status`) the daemon reports
-``ready`` (``models``, ``bus``) once it is receiving, and ``result``
-(``stats``: :meth:`ObserverStats.as_dict` plus the reload counts) when it stops.
+``ready`` (``models``, ``bus``, ``diagnosis``: whether it publishes ``OBS_Fault``) once it
+is receiving, and ``result`` (``stats``: :meth:`ObserverStats.as_dict` plus the reload
+counts and the ``alarms`` raised) when it stops.
 """
 
 from __future__ import annotations
@@ -29,8 +33,9 @@ import can
 from rig import status
 from rig.codec import Codec
 from rig.errors import RigError
-from rig.observer.core import Estimate, Observer, StepModel
-from rig.vocab import OBS_STATUS, OBSERVED
+from rig.observer.core import Estimate, Observer
+from rig.observer.models import CALIBRATION_FILE, ObserverModels
+from rig.vocab import OBS_FAULT, OBS_STATUS, OBSERVED
 
 log = logging.getLogger("rig.observer")
 
@@ -62,24 +67,27 @@ class ObserverDaemon:
     """Runs an :class:`Observer` on a bus until :meth:`stop` is called.
 
     :param open_bus: opens the bus (called again after a bus loss).
-    :param load_model: loads the combined model; raises :class:`RigError` on a bad file.
-    :param models_dir: passed to ``load_model``.
+    :param load: loads the model and its calibration
+        (:func:`rig.observer.models.load_observer`); raises :class:`RigError` on a bad file.
+    :param models_dir: passed to ``load``.
     """
 
     def __init__(
         self,
         open_bus: Callable[[], can.BusABC],
-        load_model: Callable[[Path], StepModel],
+        load: Callable[[Path], ObserverModels],
         models_dir: Path,
         codec: Codec | None = None,
         status_period: float = STATUS_PERIOD,
     ) -> None:
         self.codec = codec or Codec()
         self.open_bus = open_bus
-        self.load_model = load_model
+        self.load = load
         self.models_dir = models_dir
         self.status_period = status_period
-        self.observer = Observer(load_model(models_dir), self.codec)
+        loaded = load(models_dir)
+        self.observer = Observer(loaded.model, self.codec, calibration=loaded.calibration)
+        self._say_diagnosis(True, loaded)
         self.stats = self.observer.stats
         self.reloads = 0
         self.failed_reloads = 0
@@ -87,7 +95,7 @@ class ObserverDaemon:
         self._reload_requested = threading.Event()
         self._reload_thread: threading.Thread | None = None
         self.failed_swaps = 0
-        self._loaded: list[StepModel] = []  # a freshly loaded model, waiting to be swapped in
+        self._loaded: list[ObserverModels] = []  # freshly loaded, waiting to be swapped in
         self._reported_ready = False
 
     # -- control, safe from signal handlers and other threads ---------------------
@@ -115,13 +123,29 @@ class ObserverDaemon:
         status.report_result(stats=self.result())
 
     def result(self) -> dict[str, object]:
-        """What the daemon reports when it stops: the observer's counts and the reloads."""
+        """What the daemon reports when it stops: the observer's counts, the reloads, and the
+        alarms the diagnosis raised (``None`` without a calibration)."""
+        detector = self.observer.detector
         return {
             **self.stats.as_dict(),
             "reloads": self.reloads,
             "failed_reloads": self.failed_reloads,
             "failed_swaps": self.failed_swaps,
+            "alarms": None if detector is None else len(detector.alarms),
         }
+
+    @property
+    def diagnosing(self) -> bool:
+        """Whether the daemon runs the detector and publishes ``OBS_Fault``."""
+        return self.observer.detector is not None
+
+    def _say_diagnosis(self, diagnosed_before: bool, loaded: ObserverModels) -> None:
+        """Say on stderr that diagnosis is off: at start, or when a reload turned it off."""
+        if loaded.calibration is None and diagnosed_before:
+            log.warning(
+                "no detector calibration (%s): running without diagnosis, no OBS_Fault",
+                self.models_dir / CALIBRATION_FILE,
+            )
 
     def _session(self, bus: can.BusABC) -> None:
         from rig.bus import describe_bus
@@ -136,7 +160,9 @@ class ObserverDaemon:
         described = describe_bus(bus)
         log.info("observing on %s", described)
         if not self._reported_ready:
-            status.report_ready(models=str(self.models_dir), bus=described)
+            status.report_ready(
+                models=str(self.models_dir), bus=described, diagnosis=self.diagnosing
+            )
             self._reported_ready = True
         clock = time.perf_counter
         record = self.stats.latency.record
@@ -165,9 +191,11 @@ class ObserverDaemon:
                 if next_status <= now:  # fell behind (suspended): no burst of late statuses
                     next_status = now + self.status_period
 
-    def _swap(self, model: StepModel) -> None:
+    def _swap(self, loaded: ObserverModels) -> None:
+        diagnosed_before = self.diagnosing
         try:
-            self.observer.swap_model(model)
+            self.observer.swap_model(loaded.model, loaded.calibration)
+            self._say_diagnosis(diagnosed_before, loaded)
         except Exception as exc:  # a model that cannot run must not end the observer
             self.failed_swaps += 1
             log.error(
@@ -178,6 +206,8 @@ class ObserverDaemon:
 
     def _publish(self, bus: can.BusABC, estimate: Estimate) -> None:
         bus.send(self.codec.encode(OBSERVED, estimate.signals()))
+        if self.observer.detector is not None:
+            bus.send(self.codec.encode(OBS_FAULT, estimate.fault_signals()))
 
     def _send_status(self, bus: can.BusABC) -> None:
         s = self.stats
@@ -216,7 +246,7 @@ class ObserverDaemon:
     def _reload(self) -> None:
         sd_notify("RELOADING=1")
         try:
-            model = self.load_model(self.models_dir)
+            loaded = self.load(self.models_dir)
         except RigError as exc:
             self.failed_reloads += 1
             log.error("reload failed, keeping the current models: %s", exc)
@@ -224,7 +254,11 @@ class ObserverDaemon:
             self.failed_reloads += 1
             log.exception("reload failed, keeping the current models")
         else:
-            self._loaded.append(model)
+            self._loaded.append(loaded)
             self.reloads += 1
-            log.info("reloaded the models from %s", self.models_dir)
+            log.info(
+                "reloaded the models from %s (%s)",
+                self.models_dir,
+                "with diagnosis" if loaded.calibration is not None else "no diagnosis",
+            )
         sd_notify("READY=1")

@@ -4,17 +4,27 @@ A models directory holds one combined model, or one per oil temperature band in
 subdirectories ``oil<T>C`` (for example ``oil-20C``, ``oil40C``, ``oil90C``, as
 ``rig identify --simulate --oil-temp T ...`` writes them): a :class:`ScheduledModel`, which
 the observer runs at the trained temperature nearest the ``TCU_Status.Oil_Temp`` it reads.
+
+A models directory may also hold the detector's calibration, ``diagnosis.npz``
+(:mod:`rig.diagnosis.calfile`), fitted on healthy residuals of exactly these models:
+:func:`load_observer` loads both through the one model loader (:func:`rig.ident.load_model`)
+and refuses a calibration made for other models (its ``model_sha256`` against
+:func:`models_fingerprint`).
 """
 
 from __future__ import annotations
 
+import hashlib
 import re
 from dataclasses import dataclass
 from pathlib import Path
 
+from rig.diagnosis.calfile import CALIBRATION_FILE, load_calibration
+from rig.diagnosis.detector import Calibration
 from rig.errors import ConfigError, ModelFileError
 from rig.ident import CombinedModel, DelayModel, load_model
 from rig.ident.filtering import CausalLowpass
+from rig.ident.modelfile import read_header
 
 #: In a models directory: the combined model, or else its two parts.
 COMBINED_FILE = "combined.npz"
@@ -64,6 +74,47 @@ class ScheduledModel:
         return self.for_oil_temp(None).prefilter
 
 
+@dataclass(frozen=True)
+class ObserverModels:
+    """What ``rig observe`` runs: the model, the detector's calibration (``None``: no
+    diagnosis), and the fingerprint of the model files (:func:`models_fingerprint`)."""
+
+    model: CombinedModel | ScheduledModel
+    calibration: Calibration | None
+    fingerprint: str
+
+
+def load_observer(models: Path, calibration: bool = True) -> ObserverModels:
+    """The model of ``models`` (as :func:`load_observer_model`) and, in a directory, its
+    calibration ``diagnosis.npz`` when there is one (unless ``calibration`` is false).
+
+    Raises :class:`~rig.errors.ModelFileError` naming the file and the field for a bad model
+    or calibration file, and for a calibration whose ``model_sha256`` is not these models'.
+    """
+    models = Path(models)
+    model, files = _load_models(models)
+    fingerprint = models_fingerprint(files)
+    path = models / CALIBRATION_FILE
+    if not calibration or not models.is_dir() or not (path.exists() or path.is_symlink()):
+        return ObserverModels(model, None, fingerprint)
+    fitted = load_calibration(path)
+    if fitted.model_sha256 != fingerprint:
+        raise ModelFileError(
+            f"{path}: field model_sha256: calibrated for other models than those in {models} "
+            "(recalibrate: rig observe --models DIR --calibrate LOG...)"
+        )
+    return ObserverModels(model, fitted, fingerprint)
+
+
+def models_fingerprint(files: list[Path]) -> str:
+    """The sha256 over the weights' checksums (``arrays_sha256``) of the model ``files``,
+    in order: what a calibration names as the models it was fitted on."""
+    digest = hashlib.sha256()
+    for path in files:
+        digest.update(str(read_header(path).get("arrays_sha256")).encode() + b"\n")
+    return digest.hexdigest()
+
+
 def load_observer_model(models: Path) -> CombinedModel | ScheduledModel:
     """The combined model from ``models`` (a directory or one ``.npz`` file).
 
@@ -75,7 +126,11 @@ def load_observer_model(models: Path) -> CombinedModel | ScheduledModel:
     ``prefilter`` too, so a reload never swaps in a model the observer cannot
     run); loading never executes code from the file (:func:`rig.ident.load_model`).
     """
-    models = Path(models)
+    return _load_models(Path(models))[0]
+
+
+def _load_models(models: Path) -> tuple[CombinedModel | ScheduledModel, list[Path]]:
+    """The model of ``models`` and the files it was loaded from."""
     if models.is_dir() and not (models / COMBINED_FILE).is_file():
         bands = sorted(
             (float(match.group(1)), sub)
@@ -83,16 +138,19 @@ def load_observer_model(models: Path) -> CombinedModel | ScheduledModel:
             if not sub.is_symlink() and sub.is_dir() and (match := BAND_DIR.match(sub.name))
         )
         if bands:
-            return ScheduledModel(tuple((t, _load_one(sub)) for t, sub in bands))
+            loaded = [(t, _load_one(sub)) for t, sub in bands]
+            schedule = ScheduledModel(tuple((t, model) for t, (model, _) in loaded))
+            return schedule, [path for _, (_, files) in loaded for path in files]
     return _load_one(models)
 
 
-def _load_one(models: Path) -> CombinedModel:
+def _load_one(models: Path) -> tuple[CombinedModel, list[Path]]:
     if models.is_dir():
         combined = models / COMBINED_FILE
         if combined.is_file():
             model = load_model(combined)
             where = combined
+            files = [combined]
         else:
             mpc_path, apc_path = (models / name for name in PART_FILES)
             if not (mpc_path.is_file() and apc_path.is_file()):
@@ -100,7 +158,8 @@ def _load_one(models: Path) -> CombinedModel:
                     f"{models}: no {COMBINED_FILE}, nor {' and '.join(PART_FILES)} "
                     "(train them with `rig identify`)"
                 )
-            parts = [load_model(path) for path in (mpc_path, apc_path)]
+            files = [mpc_path, apc_path]
+            parts = [load_model(path) for path in files]
             for path, part in zip((mpc_path, apc_path), parts, strict=True):
                 if not isinstance(part, DelayModel):
                     raise ModelFileError(f"{path}: a {part.kind} model, not one MPC or APC part")
@@ -112,6 +171,7 @@ def _load_one(models: Path) -> CombinedModel:
     else:
         model = load_model(models)
         where = models
+        files = [models]
     if not isinstance(model, CombinedModel):
         raise ModelFileError(
             f"{where}: a {getattr(model, 'kind', type(model).__name__)} model, the observer needs "
@@ -122,4 +182,4 @@ def _load_one(models: Path) -> CombinedModel:
             CausalLowpass.from_header(model.prefilter, channels=3)
         except ConfigError as exc:
             raise ModelFileError(f"{where}: {exc}") from None
-    return model
+    return model, files

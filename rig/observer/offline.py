@@ -1,19 +1,25 @@
-"""``rig observe --log``: the same :class:`Observer` over a recorded log, no bus."""
+"""``rig observe --log``: the same :class:`Observer` over a recorded log, no bus.
+
+With a calibration the run holds the diagnosis too, computed by the observer core exactly
+as the live daemon computes it: the ``OBS_Fault`` class code per step, the two test
+statistics, and the alarms raised.
+"""
 
 from __future__ import annotations
 
 import time
 from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import can
 import numpy as np
 
 from rig.codec import Codec
+from rig.diagnosis.detector import CLASS_CODES, Alarm, Calibration
 from rig.errors import LogFormatError
 from rig.ident.metrics import error_metrics
-from rig.observer.core import Estimate, Observer, StepModel
+from rig.observer.core import DEFAULT_OIL_TEMP_C, Estimate, Observer, StepModel
 from rig.observer.stats import ObserverStats
 
 #: The observer's predictions are reported under this model name (the identifier's RNN).
@@ -22,7 +28,13 @@ MODEL_NAME = "rnn"
 
 @dataclass(frozen=True)
 class OfflineRun:
-    """Every estimate of one run over a log, as arrays (one row per ``TCU_Pressure``)."""
+    """Every estimate of one run over a log, as arrays (one row per ``TCU_Pressure``).
+
+    ``oil_temp`` is the oil temperature the observer knew at each step. With a
+    ``calibration``: ``fault_class`` (the ``OBS_Fault.Fault_Class`` code per step, 0 without
+    alarm), ``g1`` and ``g2`` (the detector's statistics) and ``alarms`` (each alarm once,
+    on the step it was raised); without one, the three arrays are ``None`` and no alarm.
+    """
 
     source: str
     step_tick: np.ndarray
@@ -37,6 +49,12 @@ class OfflineRun:
     stats: ObserverStats
     frames: int
     seconds: float
+    oil_temp: np.ndarray | None = None
+    calibration: Calibration | None = None
+    fault_class: np.ndarray | None = None
+    g1: np.ndarray | None = None
+    g2: np.ndarray | None = None
+    alarms: list[Alarm] = field(default_factory=list)
 
     @classmethod
     def from_estimates(
@@ -46,9 +64,18 @@ class OfflineRun:
         stats: ObserverStats,
         frames: int,
         seconds: float,
+        trace: dict[str, list] | None = None,
+        calibration: Calibration | None = None,
+        alarms: list[Alarm] | None = None,
     ) -> OfflineRun:
+        """The run's arrays from its estimates; ``trace`` holds the per-step ``oil_temp``
+        and, with a ``calibration``, ``g1`` and ``g2``."""
+
         def column(name: str, dtype=float) -> np.ndarray:
             return np.array([getattr(e, name) for e in estimates], dtype=dtype)
+
+        trace = trace or {}
+        diagnosed = calibration is not None
 
         return cls(
             source=source,
@@ -64,11 +91,36 @@ class OfflineRun:
             stats=stats,
             frames=frames,
             seconds=seconds,
+            oil_temp=np.array(trace["oil_temp"]) if "oil_temp" in trace else None,
+            calibration=calibration,
+            fault_class=np.array(
+                [CLASS_CODES[None if e.alarm is None else e.alarm.fault_class] for e in estimates],
+                dtype=np.int8,
+            )
+            if diagnosed
+            else None,
+            g1=np.array(trace["g1"]) if diagnosed else None,
+            g2=np.array(trace["g2"]) if diagnosed else None,
+            alarms=list(alarms or []),
         )
 
     @property
     def frames_per_second(self) -> float:
         return self.frames / self.seconds if self.seconds > 0 else float("inf")
+
+    def alarm_records(self) -> list[dict[str, object]]:
+        """Each alarm raised, as ``{step_tick, class, confidence, onset_tick}``: the
+        ``Step_Tick`` of the ``TCU_Pressure`` it was raised on and of its estimated onset."""
+        ticks = self.step_tick
+        return [
+            {
+                "step_tick": int(ticks[alarm.step]),
+                "class": str(alarm.fault_class),
+                "confidence": alarm.confidence,
+                "onset_tick": int(ticks[max(alarm.onset_step, 0)]),
+            }
+            for alarm in self.alarms
+        ]
 
     def one_step_prediction(self) -> np.ndarray:
         """The prediction made one step earlier for each step (``p_eff_model - residual``)."""
@@ -98,10 +150,15 @@ def observe_frames(
     model: StepModel,
     codec: Codec | None = None,
     source: str = "frames",
+    calibration: Calibration | None = None,
 ) -> OfflineRun:
-    """Run a fresh :class:`Observer` over ``messages`` as fast as possible."""
-    observer = Observer(model, codec)
+    """Run a fresh :class:`Observer` (with the detector on ``calibration``, if given) over
+    ``messages`` as fast as possible."""
+    observer = Observer(model, codec, calibration=calibration)
+    detector = observer.detector
     estimates: list[Estimate] = []
+    trace: dict[str, list] = {"oil_temp": [], "g1": [], "g2": []}
+    oil_temp, g1, g2 = trace["oil_temp"].append, trace["g1"].append, trace["g2"].append
     frames = 0
     started = time.perf_counter()
     for msg in messages:
@@ -109,15 +166,33 @@ def observe_frames(
         estimate = observer.feed(msg)
         if estimate is not None:
             estimates.append(estimate)
+            oil_temp(DEFAULT_OIL_TEMP_C if observer.oil_temp_c is None else observer.oil_temp_c)
+            if detector is not None:
+                g1(detector.g1)
+                g2(detector.g2)
     seconds = time.perf_counter() - started
     if not estimates:
         raise LogFormatError(f"{source}: no valid TCU_Pressure frames to observe")
-    return OfflineRun.from_estimates(source, estimates, observer.stats, frames, seconds)
+    return OfflineRun.from_estimates(
+        source,
+        estimates,
+        observer.stats,
+        frames,
+        seconds,
+        trace,
+        calibration,
+        None if detector is None else detector.alarms,
+    )
 
 
-def observe_log(path: Path, model: StepModel, codec: Codec | None = None) -> OfflineRun:
+def observe_log(
+    path: Path,
+    model: StepModel,
+    codec: Codec | None = None,
+    calibration: Calibration | None = None,
+) -> OfflineRun:
     """Run the observer over the log at ``path`` (any format :func:`rig.logio.read_frames`
-    reads)."""
+    reads), with the detector on ``calibration`` if given."""
     from rig.logio import read_frames
 
-    return observe_frames(read_frames(path), model, codec, source=str(path))
+    return observe_frames(read_frames(path), model, codec, str(path), calibration)

@@ -1,4 +1,5 @@
-"""The offline observer report: ``metrics.json`` in the identifier's shape, and a figure."""
+"""The offline observer report: ``metrics.json`` in the identifier's shape, a figure, and
+with a detector calibration ``diagnosis.json``."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from rig.codec import Codec
+from rig.diagnosis.detector import CLASS_CODES
 from rig.export.align import SegmentedTicks
 from rig.logio import read_sidecar
 from rig.observer.offline import MODEL_NAME, OfflineRun
@@ -26,7 +28,8 @@ def dataset_name(log_path: str | Path) -> str:
 
 def write_report(run: OfflineRun, out_dir: Path) -> Path:
     """Write ``out_dir/metrics.json`` (``{dataset: {"rnn": {mode: metrics}}}``) and
-    ``out_dir/<dataset>_observer.png``; returns the metrics path."""
+    ``out_dir/<dataset>_observer.png``, and for a run with a calibration
+    ``out_dir/diagnosis.json`` (:func:`diagnosis_summary`); returns the metrics path."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     dataset = dataset_name(run.source)
@@ -34,7 +37,31 @@ def write_report(run: OfflineRun, out_dir: Path) -> Path:
     metrics = {dataset: {MODEL_NAME: run.metrics()}}
     metrics_path.write_text(json.dumps(metrics, indent=2, sort_keys=True) + "\n")
     plot_run(run, out_dir / f"{dataset}_observer.png", title=dataset)
+    if run.calibration is not None:
+        summary = json.dumps(diagnosis_summary(run), indent=2, sort_keys=True)
+        (out_dir / "diagnosis.json").write_text(summary + "\n")
     return metrics_path
+
+
+def diagnosis_summary(run: OfflineRun) -> dict[str, object]:
+    """The diagnosis of a run made with a calibration: the calibration's thresholds and
+    stated false-alarm rate, the steps in alarm per class, and every alarm
+    (:meth:`OfflineRun.alarm_records`)."""
+    cal, classes = run.calibration, run.fault_class
+    if cal is None or classes is None:
+        raise ValueError(f"{run.source}: the observer ran without a detector calibration")
+    codes = {str(c): code for c, code in CLASS_CODES.items() if c is not None}
+    return {
+        "calibration": {
+            "h1": cal.h1,
+            "h2": cal.h2,
+            "training_hours": cal.training_hours,
+            "target_per_hour": cal.target_per_hour,
+        },
+        "steps": len(classes),
+        "steps_in_alarm": {name: int((classes == code).sum()) for name, code in codes.items()},
+        "alarms": run.alarm_records(),
+    }
 
 
 def plant_time(

@@ -1,0 +1,126 @@
+"""The detector's calibration as a model file: one more family of :mod:`rig.ident.modelfile`.
+
+A calibration is stored as ``diagnosis.npz`` in the models directory it was fitted for,
+written and read by the model file code (:func:`rig.ident.modelfile.save_model` and
+:func:`~rig.ident.modelfile.load_model`): the file, its JSON header and every array are
+bounded before they are inflated, nothing is unpickled, and the arrays are checksummed.
+The header holds the bin edges, the windows, the thresholds, the training hours, the
+stated false-alarm rate, the sources and the fingerprint of the models; the arrays are
+the per-bin means and standard deviations. Every field is checked here, so a file that
+loads is one the detector can run; a bad one is one :class:`~rig.errors.ModelFileError`
+naming the file and the field.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Mapping
+from itertools import pairwise
+from pathlib import Path
+from typing import Any, cast
+
+import numpy as np
+
+from rig.diagnosis.detector import CALIBRATION_KIND, Calibration
+from rig.errors import ModelFileError
+from rig.ident.modelfile import _fail, _int, _real, _reals, load_model, register_family, save_model
+
+#: The calibration's file name in a models directory.
+CALIBRATION_FILE = "diagnosis.npz"
+#: Bounds of the header's sizes (they size the arrays and the detector's state).
+MAX_EDGES = 64
+MAX_WINDOW = 10_000
+MAX_SOURCES = 10_000
+ARRAYS = ("mean1", "std1", "mean2", "std2")
+SHA256 = re.compile(r"^[0-9a-f]{64}$")
+
+
+def _edges(header: Mapping[str, Any], name: str) -> list[float]:
+    value = header.get(name)
+    if not isinstance(value, list) or not 1 <= len(value) <= MAX_EDGES:
+        raise _fail(name, f"must be a list of 1 to {MAX_EDGES} real numbers")
+    edges = [float(x) for x in _reals(value, len(value), name)]
+    if any(b <= a for a, b in pairwise(edges)):
+        raise _fail(name, "must be strictly increasing")
+    return edges
+
+
+class CalibrationFamily:
+    """The :class:`~rig.ident.modelfile.ModelFamily` of :class:`Calibration`."""
+
+    kind = CALIBRATION_KIND
+
+    def header(self, model: Calibration) -> dict[str, Any]:
+        return {
+            "kind": self.kind,
+            "edges": list(model.edges),
+            "temp_edges": list(model.temp_edges),
+            "h1": model.h1,
+            "h2": model.h2,
+            "w1": model.w1,
+            "w2": model.w2,
+            "training_hours": model.training_hours,
+            "target_per_hour": model.target_per_hour,
+            "sources": list(model.sources),
+            "model_sha256": model.model_sha256,
+        }
+
+    def arrays(self, model: Calibration) -> dict[str, np.ndarray]:
+        return {name: np.asarray(getattr(model, name), dtype=np.float64) for name in ARRAYS}
+
+    def shapes(self, header: Mapping[str, Any]) -> dict[str, tuple[int | str, ...]]:
+        bins = (len(_edges(header, "edges")) + 1) * (len(_edges(header, "temp_edges")) + 1)
+        return dict.fromkeys(ARRAYS, (bins,))
+
+    def build(self, header: Mapping[str, Any], arrays: dict[str, np.ndarray]) -> Calibration:
+        sources = header.get("sources")
+        if (
+            not isinstance(sources, list)
+            or len(sources) > MAX_SOURCES
+            or not all(isinstance(s, str) for s in sources)
+        ):
+            raise _fail("sources", f"must be a list of at most {MAX_SOURCES} strings")
+        fingerprint = header.get("model_sha256")
+        if not isinstance(fingerprint, str) or not SHA256.match(fingerprint):
+            raise _fail("model_sha256", "must be the sha256 (64 hex digits) of the models")
+        for name in ("std1", "std2"):
+            if not np.all(arrays[name] > 0):
+                raise _fail(f"array {name}", "standard deviations must be positive")
+        return Calibration(
+            edges=_edges(header, "edges"),
+            temp_edges=_edges(header, "temp_edges"),
+            mean1=arrays["mean1"].tolist(),
+            std1=arrays["std1"].tolist(),
+            mean2=arrays["mean2"].tolist(),
+            std2=arrays["std2"].tolist(),
+            h1=_real(header.get("h1"), "h1", positive=True),
+            h2=_real(header.get("h2"), "h2", positive=True),
+            w1=_int(header.get("w1"), "w1", 1, MAX_WINDOW),
+            w2=_int(header.get("w2"), "w2", 1, MAX_WINDOW),
+            training_hours=_real(header.get("training_hours"), "training_hours", positive=True),
+            target_per_hour=_real(header.get("target_per_hour"), "target_per_hour", positive=True),
+            sources=list(sources),
+            model_sha256=fingerprint,
+        )
+
+
+register_family(CalibrationFamily())
+
+
+def save_calibration(calibration: Calibration, path: str | Path) -> Path:
+    """Write ``calibration`` to ``path`` through the model file writer (atomically)."""
+    # save_model is typed for the identifier's models; it saves any registered family.
+    return save_model(cast(Any, calibration), path)
+
+
+def load_calibration(path: str | Path) -> Calibration:
+    """The calibration in ``path``, read and checked by the model loader.
+
+    Raises :class:`~rig.errors.ModelFileError` naming the file (and the field) when it is
+    missing, oversized, corrupt, not a calibration or has a bad field.
+    """
+    loaded: object = load_model(path)
+    if not isinstance(loaded, Calibration):
+        kind = getattr(loaded, "kind", type(loaded).__name__)
+        raise ModelFileError(f"{path}: a {kind} model file, not a diagnosis calibration")
+    return loaded
