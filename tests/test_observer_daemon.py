@@ -569,6 +569,6 @@ def test_a_swap_that_fails_keeps_the_old_model_and_logs_one_line(models_dir, cap
     with caplog.at_level("ERROR", logger="rig.observer"):
         daemon._swap(ObserverModels(Broken(), None, ""))  # type: ignore[arg-type]
     assert daemon.observer.model is before and daemon.failed_swaps == 1
-    (record,) = caplog.records
+    (record,) = [r for r in caplog.records if r.levelname == "ERROR"]
     assert "keeping the current ones: ZeroDivisionError" in record.getMessage()
     assert record.exc_info is None

@@ -18,7 +18,6 @@ _EXPORTS = {
     "FaultKind": "rig.faults.spec",
     "FaultSpec": "rig.faults.spec",
     "parse_spec": "rig.faults.spec",
-    "set_plant_params": "rig.faults.injector",
 }
 
 __all__ = list(_EXPORTS)

@@ -26,18 +26,7 @@ import numpy as np
 from rig.codec import Codec
 from rig.errors import ConfigError, E2EError
 from rig.faults.spec import BY_CODE, CLEAR_ALL, FaultClass, FaultSpec
-from rig.plant.model import derive
 from rig.vocab import FAULT_COMMAND, STEP_S
-
-
-def set_plant_params(plant, params) -> None:
-    """Give a running :class:`rig.plant.Plant` new physical parameters from its next step on.
-
-    Rebuilds the compiled kernel's parameter vector in place at the plant's oil
-    temperature; the state, noise stream and PWM phase are kept. ``Plant`` keeps that
-    vector as ``_prm`` and has no public setter yet.
-    """
-    plant._prm[:] = derive(params, plant.oil_temp_c)
 
 
 def steps_of(seconds: float) -> int:
@@ -85,6 +74,9 @@ class FaultInjector:
 
     def __init__(self, plant, codec: Codec | None = None, seed: int | None = None) -> None:
         self.plant = plant
+        #: The plant's healthy parameters, which physical faults scale (a stand-in plant
+        #: without parameters takes sensor and bus faults only).
+        self.healthy = getattr(plant, "params", None)
         self.codec = codec or Codec()
         self.faults: list[ActiveFault] = []
         self.records: list[dict] = []
@@ -185,12 +177,14 @@ class FaultInjector:
                 factors[kind.parameter] = factors.get(kind.parameter, 1.0) * factor
         self._mask = mask
         if factors != self._factors:
-            base = self.plant.params  # the healthy parameters: faults change only the kernel's
+            base = self.healthy
+            if base is None:
+                raise ConfigError("a physical fault needs a plant with parameters")
             params = base.replace(
                 {key: base[key] * factor for key, factor in factors.items()},
                 source="faults",
             )
-            set_plant_params(self.plant, params)
+            self.plant.set_params(params)
             self._factors = factors
 
     def sense(self, step: int, p_eff: float) -> float:

@@ -255,6 +255,26 @@ class Plant:
         self._work = np.empty((6, kernel.N_STATES))
         self.reset()
 
+    def set_params(self, params: PlantParams) -> None:
+        """Run on ``params`` from the next :meth:`step` on, without a restart.
+
+        The kernel's parameter vector is rebuilt at the plant's oil temperature and
+        ``self.params`` becomes ``params``; the state, the time, the noise stream and the
+        PWM phase are kept, so a plant given back its earlier parameters continues exactly
+        as if they had never changed. The fields fixed at construction (the RK4 substep
+        ``numerics.substep_ms``, ``sensor.noise_rms_bar`` and ``apc.sol_pwm_frequency_hz``)
+        must be unchanged: a change there raises :class:`~rig.errors.ConfigError`. A later
+        :meth:`reset` settles on ``params``.
+        """
+        for fixed in ("numerics.substep_ms", "sensor.noise_rms_bar", "apc.sol_pwm_frequency_hz"):
+            if params[fixed] != self.params[fixed]:
+                raise ConfigError(
+                    f"{params.source}: {fixed} is fixed when the plant is made "
+                    f"({self.params[fixed]:g}), got {params[fixed]:g}"
+                )
+        self._prm[:] = derive(params, self.oil_temp_c)
+        self.params = params
+
     # --- state ---
     def reset(self, pcsv_duty: float = 10.0, sol_duty: float = 0.0) -> None:
         """Back to t = 0, settled at the given duties; the noise restarts from the seed."""
