@@ -71,7 +71,7 @@ def test_calibration_round_trip_and_bad_files(calibration, tmp_path):
     with pytest.raises(ModelFileError, match="not found"):
         Calibration.load(tmp_path / "missing.npz")
     save_model(CombinedModel(narx(1), narx(2)), tmp_path / "combined.npz")
-    with pytest.raises(ModelFileError, match="combined.npz: a combined model file, not a diag"):
+    with pytest.raises(ModelFileError, match=r"combined\.npz: a combined model file, not a diag"):
         Calibration.load(tmp_path / "combined.npz")
 
 
