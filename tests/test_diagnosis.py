@@ -177,3 +177,23 @@ def test_fault_plan_parses_and_refuses_bad_plans(tmp_path):
             load_fault_plan(plan)
     plan.write_text('[[experiment]]\npreset = "combined"\nfaults = ["drop"]\n')
     assert load_fault_plan(plan, Clock.REALTIME)[0].faults[0].kind == "drop"
+
+
+def test_a_restarted_tcu_is_a_new_run_for_the_detector_not_a_bus_fault(model, calibration):
+    """Two experiments on one live observer (a new TCU each: counters, Plant_Time and
+    Step_Tick start again) give the second the alarms of a fresh observer on it."""
+    from rig.observer import observe_frames
+
+    profile = build_profile("apc-step", duration=6.0)
+    first, _ = lockstep_frames(profile, seed=1)
+    second, _ = lockstep_frames(profile, [FaultSpec("dropout", onset=3.0)], seed=2)
+    for msg in second:  # a second later on the bus
+        msg.timestamp += first[-1].timestamp + 1.0
+    alone = observe_frames(second, model, calibration=calibration)
+    both = observe_frames(first + second, model, calibration=calibration)
+    n = len(alone.step_tick)
+    assert alone.alarms and both.stats.rejected_total == 0 and both.stats.counter_skips == 0
+    assert both.fault_class[-n:].tolist() == alone.fault_class.tolist()
+    assert [r["step_tick"] for r in both.alarm_records()] == [
+        r["step_tick"] for r in alone.alarm_records()
+    ]

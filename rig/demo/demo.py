@@ -39,6 +39,7 @@ STAGES = (
     "observer",
     "validation experiments",
     "evaluation",
+    "diagnosis",
     "generalization suite",
     "control",
     "report",
@@ -230,6 +231,20 @@ def run_demo(
                 raise ExperimentError(
                     f"the live observer published nothing during {', '.join(silent)}"
                 )
+
+        with Stage("diagnosis", result, say):
+            from rig.demo.diagnosis import run_diagnosis_stage
+
+            result.diagnosis = run_diagnosis_stage(
+                models_dir,
+                [rec.log_path for rec in result.experiments],
+                out / "diagnosis",
+                bus_args,
+                seed=config.seed + len(result.experiments),
+                progress=config.progress,
+                say=say,
+            )
+            say(f"      wrote {result.diagnosis.calibration_path}")
 
         with Stage("generalization suite", result, say):
             from rig.suite import suite_report

@@ -67,6 +67,49 @@ def _ms(values: np.ndarray) -> str:
     return f"{values.max():.3f}" if values.size else "-"
 
 
+def diagnosis_section(result: DemoResult, out: Path) -> list[str]:
+    """The diagnosis stage's report lines; writes ``out/diagnosis.json`` with its rows."""
+    stage = result.diagnosis
+    if stage is None:
+        return []
+    cal = stage.calibration
+    (out / "diagnosis.json").write_text(
+        json.dumps(
+            {
+                "calibration": {
+                    "path": str(stage.calibration_path),
+                    "h1": cal.h1,
+                    "h2": cal.h2,
+                    "training_hours": cal.training_hours,
+                    "target_per_hour": cal.target_per_hour,
+                    "sources": cal.sources,
+                },
+                "experiments": stage.rows,
+            },
+            indent=2,
+        )
+        + "\n"
+    )
+    shown = stage.calibration_path
+    shown = shown.relative_to(out) if shown.is_relative_to(out) else shown
+    return [
+        "## Diagnosis",
+        "",
+        f"The detector (docs/faults.md) was calibrated on the {len(cal.sources)} healthy logs "
+        f"above ({cal.training_hours * 3600:.0f} s of traffic; thresholds h1 {cal.h1:.3g}, "
+        f"h2 {cal.h2:.3g}, which that traffic never crossed: a stated false-alarm rate of "
+        f"{cal.target_per_hour:.3g} per hour) and stored beside the models as `{shown}`. "
+        "`rig observe` then ran with it on the bus through one sensor, one actuator and one bus "
+        "fault at their significant magnitudes and published `OBS_Fault` every step. "
+        "Detection and delay are scored from `rig observe --log` on each log; the live alarms "
+        "are the `OBS_Fault` frames recorded in it (in lockstep they must be the same, or the "
+        "stage fails).",
+        "",
+        stage.table(),
+        "",
+    ]
+
+
 def write_demo_report(result: DemoResult, out: Path) -> Path:
     """Write ``report.md``, ``metrics.json``, the figures and ``observer_live.json`` to ``out``."""
     if result.identified is None:
@@ -150,6 +193,8 @@ def write_demo_report(result: DemoResult, out: Path) -> Path:
         figure = plot_live(run, out / f"live_{run.name}.png")
         lines += [f"![live {run.name}]({figure.name})", ""]
     (out / "observer_live.json").write_text(json.dumps(live_json, indent=2) + "\n")
+    if result.diagnosis is not None:
+        lines += diagnosis_section(result, out)
     if result.suite_section:
         lines += [result.suite_section, ""]
     if result.control_rows:

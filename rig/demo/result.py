@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from rig.campaign.campaign import ExperimentRecord
+from rig.demo.diagnosis import DiagnosisStage
 from rig.demo.live import LiveObserverRun
 from rig.ident.pipeline import Identified
 from rig.vocab import Clock
@@ -35,6 +36,8 @@ class DemoResult:
     live: list[LiveObserverRun] = field(default_factory=list)
     #: The live observer's ``result`` report at stop: ``stats`` (its counts and latencies).
     observer_stats: dict[str, Any] = field(default_factory=dict)
+    #: The diagnosis stage: the calibration and its faulty experiments scored.
+    diagnosis: DiagnosisStage | None = None
     #: The generalization suite's report section (markdown), run on the identified models.
     suite_section: str = ""
     #: The control stage's metrics rows (rig.control.metrics) and its figures.

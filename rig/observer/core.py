@@ -30,9 +30,12 @@ models directory's ``diagnosis.npz``), every estimate also passes the
 :class:`~rig.diagnosis.detector.Detector`: its one-step residual, its free-run residual
 (``p_eff_model - p_eff_sim``), the operating point ``(p_eff_sim, oil temperature)`` and the
 bus events counted since the previous estimate (E2E rejects, counter skips, step gaps, stale
-command pairings: see below). The alarm in force is the estimate's ``alarm``, whose
-``OBS_Fault`` signals :meth:`Estimate.fault_signals` gives; bus events give the bus class,
-never a plant fault. Without a calibration there is no diagnosis and ``alarm`` is ``None``.
+command pairings: see below). A restarted TCU is a new run, not a bus event: its
+``TCU_Status.Plant_Time`` goes back, which restarts the sequence checks of its messages, and
+its ``Step_Tick`` starts at 0, where the observer starts afresh. The alarm in force is the
+estimate's ``alarm``, whose ``OBS_Fault`` signals :meth:`Estimate.fault_signals` gives; bus
+events give the bus class, never a plant fault. Without a calibration there is no diagnosis
+and ``alarm`` is ``None``.
 
 Input checks follow the TCU's E2E receiver policy (:mod:`rig.tcu.core`): a bad
 CRC, DLC or range, or a repeated counter, is counted and the frame ignored. A
@@ -212,6 +215,7 @@ class Observer:
         self._tick_order: deque[int] = deque()
         self._stale = True
         self._last_tick: int | None = None
+        self._plant_time: float | None = None  # of the last TCU_Status
         self._pred: float | None = None  # prediction for the coming step
         self._sim: float | None = None  # free-run estimate for the coming step
         #: The diagnosis, ``None`` without a calibration.
@@ -237,6 +241,8 @@ class Observer:
             self._counters.reset(COMMAND)
         try:
             frame = self.codec.decode(msg)
+            if arbitration_id == self.status_id:
+                self._on_plant_time(float(frame.signals["Plant_Time"]))
             verdict = self._counters.check(frame)
         except E2EError as exc:
             self.stats.rejected[exc.reason] += 1
@@ -271,6 +277,14 @@ class Observer:
             int(signals["Step_Tick"]), float(signals["P_Eff"]), msg.timestamp, failsafe
         )
 
+    def _on_plant_time(self, plant_time: float) -> None:
+        """A ``TCU_Status`` whose ``Plant_Time`` went back is a restarted TCU: its counters
+        start afresh, so the E2E sequence checks of its messages do too."""
+        if self._plant_time is not None and plant_time < self._plant_time:
+            self._counters.reset(STATUS)
+            self._counters.reset(PRESSURE)
+        self._plant_time = plant_time
+
     def _on_command(self, tick: int, pcsv: float, sol: float, timestamp: float) -> None:
         u = (pcsv, sol)
         self._command, self._command_at = u, timestamp
@@ -297,8 +311,11 @@ class Observer:
         self.stats.estimates += 1
         if self._last_tick is not None and tick != (self._last_tick + 1) % self._tick_modulus:
             self.stats.gaps += 1
-            self.bus_events += 1
             self._reinitialise()
+            if tick == 0:  # the TCU restarted: a new run, as for a fresh observer
+                self._stale = True
+            else:
+                self.bus_events += 1
         self._last_tick = tick
         u = None if failsafe else self._input_for(tick, timestamp)
         if u is None:

@@ -11,6 +11,7 @@ import time
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import can
 import numpy as np
@@ -108,7 +109,7 @@ class OfflineRun:
     def frames_per_second(self) -> float:
         return self.frames / self.seconds if self.seconds > 0 else float("inf")
 
-    def alarm_records(self) -> list[dict[str, object]]:
+    def alarm_records(self) -> list[dict[str, Any]]:
         """Each alarm raised, as ``{step_tick, class, confidence, onset_tick}``: the
         ``Step_Tick`` of the ``TCU_Pressure`` it was raised on and of its estimated onset."""
         ticks = self.step_tick
