@@ -13,6 +13,13 @@ simulated sequence with both predictors, interleaved over ``--rounds`` (best rou
 
 Before the timing both predictors run the sequence and their predictions are compared.
 
+Then the diagnosis' cost, the compiled predictor throughout, in the same rounds: ``feed`` of
+a step's two frames, and ``feed`` plus the answers encoded as the daemon sends them
+(``OBS_Pressure``; with the detector ``OBS_Fault`` too), each without the detector, with it
+calibrated on the sequence itself (healthy: no alarm), and with thresholds so low that an
+alarm is in force at every step (the most a step can cost). The growth is against the
+same level without the detector.
+
     .venv/bin/python benchmarks/observer_step.py
     .venv/bin/python benchmarks/observer_step.py --models models --steps 4000 --rounds 5
 """
@@ -20,6 +27,7 @@ Before the timing both predictors run the sequence and their predictions are com
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -28,11 +36,12 @@ import numpy as np
 
 import rig
 from rig.codec import Codec
+from rig.diagnosis import Calibration, calibrate_frames
 from rig.ident import CombinedModel
-from rig.observer import Observer, load_observer_model
+from rig.observer import Observer, load_observer_model, observe_frames
 from rig.observer.core import StepPredictor
 from rig.observer.kernel import compiled_predictor
-from rig.vocab import COMMAND, PRESSURE, STATUS, STEP_S
+from rig.vocab import COMMAND, OBS_FAULT, OBSERVED, PRESSURE, STATUS, STEP_S
 
 
 def sequence(steps: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -57,8 +66,13 @@ def model_step(make: Callable[[], StepPredictor], pcsv, sol, y) -> tuple[float, 
     return (time.perf_counter() - t) / len(y), out
 
 
-def observer_for(model: CombinedModel, make: Callable[[], StepPredictor], codec: Codec) -> Observer:
-    observer = Observer(model, codec)
+def observer_for(
+    model: CombinedModel,
+    make: Callable[[], StepPredictor],
+    codec: Codec,
+    calibration: Calibration | None = None,
+) -> Observer:
+    observer = Observer(model, codec, calibration=calibration)
     observer._predictor = make()  # the benchmark's one way to run the observer on either predictor
     return observer
 
@@ -75,12 +89,23 @@ def observer_step(model, make, codec, pcsv, sol, y) -> float:
     return (time.perf_counter() - t) / len(y)
 
 
-def feed_step(model, make, codec, frames) -> float:
-    observer = observer_for(model, make, codec)
-    feed = observer.feed
+def feed_step(model, make, codec, frames, calibration=None, answer=False) -> float:
+    """Per step: :meth:`Observer.feed` of its frames and, with ``answer``, the answers
+    encoded as the daemon publishes them."""
+    observer = observer_for(model, make, codec, calibration)
+    feed, encode = observer.feed, codec.encode
+    diagnosing = calibration is not None
     t = time.perf_counter()
-    for msg in frames:
-        feed(msg)
+    if not answer:
+        for msg in frames:
+            feed(msg)
+    else:
+        for msg in frames:
+            estimate = feed(msg)
+            if estimate is not None:
+                encode(OBSERVED, estimate.signals())
+                if diagnosing:
+                    encode(OBS_FAULT, estimate.fault_signals())
     return (time.perf_counter() - t) / ((len(frames) - 1) / 2)
 
 
@@ -140,7 +165,34 @@ def main() -> int:
     ):
         before, after = best[level, "before"] * 1e6, best[level, "after"] * 1e6
         print(f"{label:<24} {before:7.1f}  {after:7.1f}  {before / after:5.1f}x")
+    diagnosis_cost(model, compiled, codec, frames, args.rounds)
     return 0
+
+
+def diagnosis_cost(model, compiled, codec: Codec, frames: list, rounds: int) -> None:
+    """The per-step cost without and with the detector, interleaved over ``rounds``."""
+    healthy = calibrate_frames([("sequence", frames)], model, codec)
+    alarmed = dataclasses.replace(healthy, h1=1e-12, h2=1e-12)
+    for name, cal in (("healthy", healthy), ("alarm", alarmed)):
+        run = observe_frames(frames, model, codec, name, cal)
+        print(
+            f"detector {name}: {len(run.alarms)} alarm(s), {int((run.fault_class > 0).sum())} "
+            f"of {len(run.fault_class)} steps in alarm"
+        )
+    variants = {"none": None, "healthy": healthy, "alarm": alarmed}
+    best = {(answer, v): float("inf") for answer in (False, True) for v in variants}
+    for _ in range(rounds):
+        for answer in (False, True):
+            for name, cal in variants.items():
+                cost = feed_step(model, compiled, codec, frames, cal, answer)
+                best[answer, name] = min(best[answer, name], cost)
+    print("per step (us), compiled    none  detector  growth  alarm in force  growth")
+    for answer, label in ((False, "observer feed, 2 frames"), (True, "feed + answers encoded")):
+        none, quiet, alarm = (best[answer, v] * 1e6 for v in variants)
+        print(
+            f"{label:<24} {none:7.1f}  {quiet:8.1f}  {100 * (quiet / none - 1):+5.1f} %"
+            f"  {alarm:14.1f}  {100 * (alarm / none - 1):+5.1f} %"
+        )
 
 
 if __name__ == "__main__":

@@ -29,6 +29,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -101,9 +102,12 @@ class Calibration:
         return load_calibration(path)
 
 
-@dataclass(frozen=True)
-class Alarm:
-    """An alarm in force at step ``step``: class, confidence (0-1), onset estimate, statistics."""
+class Alarm(NamedTuple):
+    """An alarm in force at step ``step``: class, confidence (0-1), onset estimate, statistics.
+
+    A named tuple: one is made per step while an alarm is in force, and a tuple is the
+    cheapest immutable record to make.
+    """
 
     step: int
     fault_class: FaultClass
@@ -129,17 +133,19 @@ class Alarm:
 
 
 # The packed detector state: scalars, then the calibration's lists and the two windows.
-(S_W1, S_W2, S_NE, S_NT, S_H1, S_H2, S_SUM1, S_SUM2, S_COUNT, S_G1, S_G2, S_E1, S_E2) = range(13)
-N_SCALARS = 13
+(S_W1, S_W2, S_NE, S_NT, S_H1, S_H2, S_SUM1, S_SUM2, S_COUNT, S_G1, S_G2) = range(11)
+N_SCALARS = 11
 # Offsets into the state (the layout array).
 L_EDGES, L_TEMPS, L_MEAN1, L_STD1, L_MEAN2, L_STD2, L_BUF1, L_BUF2 = range(8)
-#: :func:`_glr_step` results: windows still filling, no alarm, alarm by one test.
-FILLING, QUIET, SENSOR_LEADS, ACTUATOR_LEADS = range(4)
 
 
 @njit(cache=True)
 def _glr_step(S, L, r1, r2, pressure, oil_temp):  # pragma: no cover - compiled
-    """One step of both windowed tests on the packed state ``S``; see :class:`Detector`."""
+    """One step of both windowed tests on the packed state ``S``; see :class:`Detector`.
+
+    Returns 0 without alarm (or while the windows fill), else the confidence (0.5-1): positive
+    when the one-step test leads (a sensor fault), negative when the free-run test does.
+    """
     ne, nt = int(S[S_NE]), int(S[S_NT])
     ip = 0
     while ip < ne and S[L[L_EDGES] + ip] < pressure:
@@ -165,15 +171,14 @@ def _glr_step(S, L, r1, r2, pressure, oil_temp):  # pragma: no cover - compiled
     n += 1
     S[S_COUNT] = n
     if n < w2:  # windows still filling after a (re)start
-        return FILLING
+        return 0.0
     g1 = S[S_SUM1] / w1
     g2 = abs(S[S_SUM2]) / w2
     S[S_G1], S[S_G2] = g1, g2
     e1, e2 = g1 / S[S_H1], g2 / S[S_H2]
-    S[S_E1], S[S_E2] = e1, e2
     if max(e1, e2) <= 1.0:
-        return QUIET
-    return SENSOR_LEADS if e1 >= e2 else ACTUATOR_LEADS
+        return 0.0
+    return e1 / (e1 + e2) if e1 >= e2 else -e2 / (e1 + e2)
 
 
 def _pack(cal: Calibration) -> tuple[np.ndarray, np.ndarray]:
@@ -210,7 +215,7 @@ class Detector:
         self._state, self._layout = _pack(calibration)
         self._bus_until = -1
         self._active: Alarm | None = None
-        _glr_step(self._state.copy(), self._layout, 0.0, 0.0, 0.0, 0.0)  # compile aside
+        _glr_step(self._state.copy(), self._layout, 0.0, 0.0, 0.0, 0.0)  # compiled aside
 
     @property
     def g1(self) -> float:
@@ -251,7 +256,7 @@ class Detector:
         if one_step_residual is None or free_run_residual is None:
             self.reset()
             return self._clear()
-        verdict = _glr_step(
+        confidence = _glr_step(
             self._state,
             self._layout,
             one_step_residual,
@@ -259,14 +264,11 @@ class Detector:
             operating_point[0],
             operating_point[1],
         )
-        if verdict <= QUIET:
-            return self._clear()
-        e1, e2 = self._state[S_E1], self._state[S_E2]
-        if verdict == SENSOR_LEADS:
-            fault_class, onset = FaultClass.SENSOR, step - self.cal.w1 + 1
-        else:
-            fault_class, onset = FaultClass.ACTUATOR, step - self.cal.w2 + 1
-        return self._raise(step, fault_class, float(max(e1, e2) / (e1 + e2)), onset)
+        if confidence > 0.0:
+            return self._raise(step, FaultClass.SENSOR, confidence, step - self.cal.w1 + 1)
+        if confidence < 0.0:
+            return self._raise(step, FaultClass.ACTUATOR, -confidence, step - self.cal.w2 + 1)
+        return self._clear()
 
     def _raise(self, step: int, fault_class: FaultClass, confidence: float, onset: int) -> Alarm:
         active = self._active

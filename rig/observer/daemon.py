@@ -33,7 +33,7 @@ import can
 from rig import status
 from rig.codec import Codec
 from rig.errors import RigError
-from rig.observer.core import Estimate, Observer
+from rig.observer.core import Observer
 from rig.observer.models import CALIBRATION_FILE, ObserverModels
 from rig.vocab import OBS_FAULT, OBS_STATUS, OBSERVED
 
@@ -174,8 +174,10 @@ class ObserverDaemon:
                 try:
                     estimate = observer.feed(msg)
                     if estimate is not None:
-                        self._publish(bus, estimate)
+                        bus.send(self.codec.encode(OBSERVED, estimate.signals()))
                         record(clock() - arrived)
+                        if observer.detector is not None:  # after: the latency is OBS_Pressure's
+                            bus.send(self.codec.encode(OBS_FAULT, estimate.fault_signals()))
                 except can.CanError:
                     raise
                 except Exception:  # a bug must not end the observer: count, log, go on
@@ -203,11 +205,6 @@ class ObserverDaemon:
                 type(exc).__name__,
                 exc,
             )
-
-    def _publish(self, bus: can.BusABC, estimate: Estimate) -> None:
-        bus.send(self.codec.encode(OBSERVED, estimate.signals()))
-        if self.observer.detector is not None:
-            bus.send(self.codec.encode(OBS_FAULT, estimate.fault_signals()))
 
     def _send_status(self, bus: can.BusABC) -> None:
         s = self.stats
