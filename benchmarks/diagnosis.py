@@ -14,7 +14,8 @@ figures, a sample is run over a python-can virtual bus with the real
 4. the observer's per-frame cost with and without the bus monitor and detector, side by
    side over the same frames (best of ``--rounds``).
 
-Writes ``report.md``, ``report.json``, ``calibration.json`` and PNG figures to ``--out``.
+Writes ``report.md``, ``report.json``, the calibration ``diagnosis.npz`` (for the ``--models``:
+copy it into that directory and ``rig observe`` diagnoses with it) and PNG figures to ``--out``.
 
     .venv/bin/python benchmarks/diagnosis.py --healthy-hours 5
     .venv/bin/python benchmarks/diagnosis.py --envelope validation --healthy-hours 1
@@ -40,7 +41,7 @@ from rig.diagnosis.report import DiagnosisReport, plot_trace, score
 from rig.diagnosis.traffic import lockstep_frames
 from rig.excite import Exciter
 from rig.faults import KINDS, FaultSpec
-from rig.observer.models import load_observer_model
+from rig.observer.models import CALIBRATION_FILE, load_observer
 from rig.observer.offline import observe_frames
 from rig.plant import Plant
 from rig.profiles import build_profile
@@ -147,7 +148,8 @@ def main(argv: list[str] | None = None) -> int:
     scales = [float(s) for s in args.scales.split(",")]
     args.out.mkdir(parents=True, exist_ok=True)
     codec = Codec()
-    model = load_observer_model(args.models)
+    loaded = load_observer(args.models, calibration=False)
+    model = loaded.model
     quiet = not sys.stderr.isatty()
 
     deviation = bus_sample(codec, args.bus_sample_s, seed=5)
@@ -167,8 +169,8 @@ def main(argv: list[str] | None = None) -> int:
         disable=quiet,
     ):
         training.append((name, lockstep_frames(profile, oil_temp_c=temp, seed=len(training))[0]))
-    calibration = calibrate_frames(training, model, codec)
-    calibration.save(args.out / "calibration.json")
+    calibration = calibrate_frames(training, model, codec, model_sha256=loaded.fingerprint)
+    calibration.save(args.out / CALIBRATION_FILE)
     print(
         f"calibration: h1 {calibration.h1:.3g}, h2 {calibration.h2:.3g} over "
         f"{calibration.training_hours:.2f} h",
