@@ -61,15 +61,15 @@ class DiagnosisStage:
         """The rows as a markdown table."""
         lines = [
             "| fault | magnitude | class | clock | detected within 0.5 s | delay (s) | isolated as "
-            "| alarms live / offline | log |",
-            "|---|---|---|---|---|---|---|---|---|",
+            "| alarms before onset | alarms live / offline | log |",
+            "|---|---|---|---|---|---|---|---|---|---|",
         ]
         for row in self.rows:
             delay = "-" if row["delay_s"] is None else f"{row['delay_s']:.2f}"
             lines.append(
                 f"| {row['kind']} | {row['magnitude']:g} | {row['class']} | {row['clock']} | "
                 f"{'yes' if row['detected'] else 'no'} | {delay} | {row['isolated']} | "
-                f"{row['live_alarms']} / {row['offline_alarms']}"
+                f"{row['early_alarms']} | {row['live_alarms']} / {row['offline_alarms']}"
                 f"{'' if row['live_equals_offline'] else ' (differ)'} | `{row['log']}` |"
             )
         return "\n".join(lines)
