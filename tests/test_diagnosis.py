@@ -197,3 +197,19 @@ def test_a_restarted_tcu_is_a_new_run_for_the_detector_not_a_bus_fault(model, ca
     assert [r["step_tick"] for r in both.alarm_records()] == [
         r["step_tick"] for r in alone.alarm_records()
     ]
+
+
+def test_the_calibration_of_a_temperature_schedule_names_every_band(calibration, tmp_path):
+    from rig.observer.models import band_dir_name, load_observer
+
+    for i, temp in enumerate((20.0, 60.0)):
+        band = tmp_path / band_dir_name(temp)
+        save_model(CombinedModel(narx(i), narx(i + 5)), band / "combined.npz")
+    fingerprint = load_observer(tmp_path, calibration=False).fingerprint
+    dataclasses.replace(calibration, model_sha256=fingerprint).save(tmp_path / "diagnosis.npz")
+    loaded = load_observer(tmp_path)
+    assert loaded.calibration is not None and loaded.calibration.model_sha256 == fingerprint
+    save_model(CombinedModel(narx(7), narx(8)), tmp_path / band_dir_name(60.0) / "combined.npz")
+    with pytest.raises(ModelFileError, match="field model_sha256: calibrated for other models"):
+        load_observer(tmp_path)
+    assert load_observer(tmp_path, calibration=False).calibration is None
