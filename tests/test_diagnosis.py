@@ -213,3 +213,18 @@ def test_the_calibration_of_a_temperature_schedule_names_every_band(calibration,
     with pytest.raises(ModelFileError, match="field model_sha256: calibrated for other models"):
         load_observer(tmp_path)
     assert load_observer(tmp_path, calibration=False).calibration is None
+
+
+def test_evaluate_log_with_a_calibration_file_checks_it_was_made_for_the_models(
+    model, profile, calibration, tmp_path
+):
+    from rig.observer.models import load_observer
+
+    frames, _ = lockstep_frames(profile, seed=11)
+    log = write_log(tmp_path / "healthy.log", frames)
+    fingerprint = load_observer(MODELS, calibration=False).fingerprint
+    good = dataclasses.replace(calibration, model_sha256=fingerprint).save(tmp_path / "good.npz")
+    assert evaluate_log(log, MODELS, good).alarms == []
+    stale = dataclasses.replace(calibration, model_sha256="a" * 64).save(tmp_path / "stale.npz")
+    with pytest.raises(ModelFileError, match=r"stale\.npz: field model_sha256: calibrated for"):
+        evaluate_log(log, MODELS, stale)

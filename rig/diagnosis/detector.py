@@ -82,11 +82,6 @@ class Calibration:
     sources: list[str] = field(default_factory=list)
     model_sha256: str = ""
 
-    @property
-    def bins(self) -> int:
-        """Number of operating-point bins (pressure bins times temperature bins)."""
-        return (len(self.edges) + 1) * (len(self.temp_edges) + 1)
-
     def save(self, path: str | Path) -> Path:
         """Write the calibration as a model-format file (atomically); returns its path."""
         from rig.diagnosis.calfile import save_calibration
@@ -140,7 +135,7 @@ L_EDGES, L_TEMPS, L_MEAN1, L_STD1, L_MEAN2, L_STD2, L_BUF1, L_BUF2 = range(8)
 
 
 @njit(cache=True)
-def _glr_step(S, L, r1, r2, pressure, oil_temp):  # pragma: no cover - compiled
+def _glr_step(S, L, r1, r2, pressure, oil_temp):
     """One step of both windowed tests on the packed state ``S``; see :class:`Detector`.
 
     Returns 0 without alarm (or while the windows fill), else the confidence (0.5-1): positive

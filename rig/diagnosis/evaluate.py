@@ -101,20 +101,22 @@ def evaluate_log(
     log: str | Path, models: str | Path, calibration: str | Path | Calibration | None = None
 ) -> Diagnosis:
     """The alarms of the observer with ``models`` over the log ``log``: with the calibration
-    ``calibration`` (an object or a file), else the models directory's own.
+    ``calibration`` (an object, or a file, which must have been fitted on these models), else
+    the models directory's own.
 
     Raises :class:`~rig.errors.ModelFileError` when no calibration is given and the models
-    directory has none.
+    directory has none, or for a bad or mismatched calibration file.
     """
     from rig.errors import ModelFileError
     from rig.logio import read_frames
-    from rig.observer.models import CALIBRATION_FILE, load_observer
+    from rig.observer.models import CALIBRATION_FILE, load_calibration_for, load_observer
 
-    loaded = load_observer(Path(models))
+    models = Path(models)
+    loaded = load_observer(models, calibration=calibration is None)
     if calibration is None:
         if loaded.calibration is None:
             raise ModelFileError(f"{models}: no {CALIBRATION_FILE} (no detector calibration)")
         calibration = loaded.calibration
     elif not isinstance(calibration, Calibration):
-        calibration = Calibration.load(calibration)
+        calibration = load_calibration_for(Path(calibration), models, loaded.fingerprint)
     return diagnose_frames(read_frames(Path(log)), loaded.model, calibration, source=str(log))

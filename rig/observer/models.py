@@ -97,13 +97,20 @@ def load_observer(models: Path, calibration: bool = True) -> ObserverModels:
     path = models / CALIBRATION_FILE
     if not calibration or not models.is_dir() or not (path.exists() or path.is_symlink()):
         return ObserverModels(model, None, fingerprint)
+    return ObserverModels(model, load_calibration_for(path, models, fingerprint), fingerprint)
+
+
+def load_calibration_for(path: Path, models: Path, fingerprint: str) -> Calibration:
+    """The calibration file at ``path``, which must have been fitted on the models of
+    ``models`` (``fingerprint``: :func:`models_fingerprint` of their files); raises
+    :class:`~rig.errors.ModelFileError` naming the file and the field otherwise."""
     fitted = load_calibration(path)
     if fitted.model_sha256 != fingerprint:
         raise ModelFileError(
             f"{path}: field model_sha256: calibrated for other models than those in {models} "
             "(recalibrate: rig observe --models DIR --calibrate LOG...)"
         )
-    return ObserverModels(model, fitted, fingerprint)
+    return fitted
 
 
 def models_fingerprint(files: list[Path]) -> str:
