@@ -2,7 +2,8 @@
 
 - :class:`Observer`: feed it frames; every valid ``TCU_Pressure`` gives an
   :class:`Estimate` (one-step prediction, free-run estimate, residual, validity).
-- :class:`ObserverDaemon`: ``rig observe`` on the bus (``OBS_Pressure``, ``OBS_Status``).
+- :class:`ObserverDaemon`: ``rig observe`` on the bus (``OBS_Pressure``, ``OBS_Status``, and
+  with the detector's calibration ``OBS_Fault``).
 - :func:`observe_log` / :func:`observe_frames`: ``rig observe --log``, as fast as it can;
   :func:`write_report` writes ``metrics.json`` (the identifier's shape) and plots.
 - :func:`load_observer_model`: the combined MPC+APC model from a models directory;

@@ -11,6 +11,8 @@ from pathlib import Path
 import rig
 
 log = logging.getLogger("rig.observer")
+#: ``rig observe --log`` logs at most this many alarms, one line each.
+ALARMS_LOGGED = 20
 
 
 def add_subparser(subparsers: argparse._SubParsersAction) -> None:
@@ -145,13 +147,17 @@ def run_offline(args: argparse.Namespace) -> int:
     if loaded.calibration is not None:
         records = result.alarm_records()
         log.info("diagnosis: %d alarm(s)", len(records))
-        for record in records:
+        for record in records[:ALARMS_LOGGED]:
             log.info(
                 "alarm at Step_Tick %d: %s fault (confidence %.2f, onset at Step_Tick %d)",
                 record["step_tick"],
                 record["class"],
                 record["confidence"],
                 record["onset_tick"],
+            )
+        if len(records) > ALARMS_LOGGED:
+            log.info(
+                "... and %d more (all in --report DIR/diagnosis.json)", len(records) - ALARMS_LOGGED
             )
     if args.report is not None:
         path = write_report(result, args.report)
