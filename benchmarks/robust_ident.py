@@ -1,17 +1,16 @@
 """Identification across units, oil temperatures and seeds: the paper recipe against the robust.
 
-Each case is one unit (``0`` the default parameters, ``1..`` units drawn from the production
-band below), one oil temperature and one seed: the campaign's eight presets run offline through
-the plant (experiment i seeded seed + i), then ``rig.ident.pipeline.identify`` trains the MPC,
-APC and coupled RNNs from scratch with each recipe (training seed = campaign seed) and
-evaluates them. Per case and recipe it prints, on validations 1-5, the one-step p99, the
-free-run fit and the free-run p99 (validation 5: the combined model), the quality gate's
-verdict and the training time of all networks (wall, the recipes side by side in one run);
-then the median and the worst of each figure over all cases, never the best run.
-
-Production band (unit k uses numpy's generator seeded 1000 + k): coil resistances, the six
-spring preloads and three orifice diameters each scaled by an independent uniform factor in
-[0.92, 1.08], entrained air uniform in 0.2-2 %.
+Each case is one unit (``0`` the default parameters, ``k >= 1`` the production band's draw k,
+rig.suite.units), one oil temperature and one seed: the campaign's eleven presets run offline
+through the plant (experiment i seeded seed + i), then ``rig.ident.pipeline.identify`` trains
+the MPC, APC and coupled RNNs from scratch with each recipe (training seed = campaign seed;
+each recipe takes its own training sets) and evaluates them. Per case and recipe it prints,
+on validations 1-5, the one-step p99, the free-run fit and the free-run p99 (validation 5: the
+combined model), the quality gate's verdict and the training time of all networks (wall and
+CPU, the recipes side by side in one run); with ``--suite`` also the combined model on the
+generalization suite's seven families at their held-out seeds, on the same unit and oil
+(rig.suite.run's simulation and scoring); then the median and the worst of each figure over
+all cases, never the best run.
 
     .venv/bin/python benchmarks/robust_ident.py --units 0 1 2 --temps 40 --seeds 0
     .venv/bin/python benchmarks/robust_ident.py --units 0 --temps -20 40 90 --seeds 0 1 2 3 4
@@ -55,8 +54,10 @@ def unit_params(unit: int) -> PlantParams:
 
 
 def campaign(unit: int, oil_temp_c: float, seed: int, cache: Path | None) -> list[Record]:
-    """The eight presets on ``unit`` at ``oil_temp_c``, low-passed at 10 Hz like `rig identify`."""
-    path = None if cache is None else cache / f"c_{unit}_{oil_temp_c:g}_{seed}.npz"
+    """The campaign's presets on ``unit`` at ``oil_temp_c``, low-passed at 10 Hz like
+    `rig identify`."""
+    name = f"c{len(CAMPAIGN_ORDER)}_{unit}_{oil_temp_c:g}_{seed}.npz"
+    path = None if cache is None else cache / name
     fields = ("pcsv_duty", "sol_duty", "p_eff", "p_line")
     if path is not None and path.is_file():
         with np.load(path, allow_pickle=False) as data:
@@ -88,11 +89,36 @@ def run_case(records: list[Record], recipe: str, seed: int) -> dict:
     result = identify(records, configs, baselines=False)
     out: dict = {
         "train_s": sum(result.seconds[k] for k in ModelKind if k in result.seconds),
+        "train_cpu_s": sum(result.seconds.get(f"{k}_cpu", 0.0) for k in ModelKind),
+        "model": result.combined["rnn"],
         "gate": ", ".join(f"{k}: {r.check}" for k, r in result.rejected.items()) or "pass",
     }
     for name in VALIDATIONS:
         ev = result.metrics[name]["rnn"]
         out[name] = {
+            "one_p99": ev.one_step.p99_abs,
+            "fit": ev.free_run.fit_percent,
+            "free_p99": ev.free_run.p99_abs,
+        }
+    return out
+
+
+def suite_case(model, unit: int, oil_temp_c: float) -> dict:
+    """The combined model on every suite family, simulated and scored as ``rig.suite`` does."""
+    from rig.suite.families import FAMILIES
+    from rig.suite.run import _score, _simulate, noise_seed
+
+    out = {}
+    for family in FAMILIES.values():
+        profile = family.profile()
+        sim = _simulate(
+            profile,
+            draw_unit(unit),
+            oil_temp_c,
+            noise_seed(int(profile.meta["seed"]), unit, oil_temp_c),
+        )
+        ev = _score(model, family, sim, 10.0)
+        out[family.name] = {
             "one_p99": ev.one_step.p99_abs,
             "fit": ev.free_run.fit_percent,
             "free_p99": ev.free_run.p99_abs,
@@ -113,6 +139,7 @@ def main() -> None:
     ap.add_argument("--recipes", nargs="+", choices=RECIPES, default=list(RECIPES))
     ap.add_argument("--cache", type=Path, help="directory keeping simulated campaigns (.npz)")
     ap.add_argument("--json", type=Path, help="write every figure here")
+    ap.add_argument("--suite", action="store_true", help="also score the suite's families")
     args = ap.parse_args()
 
     rows = []
@@ -125,16 +152,35 @@ def main() -> None:
                 for recipe in args.recipes:
                     case = {"unit": unit, "oil_c": temp, "seed": seed, "recipe": recipe}
                     case.update(run_case(records, recipe, seed))
+                    model = case.pop("model")
+                    names = list(VALIDATIONS)
+                    if args.suite:
+                        suite = suite_case(model, unit, temp)
+                        case.update(suite)
+                        names += list(suite)
                     rows.append(case)
                     cells = " | ".join(
                         "/".join(_mark(k, case[v][k]) for k in BARS) for v in VALIDATIONS
                     )
                     print(
                         f"unit {unit} oil {temp:g} C seed {seed} {recipe:>6}: {cells} | "
-                        f"gate {case['gate']} | train {case['train_s']:.1f} s "
-                        f"(campaign {sim_s:.0f} s)",
+                        f"gate {case['gate']} | train {case['train_s']:.1f} s wall, "
+                        f"{case['train_cpu_s']:.1f} s CPU (campaign {sim_s:.0f} s)",
                         flush=True,
                     )
+                    if args.suite:
+                        print(
+                            "    suite: "
+                            + " | ".join(
+                                f"{n} " + "/".join(_mark(k, case[n][k]) for k in BARS)
+                                for n in suite
+                            ),
+                            flush=True,
+                        )
+                    case["passes"] = sum(
+                        all(_mark(k, case[n][k])[-1] != "*" for k in BARS) for n in names
+                    )
+                    case["experiments"] = len(names)
     print("\none-step p99 / free-run fit % / free-run p99 per validation; * misses the bar")
     for recipe in args.recipes:
         mine = [r for r in rows if r["recipe"] == recipe]
@@ -144,15 +190,23 @@ def main() -> None:
             f"\n{recipe}: {len(mine)} cases, gate passed in "
             f"{sum(r['gate'] == 'pass' for r in mine)}"
         )
-        for v in VALIDATIONS:
+        names = [k for k in mine[0] if isinstance(mine[0][k], dict)]
+        passes = sum(r["passes"] for r in mine)
+        total = sum(r["experiments"] for r in mine)
+        print(f"  experiments meeting every bar: {passes} of {total}")
+        for v in names:
             parts = []
             for k in BARS:
                 vals = [r[v][k] for r in mine]
                 worst = min(vals) if k == "fit" else max(vals)
                 parts.append(f"{k} median {statistics.median(vals):.3f} worst {worst:.3f}")
             print(f"  {v:>9}: " + "; ".join(parts))
-        times = [r["train_s"] for r in mine]
-        print(f"  training: median {statistics.median(times):.1f} s, worst {max(times):.1f} s")
+        for key, label in (("train_s", "wall"), ("train_cpu_s", "CPU")):
+            times = [r[key] for r in mine]
+            print(
+                f"  training ({label}): median {statistics.median(times):.1f} s, "
+                f"worst {max(times):.1f} s"
+            )
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1))
     sys.stdout.flush()

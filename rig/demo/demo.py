@@ -28,6 +28,7 @@ from rig.errors import ExperimentError, RigError, StageError
 from rig.ident.dataset import read_log
 from rig.ident.pipeline import default_config, evaluate, identify, save
 from rig.status import fields_text
+from rig.profiles.presets import TRAINING_PRESETS
 from rig.vocab import CAMPAIGN_ORDER, Clock, ModelKind, PresetName
 
 log = logging.getLogger("rig.demo")
@@ -44,30 +45,27 @@ STAGES = (
     "control",
     "report",
 )
-#: The training sets (the paper's two and combined-id), recorded first.
-ID_PRESETS = tuple(str(p) for p in (PresetName.MPC_ID, PresetName.APC_ID, PresetName.COMBINED_ID))
+#: The training sets (the paper's, combined-id and the APRBS envelope sets), recorded first.
+ID_PRESETS = TRAINING_PRESETS
 #: The paper's validations 1-5, recorded with the observer live.
 VALIDATION_PRESETS = tuple(p for p in CAMPAIGN_ORDER if p not in ID_PRESETS)
 #: ``--quick``: shorter experiments and one small network per model, for a smoke run.
 QUICK_DURATIONS = {
-    PresetName.MPC_ID: 40.0,
-    PresetName.APC_ID: 40.0,
-    PresetName.COMBINED_ID: 40.0,
+    **{PresetName(name): 40.0 for name in TRAINING_PRESETS},
     PresetName.MPC_SLOW: 8.0,
     PresetName.MPC_STEP: 8.0,
     PresetName.APC_SLOW: 8.0,
     PresetName.APC_STEP: 8.0,
     PresetName.COMBINED: 10.0,
 }
+#: ``--quick`` training: one start per network and short free-run stages (the recipe's own
+#: short one-step stage).
 QUICK_TRAINING: dict[str, Any] = {
     "hidden": (6,),
     "restarts": 1,
-    "max_iter": 10,
     "sim_max_iter": 20,
     "horizons": (50, 200, 1000),
 }
-#: The coupled part keeps its own short one-step stage (see rig.ident.pipeline.COUPLED).
-QUICK_TRAINING_COUPLED = {**QUICK_TRAINING, "max_iter": 3}
 #: ``--clock realtime``: the TCU and the sender run under SCHED_FIFO at this priority where
 #: allowed (root or CAP_SYS_NICE), so a busy machine does not push the TCU into failsafe.
 REALTIME_PRIORITY = 50
@@ -178,19 +176,14 @@ def run_demo(
 
         with Stage("identification", result, say):
             records = [read_log(rec.log_path) for rec in result.experiments]
-            quick = {
-                ModelKind.MPC: QUICK_TRAINING,
-                ModelKind.APC: QUICK_TRAINING,
-                ModelKind.COMBINED: QUICK_TRAINING_COUPLED,
-            }
             configs = {
                 str(kind): default_config(
                     kind,
                     seed=config.seed,
                     progress=config.progress is not False,
-                    **(quick[kind] if config.quick else {}),
+                    **(QUICK_TRAINING if config.quick else {}),
                 )
-                for kind in quick
+                for kind in ModelKind
             }
             identified = identify(records, configs)
             for path in save(identified, models_dir):

@@ -83,8 +83,9 @@ def print_summary(result: DemoResult) -> None:
     metrics = result.identified.metrics
     live = {run.name: run.metrics() for run in result.live}
     print(f"bus: {result.bus}; clock: {result.clock}; report: {result.report}")
+    width = max(len("data set"), *(len(name) for name in metrics))
     header = (
-        f"{'data set':<10} {'paper (one-step)':<21} {'1-step p99':>10} {'free fit%':>9} "
+        f"{'data set':<{width}} {'paper (one-step)':<21} {'1-step p99':>10} {'free fit%':>9} "
         f"{'free max':>8} {'ARX rmse':>8} {'Ham rmse':>8} {'RNN rmse':>8} {'live p99':>8}"
     )
     print(header)
@@ -92,7 +93,7 @@ def print_summary(result: DemoResult) -> None:
         one, free = per_model["rnn"].one_step, per_model["rnn"].free_run
         live_one = live.get(name, {}).get("one_step")
         print(
-            f"{name:<10} {PAPER.get(name, (None, None, '-'))[2]:<21} {one.p99_abs:>10.3f} "
+            f"{name:<{width}} {PAPER.get(name, (None, None, '-'))[2]:<21} {one.p99_abs:>10.3f} "
             f"{free.fit_percent:>9.1f} {free.max_abs:>8.3f} "
             f"{per_model['arx'].one_step.rmse:>8.3f} "
             f"{per_model['hammerstein'].one_step.rmse:>8.3f} {one.rmse:>8.3f} "
