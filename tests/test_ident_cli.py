@@ -108,6 +108,8 @@ def test_identify_logs_writes_models_metrics_and_report(tmp_path, logs, capsys):
         and "vs ARX-OE" in text
         and "fig14_apc-step.png" in text
     )
+    # the generalization suite on the models just written, at held-out seeds
+    assert "## Generalization suite" in text and (report / "suite" / "suite.csv").is_file()
     assert (report / "fig15_combined.png").stat().st_size > 10_000
     assert "apc-step" in capsys.readouterr().out
 

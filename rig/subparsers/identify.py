@@ -284,7 +284,19 @@ def _write(args, result, t0: float, output: Path, report: Path | None) -> int:
     _report(result, report)
     if result.rejected:
         raise gate_error(result.rejected, kept=True)
+    if report:
+        _suite(output, report, result.records)
     return 0
+
+
+def _suite(models_dir: Path, report_dir: Path, records) -> None:
+    """The generalization suite on the models just written, appended to the report."""
+    from rig.suite import suite_report
+
+    section = suite_report(models_dir, report_dir, records=records)
+    with open(report_dir / "report.md", "a", encoding="utf-8") as handle:
+        handle.write("\n" + section + "\n")
+    print(f"rig identify: generalization suite in {report_dir / 'suite'} and the report")
 
 
 def _report(result, report_dir: Path | None) -> None:
