@@ -204,11 +204,83 @@ def test_mpc_compiles_its_rollouts_before_the_first_step():
         "from rig.control.controllers import make_controller\n"
         "from rig.control.model import ControlModel\n"
         "make_controller('mpc', ControlModel.load(rig.MODELS_DIR))\n"
-        "print(len(kernel.rollout.signatures), len(kernel.rollout_rows.signatures))\n"
+        "print(len(kernel.rollout.signatures), len(kernel.mpc_solve.signatures))\n"
     )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     assert all(int(v) >= 1 for v in done.stdout.split())
+
+
+def numpy_mpc_solve(mpc, obs: Observation, sol_now: float) -> np.ndarray:
+    """The MPC's real-time iteration written out in numpy: the compiled one's specification."""
+    model, n = mpc.model, mpc.horizon
+    size = n // mpc.blocks
+    lo, hi = mpc.sol_limits
+    expand = np.kron(np.eye(mpc.blocks), np.ones((size, 1)))
+    moves = np.eye(n) - np.eye(n, k=-1)
+    pf = mpc.lowpass.predict(mpc.xp, obs.pcsv_plan[:n])
+    rf = np.concatenate([mpc.past_ref, obs.reference])[: n + 1]
+    toeplitz = mpc.lowpass.toeplitz[:n, :n]
+    free_s = mpc.lowpass.free[:n] @ mpc.xs + mpc.offset
+
+    def cost(theta):
+        u = expand @ theta
+        y, _ = model.rollout(mpc.state, pf, free_s + toeplitz @ u)
+        du = moves @ u
+        du[0] -= sol_now
+        return np.sum((y - rf) ** 2) + mpc.move_weight * np.sum(du**2)
+
+    plan, ref = obs.pcsv_plan, obs.reference
+    ff = np.clip(
+        [
+            model.feedforward(
+                plan[min((i + 1) * size, len(plan)) - 1], ref[min((i + 1) * size, len(ref) - 1)]
+            )
+            for i in range(mpc.blocks)
+        ],
+        lo,
+        hi,
+    )
+    theta = ff if cost(ff) < cost(mpc.theta) else mpc.theta.copy()
+    for _ in range(mpc.iterations):
+        u = expand @ theta
+        y, jac = model.rollout(mpc.state, pf, free_s + toeplitz @ u, jacobian=True)
+        j_theta = jac @ toeplitz @ expand
+        du = moves @ u
+        du[0] -= sol_now
+        d_theta = moves @ expand
+        hess = j_theta.T @ j_theta + mpc.move_weight * d_theta.T @ d_theta
+        grad = j_theta.T @ (y - rf) + mpc.move_weight * d_theta.T @ du
+        hess += (1e-6 + 1e-3 * np.trace(hess) / mpc.blocks) * np.eye(mpc.blocks)
+        theta = np.clip(theta + np.linalg.solve(hess, -grad), lo, hi)
+    previous = sol_now
+    for i in range(mpc.blocks):
+        theta[i] = np.clip(np.clip(theta[i], previous - mpc.rate, previous + mpc.rate), lo, hi)
+        previous = theta[i]
+    return theta
+
+
+@pytest.mark.parametrize("iterations", [1, 3])
+def test_compiled_mpc_step_equals_its_numpy_specification(model, iterations):
+    """Along a closed-loop upshift on the plant, the compiled solve gives the numpy one's duties."""
+    mpc = make_controller("mpc", model, iterations=iterations)
+    plant = Plant(load_params(), seed=3)
+    reference = build_reference("upshift")
+    pcsv = model.line_pressure_duty(4.5)
+    sol = 20.0
+    plant.reset(pcsv, sol)
+    mpc.start(pcsv, sol, OPEN_BAR)
+    compared = 0
+    for k in range(len(reference) - 1):
+        _, p_eff = plant.step(pcsv, sol)
+        obs = Observation(pcsv, sol, p_eff, False, reference.preview(k + 1, 21), np.full(20, pcsv))
+        if k % 7 == 3:
+            expected = numpy_mpc_solve(mpc, obs, sol)
+            np.testing.assert_allclose(mpc._solve_step(obs, sol), expected[0], atol=1e-9)
+            np.testing.assert_allclose(mpc.theta, expected, atol=1e-9)
+            compared += 1
+        sol = mpc.update(obs)
+    assert compared > 30 and mpc.ff_starts > 0
 
 
 def test_line_pressure_rule_keeps_the_margin(model):

@@ -23,7 +23,14 @@ from typing import ClassVar
 
 import numpy as np
 
-from rig.control.model import SOL_LIMITS, ControlModel, NarxState, Prefilter
+from rig.control.model import (
+    PCSV_LIMITS,
+    SOL_GRID,
+    SOL_LIMITS,
+    ControlModel,
+    NarxState,
+    Prefilter,
+)
 from rig.errors import ConfigError
 from rig.vocab import STEP_S
 
@@ -205,19 +212,26 @@ class MpcController(Controller):
         self.lowpass: Prefilter = model.prefilter(horizon + 1)
         #: the model predicts the pressure low-passed, which lags it by the filter's delay
         self.ref_delay = round(self.lowpass.group_delay_s / STEP_S)
-        #: the blocked sequence: u[k+1+j] = theta[j // block]
-        size = horizon // blocks
-        self.expand = np.kron(np.eye(blocks), np.ones((size, 1)))
-        # moves: u[k+1] - u[k], u[k+1+j] - u[k+j]
-        self.moves = np.eye(horizon) - np.eye(horizon, k=-1)
+        #: the low-passed SOL over the horizon: free @ x + toeplitz @ u
+        self.free = np.ascontiguousarray(self.lowpass.free[:horizon])
+        self.toeplitz = np.ascontiguousarray(self.lowpass.toeplitz[:horizon, :horizon])
+        #: the blocked sequence u[k+1+j] = theta[j // (horizon / blocks)]; each block's end
+        self.block_ends = (np.arange(blocks) + 1) * (horizon // blocks)
+        grid, table = model.steady_state()
+        self.ss_map = (grid, np.ascontiguousarray(table), SOL_GRID)
         self.state: NarxState = model.state()
         self.theta = np.zeros(blocks)
         self.ff_starts = 0
-        # compile (or load from numba's cache) the rollouts now, not in the first step: on a
+        # compile (or load from numba's cache) the step now, not in the first step: on a
         # clean checkout that takes seconds, which in realtime would lose the feedback
-        warm = model.state()
-        model.rollout(warm, np.full(horizon, 20.0), np.full(horizon, 50.0), jacobian=True)
-        model.rollout_batch(warm, np.full(horizon, 20.0), np.full((2, horizon), 50.0))
+        self.start(PCSV_LIMITS[1], SOL_LIMITS[0], 0.0)
+        self.update(
+            Observation(
+                PCSV_LIMITS[1], SOL_LIMITS[0], 0.0, False, np.zeros(PREVIEW + 1),
+                np.full(PREVIEW, PCSV_LIMITS[1]),
+            )
+        )  # fmt: skip
+        self.ff_starts = 0
 
     def settings(self) -> dict:
         return {
@@ -240,70 +254,27 @@ class MpcController(Controller):
         self.offset = 0.0
         self.theta = np.full(self.blocks, sol)
 
-    def _costs(self, thetas: np.ndarray, free_s, toeplitz, pf, rf, sol_now) -> np.ndarray:
-        """The cost of each row of ``thetas`` (one batched rollout)."""
-        u = thetas @ self.expand.T
-        y = self.model.rollout_batch(self.state, pf, free_s + u @ toeplitz.T)
-        moves = u @ self.moves.T
-        moves[:, 0] -= sol_now
-        tracking = np.sum((y - rf) ** 2, axis=1)
-        return tracking + self.move_weight * np.sum(moves**2, axis=1)
-
-    def _start_point(self, obs, free_s, toeplitz, pf, rf, sol_now) -> np.ndarray:
-        """The better of the previous solution and the feedforward of the coming requests.
-
-        Where the clutch is open the model's pressure does not move with SOL, so its
-        Jacobian is zero and Gauss-Newton alone would never leave; the steady-state
-        map's duties for the requests (each block's at the block's end, when its
-        pressure shows) are a start from which it can.
-        """
-        size = self.horizon // self.blocks
-        ff = np.array(
-            [
-                self.model.feedforward(
-                    float(obs.pcsv_plan[min((i + 1) * size, len(obs.pcsv_plan)) - 1]),
-                    float(obs.reference[min((i + 1) * size, len(obs.reference) - 1)]),
-                )
-                for i in range(self.blocks)
-            ]
-        )
-        ff = np.clip(ff, *self.sol_limits)
-        warm = self.theta
-        costs = self._costs(np.vstack([warm, ff]), free_s, toeplitz, pf, rf, sol_now)
-        if costs[1] < costs[0]:
-            self.ff_starts += 1
-            return ff
-        return warm.copy()
-
     def _solve_step(self, obs: Observation, sol_now: float) -> float:
-        n = self.horizon
-        pf = self.lowpass.predict(self.xp, np.asarray(obs.pcsv_plan[:n], dtype=float))
+        """One real-time iteration, compiled (:func:`rig.control.kernel.mpc_solve`)."""
+        from rig.control import kernel
+
+        n, m = self.horizon, self.model
         assert self.past_ref is not None
-        rf = np.concatenate([self.past_ref, obs.reference])[: n + 1]
-        toeplitz = self.lowpass.toeplitz[:n, :n]
-        free_s = self.lowpass.free[:n] @ self.xs + self.offset
-        lo, hi = self.sol_limits
-        theta = self._start_point(obs, free_s, toeplitz, pf, rf, sol_now)
-        for _ in range(self.iterations):
-            u = self.expand @ theta
-            sf = free_s + toeplitz @ u
-            y, jac = self.model.rollout(self.state, pf, sf, jacobian=True)
-            assert jac is not None
-            err = y - rf
-            j_theta = jac @ toeplitz @ self.expand
-            moves = self.moves @ u
-            moves[0] -= sol_now
-            d_theta = self.moves @ self.expand
-            hess = j_theta.T @ j_theta + self.move_weight * d_theta.T @ d_theta
-            grad = j_theta.T @ err + self.move_weight * d_theta.T @ moves
-            hess += (1e-6 + 1e-3 * np.trace(hess) / self.blocks) * np.eye(self.blocks)
-            step = np.linalg.solve(hess, -grad)
-            theta = np.clip(theta + step, lo, hi)
-        # the rate constraint, by projection along the sequence
-        previous = sol_now
-        for i in range(self.blocks):
-            theta[i] = self._limit(theta[i], previous)
-            previous = theta[i]
+        plan, reference = obs.pcsv_plan, obs.reference
+        pf = self.lowpass.predict(self.xp, np.asarray(plan[:n], dtype=float))
+        hp = np.concatenate([((pf - m.u_mean[0]) / m.u_std[0])[::-1], self.state.uhist[:, 0]])
+        rf = np.concatenate([self.past_ref, reference])[: n + 1]
+        free_s = self.free @ self.xs + self.offset
+        # each block's start point: the map's duty for the request at the block's end
+        ff_pcsv = plan[np.minimum(self.block_ends - 1, len(plan) - 1)]
+        ff_ref = reference[np.minimum(self.block_ends, len(reference) - 1)]
+        theta, from_ff = kernel.mpc_solve(
+            self.state.ylags, hp, np.ascontiguousarray(self.state.uhist[:, 1]), free_s,
+            self.toeplitz, rf, self.theta, ff_pcsv, ff_ref, sol_now, self.move_weight,
+            self.sol_limits[0], self.sol_limits[1], self.rate, self.iterations, *self.ss_map,
+            *m.network,
+        )  # fmt: skip
+        self.ff_starts += from_ff
         self.theta = theta
         return float(theta[0])
 

@@ -1,4 +1,6 @@
-"""The MPC's inner loop compiled: free runs of a NARX network with forward sensitivities.
+"""The MPC's step compiled: free runs of a NARX network with forward sensitivities, the
+steady-state map's lookups, and the whole real-time iteration (:func:`mpc_solve`), so a
+step makes a handful of calls and allocations instead of some hundred numpy ones.
 
 All numba functions of :mod:`rig.control` live in this one module (numba's on-disk cache
 only notices edits to the file that defines a cached function). Everything is in the
@@ -84,11 +86,128 @@ def rollout(ylags0, hp, hs, W1, b1, w2, b2, lo, hi, na, nb, nk, n, want_jac):
 
 
 @njit(cache=True)
-def rollout_rows(ylags0, hp, hs_rows, W1, b1, w2, b2, lo, hi, na, nb, nk, n):
-    """:func:`rollout` without derivatives for every row of ``hs_rows``: (rows, n + 1)."""
-    rows = hs_rows.shape[0]
-    out = np.empty((rows, n + 1))
-    for r in range(rows):
-        y, _ = rollout(ylags0, hp, hs_rows[r], W1, b1, w2, b2, lo, hi, na, nb, nk, n, False)
-        out[r] = y
-    return out
+def interp(x, xp, fp):
+    """``numpy.interp`` of one ``x`` over a rising ``xp`` (held at the ends)."""
+    m = len(xp)
+    if x <= xp[0]:
+        return fp[0]
+    if x >= xp[m - 1]:
+        return fp[m - 1]
+    i = np.searchsorted(xp, x) - 1
+    return fp[i] + (fp[i + 1] - fp[i]) * (x - xp[i]) / (xp[i + 1] - xp[i])
+
+
+@njit(cache=True)
+def map_row(pcsv, grid, table):
+    """The steady-state map's SOL row at ``pcsv``: linear between the ``grid`` rows of ``table``."""
+    i = min(max(np.searchsorted(grid, pcsv) - 1, 0), len(grid) - 2)
+    w = min(max((pcsv - grid[i]) / (grid[i + 1] - grid[i]), 0.0), 1.0)
+    return (1.0 - w) * table[i] + w * table[i + 1]
+
+
+@njit(cache=True)
+def _sequence(theta, size, free_s, toeplitz, hist_s, u_mean, u_std):
+    """SOL sequence of the blocks ``theta``, and its low-passed values normalised newest first."""
+    n = len(free_s)
+    u = np.empty(n)
+    for j in range(n):
+        u[j] = theta[j // size]
+    sf = free_s + toeplitz @ u
+    hs = np.empty(n + len(hist_s))
+    for i in range(n):
+        hs[i] = (sf[n - 1 - i] - u_mean) / u_std
+    hs[n:] = hist_s
+    return u, hs
+
+
+@njit(cache=True)
+def _move_cost(u, sol_now):
+    total = (u[0] - sol_now) ** 2
+    for j in range(1, len(u)):
+        total += (u[j] - u[j - 1]) ** 2
+    return total
+
+
+@njit(cache=True)
+def mpc_solve(
+    ylags, hp, hist_s, free_s, toeplitz, rf, warm, ff_pcsv, ff_ref, sol_now, move_weight,
+    sol_lo, sol_hi, rate, iterations, grid, table, sol_grid,
+    W1, b1, w2, b2, lo, hi, na, nb, nk, u_mean_s, u_std_s, y_mean, y_std,
+):  # fmt: skip
+    """The MPC's SOL blocks for one step (see :class:`rig.control.controllers.MpcController`).
+
+    ``hp``: the normalised PCSV inputs newest first (low-passed plan, then history);
+    ``hist_s``: the normalised SOL history; ``free_s``: the low-passed SOL's free
+    response plus the offset; ``toeplitz``: the filter's response to the SOL sequence;
+    ``rf``: the (delayed) request for y[k+1..k+n+1]; ``warm``: the previous blocks;
+    ``ff_pcsv``/``ff_ref``: per block the PCSV duty and request at its end, whose duties on
+    the steady-state map (``grid``, ``table``, ``sol_grid``) are the other start point.
+    Starts from whichever costs less, takes ``iterations`` damped Gauss-Newton steps on
+    the analytic Jacobian (box constraints by clipping), then projects the blocks onto
+    the rate constraint along the sequence. Returns ``(blocks, started from ff)``.
+    """
+    n = len(free_s)
+    blocks = len(warm)
+    size = n // blocks
+    out_scale = y_std / u_std_s
+    ff = np.empty(blocks)
+    for b in range(blocks):
+        row = map_row(ff_pcsv[b], grid, table)
+        ff[b] = min(max(interp(ff_ref[b], row, sol_grid), sol_lo), sol_hi)
+    best = warm.copy()
+    best_cost = np.inf
+    from_ff = False
+    for start in range(2):
+        theta = warm if start == 0 else ff
+        u, hs = _sequence(theta, size, free_s, toeplitz, hist_s, u_mean_s, u_std_s)
+        out, _ = rollout(ylags, hp, hs, W1, b1, w2, b2, lo, hi, na, nb, nk, n, False)
+        cost = move_weight * _move_cost(u, sol_now)
+        for j in range(n + 1):
+            cost += (out[j] * y_std + y_mean - rf[j]) ** 2
+        if cost < best_cost:
+            best_cost, from_ff = cost, start == 1
+            best = theta.copy()
+    theta = best
+    # the moves' derivative: move 0 is u[0] - sol_now, move j*size is theta[j] - theta[j-1]
+    hess = np.empty((blocks, blocks))
+    grad = np.empty(blocks)
+    for _ in range(iterations):
+        u, hs = _sequence(theta, size, free_s, toeplitz, hist_s, u_mean_s, u_std_s)
+        out, jac = rollout(ylags, hp, hs, W1, b1, w2, b2, lo, hi, na, nb, nk, n, True)
+        jt = (jac @ toeplitz) * out_scale
+        j_theta = np.zeros((n + 1, blocks))
+        for m in range(n):
+            for r in range(n + 1):
+                j_theta[r, m // size] += jt[r, m]
+        err = out * y_std + y_mean - rf
+        for a in range(blocks):
+            grad[a] = 0.0
+            for r in range(n + 1):
+                grad[a] += j_theta[r, a] * err[r]
+            for b in range(blocks):
+                acc = 0.0
+                for r in range(n + 1):
+                    acc += j_theta[r, a] * j_theta[r, b]
+                hess[a, b] = acc
+        # move penalty: (theta0 - sol_now)^2 + sum (theta_b - theta_{b-1})^2, a tridiagonal Hessian
+        grad[0] += move_weight * (theta[0] - sol_now)
+        hess[0, 0] += move_weight
+        for b in range(1, blocks):
+            d = move_weight * (theta[b] - theta[b - 1])
+            grad[b] += d
+            grad[b - 1] -= d
+            hess[b, b] += move_weight
+            hess[b - 1, b - 1] += move_weight
+            hess[b, b - 1] -= move_weight
+            hess[b - 1, b] -= move_weight
+        damping = 1e-6 + 1e-3 * np.trace(hess) / blocks
+        for b in range(blocks):
+            hess[b, b] += damping
+        step = np.linalg.solve(hess, -grad)
+        theta = np.minimum(np.maximum(theta + step, sol_lo), sol_hi)
+    previous = sol_now
+    for b in range(blocks):
+        value = min(max(theta[b], previous - rate), previous + rate)
+        theta[b] = min(max(value, sol_lo), sol_hi)
+        previous = theta[b]
+    return theta, from_ff

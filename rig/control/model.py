@@ -189,6 +189,11 @@ class ControlModel:
         self.lo_n = (limits[0] - self.y_mean) / self.y_std
         self.hi_n = (limits[1] - self.y_mean) / self.y_std
         self.W1, self.b1, self.w2, self.b2 = coupled.W1, coupled.b1, coupled.w2, coupled.b2
+        #: The network as :func:`rig.control.kernel.mpc_solve` takes it (normalised units).
+        self.network = (
+            self.W1, self.b1, self.w2, self.b2, self.lo_n, self.hi_n, self.na, self.nb, self.nk,
+            float(self.u_mean[1]), float(self.u_std[1]), float(self.y_mean), float(self.y_std),
+        )  # fmt: skip
         #: Columns of the SOL taps in the regressor.
         self.sol_cols = slice(self.na + self.nb + 1, self.na + 2 * (self.nb + 1))
         self._ss: tuple[np.ndarray, np.ndarray] | None = None
@@ -249,22 +254,6 @@ class ControlModel:
             return y, None
         return y, jac * (self.y_std / self.u_std[1])
 
-    def rollout_batch(self, state: NarxState, pcsv: np.ndarray, sols: np.ndarray) -> np.ndarray:
-        """:meth:`rollout` without Jacobian for each row of ``sols`` (B, N): outputs (B, N + 1)."""
-        from rig.control import kernel
-
-        sols = np.atleast_2d(np.asarray(sols, dtype=float))
-        b, n = sols.shape
-        zp = (np.asarray(pcsv, dtype=float) - self.u_mean[0]) / self.u_std[0]
-        zs = (sols - self.u_mean[1]) / self.u_std[1]
-        hp = np.concatenate([zp[::-1], state.uhist[:, 0]])
-        hs = np.hstack([zs[:, ::-1], np.repeat(state.uhist[None, :, 1], b, 0)])
-        out = kernel.rollout_rows(
-            state.ylags, hp, np.ascontiguousarray(hs), self.W1, self.b1, self.w2, self.b2,
-            self.lo_n, self.hi_n, self.na, self.nb, self.nk, n,
-        )  # fmt: skip
-        return out * self.y_std + self.y_mean
-
     def free_run(self, pcsv: np.ndarray, sol: np.ndarray, steps: int = SETTLE_STEPS) -> np.ndarray:
         """Steady-state outputs for held duty pairs (batched free run of ``steps`` steps)."""
         pcsv = np.asarray(pcsv, dtype=float).reshape(-1)
@@ -300,18 +289,22 @@ class ControlModel:
         return self._ss
 
     def _row(self, pcsv: float) -> np.ndarray:
+        from rig.control import kernel
+
         grid, p = self.steady_state()
-        i = int(np.clip(np.searchsorted(grid, pcsv) - 1, 0, len(grid) - 2))
-        w = float(np.clip((pcsv - grid[i]) / (grid[i + 1] - grid[i]), 0.0, 1.0))
-        return (1 - w) * p[i] + w * p[i + 1]
+        return kernel.map_row(float(pcsv), grid, p)
 
     def steady_pressure(self, pcsv: float, sol: float) -> float:
         """The map's P_eff (bar) at held duties."""
-        return float(np.interp(sol, SOL_GRID, self._row(pcsv)))
+        from rig.control import kernel
+
+        return float(kernel.interp(float(sol), SOL_GRID, self._row(pcsv)))
 
     def feedforward(self, pcsv: float, pressure: float) -> float:
         """The SOL duty (%) whose steady P_eff at ``pcsv`` is ``pressure`` (the map inverted)."""
-        return float(np.interp(pressure, self._row(pcsv), SOL_GRID))
+        from rig.control import kernel
+
+        return float(kernel.interp(float(pressure), self._row(pcsv), SOL_GRID))
 
     def saturation_levels(self) -> np.ndarray:
         """P_eff (bar) at SOL held at 100 % for each PCSV_GRID duty: the MPC part's steady state."""
