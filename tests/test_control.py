@@ -196,19 +196,26 @@ def test_rollout_jacobian_matches_finite_differences(model):
     assert np.all(jac[:1] == 0.0)  # y[k+1] does not depend on the commands still to come
 
 
-def test_mpc_compiles_its_rollouts_before_the_first_step():
+def test_mpc_compiles_its_step_before_the_first_step():
     """In realtime a first-step compile (seconds on a clean checkout) would lose the feedback."""
     code = (
-        "import rig\n"
+        "import numpy as np, rig\n"
+        "from numba.core.registry import CPUDispatcher\n"
         "from rig.control import kernel\n"
-        "from rig.control.controllers import make_controller\n"
+        "from rig.control.controllers import Observation, make_controller\n"
         "from rig.control.model import ControlModel\n"
-        "make_controller('mpc', ControlModel.load(rig.MODELS_DIR))\n"
-        "print(len(kernel.rollout.signatures), len(kernel.mpc_solve.signatures))\n"
+        "def compiled():\n"
+        "    return {name: len(f.signatures) for name, f in vars(kernel).items()\n"
+        "            if isinstance(f, CPUDispatcher)}\n"
+        "mpc = make_controller('mpc', ControlModel.load(rig.MODELS_DIR))\n"
+        "built = compiled()\n"
+        "mpc.start(30.0, 20.0, -1.5)\n"
+        "mpc.update(Observation(30.0, 20.0, -1.4, False, np.full(21, 3.0), np.full(20, 30.0)))\n"
+        "print(built['mpc_solve'], built == compiled())\n"
     )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
-    assert all(int(v) >= 1 for v in done.stdout.split())
+    assert done.stdout.split() == ["1", "True"]
 
 
 def numpy_mpc_solve(mpc, obs: Observation, sol_now: float) -> np.ndarray:

@@ -4,7 +4,8 @@ Every step k the loop sends ``HIL_DutyCmd`` (``Cmd_Tick = k``), takes the feedba
 of step k and asks the controller for step k + 1.
 
 - ``lockstep``: the TCU answers each command with ``TCU_Pressure`` carrying
-  ``Step_Tick == k`` (paired as :mod:`rig.excite` pairs them); a closed loop has a
+  ``Step_Tick == k`` (paired by :class:`rig.excite.answers.Answers`, as ``rig excite``
+  pairs them); a closed loop has a
   window of one command, since command k + 1 depends on answer k. An answer that does
   not arrive within ``timeout_s`` (wall), or fails its E2E check, leaves step k
   without feedback.
@@ -44,10 +45,11 @@ from rig.control import FEEDBACKS
 from rig.control.controllers import PREVIEW, Controller, Observation
 from rig.control.model import SOL_LIMITS, ControlModel, VirtualSensor
 from rig.control.reference import Reference
-from rig.errors import BusError, E2EError
+from rig.errors import BusError
+from rig.excite.answers import Answers
 from rig.tcu.clock import DeadlineSchedule
 from rig.tcu.core import TcuConfig
-from rig.vocab import COMMAND, PRESSURE, STEP_S, Clock, tick_modulus
+from rig.vocab import COMMAND, PRESSURE, STEP_S, TICK_SIGNALS, Clock, tick_modulus
 
 #: Feedback older than this is lost (s).
 FEEDBACK_TIMEOUT_S = 0.050
@@ -132,9 +134,8 @@ class ControlLoop:
         self.bus = bus
         self.model = model
         self.codec = codec or Codec()
-        self.pressure_id = self.codec.frame_id(PRESSURE)
+        self.answers = Answers(bus, self.codec)
         self.modulus = tick_modulus(self.codec, COMMAND)
-        self.answer_modulus = tick_modulus(self.codec, PRESSURE)
 
     def pcsv_plan(self, reference: Reference) -> np.ndarray:
         """PCSV duty per step: the line-pressure rule on the highest request coming up."""
@@ -167,6 +168,7 @@ class ControlLoop:
         n = len(reference)
         say = on_event or (lambda text: print(f"rig control: {text}", file=sys.stderr, flush=True))
         plan = self.pcsv_plan(reference)
+        self.answers.reset()
         run = ControlRun(
             reference,
             controller.name,
@@ -236,7 +238,7 @@ class ControlLoop:
                     # the next command goes out one step on: by then the feedback is that much older
                     lost = (k + 1 - last_valid_k) * STEP_S >= FEEDBACK_TIMEOUT_S - 1e-9
                 else:
-                    p, tick = self._newest(run)
+                    p, tick = self._newest()
                     if p is not None and tick != newest_tick:
                         newest_tick = tick
                         last_valid_t = time.monotonic()
@@ -285,7 +287,8 @@ class ControlLoop:
             bar.close()
             run.wall_s = time.perf_counter() - start_wall
         if schedule is not None:
-            self._settle(run)
+            self._settle()
+        run.bad_frames = self.answers.bad
         return run
 
     # -- frames ---------------------------------------------------------------------
@@ -299,51 +302,27 @@ class ControlLoop:
         except (can.CanError, OSError) as exc:
             raise BusError(f"bus lost while sending {COMMAND} step {k}: {exc}") from exc
 
-    def _recv(self, timeout: float) -> can.Message | None:
-        try:
-            return self.bus.recv(timeout)
-        except (can.CanError, OSError) as exc:
-            raise BusError(f"bus lost while receiving: {exc}") from exc
-
-    def _pressure(self, msg: can.Message, run: ControlRun) -> tuple[float, int] | None:
-        """``(P_Eff, Step_Tick)`` of a valid ``TCU_Pressure``, else ``None`` (bad ones counted)."""
-        if msg.arbitration_id != self.pressure_id or msg.is_extended_id or msg.is_error_frame:
-            return None
-        try:
-            signals = self.codec.decode(msg).signals
-        except E2EError:
-            run.bad_frames += 1
-            return None
-        return float(signals["P_Eff"]), int(signals["Step_Tick"])
-
     def _answer(self, k: int, timeout_s: float, run: ControlRun) -> float | None:
         """Lockstep: ``P_Eff`` of the valid answer to step k, or ``None`` after ``timeout_s``."""
-        expected = k % self.answer_modulus
-        deadline = time.monotonic() + timeout_s
-        while (remaining := deadline - time.monotonic()) > 0:
-            msg = self._recv(remaining)
-            if msg is None:
-                break
-            answer = self._pressure(msg, run)
-            if answer is not None and answer[1] == expected:
-                return answer[0]
-        run.lost_steps += 1
-        return None
+        answer = self.answers.wait(k, time.monotonic() + timeout_s)
+        if answer is None:
+            run.lost_steps += 1
+            return None
+        return float(answer["P_Eff"])
 
-    def _newest(self, run: ControlRun) -> tuple[float | None, int]:
-        """Realtime: the newest valid ``TCU_Pressure`` received so far (``None``: none new)."""
-        newest: tuple[float, int] | None = None
-        while (msg := self._recv(0.0)) is not None:
-            answer = self._pressure(msg, run)
-            if answer is not None:
-                newest = answer
+    def _newest(self) -> tuple[float | None, int]:
+        """Realtime: ``(P_Eff, Step_Tick)`` of the newest valid ``TCU_Pressure`` received so far
+        (``(None, -1)``: none new)."""
+        newest = None
+        while (msg := self.answers.recv(0.0)) is not None:
+            newest = self.answers.pressure(msg) or newest
         if newest is None:
             return None, -1
-        return newest
+        return float(newest["P_Eff"]), int(newest[TICK_SIGNALS[PRESSURE]])
 
-    def _settle(self, run: ControlRun) -> None:
+    def _settle(self) -> None:
         """Realtime: take the answers still on their way, so they are not left in the inbox."""
         settle = time.monotonic() + 5 * STEP_S
         while (remaining := settle - time.monotonic()) > 0:
-            if (msg := self._recv(remaining)) is not None:
-                self._pressure(msg, run)
+            if (msg := self.answers.recv(remaining)) is not None:
+                self.answers.pressure(msg)

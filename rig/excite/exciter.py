@@ -10,8 +10,9 @@ import can
 from tqdm import tqdm
 
 from rig.codec import Codec
-from rig.errors import BusError, E2EError, ExperimentError
+from rig.errors import BusError, ExperimentError
 from rig.excite import DEFAULT_WINDOW
+from rig.excite.answers import Answers, AnswerSkipped
 from rig.tcu.clock import DeadlineSchedule, JitterStats, JitterSummary
 from rig.vocab import (
     CLOCKS,
@@ -78,9 +79,7 @@ class Exciter:
     def __init__(self, bus: can.BusABC, codec: Codec | None = None) -> None:
         self.bus = bus
         self.codec = codec or Codec()
-        self.pressure_id = self.codec.frame_id(PRESSURE)
-        self.command_id = self.codec.frame_id(COMMAND)
-        self.foreign_commands = 0
+        self.answers = Answers(bus, self.codec)
         self.tcu_ids = {self.codec.frame_id(name) for name in (PRESSURE, STATUS, CMD_STATS)}
         self.tick_modulus = tick_modulus(self.codec, COMMAND)
 
@@ -105,7 +104,7 @@ class Exciter:
         if window < 1:
             raise ValueError(f"window must be at least 1, not {window}")
         steps = len(profile.t)
-        self.foreign_commands = 0
+        self.answers.reset()
         disable = None if progress is None else not progress
         bar = tqdm(total=steps, desc=profile.name, unit="step", disable=disable, mininterval=0.5)
         try:
@@ -118,7 +117,7 @@ class Exciter:
     def drain(self) -> int:
         """Discard the frames already received; returns how many."""
         count = 0
-        while self._recv(0.0) is not None:
+        while self.answers.recv(0.0) is not None:
             count += 1
         return count
 
@@ -126,7 +125,7 @@ class Exciter:
         """Block until a frame from the TCU (status or pressure) arrives on the bus."""
         deadline = time.monotonic() + timeout_s
         while (remaining := deadline - time.monotonic()) > 0:
-            msg = self._recv(remaining)
+            msg = self.answers.recv(remaining)
             if msg is not None and msg.arbitration_id in self.tcu_ids and not msg.is_extended_id:
                 return
         raise ExperimentError(f"no frame from the TCU on the bus within {timeout_s:g} s")
@@ -147,32 +146,21 @@ class Exciter:
         except (can.CanError, OSError) as exc:
             raise BusError(f"bus lost while sending {COMMAND} step {k}: {exc}") from exc
 
-    def _recv(self, timeout: float) -> can.Message | None:
-        try:
-            return self.bus.recv(timeout)
-        except (can.CanError, OSError) as exc:
-            raise BusError(f"bus lost while receiving: {exc}") from exc
-
-    def _answer_tick(self, msg: can.Message) -> int | None:
-        """``Step_Tick`` of a valid ``TCU_Pressure`` frame, ``None`` for any other frame.
-
-        A ``HIL_DutyCmd`` frame (never our own: the bus does not echo) is counted in
-        :attr:`foreign_commands`.
-        """
-        if msg.arbitration_id != self.pressure_id or msg.is_extended_id:
-            if msg.arbitration_id == self.command_id and not msg.is_extended_id and msg.is_rx:
-                self.foreign_commands += 1
-            return None
-        return int(self.codec.decode(msg).signals[TICK_SIGNALS[PRESSURE]])
-
     # -- clocks ---------------------------------------------------------------------
+
+    @property
+    def foreign_commands(self) -> int:
+        """``HIL_DutyCmd`` frames from another sender seen during the last run."""
+        return self.answers.foreign_commands
+
+    def _why(self, otherwise: str) -> str:
+        return another_sender(self.foreign_commands) if self.foreign_commands else otherwise
 
     def _lockstep(
         self, profile, timeout_s: float, window: int, bar: tqdm, should_stop
     ) -> ExciteResult:
         steps = len(profile.t)
-        modulus = self.tick_modulus
-        answers = bad = sent = 0
+        answers = sent = 0
         start = time.perf_counter()
         progress_at = time.monotonic()
         while answers < steps:
@@ -181,38 +169,18 @@ class Exciter:
             while sent < steps and sent - answers < window:
                 self._send_step(profile, sent)
                 sent += 1
-            expected = answers % modulus
-            deadline = progress_at + timeout_s
-            while True:
-                remaining = deadline - time.monotonic()
-                msg = self._recv(remaining) if remaining > 0 else None
-                if msg is None:
-                    raise ExperimentError(
-                        f"{profile.name}: no {PRESSURE} answer to step {answers} within "
-                        f"{timeout_s:g} s: "
-                        + (
-                            another_sender(self.foreign_commands)
-                            if self.foreign_commands
-                            else "is rig tcu running with --clock lockstep?"
-                        )
-                    )
-                try:
-                    tick = self._answer_tick(msg)
-                except E2EError:
-                    bad += 1
-                    continue
-                if tick == expected:
-                    break
-                if tick is not None and 0 < (tick - expected) % modulus < sent - answers:
-                    answered = answers + (tick - expected) % modulus
-                    raise ExperimentError(
-                        f"{profile.name}: the TCU answered step {answered} but not step {answers}: "
-                        + (
-                            another_sender(self.foreign_commands)
-                            if self.foreign_commands
-                            else "it rejected that command (see its TCU_CmdStats)"
-                        )
-                    )
+            try:
+                answer = self.answers.wait(answers, progress_at + timeout_s, sent - answers)
+            except AnswerSkipped as skipped:
+                raise ExperimentError(
+                    f"{profile.name}: the TCU answered step {skipped.answered} but not step "
+                    f"{answers}: " + self._why("it rejected that command (see its TCU_CmdStats)")
+                ) from None
+            if answer is None:
+                raise ExperimentError(
+                    f"{profile.name}: no {PRESSURE} answer to step {answers} within "
+                    f"{timeout_s:g} s: " + self._why("is rig tcu running with --clock lockstep?")
+                )
             answers += 1
             progress_at = time.monotonic()
             bar.update()
@@ -221,26 +189,22 @@ class Exciter:
             Clock.LOCKSTEP,
             steps,
             answers,
-            bad,
+            self.answers.bad,
             time.perf_counter() - start,
             foreign_commands=self.foreign_commands,
         )
 
     def _realtime(self, profile, bar: tqdm, should_stop) -> ExciteResult:
         steps = len(profile.t)
-        answers = bad = 0
+        answers = 0
         jitter = JitterStats(STEP_S)
         schedule = DeadlineSchedule(STEP_S, max_catch_up=steps)
         start = time.perf_counter()
 
-        def drain() -> None:
-            nonlocal answers, bad
-            while (msg := self._recv(0.0)) is not None:
-                try:
-                    if self._answer_tick(msg) is not None:
-                        answers += 1
-                except E2EError:
-                    bad += 1
+        def take(msg: can.Message | None) -> None:
+            nonlocal answers
+            if msg is not None and self.answers.pressure(msg) is not None:
+                answers += 1
 
         for k in range(steps):
             if should_stop is not None and should_stop():
@@ -249,22 +213,18 @@ class Exciter:
             jitter.add(lateness)
             self._send_step(profile, k)
             bar.update()
-            drain()
+            while (msg := self.answers.recv(0.0)) is not None:
+                take(msg)
         # the answers to the last steps are still on their way
         settle = time.monotonic() + 5 * STEP_S
         while (remaining := settle - time.monotonic()) > 0:
-            if (msg := self._recv(remaining)) is not None:
-                try:
-                    if self._answer_tick(msg) is not None:
-                        answers += 1
-                except E2EError:
-                    bad += 1
+            take(self.answers.recv(remaining))
         return ExciteResult(
             profile.name,
             Clock.REALTIME,
             steps,
             answers,
-            bad,
+            self.answers.bad,
             time.perf_counter() - start,
             jitter.summary(),
             foreign_commands=self.foreign_commands,
