@@ -42,6 +42,8 @@ REFERENCE_RANGE = (-2.0, 7.0)
 CSV_COLUMNS = ("t", "p_ref")
 
 TYPES = ("const", "step", "ramp", "csv")
+#: Seed of :func:`tuning_reference`, the controllers' tuning set.
+TUNING_SEED = 1212
 PRESETS = ("upshift", "downshift", "shifts")
 
 
@@ -98,22 +100,41 @@ class _Segments:
         self.phases.append((name, self.length, self.length + len(values)))
         self.length += len(values)
 
-    def upshift(self, target: float) -> None:
+    def upshift(
+        self,
+        target: float,
+        pulse: float = 3.0,
+        pulse_s: float = 0.06,
+        kiss: float = KISS_BAR,
+        fill_s: float = 0.3,
+        ramp_s: float = 0.4,
+        hold_s: float = 0.8,
+        release_s: float = 0.2,
+    ) -> None:
         self.hold("open", OPEN_BAR, 0.3)
-        self.hold("fill-pulse", 3.0, 0.06)
-        self.hold("fill-hold", KISS_BAR, 0.3)
-        self.ramp("torque-ramp", target, 0.4)
-        self.hold("hold", target, 0.8)
-        self.ramp("release", OPEN_BAR, 0.2)
+        self.hold("fill-pulse", pulse, pulse_s)
+        self.hold("fill-hold", kiss, fill_s)
+        self.ramp("torque-ramp", target, ramp_s)
+        self.hold("hold", target, hold_s)
+        self.ramp("release", OPEN_BAR, release_s)
         self.hold("open", OPEN_BAR, 0.3)
 
-    def downshift(self, target: float) -> None:
+    def downshift(
+        self,
+        target: float,
+        apply_s: float = 0.3,
+        hold_s: float = 0.5,
+        slip: float = 2.0,
+        slip_s: float = 0.4,
+        release_s: float = 0.4,
+        kiss: float = KISS_BAR,
+    ) -> None:
         self.hold("open", OPEN_BAR, 0.2)
-        self.ramp("apply", target, 0.3)
-        self.hold("hold", target, 0.5)
-        self.hold("slip", target - 2.0, 0.4)
-        self.ramp("release", KISS_BAR, 0.4)
-        self.hold("release-hold", KISS_BAR, 0.2)
+        self.ramp("apply", target, apply_s)
+        self.hold("hold", target, hold_s)
+        self.hold("slip", target - slip, slip_s)
+        self.ramp("release", kiss, release_s)
+        self.hold("release-hold", kiss, 0.2)
         self.hold("open", OPEN_BAR, 0.4)
 
     def array(self) -> np.ndarray:
@@ -146,6 +167,52 @@ def _shift_preset(name: str, duration: float | None, target: float | None) -> Re
         p = np.concatenate([p, np.full(max(steps - len(p), 0), OPEN_BAR)])[:steps]
     phases = [(n, s, min(e, len(p))) for n, s, e in seg.phases if s < len(p)]
     return Reference(p, name, phases, {"type": "preset", "preset": name})
+
+
+def tuning_reference(seed: int = TUNING_SEED, duration: float = 30.0) -> Reference:
+    """The tuning set: up- and down-shifts of the presets' family, in random order.
+
+    Built from the presets' segments, with every level and duration drawn around the
+    presets' (seeded by ``seed``): targets 3-5 bar, fill pulses 2.7-3.3 bar for 50-70 ms,
+    kiss levels 0.9-1.1 bar, every phase's duration within +-25 %, slips 1.8-2.2 bar
+    below the target. The controllers' tuned constants are selected on it
+    (``benchmarks/control_tuning.py``), never on the shift presets, which are the
+    evaluation references.
+    """
+    rng = np.random.default_rng(seed)
+
+    def around(value: float) -> float:
+        return float(value * rng.uniform(0.75, 1.25))
+
+    seg = _Segments(OPEN_BAR)
+    steps = n_samples(duration)
+    while seg.length < steps:
+        target = float(rng.uniform(3.0, 5.0))
+        kiss = float(rng.uniform(0.9, 1.1))
+        if rng.random() < 0.5:
+            seg.upshift(
+                target,
+                pulse=float(rng.uniform(2.7, 3.3)),
+                pulse_s=float(rng.choice([0.05, 0.06, 0.07])),
+                kiss=kiss,
+                fill_s=around(0.3),
+                ramp_s=around(0.4),
+                hold_s=around(0.8),
+                release_s=around(0.2),
+            )
+        else:
+            seg.downshift(
+                target,
+                apply_s=around(0.3),
+                hold_s=around(0.5),
+                slip=float(rng.uniform(1.8, 2.2)),
+                slip_s=around(0.4),
+                release_s=around(0.4),
+                kiss=kiss,
+            )
+    p = seg.array()[:steps]
+    phases = [(n, s, min(e, steps)) for n, s, e in seg.phases if s < steps]
+    return Reference(p, "tuning", phases, {"type": "tuning", "seed": seed})
 
 
 def build_reference(
