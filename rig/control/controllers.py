@@ -182,8 +182,10 @@ class MpcController(Controller):
     ``blocks`` values, each held ``horizon / blocks`` steps. With sensor feedback, the
     low-passed measurement corrects a SOL offset the model runs with (``offset_gain``;
     see :meth:`_estimate_offset`); with the virtual sensor there is nothing to correct.
-    The weights (``move_weight``, ``offset_gain``) were chosen on the upshift and
-    downshift presets of both benchmark units (docs/control.md).
+    The weights (``move_weight``, ``offset_gain``) are selected by
+    ``benchmarks/control_tuning.py`` on the tuning set only (random shifts,
+    :func:`~rig.control.reference.tuning_reference`, on the default unit and a band unit of
+    its own), never on the shift presets the bars are measured on (docs/control.md).
     """
 
     name = "mpc"
@@ -194,8 +196,8 @@ class MpcController(Controller):
         model: ControlModel,
         horizon: int = PREVIEW,
         blocks: int = 5,
-        move_weight: float = 2e-3,
-        offset_gain: float = 0.05,
+        move_weight: float = 1e-3,
+        offset_gain: float = 0.02,
         iterations: int = 1,
     ) -> None:
         super().__init__(model)
