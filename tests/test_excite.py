@@ -112,3 +112,33 @@ def test_realtime_sends_every_step_with_its_tick():
             ticks.append(exciter.codec.decode(msg).signals["Cmd_Tick"])
     assert result.steps == 20 and result.send_jitter.steps == 20
     assert ticks == list(range(20))
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["excite", "const"],
+        ["campaign", "-o", "out"],
+        ["control", "upshift"],
+    ],
+)
+@pytest.mark.parametrize("option", [["--timeout", "nan"], ["--timeout", "0"], ["--window", "0"]])
+def test_lockstep_options_are_checked_alike_by_every_command(
+    isolated, monkeypatch, capsys, argv, option
+):
+    """One declaration and one check of --timeout/--window (a NaN timeout once passed campaign)."""
+    from rig.cli import main
+
+    monkeypatch.chdir(isolated)
+    if argv[0] == "control" and option[0] == "--window":
+        with pytest.raises(SystemExit):  # a closed loop has a window of one: no such option
+            main([*argv, *option])
+        assert "unrecognized arguments: --window" in capsys.readouterr().err
+        return
+    assert main([*argv, *option]) != 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [
+        f"rig {argv[0]}: error: {option[0]} {float(option[1]) if option[0] == '--timeout' else 0}: "
+        + ("must be positive and finite" if option[0] == "--timeout" else "must be at least 1")
+    ]
+    assert not (isolated / "out").exists()

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from rig.bus import add_bus_arguments
 from rig.errors import ConfigError
-from rig.excite import DEFAULT_WINDOW
+from rig.subparsers.excite import add_lockstep_arguments, check_lockstep_arguments
 from rig.vocab import CAMPAIGN_ORDER, CLOCKS, Clock
 
 
@@ -43,20 +43,7 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
         metavar="SUFFIX",
         help="log format by suffix: .log .asc .blf .csv .mf4 (default: %(default)s)",
     )
-    parser.add_argument(
-        "--timeout",
-        type=float,
-        default=1.0,
-        metavar="S",
-        help="lockstep: longest wait for one TCU_Pressure answer (default: %(default)s s)",
-    )
-    parser.add_argument(
-        "--window",
-        type=int,
-        default=DEFAULT_WINDOW,
-        metavar="N",
-        help="lockstep: commands sent ahead of their answers (default: %(default)s)",
-    )
+    add_lockstep_arguments(parser)
     parser.add_argument(
         "--faults",
         type=Path,
@@ -135,10 +122,7 @@ def run(args: argparse.Namespace) -> int:
     from rig.status import report_ready, report_result
 
     suffix = args.format if args.format.startswith(".") else f".{args.format}"
-    if args.timeout <= 0:
-        raise ConfigError(f"--timeout {args.timeout}: must be positive")
-    if args.window < 1:
-        raise ConfigError(f"--window {args.window}: must be at least 1")
+    check_lockstep_arguments(args)
     if args.calibration is not None and args.faults is None:
         raise ConfigError("--calibration needs --faults")
     plan = () if args.faults is None else load_fault_plan(args.faults, Clock(args.clock))

@@ -12,7 +12,7 @@ from rig.bus import add_bus_arguments
 from rig.control import FEEDBACKS
 from rig.control.controllers import CONTROLLERS, describe_controllers
 from rig.control.reference import PRESETS, TYPES
-from rig.errors import ConfigError
+from rig.subparsers.excite import add_lockstep_arguments, check_lockstep_arguments
 from rig.vocab import CLOCKS, Clock
 
 log = logging.getLogger("rig.control")
@@ -70,13 +70,8 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
         help=f"identified models (default {rig.MODELS_DIR})",
     )
     parser.add_argument("--clock", choices=CLOCKS, default=Clock.LOCKSTEP.value)
-    parser.add_argument(
-        "--timeout",
-        type=float,
-        default=1.0,
-        metavar="S",
-        help="lockstep: longest wait for one TCU_Pressure answer (default: %(default)s s)",
-    )
+    # a closed loop has a window of one command: command k + 1 depends on answer k
+    add_lockstep_arguments(parser, window=False)
     parser.add_argument(
         "--rt-priority",
         type=int,
@@ -105,8 +100,7 @@ def run(args: argparse.Namespace) -> int:
     from rig.status import report_ready, report_result
     from rig.tcu.clock import use_realtime_priority
 
-    if args.timeout <= 0:
-        raise ConfigError(f"--timeout {args.timeout}: must be positive")
+    check_lockstep_arguments(args)
     if args.output is not None:
         check_output(args.output)
     reference = build_reference(

@@ -30,6 +30,35 @@ class _OwnErrorsParser(argparse.ArgumentParser):
         return namespace, extras
 
 
+def add_lockstep_arguments(parser: argparse.ArgumentParser, window: bool = True) -> None:
+    """``--timeout`` and (unless ``window`` is false) ``--window``, as every command that
+    sends experiments in lockstep takes them; :func:`check_lockstep_arguments` checks them."""
+    parser.add_argument(
+        "--timeout",
+        type=float,
+        default=1.0,
+        metavar="S",
+        help="lockstep: longest wait for one TCU_Pressure answer (default: %(default)s s)",
+    )
+    if window:
+        parser.add_argument(
+            "--window",
+            type=int,
+            default=DEFAULT_WINDOW,
+            metavar="N",
+            help="lockstep: commands sent ahead of their answers; the TCU still steps once per "
+            "command in order, so results do not depend on it (default: %(default)s)",
+        )
+
+
+def check_lockstep_arguments(args: argparse.Namespace) -> None:
+    """:class:`ConfigError` for a ``--timeout`` not positive and finite, a ``--window`` below 1."""
+    if not 0 < args.timeout < math.inf:  # also refuses NaN
+        raise ConfigError(f"--timeout {args.timeout}: must be positive and finite")
+    if getattr(args, "window", 1) < 1:
+        raise ConfigError(f"--window {args.window}: must be at least 1")
+
+
 def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "excite",
@@ -50,21 +79,7 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
         default=Clock.LOCKSTEP.value,
         help="lockstep (wait for each answer) or realtime (default: %(default)s)",
     )
-    parser.add_argument(
-        "--timeout",
-        type=float,
-        default=1.0,
-        metavar="S",
-        help="lockstep: longest wait for one TCU_Pressure answer (default: %(default)s s)",
-    )
-    parser.add_argument(
-        "--window",
-        type=int,
-        default=DEFAULT_WINDOW,
-        metavar="N",
-        help="lockstep: commands sent ahead of their answers; the TCU still steps once per "
-        "command in order, so results do not depend on it (default: %(default)s)",
-    )
+    add_lockstep_arguments(parser)
     parser.add_argument(
         "--rt-priority",
         type=int,
@@ -83,10 +98,7 @@ def run(args: argparse.Namespace) -> int:
     from rig.excite import Exciter
     from rig.tcu.clock import use_realtime_priority
 
-    if not 0 < args.timeout < math.inf:  # also refuses NaN
-        raise ConfigError(f"--timeout {args.timeout}: must be positive and finite")
-    if args.window < 1:
-        raise ConfigError(f"--window {args.window}: must be at least 1")
+    check_lockstep_arguments(args)
     profile = profile_from_args(args)
     if args.rt_priority:
         problem = use_realtime_priority(args.rt_priority)
