@@ -7,16 +7,19 @@
 2. Lockstep, model mismatch: the same cases on a second unit (``rig tcu
    --plant-params``, :data:`UNIT_B`: parameters moved within +-8 %, entrained air
    1.5 %), controlled with the default unit's shipped models. Bar: MPC still <= 0.6 x PI.
-3. Realtime (``--realtime S``, default 60; 0 skips it): MPC with sensor feedback on
-   repeated shifts at 100 Hz against ``rig tcu --clock realtime``. Bar: 0 failsafe
-   steps and 0 missed deadlines; the load average before the run is reported,
-   since the bar is for a quiet machine.
+3. Realtime (``--realtime``, instead of 1 and 2): MPC with sensor feedback on
+   ``--seconds`` (default 60) of repeated shifts at 100 Hz against ``rig tcu --clock
+   realtime``. Bar: 0 failsafe steps and 0 missed deadlines; prints both counts, the
+   compute figures and the load average before and after the run, since the bar is
+   for a quiet machine.
 
-Every figure is printed as measured, with PASS or FALL SHORT per bar; ``--out DIR``
-also gets the figures and a JSON of every metrics row.
+The MPC's weights are those ``benchmarks/control_tuning.py`` selects on the tuning
+set; none of the references or units here takes part in that selection. Every figure
+is printed as measured, with PASS or FALL SHORT per bar; ``--out DIR`` also gets the
+figures and a JSON of every metrics row.
 
-    .venv/bin/python benchmarks/control.py --out out/control-bench
-    .venv/bin/python benchmarks/control.py --realtime 0        # lockstep parts only
+    .venv/bin/python benchmarks/control.py --out out/control-bench   # lockstep bars
+    .venv/bin/python benchmarks/control.py --realtime                # 60 s realtime bar
 """
 
 from __future__ import annotations
@@ -133,15 +136,45 @@ def realtime_part(hub, sup, seconds: float, out: Path | None) -> dict:
     return row
 
 
+def realtime_main(args) -> int:
+    """The realtime bar alone: ``args.seconds`` of shifts, the counts and the load printed."""
+    started = time.perf_counter()
+    with HubProcess() as hub, Supervisor(ready_timeout=120.0) as sup:
+        row = realtime_part(hub, sup, args.seconds, args.out)
+    after = os.getloadavg()
+    print(metrics_table([row]))
+    before = row["load_average_before"]
+    ok = row["failsafe_steps"] == 0 and row["missed_deadlines"] == 0
+    print(
+        f"\n- {verdict(ok)}: realtime {args.seconds:g} s of shifts at 100 Hz: "
+        f"{row['failsafe_steps']} failsafe steps, {row['missed_deadlines']} missed deadlines "
+        f"(bar 0 and 0); {row['steps']} steps, {row['lost_steps']} without an answer, RMSE "
+        f"{row['rmse_bar']} bar, compute p50/p99/max {row['compute_ms_p50']}/"
+        f"{row['compute_ms_p99']}/{row['compute_ms_max']} ms wall; load average "
+        f"{before[0]:.2f} before, {after[0]:.2f} after, on {os.cpu_count()} cores"
+    )
+    print(f"\n({time.perf_counter() - started:.0f} s wall)")
+    if args.out is not None:
+        (args.out / "metrics-realtime.json").write_text(json.dumps([row], indent=1) + "\n")
+    return 0
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", type=Path, help="directory for figures and metrics JSON")
     parser.add_argument(
-        "--realtime", type=float, default=60.0, metavar="S", help="realtime run (0: skip)"
+        "--realtime",
+        action="store_true",
+        help="the realtime bar only: --seconds of shifts against rig tcu --clock realtime",
+    )
+    parser.add_argument(
+        "--seconds", type=float, default=60.0, metavar="S", help="realtime run (default 60)"
     )
     args = parser.parse_args(argv)
     if args.out is not None:
         args.out.mkdir(parents=True, exist_ok=True)
+    if args.realtime:
+        return realtime_main(args)
     started = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="rig-control-bench-") as tmp:
         unit_b = Path(tmp) / "unit_b.toml"
@@ -151,8 +184,7 @@ def main(argv=None) -> int:
             second = lockstep_part(
                 hub, sup, ["--seed", "8", "--plant-params", str(unit_b)], args.out, "unit-b"
             )
-            realtime = realtime_part(hub, sup, args.realtime, args.out) if args.realtime else None
-    rows = default.rows + second.rows + ([realtime] if realtime else [])
+    rows = default.rows + second.rows
     for row in rows:
         row["reference"] = f"{row['reference']} ({row['unit']})"
     print(metrics_table(rows))
@@ -192,19 +224,6 @@ def main(argv=None) -> int:
             p99 <= 2.0,
         ),
     ]
-    if realtime is not None:
-        load = realtime["load_average_before"]
-        busy = ": loaded" if load[0] > 0.5 * (os.cpu_count() or 1) else ""
-        bars.append(
-            (
-                f"realtime {args.realtime:g} s of shifts: {realtime['failsafe_steps']} failsafe "
-                f"steps, {realtime['missed_deadlines']} missed deadlines, compute p99 "
-                f"{realtime['compute_ms_p99']} ms (load average before {load[0]:.2f} on "
-                f"{os.cpu_count()} cores{busy})"
-                " (bar 0 and 0)",
-                realtime["failsafe_steps"] == 0 and realtime["missed_deadlines"] == 0,
-            )
-        )
     for text, ok in bars:
         print(f"- {verdict(ok)}: {text}")
     print(f"\n({time.perf_counter() - started:.0f} s wall)")
