@@ -18,6 +18,7 @@ import uuid
 import can
 import numpy as np
 import pytest
+from benchmark_scripts import load_benchmark
 
 import rig
 from rig.bus.hub_process import HubProcess
@@ -33,7 +34,13 @@ from rig.control.controllers import (
 from rig.control.loop import SAFE_SOL, ControlLoop, ControlRun
 from rig.control.metrics import run_metrics
 from rig.control.model import ControlModel
-from rig.control.reference import OPEN_BAR, build_reference, read_reference
+from rig.control.reference import (
+    OPEN_BAR,
+    TUNING_SEED,
+    build_reference,
+    read_reference,
+    tuning_reference,
+)
 from rig.errors import ConfigError, ProfileError
 from rig.plant import Plant, load_params
 from rig.tcu import TcuConfig, TcuCore, TcuRunner
@@ -115,6 +122,29 @@ def test_shift_presets_have_their_phases():
     assert "release" in [name for name, _, _ in down.phases]
     shifts = build_reference("shifts", duration=12.0)
     assert len(shifts) == 1200 and [n for n, _, _ in shifts.phases].count("fill-pulse") >= 2
+
+
+def test_tuning_reference_is_seeded_shifts_apart_from_the_presets():
+    """The tuning set: the presets' phases, drawn levels; never one of the evaluation presets."""
+    tuning = tuning_reference(duration=20.0)
+    assert len(tuning) == 2000 and tuning.meta == {"type": "tuning", "seed": TUNING_SEED}
+    np.testing.assert_array_equal(tuning.p_ref, tuning_reference(duration=20.0).p_ref)
+    assert not np.array_equal(tuning.p_ref, tuning_reference(TUNING_SEED + 1, 20.0).p_ref)
+    names = {name for name, _, _ in tuning.phases}
+    assert {"fill-pulse", "fill-hold", "torque-ramp", "hold", "slip", "release"} <= names
+    shifts = build_reference("shifts", duration=20.0).p_ref
+    assert np.abs(tuning.p_ref - shifts).max() > 1.0
+    holds = {round(float(tuning.p_ref[s]), 3) for n, s, _ in tuning.phases if n == "hold"}
+    assert len(holds) >= 4 and not holds & {3.5, 4.0, 4.5}  # the presets' targets
+
+
+def test_tuning_script_sweeps_on_the_tuning_set(capsys):
+    tuning = load_benchmark("control_tuning")
+    tuning.main(["--seconds", "3", "--move-weights", "0.001", "--offset-gains", "0.02", "0.05"])
+    out = capsys.readouterr().out
+    assert f"tuning reference (seed {TUNING_SEED}, 3 s, 300 steps)" in out
+    rows = [line for line in out.splitlines() if line.startswith("| 0.001 |")]
+    assert len(rows) == 2 and all(len(row.split("|")) == 8 for row in rows)
 
 
 def test_reference_csv_reads_and_resamples(tmp_path):
