@@ -32,11 +32,7 @@ import inspect
 import itertools
 import os
 import sys
-import threading
 import time
-import uuid
-from collections.abc import Iterator
-from contextlib import contextmanager
 
 import can
 import numpy as np
@@ -47,9 +43,9 @@ from rig.control.loop import ControlLoop
 from rig.control.metrics import run_metrics
 from rig.control.model import ControlModel
 from rig.control.reference import TUNING_SEED, tuning_reference
+from rig.excite.inprocess import lockstep_tcu
 from rig.plant import Plant
 from rig.suite.units import draw_unit
-from rig.tcu import TcuConfig, TcuCore, TcuRunner
 
 #: The production-band unit of the tuning set (the suite and the benchmarks use others).
 TUNING_UNIT = 101
@@ -59,23 +55,6 @@ MOVE_WEIGHTS = (5e-4, 1e-3, 2e-3, 5e-3, 1e-2, 2e-2, 5e-2)
 OFFSET_GAINS = (0.0, 0.02, 0.05, 0.1, 0.2)
 #: The fill overshoot a selected pair must keep on the tuning set (bar): the issue's spec.
 MAX_FILL_OVERSHOOT = 0.3
-
-
-@contextmanager
-def lockstep_tcu(unit_index: int, seed: int) -> Iterator[str]:
-    """A lockstep TCU core on the unit's plant, in a thread on a private virtual channel."""
-    channel = f"control-tuning-{uuid.uuid4()}"
-    bus = can.Bus(interface="virtual", channel=channel)
-    plant = Plant(draw_unit(unit_index).params, seed=seed)
-    runner = TcuRunner(bus, TcuCore(plant, TcuConfig(clock="lockstep")))
-    thread = threading.Thread(target=runner.run, daemon=True)
-    thread.start()
-    try:
-        yield channel
-    finally:
-        runner.stop()
-        thread.join(5)
-        bus.shutdown()
 
 
 def main(argv=None) -> int:
@@ -91,8 +70,9 @@ def main(argv=None) -> int:
     pairs = list(itertools.product(args.move_weights, args.offset_gains))
     rows = {pair: [] for pair in pairs}
     for unit, seed in zip(units, NOISE_SEEDS, strict=True):
+        plant = Plant(draw_unit(unit).params, seed=seed)
         with (
-            lockstep_tcu(unit, seed) as channel,
+            lockstep_tcu(plant, "control-tuning") as (channel, _),
             can.Bus(interface="virtual", channel=channel) as bus,
         ):
             loop = ControlLoop(bus, model)

@@ -11,9 +11,7 @@ import json
 import signal
 import subprocess
 import sys
-import threading
 import time
-import uuid
 
 import can
 import numpy as np
@@ -42,8 +40,8 @@ from rig.control.reference import (
     tuning_reference,
 )
 from rig.errors import ConfigError, ProfileError
+from rig.excite.inprocess import lockstep_tcu
 from rig.plant import Plant, load_params
-from rig.tcu import TcuConfig, TcuCore, TcuRunner
 from rig.vocab import PRESSURE
 
 
@@ -97,17 +95,8 @@ class CorruptingBus(can.BusABC):
 @pytest.fixture
 def tcu():
     """A lockstep TCU with the real plant in a thread on a private virtual channel."""
-    channel = f"control-{uuid.uuid4()}"
-    bus = can.Bus(interface="virtual", channel=channel)
-    runner = TcuRunner(bus, TcuCore(RecordingPlant(), TcuConfig(clock="lockstep")))
-    thread = threading.Thread(target=runner.run, daemon=True)
-    thread.start()
-    try:
-        yield channel, runner
-    finally:
-        runner.stop()
-        thread.join(5)
-        bus.shutdown()
+    with lockstep_tcu(RecordingPlant(), "control") as answering:
+        yield answering
 
 
 # -- references ------------------------------------------------------------------------

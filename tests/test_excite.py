@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import threading
 import uuid
 
 import can
@@ -11,8 +10,8 @@ import pytest
 
 from rig.errors import ExperimentError
 from rig.excite import Exciter
+from rig.excite.inprocess import lockstep_tcu
 from rig.profiles import build_profile
-from rig.tcu import TcuConfig, TcuCore, TcuRunner
 
 
 class RecordingPlant:
@@ -52,17 +51,8 @@ class DroppingBus(can.BusABC):
 @pytest.fixture
 def tcu():
     """A lockstep TCU runner in a thread on a private virtual channel."""
-    channel = f"excite-{uuid.uuid4()}"
-    bus = can.Bus(interface="virtual", channel=channel)
-    runner = TcuRunner(bus, TcuCore(RecordingPlant(), TcuConfig(clock="lockstep")))
-    thread = threading.Thread(target=runner.run, daemon=True)
-    thread.start()
-    try:
-        yield channel, runner
-    finally:
-        runner.stop()
-        thread.join(5)
-        bus.shutdown()
+    with lockstep_tcu(RecordingPlant(), "excite") as answering:
+        yield answering
 
 
 @pytest.mark.parametrize("window", [1, 5, 32])
