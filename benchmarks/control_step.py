@@ -3,9 +3,12 @@
 Each ``--tree DIR`` (a checkout's root; default: this one) gets a worker process with
 ``PYTHONPATH=DIR`` that builds the controller on the shipped models and runs it in a
 closed loop on the offline plant (no bus: only ``Controller.update`` is timed, wall and
-CPU time of the thread), over the ``shifts`` reference. The workers take turns, one
-reference each per round, for ``--rounds`` rounds, so both see the same machine load;
-the table pools every round. A worker uses only what every checkout since the
+CPU time of the thread), over ``--seconds`` of the ``shifts`` reference, one step per
+10 ms as in a realtime run (``--unpaced``: back to back, which on a loaded machine
+mostly measures the scheduler: a busy loop is preempted every few ms, a process that
+sleeps most of each period is not). The workers take turns, one reference each per
+round, for ``--rounds`` rounds, so both see the same machine load; the table pools
+every round. A worker uses only what every checkout since the
 controllers' first version has (``make_controller``, ``Observation``, the plant), so
 an older commit can be measured against this one:
 
@@ -29,13 +32,14 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def worker(controller: str, feedback: str, seconds: float) -> None:
+def worker(controller: str, feedback: str, seconds: float, paced: bool) -> None:
     """Read a line per round from stdin; answer with one JSON line of per-step times (ms)."""
     import rig
     from rig.control.controllers import PREVIEW, Observation, make_controller
     from rig.control.model import ControlModel, VirtualSensor
     from rig.control.reference import build_reference
     from rig.plant import Plant, load_params
+    from rig.tcu.clock import DeadlineSchedule
 
     model = ControlModel.load(rig.MODELS_DIR)
     ctl = make_controller(controller, model)
@@ -43,6 +47,10 @@ def worker(controller: str, feedback: str, seconds: float) -> None:
     pcsv = model.line_pressure_duty(float(reference.p_ref.max()))
     plan = np.full(PREVIEW, pcsv)
     plant = Plant(load_params(), seed=1)
+    # newer checkouts: the whole request before the run, and the step index (ilc needs both)
+    with_step = "step" in Observation.__dataclass_fields__
+    if hasattr(ctl, "prepare"):
+        ctl.prepare(reference.p_ref)
     print(json.dumps({"ready": controller}), flush=True)
     for _ in sys.stdin:
         sol = 20.0
@@ -52,12 +60,17 @@ def worker(controller: str, feedback: str, seconds: float) -> None:
         if sensor is not None:
             sensor.start(pcsv, sol)
         wall, cpu = [], []
+        schedule = DeadlineSchedule(0.01, max_catch_up=len(reference))
         for k in range(len(reference) - 1):
+            if paced:
+                schedule.wait()
             _, p_eff = plant.step(pcsv, sol)
             pressure = sensor.update(pcsv, sol) if sensor is not None else p_eff
             obs = Observation(
-                pcsv, sol, pressure, sensor is not None, reference.preview(k + 1, PREVIEW + 1), plan
-            )
+                pcsv, sol, pressure, sensor is not None, reference.preview(k + 1, PREVIEW + 1),
+                plan,
+                **({"step": k} if with_step else {}),
+            )  # fmt: skip
             began, began_cpu = time.perf_counter(), time.thread_time()
             sol = ctl.update(obs)
             wall.append(time.perf_counter() - began)
@@ -76,19 +89,21 @@ def main(argv=None) -> int:
     )
     parser.add_argument("--controller", default="mpc", help="registered controller (default mpc)")
     parser.add_argument("--feedback", choices=("sensor", "observer"), default="sensor")
-    parser.add_argument("--seconds", type=float, default=10.0, help="shifts per round (s)")
-    parser.add_argument("--rounds", type=int, default=5)
+    parser.add_argument("--seconds", type=float, default=5.0, help="shifts per round (s)")
+    parser.add_argument("--rounds", type=int, default=4)
+    parser.add_argument("--unpaced", action="store_true", help="steps back to back, not 100 Hz")
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.worker:
-        worker(args.controller, args.feedback, args.seconds)
+        worker(args.controller, args.feedback, args.seconds, not args.unpaced)
         return 0
     trees = [tree.resolve() for tree in (args.tree or [ROOT])]
     workers = []
     for tree in trees:
         env = {**os.environ, "PYTHONPATH": str(tree)}
         cmd = [sys.executable, __file__, "--worker", "--controller", args.controller,
-               "--feedback", args.feedback, "--seconds", str(args.seconds)]  # fmt: skip
+               "--feedback", args.feedback, "--seconds", str(args.seconds),
+               *(["--unpaced"] if args.unpaced else [])]  # fmt: skip
         proc = subprocess.Popen(
             cmd, env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True
         )
@@ -114,7 +129,8 @@ def main(argv=None) -> int:
     load = os.getloadavg()
     print(
         f"{args.controller} ({args.feedback} feedback), {args.rounds} rounds of "
-        f"{args.seconds:g} s of shifts per checkout, taking turns; load average "
+        f"{args.seconds:g} s of shifts per checkout, "
+        f"{'back to back' if args.unpaced else 'paced at 100 Hz'}, taking turns; load average "
         f"{load[0]:.2f} on {os.cpu_count()} cores"
     )
     print(

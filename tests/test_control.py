@@ -326,7 +326,7 @@ def test_pi_gains_come_from_the_models_step_response(model):
 
 
 @pytest.mark.parametrize(
-    "name, feedback", [("pi", "sensor"), ("mpc", "sensor"), ("mpc", "observer")]
+    "name, feedback", [("pi", "sensor"), ("ilc", "sensor"), ("mpc", "sensor"), ("mpc", "observer")]
 )
 def test_each_controller_tracks_an_upshift(tcu, model, name, feedback):
     channel, _ = tcu
@@ -356,6 +356,27 @@ def test_mpc_leaves_the_open_clutch_on_repeated_shifts(tcu, model):
             assert np.nanmean(run.p_meas[start + 30 : end]) > reference.p_ref[start] - 1.0, (
                 f"the clutch stayed open in the hold at step {start}"
             )
+
+
+def test_ilc_learns_over_repeated_shifts(tcu, model):
+    """Every repeated shift's error falls iteration to iteration; the run beats plain PI."""
+    channel, _ = tcu
+    reference = build_reference("shifts", duration=20.0, level=4.0)  # every up/down alike
+    with can.Bus(interface="virtual", channel=channel) as bus:
+        loop = ControlLoop(bus, model)
+        pi = loop.run(reference, make_controller("pi", model), progress=False)
+        ilc = make_controller("ilc", model)
+        learnt = loop.run(reference, ilc, progress=False)
+    shifts: dict[int, list[float]] = {}
+    for number, iteration, rmse in ilc.history:
+        assert iteration == len(shifts.setdefault(number, []))
+        shifts[number].append(rmse)
+    repeated = [errors for errors in shifts.values() if len(errors) >= 3]
+    assert len(repeated) == 2  # the up- and the down-shift
+    for errors in repeated:
+        assert errors[-1] < 0.8 * errors[0], errors
+    assert run_metrics(learnt)["rmse_bar"] < 0.95 * run_metrics(pi)["rmse_bar"]
+    assert learnt.failsafe_steps == 0
 
 
 def test_bad_crc_feedback_drives_the_safe_duty_within_50_ms(tcu, model):

@@ -8,6 +8,8 @@ controller by subclassing :class:`Controller` and decorating it with :func:`regi
 
 - ``pi``: PI with anti-windup on the measured (or virtual-sensor) pressure plus the
   static feedforward of the identified steady-state map, SIMC-tuned on the model.
+- ``ilc``: the ``pi`` controller plus a feedforward learnt over the repeated shifts of
+  a run, iteration to iteration (iterative learning control).
 - ``mpc``: model predictive control on the identified model: the model's free run on
   the commanded duties plus a SOL offset estimated from the feedback, one
   damped Gauss-Newton iteration per step on the network's analytic Jacobian
@@ -52,7 +54,8 @@ class Observation:
     ``pcsv``/``sol``: the duties applied at k; ``pressure``: the feedback for k (bar),
     the measured ``P_Eff`` or, with ``filtered``, the model's low-passed virtual-sensor
     value; ``reference``: the request for k + 1 .. k + 1 + PREVIEW (bar);
-    ``pcsv_plan``: the rule's PCSV duties for k + 1 .. k + PREVIEW (%).
+    ``pcsv_plan``: the rule's PCSV duties for k + 1 .. k + PREVIEW (%); ``step``: k
+    (-1 where the caller has no step index).
     """
 
     pcsv: float
@@ -61,6 +64,7 @@ class Observation:
     filtered: bool
     reference: np.ndarray
     pcsv_plan: np.ndarray
+    step: int = -1
 
 
 class Controller(ABC):
@@ -73,6 +77,13 @@ class Controller(ABC):
         self.model = model
         self.sol_limits = SOL_LIMITS
         self.rate = SOL_RATE
+
+    def prepare(self, reference: np.ndarray) -> None:  # noqa: B027 (a hook, optional)
+        """The whole request of the coming run (bar per step), before its first :meth:`start`.
+
+        Most controllers need only the preview of each :class:`Observation`; one that
+        learns over a run's repeated shifts (``ilc``) finds them here.
+        """
 
     @abstractmethod
     def start(self, pcsv: float, sol: float, pressure: float) -> None:
@@ -165,6 +176,116 @@ class PiController(Controller):
         if not at_limit:
             self.integral += e * STEP_S / self.tau_i
             sol = self._limit(ff + self.kc * (e + self.integral), obs.sol)
+        self.sol = sol
+        return sol
+
+
+@register
+class IlcController(PiController):
+    """PI+feedforward plus a SOL feedforward learnt over a run's repeated shifts (P-type ILC).
+
+    :meth:`prepare` cuts the request into trials, each beginning where the request
+    leaves the open clutch; trials with the same requests step for step are the
+    iterations of one shift. The PI and its map feedforward run as in ``pi``; the learnt
+    correction of the coming step is added before the duty limits. After iteration j of
+    a shift ends, its correction becomes ``c[i] <- Q(c[i] + L e[i + d])``: ``e`` the
+    error (request minus feedback) of that iteration, ``d`` the model's delay in steps
+    (the FOPDT dead time plus the low-pass's delay plus the one step a command waits),
+    ``L = ILC_GAIN / K`` (``K`` the FOPDT gain, so each iteration removes about that
+    share of a steady error), ``Q`` a centred moving average over :data:`ILC_SMOOTH`
+    steps, within +-:data:`ILC_MAX` %. An iteration interrupted by the safe duty (or
+    without feedback) teaches nothing. All from the model and the rule; nothing here
+    was tuned on a run.
+    """
+
+    name = "ilc"
+    description = "PI+feedforward plus iterative learning control over repeated shifts"
+
+    #: Share of an iteration's error the next iteration's correction removes (0 < g < 1).
+    ILC_GAIN = 0.5
+    #: Width of the zero-phase moving average over a correction (steps, odd).
+    ILC_SMOOTH = 5
+    #: Largest learnt correction (SOL %).
+    ILC_MAX = 20.0
+    #: The request is open at or below this (bar): a trial begins where it rises past it.
+    OPEN_BELOW = -1.4
+
+    def __init__(self, model: ControlModel) -> None:
+        super().__init__(model)
+        self.learn_gain = self.ILC_GAIN / self.fit.gain
+        lowpass = model.prefilter(0)
+        self.delay = round((self.fit.dead_s + lowpass.group_delay_s) / STEP_S) + 1
+        self.prepare(np.zeros(2))
+
+    def settings(self) -> dict:
+        return {
+            **super().settings(),
+            "ilc": {
+                "gain": self.ILC_GAIN,
+                "learn_gain_pct_per_bar": self.learn_gain,
+                "delay_steps": self.delay,
+                "smooth_steps": self.ILC_SMOOTH,
+                "max_pct": self.ILC_MAX,
+            },
+        }
+
+    def prepare(self, reference: np.ndarray) -> None:
+        p = np.asarray(reference, dtype=float)
+        self.p_ref = p
+        opens = p <= self.OPEN_BELOW
+        starts = [0, *(k for k in range(1, len(p)) if opens[k - 1] and not opens[k])]
+        ends = [*starts[1:], len(p)]
+        self.trial_of = np.zeros(len(p), dtype=int)
+        self.offset_in = np.zeros(len(p), dtype=int)
+        #: per trial: the key of its shift (its requests), its first step and its errors
+        self.trials: list[tuple[bytes, int, np.ndarray]] = []
+        for index, (start, end) in enumerate(zip(starts, ends, strict=True)):
+            self.trial_of[start:end] = index
+            self.offset_in[start:end] = np.arange(end - start)
+            key = np.round(p[start:end], 6).tobytes()
+            self.trials.append((key, start, np.full(end - start, np.nan)))
+        self.corrections: dict[bytes, np.ndarray] = {}
+        #: (shift number, iteration, RMSE of the iteration in bar), in the order learnt
+        self.history: list[tuple[int, int, float]] = []
+        self._shift_numbers: dict[bytes, int] = {}
+
+    def start(self, pcsv: float, sol: float, pressure: float) -> None:
+        super().start(pcsv, sol, pressure)
+        # a restart (after the safe duty) spoils the iteration under way
+        for _, _, errors in self.trials:
+            if np.isfinite(errors).any():
+                errors[:] = np.nan
+
+    def _learn(self, index: int) -> None:
+        key, _, errors = self.trials[index]
+        if not np.isfinite(errors).all():
+            return
+        number = self._shift_numbers.setdefault(key, len(self._shift_numbers))
+        iteration = sum(1 for n, _, _ in self.history if n == number)
+        self.history.append((number, iteration, float(np.sqrt(np.mean(errors**2)))))
+        ahead = np.concatenate([errors[self.delay :], np.zeros(min(self.delay, len(errors)))])
+        learnt = self.corrections.get(key, np.zeros(len(errors))) + self.learn_gain * ahead
+        width = min(self.ILC_SMOOTH, len(learnt))
+        padded = np.pad(learnt, width // 2, mode="edge")
+        smooth = np.convolve(padded, np.ones(width) / width, mode="valid")[: len(learnt)]
+        self.corrections[key] = np.clip(smooth, -self.ILC_MAX, self.ILC_MAX)
+        errors[:] = np.nan
+
+    def update(self, obs: Observation) -> float:
+        k = obs.step
+        if not 0 <= k < len(self.p_ref):
+            raise ValueError("the ilc controller needs Observation.step within the prepared run")
+        index = int(self.trial_of[k])
+        _, start, errors = self.trials[index]
+        errors[k - start] = self.p_ref[k] - obs.pressure
+        if k - start == len(errors) - 1:
+            self._learn(index)
+        sol = super().update(obs)
+        if k + 1 < len(self.p_ref):
+            key = self.trials[int(self.trial_of[k + 1])][0]
+            learnt = self.corrections.get(key)
+            if learnt is not None:
+                sol = self._limit(sol + float(learnt[self.offset_in[k + 1]]), obs.sol)
         self.sol = sol
         return sol
 

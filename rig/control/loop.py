@@ -192,6 +192,7 @@ class ControlLoop:
         }
         sensor = VirtualSensor(self.model) if feedback == "observer" else None
         sol_open = SOL_LIMITS[0]
+        controller.prepare(reference.p_ref)
         controller.start(plan[0], sol_open, float(reference.p_ref[0]))
         if sensor is not None:
             sensor.start(plan[0], sol_open)
@@ -272,6 +273,7 @@ class ControlLoop:
                         filtered=estimate is not None,
                         reference=reference.preview(k + 1, PREVIEW + 1),
                         pcsv_plan=plan[np.minimum(np.arange(k + 1, k + 1 + PREVIEW), n - 1)],
+                        step=k,
                     )
                     began, began_cpu = time.perf_counter(), time.thread_time()
                     sol_k = controller.update(obs)
