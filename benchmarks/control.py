@@ -7,6 +7,8 @@
 2. Lockstep, model mismatch: the same cases on a second unit (``rig tcu
    --plant-params``, :data:`UNIT_B`: parameters moved within +-8 %, entrained air
    1.5 %), controlled with the default unit's shipped models. Bar: MPC still <= 0.6 x PI.
+   Then, beyond the bars, ``ilc`` against ``pi`` on 60 s of identical shifts (target
+   4 bar), with each repeated shift's RMSE iteration by iteration.
 3. Realtime (``--realtime``, instead of 1 and 2): MPC with sensor feedback on
    ``--seconds`` (default 60) of repeated shifts at 100 Hz against ``rig tcu --clock
    realtime``. Bar: 0 failsafe steps and 0 missed deadlines; prints both counts, the
@@ -107,6 +109,30 @@ def lockstep_part(hub, sup, tcu_args, out: Path | None, label: str):
     return stage
 
 
+def ilc_part(hub, sup, seconds: float) -> dict:
+    """Beyond the bars: PI and ILC on ``seconds`` of identical shifts (target 4 bar)."""
+    from rig.control.controllers import make_controller
+    from rig.control.loop import ControlLoop
+    from rig.control.model import ControlModel
+
+    bus_args = ["-i", "rig_hub", "-c", hub.channel]
+    tcu = sup.start_rig("rig tcu", ["tcu", *bus_args, "--clock", "lockstep", "--seed", "9"])
+    try:
+        model = ControlModel.load(rig.MODELS_DIR)
+        reference = build_reference("shifts", duration=seconds, level=4.0)
+        with open_bus(None, interface="rig_hub", channel=hub.channel) as bus:
+            loop = ControlLoop(bus, model)
+            pi = run_metrics(loop.run(reference, make_controller("pi", model), progress=False))
+            ilc = make_controller("ilc", model)
+            learnt = run_metrics(loop.run(reference, ilc, progress=False))
+    finally:
+        sup.stop(tcu)
+    per_shift: dict[int, list[float]] = {}
+    for number, _, rmse in ilc.history:
+        per_shift.setdefault(number, []).append(rmse)
+    return {"pi": pi, "ilc": learnt, "iterations": [v for v in per_shift.values() if len(v) > 1]}
+
+
 def realtime_part(hub, sup, seconds: float, out: Path | None) -> dict:
     from rig.control.controllers import make_controller
     from rig.control.loop import ControlLoop
@@ -184,6 +210,7 @@ def main(argv=None) -> int:
             second = lockstep_part(
                 hub, sup, ["--seed", "8", "--plant-params", str(unit_b)], args.out, "unit-b"
             )
+            ilc = ilc_part(hub, sup, 60.0)
     rows = default.rows + second.rows
     for row in rows:
         row["reference"] = f"{row['reference']} ({row['unit']})"
@@ -226,6 +253,14 @@ def main(argv=None) -> int:
     ]
     for text, ok in bars:
         print(f"- {verdict(ok)}: {text}")
+    learning = "; ".join(
+        " -> ".join(f"{v:.3f}" for v in errors) + " bar" for errors in ilc["iterations"]
+    )
+    print(
+        f"- beyond the bars: ILC on 60 s of identical shifts (target 4 bar, default unit): RMSE "
+        f"{ilc['ilc']['rmse_bar']:.3f} bar against PI's {ilc['pi']['rmse_bar']:.3f}; per shift, "
+        f"iteration by iteration: {learning}"
+    )
     print(f"\n({time.perf_counter() - started:.0f} s wall)")
     if args.out is not None:
         (args.out / "metrics.json").write_text(json.dumps(rows, indent=1) + "\n")
