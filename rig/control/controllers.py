@@ -189,8 +189,9 @@ class IlcController(PiController):
     iterations of one shift. The PI and its map feedforward run as in ``pi``; the learnt
     correction of the coming step is added before the duty limits. After iteration j of
     a shift ends, its correction becomes ``c[i] <- Q(c[i] + L e[i + d])``: ``e`` the
-    error (request minus feedback) of that iteration, ``d`` the model's delay in steps
-    (the FOPDT dead time plus the low-pass's delay plus the one step a command waits),
+    error (request minus feedback) of that iteration, ``d`` the delay in steps from a
+    command to the feedback it moves (the FOPDT dead time, plus the low-pass's delay for
+    the low-passed virtual sensor, plus the one step a command waits),
     ``L = ILC_GAIN / K`` (``K`` the FOPDT gain, so each iteration removes about that
     share of a steady error), ``Q`` a centred moving average over :data:`ILC_SMOOTH`
     steps, within +-:data:`ILC_MAX` %. An iteration interrupted by the safe duty (or
@@ -213,8 +214,13 @@ class IlcController(PiController):
     def __init__(self, model: ControlModel) -> None:
         super().__init__(model)
         self.learn_gain = self.ILC_GAIN / self.fit.gain
-        lowpass = model.prefilter(0)
-        self.delay = round((self.fit.dead_s + lowpass.group_delay_s) / STEP_S) + 1
+        lag = model.prefilter(0).group_delay_s
+        #: per kind of feedback (low-passed or not): command to feedback, in steps
+        self.delays = {
+            filtered: round((self.fit.dead_s + (lag if filtered else 0.0)) / STEP_S) + 1
+            for filtered in (False, True)
+        }
+        self.filtered = False
         self.prepare(np.zeros(2))
 
     def settings(self) -> dict:
@@ -223,7 +229,7 @@ class IlcController(PiController):
             "ilc": {
                 "gain": self.ILC_GAIN,
                 "learn_gain_pct_per_bar": self.learn_gain,
-                "delay_steps": self.delay,
+                "delay_steps": {"sensor": self.delays[False], "observer": self.delays[True]},
                 "smooth_steps": self.ILC_SMOOTH,
                 "max_pct": self.ILC_MAX,
             },
@@ -263,7 +269,8 @@ class IlcController(PiController):
         number = self._shift_numbers.setdefault(key, len(self._shift_numbers))
         iteration = sum(1 for n, _, _ in self.history if n == number)
         self.history.append((number, iteration, float(np.sqrt(np.mean(errors**2)))))
-        ahead = np.concatenate([errors[self.delay :], np.zeros(min(self.delay, len(errors)))])
+        delay = self.delays[self.filtered]
+        ahead = np.concatenate([errors[delay:], np.zeros(min(delay, len(errors)))])
         learnt = self.corrections.get(key, np.zeros(len(errors))) + self.learn_gain * ahead
         width = min(self.ILC_SMOOTH, len(learnt))
         padded = np.pad(learnt, width // 2, mode="edge")
@@ -275,6 +282,7 @@ class IlcController(PiController):
         k = obs.step
         if not 0 <= k < len(self.p_ref):
             raise ValueError("the ilc controller needs Observation.step within the prepared run")
+        self.filtered = obs.filtered
         index = int(self.trial_of[k])
         _, start, errors = self.trials[index]
         errors[k - start] = self.p_ref[k] - obs.pressure
