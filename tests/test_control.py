@@ -478,7 +478,12 @@ def test_controllers_as_processes_against_rig_tcu(isolated):
     with HubProcess() as hub, Supervisor(ready_timeout=60.0) as sup:
         bus_args = ["-i", "rig_hub", "-c", hub.channel]
         tcu = sup.start_rig("rig tcu", ["tcu", *bus_args, "--clock", "lockstep", "--seed", "3"])
-        for name, feedback in (("pi", "sensor"), ("mpc", "sensor"), ("mpc", "observer")):
+        for name, feedback in (
+            ("pi", "sensor"),
+            ("ilc", "sensor"),
+            ("mpc", "sensor"),
+            ("mpc", "observer"),
+        ):
             out = isolated / f"{name}-{feedback}.json"
             done = subprocess.run(
                 [
