@@ -24,6 +24,8 @@ from rig.campaign import Supervisor
 from rig.codec import Codec
 from rig.control.controllers import (
     CONTROLLERS,
+    OFFSET_MAX,
+    OFFSET_MIN_GAIN,
     Controller,
     Observation,
     make_controller,
@@ -31,7 +33,7 @@ from rig.control.controllers import (
 )
 from rig.control.loop import SAFE_SOL, ControlLoop, ControlRun
 from rig.control.metrics import run_metrics
-from rig.control.model import ControlModel
+from rig.control.model import ControlModel, VirtualSensor
 from rig.control.reference import (
     OPEN_BAR,
     TUNING_SEED,
@@ -230,83 +232,130 @@ def test_mpc_compiles_its_step_before_the_first_step():
         "built = compiled()\n"
         "mpc.start(30.0, 20.0, -1.5)\n"
         "mpc.update(Observation(30.0, 20.0, -1.4, False, np.full(21, 3.0), np.full(20, 30.0)))\n"
-        "print(built['mpc_solve'], built == compiled())\n"
+        "print(built['mpc_step'], built == compiled())\n"
     )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     assert done.stdout.split() == ["1", "True"]
 
 
-def numpy_mpc_solve(mpc, obs: Observation, sol_now: float) -> np.ndarray:
-    """The MPC's real-time iteration written out in numpy: the compiled one's specification."""
-    model, n = mpc.model, mpc.horizon
-    size = n // mpc.blocks
-    lo, hi = mpc.sol_limits
-    expand = np.kron(np.eye(mpc.blocks), np.ones((size, 1)))
-    moves = np.eye(n) - np.eye(n, k=-1)
-    pf = mpc.lowpass.predict(mpc.xp, obs.pcsv_plan[:n])
-    rf = np.concatenate([mpc.past_ref, obs.reference])[: n + 1]
-    toeplitz = mpc.lowpass.toeplitz[:n, :n]
-    free_s = mpc.lowpass.free[:n] @ mpc.xs + mpc.offset
+class NumpyMpc:
+    """The MPC's step written out in numpy, on its own state: the compiled step's specification."""
 
-    def cost(theta):
-        u = expand @ theta
-        y, _ = model.rollout(mpc.state, pf, free_s + toeplitz @ u)
-        du = moves @ u
-        du[0] -= sol_now
-        return np.sum((y - rf) ** 2) + mpc.move_weight * np.sum(du**2)
+    def __init__(self, mpc) -> None:
+        self.mpc, self.model = mpc, mpc.model
+        self.lowpass, self.state = mpc.lowpass, mpc.model.state()
+        self.ff_starts = 0
 
-    plan, ref = obs.pcsv_plan, obs.reference
-    ff = np.clip(
-        [
-            model.feedforward(
-                plan[min((i + 1) * size, len(plan)) - 1], ref[min((i + 1) * size, len(ref) - 1)]
-            )
-            for i in range(mpc.blocks)
-        ],
-        lo,
-        hi,
-    )
-    theta = ff if cost(ff) < cost(mpc.theta) else mpc.theta.copy()
-    for _ in range(mpc.iterations):
-        u = expand @ theta
-        y, jac = model.rollout(mpc.state, pf, free_s + toeplitz @ u, jacobian=True)
-        j_theta = jac @ toeplitz @ expand
-        du = moves @ u
-        du[0] -= sol_now
-        d_theta = moves @ expand
-        hess = j_theta.T @ j_theta + mpc.move_weight * d_theta.T @ d_theta
-        grad = j_theta.T @ (y - rf) + mpc.move_weight * d_theta.T @ du
-        hess += (1e-6 + 1e-3 * np.trace(hess) / mpc.blocks) * np.eye(mpc.blocks)
-        theta = np.clip(theta + np.linalg.solve(hess, -grad), lo, hi)
-    previous = sol_now
-    for i in range(mpc.blocks):
-        theta[i] = np.clip(np.clip(theta[i], previous - mpc.rate, previous + mpc.rate), lo, hi)
-        previous = theta[i]
-    return theta
+    def start(self, pcsv: float, sol: float, pressure: float) -> None:
+        self.y_model = self.model.steady_pressure(pcsv, sol)
+        self.state.reset_to(pcsv, sol, self.y_model)
+        self.xp, self.xs, self.xy = (self.lowpass.settled(v) for v in (pcsv, sol, pressure))
+        self.past_ref = None
+        self.offset = 0.0
+        self.theta = np.full(self.mpc.blocks, sol)
+
+    def update(self, obs: Observation) -> float:
+        mpc, model = self.mpc, self.model
+        self.xp, pf_k = self.lowpass.step(self.xp, obs.pcsv)
+        self.xs, sf_k = self.lowpass.step(self.xs, obs.sol)
+        yf_k = obs.pressure
+        if not obs.filtered:
+            self.xy, yf_k = self.lowpass.step(self.xy, obs.pressure)
+        if self.past_ref is None:
+            self.past_ref = np.full(mpc.ref_delay, float(obs.reference[0]))
+        s = sf_k + self.offset
+        gain = (model.steady_pressure(pf_k, s + 1.0) - model.steady_pressure(pf_k, s - 1.0)) / 2
+        if gain > OFFSET_MIN_GAIN:
+            self.offset += mpc.offset_gain * (yf_k - self.y_model) / gain
+            self.offset = min(max(self.offset, -OFFSET_MAX), OFFSET_MAX)
+        self.state.push(pf_k, sf_k + self.offset, self.y_model)
+        self.y_model = model.next_output(self.state)
+        self.theta = self.solve(obs, obs.sol)
+        if mpc.ref_delay:
+            self.past_ref = np.append(self.past_ref[1:], obs.reference[0])
+        return float(self.theta[0])
+
+    def solve(self, obs: Observation, sol_now: float) -> np.ndarray:
+        mpc, model, n = self.mpc, self.model, self.mpc.horizon
+        size = n // mpc.blocks
+        lo, hi = mpc.sol_limits
+        expand = np.kron(np.eye(mpc.blocks), np.ones((size, 1)))
+        moves = np.eye(n) - np.eye(n, k=-1)
+        pf = self.lowpass.predict(self.xp, obs.pcsv_plan[:n])
+        rf = np.concatenate([self.past_ref, obs.reference])[: n + 1]
+        toeplitz = self.lowpass.toeplitz[:n, :n]
+        free_s = self.lowpass.free[:n] @ self.xs + self.offset
+
+        def cost(theta):
+            u = expand @ theta
+            y, _ = model.rollout(self.state, pf, free_s + toeplitz @ u)
+            du = moves @ u
+            du[0] -= sol_now
+            return np.sum((y - rf) ** 2) + mpc.move_weight * np.sum(du**2)
+
+        plan, ref = obs.pcsv_plan, obs.reference
+        ff = np.clip(
+            [
+                model.feedforward(
+                    plan[min((i + 1) * size, len(plan)) - 1],
+                    ref[min((i + 1) * size, len(ref) - 1)],
+                )
+                for i in range(mpc.blocks)
+            ],
+            lo,
+            hi,
+        )
+        if cost(ff) < cost(self.theta):
+            theta = ff
+            self.ff_starts += 1
+        else:
+            theta = self.theta.copy()
+        for _ in range(mpc.iterations):
+            u = expand @ theta
+            y, jac = model.rollout(self.state, pf, free_s + toeplitz @ u, jacobian=True)
+            j_theta = jac @ toeplitz @ expand
+            du = moves @ u
+            du[0] -= sol_now
+            d_theta = moves @ expand
+            hess = j_theta.T @ j_theta + mpc.move_weight * d_theta.T @ d_theta
+            grad = j_theta.T @ (y - rf) + mpc.move_weight * d_theta.T @ du
+            hess += (1e-6 + 1e-3 * np.trace(hess) / mpc.blocks) * np.eye(mpc.blocks)
+            theta = np.clip(theta + np.linalg.solve(hess, -grad), lo, hi)
+        previous = sol_now
+        for i in range(mpc.blocks):
+            theta[i] = np.clip(np.clip(theta[i], previous - mpc.rate, previous + mpc.rate), lo, hi)
+            previous = theta[i]
+        return theta
 
 
-@pytest.mark.parametrize("iterations", [1, 3])
-def test_compiled_mpc_step_equals_its_numpy_specification(model, iterations):
-    """Along a closed-loop upshift on the plant, the compiled solve gives the numpy one's duties."""
+@pytest.mark.parametrize("feedback, iterations", [("sensor", 1), ("sensor", 3), ("observer", 1)])
+def test_compiled_mpc_step_equals_its_numpy_specification(model, feedback, iterations):
+    """Along a closed-loop upshift on a unit of its own, the compiled step gives numpy's duties."""
     mpc = make_controller("mpc", model, iterations=iterations)
-    plant = Plant(load_params(), seed=3)
+    spec = NumpyMpc(mpc)
+    plant = Plant(load_params(overrides={"apc.sol_coil_resistance_ohm": 3.4}), seed=3)
+    sensor = VirtualSensor(model) if feedback == "observer" else None
     reference = build_reference("upshift")
     pcsv = model.line_pressure_duty(4.5)
     sol = 20.0
     plant.reset(pcsv, sol)
-    mpc.start(pcsv, sol, OPEN_BAR)
-    compared = 0
+    for controller in (mpc, spec):
+        controller.start(pcsv, sol, OPEN_BAR)
+    if sensor is not None:
+        sensor.start(pcsv, sol)
     for k in range(len(reference) - 1):
         _, p_eff = plant.step(pcsv, sol)
-        obs = Observation(pcsv, sol, p_eff, False, reference.preview(k + 1, 21), np.full(20, pcsv))
-        if k % 7 == 3:
-            expected = numpy_mpc_solve(mpc, obs, sol)
-            np.testing.assert_allclose(mpc._solve_step(obs, sol), expected[0], atol=1e-9)
-            np.testing.assert_allclose(mpc.theta, expected, atol=1e-9)
-            compared += 1
+        pressure = p_eff if sensor is None else sensor.update(pcsv, sol)
+        obs = Observation(
+            pcsv, sol, pressure, sensor is not None, reference.preview(k + 1, 21), np.full(20, pcsv)
+        )
         sol = mpc.update(obs)
-    assert compared > 30 and mpc.ff_starts > 0
+        np.testing.assert_allclose(sol, spec.update(obs), atol=1e-9)
+        np.testing.assert_allclose(mpc.theta, spec.theta, atol=1e-9)
+        np.testing.assert_allclose(mpc.offset, spec.offset, atol=1e-12)
+    assert mpc.ff_starts == spec.ff_starts > 0
+    assert (abs(mpc.offset) > 0.1) == (feedback == "sensor"), mpc.offset
 
 
 def test_line_pressure_rule_keeps_the_margin(model):

@@ -307,10 +307,14 @@ class MpcController(Controller):
     (the model predicts the pressure as its training data were filtered, which lags
     the pressure by that delay; delaying the request rather than filtering it keeps
     its steps sharp, which halved the fill overshoot), plus ``move_weight`` times the
-    squared SOL moves. The SOL sequence is
-    ``blocks`` values, each held ``horizon / blocks`` steps. With sensor feedback, the
-    low-passed measurement corrects a SOL offset the model runs with (``offset_gain``;
-    see :meth:`_estimate_offset`); with the virtual sensor there is nothing to correct.
+    squared SOL moves. The SOL sequence is ``blocks`` values, each held
+    ``horizon / blocks`` steps. With sensor feedback, the low-passed measurement corrects
+    a SOL offset the model runs with: a unit from the tolerance band (coil resistance,
+    spring preloads, orifices) mostly shifts its SOL characteristic, so each step the
+    offset moves by ``offset_gain`` of the duty that explains the model's error (that
+    error over the steady-state map's local gain, only where the gain exceeds
+    :data:`OFFSET_MIN_GAIN`, within +-:data:`OFFSET_MAX`); with the virtual sensor there
+    is nothing to correct. A step is one compiled call (:mod:`rig.control.kernel`).
     The weights (``move_weight``, ``offset_gain``) are selected by
     ``benchmarks/control_tuning.py`` on the tuning set only (random shifts,
     :func:`~rig.control.reference.tuning_reference`, on the default unit and a band unit of
@@ -346,8 +350,9 @@ class MpcController(Controller):
         #: the low-passed SOL over the horizon: free @ x + toeplitz @ u
         self.free = np.ascontiguousarray(self.lowpass.free[:horizon])
         self.toeplitz = np.ascontiguousarray(self.lowpass.toeplitz[:horizon, :horizon])
-        #: the blocked sequence u[k+1+j] = theta[j // (horizon / blocks)]; each block's end
-        self.block_ends = (np.arange(blocks) + 1) * (horizon // blocks)
+        lp = self.lowpass
+        contiguous = np.ascontiguousarray
+        self.filter_ss = (contiguous(lp.A), contiguous(lp.B), contiguous(lp.C), float(lp.D))
         grid, table = model.steady_state()
         self.ss_map = (grid, np.ascontiguousarray(table), SOL_GRID)
         self.state: NarxState = model.state()
@@ -376,72 +381,36 @@ class MpcController(Controller):
 
     def start(self, pcsv: float, sol: float, pressure: float) -> None:
         # the model's free run from a steady state at the held duties
-        self.y_model = self.model.steady_pressure(pcsv, sol)
-        self.state.reset_to(pcsv, sol, self.y_model)
-        self.xp = self.lowpass.settled(pcsv)
-        self.xs = self.lowpass.settled(sol)
-        self.xy = self.lowpass.settled(pressure)
+        y_model = self.model.steady_pressure(pcsv, sol)
+        self.state.reset_to(pcsv, sol, y_model)
+        self.filters = np.array([self.lowpass.settled(v) for v in (pcsv, sol, pressure)])
+        #: [SOL offset (%), the model's output for the coming step (bar)]
+        self.memory = np.array([0.0, y_model])
         self.past_ref: np.ndarray | None = None
-        self.offset = 0.0
-        self.theta = np.full(self.blocks, sol)
+        self.theta = np.full(self.blocks, float(sol))
 
-    def _solve_step(self, obs: Observation, sol_now: float) -> float:
-        """One real-time iteration, compiled (:func:`rig.control.kernel.mpc_solve`)."""
-        from rig.control import kernel
-
-        n, m = self.horizon, self.model
-        assert self.past_ref is not None
-        plan, reference = obs.pcsv_plan, obs.reference
-        pf = self.lowpass.predict(self.xp, np.asarray(plan[:n], dtype=float))
-        hp = np.concatenate([((pf - m.u_mean[0]) / m.u_std[0])[::-1], self.state.uhist[:, 0]])
-        rf = np.concatenate([self.past_ref, reference])[: n + 1]
-        free_s = self.free @ self.xs + self.offset
-        # each block's start point: the map's duty for the request at the block's end
-        ff_pcsv = plan[np.minimum(self.block_ends - 1, len(plan) - 1)]
-        ff_ref = reference[np.minimum(self.block_ends, len(reference) - 1)]
-        theta, from_ff = kernel.mpc_solve(
-            self.state.ylags, hp, np.ascontiguousarray(self.state.uhist[:, 1]), free_s,
-            self.toeplitz, rf, self.theta, ff_pcsv, ff_ref, sol_now, self.move_weight,
-            self.sol_limits[0], self.sol_limits[1], self.rate, self.iterations, *self.ss_map,
-            *m.network,
-        )  # fmt: skip
-        self.ff_starts += from_ff
-        self.theta = theta
-        return float(theta[0])
-
-    def _estimate_offset(self, pcsv: float, sol: float, pressure: float) -> None:
-        """Move the SOL offset by ``offset_gain`` of the duty that explains the error.
-
-        A unit from the tolerance band (coil resistance, spring preloads, orifices)
-        mostly shifts its SOL characteristic; the error of the model's free run, divided
-        by the map's local gain, is the duty offset that would explain it.
-        """
-        s = sol + self.offset
-        gain = (
-            self.model.steady_pressure(pcsv, s + 1.0) - self.model.steady_pressure(pcsv, s - 1.0)
-        ) / 2
-        if gain > OFFSET_MIN_GAIN:
-            self.offset += self.offset_gain * (pressure - self.y_model) / gain
-            self.offset = min(max(self.offset, -OFFSET_MAX), OFFSET_MAX)
+    @property
+    def offset(self) -> float:
+        """The SOL offset (%) the sensor feedback attributes to the unit."""
+        return float(self.memory[0])
 
     def update(self, obs: Observation) -> float:
-        # step k through the filters and the model's free run
-        self.xp, pf_k = self.lowpass.step(self.xp, obs.pcsv)
-        self.xs, sf_k = self.lowpass.step(self.xs, obs.sol)
-        if obs.filtered:
-            yf_k = obs.pressure
-        else:
-            self.xy, yf_k = self.lowpass.step(self.xy, obs.pressure)
+        """One compiled step, :func:`rig.control.kernel.mpc_step` (see the class doc)."""
+        from rig.control import kernel
+
         if self.past_ref is None:
             self.past_ref = np.full(self.ref_delay, float(obs.reference[0]))
-        # the reference filter's state before r[k+1]
-        self._estimate_offset(pf_k, sf_k, yf_k)
-        self.state.push(pf_k, sf_k + self.offset, self.y_model)
-        self.y_model = self.model.next_output(self.state)
-        sol = self._solve_step(obs, obs.sol)
-        if self.ref_delay:
-            self.past_ref = np.append(self.past_ref[1:], obs.reference[0])
-        return sol
+        lo, hi = self.sol_limits
+        from_ff = kernel.mpc_step(
+            self.filters, *self.filter_ss, self.free, self.toeplitz, self.state.ylags,
+            self.state.uhist, self.memory, self.past_ref, self.theta,
+            float(obs.pcsv), float(obs.sol), float(obs.pressure), bool(obs.filtered),
+            np.asarray(obs.reference, dtype=float), np.asarray(obs.pcsv_plan, dtype=float),
+            self.move_weight, self.offset_gain, lo, hi, self.rate, self.iterations,
+            OFFSET_MIN_GAIN, OFFSET_MAX, *self.ss_map, *self.model.network,
+        )  # fmt: skip
+        self.ff_starts += from_ff
+        return float(self.theta[0])
 
 
 def describe_controllers() -> str:

@@ -1,6 +1,7 @@
 """The MPC's step compiled: free runs of a NARX network with forward sensitivities, the
-steady-state map's lookups, and the whole real-time iteration (:func:`mpc_solve`), so a
-step makes a handful of calls and allocations instead of some hundred numpy ones.
+steady-state map's lookups, the real-time iteration (:func:`mpc_solve`) and the whole
+step around it (:func:`mpc_step`: low-passes, SOL offset, the model's free run), so a
+step is one call instead of some hundred numpy ones.
 
 All numba functions of :mod:`rig.control` live in this one module (numba's on-disk cache
 only notices edits to the file that defines a cached function). Everything is in the
@@ -211,3 +212,99 @@ def mpc_solve(
         theta[b] = min(max(value, sol_lo), sol_hi)
         previous = theta[b]
     return theta, from_ff
+
+
+@njit(cache=True)
+def _filter_step(x, A, B, C, D, u):
+    """One sample of the state-space low-pass: ``x`` advanced in place, the filtered value out."""
+    y = D * u
+    for i in range(len(x)):
+        y += C[i] * x[i]
+    x[:] = A @ x + B * u
+    return y
+
+
+@njit(cache=True)
+def mpc_step(
+    filters, A, B, C, D, free, toeplitz, ylags, uhist, memory, past_ref, theta,
+    pcsv, sol, pressure, filtered, reference, plan,
+    move_weight, offset_gain, sol_lo, sol_hi, rate, iterations, min_gain, max_offset,
+    grid, table, sol_grid,
+    W1, b1, w2, b2, lo, hi, na, nb, nk, u_mean_p, u_std_p, u_mean_s, u_std_s, y_mean, y_std,
+):  # fmt: skip
+    """One MPC step (see :class:`rig.control.controllers.MpcController`), state in place.
+
+    Step k (duties ``pcsv``/``sol`` applied, feedback ``pressure``, already low-passed if
+    ``filtered``) goes through the low-passes (``filters``: the states of the PCSV, SOL
+    and pressure filters, rows 0-2) into the SOL offset estimate and the model's free run
+    (``ylags``/``uhist``: the network's delay lines, normalised; ``memory``: ``[offset,
+    model output]``); then :func:`mpc_solve` on the coming ``reference`` (k + 1 ...) and
+    PCSV ``plan``, from the previous blocks ``theta``, which it replaces. ``past_ref``:
+    the last requests, the delayed reference's head, shifted on. Returns whether the
+    solve started from the map's duties.
+    """
+    n = len(free)
+    pf_k = _filter_step(filters[0], A, B, C, D, pcsv)
+    sf_k = _filter_step(filters[1], A, B, C, D, sol)
+    yf_k = pressure if filtered else _filter_step(filters[2], A, B, C, D, pressure)
+    offset, y_model = memory[0], memory[1]
+    # the SOL offset: the model's error over the map's local gain (only where it has one)
+    row = map_row(pf_k, grid, table)
+    s = sf_k + offset
+    gain = (interp(s + 1.0, sol_grid, row) - interp(s - 1.0, sol_grid, row)) / 2
+    if gain > min_gain:
+        offset += offset_gain * (yf_k - y_model) / gain
+        offset = min(max(offset, -max_offset), max_offset)
+    # step k into the network's delay lines, then its y[k+1]
+    for i in range(na - 1, 0, -1):
+        ylags[i] = ylags[i - 1]
+    ylags[0] = (y_model - y_mean) / y_std
+    for i in range(uhist.shape[0] - 1, 0, -1):
+        uhist[i, 0] = uhist[i - 1, 0]
+        uhist[i, 1] = uhist[i - 1, 1]
+    uhist[0, 0] = (pf_k - u_mean_p) / u_std_p
+    uhist[0, 1] = (sf_k + offset - u_mean_s) / u_std_s
+    hidden, d = W1.shape
+    x = np.empty(d)
+    x[:na] = ylags
+    for j in range(nb + 1):
+        x[na + j] = uhist[nk - 1 + j, 0]
+        x[na + nb + 1 + j] = uhist[nk - 1 + j, 1]
+    yn = b2
+    for q in range(hidden):
+        a = b1[q]
+        for i in range(d):
+            a += W1[q, i] * x[i]
+        yn += w2[q] * 0.5 * (1.0 + math.tanh(0.5 * a))
+    y_model = min(max(yn, lo), hi) * y_std + y_mean
+    memory[0], memory[1] = offset, y_model
+    # the solve's inputs: the low-passed PCSV plan, the delayed request, SOL's free response
+    pf = free @ filters[0] + toeplitz @ plan[:n]
+    hist = uhist.shape[0]
+    hp = np.empty(n + hist)
+    for i in range(n):
+        hp[i] = (pf[n - 1 - i] - u_mean_p) / u_std_p
+    hp[n:] = uhist[:, 0]
+    hist_s = np.ascontiguousarray(uhist[:, 1])
+    delay = len(past_ref)
+    rf = np.empty(n + 1)
+    for j in range(n + 1):
+        rf[j] = past_ref[j] if j < delay else reference[j - delay]
+    free_s = free @ filters[1] + offset
+    blocks = len(theta)
+    size = n // blocks
+    ff_pcsv = np.empty(blocks)
+    ff_ref = np.empty(blocks)
+    for b in range(blocks):
+        ff_pcsv[b] = plan[min((b + 1) * size, len(plan)) - 1]
+        ff_ref[b] = reference[min((b + 1) * size, len(reference) - 1)]
+    solution, from_ff = mpc_solve(
+        ylags, hp, hist_s, free_s, toeplitz, rf, theta, ff_pcsv, ff_ref, sol, move_weight,
+        sol_lo, sol_hi, rate, iterations, grid, table, sol_grid,
+        W1, b1, w2, b2, lo, hi, na, nb, nk, u_mean_s, u_std_s, y_mean, y_std,
+    )  # fmt: skip
+    theta[:] = solution
+    if delay:
+        past_ref[: delay - 1] = past_ref[1:]
+        past_ref[delay - 1] = reference[0]
+    return from_ff

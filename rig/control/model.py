@@ -189,10 +189,11 @@ class ControlModel:
         self.lo_n = (limits[0] - self.y_mean) / self.y_std
         self.hi_n = (limits[1] - self.y_mean) / self.y_std
         self.W1, self.b1, self.w2, self.b2 = coupled.W1, coupled.b1, coupled.w2, coupled.b2
-        #: The network as :func:`rig.control.kernel.mpc_solve` takes it (normalised units).
+        #: The network and its scaling as :func:`rig.control.kernel.mpc_step` takes them.
         self.network = (
             self.W1, self.b1, self.w2, self.b2, self.lo_n, self.hi_n, self.na, self.nb, self.nk,
-            float(self.u_mean[1]), float(self.u_std[1]), float(self.y_mean), float(self.y_std),
+            float(self.u_mean[0]), float(self.u_std[0]), float(self.u_mean[1]),
+            float(self.u_std[1]), float(self.y_mean), float(self.y_std),
         )  # fmt: skip
         #: Columns of the SOL taps in the regressor.
         self.sol_cols = slice(self.na + self.nb + 1, self.na + 2 * (self.nb + 1))
