@@ -7,7 +7,7 @@ sends ``HIL_DutyCmd`` so that ``P_Eff`` tracks a pressure request:
 - :mod:`rig.control.model`: the identified combined model as the controllers use it
   (rollouts with analytic Jacobians, steady-state map, line-pressure rule, FOPDT fit,
   the virtual sensor);
-- :mod:`rig.control.controllers`: ``pi`` and ``mpc`` behind one interface and a registry;
+- :mod:`rig.control.controllers`: ``pi``, ``ilc`` and ``mpc`` behind one interface and a registry;
 - :mod:`rig.control.loop`: the loop on the bus (lockstep or realtime), feedback loss and
   the safe duty;
 - :mod:`rig.control.metrics`, :mod:`rig.control.plot`: per-run metrics and figures;
