@@ -33,6 +33,7 @@ from rig.control.model import (
     NarxState,
     Prefilter,
 )
+from rig.control.reference import OPEN_BAR
 from rig.errors import ConfigError
 from rig.vocab import STEP_S
 
@@ -209,7 +210,7 @@ class IlcController(PiController):
     #: Largest learnt correction (SOL %).
     ILC_MAX = 20.0
     #: The request is open at or below this (bar): a trial begins where it rises past it.
-    OPEN_BELOW = -1.4
+    OPEN_BELOW = OPEN_BAR + 0.1
 
     def __init__(self, model: ControlModel) -> None:
         super().__init__(model)
