@@ -160,35 +160,35 @@ class Exciter:
         self, profile, timeout_s: float, window: int, bar: tqdm, should_stop
     ) -> ExciteResult:
         steps = len(profile.t)
-        answers = sent = 0
+        answered = sent = 0
         start = time.perf_counter()
         progress_at = time.monotonic()
-        while answers < steps:
+        while answered < steps:
             if should_stop is not None and should_stop():
                 raise KeyboardInterrupt
-            while sent < steps and sent - answers < window:
+            while sent < steps and sent - answered < window:
                 self._send_step(profile, sent)
                 sent += 1
             try:
-                answer = self.answers.wait(answers, progress_at + timeout_s, sent - answers)
+                answer = self.answers.wait(answered, progress_at + timeout_s, sent - answered)
             except AnswerSkipped as skipped:
                 raise ExperimentError(
                     f"{profile.name}: the TCU answered step {skipped.answered} but not step "
-                    f"{answers}: " + self._why("it rejected that command (see its TCU_CmdStats)")
+                    f"{answered}: " + self._why("it rejected that command (see its TCU_CmdStats)")
                 ) from None
             if answer is None:
                 raise ExperimentError(
-                    f"{profile.name}: no {PRESSURE} answer to step {answers} within "
+                    f"{profile.name}: no {PRESSURE} answer to step {answered} within "
                     f"{timeout_s:g} s: " + self._why("is rig tcu running with --clock lockstep?")
                 )
-            answers += 1
+            answered += 1
             progress_at = time.monotonic()
             bar.update()
         return ExciteResult(
             profile.name,
             Clock.LOCKSTEP,
             steps,
-            answers,
+            answered,
             self.answers.bad,
             time.perf_counter() - start,
             foreign_commands=self.foreign_commands,
@@ -196,15 +196,15 @@ class Exciter:
 
     def _realtime(self, profile, bar: tqdm, should_stop) -> ExciteResult:
         steps = len(profile.t)
-        answers = 0
+        answered = 0
         jitter = JitterStats(STEP_S)
         schedule = DeadlineSchedule(STEP_S, max_catch_up=steps)
         start = time.perf_counter()
 
         def take(msg: can.Message | None) -> None:
-            nonlocal answers
+            nonlocal answered
             if msg is not None and self.answers.pressure(msg) is not None:
-                answers += 1
+                answered += 1
 
         for k in range(steps):
             if should_stop is not None and should_stop():
@@ -223,7 +223,7 @@ class Exciter:
             profile.name,
             Clock.REALTIME,
             steps,
-            answers,
+            answered,
             self.answers.bad,
             time.perf_counter() - start,
             jitter.summary(),
