@@ -5,10 +5,9 @@ of step k and asks the controller for step k + 1.
 
 - ``lockstep``: the TCU answers each command with ``TCU_Pressure`` carrying
   ``Step_Tick == k`` (paired by :class:`rig.excite.answers.Answers`, as ``rig excite``
-  pairs them); a closed loop has a
-  window of one command, since command k + 1 depends on answer k. An answer that does
-  not arrive within ``timeout_s`` (wall), or fails its E2E check, leaves step k
-  without feedback.
+  pairs them); a closed loop has a window of one command, since command k + 1 depends
+  on answer k. An answer that does not arrive within ``timeout_s`` (wall), or fails its
+  E2E check, leaves step k without feedback.
 - ``realtime``: commands go out on a drift-free 10 ms :class:`DeadlineSchedule`; the
   feedback is the newest valid ``TCU_Pressure`` received by then. A step whose
   command goes out a full period late (or is skipped) is a missed deadline.
