@@ -22,6 +22,7 @@ figures and a JSON of every metrics row.
 
     .venv/bin/python benchmarks/control.py --out out/control-bench   # lockstep bars
     .venv/bin/python benchmarks/control.py --realtime                # 60 s realtime bar
+    .venv/bin/python benchmarks/control.py --realtime --rt-priority 10   # under SCHED_FIFO
 """
 
 from __future__ import annotations
@@ -133,16 +134,24 @@ def ilc_part(hub, sup, seconds: float) -> dict:
     return {"pi": pi, "ilc": learnt, "iterations": [v for v in per_shift.values() if len(v) > 1]}
 
 
-def realtime_part(hub, sup, seconds: float, out: Path | None) -> dict:
+def realtime_part(hub, sup, seconds: float, out: Path | None, rt_priority: int = 0) -> dict:
+    """``seconds`` of shifts in realtime; with ``rt_priority``, controller and TCU under
+    ``SCHED_FIFO`` at that priority (as ``rig control/tcu --rt-priority``)."""
     from rig.control.controllers import make_controller
     from rig.control.loop import ControlLoop
     from rig.control.model import ControlModel
+    from rig.tcu.clock import use_realtime_priority
 
     load_before = os.getloadavg()
     bus_args = ["-i", "rig_hub", "-c", hub.channel]
-    tcu = sup.start_rig("rig tcu", ["tcu", *bus_args, "--clock", "realtime", "--seed", "11"])
+    priority = ["--rt-priority", str(rt_priority)] if rt_priority else []
+    tcu = sup.start_rig(
+        "rig tcu", ["tcu", *bus_args, "--clock", "realtime", "--seed", "11", *priority]
+    )
     try:
         model = ControlModel.load(rig.MODELS_DIR)
+        if rt_priority and (problem := use_realtime_priority(rt_priority)) is not None:
+            raise SystemExit(f"--rt-priority {rt_priority}: {problem}")
         with open_bus(None, interface="rig_hub", channel=hub.channel) as bus:
             run = ControlLoop(bus, model).run(
                 build_reference("shifts", duration=seconds),
@@ -166,7 +175,7 @@ def realtime_main(args) -> int:
     """The realtime bar alone: ``args.seconds`` of shifts, the counts and the load printed."""
     started = time.perf_counter()
     with HubProcess() as hub, Supervisor(ready_timeout=120.0) as sup:
-        row = realtime_part(hub, sup, args.seconds, args.out)
+        row = realtime_part(hub, sup, args.seconds, args.out, args.rt_priority)
     after = os.getloadavg()
     print(metrics_table([row]))
     before = row["load_average_before"]
@@ -178,6 +187,11 @@ def realtime_main(args) -> int:
         f"{row['rmse_bar']} bar, compute p50/p99/max {row['compute_ms_p50']}/"
         f"{row['compute_ms_p99']}/{row['compute_ms_max']} ms wall; load average "
         f"{before[0]:.2f} before, {after[0]:.2f} after, on {os.cpu_count()} cores"
+        + (
+            f"; controller and TCU under SCHED_FIFO priority {args.rt_priority}"
+            if args.rt_priority
+            else "; normal scheduling"
+        )
     )
     print(f"\n({time.perf_counter() - started:.0f} s wall)")
     if args.out is not None:
@@ -195,6 +209,14 @@ def main(argv=None) -> int:
     )
     parser.add_argument(
         "--seconds", type=float, default=60.0, metavar="S", help="realtime run (default 60)"
+    )
+    parser.add_argument(
+        "--rt-priority",
+        type=int,
+        default=0,
+        metavar="N",
+        help="realtime: controller and rig tcu under SCHED_FIFO at priority N (needs "
+        "CAP_SYS_NICE; default 0, normal scheduling, which the bar is stated for)",
     )
     args = parser.parse_args(argv)
     if args.out is not None:
