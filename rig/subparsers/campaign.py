@@ -56,8 +56,9 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
         "--calibration",
         type=Path,
         metavar="FILE",
-        help="with --faults: diagnose every log with this detector calibration (JSON, "
-        "benchmarks/diagnosis.py writes one) and the --models, and write DIR/diagnosis.md, "
+        help="with --faults: diagnose every log with this detector calibration (diagnosis.npz, "
+        "from rig observe --calibrate or benchmarks/diagnosis.py) and the --models, and write "
+        "DIR/diagnosis.md, "
         "DIR/diagnosis.json and a figure per log",
     )
     parser.add_argument(
