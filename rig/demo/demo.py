@@ -27,8 +27,8 @@ from rig.demo.result import DemoConfig, DemoResult
 from rig.errors import ExperimentError, RigError, StageError
 from rig.ident.dataset import read_log
 from rig.ident.pipeline import default_config, evaluate, identify, save
-from rig.status import fields_text
 from rig.profiles.presets import TRAINING_PRESETS
+from rig.status import fields_text
 from rig.vocab import CAMPAIGN_ORDER, Clock, ModelKind, PresetName
 
 log = logging.getLogger("rig.demo")
