@@ -4,9 +4,10 @@
    sensorless) on the shift presets (upshift, downshift, 10 s of repeated shifts).
    Bars: MPC RMSE <= 0.6 x PI's; MPC fill overshoot <= 0.3 bar; MPC observer RMSE
    within 1.5 x MPC sensor's; controller compute p99 <= 2 ms.
-2. Lockstep, model mismatch: the same cases on a second unit (``rig tcu
-   --plant-params``, :data:`UNIT_B`: parameters moved within +-8 %, entrained air
-   1.5 %), controlled with the default unit's shipped models. Bar: MPC still <= 0.6 x PI.
+2. Lockstep, model mismatch: the same cases on other units drawn from the production
+   tolerance band (``--units``, default 1 2 3: ``rig.suite.units.draw_unit``, through
+   ``rig tcu --plant-params``), controlled with the default unit's shipped models. Bar:
+   MPC still <= 0.6 x PI, on every unit (each printed, and the worst).
    Then, beyond the bars, ``ilc`` against ``pi`` on 60 s of identical shifts (target
    4 bar), with each repeated shift's RMSE iteration by iteration.
 3. Realtime (``--realtime``, instead of 1 and 2): MPC with sensor feedback on
@@ -44,24 +45,8 @@ from rig.campaign import Supervisor
 from rig.control.metrics import metrics_table, run_metrics
 from rig.control.reference import build_reference
 from rig.control.stage import CASES, run_control_stage
+from rig.suite.units import draw_unit, write_unit
 from rig.vocab import Clock
-
-#: The second unit: coil resistances, spring preloads, an orifice and entrained air moved
-#: within the production band (parameter names and ranges: rig/plant/default_params.toml).
-UNIT_B = """\
-# a second unit: warm SOL coil, cooler PCSV coil, weaker return spring, stiffer
-# feedback-valve spring, a smaller signal supply orifice and more entrained air
-[oil]
-entrained_air_percent = 1.5       # default 0.5
-[mpc]
-pcsv_coil_resistance_ohm = 4.7    # -6 %
-regulator_spring_preload_n = 15.2 # +5 %
-[apc]
-sol_coil_resistance_ohm = 3.4     # +6 %
-return_spring_preload_n = 600.0   # -6 %
-feedback_valve_spring_preload_n = 2.6  # +4 %
-signal_supply_orifice_mm = 0.40   # -5 %
-"""
 
 PRESETS = ("upshift", "downshift", "shifts")
 
@@ -203,6 +188,14 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", type=Path, help="directory for figures and metrics JSON")
     parser.add_argument(
+        "--units",
+        type=int,
+        nargs="+",
+        default=[1, 2, 3],
+        metavar="K",
+        help="model mismatch: production-band units (rig.suite.units.draw_unit; default 1 2 3)",
+    )
+    parser.add_argument(
         "--realtime",
         action="store_true",
         help="the realtime bar only: --seconds of shifts against rig tcu --clock realtime",
@@ -224,22 +217,35 @@ def main(argv=None) -> int:
     if args.realtime:
         return realtime_main(args)
     started = time.perf_counter()
-    with tempfile.TemporaryDirectory(prefix="rig-control-bench-") as tmp:
-        unit_b = Path(tmp) / "unit_b.toml"
-        unit_b.write_text(UNIT_B)
-        with HubProcess() as hub, Supervisor(ready_timeout=120.0) as sup:
-            default = lockstep_part(hub, sup, ["--seed", "7"], args.out, "default")
-            second = lockstep_part(
-                hub, sup, ["--seed", "8", "--plant-params", str(unit_b)], args.out, "unit-b"
+    with (
+        tempfile.TemporaryDirectory(prefix="rig-control-bench-") as tmp,
+        HubProcess() as hub,
+        Supervisor(ready_timeout=120.0) as sup,
+    ):
+        default = lockstep_part(hub, sup, ["--seed", "7"], args.out, "default")
+        others = {}
+        for k in args.units:
+            unit = draw_unit(k)
+            path = write_unit(unit, Path(tmp) / f"{unit.name}.toml")
+            others[unit.name] = lockstep_part(
+                hub,
+                sup,
+                ["--seed", str(8 + k), "--plant-params", str(path)],
+                args.out,
+                unit.name,
             )
-            ilc = ilc_part(hub, sup, 60.0)
-    rows = default.rows + second.rows
+        ilc = ilc_part(hub, sup, 60.0)
+    rows = default.rows + [row for part in others.values() for row in part.rows]
     for row in rows:
         row["reference"] = f"{row['reference']} ({row['unit']})"
     print(metrics_table(rows))
     print()
     pi, mpc, obs = (pooled_rmse(default, c, f) for c, f in CASES)
-    pi_b, mpc_b, obs_b = (pooled_rmse(second, c, f) for c, f in CASES)
+    mismatch = {
+        name: tuple(pooled_rmse(part, c, f) for c, f in CASES) for name, part in others.items()
+    }
+    worst = max(mismatch, key=lambda name: mismatch[name][1] / mismatch[name][0])
+    pi_b, mpc_b, obs_b = mismatch[worst]
     overshoot = case_max(default, "mpc", "sensor", "fill_overshoot_bar")
     overshoot_obs = case_max(default, "mpc", "observer", "fill_overshoot_bar")
     overshoot_pi = case_max(default, "pi", "sensor", "fill_overshoot_bar")
@@ -263,8 +269,10 @@ def main(argv=None) -> int:
             obs / mpc <= 1.5,
         ),
         (
-            f"unit B, default models: MPC/PI RMSE {mpc_b:.3f} / {pi_b:.3f} = {mpc_b / pi_b:.2f}"
-            f" (observer {obs_b:.3f}) (bar <= 0.6)",
+            "production-band units, default models: MPC/PI RMSE "
+            + ", ".join(f"{n} {m / p:.2f}" for n, (p, m, _o) in mismatch.items())
+            + f"; worst {worst}: {mpc_b:.3f} / {pi_b:.3f} = {mpc_b / pi_b:.2f} (observer "
+            f"{obs_b:.3f}) (bar <= 0.6 on every unit)",
             mpc_b / pi_b <= 0.6,
         ),
         (
