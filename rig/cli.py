@@ -2,7 +2,8 @@
 
 Each subcommand module defines ``add_subparser(subparsers)`` which registers its
 parser and sets ``func`` (called with the parsed namespace, returns an exit code).
-A subcommand is named like its module. Only the module of the subcommand being
+A subcommand is named like its module; a module whose name starts with ``_`` holds
+helpers the subcommands share and is none. Only the module of the subcommand being
 run is imported, and the modules import their heavy dependencies in ``func``, so
 a process pays for what it uses (``rig tcu`` never loads torch or matplotlib).
 """
@@ -22,7 +23,13 @@ from rig.errors import RigError
 
 
 def subcommand_names() -> list[str]:
-    return sorted(info.name for info in pkgutil.iter_modules(subparsers.__path__))
+    """The modules of :mod:`rig.subparsers` that are subcommands: all but those named ``_*``
+    (helpers the subcommands share)."""
+    return sorted(
+        info.name
+        for info in pkgutil.iter_modules(subparsers.__path__)
+        if not info.name.startswith("_")
+    )
 
 
 def invoked_subcommand(argv: Sequence[str]) -> str | None:

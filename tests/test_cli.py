@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import json
 import os
+import pkgutil
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 
+from rig import subparsers
 from rig.cli import build_parser, invoked_subcommand, subcommand_names
 
 HEAVY = ("torch", "matplotlib", "numba", "scipy", "cantools", "tqdm", "rig.plant", "rig.codec")
@@ -42,6 +44,13 @@ def test_every_module_is_a_subcommand_of_its_name(capsys: pytest.CaptureFixture[
             build_parser(only=name).parse_args([name, "--help"])
         assert exited.value.code == 0
         assert capsys.readouterr().out.startswith(f"usage: rig {name} ")
+
+
+def test_a_module_named_with_an_underscore_is_a_helper_not_a_subcommand() -> None:
+    modules = {info.name for info in pkgutil.iter_modules(subparsers.__path__)}
+    assert "_lockstep" in modules
+    assert subcommand_names() == sorted(name for name in modules if not name.startswith("_"))
+    assert invoked_subcommand(["_lockstep", "--help"]) is None
 
 
 @pytest.mark.parametrize(

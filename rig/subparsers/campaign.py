@@ -8,7 +8,7 @@ from pathlib import Path
 
 from rig.bus import add_bus_arguments
 from rig.errors import ConfigError
-from rig.subparsers.excite import add_lockstep_arguments, check_lockstep_arguments
+from rig.subparsers._lockstep import add_lockstep_arguments, check_lockstep_arguments
 from rig.vocab import CAMPAIGN_ORDER, CLOCKS, Clock
 
 

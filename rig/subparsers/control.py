@@ -12,7 +12,7 @@ from rig.bus import add_bus_arguments
 from rig.control import FEEDBACKS
 from rig.control.controllers import CONTROLLERS, describe_controllers
 from rig.control.reference import PRESETS, TYPES
-from rig.subparsers.excite import add_lockstep_arguments, check_lockstep_arguments
+from rig.subparsers._lockstep import add_lockstep_arguments, check_lockstep_arguments
 from rig.vocab import CLOCKS, Clock
 
 log = logging.getLogger("rig.control")

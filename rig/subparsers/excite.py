@@ -4,13 +4,11 @@ from __future__ import annotations
 
 import argparse
 import logging
-import math
 import sys
 
 from rig.bus import add_bus_arguments
-from rig.errors import ConfigError
-from rig.excite import DEFAULT_WINDOW
 from rig.profiles import add_profile_arguments, profile_from_args
+from rig.subparsers._lockstep import add_lockstep_arguments, check_lockstep_arguments
 from rig.vocab import CLOCKS, Clock
 
 log = logging.getLogger("rig.excite")
@@ -28,35 +26,6 @@ class _OwnErrorsParser(argparse.ArgumentParser):
         if extras:
             self.error(f"unrecognized arguments: {' '.join(extras)}")
         return namespace, extras
-
-
-def add_lockstep_arguments(parser: argparse.ArgumentParser, window: bool = True) -> None:
-    """``--timeout`` and (unless ``window`` is false) ``--window``, as every command that
-    sends experiments in lockstep takes them; :func:`check_lockstep_arguments` checks them."""
-    parser.add_argument(
-        "--timeout",
-        type=float,
-        default=1.0,
-        metavar="S",
-        help="lockstep: longest wait for one TCU_Pressure answer (default: %(default)s s)",
-    )
-    if window:
-        parser.add_argument(
-            "--window",
-            type=int,
-            default=DEFAULT_WINDOW,
-            metavar="N",
-            help="lockstep: commands sent ahead of their answers; the TCU still steps once per "
-            "command in order, so results do not depend on it (default: %(default)s)",
-        )
-
-
-def check_lockstep_arguments(args: argparse.Namespace) -> None:
-    """:class:`ConfigError` for a ``--timeout`` not positive and finite, a ``--window`` below 1."""
-    if not 0 < args.timeout < math.inf:  # also refuses NaN
-        raise ConfigError(f"--timeout {args.timeout}: must be positive and finite")
-    if getattr(args, "window", 1) < 1:
-        raise ConfigError(f"--window {args.window}: must be at least 1")
 
 
 def add_subparser(subparsers: argparse._SubParsersAction) -> None:
