@@ -8,7 +8,7 @@ import can
 import numpy as np
 import pytest
 
-from rig.errors import ExperimentError
+from rig.errors import BusError, ExperimentError
 from rig.excite import Exciter
 from rig.excite.inprocess import lockstep_tcu
 from rig.profiles import build_profile
@@ -102,6 +102,47 @@ def test_realtime_sends_every_step_with_its_tick():
             ticks.append(exciter.codec.decode(msg).signals["Cmd_Tick"])
     assert result.steps == 20 and result.send_jitter.steps == 20
     assert ticks == list(range(20))
+
+
+class FailingBus(can.BusABC):
+    """A bus whose every send fails, as a vanished adapter's does."""
+
+    def __init__(self) -> None:
+        super().__init__(channel="failing")
+
+    def send(self, msg, timeout=None):
+        raise can.CanOperationError("adapter gone")
+
+    def _recv_internal(self, timeout):
+        return None, False
+
+
+def test_commands_carry_the_step_as_their_wrapping_tick_and_name_a_failed_send():
+    from rig.codec import Codec
+    from rig.excite.commands import Commands
+
+    channel = f"cmd-{uuid.uuid4()}"
+    with (
+        can.Bus(interface="virtual", channel=channel) as listener,
+        can.Bus(interface="virtual", channel=channel) as bus,
+    ):
+        commands = Commands(bus, Codec())
+        for step in (0, 1, commands.modulus, commands.modulus + 2):
+            commands.send(step, 12.5, 80)
+        decoded = []
+        while (msg := listener.recv(0)) is not None:
+            decoded.append(Codec().decode(msg).signals)
+    assert commands.modulus == 65536
+    assert [s["Cmd_Tick"] for s in decoded] == [0, 1, 0, 2]
+    assert {(s["PCSV_Duty"], s["SOL_Duty"]) for s in decoded} == {(12.5, 80.0)}
+    with pytest.raises(BusError, match=r"bus lost while sending HIL_DutyCmd step 7: adapter gone"):
+        Commands(FailingBus(), Codec()).send(7, 10.0, 0.0)
+
+
+@pytest.mark.parametrize("clock", ["lockstep", "realtime"])
+def test_a_failed_send_stops_the_experiment_with_one_bus_error(clock):
+    with pytest.raises(BusError, match=r"bus lost while sending HIL_DutyCmd step 0"):
+        Exciter(FailingBus()).run(build_profile("const", duration=0.1), clock=clock, progress=False)
 
 
 @pytest.mark.parametrize(

@@ -44,11 +44,11 @@ from rig.control import FEEDBACKS
 from rig.control.controllers import PREVIEW, Controller, Observation
 from rig.control.model import SOL_LIMITS, ControlModel, VirtualSensor
 from rig.control.reference import Reference
-from rig.errors import BusError
 from rig.excite.answers import Answers
+from rig.excite.commands import Commands
 from rig.tcu.clock import DeadlineSchedule
 from rig.tcu.core import TcuConfig
-from rig.vocab import COMMAND, PRESSURE, STEP_S, TICK_SIGNALS, Clock, tick_modulus
+from rig.vocab import PRESSURE, STEP_S, TICK_SIGNALS, Clock
 
 #: Feedback older than this is lost (s).
 FEEDBACK_TIMEOUT_S = 0.050
@@ -134,7 +134,7 @@ class ControlLoop:
         self.model = model
         self.codec = codec or Codec()
         self.answers = Answers(bus, self.codec)
-        self.modulus = tick_modulus(self.codec, COMMAND)
+        self.commands = Commands(bus, self.codec)
 
     def pcsv_plan(self, reference: Reference) -> np.ndarray:
         """PCSV duty per step: the line-pressure rule on the highest request coming up."""
@@ -219,7 +219,7 @@ class ControlLoop:
                     lateness, skipped = schedule.wait()
                     if lateness >= STEP_S or skipped:
                         run.missed_deadlines += 1 + skipped
-                self._send(k, pcsv_k, sol_k)
+                self.commands.send(k, pcsv_k, sol_k)
                 run.pcsv[k], run.sol[k], run.failsafe[k] = pcsv_k, sol_k, in_failsafe
                 if schedule is None:
                     p = self._answer(k, timeout_s, run)
@@ -293,15 +293,6 @@ class ControlLoop:
         return run
 
     # -- frames ---------------------------------------------------------------------
-
-    def _send(self, k: int, pcsv: float, sol: float) -> None:
-        msg = self.codec.encode(
-            COMMAND, {"PCSV_Duty": pcsv, "SOL_Duty": sol, "Cmd_Tick": k % self.modulus}
-        )
-        try:
-            self.bus.send(msg)
-        except (can.CanError, OSError) as exc:
-            raise BusError(f"bus lost while sending {COMMAND} step {k}: {exc}") from exc
 
     def _answer(self, k: int, timeout_s: float, run: ControlRun) -> float | None:
         """Lockstep: ``P_Eff`` of the valid answer to step k, or ``None`` after ``timeout_s``."""

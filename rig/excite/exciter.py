@@ -10,9 +10,10 @@ import can
 from tqdm import tqdm
 
 from rig.codec import Codec
-from rig.errors import BusError, ExperimentError
+from rig.errors import ExperimentError
 from rig.excite import DEFAULT_WINDOW
 from rig.excite.answers import Answers, AnswerSkipped
+from rig.excite.commands import Commands
 from rig.tcu.clock import DeadlineSchedule, JitterStats, JitterSummary
 from rig.vocab import (
     CLOCKS,
@@ -21,9 +22,7 @@ from rig.vocab import (
     PRESSURE,
     STATUS,
     STEP_S,
-    TICK_SIGNALS,
     Clock,
-    tick_modulus,
 )
 
 
@@ -80,8 +79,8 @@ class Exciter:
         self.bus = bus
         self.codec = codec or Codec()
         self.answers = Answers(bus, self.codec)
+        self.commands = Commands(bus, self.codec)
         self.tcu_ids = {self.codec.frame_id(name) for name in (PRESSURE, STATUS, CMD_STATS)}
-        self.tick_modulus = tick_modulus(self.codec, COMMAND)
 
     def run(
         self,
@@ -130,22 +129,6 @@ class Exciter:
                 return
         raise ExperimentError(f"no frame from the TCU on the bus within {timeout_s:g} s")
 
-    # -- frames ---------------------------------------------------------------------
-
-    def _send_step(self, profile, k: int) -> None:
-        msg = self.codec.encode(
-            COMMAND,
-            {
-                "PCSV_Duty": float(profile.pcsv_duty[k]),
-                "SOL_Duty": float(profile.sol_duty[k]),
-                TICK_SIGNALS[COMMAND]: k % self.tick_modulus,
-            },
-        )
-        try:
-            self.bus.send(msg)
-        except (can.CanError, OSError) as exc:
-            raise BusError(f"bus lost while sending {COMMAND} step {k}: {exc}") from exc
-
     # -- clocks ---------------------------------------------------------------------
 
     @property
@@ -167,7 +150,7 @@ class Exciter:
             if should_stop is not None and should_stop():
                 raise KeyboardInterrupt
             while sent < steps and sent - answered < window:
-                self._send_step(profile, sent)
+                self.commands.send(sent, profile.pcsv_duty[sent], profile.sol_duty[sent])
                 sent += 1
             try:
                 answer = self.answers.wait(answered, progress_at + timeout_s, sent - answered)
@@ -211,7 +194,7 @@ class Exciter:
                 raise KeyboardInterrupt
             lateness, _ = schedule.wait()
             jitter.add(lateness)
-            self._send_step(profile, k)
+            self.commands.send(k, profile.pcsv_duty[k], profile.sol_duty[k])
             bar.update()
             while (msg := self.answers.recv(0.0)) is not None:
                 take(msg)

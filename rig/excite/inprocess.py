@@ -17,6 +17,7 @@ from contextlib import contextmanager
 import can
 
 from rig.tcu import TcuConfig, TcuCore, TcuRunner
+from rig.vocab import Clock
 
 
 @contextmanager
@@ -29,7 +30,7 @@ def lockstep_tcu(plant, prefix: str = "tcu") -> Iterator[tuple[str, TcuRunner]]:
     """
     channel = f"{prefix}-{uuid.uuid4()}"
     bus = can.Bus(interface="virtual", channel=channel)
-    runner = TcuRunner(bus, TcuCore(plant, TcuConfig(clock="lockstep")))
+    runner = TcuRunner(bus, TcuCore(plant, TcuConfig(clock=Clock.LOCKSTEP)))
     thread = threading.Thread(target=runner.run, daemon=True)
     thread.start()
     try:
