@@ -3,7 +3,8 @@
 Traffic is lockstep traffic made in-process by :func:`rig.diagnosis.lockstep_frames` (the
 TCU core and the exciter's frames without a transport; see its docstring). Before the
 figures, a sample is run over a python-can virtual bus with the real
-:class:`rig.tcu.TcuRunner` and :class:`rig.excite.Exciter` and compared tick by tick.
+:class:`rig.tcu.TcuRunner` (:func:`rig.excite.inprocess.lockstep_tcu`) and
+:class:`rig.excite.Exciter` and compared tick by tick.
 
 1. calibration on healthy training runs: every suite family and validation preset at
    each ``--temps`` oil temperature (``--envelope validation``: the five validation
@@ -27,7 +28,6 @@ import argparse
 import itertools
 import json
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -40,14 +40,14 @@ from rig.diagnosis.evaluate import calibrate_frames, diagnose_frames
 from rig.diagnosis.report import DiagnosisReport, plot_trace, score
 from rig.diagnosis.traffic import lockstep_frames
 from rig.excite import Exciter
+from rig.excite.inprocess import lockstep_tcu
 from rig.faults import KINDS, FaultSpec
 from rig.observer.models import CALIBRATION_FILE, load_observer
 from rig.observer.offline import observe_frames
 from rig.plant import Plant
 from rig.profiles import build_profile
 from rig.suite.families import FAMILIES
-from rig.tcu import TcuConfig, TcuCore, TcuRunner
-from rig.vocab import PRESSURE, STEP_S, Clock
+from rig.vocab import PRESSURE, STEP_S, TICK_SIGNALS, Clock
 
 VALIDATION = ("mpc-slow", "mpc-step", "apc-slow", "apc-step", "combined")
 
@@ -83,30 +83,24 @@ def healthy_experiments(envelope: str, temps: list[float], duration: float, seed
 def bus_sample(model_codec: Codec, duration: float, seed: int) -> float:
     """Largest |P_Eff| difference by tick between the virtual-bus run and the in-process one."""
     profile = build_profile("apc-step", duration=duration)
-    channel = f"faults-bench-{time.monotonic_ns()}"
+    pressure_id, tick = model_codec.frame_id(PRESSURE), TICK_SIGNALS[PRESSURE]
     with (
-        can.Bus(interface="virtual", channel=channel) as tcu_bus,
+        lockstep_tcu(Plant(seed=seed), "faults-bench") as (channel, _),
         can.Bus(interface="virtual", channel=channel) as host_bus,
         can.Bus(interface="virtual", channel=channel) as log_bus,
     ):
-        core = TcuCore(Plant(seed=seed), TcuConfig(clock=Clock.LOCKSTEP))
-        runner = TcuRunner(tcu_bus, core)
-        thread = threading.Thread(target=runner.run, daemon=True)
-        thread.start()
-        Exciter(host_bus).run(profile, clock="lockstep", progress=False)
-        runner.stop()
-        thread.join(5.0)
+        Exciter(host_bus).run(profile, clock=Clock.LOCKSTEP, progress=False)
         bus_p: dict[int, float] = {}
         while (msg := log_bus.recv(0.0)) is not None:
-            if msg.arbitration_id == model_codec.frame_id(PRESSURE):
+            if msg.arbitration_id == pressure_id:
                 s = model_codec.decode(msg).signals
-                bus_p[int(s["Step_Tick"])] = float(s["P_Eff"])
+                bus_p[int(s[tick])] = float(s["P_Eff"])
     frames, _ = lockstep_frames(profile, seed=seed, codec=model_codec)
     local = {}
     for msg in frames:
-        if msg.arbitration_id == model_codec.frame_id(PRESSURE):
+        if msg.arbitration_id == pressure_id:
             s = model_codec.decode(msg).signals
-            local[int(s["Step_Tick"])] = float(s["P_Eff"])
+            local[int(s[tick])] = float(s["P_Eff"])
     if set(bus_p) != set(local):
         raise SystemExit(f"bus sample: {len(bus_p)} ticks over the bus, {len(local)} in-process")
     return max(abs(bus_p[k] - local[k]) for k in local)
