@@ -18,6 +18,14 @@ from rig.ident import (
     train_narx,
 )
 from rig.ident.delays import DelayStructure, Normalisation
+from rig.ident.modelfile import (
+    MODEL_FAMILIES,
+    checked_int,
+    checked_real,
+    checked_reals,
+    field_error,
+    register_family,
+)
 
 
 @pytest.fixture(scope="module")
@@ -160,3 +168,70 @@ def test_edited_and_mismatched_files(tmp_path, models):
         z.writestr("W1.npy", b"")
     with pytest.raises(ModelFileError, match=r"nohead.npz"):
         load_model(tmp_path / "nohead.npz")
+
+
+@pytest.mark.parametrize(
+    ("read", "value", "message"),
+    [
+        (lambda v: checked_real(v, "h"), True, "field h: must be a real number, got bool"),
+        (lambda v: checked_real(v, "h"), "1", "field h: must be a real number, got str"),
+        (lambda v: checked_real(v, "h"), float("nan"), "field h: must be finite, got nan"),
+        (lambda v: checked_real(v, "h", positive=True), 0, "field h: must be positive, got 0"),
+        (lambda v: checked_int(v, "w", 1, 9), 2.0, "field w: must be an integer, got float"),
+        (lambda v: checked_int(v, "w", 1, 9), False, "field w: must be an integer, got bool"),
+        (lambda v: checked_int(v, "w", 1, 9), 10, "field w: must be in 1..9, got 10"),
+        (lambda v: checked_reals(v, 2, "e"), [1.0], "field e: must be a list of 2 real numbers"),
+        (lambda v: checked_reals(v, 2, "e", True), [1, -1], "field e[1]: must be positive, got -1"),
+    ],
+)
+def test_the_field_readers_name_the_field_and_its_problem(read, value, message):
+    with pytest.raises(ModelFileError) as refused:
+        read(value)
+    assert str(refused.value) == message
+
+
+def test_the_field_readers_return_checked_values():
+    assert checked_real(3, "h", positive=True) == 3.0 and type(checked_real(3, "h")) is float
+    assert checked_int(4, "w", 1, 9) == 4
+    assert checked_reals([1, 2.5], 2, "e").tolist() == [1.0, 2.5]
+    assert str(field_error("parts.mpc.dt", "must be positive")) == (
+        "field parts.mpc.dt: must be positive"
+    )
+
+
+class Gain:
+    """A model of a family registered outside the model file module, like the calibration."""
+
+    kind = "test-gain"
+
+    def __init__(self, gain: float, taps: int) -> None:
+        self.gain, self.taps = gain, taps
+
+
+class GainFamily:
+    kind = Gain.kind
+
+    def header(self, model: Gain) -> dict:
+        return {"kind": self.kind, "gain": model.gain, "taps": model.taps}
+
+    def arrays(self, model: Gain) -> dict:
+        return {"w": np.full(model.taps, model.gain)}
+
+    def shapes(self, header) -> dict:
+        return {"w": (checked_int(header.get("taps"), "taps", 1, 8),)}
+
+    def build(self, header, arrays) -> Gain:
+        return Gain(checked_real(header.get("gain"), "gain", positive=True), len(arrays["w"]))
+
+
+def test_a_family_registered_elsewhere_checks_its_fields_with_the_public_readers(tmp_path):
+    register_family(GainFamily())
+    try:
+        path = save_model(Gain(2.0, 3), tmp_path / "gain.npz")
+        loaded = load_model(path)
+        assert isinstance(loaded, Gain) and (loaded.gain, loaded.taps) == (2.0, 3)
+        bad = _rewrite(path, tmp_path / "bad.npz", header_edit=lambda h: h.update(gain=-1.0))
+        with pytest.raises(ModelFileError, match=r"bad\.npz: field gain: must be positive"):
+            load_model(bad)
+    finally:
+        MODEL_FAMILIES.pop(Gain.kind)

@@ -17,13 +17,21 @@ import re
 from collections.abc import Mapping
 from itertools import pairwise
 from pathlib import Path
-from typing import Any, cast
+from typing import Any
 
 import numpy as np
 
 from rig.diagnosis.detector import CALIBRATION_KIND, Calibration
 from rig.errors import ModelFileError
-from rig.ident.modelfile import _fail, _int, _real, _reals, load_model, register_family, save_model
+from rig.ident.modelfile import (
+    checked_int,
+    checked_real,
+    checked_reals,
+    field_error,
+    load_model,
+    register_family,
+    save_model,
+)
 
 #: The calibration's file name in a models directory.
 CALIBRATION_FILE = "diagnosis.npz"
@@ -38,10 +46,10 @@ SHA256 = re.compile(r"^[0-9a-f]{64}$")
 def _edges(header: Mapping[str, Any], name: str) -> list[float]:
     value = header.get(name)
     if not isinstance(value, list) or not 1 <= len(value) <= MAX_EDGES:
-        raise _fail(name, f"must be a list of 1 to {MAX_EDGES} real numbers")
-    edges = [float(x) for x in _reals(value, len(value), name)]
+        raise field_error(name, f"must be a list of 1 to {MAX_EDGES} real numbers")
+    edges = [float(x) for x in checked_reals(value, len(value), name)]
     if any(b <= a for a, b in pairwise(edges)):
-        raise _fail(name, "must be strictly increasing")
+        raise field_error(name, "must be strictly increasing")
     return edges
 
 
@@ -79,13 +87,13 @@ class CalibrationFamily:
             or len(sources) > MAX_SOURCES
             or not all(isinstance(s, str) for s in sources)
         ):
-            raise _fail("sources", f"must be a list of at most {MAX_SOURCES} strings")
+            raise field_error("sources", f"must be a list of at most {MAX_SOURCES} strings")
         fingerprint = header.get("model_sha256")
         if not isinstance(fingerprint, str) or not SHA256.match(fingerprint):
-            raise _fail("model_sha256", "must be the sha256 (64 hex digits) of the models")
+            raise field_error("model_sha256", "must be the sha256 (64 hex digits) of the models")
         for name in ("std1", "std2"):
             if not np.all(arrays[name] > 0):
-                raise _fail(f"array {name}", "standard deviations must be positive")
+                raise field_error(f"array {name}", "standard deviations must be positive")
         return Calibration(
             edges=_edges(header, "edges"),
             temp_edges=_edges(header, "temp_edges"),
@@ -93,12 +101,16 @@ class CalibrationFamily:
             std1=arrays["std1"].tolist(),
             mean2=arrays["mean2"].tolist(),
             std2=arrays["std2"].tolist(),
-            h1=_real(header.get("h1"), "h1", positive=True),
-            h2=_real(header.get("h2"), "h2", positive=True),
-            w1=_int(header.get("w1"), "w1", 1, MAX_WINDOW),
-            w2=_int(header.get("w2"), "w2", 1, MAX_WINDOW),
-            training_hours=_real(header.get("training_hours"), "training_hours", positive=True),
-            target_per_hour=_real(header.get("target_per_hour"), "target_per_hour", positive=True),
+            h1=checked_real(header.get("h1"), "h1", positive=True),
+            h2=checked_real(header.get("h2"), "h2", positive=True),
+            w1=checked_int(header.get("w1"), "w1", 1, MAX_WINDOW),
+            w2=checked_int(header.get("w2"), "w2", 1, MAX_WINDOW),
+            training_hours=checked_real(
+                header.get("training_hours"), "training_hours", positive=True
+            ),
+            target_per_hour=checked_real(
+                header.get("target_per_hour"), "target_per_hour", positive=True
+            ),
             sources=list(sources),
             model_sha256=fingerprint,
         )
@@ -109,8 +121,7 @@ register_family(CalibrationFamily())
 
 def save_calibration(calibration: Calibration, path: str | Path) -> Path:
     """Write ``calibration`` to ``path`` through the model file writer (atomically)."""
-    # save_model is typed for the identifier's models; it saves any registered family.
-    return save_model(cast(Any, calibration), path)
+    return save_model(calibration, path)
 
 
 def load_calibration(path: str | Path) -> Calibration:

@@ -65,6 +65,14 @@ MAX_INPUTS = 64
 Shape = tuple[int | str, ...]
 
 
+class SavableModel(Protocol):
+    """Anything :func:`save_model` writes: a model of a registered family, found by ``kind``."""
+
+    @property
+    def kind(self) -> str:
+        """The family's ``kind`` (:data:`MODEL_FAMILIES`)."""
+
+
 class ModelFamily(Protocol):
     """How one family of models is written to, and read back from, a model file."""
 
@@ -121,9 +129,14 @@ class Rejection:
 
 
 # -- checked header fields --------------------------------------------------------------
+# The model loader's field readers: every family of the registry (this module's and those
+# registered elsewhere, such as the diagnosis calibration) checks its header with them, so
+# a bad field is reported the same way whatever the file.
 
 
-def _fail(field: str, problem: str) -> ModelFileError:
+def field_error(field: str, problem: str) -> ModelFileError:
+    """The :class:`ModelFileError` for header field ``field`` (e.g. ``parts.mpc.dt``):
+    ``field FIELD: PROBLEM``; the loader prefixes the file's path."""
     return ModelFileError(f"field {field}: {problem}")
 
 
@@ -134,32 +147,38 @@ def _typename(value: Any) -> str:
 def _object(header: Mapping[str, Any], key: str, field: str) -> dict[str, Any]:
     value = header.get(key)
     if not isinstance(value, dict):
-        raise _fail(field, f"must be an object, got {_typename(value)}")
+        raise field_error(field, f"must be an object, got {_typename(value)}")
     return value
 
 
-def _real(value: Any, field: str, positive: bool = False) -> float:
+def checked_real(value: Any, field: str, positive: bool = False) -> float:
+    """``value`` of header field ``field`` as a float: a finite JSON number (not a bool),
+    above 0 if ``positive``; else :func:`field_error`."""
     if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise _fail(field, f"must be a real number, got {_typename(value)}")
+        raise field_error(field, f"must be a real number, got {_typename(value)}")
     if not math.isfinite(value):
-        raise _fail(field, f"must be finite, got {value}")
+        raise field_error(field, f"must be finite, got {value}")
     if positive and value <= 0:
-        raise _fail(field, f"must be positive, got {value}")
+        raise field_error(field, f"must be positive, got {value}")
     return float(value)
 
 
-def _int(value: Any, field: str, lo: int, hi: int) -> int:
+def checked_int(value: Any, field: str, lo: int, hi: int) -> int:
+    """``value`` of header field ``field`` as an int: a JSON integer (not a bool) in
+    ``lo..hi``; else :func:`field_error`."""
     if isinstance(value, bool) or not isinstance(value, int):
-        raise _fail(field, f"must be an integer, got {_typename(value)}")
+        raise field_error(field, f"must be an integer, got {_typename(value)}")
     if not lo <= value <= hi:
-        raise _fail(field, f"must be in {lo}..{hi}, got {value}")
+        raise field_error(field, f"must be in {lo}..{hi}, got {value}")
     return value
 
 
-def _reals(value: Any, n: int, field: str, positive: bool = False) -> np.ndarray:
+def checked_reals(value: Any, n: int, field: str, positive: bool = False) -> np.ndarray:
+    """``value`` of header field ``field`` as a float array: a list of exactly ``n`` numbers,
+    each checked by :func:`checked_real` (named ``FIELD[i]``); else :func:`field_error`."""
     if not isinstance(value, list) or len(value) != n:
-        raise _fail(field, f"must be a list of {n} real numbers")
-    return np.array([_real(v, f"{field}[{i}]", positive) for i, v in enumerate(value)])
+        raise field_error(field, f"must be a list of {n} real numbers")
+    return np.array([checked_real(v, f"{field}[{i}]", positive) for i, v in enumerate(value)])
 
 
 def _structure(header: Mapping[str, Any], prefix: str) -> DelayStructure:
@@ -172,12 +191,14 @@ def _structure(header: Mapping[str, Any], prefix: str) -> DelayStructure:
     }
     unknown = set(d) - set(known)
     if unknown:
-        raise _fail(prefix + "structure", f"unknown keys {', '.join(sorted(map(str, unknown)))}")
+        raise field_error(
+            prefix + "structure", f"unknown keys {', '.join(sorted(map(str, unknown)))}"
+        )
     values = {}
     for key, (lo, hi) in known.items():
         if key not in d and key in ("nk", "n_u"):
             continue  # DelayStructure's defaults
-        values[key] = _int(d.get(key), f"{prefix}structure.{key}", lo, hi)
+        values[key] = checked_int(d.get(key), f"{prefix}structure.{key}", lo, hi)
     return DelayStructure(**values)
 
 
@@ -185,10 +206,10 @@ def _normalisation(header: Mapping[str, Any], n_u: int, prefix: str) -> Normalis
     field = prefix + "normalisation"
     d = _object(header, "normalisation", field)
     return Normalisation(
-        _reals(d.get("u_mean"), n_u, field + ".u_mean"),
-        _reals(d.get("u_std"), n_u, field + ".u_std", positive=True),
-        _real(d.get("y_mean"), field + ".y_mean"),
-        _real(d.get("y_std"), field + ".y_std", positive=True),
+        checked_reals(d.get("u_mean"), n_u, field + ".u_mean"),
+        checked_reals(d.get("u_std"), n_u, field + ".u_std", positive=True),
+        checked_real(d.get("y_mean"), field + ".y_mean"),
+        checked_real(d.get("y_std"), field + ".y_std", positive=True),
     )
 
 
@@ -197,9 +218,9 @@ def _limits(header: Mapping[str, Any], prefix: str) -> tuple[float, float] | Non
     value = header.get("output_limits")
     if value is None:
         return None
-    lo, hi = _reals(value, 2, field)
+    lo, hi = checked_reals(value, 2, field)
     if not lo < hi:
-        raise _fail(field, f"lower limit {lo} is not below the upper {hi}")
+        raise field_error(field, f"lower limit {lo} is not below the upper {hi}")
     return float(lo), float(hi)
 
 
@@ -208,7 +229,7 @@ def _meta(header: Mapping[str, Any], prefix: str) -> dict[str, Any]:
     if value is None:
         return {}
     if not isinstance(value, dict):
-        raise _fail(prefix + "meta", f"must be an object, got {_typename(value)}")
+        raise field_error(prefix + "meta", f"must be an object, got {_typename(value)}")
     return value
 
 
@@ -249,7 +270,7 @@ class DelayFamily:
     ) -> DelayModel:
         structure = _structure(header, prefix)
         norm = _normalisation(header, structure.n_u, prefix)
-        dt = _real(header.get("dt"), prefix + "dt", positive=True)
+        dt = checked_real(header.get("dt"), prefix + "dt", positive=True)
         common = {"output_limits": _limits(header, prefix), "meta": _meta(header, prefix)}
         return self.make(structure, norm, dt, arrays, common)
 
@@ -321,7 +342,7 @@ class CombinedFamily:
         parts = _object(header, "parts", "parts")
         unknown = set(parts) - set(PARTS)
         if unknown:
-            raise _fail("parts", f"unknown parts {', '.join(sorted(map(str, unknown)))}")
+            raise field_error("parts", f"unknown parts {', '.join(sorted(map(str, unknown)))}")
         for needed in PARTS[:2]:
             if needed not in parts:
                 raise ModelFileError(f"combined model lacks its {needed.upper()} part")
@@ -333,7 +354,7 @@ class CombinedFamily:
             kind = part.get("kind")
             family = MODEL_FAMILIES.get(kind) if isinstance(kind, str) else None
             if not isinstance(family, DelayFamily):
-                raise _fail(f"parts.{name}.kind", f"unknown delay-model kind {kind!r}")
+                raise field_error(f"parts.{name}.kind", f"unknown delay-model kind {kind!r}")
             found[name] = (family, part)
         return found
 
@@ -387,11 +408,14 @@ def _checksum(arrays: Mapping[str, np.ndarray]) -> str:
 
 
 def save_model(
-    model: DelayModel | CombinedModel,
+    model: SavableModel,
     path: str | os.PathLike,
     rejected: Rejection | None = None,
 ) -> Path:
     """Write ``model`` to ``path`` (``.npz``), atomically (temporary file, then rename).
+
+    ``model`` is of any registered family (the identifier's models, a diagnosis
+    calibration); another is a :class:`ModelFileError`.
 
     ``rejected`` marks a model kept although the identifier's check ``rejected.check``
     failed: :func:`load_model` then refuses it unless asked to accept it.
@@ -477,16 +501,16 @@ def _read_npy(
                     file, max_header_size=NPY_HEADER_MAX
                 )
         except ValueError as exc:
-            raise _fail(field, f"not a .npy array ({exc})") from None
+            raise field_error(field, f"not a .npy array ({exc})") from None
         if found != np.dtype(dtype):
-            raise _fail(field, f"dtype {found}, must be {np.dtype(dtype)}")
+            raise field_error(field, f"dtype {found}, must be {np.dtype(dtype)}")
         count = math.prod(shape)
         nbytes = count * np.dtype(dtype).itemsize
         if nbytes > info.file_size:
-            raise _fail(field, f"shape {shape} needs more bytes than the member holds")
+            raise field_error(field, f"shape {shape} needs more bytes than the member holds")
         data = file.read(nbytes)
         if len(data) != nbytes:
-            raise _fail(field, "truncated")
+            raise field_error(field, "truncated")
     flat = np.frombuffer(data, dtype=dtype)
     if fortran:
         flat = flat.reshape(shape, order="F").reshape(-1)
@@ -496,10 +520,10 @@ def _read_npy(
 def _read_header(archive: zipfile.ZipFile, members: dict[str, zipfile.ZipInfo]) -> dict[str, Any]:
     info = members["header"]
     if info.file_size > MAX_HEADER_BYTES + NPY_HEADER_MAX:
-        raise _fail("header", f"{info.file_size} bytes, more than {MAX_HEADER_BYTES}")
+        raise field_error("header", f"{info.file_size} bytes, more than {MAX_HEADER_BYTES}")
     blob, shape = _read_npy(archive, info, "|u1", "header")
     if len(shape) != 1:
-        raise _fail("header", f"must be a 1-D byte array, has shape {shape}")
+        raise field_error("header", f"must be a 1-D byte array, has shape {shape}")
     try:
         header = json.loads(blob.tobytes().decode())
     except (UnicodeDecodeError, ValueError, RecursionError) as exc:
@@ -531,17 +555,21 @@ def _read_arrays(
         if all(isinstance(s, int) for s in declared):
             allowed = NPY_HEADER_MAX + 8 * math.prod(int(s) for s in declared)
             if info.file_size > allowed:
-                raise _fail(field, f"{info.file_size} bytes, its shape {declared} allows {allowed}")
+                raise field_error(
+                    field, f"{info.file_size} bytes, its shape {declared} allows {allowed}"
+                )
         flat, shape = _read_npy(archive, info, "<f8", field)
         if len(shape) != len(declared):
-            raise _fail(field, f"shape {shape}, the header declares {len(declared)} dimensions")
+            raise field_error(
+                field, f"shape {shape}, the header declares {len(declared)} dimensions"
+            )
         for got, want in zip(shape, declared, strict=True):
             if isinstance(want, str):
                 want = sizes.setdefault(want, got)
             if got != want:
-                raise _fail(field, f"shape {shape} does not match the header's delays")
+                raise field_error(field, f"shape {shape} does not match the header's delays")
         if not np.all(np.isfinite(flat)):
-            raise _fail(field, "non-finite weights")
+            raise field_error(field, "non-finite weights")
         arrays[name] = flat.reshape(shape)
     return arrays
 
@@ -584,7 +612,7 @@ def load_model(path: str | os.PathLike, allow_rejected: bool = False) -> DelayMo
             kind = header.get("kind")
             family = MODEL_FAMILIES.get(kind) if isinstance(kind, str) else None
             if family is None:
-                raise _fail("kind", f"unknown model kind {kind!r}")
+                raise field_error("kind", f"unknown model kind {kind!r}")
             arrays = _read_arrays(archive, members, family.shapes(header))
         if header.get("arrays_sha256") != _checksum(arrays):
             raise ModelFileError(
