@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import os
 import re
 import signal
@@ -204,18 +205,28 @@ def test_a_campaign_uses_a_bus_brought_up_by_hand_and_leaves_it_up(isolated):
         subprocess.run([*rig, "bus", "down"], capture_output=True, text=True)
 
 
-def write_commands(path: Path, ticks: list[int]) -> Path:
+def write_commands(
+    path: Path, ticks: list[int], answers: list[int] | None = None, copies: int = 1
+) -> Path:
+    """A log of a command per tick of ``ticks`` and an answer per tick of ``answers`` (default:
+    the same ticks), each answer frame written ``copies`` times (a ``repeat`` fault's TCU)."""
     from rig.codec import Codec
     from rig.logio import open_writer
 
     codec, writer = Codec(), open_writer(path)
-    for k, tick in enumerate(ticks):
-        for name, signals in (
-            ("HIL_DutyCmd", {"PCSV_Duty": 10.0, "SOL_Duty": 100.0, "Cmd_Tick": tick}),
-            ("TCU_Pressure", {"P_Eff": 1.0, "P_Line": 6.0, "Step_Tick": tick}),
-        ):
-            msg = codec.encode(name, signals)
-            msg.timestamp = 100.0 + 0.01 * k
+    commands = [
+        ("HIL_DutyCmd", {"PCSV_Duty": 10.0, "SOL_Duty": 100.0, "Cmd_Tick": t}) for t in ticks
+    ]
+    replies = [
+        ("TCU_Pressure", {"P_Eff": 1.0, "P_Line": 6.0, "Step_Tick": t})
+        for t in (ticks if answers is None else answers)
+    ]
+    for k, (name, signals) in enumerate(
+        frame for pair in itertools.zip_longest(commands, replies) for frame in pair if frame
+    ):
+        msg = codec.encode(name, signals)
+        msg.timestamp = 100.0 + 0.005 * k
+        for _ in range(copies if name == "TCU_Pressure" else 1):
             writer.on_message_received(msg)
     writer.stop()
     return path
@@ -237,3 +248,72 @@ def test_check_log_says_when_another_sender_is_on_the_bus(tmp_path):
     with pytest.raises(ExperimentError) as failed:
         check_log(short, sent, "lockstep", Codec())
     assert "another sender" not in str(failed.value)
+
+
+def with_faults(log: Path, *kinds: str) -> Path:
+    """``log`` with a campaign's sidecar naming the TCU's faults of ``kinds``."""
+    from rig.campaign import CampaignConfig
+    from rig.campaign.campaign import experiment_meta
+    from rig.faults.spec import FaultSpec
+    from rig.logio import write_sidecar
+    from rig.profiles import build_profile
+
+    faults = [FaultSpec(kind, onset=0.0, magnitude=1.0) for kind in kinds]
+    config = CampaignConfig(out_dir=log.parent)
+    write_sidecar(log, experiment_meta(config, build_profile("mpc-slow"), 0, 0, faults))
+    return log
+
+
+def test_check_log_takes_the_doubled_answers_of_a_repeat_fault_but_not_a_second_sender(tmp_path):
+    from rig.campaign import check_log
+    from rig.codec import Codec
+    from rig.errors import ExperimentError
+    from rig.excite import ExciteResult
+
+    sent = ExciteResult("mpc-slow", "lockstep", steps=3, answers=3, bad_answers=0, wall_s=0.1)
+    doubled = write_commands(tmp_path / "doubled.log", [0, 1, 2], copies=2)
+    with pytest.raises(ExperimentError, match=r"6 TCU_Pressure answers .* another sender"):
+        check_log(doubled, sent, "lockstep", Codec())  # no repeat fault: two senders
+    with pytest.raises(ExperimentError, match="another sender"):
+        check_log(with_faults(doubled, "drop"), sent, "lockstep", Codec())
+    assert check_log(with_faults(doubled, "offset", "repeat"), sent, "lockstep", Codec()) == 9
+
+    # a second TCU answering the same ticks: same tick, but its own counter and CRC
+    second = write_commands(tmp_path / "second.log", [0, 1, 2], answers=[0, 0, 1, 1, 2, 2])
+    with pytest.raises(ExperimentError, match=r"6 TCU_Pressure answers .* another sender"):
+        check_log(with_faults(second, "repeat"), sent, "lockstep", Codec())
+    # a second campaign's commands stay refused under a repeat fault too
+    shared = write_commands(tmp_path / "shared.log", [0, 0, 1, 1, 2, 2], copies=2)
+    with pytest.raises(ExperimentError, match=r"6 HIL_DutyCmd frames .* another sender"):
+        check_log(with_faults(shared, "repeat"), sent, "lockstep", Codec())
+    # and a lost answer is not hidden by one repeated
+    lost = write_commands(tmp_path / "lost.log", [0, 1, 2], answers=[0, 2], copies=2)
+    with pytest.raises(ExperimentError, match=r"recorded 2 TCU_Pressure answers for 3 steps$"):
+        check_log(with_faults(lost, "repeat"), sent, "lockstep", Codec())
+
+
+def test_a_lockstep_fault_campaign_with_the_repeat_fault_passes_its_log_check(isolated):
+    """Separate rig tcu --fault repeat and rig log processes: every answer sent twice is
+    recorded twice, and the log check counts each once."""
+    from rig.campaign import CampaignConfig, run_campaign
+    from rig.campaign.faultplan import FaultExperiment
+    from rig.codec import Codec
+    from rig.faults.spec import FaultSpec
+    from rig.logio import read_frames
+
+    config = CampaignConfig(
+        out_dir=isolated / "out",
+        fault_plan=[FaultExperiment("apc-step", (FaultSpec("repeat", onset=0.5, magnitude=0.5),))],
+        durations={"apc-step": 2.0},
+        progress=False,
+    )
+    (record,) = run_campaign(config, report=lambda line: None)
+    codec = Codec()
+    answers = [
+        bytes(msg.data)
+        for msg in read_frames(record.log_path)
+        if msg.arbitration_id == codec.frame_id("TCU_Pressure")
+    ]
+    copies = sum(a == b for a, b in itertools.pairwise(answers))
+    assert record.result.steps == 200 and record.result.answers == 200
+    assert 0 < copies < 200 and len(answers) == 200 + copies  # every extra one a copy

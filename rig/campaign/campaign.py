@@ -31,14 +31,16 @@ from rig.codec import Codec
 from rig.errors import ConfigError, E2EError, ExperimentError
 from rig.excite import DEFAULT_WINDOW, Exciter, ExciteResult
 from rig.faults.injector import steps_of
-from rig.faults.spec import FaultSpec
-from rig.logio import read_frames
+from rig.faults.spec import BY_NAME, FaultSpec
+from rig.logio import read_frames, read_sidecar
 from rig.plant import load_params
 from rig.profiles import PRESETS, Profile, build_profile
 from rig.status import fields_text
 from rig.tcu.core import TcuConfig
 from rig.vocab import CAMPAIGN_ORDER, COMMAND, PRESSURE, TICK_SIGNALS, Clock, tick_modulus
 
+#: The TCU's bus fault that sends ``TCU_Pressure`` frames twice (a KeyError here if it goes).
+REPEAT_FAULT = BY_NAME["repeat"].name
 #: Time for the last frames to reach the logger before it is stopped (s).
 SETTLE_S = 0.3
 
@@ -168,11 +170,16 @@ def check_log(path: Path, result: ExciteResult, clock: str, codec: Codec) -> int
 
     Lockstep: one ``HIL_DutyCmd`` and exactly one ``TCU_Pressure`` per step, ticks contiguous.
     Realtime: every command recorded. More frames than this campaign sent means that
-    another sender shares the bus, and the error says so.
+    another sender shares the bus, and the error says so. When the log's sidecar lists the
+    TCU's ``repeat`` bus fault, a ``TCU_Pressure`` frame that is a byte-identical copy of the
+    one before it (same tick, same E2E counter and CRC: the TCU sent it twice) counts once;
+    answers of a second sender differ from ours and are still refused.
     """
     command_id, pressure_id = codec.frame_id(COMMAND), codec.frame_id(PRESSURE)
+    repeats = sends_answers_twice(read_sidecar(path))
     commands: list[int] = []
     answers: list[int] = []
+    last_answer: bytes | None = None
     frames = 0
     for msg in read_frames(path):
         frames += 1
@@ -186,8 +193,11 @@ def check_log(path: Path, result: ExciteResult, clock: str, codec: Codec) -> int
             ) from None
         if msg.arbitration_id == command_id:
             commands.append(int(frame.signals[TICK_SIGNALS[COMMAND]]))
-        else:
+            continue
+        data = bytes(msg.data)
+        if not (repeats and data == last_answer):
             answers.append(int(frame.signals[TICK_SIGNALS[PRESSURE]]))
+        last_answer = data
     modulus = tick_modulus(codec, COMMAND)
     expected = [k % modulus for k in range(result.steps)]
     for name, got, check in (
@@ -208,6 +218,15 @@ def check_log(path: Path, result: ExciteResult, clock: str, codec: Codec) -> int
             + ("" if len(got) != result.steps else " (ticks out of order)")
         )
     return frames
+
+
+def sends_answers_twice(meta: Mapping[str, Any]) -> bool:
+    """Whether the experiment of sidecar ``meta`` ran its TCU with the ``repeat`` bus fault
+    (``TCU_Pressure`` frames sent twice), as :func:`experiment_meta` records it."""
+    faults = meta.get("faults")
+    return isinstance(faults, list) and any(
+        isinstance(fault, dict) and fault.get("kind") == REPEAT_FAULT for fault in faults
+    )
 
 
 def frame_name(msg: can.Message, codec: Codec) -> str:
