@@ -14,9 +14,11 @@ simulated sequence with both predictors, interleaved over ``--rounds`` (best rou
 Before the timing both predictors run the sequence and their predictions are compared.
 
 Then the diagnosis' cost, the compiled predictor throughout, in the same rounds: ``feed`` of
-a step's two frames, and ``feed`` plus the answers encoded as the daemon sends them
-(``OBS_Pressure``; with the detector ``OBS_Fault`` too), each without the detector, with it
-calibrated on the sequence itself (healthy: no alarm), and with thresholds so low that an
+a step's two frames, and ``feed`` plus the answers encoded (``OBS_Pressure``; with the
+detector ``OBS_Fault`` too) two ways: "full encode", each frame by ``Codec.encode`` of its
+signals (the daemon before its ``OBS_Fault`` template), and "as published", by
+:class:`rig.observer.Answers` as the daemon sends them now. Each without the detector, with
+it calibrated on the sequence itself (healthy: no alarm), and with thresholds so low that an
 alarm is in force at every step (the most a step can cost). The growth is against the
 same level without the detector.
 
@@ -38,7 +40,7 @@ import rig
 from rig.codec import Codec
 from rig.diagnosis import Calibration, calibrate_frames
 from rig.ident import CombinedModel
-from rig.observer import Observer, load_observer_model, observe_frames
+from rig.observer import Answers, Observer, load_observer_model, observe_frames
 from rig.observer.core import StepPredictor
 from rig.observer.kernel import compiled_predictor
 from rig.vocab import COMMAND, OBS_FAULT, OBSERVED, PRESSURE, STATUS, STEP_S
@@ -89,23 +91,34 @@ def observer_step(model, make, codec, pcsv, sol, y) -> float:
     return (time.perf_counter() - t) / len(y)
 
 
-def feed_step(model, make, codec, frames, calibration=None, answer=False) -> float:
-    """Per step: :meth:`Observer.feed` of its frames and, with ``answer``, the answers
-    encoded as the daemon publishes them."""
+def feed_step(model, make, codec, frames, calibration=None, answer=None) -> float:
+    """Per step: :meth:`Observer.feed` of its frames and, with ``answer``, the answers encoded:
+    ``"answers"`` as the daemon publishes them (:class:`rig.observer.Answers`), ``"full"``
+    each with :meth:`Codec.encode` of its signals (how the daemon encoded ``OBS_Fault`` before
+    its no-fault template)."""
     observer = observer_for(model, make, codec, calibration)
     feed, encode = observer.feed, codec.encode
+    answers = Answers(codec)
+    pressure, fault = answers.pressure, answers.fault
     diagnosing = calibration is not None
     t = time.perf_counter()
-    if not answer:
+    if answer is None:
         for msg in frames:
             feed(msg)
-    else:
+    elif answer == "full":
         for msg in frames:
             estimate = feed(msg)
             if estimate is not None:
                 encode(OBSERVED, estimate.signals())
                 if diagnosing:
                     encode(OBS_FAULT, estimate.fault_signals())
+    else:
+        for msg in frames:
+            estimate = feed(msg)
+            if estimate is not None:
+                pressure(estimate)
+                if diagnosing:
+                    fault(estimate)
     return (time.perf_counter() - t) / ((len(frames) - 1) / 2)
 
 
@@ -180,14 +193,19 @@ def diagnosis_cost(model, compiled, codec: Codec, frames: list, rounds: int) -> 
             f"of {len(run.fault_class)} steps in alarm"
         )
     variants = {"none": None, "healthy": healthy, "alarm": alarmed}
-    best = {(answer, v): float("inf") for answer in (False, True) for v in variants}
+    answers = (None, "full", "answers")
+    best = {(answer, v): float("inf") for answer in answers for v in variants}
     for _ in range(rounds):
-        for answer in (False, True):
+        for answer in answers:
             for name, cal in variants.items():
                 cost = feed_step(model, compiled, codec, frames, cal, answer)
                 best[answer, name] = min(best[answer, name], cost)
     print("per step (us), compiled    none  detector  growth  alarm in force  growth")
-    for answer, label in ((False, "observer feed, 2 frames"), (True, "feed + answers encoded")):
+    for answer, label in zip(
+        answers,
+        ("observer feed, 2 frames", "+ answers, full encode", "+ answers, as published"),
+        strict=True,
+    ):
         none, quiet, alarm = (best[answer, v] * 1e6 for v in variants)
         print(
             f"{label:<24} {none:7.1f}  {quiet:8.1f}  {100 * (quiet / none - 1):+5.1f} %"

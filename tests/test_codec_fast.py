@@ -188,3 +188,88 @@ def test_decode_equals_cantools(frame_id, data, fix_crc):
 @given(st.binary(min_size=8, max_size=8), st.integers(0, 255))
 def test_table_crc_equals_cantools_autosar(data, data_id):
     assert crc8_profile2(data, data_id) == compute_profile2_crc(data, data_id)
+
+
+@st.composite
+def templates(draw):
+    """A message, its fixed signals, its varying signal and a value for it, and a counter."""
+    name = draw(st.sampled_from(NAMES))
+    message = DB.get_message_by_name(name)
+    payload = [s for s in message.signals if not s.name.endswith(("_CRC", "_Counter"))]
+    varying = draw(st.sampled_from(payload))
+    others = [s for s in payload if s.name != varying.name]
+    chosen = draw(st.lists(st.sampled_from(others), unique_by=lambda s: s.name)) if others else []
+    fixed = {s.name: draw(value_strategy(s)) for s in chosen}
+    lo, hi = _field(varying)
+    edges = st.sampled_from([int(lo), int(hi), int(lo) - 1, int(hi) + 1, 0, 1, True, False])
+    value = draw(st.one_of(value_strategy(varying), edges))
+    return name, fixed, varying.name, value, draw(st.integers(0, 15))
+
+
+@settings(max_examples=3000, deadline=None)
+@given(templates())
+def test_template_frames_equal_cantools_and_encode(case):
+    """A FrameTemplate's frame is the frame cantools (and the codec's encode) makes of the
+    same signals, for any value of the varying signal, edges and rejections included."""
+    name, fixed, varying, value, counter = case
+    try:
+        template = CODEC.template(name, fixed, varying)
+    except E2EError as exc:
+        assert exc.reason == "range"
+        with pytest.raises(Rejected):
+            oracle_encode(name, fixed, counter, True)
+        return
+    try:
+        expected = oracle_encode(name, {**fixed, varying: value}, counter, True)
+    except Rejected:
+        with pytest.raises(E2EError) as info:
+            template.encode(value, counter=counter)
+        assert info.value.reason == "range"
+        return
+    msg = template.encode(value, counter=counter)
+    assert bytes(msg.data) == expected
+    assert bytes(msg.data) == bytes(
+        CODEC.encode(name, {**fixed, varying: value}, counter=counter).data
+    )
+    assert msg.arbitration_id == DB.get_message_by_name(name).frame_id
+    assert not msg.is_extended_id and msg.dlc == 8
+
+
+def test_template_every_tick_equals_encode():
+    """Every Step_Tick of the no-fault OBS_Fault, over its whole counter sequence."""
+    from rig.observer.core import NO_FAULT
+
+    template, codec = Codec().template("OBS_Fault", NO_FAULT, "Step_Tick"), Codec()
+    for tick in range(1 << 16):
+        expected = codec.encode("OBS_Fault", {**NO_FAULT, "Step_Tick": tick})
+        assert bytes(template.encode(tick).data) == bytes(expected.data), tick
+
+
+def test_template_shares_the_message_counter_sequence():
+    codec = Codec()
+    template = codec.template("OBS_Fault", {"Fault_Class": 2}, "Step_Tick")
+    counters = []
+    for k in range(40):
+        msg = template.encode(k) if k % 3 else codec.encode("OBS_Fault", {"Step_Tick": k})
+        counters.append(msg.data[1] & 0x0F)
+    assert counters == [k % 16 for k in range(40)]
+    assert template.encode(5, counter=9).data[1] & 0x0F == 9
+    assert codec.encode("OBS_Fault", {}).data[1] & 0x0F == 40 % 16  # explicit counter: untouched
+    with pytest.raises(E2EError, match="counter 16"):
+        template.encode(5, counter=16)
+
+
+def test_template_refuses_unknown_overlapping_and_bad_signals():
+    with pytest.raises(KeyError, match="Nope"):
+        CODEC.template("OBS_Fault", {"Nope": 1}, "Step_Tick")
+    with pytest.raises(KeyError, match="OBS_Fault_Counter"):
+        CODEC.template("OBS_Fault", {}, "OBS_Fault_Counter")
+    with pytest.raises(ValueError, match="both fixed and varying"):
+        CODEC.template("OBS_Fault", {"Step_Tick": 1}, "Step_Tick")
+    with pytest.raises(E2EError, match="Fault_Class 9"):
+        CODEC.template("OBS_Fault", {"Fault_Class": 9}, "Step_Tick")
+    template = CODEC.template("HIL_DutyCmd", {"SOL_Duty": 50.0}, "PCSV_Duty")
+    with pytest.raises(E2EError, match="PCSV_Duty 101"):
+        template.encode(101)
+    with pytest.raises(E2EError, match="PCSV_Duty nan"):
+        template.encode(math.nan)

@@ -7,10 +7,12 @@ import numpy as np
 import pytest
 
 from rig.codec import Codec
+from rig.diagnosis.detector import Alarm
+from rig.faults.spec import FaultClass
 from rig.ident import CombinedModel, DelayStructure, NarxModel, Normalisation
-from rig.observer import Observer, observe_frames
+from rig.observer import Answers, Estimate, Observer, observe_frames
 from rig.observer.models import ScheduledModel
-from rig.vocab import STEP_S
+from rig.vocab import OBS_FAULT, OBSERVED, STEP_S
 
 
 def narx(seed: int, na: int, nb: int, y_mean: float) -> NarxModel:
@@ -398,3 +400,25 @@ def test_a_models_directory_of_temperature_bands_loads_as_a_schedule(tmp_path):
     assert isinstance(loaded, ScheduledModel)
     assert [t for t, _ in loaded.bands] == [-20.0, 90.0]
     assert trained_oil_temps(loaded) == [-20.0, 90.0]
+
+
+def test_answers_are_the_frames_of_the_estimate_signals():
+    """The daemon's frames (the no-fault OBS_Fault from its template) are those Codec.encode
+    makes of the estimate's signals, counters included, through alarms and back."""
+    answers, codec = Answers(Codec()), Codec()
+    rng = np.random.default_rng(5)
+    for k in range(300):
+        tick = (65530 + k) % 65536  # across the wrap
+        alarm = None
+        if 100 <= k < 180 or k == 250:
+            cls = (FaultClass.SENSOR, FaultClass.ACTUATOR, FaultClass.BUS)[k % 3]
+            alarm = Alarm(k, cls, float(rng.uniform(0.5, 1.0)), 100, 1.0, 2.0, k == 100)
+        estimate = Estimate(
+            tick, k * STEP_S, 3.0, 3.0, True, 3.1, True, float(rng.normal(3, 1)), 0.01, alarm
+        )
+        pressure = codec.encode(OBSERVED, estimate.signals())
+        fault = codec.encode(OBS_FAULT, estimate.fault_signals())
+        assert bytes(answers.pressure(estimate).data) == bytes(pressure.data)
+        msg = answers.fault(estimate)
+        assert bytes(msg.data) == bytes(fault.data), k
+        assert msg.arbitration_id == fault.arbitration_id and not msg.is_extended_id

@@ -10,7 +10,7 @@
 'ok'
 """
 
-from rig.codec.codec import COUNTER_MODULUS, DLC, Codec, Frame
+from rig.codec.codec import COUNTER_MODULUS, DLC, Codec, Frame, FrameTemplate
 from rig.codec.sequence import CounterCheck, Unwrapper
 
-__all__ = ["COUNTER_MODULUS", "DLC", "Codec", "CounterCheck", "Frame", "Unwrapper"]
+__all__ = ["COUNTER_MODULUS", "DLC", "Codec", "CounterCheck", "Frame", "FrameTemplate", "Unwrapper"]

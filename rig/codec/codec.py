@@ -21,6 +21,7 @@ against the DBC minimum and maximum on encode and on decode.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -123,6 +124,39 @@ class _Spec:
     checked: tuple[_Field, ...]  # range-checked on decode
 
 
+def _pack(
+    name: str, fields: tuple[_Field, ...], signals: dict[str, float | int], check_range: bool
+) -> int:
+    """``fields`` of message ``name`` packed from ``signals`` (physical values; a missing one
+    takes its default) into the payload word; see :meth:`Codec.encode` for the checks."""
+    word = 0
+    get = signals.get
+    for f in fields:
+        value = get(f.name, f.default)
+        policy = f.policy
+        if policy == _CHECK and check_range:
+            if not f.lo <= value <= f.hi:  # also catches NaN
+                raise E2EError("range", f"{name}: {f.name} {value:g}{f.text}")
+        else:
+            if policy == _WRAP:
+                if value != value or value in _INFINITIES:
+                    raise E2EError("range", f"{name}: {f.name} {value:g}{f.field_text}")
+                value = (round(value / f.scale) % f.modulus) * f.scale
+            elif policy == _SATURATE:
+                value = min(max(value, f.lo), f.hi)
+            if not f.field_lo <= value <= f.field_hi:
+                raise E2EError("range", f"{name}: {f.name} {value:g}{f.field_text}")
+        if not isinstance(value, (int, float)):
+            value = float(value)
+        # cantools divides exactly when the scale divides the value; the quotient is then
+        # the same integer, so one rounded division gives cantools' raw value
+        raw = round(value) if f.identity else round((value - f.offset) / f.scale)
+        if not f.raw_lo <= raw <= f.raw_hi:
+            raise E2EError("range", f"{name}: {f.name} {value:g}{f.field_text}")
+        word |= (raw & f.mask) << f.start
+    return word
+
+
 class Codec:
     """The rig's CAN matrix: ``encode(name, signals) -> can.Message``, ``decode(msg) -> Frame``.
 
@@ -196,31 +230,17 @@ class Codec:
         if not spec.names.issuperset(signals):
             unknown = sorted(set(signals) - spec.names)
             raise KeyError(f"{name}: no signal(s) {', '.join(unknown)}")
-        word = 0
-        get = signals.get
-        for f in spec.fields:
-            value = get(f.name, f.default)
-            policy = f.policy
-            if policy == _CHECK and check_range:
-                if not f.lo <= value <= f.hi:  # also catches NaN
-                    raise E2EError("range", f"{name}: {f.name} {value:g}{f.text}")
-            else:
-                if policy == _WRAP:
-                    if value != value or value in _INFINITIES:
-                        raise E2EError("range", f"{name}: {f.name} {value:g}{f.field_text}")
-                    value = (round(value / f.scale) % f.modulus) * f.scale
-                elif policy == _SATURATE:
-                    value = min(max(value, f.lo), f.hi)
-                if not f.field_lo <= value <= f.field_hi:
-                    raise E2EError("range", f"{name}: {f.name} {value:g}{f.field_text}")
-            if not isinstance(value, (int, float)):
-                value = float(value)
-            # cantools divides exactly when the scale divides the value; the quotient is then
-            # the same integer, so one rounded division gives cantools' raw value
-            raw = round(value) if f.identity else round((value - f.offset) / f.scale)
-            if not f.raw_lo <= raw <= f.raw_hi:
-                raise E2EError("range", f"{name}: {f.name} {value:g}{f.field_text}")
-            word |= (raw & f.mask) << f.start
+        return self._protect(spec, _pack(name, spec.fields, signals, check_range), counter)
+
+    def template(self, name: str, signals: dict[str, float | int], varying: str) -> FrameTemplate:
+        """A :class:`FrameTemplate` of message ``name``: ``signals`` packed once, the
+        ``varying`` signal given per frame."""
+        return FrameTemplate(self, name, signals, varying)
+
+    def _protect(self, spec: _Spec, word: int, counter: int | None) -> can.Message:
+        """The frame of payload ``word`` with its E2E counter (``None``: the message's own
+        sequence, advanced) and CRC."""
+        name = spec.name
         if counter is None:
             counter = self._next_counter[name]
             self._next_counter[name] = (counter + 1) % COUNTER_MODULUS
@@ -378,3 +398,65 @@ class Codec:
             raw_lo=raw_lo,
             raw_hi=raw_hi,
         )
+
+
+class FrameTemplate:
+    """A message whose content mostly stays: its other signals packed once, one ``varying``
+    signal (a tick) packed per frame.
+
+    As an AUTOSAR COM I-PDU buffer keeps the signals between transmissions and the E2E
+    protection only writes counter and CRC into it, :meth:`encode` ORs the varying signal
+    into the payload packed at construction and protects it. It gives the bytes
+    ``codec.encode(name, {**signals, varying: value})`` gives, with the same checks and
+    errors, and draws its counter from the codec's own sequence of the message, so frames
+    of a template and of :meth:`Codec.encode` interleave as one sequence. An ``int``
+    value the field holds as it is is shifted in directly; any other goes through the
+    codec's own packing.
+
+    Raises :class:`KeyError` for a signal ``name`` does not carry in its payload,
+    :class:`ValueError` for ``varying`` among ``signals``, and :class:`E2EError` for a
+    fixed value out of its range.
+    """
+
+    __slots__ = ("_base", "_codec", "_direct", "_field", "_spec")
+
+    def __init__(
+        self, codec: Codec, name: str, signals: dict[str, float | int], varying: str
+    ) -> None:
+        spec = codec._spec(name)
+        unknown = sorted((set(signals) | {varying}) - set(spec.payload))
+        if unknown:
+            raise KeyError(f"{name}: no payload signal(s) {', '.join(unknown)}")
+        if varying in signals:
+            raise ValueError(f"{name}: signal {varying} both fixed and varying")
+        self._codec = codec
+        self._spec = spec
+        base = _pack(name, tuple(f for f in spec.fields if f.name != varying), signals, True)
+        (field,) = (f for f in spec.fields if f.name == varying)
+        self._base, self._field = base, field
+        self._direct = _direct_raws(field)
+
+    def encode(self, value: float | int, counter: int | None = None) -> can.Message:
+        """The frame with the varying signal at ``value``; ``counter`` as for
+        :meth:`Codec.encode`."""
+        spec = self._spec
+        field = self._field
+        if type(value) is int and value in self._direct:  # the raw value is the value itself
+            bits = value << field.start
+        else:
+            bits = _pack(spec.name, (field,), {field.name: value}, True)
+        return self._codec._protect(spec, self._base | bits, counter)
+
+
+def _direct_raws(f: _Field) -> range:
+    """The ``int`` values :func:`_pack` packs as themselves into field ``f`` (with range
+    checks): within the raw range and, for a range-checked or saturated signal, within its
+    limits. Empty unless the signal is unscaled."""
+    if not f.identity:
+        return range(0)
+    lo, hi = f.raw_lo, f.raw_hi
+    if f.policy != _WRAP:
+        lo, hi = max(lo, math.ceil(f.lo)), min(hi, math.floor(f.hi))
+    if f.sign_bit:  # a negative raw value must be masked into the field
+        lo = max(lo, 0)
+    return range(lo, hi + 1)

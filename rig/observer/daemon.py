@@ -33,9 +33,10 @@ import can
 from rig import status
 from rig.codec import Codec
 from rig.errors import RigError
+from rig.observer.answers import Answers
 from rig.observer.core import Observer
 from rig.observer.models import CALIBRATION_FILE, ObserverModels
-from rig.vocab import OBS_FAULT, OBS_STATUS, OBSERVED
+from rig.vocab import OBS_STATUS
 
 log = logging.getLogger("rig.observer")
 
@@ -87,6 +88,7 @@ class ObserverDaemon:
         self.status_period = status_period
         loaded = load(models_dir)
         self.observer = Observer(loaded.model, self.codec, calibration=loaded.calibration)
+        self.answers = Answers(self.codec)
         self._say_diagnosis(True, loaded)
         self.stats = self.observer.stats
         self.reloads = 0
@@ -166,6 +168,7 @@ class ObserverDaemon:
             self._reported_ready = True
         clock = time.perf_counter
         record = self.stats.latency.record
+        answers = self.answers
         next_status = clock() + self.status_period
         while not self._stop.is_set():
             msg = bus.recv(timeout=max(0.0, min(next_status - clock(), 0.1)))
@@ -174,10 +177,10 @@ class ObserverDaemon:
                 try:
                     estimate = observer.feed(msg)
                     if estimate is not None:
-                        bus.send(self.codec.encode(OBSERVED, estimate.signals()))
+                        bus.send(answers.pressure(estimate))
                         record(clock() - arrived)
                         if observer.detector is not None:  # after: the latency is OBS_Pressure's
-                            bus.send(self.codec.encode(OBS_FAULT, estimate.fault_signals()))
+                            bus.send(answers.fault(estimate))
                 except can.CanError:
                     raise
                 except Exception:  # a bug must not end the observer: count, log, go on
