@@ -7,7 +7,9 @@ Prints microseconds per frame, best of 5 runs, for every message of the matrix:
 (DLC and CRC check, unpack, range checks, ``Frame``), beside the same work done by
 ``cantools`` (``Message.encode``/``decode``) with
 :func:`cantools.autosar.compute_profile2_crc`, measured in the same run. Bar: encode
-and decode each <= 5 us per frame.
+and decode each <= 5 us per frame. Last, the observer's no-fault ``OBS_Fault`` from its
+:class:`rig.codec.FrameTemplate` (only ``Step_Tick`` packed per frame) beside
+``Codec.encode`` of the same signals, in the same run.
 """
 
 from __future__ import annotations
@@ -44,6 +46,13 @@ SIGNALS = {
     "TCU_CmdStats": {"Cmd_Accepted": 1230, "Rej_CRC": 0, "Rej_Counter": 1, "Rej_DLC": 0},
     "OBS_Pressure": {"Pred_Valid": 1, "Sim_Valid": 1, "P_Eff_Pred": 5.1, "P_Eff_Sim": 5.0},
     "OBS_Status": {"Frames_Processed": 1000, "Latency_P50": 0.1, "Latency_P99": 0.4},
+    "OBS_Fault": {
+        "Fault_Detected": 0,
+        "Fault_Class": 0,
+        "Fault_Confidence": 0.0,
+        "Time_Since_Onset": 0.0,
+        "Step_Tick": 123,
+    },
 }
 
 
@@ -95,6 +104,11 @@ def main() -> None:
         worst = max(worst, encode, decode)
         print(f"{name:14s} {encode:11.1f} {decode:11.1f} {plain_encode:13.1f} {plain_decode:13.1f}")
     print(f"worst rig frame {worst:.1f} us: {'ok' if worst <= BAR_US else 'ABOVE BAR'}")
+    no_fault = {k: v for k, v in SIGNALS["OBS_Fault"].items() if k != "Step_Tick"}
+    template = codec.template("OBS_Fault", no_fault, "Step_Tick")
+    full = best_us(lambda: codec.encode("OBS_Fault", {**no_fault, "Step_Tick": 123}), n)
+    templated = best_us(lambda: template.encode(123), n)
+    print(f"OBS_Fault, no fault: encode {full:.1f} us, template {templated:.1f} us")
 
 
 if __name__ == "__main__":

@@ -17,6 +17,12 @@ property tests in ``tests/test_codec_fast.py`` compare both).
 Signals whose DBC attribute ``Overflow`` is ``Wrap`` are encoded modulo their
 bit range, ``Saturate`` ones are clamped, all others are range-checked
 against the DBC minimum and maximum on encode and on decode.
+
+A message sent again and again with the same content but for one signal (the observer's
+no-fault ``OBS_Fault``, whose ``Step_Tick`` follows the steps) is encoded cheaper from a
+:class:`FrameTemplate` (:meth:`Codec.template`): the other signals are packed once, as an
+AUTOSAR COM I-PDU buffer holds them, and each frame only packs the varying signal, the
+counter and the CRC; the frames are those :meth:`Codec.encode` makes.
 """
 
 from __future__ import annotations
