@@ -1,9 +1,10 @@
 """The MPC's tuned weights, selected on the tuning set only, never on the evaluation presets.
 
 The shift presets (upshift, downshift, shifts) and the units of ``benchmarks/control.py``
-(the default unit, and production-band units 1-3) are where the bars are measured; selecting on them would make those figures training figures. So
-the MPC's two weights, ``move_weight`` (the penalty on SOL moves) and ``offset_gain``
-(how fast sensor feedback corrects the model's SOL offset), are chosen here on:
+(the default unit, and production-band units 1-3) are where the bars are measured;
+selecting on them would make those figures training figures. So the MPC's two weights,
+``move_weight`` (the penalty on SOL moves) and ``offset_gain`` (how fast sensor feedback
+corrects the model's SOL offset), are chosen here on:
 
 - the tuning reference (:func:`rig.control.reference.tuning_reference`, seed
   :data:`~rig.control.reference.TUNING_SEED`): up- and down-shifts in random order with

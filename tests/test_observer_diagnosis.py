@@ -157,8 +157,7 @@ def record_lockstep(channel: str, path: Path, faults: list[str]) -> Path:
 def test_a_faulty_log_replayed_into_the_live_observer_gives_the_offline_alarms(
     tmp_path, hub, calibrated
 ):
-    # rig tcu --fault, not rig campaign --faults: the campaign's log check takes the
-    # repeated answers of a lockstep `repeat` fault for another sender on the bus
+    # rig tcu --fault with rig log: the log holds exactly the TCU's own frames, faults and all
     log = record_lockstep(
         hub.channel,
         tmp_path / "faulty.log",
