@@ -124,9 +124,9 @@ def run_offline(args: argparse.Namespace) -> int:
     from rig.observer import load_observer, observe_log, write_report
 
     loaded = load_observer(args.models)
-    if loaded.calibration is None:
-        log.warning("no detector calibration in %s: running without diagnosis", args.models)
     result = observe_log(args.log, loaded.model, calibration=loaded.calibration)
+    if loaded.calibration is None:  # said once the log is read: a bad log is its one error
+        log.warning("no detector calibration in %s: ran without diagnosis", args.models)
     log.info("%s: %s", args.log, result.stats.summary())
     log.info(
         "%d frames in %.3f s (%.0f frames/s)",
