@@ -161,3 +161,19 @@ def test_rest_lead_in_keeps_the_sequence_of_a_record_without_one():
     assert np.all(lead.sol_duty[:150] == SOL_RANGE[0]) and len(lead) == len(plain)
     with pytest.raises(ProfileError, match="rest"):
         aprbs_profile(duration=2, rest=-1)
+
+
+def test_rest_is_a_command_line_option_of_the_aprbs_type(tmp_path, capsys):
+    from rig.cli import main
+
+    out = tmp_path / "a.csv"
+    args = ["simulate", "aprbs", "--sol", "20:100", "--pcsv", "10", "--duration", "3"]
+    assert main([*args, "--rest", "1", "--no-noise", "-o", str(out)]) == 0
+    sol = np.loadtxt(out, delimiter=",", skiprows=1, usecols=2)
+    assert np.all(sol[:100] == SOL_RANGE[0]) and np.ptp(sol[100:]) > 0
+    assert main([*args, "--rest", "-1", "-o", str(tmp_path / "b.csv")]) != 0
+    assert (
+        capsys.readouterr()
+        .err.strip()
+        .endswith("rest must be a non-negative number of seconds, got -1")
+    )

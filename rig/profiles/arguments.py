@@ -25,6 +25,7 @@ _OPTIONS = (
     ("dwell_dist", "dwell_dist"),
     ("mix", "mix"),
     ("segment", "segment"),
+    ("rest", "rest"),
 )
 
 
@@ -139,6 +140,12 @@ def add_profile_arguments(parser: argparse.ArgumentParser) -> None:
     )
     group.add_argument(
         "--segment", type=float, metavar="S", help="aprbs: length of mixed segments (default 10)"
+    )
+    group.add_argument(
+        "--rest",
+        type=float,
+        metavar="S",
+        help="aprbs: seconds at the ranges' low ends before the sequence (default 0)",
     )
 
 
