@@ -90,6 +90,7 @@ def run_case(records: list[Record], recipe: str, seed: int) -> dict:
     out: dict = {
         "train_s": sum(result.seconds[k] for k in ModelKind if k in result.seconds),
         "train_cpu_s": sum(result.seconds.get(f"{k}_cpu", 0.0) for k in ModelKind),
+        "cpu_s": {k.value: result.seconds.get(f"{k}_cpu", 0.0) for k in ModelKind},
         "model": result.combined["rnn"],
         "gate": ", ".join(f"{k}: {r.check}" for k, r in result.rejected.items()) or "pass",
     }
@@ -165,7 +166,9 @@ def main() -> None:
                     print(
                         f"unit {unit} oil {temp:g} C seed {seed} {recipe:>6}: {cells} | "
                         f"gate {case['gate']} | train {case['train_s']:.1f} s wall, "
-                        f"{case['train_cpu_s']:.1f} s CPU (campaign {sim_s:.0f} s)",
+                        f"{case['train_cpu_s']:.1f} s CPU ("
+                        + ", ".join(f"{k} {v:.0f}" for k, v in case["cpu_s"].items())
+                        + f"; campaign {sim_s:.0f} s)",
                         flush=True,
                     )
                     if args.suite:

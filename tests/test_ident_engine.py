@@ -44,20 +44,19 @@ def _reference_rollout(problem: SimulationProblem, theta: torch.Tensor, limits):
     """Plain autograd-friendly free run, to check the analytic sensitivities against."""
     s = problem.structure
     W1, b1, w2, b2 = split_theta(theta, problem.hidden, s.d)
-    yh, outs = problem.y0, []
-    for k in range(problem.t.shape[0]):
-        yk = torch.sigmoid(torch.cat([yh, problem.xu[k]], 1) @ W1.T + b1) @ w2 + b2
+    xu, target = torch.as_tensor(problem.xu), torch.as_tensor(problem.t)
+    yh, outs = torch.as_tensor(problem.y0), []
+    for k in range(target.shape[0]):
+        yk = torch.sigmoid(torch.cat([yh, xu[k]], 1) @ W1.T + b1) @ w2 + b2
         if limits is not None:
             yk = yk.clamp(*limits)
         outs.append(yk)
         yh = torch.cat([yk[:, None], yh[:, :-1]], 1)
-    return (torch.stack(outs) - problem.t).reshape(-1)
+    return (torch.stack(outs) - target).reshape(-1)
 
 
-@pytest.mark.parametrize("path", ["solve", "recurse"])
 @pytest.mark.parametrize("limits", [None, (-0.3, 0.4)])
-def test_simulation_jacobian_matches_autograd(limits, path, monkeypatch):
-    monkeypatch.setattr(lm, "STEP_OVERHEAD_S", 1.0 if path == "solve" else 0.0)
+def test_simulation_jacobian_matches_autograd(limits):
     rng = np.random.default_rng(0)
     s = DelayStructure(3, 2, 1, 2)
     z, y = rng.normal(size=(120, 2)), rng.normal(size=120)
@@ -260,6 +259,24 @@ def test_weight_decay_is_relative_to_the_mean_square_also_on_stacked_problems():
         .sum()
     )
     assert float(stacked) == pytest.approx(float(plain), rel=1e-12)
+
+
+def test_composite_problems_give_the_normal_equations_of_their_stacked_jacobian():
+    rng = np.random.default_rng(6)
+    s = DelayStructure(2, 2, 1, 1)
+    parts = []
+    for n in (150, 90):
+        z, y = rng.normal(size=(n, 1)), rng.normal(size=n)
+        parts.append((z, y))
+    sims = lm.Segments([SimulationProblem(z, y, s, 3, 25, limits=(-1.0, 1.2)) for z, y in parts])
+    one = OneStepProblem(regressors(*parts[0], s), parts[0][1][s.n0 :], 3)
+    problem = Regularised(lm.Stacked([(sims, 1.0), (one, 0.3)]), 1e-3)
+    theta = torch.tensor(rng.normal(size=problem.n_params) * 0.5)
+    r_ref, J = problem.residuals(theta)
+    r, A, g = lm.normal_equations(problem, theta)
+    assert torch.equal(r, r_ref)
+    assert torch.allclose(A, J.T @ J, rtol=1e-12, atol=1e-12)
+    assert torch.allclose(g, J.T @ r_ref, rtol=1e-12, atol=1e-12)
 
 
 def test_settling_check_rejects_a_network_that_oscillates_at_held_inputs():

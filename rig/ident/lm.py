@@ -5,7 +5,7 @@ Two problems are provided:
 * :class:`OneStepProblem`: series-parallel (one-step-ahead) residuals, as the paper trained.
 * :class:`SimulationProblem`: parallel (free-run) residuals on windows of the record, each
   started from measured outputs; the Jacobian is propagated through the recurrence by
-  forward sensitivities, exactly (no truncation).
+  forward sensitivities, exactly (no truncation), in a compiled loop (:mod:`rig.ident.kernel`).
 """
 
 from __future__ import annotations
@@ -21,11 +21,14 @@ import torch
 from tqdm.auto import tqdm
 
 from rig.ident.delays import DelayStructure, input_taps, output_lags
+from rig.ident.kernel import free_run
 from rig.ident.narx import split_theta
 
 DTYPE = torch.float64
-#: Rough per-step cost of a Python-level recursion step in torch (s), to pick the cheaper path.
-STEP_OVERHEAD_S = 40e-6
+
+
+#: What LM needs of a problem per iteration: residuals ``r``, ``J^T J`` and ``J^T r``.
+Gram = tuple[torch.Tensor, torch.Tensor, torch.Tensor]
 
 
 class Problem(Protocol):
@@ -105,10 +108,10 @@ class SimulationProblem:
         starts = windows(len(y_n), s.n0, horizon, stride)
         self.horizon = h = min(horizon, len(y_n) - s.n0)
         idx = (starts - s.n0)[:, None] + np.arange(h)[None, :]
-        self.xu = torch.as_tensor(xu[idx].transpose(1, 0, 2).copy(), dtype=DTYPE)  # (L, B, nu*taps)
-        self.y0 = torch.as_tensor(yl[starts - s.n0], dtype=DTYPE)  # (B, na), newest first
-        self.t = torch.as_tensor(
-            y_n[starts[:, None] + np.arange(h)[None, :]].T.copy(), dtype=DTYPE
+        self.xu = np.ascontiguousarray(xu[idx].transpose(1, 0, 2), dtype=float)  # (L, B, nu*taps)
+        self.y0 = np.ascontiguousarray(yl[starts - s.n0], dtype=float)  # (B, na), newest first
+        self.t = np.ascontiguousarray(
+            y_n[starts[:, None] + np.arange(h)[None, :]].T, dtype=float
         )  # (L, B)
         self.limits = limits
         self.n_params = hidden * s.d + 2 * hidden + 1
@@ -118,76 +121,20 @@ class SimulationProblem:
         return self.y0.shape[0]
 
     def residuals(self, theta: torch.Tensor, jac: bool = True):
-        s, H = self.structure, self.hidden
-        na, P = s.na, self.n_params
-        W1, b1, w2, b2 = split_theta(theta, H, s.d)
-        W1y, W1u = W1[:, :na], W1[:, na:]
-        W1yT = W1y.T.contiguous()
-        L, B = self.t.shape
-        # Simulated outputs in reversed time: row na + L - 1 - k holds y[k], so the lags
-        # y[k-1] .. y[k-na] of step k are the contiguous rows L - k .. L - k + na - 1.
-        yb = torch.empty(L + na, B, dtype=DTYPE)
-        yb[L:] = self.y0.T
-        a_u = torch.addmm(b1, self.xu.reshape(L * B, -1), W1u.T).reshape(L, B, H)
-        sg_all = torch.empty(L, B, H, dtype=DTYPE)
-        b2v = b2.expand(B)
-        clip = self.limits is not None
         lo, hi = self.limits if self.limits is not None else (0.0, 0.0)
-        for k in range(L):
-            c = L - k
-            torch.sigmoid(torch.addmm(a_u[k], yb[c : c + na].T, W1yT), out=sg_all[k])
-            torch.addmv(b2v, sg_all[k], w2, out=yb[c - 1])
-            if clip:
-                yb[c - 1].clamp_(lo, hi)
-        out = yb[:L].flip(0)  # (L, B)
-        r = (out - self.t).reshape(-1)
-        if not jac:
-            return r, None
-        # Direct derivatives, holding the (simulated) regressor fixed, for all steps at once.
-        ylags = yb.unfold(0, na, 1)[1 : L + 1].flip(0)  # (L, B, na), newest lag first
-        x = torch.cat([ylags, self.xu], dim=2)
-        ds = sg_all * (1.0 - sg_all) * w2
-        ones = torch.ones(L, B, 1, dtype=DTYPE)
-        direct = torch.cat(
-            [(ds[..., :, None] * x[..., None, :]).reshape(L, B, -1), ds, sg_all, ones], dim=2
+        r, J = free_run(
+            np.ascontiguousarray(theta.detach().numpy(), dtype=float),
+            self.hidden,
+            self.structure.na,
+            self.xu,
+            self.y0,
+            self.t,
+            float(lo),
+            float(hi),
+            self.limits is not None,
+            jac,
         )
-        coupling = ds @ W1y  # (L, B, na): d y[k] / d y[k-i]
-        if clip:  # a limited output does not move with the weights nor with its past
-            inside = ((out > lo) & (out < hi)).to(DTYPE)[..., None]
-            direct = direct * inside
-            coupling = coupling * inside
-        # Forward sensitivities S[k] = direct[k] + sum_i coupling[k, i] S[k-i]: a banded unit
-        # lower-triangular system per window. Few long windows: one triangular solve; many
-        # windows: the recursion itself (its cost grows with L, the solve's with L^2).
-        if B * L * P * 1e-9 < STEP_OVERHEAD_S:
-            S = self._solve(direct, coupling)
-        else:
-            S = self._recurse(direct, coupling)
-        J = S.transpose(0, 1).reshape(-1, P)
-        return r, J
-
-    def _solve(self, direct: torch.Tensor, coupling: torch.Tensor) -> torch.Tensor:
-        L, B, _ = direct.shape
-        M = torch.eye(L, dtype=DTYPE).repeat(B, 1, 1)
-        for i in range(1, min(self.structure.na, L - 1) + 1):
-            torch.diagonal(M, offset=-i, dim1=1, dim2=2).copy_(-coupling[i:, :, i - 1].T)
-        return torch.linalg.solve_triangular(
-            M, direct.transpose(0, 1), upper=False, unitriangular=True
-        )
-
-    def _recurse(self, direct: torch.Tensor, coupling: torch.Tensor) -> torch.Tensor:
-        L, B, P = direct.shape
-        na = self.structure.na
-        sb = torch.zeros(B, L + na, P, dtype=DTYPE)  # reversed time, as the outputs
-        for k in range(L):
-            c = L - k
-            torch.baddbmm(
-                direct[k][:, None, :],
-                coupling[k][:, None, :],
-                sb[:, c : c + na],
-                out=sb[:, c - 1 : c].view(B, 1, P),
-            )
-        return sb[:, :L].flip(1)
+        return torch.from_numpy(r), (torch.from_numpy(J) if jac else None)
 
 
 class Stacked:
@@ -211,6 +158,17 @@ class Stacked:
                 js.append(scale * J)
         return torch.cat(rs), (torch.cat(js) if jac else None)
 
+    def gram(self, theta: torch.Tensor) -> Gram:
+        rs, A, g = [], None, None
+        for problem, weight in self.parts:
+            r, Ap, gp = normal_equations(problem, theta)
+            scale = math.sqrt(weight / r.numel())
+            rs.append(scale * r)
+            A = scale**2 * Ap if A is None else A.add_(Ap, alpha=scale**2)
+            g = scale**2 * gp if g is None else g.add_(gp, alpha=scale**2)
+        assert A is not None and g is not None, "a stack has at least one part"
+        return torch.cat(rs), A, g
+
 
 class Segments:
     """Several problems on the same weights, their residuals side by side (unweighted).
@@ -230,6 +188,14 @@ class Segments:
             return rs, None
         return rs, torch.cat([J for _, J in out if J is not None])
 
+    def gram(self, theta: torch.Tensor) -> Gram:
+        out = [normal_equations(problem, theta) for problem in self.parts]
+        return (
+            torch.cat([r for r, _, _ in out]),
+            torch.stack([A for _, A, _ in out]).sum(0),
+            torch.stack([g for _, _, g in out]).sum(0),
+        )
+
 
 class Regularised:
     """Adds weight decay ``l2 * |theta|^2`` (relative to the mean squared residual) to a problem."""
@@ -246,6 +212,12 @@ class Regularised:
             J = torch.cat([J, scale * torch.eye(theta.numel(), dtype=DTYPE)])
         return r, J
 
+    def gram(self, theta: torch.Tensor) -> Gram:
+        r, A, g = normal_equations(self.problem, theta)
+        weight = self.l2 * getattr(self.problem, "samples", r.numel())
+        A = A + weight * torch.eye(theta.numel(), dtype=DTYPE)
+        return torch.cat([r, math.sqrt(weight) * theta]), A, g + weight * theta
+
 
 @dataclass
 class LMResult:
@@ -257,10 +229,18 @@ class LMResult:
     history: list[tuple[float, float]] = field(default_factory=list)
 
 
-def _with_jacobian(problem, theta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def normal_equations(problem: Problem, theta: torch.Tensor) -> Gram:
+    """``(r, J^T J, J^T r)`` of ``problem`` at ``theta``.
+
+    The composite problems (:class:`Stacked`, :class:`Segments`, :class:`Regularised`) sum
+    their parts' products instead of stacking the parts' Jacobians into one (several times
+    the size of a part's, copied per LM iteration).
+    """
+    if isinstance(problem, Stacked | Segments | Regularised):
+        return problem.gram(theta)
     r, J = problem.residuals(theta)
     assert J is not None, "a problem asked for its Jacobian returns one"
-    return r, J
+    return r, J.T @ J, J.T @ r
 
 
 def levenberg_marquardt(
@@ -284,10 +264,10 @@ def levenberg_marquardt(
     validated parameters are returned).
     """
     theta = theta0.clone().to(DTYPE)
-    r, J = _with_jacobian(problem, theta)
+    r, A, g = normal_equations(problem, theta)
     m = r.numel()
     cost = 0.5 * float(r @ r) / m
-    A, g = (J.T @ J) / m, (J.T @ r) / m
+    A, g = A / m, g / m
     mu = tau * float(A.diagonal().max())
     nu = 2.0
     best_theta, best_val = theta.clone(), (validate(theta) if validate else math.nan)
@@ -328,9 +308,9 @@ def levenberg_marquardt(
                 continue
             improvement = cost - cost_new
             theta = trial
-            r, J = _with_jacobian(problem, theta)
+            r, A, g = normal_equations(problem, theta)
             cost = 0.5 * float(r @ r) / m
-            A, g = (J.T @ J) / m, (J.T @ r) / m
+            A, g = A / m, g / m
             mu *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
             nu = 2.0
             val = validate(theta) if validate else math.nan
