@@ -193,7 +193,7 @@ def main() -> None:
             f"\n{recipe}: {len(mine)} cases, gate passed in "
             f"{sum(r['gate'] == 'pass' for r in mine)}"
         )
-        names = [k for k in mine[0] if isinstance(mine[0][k], dict)]
+        names = [k for k in mine[0] if isinstance(mine[0][k], dict) and "fit" in mine[0][k]]
         passes = sum(r["passes"] for r in mine)
         total = sum(r["experiments"] for r in mine)
         print(f"  experiments meeting every bar: {passes} of {total}")

@@ -64,6 +64,11 @@ ROBUST_ONE_STEP_ITER = 3
 #: Robust recipe: further restarts until one that settles reaches this held-out free-run fit
 #: (%); the best that settles is kept, selected on the training records' held-out segments.
 ROBUST_RESTART_FIT_PERCENT = 90.0
+#: Robust recipe, the coupled part: 16 input taps (160 ms) instead of 8. With both duties
+#: moving it must infer the supply pressure, whose MPC dynamics span 10 output lags, from the
+#: PCSV history alone; on the training records' held-out segments the longer taps lowered the
+#: criterion in every case tried (docs/benchmarks.md, "Training speed and the coupled part").
+ROBUST_COUPLED_DELAYS = (9, 16)
 
 
 def default_config(kind: str, recipe: str = DEFAULT_RECIPE, **overrides) -> TrainConfig:
@@ -109,6 +114,8 @@ def default_config(kind: str, recipe: str = DEFAULT_RECIPE, **overrides) -> Trai
         base = replace(
             base,
             max_iter=base.max_iter if coupled or one_step_only else ROBUST_ONE_STEP_ITER,
+            na=ROBUST_COUPLED_DELAYS[0] if coupled else base.na,
+            nb=ROBUST_COUPLED_DELAYS[1] if coupled else base.nb,
             accept_fit_percent=ROBUST_RESTART_FIT_PERCENT,
             unique_steady_state=True,
             training_sets=(PAPER_TRAINING[kind], ENVELOPE_TRAINING[kind]),
