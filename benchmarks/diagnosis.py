@@ -42,6 +42,7 @@ from tqdm import tqdm
 
 import rig
 from rig.codec import Codec
+from rig.diagnosis.detector import DEFAULT_BASELINE, MARGIN
 from rig.diagnosis.evaluate import calibrate_frames, diagnose_frames
 from rig.diagnosis.report import DiagnosisReport, plot_trace, score
 from rig.diagnosis.traffic import lockstep_frames
@@ -273,6 +274,21 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--train-passes", type=int, default=1, help="passes over the envelope for calibration"
     )
+    parser.add_argument(
+        "--baseline-s",
+        type=float,
+        default=DEFAULT_BASELINE * STEP_S,
+        help="the free-run test's baseline window (s; 0: test the residual's mean itself)",
+    )
+    parser.add_argument(
+        "--per-bin-thresholds", action="store_true", help="thresholds per bin, not one per test"
+    )
+    parser.add_argument(
+        "--margin", type=float, default=MARGIN, help="thresholds over the largest healthy statistic"
+    )
+    parser.add_argument(
+        "--no-activity", action="store_true", help="no bins of the model's pressure rate"
+    )
     parser.add_argument("--healthy-hours", type=float, default=5.0)
     parser.add_argument("--healthy-s", type=float, default=120.0, help="s per healthy family run")
     parser.add_argument("--scales", default="0.5,1,2,4", help="of the significant magnitude")
@@ -325,7 +341,16 @@ def main(argv: list[str] | None = None) -> int:
     ):
         key = f"train:{name}:{args.train_s:g}"
         training.append((name, cache.frames(key, profile, oil_temp_c=temp, seed=len(training))[0]))
-    calibration = calibrate_frames(training, model, codec, model_sha256=loaded.fingerprint)
+    calibration = calibrate_frames(
+        training,
+        model,
+        codec,
+        model_sha256=loaded.fingerprint,
+        baseline=round(args.baseline_s / STEP_S),
+        per_bin=args.per_bin_thresholds,
+        activity=not args.no_activity,
+        margin=args.margin,
+    )
     del training
     calibration.save(args.out / CALIBRATION_FILE)
     print(
@@ -397,7 +422,9 @@ def main(argv: list[str] | None = None) -> int:
         f"Bus sample: max |dP_Eff| {deviation:.4f} bar between the virtual bus and in-process "
         f"traffic over {args.bus_sample_s:g} s.\n\n"
         f"Calibration: {calibration.training_hours:.2f} h of healthy training traffic, "
-        f"h1 {calibration.h1:.3g}, h2 {calibration.h2:.3g}.\n\n"
+        f"h1 {calibration.h1:.3g}, h2 {calibration.h2:.3g} (largest; per bin "
+        f"{'yes' if args.per_bin_thresholds else 'no'}), activity bins "
+        f"{calibration.activity_edges}, baseline window {calibration.w0} steps.\n\n"
         "Healthy residuals (bar) of the false-alarm traffic:\n\n"
         + residual_markdown(table)
         + "\n"

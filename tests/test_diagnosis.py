@@ -12,7 +12,15 @@ import pytest
 
 import rig
 from rig.campaign.faultplan import load_fault_plan
-from rig.diagnosis import Calibration, Detector, diagnose_frames, evaluate_log, lockstep_frames
+from rig.diagnosis import (
+    Calibration,
+    Detector,
+    calibrate,
+    diagnose_frames,
+    evaluate_log,
+    lockstep_frames,
+)
+from rig.diagnosis.detector import step_bins
 from rig.diagnosis.evaluate import calibrate_frames
 from rig.diagnosis.report import DiagnosisReport, score
 from rig.errors import ConfigError, ModelFileError
@@ -228,3 +236,160 @@ def test_evaluate_log_with_a_calibration_file_checks_it_was_made_for_the_models(
     stale = dataclasses.replace(calibration, model_sha256="a" * 64).save(tmp_path / "stale.npz")
     with pytest.raises(ModelFileError, match=r"stale\.npz: field model_sha256: calibrated for"):
         evaluate_log(log, MODELS, stale)
+
+
+def flat_calibration(**change) -> Calibration:
+    """Two pressure bins (edge 1 bar) by two oil bins (edge 50 C), unit statistics."""
+    bins = 4
+    values = {
+        "edges": [1.0],
+        "temp_edges": [50.0],
+        "mean1": [0.0] * bins,
+        "std1": [1.0] * bins,
+        "mean2": [0.0] * bins,
+        "std2": [1.0] * bins,
+        "h1": 1e9,
+        "h2": 4.0,
+        "w1": 2,
+        "w2": 5,
+        "training_hours": 1.0,
+        "target_per_hour": 1.0,
+        "model_sha256": "0" * 64,
+    }
+    return Calibration(**{**values, **change})
+
+
+def run(detector: Detector, free_run: list[float], pressure: float) -> list:
+    return [detector.update(0.0, r, (pressure, 40.0)) for r in free_run]
+
+
+def test_each_bin_has_its_own_threshold():
+    cal = flat_calibration(h1_bin=[1e9] * 4, h2_bin=[1.0, 4.0, 1.0, 4.0])
+    assert any(run(Detector(cal), [2.0] * 20, pressure=0.5))  # bin 0: 2 > 1
+    assert not any(run(Detector(cal), [2.0] * 20, pressure=3.0))  # bin 1: 2 < 4
+    assert not any(run(Detector(flat_calibration()), [2.0] * 20, pressure=0.5))  # global 4
+
+
+def test_calibration_gives_a_quiet_bin_a_lower_threshold():
+    """Same variance in both bins (the normalisation equalises it), but the residual at 3 bar
+    is slow (autocorrelated), so its window means reach further."""
+    rng = np.random.default_rng(0)
+    n = 20_000
+    pressure = np.where(np.arange(n) < n // 2, 0.25, 3.0)  # 10,000 steps at each
+    slow = np.convolve(rng.normal(size=n), np.ones(50) / np.sqrt(50), mode="same")
+    free_run = np.where(pressure > 1.0, slow, rng.normal(size=n))
+    oil = np.full(n, 40.0)
+    cal = calibrate(
+        [(0.01 * rng.normal(size=n), free_run, pressure, oil)], activity=False, per_bin=True
+    )
+    runs = [(np.zeros(n), free_run, pressure, oil)]
+    bins = step_bins(cal, runs)[0]
+    quiet, hot = bins[n // 4], bins[-1]
+    assert cal.h2 == pytest.approx(max(cal.h2_bin)) == pytest.approx(cal.h2_bin[hot])
+    assert cal.h2_bin[quiet] < 0.6 * cal.h2_bin[hot]
+    others = [h for b, h in enumerate(cal.h2_bin) if b not in (quiet, hot)]
+    assert others == [cal.h2] * (cal.bins - 2)  # bins without data: the global threshold
+
+
+def test_the_baseline_window_ignores_a_constant_bias_but_not_a_step():
+    biased = [3.0] * 200
+    assert any(run(Detector(flat_calibration(h2=1.0)), biased, pressure=0.5))
+    relative = flat_calibration(w0=20, h2=1.0)
+    assert not any(run(Detector(relative), biased, pressure=0.5))
+    alarms = run(Detector(relative), [0.0] * 100 + [3.0] * 20, pressure=0.5)
+    assert not any(alarms[:100]) and any(alarms[100:])
+
+
+def test_a_version_1_calibration_file_loads_with_global_thresholds(tmp_path, monkeypatch):
+    from rig.diagnosis import calfile
+
+    cal = flat_calibration(w0=7, h1_bin=[1.0] * 4, h2_bin=[2.0] * 4)
+    family = calfile.CalibrationFamily
+    header, arrays = family.header, family.arrays
+    monkeypatch.setattr(
+        family,
+        "header",
+        lambda self, m: {
+            k: v for k, v in header(self, m).items() if k not in ("version", "w0", "activity_edges")
+        },
+    )
+    monkeypatch.setattr(
+        family,
+        "arrays",
+        lambda self, m: {k: v for k, v in arrays(self, m).items() if not k.endswith("_bin")},
+    )
+    path = cal.save(tmp_path / "v1.npz")
+    monkeypatch.undo()
+    old = Calibration.load(path)
+    assert old.w0 == 0 and old.h1_bin == [] and old.thresholds() == ([1e9] * 4, [4.0] * 4)
+    assert old.activity_edges == []
+    assert Calibration.load(cal.save(tmp_path / "v2.npz")) == cal
+
+
+@pytest.mark.parametrize(
+    ("change", "field"),
+    [
+        ({"version": 3}, "field version: must be in 1..2"),
+        ({"w0": -1}, "field w0: must be in 0.."),
+    ],
+)
+def test_a_bad_version_or_baseline_window_is_refused(tmp_path, monkeypatch, change, field):
+    from rig.diagnosis import calfile
+
+    family = calfile.CalibrationFamily
+    header = family.header
+    monkeypatch.setattr(family, "header", lambda self, m: {**header(self, m), **change})
+    path = flat_calibration().save(tmp_path / "bad.npz")
+    monkeypatch.undo()
+    with pytest.raises(ModelFileError, match=f"{path}: {field}"):
+        Calibration.load(path)
+
+
+def test_a_non_positive_bin_threshold_is_refused(tmp_path):
+    path = flat_calibration(h1_bin=[1.0] * 4, h2_bin=[1.0, 0.0, 1.0, 1.0]).save(tmp_path / "x.npz")
+    with pytest.raises(ModelFileError, match=r"x\.npz: field array h2_bin: thresholds must be"):
+        Calibration.load(path)
+
+
+def test_a_transient_of_the_model_pressure_is_binned_apart_and_held():
+    """Activity edge 0.01 bar per step: a ramp of 0.005 bar per step is quiet, of 0.02 is a
+    transient, and the transient's bin holds while its peak decays."""
+    cal = flat_calibration(
+        activity_edges=[0.01], mean1=[0.0] * 8, std1=[1.0] * 8, mean2=[0.0] * 8, std2=[1.0] * 8
+    )
+    detector = Detector(cal)
+    bins = []
+    pressure = 0.0
+    for rate in [0.005] * 20 + [0.02] * 5 + [0.0] * 40:
+        pressure += rate
+        detector.update(0.0, 0.0, (pressure, 40.0))
+        bins.append(detector.bin)
+    assert set(bins[:20]) == {0}  # quiet, below 1 bar and 50 C
+    assert set(bins[20:25]) == {4}  # the transient's bin, same pressure and oil bin
+    assert bins[25 + 15] == 4 and bins[-1] == 0  # held while 0.02 decays to 0.01, then quiet
+
+
+def test_calibration_with_activity_gives_transients_their_own_threshold():
+    rng = np.random.default_rng(1)
+    n = 40_000
+    k = np.arange(n)
+    transient = (k // 2000) % 2 == 1
+    pressure = 1.0 + np.where(transient, 0.5 * np.sin(k / 3.0), 0.0)  # the model's pressure
+    slow = np.convolve(rng.normal(size=n), np.ones(50) / np.sqrt(50), mode="same")
+    free_run = np.where(transient, 5.0 * slow, slow)  # the model errs most in transients
+    oil = np.full(n, 40.0)
+    runs = [(0.01 * rng.normal(size=n), free_run, pressure, oil)]
+    with_activity, without = calibrate(runs), calibrate(runs, activity=False)
+    assert with_activity.bins == 3 * without.bins
+    quiet = step_bins(with_activity, runs)[0][(k % 2000 > 500) & ~transient]
+    assert set(quiet) == {6}  # 1 bar, 40 C, quiet
+    # without activity bins the quiet steps share bin 6 with the transients' larger errors
+    assert with_activity.std2[6] < 0.5 * without.std2[6]
+    offset = [(np.zeros(300), np.r_[slow[:150], slow[150:300] + 5.0], np.ones(300), oil[:300])]
+    alarms = []
+    for cal in (with_activity, without):
+        detector = Detector(cal)
+        alarms.append(
+            any(detector.update(a, b, (c, d)) for a, b, c, d in zip(*offset[0], strict=True))
+        )
+    assert alarms == [True, False]  # a 5 bar offset in a quiet stretch

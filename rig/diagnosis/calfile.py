@@ -4,11 +4,13 @@ A calibration is stored as ``diagnosis.npz`` in the models directory it was fitt
 written and read by the model file code (:func:`rig.ident.modelfile.save_model` and
 :func:`~rig.ident.modelfile.load_model`): the file, its JSON header and every array are
 bounded before they are inflated, nothing is unpickled, and the arrays are checksummed.
-The header holds the bin edges, the windows, the thresholds, the training hours, the
-stated false-alarm rate, the sources and the fingerprint of the models; the arrays are
-the per-bin means and standard deviations. Every field is checked here, so a file that
-loads is one the detector can run; a bad one is one :class:`~rig.errors.ModelFileError`
-naming the file and the field.
+The header holds the format ``version``, the bin edges, the windows, the thresholds, the
+training hours, the stated false-alarm rate, the sources and the fingerprint of the models;
+the arrays are the per-bin means and standard deviations and (version 2) the per-bin
+thresholds. A file without ``version`` is version 1: global thresholds, no activity bins and
+no baseline window, as the detector ran before version 2. Every field is checked here, so a
+file that loads is one the detector can run; a bad one is one
+:class:`~rig.errors.ModelFileError` naming the file and the field.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from rig.diagnosis.detector import CALIBRATION_KIND, Calibration
+from rig.diagnosis.detector import CALIBRATION_KIND, CALIBRATION_VERSION, Calibration
 from rig.errors import ModelFileError
 from rig.ident.modelfile import (
     checked_int,
@@ -40,17 +42,31 @@ MAX_EDGES = 64
 MAX_WINDOW = 10_000
 MAX_SOURCES = 10_000
 ARRAYS = ("mean1", "std1", "mean2", "std2")
+#: The per-bin thresholds, from version 2 on.
+THRESHOLD_ARRAYS = ("h1_bin", "h2_bin")
 SHA256 = re.compile(r"^[0-9a-f]{64}$")
 
 
-def _edges(header: Mapping[str, Any], name: str) -> list[float]:
+def _edges(header: Mapping[str, Any], name: str, least: int = 1) -> list[float]:
     value = header.get(name)
-    if not isinstance(value, list) or not 1 <= len(value) <= MAX_EDGES:
-        raise field_error(name, f"must be a list of 1 to {MAX_EDGES} real numbers")
+    if not isinstance(value, list) or not least <= len(value) <= MAX_EDGES:
+        raise field_error(name, f"must be a list of {least} to {MAX_EDGES} real numbers")
     edges = [float(x) for x in checked_reals(value, len(value), name)]
     if any(b <= a for a, b in pairwise(edges)):
         raise field_error(name, "must be strictly increasing")
     return edges
+
+
+def _version(header: Mapping[str, Any]) -> int:
+    """The header's format version (1 when it states none, as version 1 files do)."""
+    if "version" not in header:
+        return 1
+    return checked_int(header.get("version"), "version", 1, CALIBRATION_VERSION)
+
+
+def _activity_edges(header: Mapping[str, Any]) -> list[float]:
+    """The activity bin edges: none in version 1, a list (maybe empty) from version 2 on."""
+    return _edges(header, "activity_edges", least=0) if _version(header) >= 2 else []
 
 
 class CalibrationFamily:
@@ -61,12 +77,15 @@ class CalibrationFamily:
     def header(self, model: Calibration) -> dict[str, Any]:
         return {
             "kind": self.kind,
+            "version": CALIBRATION_VERSION,
             "edges": list(model.edges),
             "temp_edges": list(model.temp_edges),
+            "activity_edges": list(model.activity_edges),
             "h1": model.h1,
             "h2": model.h2,
             "w1": model.w1,
             "w2": model.w2,
+            "w0": model.w0,
             "training_hours": model.training_hours,
             "target_per_hour": model.target_per_hour,
             "sources": list(model.sources),
@@ -74,11 +93,16 @@ class CalibrationFamily:
         }
 
     def arrays(self, model: Calibration) -> dict[str, np.ndarray]:
-        return {name: np.asarray(getattr(model, name), dtype=np.float64) for name in ARRAYS}
+        arrays = {name: np.asarray(getattr(model, name), dtype=np.float64) for name in ARRAYS}
+        for name, values in zip(THRESHOLD_ARRAYS, model.thresholds(), strict=True):
+            arrays[name] = np.asarray(values, dtype=np.float64)
+        return arrays
 
     def shapes(self, header: Mapping[str, Any]) -> dict[str, tuple[int | str, ...]]:
         bins = (len(_edges(header, "edges")) + 1) * (len(_edges(header, "temp_edges")) + 1)
-        return dict.fromkeys(ARRAYS, (bins,))
+        bins *= len(_activity_edges(header)) + 1
+        names = ARRAYS + (THRESHOLD_ARRAYS if _version(header) >= 2 else ())
+        return dict.fromkeys(names, (bins,))
 
     def build(self, header: Mapping[str, Any], arrays: dict[str, np.ndarray]) -> Calibration:
         sources = header.get("sources")
@@ -94,9 +118,19 @@ class CalibrationFamily:
         for name in ("std1", "std2"):
             if not np.all(arrays[name] > 0):
                 raise field_error(f"array {name}", "standard deviations must be positive")
+        version = _version(header)
+        thresholds: dict[str, list[float]] = {}
+        for name in THRESHOLD_ARRAYS if version >= 2 else ():
+            values = arrays[name]
+            if not np.all(np.isfinite(values) & (values > 0)):
+                raise field_error(f"array {name}", "thresholds must be positive and finite")
+            thresholds[name] = values.tolist()
+        w2 = checked_int(header.get("w2"), "w2", 1, MAX_WINDOW)
+        w0 = checked_int(header.get("w0"), "w0", 0, MAX_WINDOW - w2) if version >= 2 else 0
         return Calibration(
             edges=_edges(header, "edges"),
             temp_edges=_edges(header, "temp_edges"),
+            activity_edges=_activity_edges(header),
             mean1=arrays["mean1"].tolist(),
             std1=arrays["std1"].tolist(),
             mean2=arrays["mean2"].tolist(),
@@ -104,7 +138,9 @@ class CalibrationFamily:
             h1=checked_real(header.get("h1"), "h1", positive=True),
             h2=checked_real(header.get("h2"), "h2", positive=True),
             w1=checked_int(header.get("w1"), "w1", 1, MAX_WINDOW),
-            w2=checked_int(header.get("w2"), "w2", 1, MAX_WINDOW),
+            w2=w2,
+            w0=w0,
+            **thresholds,
             training_hours=checked_real(
                 header.get("training_hours"), "training_hours", positive=True
             ),

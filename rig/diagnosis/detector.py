@@ -15,17 +15,21 @@ healthy training data in the operating point's bin (:class:`Calibration`), then
 
 The windows bound the detection delay (``w2`` = 0.25 s); a CUSUM on the free-run residual,
 whose healthy model error is strongly autocorrelated, needed thresholds that no fault
-crossed within 0.5 s (docs/faults.md). An alarm is raised when ``g1 > h1`` or
-``g2 > h2``; the thresholds come from healthy
-training data (:func:`calibrate`). Isolation: a bus fault when the E2E checks or the step
-ticks reported a bus event (bad CRC, lost, repeated or late frame) within the last
-:data:`BUS_WINDOW` steps (never a plant fault then); otherwise a sensor fault when the
+crossed within 0.5 s (docs/faults.md). With a baseline window ``w0`` > 0, ``g2`` is instead
+``|mean of z2 over the last w2 steps - mean of z2 over the w0 steps before them|``: a change of
+the free-run residual against its recent level, so that a slow model bias is not a fault.
+An alarm is raised when ``g1 > h1[b]`` or ``g2 > h2[b]``, ``b`` the step's operating-point
+bin; the thresholds come from healthy training data (:func:`calibrate`): one per test by
+default, or per bin where the bin had enough of it. Isolation: a bus fault when the E2E
+checks or the step ticks reported a bus event (bad CRC, lost, repeated or late frame) within
+the last :data:`BUS_WINDOW` steps (never a plant fault then); otherwise a sensor fault when the
 one-step statistic leads (``g1/h1 >= g2/h2``: the measurement itself jumped), else an
 actuator fault (the plant drifted from the model while the measurement stayed smooth).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -40,6 +44,11 @@ from rig.vocab import STEP_S
 #: Operating-point bin edges: bar of ``P_Eff_Sim``, and degC of ``TCU_Status.Oil_Temp``.
 OP_EDGES = (0.5, 2.0, 4.0, 6.0)
 TEMP_EDGES = (30.0, 50.0, 70.0)
+#: Activity bin edges (bar per step): the model's own pressure rate ``|dP_Eff_Sim|``, held at
+#: its peak and decaying by :data:`ACTIVITY_DECAY` per step (about 0.25 s), so that a window
+#: just after a transient is still judged as a transient's.
+ACTIVITY_EDGES = (0.005, 0.03)
+ACTIVITY_DECAY = 0.96
 #: GLR windows (steps) of the one-step and free-run tests.
 W1 = 10
 W2 = 25
@@ -47,6 +56,13 @@ W2 = 25
 BUS_WINDOW = 100
 #: Threshold margin over the largest healthy statistic.
 MARGIN = 1.25
+#: The free-run test's baseline window (steps) :func:`calibrate` gives by default.
+DEFAULT_BASELINE = 0
+#: Healthy training steps a bin needs for thresholds of its own (else the global ones).
+MIN_BIN_STEPS = 6000
+#: The calibration file format: 1 (global thresholds, no baseline window: files without a
+#: ``version``) or 2 (per-bin thresholds ``h1_bin``/``h2_bin`` and the baseline window ``w0``).
+CALIBRATION_VERSION = 2
 #: ``OBS_Fault.Fault_Class`` codes.
 CLASS_CODES = {None: 0, FaultClass.ACTUATOR: 1, FaultClass.SENSOR: 2, FaultClass.BUS: 3}
 #: The ``kind`` of a calibration file in the model file format (:mod:`rig.diagnosis.calfile`).
@@ -58,8 +74,11 @@ class Calibration:
     """Per operating-point bin residual statistics and the two GLR thresholds.
 
     ``training_hours`` of healthy data gave no alarm at ``h1``/``h2`` (the largest
-    statistic seen times :data:`MARGIN`): the false-alarm rate it states is
-    ``target_per_hour`` = 1 / ``training_hours``. ``model_sha256`` names the models whose
+    statistic seen times :data:`MARGIN`) nor at the per-bin thresholds ``h1_bin``/``h2_bin``
+    (the same in each bin with :data:`MIN_BIN_STEPS` of data, else ``h1``/``h2``; empty: the
+    global ones everywhere, as in a version 1 file): the false-alarm rate it states is
+    ``target_per_hour`` = 1 / ``training_hours``. ``w0`` is the free-run test's baseline window
+    (0: none, the residual's mean itself is tested). ``model_sha256`` names the models whose
     residuals it was fitted on (:func:`rig.observer.models.models_fingerprint`); the
     observer refuses it beside other models. It is stored as ``diagnosis.npz`` in the
     models directory, in the model file format (:mod:`rig.diagnosis.calfile`).
@@ -77,6 +96,10 @@ class Calibration:
     h2: float = math.inf
     w1: int = W1
     w2: int = W2
+    w0: int = 0
+    activity_edges: list[float] = field(default_factory=list)
+    h1_bin: list[float] = field(default_factory=list)
+    h2_bin: list[float] = field(default_factory=list)
     training_hours: float = 0.0
     target_per_hour: float = math.inf
     sources: list[str] = field(default_factory=list)
@@ -95,6 +118,17 @@ class Calibration:
         from rig.diagnosis.calfile import load_calibration
 
         return load_calibration(path)
+
+    @property
+    def bins(self) -> int:
+        """Operating-point bins: ``(len(edges) + 1) * (len(temp_edges) + 1) *
+        (len(activity_edges) + 1)``."""
+        return (len(self.edges) + 1) * (len(self.temp_edges) + 1) * (len(self.activity_edges) + 1)
+
+    def thresholds(self) -> tuple[list[float], list[float]]:
+        """The thresholds ``g1`` and ``g2`` are held to in each bin."""
+        n = self.bins
+        return (self.h1_bin or [self.h1] * n, self.h2_bin or [self.h2] * n)
 
 
 class Alarm(NamedTuple):
@@ -127,11 +161,13 @@ class Alarm(NamedTuple):
         }
 
 
-# The packed detector state: scalars, then the calibration's lists and the two windows.
-(S_W1, S_W2, S_NE, S_NT, S_H1, S_H2, S_SUM1, S_SUM2, S_COUNT, S_G1, S_G2) = range(11)
-N_SCALARS = 11
+# The packed detector state: scalars, then the calibration's lists and the two windows (the
+# free-run one holds the test window's w2 steps and the baseline's w0 before them).
+(S_W1, S_W2, S_NE, S_NT, S_NA, S_W0, S_SUM1, S_SUM2, S_SUM0, S_COUNT) = range(10)
+(S_G1, S_G2, S_E1, S_E2, S_PREV, S_ACT, S_BIN) = range(10, 17)
+N_SCALARS = 17
 # Offsets into the state (the layout array).
-L_EDGES, L_TEMPS, L_MEAN1, L_STD1, L_MEAN2, L_STD2, L_BUF1, L_BUF2 = range(8)
+(L_EDGES, L_TEMPS, L_ACTS, L_MEAN1, L_STD1, L_MEAN2, L_STD2, L_H1, L_H2, L_BUF1, L_BUF2) = range(11)
 
 
 @njit(cache=True)
@@ -141,23 +177,38 @@ def _glr_step(S, L, r1, r2, pressure, oil_temp):
     Returns 0 without alarm (or while the windows fill), else the confidence (0.5-1): positive
     when the one-step test leads (a sensor fault), negative when the free-run test does.
     """
-    ne, nt = int(S[S_NE]), int(S[S_NT])
+    ne, nt, na = int(S[S_NE]), int(S[S_NT]), int(S[S_NA])
     ip = 0
     while ip < ne and S[L[L_EDGES] + ip] < pressure:
         ip += 1
     it = 0
     while it < nt and S[L[L_TEMPS] + it] < oil_temp:
         it += 1
-    b = it * (ne + 1) + ip
+    prev = S[S_PREV]
+    rate = abs(pressure - prev) if prev == prev else 0.0  # NaN after a (re)start
+    activity = max(rate, S[S_ACT] * ACTIVITY_DECAY)
+    S[S_PREV], S[S_ACT] = pressure, activity
+    ia = 0
+    while ia < na and S[L[L_ACTS] + ia] < activity:
+        ia += 1
+    b = (ia * (nt + 1) + it) * (ne + 1) + ip
+    S[S_BIN] = b
     z1 = (r1 - S[L[L_MEAN1] + b]) / S[L[L_STD1] + b]
     z2 = (r2 - S[L[L_MEAN2] + b]) / S[L[L_STD2] + b]
     z1 *= z1
-    w1, w2 = int(S[S_W1]), int(S[S_W2])
+    w1, w2, w0 = int(S[S_W1]), int(S[S_W2]), int(S[S_W0])
     n = int(S[S_COUNT])
-    i1, i2 = L[L_BUF1] + n % w1, L[L_BUF2] + n % w2
+    n2 = w2 + w0  # the free-run ring: test window, then baseline
+    i1, i2 = L[L_BUF1] + n % w1, L[L_BUF2] + n % n2
     if n >= w1:
         S[S_SUM1] -= S[i1]
-    if n >= w2:
+    if w0 > 0 and n >= n2:
+        S[S_SUM0] -= S[i2]  # leaves the baseline
+    if w0 > 0 and n >= w2:
+        leaving = S[L[L_BUF2] + (n - w2) % n2]  # leaves the test window for the baseline
+        S[S_SUM2] -= leaving
+        S[S_SUM0] += leaving
+    elif n >= w2:
         S[S_SUM2] -= S[i2]
     S[i1] = z1
     S[i2] = z2
@@ -165,12 +216,12 @@ def _glr_step(S, L, r1, r2, pressure, oil_temp):
     S[S_SUM2] += z2
     n += 1
     S[S_COUNT] = n
-    if n < w2:  # windows still filling after a (re)start
+    if n < max(n2, w1):  # windows still filling after a (re)start
         return 0.0
     g1 = S[S_SUM1] / w1
-    g2 = abs(S[S_SUM2]) / w2
-    S[S_G1], S[S_G2] = g1, g2
-    e1, e2 = g1 / S[S_H1], g2 / S[S_H2]
+    g2 = abs(S[S_SUM2] / w2 - (S[S_SUM0] / w0 if w0 > 0 else 0.0))
+    e1, e2 = g1 / S[L[L_H1] + b], g2 / S[L[L_H2] + b]
+    S[S_G1], S[S_G2], S[S_E1], S[S_E2] = g1, g2, e1, e2
     if max(e1, e2) <= 1.0:
         return 0.0
     return e1 / (e1 + e2) if e1 >= e2 else -e2 / (e1 + e2)
@@ -178,20 +229,22 @@ def _glr_step(S, L, r1, r2, pressure, oil_temp):
 
 def _pack(cal: Calibration) -> tuple[np.ndarray, np.ndarray]:
     """The detector state for ``cal``: the float64 state and its int64 layout."""
-    parts = [cal.edges, cal.temp_edges, cal.mean1, cal.std1, cal.mean2, cal.std2]
-    parts += [[0.0] * cal.w1, [0.0] * cal.w2]
+    parts = [cal.edges, cal.temp_edges, cal.activity_edges]
+    parts += [cal.mean1, cal.std1, cal.mean2, cal.std2]
+    parts += [*cal.thresholds(), [0.0] * cal.w1, [0.0] * (cal.w2 + cal.w0)]
     layout = np.cumsum([N_SCALARS] + [len(p) for p in parts[:-1]]).astype(np.int64)
     state = np.zeros(N_SCALARS + sum(len(p) for p in parts))
     for offset, values in zip(layout, parts, strict=True):
         state[offset : offset + len(values)] = values
-    state[[S_W1, S_W2, S_NE, S_NT, S_H1, S_H2]] = (
+    state[[S_W1, S_W2, S_NE, S_NT, S_NA, S_W0]] = (
         cal.w1,
         cal.w2,
         len(cal.edges),
         len(cal.temp_edges),
-        cal.h1,
-        cal.h2,
+        len(cal.activity_edges),
+        cal.w0,
     )
+    state[S_PREV] = math.nan
     return state, layout
 
 
@@ -222,11 +275,22 @@ class Detector:
         """The free-run test statistic (0 while the windows fill)."""
         return float(self._state[S_G2])
 
+    @property
+    def bin(self) -> int:
+        """The operating-point bin of the last step the tests ran on."""
+        return int(self._state[S_BIN])
+
+    @property
+    def levels(self) -> tuple[float, float]:
+        """``(g1, g2)`` over their thresholds in the step's bin (an alarm above 1)."""
+        return float(self._state[S_E1]), float(self._state[S_E2])
+
     def reset(self) -> None:
         """Forget the statistics (after a gap: the observer re-initialised its model)."""
         state = self._state
-        state[S_SUM1] = state[S_SUM2] = state[S_COUNT] = 0.0
-        state[S_G1] = state[S_G2] = 0.0
+        state[S_SUM1] = state[S_SUM2] = state[S_SUM0] = state[S_COUNT] = 0.0
+        state[S_G1] = state[S_G2] = state[S_E1] = state[S_E2] = state[S_ACT] = 0.0
+        state[S_PREV] = math.nan
 
     def update(
         self,
@@ -288,51 +352,88 @@ class Detector:
         return None
 
 
+def step_bins(cal: Calibration, runs) -> list[np.ndarray]:
+    """The operating-point bin of every step of ``runs`` (``(one_step, free_run, pressure,
+    oil_temp)``), as the detector's kernel finds it; -1 where the residuals are invalid."""
+    out = []
+    for r1, r2, pressure, oil_temp in runs:
+        detector = Detector(cal)
+        bins = np.full(len(r1), -1, dtype=np.int64)
+        for i, (a, b, c, d) in enumerate(zip(r1, r2, pressure, oil_temp, strict=True)):
+            valid = math.isfinite(a) and math.isfinite(b)
+            detector.update(a if valid else None, b if valid else None, (c, d))
+            if valid:
+                bins[i] = detector.bin
+        out.append(bins)
+    return out
+
+
 def fit_statistics(
-    one_step: np.ndarray, free_run: np.ndarray, pressure: np.ndarray, oil_temp: np.ndarray
+    one_step: np.ndarray, free_run: np.ndarray, bins: np.ndarray, layout: Calibration
 ) -> Calibration:
-    """Per-bin mean and standard deviation of healthy residuals (thresholds still infinite)."""
-    width = len(OP_EDGES) + 1
-    bins = np.searchsorted(TEMP_EDGES, oil_temp) * width + np.searchsorted(OP_EDGES, pressure)
+    """Per-bin mean and standard deviation of valid healthy residuals in the bins of ``layout``
+    (thresholds still infinite)."""
     mean1: list[float] = []
     std1: list[float] = []
     mean2: list[float] = []
     std2: list[float] = []
-    for b in range(width * (len(TEMP_EDGES) + 1)):
+    for b in range(layout.bins):
         mask = bins == b
         if mask.sum() < 100:  # too few samples: fall back to all of them
             mask = np.ones_like(mask)
         for means, stds, values in ((mean1, std1, one_step[mask]), (mean2, std2, free_run[mask])):
             means.append(float(values.mean()))
             stds.append(max(float(values.std()), 1e-6))
-    return Calibration(list(OP_EDGES), list(TEMP_EDGES), mean1, std1, mean2, std2)
+    return dataclasses.replace(layout, mean1=mean1, std1=std1, mean2=mean2, std2=std2)
 
 
 def calibrate(
     runs: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]],
     sources: list[str] | None = None,
+    baseline: int = DEFAULT_BASELINE,
+    per_bin: bool = False,
+    activity: bool = True,
+    margin: float = MARGIN,
 ) -> Calibration:
     """Calibrate on healthy ``runs`` of ``(one_step, free_run, pressure, oil_temp)`` arrays
-    (residuals NaN where invalid).
+    (residuals NaN where invalid), with the free-run test's baseline window ``baseline`` and,
+    with ``activity``, bins of the model's activity (:data:`ACTIVITY_EDGES`) too.
 
     The statistics are fitted on every valid sample; each threshold is the largest test
-    statistic any run reached, times :data:`MARGIN`.
+    statistic any run reached, times ``margin``: over all steps (``h1``, ``h2``) and,
+    with ``per_bin``, over the steps of each bin that had :data:`MIN_BIN_STEPS` of them.
     """
-    valid = [np.isfinite(r1) & np.isfinite(r2) for r1, r2, *_ in runs]
-    cal = fit_statistics(
-        *(np.concatenate([run[i][v] for run, v in zip(runs, valid, strict=True)]) for i in range(4))
+    acts = list(ACTIVITY_EDGES) if activity else []
+    n = (len(OP_EDGES) + 1) * (len(TEMP_EDGES) + 1) * (len(acts) + 1)
+    layout = Calibration(
+        list(OP_EDGES), list(TEMP_EDGES), [0.0] * n, [1.0] * n, [0.0] * n, [1.0] * n, w0=baseline
     )
-    peak1 = peak2 = 0.0
+    layout.activity_edges = acts
+    bins = step_bins(layout, runs)
+    valid = [b >= 0 for b in bins]
+    cal = fit_statistics(
+        np.concatenate([run[0][v] for run, v in zip(runs, valid, strict=True)]),
+        np.concatenate([run[1][v] for run, v in zip(runs, valid, strict=True)]),
+        np.concatenate([b[v] for b, v in zip(bins, valid, strict=True)]),
+        layout,
+    )
+    peak1, peak2, count = np.zeros(n), np.zeros(n), np.zeros(n, dtype=np.int64)
     steps = 0
-    for r1, r2, pressure, oil_temp in runs:
+    for (r1, r2, pressure, oil_temp), ok in zip(runs, valid, strict=True):
         detector = Detector(cal)
-        for a, b, c, d in zip(r1, r2, pressure, oil_temp, strict=True):
-            detector.update(
-                None if not math.isfinite(a) else a, None if not math.isfinite(b) else b, (c, d)
-            )
-            peak1, peak2 = max(peak1, detector.g1), max(peak2, detector.g2)
+        g1, g2 = np.zeros(len(r1)), np.zeros(len(r1))
+        at = np.zeros(len(r1), dtype=np.int64)
+        for i, (a, b, c, d) in enumerate(zip(r1, r2, pressure, oil_temp, strict=True)):
+            detector.update(a if ok[i] else None, b if ok[i] else None, (c, d))
+            g1[i], g2[i], at[i] = detector.g1, detector.g2, detector.bin
+        np.maximum.at(peak1, at[ok], g1[ok])
+        np.maximum.at(peak2, at[ok], g2[ok])
+        np.add.at(count, at[ok], 1)
         steps += len(r1)
-    cal.h1, cal.h2 = MARGIN * max(peak1, 1e-6), MARGIN * max(peak2, 1e-6)
+    cal.h1, cal.h2 = margin * max(peak1.max(), 1e-6), margin * max(peak2.max(), 1e-6)
+    own = (count >= MIN_BIN_STEPS) & per_bin
+    cal.h1_bin = np.where(own, margin * np.maximum(peak1, 1e-6), cal.h1).tolist()
+    cal.h2_bin = np.where(own, margin * np.maximum(peak2, 1e-6), cal.h2).tolist()
     cal.training_hours = steps * STEP_S / 3600.0
     cal.target_per_hour = 1.0 / cal.training_hours if steps else math.inf
     cal.sources = list(sources or [])

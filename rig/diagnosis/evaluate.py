@@ -51,6 +51,14 @@ class Diagnosis:
         """The first alarm raised at or after estimate index ``step``."""
         return next((a for a in self.alarms if a.step >= step), None)
 
+    def peak_level(self, start: int, stop: int) -> float:
+        """The larger test statistic over its threshold, at most, over estimates
+        ``start:stop`` (above 1: an alarm; 0 while the windows filled)."""
+        run = self.run
+        assert run.level1 is not None and run.level2 is not None  # a run with a calibration
+        window = np.maximum(run.level1[start:stop], run.level2[start:stop])
+        return float(window.max()) if len(window) else 0.0
+
     def index_of_tick(self, tick: int) -> int:
         """Estimate index of step tick ``tick`` (the first at or after it)."""
         return int(np.searchsorted(self.run.step_tick, tick))
@@ -69,9 +77,11 @@ def calibrate_frames(
     model: StepModel,
     codec: Codec | None = None,
     model_sha256: str = "",
+    **options,
 ) -> Calibration:
     """A :class:`Calibration` from healthy ``(name, frames)`` experiments of ``model``, whose
-    files' fingerprint (:func:`rig.observer.models.models_fingerprint`) is ``model_sha256``."""
+    files' fingerprint (:func:`rig.observer.models.models_fingerprint`) is ``model_sha256``;
+    ``options`` go to :func:`rig.diagnosis.detector.calibrate`."""
     codec = codec or Codec()
     runs = []
     names = []
@@ -81,7 +91,7 @@ def calibrate_frames(
         assert run.oil_temp is not None  # observe_frames always records it
         runs.append((one_step, free_run, op, run.oil_temp))
         names.append(name)
-    calibration = calibrate(runs, names)
+    calibration = calibrate(runs, names, **options)
     calibration.model_sha256 = model_sha256
     return calibration
 

@@ -33,6 +33,7 @@ class Trial:
     delay_s: float | None
     isolated: str
     early_alarms: int  # alarms before the onset: false alarms of the healthy part
+    peak_level: float  # the larger test statistic over its threshold, at most, within 0.5 s
 
 
 def score(diagnosis: Diagnosis, record: dict, experiment: str) -> Trial:
@@ -50,6 +51,7 @@ def score(diagnosis: Diagnosis, record: dict, experiment: str) -> Trial:
         delay_s=(alarm.step - onset) * STEP_S if alarm is not None and detected else None,
         isolated=str(alarm.fault_class) if detected and alarm is not None else "none",
         early_alarms=sum(1 for a in diagnosis.alarms if a.step < onset),
+        peak_level=diagnosis.peak_level(onset, onset + horizon + 1),
     )
 
 
@@ -66,7 +68,8 @@ class DiagnosisReport:
         return self.false_alarms / self.healthy_hours if self.healthy_hours else math.nan
 
     def detection(self) -> list[dict[str, object]]:
-        """Per kind and magnitude: trials, detection rate, mean and max delay."""
+        """Per kind and magnitude: trials, detection rate, mean and max delay, and the median
+        of the trials' peak statistic over its threshold within 0.5 s (1: at the threshold)."""
         groups: dict[tuple[str, float], list[Trial]] = defaultdict(list)
         for trial in self.trials:
             groups[(trial.kind, trial.magnitude)].append(trial)
@@ -83,6 +86,7 @@ class DiagnosisReport:
                     "rate": sum(t.detected for t in trials) / len(trials),
                     "mean_delay_s": float(np.mean(delays)) if delays else None,
                     "max_delay_s": float(np.max(delays)) if delays else None,
+                    "median_peak_level": float(np.median([t.peak_level for t in trials])),
                 }
             )
         return rows
@@ -146,8 +150,9 @@ class DiagnosisReport:
             f"False alarms: {self.false_alarms} in {self.healthy_hours:.2f} h of healthy traffic "
             f"({self.false_alarms_per_hour:.2f} per hour)",
             "",
-            "| fault | class | magnitude | trials | detected <= 0.5 s | mean delay (s) |",
-            "| --- | --- | ---: | ---: | ---: | ---: |",
+            "| fault | class | magnitude | trials | detected <= 0.5 s | mean delay (s) "
+            "| median peak / threshold |",
+            "| --- | --- | ---: | ---: | ---: | ---: | ---: |",
         ]
         for row in self.detection():
             delay = row["mean_delay_s"]
@@ -155,7 +160,7 @@ class DiagnosisReport:
             lines.append(
                 f"| {row['kind']} | {row['class']} | {row['magnitude']:g}{mark} | {row['trials']} "
                 f"| {100 * float(row['rate']):.0f} % | "  # type: ignore[arg-type]
-                f"{'-' if delay is None else f'{delay:.2f}'} |"
+                f"{'-' if delay is None else f'{delay:.2f}'} | {row['median_peak_level']:.2f} |"
             )
         lines += ["", "Isolation (rows: true class, columns: isolated as):", ""]
         lines += ["| true \\ isolated | " + " | ".join(CLASSES) + " |"]
@@ -190,14 +195,14 @@ def plot_trace(diagnosis: Diagnosis, path: str | Path, title: str, onset_tick: i
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    cal = diagnosis.calibration
     t = np.arange(len(diagnosis.g1)) * STEP_S
     fig, axes = plt.subplots(3, 1, sharex=True, figsize=(9, 6.5))
     axes[0].plot(t, diagnosis.one_step, lw=0.6, label="one-step residual")
     axes[0].plot(t, diagnosis.free_run, lw=0.6, label="free-run residual")
     axes[0].set_ylabel("bar")
-    axes[1].plot(t, diagnosis.g1 / cal.h1, lw=0.8, label="g1 / h1 (one-step)")
-    axes[1].plot(t, diagnosis.g2 / cal.h2, lw=0.8, label="g2 / h2 (free-run)")
+    level1, level2 = diagnosis.run.level1, diagnosis.run.level2
+    axes[1].plot(t, level1, lw=0.8, label="g1 / h1 (one-step)")
+    axes[1].plot(t, level2, lw=0.8, label="g2 / h2 (free-run)")
     axes[1].axhline(1.0, color="k", ls="--", lw=0.8, label="threshold")
     axes[1].set_ylabel("statistic / threshold")
     axes[2].step(t, diagnosis.fault_class, where="post", lw=0.8)

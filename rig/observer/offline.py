@@ -33,8 +33,9 @@ class OfflineRun:
 
     ``oil_temp`` is the oil temperature the observer knew at each step. With a
     ``calibration``: ``fault_class`` (the ``OBS_Fault.Fault_Class`` code per step, 0 without
-    alarm), ``g1`` and ``g2`` (the detector's statistics) and ``alarms`` (each alarm once,
-    on the step it was raised); without one, the three arrays are ``None`` and no alarm.
+    alarm), ``g1`` and ``g2`` (the detector's statistics), ``level1`` and ``level2`` (each over
+    its threshold in the step's bin: an alarm above 1) and ``alarms`` (each alarm once, on the
+    step it was raised); without one, those arrays are ``None`` and no alarm.
     """
 
     source: str
@@ -55,6 +56,8 @@ class OfflineRun:
     fault_class: np.ndarray | None = None
     g1: np.ndarray | None = None
     g2: np.ndarray | None = None
+    level1: np.ndarray | None = None
+    level2: np.ndarray | None = None
     alarms: list[Alarm] = field(default_factory=list)
 
     @classmethod
@@ -70,7 +73,7 @@ class OfflineRun:
         alarms: list[Alarm] | None = None,
     ) -> OfflineRun:
         """The run's arrays from its estimates; ``trace`` holds the per-step ``oil_temp``
-        and, with a ``calibration``, ``g1`` and ``g2``."""
+        and, with a ``calibration``, ``g1``, ``g2``, ``level1`` and ``level2``."""
 
         def column(name: str, dtype=float) -> np.ndarray:
             return np.array([getattr(e, name) for e in estimates], dtype=dtype)
@@ -102,6 +105,8 @@ class OfflineRun:
             else None,
             g1=np.array(trace["g1"]) if diagnosed else None,
             g2=np.array(trace["g2"]) if diagnosed else None,
+            level1=np.array(trace["level1"]) if diagnosed else None,
+            level2=np.array(trace["level2"]) if diagnosed else None,
             alarms=list(alarms or []),
         )
 
@@ -158,8 +163,9 @@ def observe_frames(
     observer = Observer(model, codec, calibration=calibration)
     detector = observer.detector
     estimates: list[Estimate] = []
-    trace: dict[str, list] = {"oil_temp": [], "g1": [], "g2": []}
+    trace: dict[str, list] = {"oil_temp": [], "g1": [], "g2": [], "level1": [], "level2": []}
     oil_temp, g1, g2 = trace["oil_temp"].append, trace["g1"].append, trace["g2"].append
+    level1, level2 = trace["level1"].append, trace["level2"].append
     frames = 0
     started = time.perf_counter()
     for msg in messages:
@@ -171,6 +177,9 @@ def observe_frames(
             if detector is not None:
                 g1(detector.g1)
                 g2(detector.g2)
+                e1, e2 = detector.levels
+                level1(e1)
+                level2(e2)
     seconds = time.perf_counter() - started
     if not estimates:
         raise LogFormatError(f"{source}: no valid TCU_Pressure frames to observe")
