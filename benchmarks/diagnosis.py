@@ -42,7 +42,7 @@ from tqdm import tqdm
 
 import rig
 from rig.codec import Codec
-from rig.diagnosis.detector import DEFAULT_BASELINE, MARGIN
+from rig.diagnosis.detector import ACTIVITY_EDGES, DEFAULT_BASELINE, MARGIN
 from rig.diagnosis.evaluate import calibrate_frames, diagnose_frames
 from rig.diagnosis.report import DiagnosisReport, plot_trace, score
 from rig.diagnosis.traffic import lockstep_frames
@@ -287,7 +287,9 @@ def main(argv: list[str] | None = None) -> int:
         "--margin", type=float, default=MARGIN, help="thresholds over the largest healthy statistic"
     )
     parser.add_argument(
-        "--no-activity", action="store_true", help="no bins of the model's pressure rate"
+        "--activity-edges",
+        default=",".join(f"{a:g}" for a in ACTIVITY_EDGES),
+        help="bin edges of the model's pressure rate (bar per step, comma-separated; '' none)",
     )
     parser.add_argument("--healthy-hours", type=float, default=5.0)
     parser.add_argument("--healthy-s", type=float, default=120.0, help="s per healthy family run")
@@ -348,7 +350,7 @@ def main(argv: list[str] | None = None) -> int:
         model_sha256=loaded.fingerprint,
         baseline=round(args.baseline_s / STEP_S),
         per_bin=args.per_bin_thresholds,
-        activity=not args.no_activity,
+        activity=tuple(float(a) for a in args.activity_edges.split(",") if a),
         margin=args.margin,
     )
     del training

@@ -20,7 +20,7 @@ from rig.diagnosis import (
     evaluate_log,
     lockstep_frames,
 )
-from rig.diagnosis.detector import step_bins
+from rig.diagnosis.detector import ACTIVITY_EDGES, step_bins
 from rig.diagnosis.evaluate import calibrate_frames
 from rig.diagnosis.report import DiagnosisReport, score
 from rig.errors import ConfigError, ModelFileError
@@ -280,7 +280,7 @@ def test_calibration_gives_a_quiet_bin_a_lower_threshold():
     free_run = np.where(pressure > 1.0, slow, rng.normal(size=n))
     oil = np.full(n, 40.0)
     cal = calibrate(
-        [(0.01 * rng.normal(size=n), free_run, pressure, oil)], activity=False, per_bin=True
+        [(0.01 * rng.normal(size=n), free_run, pressure, oil)], activity=(), per_bin=True
     )
     runs = [(np.zeros(n), free_run, pressure, oil)]
     bins = step_bins(cal, runs)[0]
@@ -331,6 +331,8 @@ def test_a_version_1_calibration_file_loads_with_global_thresholds(tmp_path, mon
     [
         ({"version": 3}, "field version: must be in 1..2"),
         ({"w0": -1}, "field w0: must be in 0.."),
+        ({"per_bin": 1}, "field per_bin: must be true or false"),
+        ({"activity_edges": [0.1, 0.1]}, "field activity_edges: must be strictly increasing"),
     ],
 )
 def test_a_bad_version_or_baseline_window_is_refused(tmp_path, monkeypatch, change, field):
@@ -379,8 +381,8 @@ def test_calibration_with_activity_gives_transients_their_own_threshold():
     free_run = np.where(transient, 5.0 * slow, slow)  # the model errs most in transients
     oil = np.full(n, 40.0)
     runs = [(0.01 * rng.normal(size=n), free_run, pressure, oil)]
-    with_activity, without = calibrate(runs), calibrate(runs, activity=False)
-    assert with_activity.bins == 3 * without.bins
+    with_activity, without = calibrate(runs), calibrate(runs, activity=())
+    assert with_activity.bins == (len(ACTIVITY_EDGES) + 1) * without.bins
     quiet = step_bins(with_activity, runs)[0][(k % 2000 > 500) & ~transient]
     assert set(quiet) == {6}  # 1 bar, 40 C, quiet
     # without activity bins the quiet steps share bin 6 with the transients' larger errors

@@ -6,10 +6,10 @@ written and read by the model file code (:func:`rig.ident.modelfile.save_model` 
 bounded before they are inflated, nothing is unpickled, and the arrays are checksummed.
 The header holds the format ``version``, the bin edges, the windows, the thresholds, the
 training hours, the stated false-alarm rate, the sources and the fingerprint of the models;
-the arrays are the per-bin means and standard deviations and (version 2) the per-bin
-thresholds. A file without ``version`` is version 1: global thresholds, no activity bins and
-no baseline window, as the detector ran before version 2. Every field is checked here, so a
-file that loads is one the detector can run; a bad one is one
+the arrays are the per-bin means and standard deviations and (version 2 with ``per_bin``)
+the per-bin thresholds. A file without ``version`` is version 1: global thresholds, no
+activity bins and no baseline window, as the detector ran before version 2. Every field is
+checked here, so a file that loads is one the detector can run; a bad one is one
 :class:`~rig.errors.ModelFileError` naming the file and the field.
 """
 
@@ -64,6 +64,16 @@ def _version(header: Mapping[str, Any]) -> int:
     return checked_int(header.get("version"), "version", 1, CALIBRATION_VERSION)
 
 
+def _per_bin(header: Mapping[str, Any]) -> bool:
+    """Whether the file holds per-bin thresholds (version 2 and ``per_bin`` true)."""
+    if _version(header) < 2:
+        return False
+    value = header.get("per_bin")
+    if not isinstance(value, bool):
+        raise field_error("per_bin", "must be true or false")
+    return value
+
+
 def _activity_edges(header: Mapping[str, Any]) -> list[float]:
     """The activity bin edges: none in version 1, a list (maybe empty) from version 2 on."""
     return _edges(header, "activity_edges", least=0) if _version(header) >= 2 else []
@@ -86,6 +96,7 @@ class CalibrationFamily:
             "w1": model.w1,
             "w2": model.w2,
             "w0": model.w0,
+            "per_bin": bool(model.h1_bin or model.h2_bin),
             "training_hours": model.training_hours,
             "target_per_hour": model.target_per_hour,
             "sources": list(model.sources),
@@ -94,14 +105,15 @@ class CalibrationFamily:
 
     def arrays(self, model: Calibration) -> dict[str, np.ndarray]:
         arrays = {name: np.asarray(getattr(model, name), dtype=np.float64) for name in ARRAYS}
-        for name, values in zip(THRESHOLD_ARRAYS, model.thresholds(), strict=True):
-            arrays[name] = np.asarray(values, dtype=np.float64)
+        if model.h1_bin or model.h2_bin:
+            for name, values in zip(THRESHOLD_ARRAYS, model.thresholds(), strict=True):
+                arrays[name] = np.asarray(values, dtype=np.float64)
         return arrays
 
     def shapes(self, header: Mapping[str, Any]) -> dict[str, tuple[int | str, ...]]:
         bins = (len(_edges(header, "edges")) + 1) * (len(_edges(header, "temp_edges")) + 1)
         bins *= len(_activity_edges(header)) + 1
-        names = ARRAYS + (THRESHOLD_ARRAYS if _version(header) >= 2 else ())
+        names = ARRAYS + (THRESHOLD_ARRAYS if _per_bin(header) else ())
         return dict.fromkeys(names, (bins,))
 
     def build(self, header: Mapping[str, Any], arrays: dict[str, np.ndarray]) -> Calibration:
@@ -120,7 +132,7 @@ class CalibrationFamily:
                 raise field_error(f"array {name}", "standard deviations must be positive")
         version = _version(header)
         thresholds: dict[str, list[float]] = {}
-        for name in THRESHOLD_ARRAYS if version >= 2 else ():
+        for name in THRESHOLD_ARRAYS if _per_bin(header) else ():
             values = arrays[name]
             if not np.all(np.isfinite(values) & (values > 0)):
                 raise field_error(f"array {name}", "thresholds must be positive and finite")

@@ -47,7 +47,7 @@ TEMP_EDGES = (30.0, 50.0, 70.0)
 #: Activity bin edges (bar per step): the model's own pressure rate ``|dP_Eff_Sim|``, held at
 #: its peak and decaying by :data:`ACTIVITY_DECAY` per step (about 0.25 s), so that a window
 #: just after a transient is still judged as a transient's.
-ACTIVITY_EDGES = (0.005, 0.03)
+ACTIVITY_EDGES = (0.002, 0.01, 0.04)
 ACTIVITY_DECAY = 0.96
 #: GLR windows (steps) of the one-step and free-run tests.
 W1 = 10
@@ -61,7 +61,8 @@ DEFAULT_BASELINE = 0
 #: Healthy training steps a bin needs for thresholds of its own (else the global ones).
 MIN_BIN_STEPS = 6000
 #: The calibration file format: 1 (global thresholds, no baseline window: files without a
-#: ``version``) or 2 (per-bin thresholds ``h1_bin``/``h2_bin`` and the baseline window ``w0``).
+#: ``version``) or 2 (activity bins, the baseline window ``w0`` and, optionally, per-bin
+#: thresholds ``h1_bin``/``h2_bin``).
 CALIBRATION_VERSION = 2
 #: ``OBS_Fault.Fault_Class`` codes.
 CLASS_CODES = {None: 0, FaultClass.ACTUATOR: 1, FaultClass.SENSOR: 2, FaultClass.BUS: 3}
@@ -392,18 +393,18 @@ def calibrate(
     sources: list[str] | None = None,
     baseline: int = DEFAULT_BASELINE,
     per_bin: bool = False,
-    activity: bool = True,
+    activity: tuple[float, ...] = ACTIVITY_EDGES,
     margin: float = MARGIN,
 ) -> Calibration:
     """Calibrate on healthy ``runs`` of ``(one_step, free_run, pressure, oil_temp)`` arrays
-    (residuals NaN where invalid), with the free-run test's baseline window ``baseline`` and,
-    with ``activity``, bins of the model's activity (:data:`ACTIVITY_EDGES`) too.
+    (residuals NaN where invalid), with the free-run test's baseline window ``baseline`` and
+    the bin edges ``activity`` of the model's activity (empty: no activity bins).
 
     The statistics are fitted on every valid sample; each threshold is the largest test
     statistic any run reached, times ``margin``: over all steps (``h1``, ``h2``) and,
     with ``per_bin``, over the steps of each bin that had :data:`MIN_BIN_STEPS` of them.
     """
-    acts = list(ACTIVITY_EDGES) if activity else []
+    acts = [float(a) for a in activity]
     n = (len(OP_EDGES) + 1) * (len(TEMP_EDGES) + 1) * (len(acts) + 1)
     layout = Calibration(
         list(OP_EDGES), list(TEMP_EDGES), [0.0] * n, [1.0] * n, [0.0] * n, [1.0] * n, w0=baseline
@@ -431,9 +432,10 @@ def calibrate(
         np.add.at(count, at[ok], 1)
         steps += len(r1)
     cal.h1, cal.h2 = margin * max(peak1.max(), 1e-6), margin * max(peak2.max(), 1e-6)
-    own = (count >= MIN_BIN_STEPS) & per_bin
-    cal.h1_bin = np.where(own, margin * np.maximum(peak1, 1e-6), cal.h1).tolist()
-    cal.h2_bin = np.where(own, margin * np.maximum(peak2, 1e-6), cal.h2).tolist()
+    if per_bin:
+        own = count >= MIN_BIN_STEPS
+        cal.h1_bin = np.where(own, margin * np.maximum(peak1, 1e-6), cal.h1).tolist()
+        cal.h2_bin = np.where(own, margin * np.maximum(peak2, 1e-6), cal.h2).tolist()
     cal.training_hours = steps * STEP_S / 3600.0
     cal.target_per_hour = 1.0 / cal.training_hours if steps else math.inf
     cal.sources = list(sources or [])
