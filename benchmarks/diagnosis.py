@@ -6,19 +6,27 @@ figures, a sample is run over a python-can virtual bus with the real
 :class:`rig.tcu.TcuRunner` (:func:`rig.excite.inprocess.lockstep_tcu`) and
 :class:`rig.excite.Exciter` and compared tick by tick.
 
-1. calibration on healthy training runs: every suite family and validation preset at
-   each ``--temps`` oil temperature (``--envelope validation``: the five validation
-   presets at 40 C only, the envelope the shipped model was validated in);
-2. false alarms over ``--healthy-hours`` of other healthy runs (other seeds);
-3. every fault kind at ``--scales`` of its significant magnitude on each validation
-   preset, onset at ``--onset`` s: detected within 0.5 s, delay, isolated class;
+0. with ``--identify-temps T,...``: temperature-scheduled models of the default unit made
+   into ``--models`` by ``rig identify --simulate`` at those oil temperatures (reused when
+   they are there; seeds apart from every seed below);
+1. calibration on healthy training runs: ``--train-passes`` passes of every suite family
+   (``--train-s`` s) and validation preset at each ``--temps`` oil temperature
+   (``--envelope validation``: the five validation presets at 40 C only, the envelope the
+   shipped model was validated in);
+2. false alarms over ``--healthy-hours`` of other healthy runs (other seeds), and the healthy
+   residuals (rms, p99, bias) per family and oil temperature;
+3. every fault kind at ``--scales`` of its significant magnitude on each validation preset
+   and ``--fault-families`` at each ``--fault-temps``, onset at ``--onset`` s: detected
+   within 0.5 s, delay, isolated class, the peak statistic over its threshold;
 4. the observer's per-frame cost with and without the bus monitor and detector, side by
    side over the same frames (best of ``--rounds``).
 
+``--cache DIR`` keeps every simulated experiment (``.npz``, arrays only) for the next run.
 Writes ``report.md``, ``report.json``, the calibration ``diagnosis.npz`` (for the ``--models``:
 copy it into that directory and ``rig observe`` diagnoses with it) and PNG figures to ``--out``.
 
-    .venv/bin/python benchmarks/diagnosis.py --healthy-hours 5
+    .venv/bin/python benchmarks/diagnosis.py --models benchmarks/out/envelope-models \
+        --identify-temps 20,40,60,90 --healthy-hours 5 --cache benchmarks/out/diagnosis-cache
     .venv/bin/python benchmarks/diagnosis.py --envelope validation --healthy-hours 1
 """
 
@@ -270,9 +278,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--envelope", choices=("full", "validation"), default="full")
     parser.add_argument("--temps", default="20,40,60,90", help="oil temperatures (C)")
-    parser.add_argument("--train-s", type=float, default=60.0, help="s per training family run")
+    parser.add_argument("--train-s", type=float, default=120.0, help="s per training family run")
     parser.add_argument(
-        "--train-passes", type=int, default=1, help="passes over the envelope for calibration"
+        "--train-passes", type=int, default=2, help="passes over the envelope for calibration"
     )
     parser.add_argument(
         "--baseline-s",
