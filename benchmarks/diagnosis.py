@@ -289,7 +289,10 @@ def main(argv: list[str] | None = None) -> int:
         help="the free-run test's baseline window (s; 0: test the residual's mean itself)",
     )
     parser.add_argument(
-        "--per-bin-thresholds", action="store_true", help="thresholds per bin, not one per test"
+        "--thresholds",
+        choices=("activity", "global", "bin"),
+        default="activity",
+        help="one per test and activity level (default), one per test, or per bin",
     )
     parser.add_argument(
         "--margin", type=float, default=MARGIN, help="thresholds over the largest healthy statistic"
@@ -357,7 +360,8 @@ def main(argv: list[str] | None = None) -> int:
         codec,
         model_sha256=loaded.fingerprint,
         baseline=round(args.baseline_s / STEP_S),
-        per_bin=args.per_bin_thresholds,
+        per_bin=args.thresholds == "bin",
+        per_activity=args.thresholds == "activity",
         activity=tuple(float(a) for a in args.activity_edges.split(",") if a),
         margin=args.margin,
     )
@@ -432,8 +436,8 @@ def main(argv: list[str] | None = None) -> int:
         f"Bus sample: max |dP_Eff| {deviation:.4f} bar between the virtual bus and in-process "
         f"traffic over {args.bus_sample_s:g} s.\n\n"
         f"Calibration: {calibration.training_hours:.2f} h of healthy training traffic, "
-        f"h1 {calibration.h1:.3g}, h2 {calibration.h2:.3g} (largest; per bin "
-        f"{'yes' if args.per_bin_thresholds else 'no'}), activity bins "
+        f"h1 {calibration.h1:.3g}, h2 {calibration.h2:.3g} (largest; thresholds "
+        f"{args.thresholds}), activity bins "
         f"{calibration.activity_edges}, baseline window {calibration.w0} steps.\n\n"
         "Healthy residuals (bar) of the false-alarm traffic:\n\n"
         + residual_markdown(table)

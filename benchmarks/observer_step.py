@@ -185,7 +185,7 @@ def main() -> int:
 def diagnosis_cost(model, compiled, codec: Codec, frames: list, rounds: int) -> None:
     """The per-step cost without and with the detector, interleaved over ``rounds``."""
     healthy = calibrate_frames([("sequence", frames)], model, codec)
-    alarmed = dataclasses.replace(healthy, h1=1e-12, h2=1e-12)
+    alarmed = dataclasses.replace(healthy, h1=1e-12, h2=1e-12, h1_bin=[], h2_bin=[])
     for name, cal in (("healthy", healthy), ("alarm", alarmed)):
         run = observe_frames(frames, model, codec, name, cal)
         print(

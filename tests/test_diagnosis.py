@@ -395,3 +395,23 @@ def test_calibration_with_activity_gives_transients_their_own_threshold():
             any(detector.update(a, b, (c, d)) for a, b, c, d in zip(*offset[0], strict=True))
         )
     assert alarms == [True, False]  # a 5 bar offset in a quiet stretch
+
+
+def test_per_activity_thresholds_give_the_quiet_level_its_own():
+    """White residuals between transients, slow (autocorrelated) ones in them: the quiet
+    level's window means stay smaller, so its threshold is lower; every pressure and oil bin
+    of a level shares the level's threshold."""
+    rng = np.random.default_rng(2)
+    n = 40_000
+    k = np.arange(n)
+    transient = (k // 4000) % 2 == 1
+    pressure = np.where(transient, 1.0 + 0.5 * np.sin(k / 3.0), np.where(k % 8000 < 2000, 1, 3))
+    slow = np.convolve(rng.normal(size=n), np.ones(50) / np.sqrt(50), mode="same")
+    free_run = np.where(transient, slow, rng.normal(size=n))
+    runs = [(0.01 * rng.normal(size=n), free_run, pressure, np.full(n, 40.0))]
+    cal = calibrate(runs)  # per activity level by default
+    bins = step_bins(cal, runs)[0]
+    quiet = {cal.h2_bin[b] for b in bins[(k % 2000 > 500) & ~transient]}
+    assert len(quiet) == 1 and quiet.pop() < 0.6 * cal.h2  # two pressure bins, one threshold
+    assert cal.h2_bin[bins[transient][-1]] == pytest.approx(cal.h2)
+    assert calibrate(runs, per_activity=False).h2_bin == []  # global thresholds

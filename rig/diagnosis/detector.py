@@ -19,8 +19,8 @@ crossed within 0.5 s (docs/faults.md). With a baseline window ``w0`` > 0, ``g2``
 ``|mean of z2 over the last w2 steps - mean of z2 over the w0 steps before them|``: a change of
 the free-run residual against its recent level, so that a slow model bias is not a fault.
 An alarm is raised when ``g1 > h1[b]`` or ``g2 > h2[b]``, ``b`` the step's operating-point
-bin; the thresholds come from healthy training data (:func:`calibrate`): one per test by
-default, or per bin where the bin had enough of it. Isolation: a bus fault when the E2E
+bin; the thresholds come from healthy training data (:func:`calibrate`): by default one per
+test and activity level, or one per test, or per bin. Isolation: a bus fault when the E2E
 checks or the step ticks reported a bus event (bad CRC, lost, repeated or late frame) within
 the last :data:`BUS_WINDOW` steps (never a plant fault then); otherwise a sensor fault when the
 one-step statistic leads (``g1/h1 >= g2/h2``: the measurement itself jumped), else an
@@ -395,14 +395,18 @@ def calibrate(
     per_bin: bool = False,
     activity: tuple[float, ...] = ACTIVITY_EDGES,
     margin: float = MARGIN,
+    per_activity: bool = True,
 ) -> Calibration:
     """Calibrate on healthy ``runs`` of ``(one_step, free_run, pressure, oil_temp)`` arrays
     (residuals NaN where invalid), with the free-run test's baseline window ``baseline`` and
     the bin edges ``activity`` of the model's activity (empty: no activity bins).
 
     The statistics are fitted on every valid sample; each threshold is the largest test
-    statistic any run reached, times ``margin``: over all steps (``h1``, ``h2``) and,
-    with ``per_bin``, over the steps of each bin that had :data:`MIN_BIN_STEPS` of them.
+    statistic any run reached, times ``margin``: over all steps (``h1``, ``h2``) and, with
+    ``per_activity`` (the default), over the steps of each activity level (all its pressure
+    and oil bins together) that had :data:`MIN_BIN_STEPS` of them, or with ``per_bin``, over
+    the steps of each bin that had as many (the global ones elsewhere). With neither, or
+    without activity bins, the global thresholds hold everywhere.
     """
     acts = [float(a) for a in activity]
     n = (len(OP_EDGES) + 1) * (len(TEMP_EDGES) + 1) * (len(acts) + 1)
@@ -432,7 +436,13 @@ def calibrate(
         np.add.at(count, at[ok], 1)
         steps += len(r1)
     cal.h1, cal.h2 = margin * max(peak1.max(), 1e-6), margin * max(peak2.max(), 1e-6)
-    if per_bin:
+    if per_activity and not per_bin:  # each bin: the largest statistic of its activity level
+        levels = np.arange(n) // ((len(OP_EDGES) + 1) * (len(TEMP_EDGES) + 1))
+        for level in np.unique(levels):
+            mask = levels == level
+            peak1[mask], peak2[mask] = peak1[mask].max(), peak2[mask].max()
+            count[mask] = count[mask].sum()
+    if per_bin or (per_activity and acts):
         own = count >= MIN_BIN_STEPS
         cal.h1_bin = np.where(own, margin * np.maximum(peak1, 1e-6), cal.h1).tolist()
         cal.h2_bin = np.where(own, margin * np.maximum(peak2, 1e-6), cal.h2).tolist()
