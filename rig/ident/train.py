@@ -11,7 +11,14 @@ import numpy as np
 import torch
 
 from rig.errors import ConfigError
-from rig.ident.delays import DelayStructure, Normalisation, check_pair, data_hash, regressors
+from rig.ident.delays import (
+    DelayModel,
+    DelayStructure,
+    Normalisation,
+    check_pair,
+    data_hash,
+    regressors,
+)
 from rig.ident.lm import (
     DTYPE,
     OneStepProblem,
@@ -28,6 +35,10 @@ from rig.vocab import STEP_S
 log = logging.getLogger(__name__)
 
 MODES = ("one_step", "simulation")
+#: Model classes a TrainConfig can name: the paper's NARX, or a neural state-space model
+#: (rig.ident.statespace).
+NARX, SS = "narx", "ss"
+MODEL_CLASSES = (NARX, SS)
 
 #: Starting parameters for a candidate: ``init(norm, structure, hidden, rng) -> theta``, the flat
 #: vector ``[W1 (hidden x d), b1, w2, b2]`` of :meth:`NarxModel.from_theta` in normalised units.
@@ -62,6 +73,12 @@ class TrainConfig:
     training_sets: tuple[str, ...] = ()
     seed: int = 0
     progress: bool = True
+    #: ``narx`` (the paper's network) or ``ss`` (a neural state-space model; it reads
+    #: ``state_size`` and ``encoder_hidden``, ``hidden`` sizes its state network and ``na``/
+    #: ``nb``/``nk`` its encoder's delay lines; rig.ident.statespace).
+    model_class: str = NARX
+    state_size: int = 4
+    encoder_hidden: int = 8
     extra: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -73,6 +90,17 @@ class TrainConfig:
             raise ConfigError(f"restarts must be >= 1, got {self.restarts}")
         if not 0.0 <= self.val_fraction < 0.9:
             raise ConfigError(f"val_fraction must be in [0, 0.9), got {self.val_fraction}")
+        if self.model_class not in MODEL_CLASSES:
+            raise ConfigError(
+                f"model class must be one of {', '.join(MODEL_CLASSES)}, got {self.model_class!r}"
+            )
+        if self.model_class == SS and self.mode != "simulation":
+            raise ConfigError("the ss model class trains on simulation error only (mode simulation)")
+        if self.state_size < 1 or self.encoder_hidden < 1:
+            raise ConfigError(
+                f"state_size and encoder_hidden must be >= 1, got {self.state_size}, "
+                f"{self.encoder_hidden}"
+            )
 
 
 def _init_theta(rng: np.random.Generator, hidden: int, d: int) -> torch.Tensor:
@@ -154,13 +182,32 @@ def _cat(arrays: list[np.ndarray]) -> np.ndarray:
     return arrays[0] if len(arrays) == 1 else np.concatenate(arrays)
 
 
-def _train(
-    segments: Sequence[Segment],
-    cfg: TrainConfig,
-    validation: Sequence[Segment] | None,
-    dt: float,
-    init: Initialiser | None,
-) -> NarxModel:
+@dataclass
+class SegmentData:
+    """Training segments made ready for any model class (:func:`prepare_segments`).
+
+    ``train`` and ``val`` are normalised ``(z, y_n)`` pairs, one per segment (``val`` the
+    held-out ones, ``None`` when nothing is held out); ``u_all``/``y_all`` every training
+    sample (held-out parts included) for the settle check and the data hash.
+    """
+
+    structure: DelayStructure
+    norm: Normalisation
+    train: list[tuple[np.ndarray, np.ndarray]]
+    val: list[tuple[np.ndarray, np.ndarray]] | None
+    u_all: np.ndarray
+    y_all: np.ndarray
+    limits_n: tuple[float, float] | None
+
+
+def prepare_segments(
+    segments: Sequence[Segment], cfg: TrainConfig, validation: Sequence[Segment] | None
+) -> SegmentData:
+    """Checks, hold-outs and the normalisation shared by every model class's training.
+
+    Without ``validation`` the last ``val_fraction`` of each segment is held out; the
+    normalisation is fitted on the training samples of all segments together.
+    """
     first = np.asarray(segments[0][0], dtype=float)
     structure = DelayStructure(cfg.na, cfg.nb, cfg.nk, 1 if first.ndim == 1 else first.shape[1])
     pairs = [check_pair(np.asarray(u, dtype=float), y, structure) for u, y in segments]
@@ -179,14 +226,69 @@ def _train(
         lo, hi = cfg.output_limits
         limits_n = (float(norm.y(np.asarray(lo))), float(norm.y(np.asarray(hi))))
 
+    def normalised(pairs: list[Segment]) -> list[tuple[np.ndarray, np.ndarray]]:
+        return [(norm.u(u2), norm.y(y2)) for u2, y2 in pairs]
+
+    return SegmentData(
+        structure,
+        norm,
+        normalised(train),
+        None if val is None else normalised(val),
+        u_all,
+        y_all,
+        limits_n,
+    )
+
+
+def train_segments(
+    segments: Sequence[Segment],
+    config: TrainConfig | None = None,
+    *,
+    validation: Sequence[Segment] | None = None,
+    dt: float = STEP_S,
+    init: Initialiser | None = None,
+) -> DelayModel:
+    """The model class ``config.model_class`` names, trained on ``segments``.
+
+    ``narx``: :func:`train_narx_segments`; ``ss``: :func:`rig.ident.statespace.
+    train_ss_segments` (``init``, a NARX warm start, is refused for it).
+    """
+    cfg = config or TrainConfig()
+    if cfg.model_class == NARX:
+        return train_narx_segments(segments, cfg, validation=validation, dt=dt, init=init)
+    if init is not None:
+        raise ConfigError("a warm start (init) is a NARX network's; the ss class has none")
+    from rig.ident.statespace import train_ss_segments
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return train_ss_segments(segments, cfg, validation=validation, dt=dt)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _train(
+    segments: Sequence[Segment],
+    cfg: TrainConfig,
+    validation: Sequence[Segment] | None,
+    dt: float,
+    init: Initialiser | None,
+) -> NarxModel:
+    if cfg.model_class != NARX:
+        raise ConfigError(f"train_narx trains NARX networks; use train_segments for {cfg.model_class}")
+    data = prepare_segments(segments, cfg, validation)
+    structure, norm, limits_n = data.structure, data.norm, data.limits_n
+    u_all, y_all = data.u_all, data.y_all
+
     def prepare(pair):
-        z, yn = norm.u(pair[0]), norm.y(pair[1])
+        z, yn = pair
         return z, yn, regressors(z, yn, structure), yn[structure.n0 :]
 
-    prepared = [prepare(pair) for pair in train]
+    prepared = [prepare(pair) for pair in data.train]
     x_t = np.vstack([p[2] for p in prepared]) if len(prepared) > 1 else prepared[0][2]
     tgt_t = _cat([p[3] for p in prepared])
-    prepared_val = [prepare(pair) for pair in val] if val is not None else None
+    prepared_val = [prepare(pair) for pair in data.val] if data.val is not None else None
 
     def sim_parts(hidden: int, data, horizon: int | None = None) -> Problem:
         return _joined(
@@ -316,7 +418,7 @@ def _train(
     crit, hidden, theta, info = best
     meta = {
         "mode": cfg.mode,
-        "selection": "validation" if val is not None else "training",
+        "selection": "validation" if data.val is not None else "training",
         "criterion_rmse": crit * norm.y_std,
         "candidates": candidates,
         "lm": info,
@@ -355,7 +457,7 @@ UNIQUE_TOLERANCE = 0.02
 
 
 def settles_at_held_inputs(
-    model: NarxModel, u: np.ndarray, y: np.ndarray, unique: bool = False
+    model: DelayModel, u: np.ndarray, y: np.ndarray, unique: bool = False
 ) -> bool:
     """Whether ``model``'s free run settles at held inputs, from the lowest and highest output.
 
