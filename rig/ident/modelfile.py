@@ -43,6 +43,8 @@ from rig.ident.baselines import ArxModel, HammersteinModel
 from rig.ident.combined import CombinedModel
 from rig.ident.delays import DelayModel, DelayStructure, Normalisation
 from rig.ident.narx import NarxModel
+from rig.ident.statespace import ARRAYS as SS_ARRAYS
+from rig.ident.statespace import StateSpaceModel
 from rig.vocab import COUPLED_PART, ModelKind
 
 FORMAT = "rig-model"
@@ -308,6 +310,38 @@ register_family(
         lambda s, norm, dt, a, common: HammersteinModel(
             s, norm, dt, a["theta"], float(a["c"][0]), a["knots"], a["gains"], **common
         ),
+    )
+)
+
+
+def _ss_shapes(s: DelayStructure) -> dict[str, Shape]:
+    """The state-space arrays: free sizes ``states``, ``encoder`` and ``hidden`` units."""
+    shapes: dict[str, Shape] = {
+        "E": ("states", s.d),
+        "V1": ("encoder", s.d),
+        "c1": ("encoder",),
+        "V2": ("states", "encoder"),
+        "c2": ("states",),
+        "A": ("states", "states"),
+        "B": ("states", s.n_u),
+        "W1x": ("hidden", "states"),
+        "W1u": ("hidden", s.n_u),
+        "b1": ("hidden",),
+        "W2": ("states", "hidden"),
+        "b2": ("states",),
+        "C": ("states",),
+        "y0": (1,),
+    }
+    assert tuple(shapes) == SS_ARRAYS, "every state-space array is declared"
+    return shapes
+
+
+register_family(
+    DelayFamily(
+        StateSpaceModel.kind,
+        lambda m: dict(m.weights),
+        _ss_shapes,
+        lambda s, norm, dt, a, common: StateSpaceModel(s, norm, dt, a, **common),
     )
 )
 

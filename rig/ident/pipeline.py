@@ -31,7 +31,7 @@ from rig.ident.narx import NarxModel
 from rig.ident.persistence import save
 from rig.ident.recipe import LIMIT_MARGIN, default_config
 from rig.ident.simulation import simulate_campaign
-from rig.ident.train import TrainConfig, train_narx, train_narx_segments
+from rig.ident.train import NARX, TrainConfig, train_segments
 from rig.ident.warmstart import apc_warm_start
 from rig.profiles.presets import PCSV_HOLD, SOL_HOLD
 from rig.vocab import CAMPAIGN_ORDER, PAPER_ORDER, PresetName, RecordKind
@@ -165,7 +165,8 @@ def identify(
             cfg.mode,
         )
         t0, c0 = time.perf_counter(), time.process_time()
-        rnn = train_narx_segments(segments, cfg, dt=recs[0].dt)
+        # Any: acceptance's checks are annotated for NARX and run any DelayModel.
+        rnn: Any = train_segments(segments, cfg, dt=recs[0].dt)
         seconds[kind] = time.perf_counter() - t0
         seconds[f"{kind}_cpu"] = time.process_time() - c0
         # the low-pass the training data passed, on duties and pressures
@@ -179,12 +180,15 @@ def identify(
         for family, model in found.items():
             model.meta.update(trained_on(recs if family == "rnn" else recs[:1]))
         models[kind] = found
-    coupled = None
+    coupled: Any = None  # Any: as rnn above
     if RecordKind.COMBINED in train:
         recs = train[RecordKind.COMBINED]
         apc_cfg = configs[RecordKind.APC]
         cfg = configs.get(RecordKind.COMBINED) or default_config(
-            RecordKind.COMBINED, seed=apc_cfg.seed, progress=apc_cfg.progress
+            RecordKind.COMBINED,
+            seed=apc_cfg.seed,
+            progress=apc_cfg.progress,
+            model_class=apc_cfg.model_class,
         )
         segments = _segments(recs, RecordKind.COMBINED)
         y_all = np.concatenate([y for _, y in segments])
@@ -198,8 +202,12 @@ def identify(
         )
         t0, c0 = time.perf_counter(), time.process_time()
         apc = models[RecordKind.APC]["rnn"]
-        warm = isinstance(apc, NarxModel) and min(cfg.hidden) >= apc.hidden
-        coupled = train_narx_segments(
+        # The warm start widens the APC network's input layer: NARX into NARX only; a state
+        # model's coupled part trains from its own random starts.
+        warm = (
+            cfg.model_class == NARX and isinstance(apc, NarxModel) and min(cfg.hidden) >= apc.hidden
+        )
+        coupled = train_segments(
             segments, cfg, dt=recs[0].dt, init=apc_warm_start(apc) if warm else None
         )
         seconds[RecordKind.COMBINED] = time.perf_counter() - t0
@@ -244,7 +252,7 @@ def identify_table(
 ) -> TableIdentified:
     """Train on ``sets[train_set]`` (inputs (N, n_u), output (N,)), evaluate on every set."""
     u, y = sets[train_set]
-    models: dict[str, Any] = {"rnn": train_narx(u, y, cfg, dt=dt)}
+    models: dict[str, Any] = {"rnn": train_segments([(u, y)], cfg, dt=dt)}
     rejected = check_network(models["rnn"], u, y, cfg.val_fraction)
     if baselines:
         models.update(fit_baselines(u, y, cfg, dt))

@@ -49,6 +49,9 @@ ACCEPT_FIT_PERCENT = 50.0
 #: is made for units and oil temperatures it was not tuned on (docs/benchmarks.md,
 #: "Identification across units and oil temperatures" has what each gives).
 PAPER, ROBUST = "paper", "robust"
+#: The model classes ``rig identify --model-class`` trains (rig.ident.train.MODEL_CLASSES; here
+#: so that the CLI reads them without loading torch).
+MODEL_CLASSES = ("narx", "ss")
 RECIPES = (PAPER, ROBUST)
 #: What ``rig identify`` (and every caller that names no recipe) trains with: the recipe made
 #: for units and oil temperatures nobody tuned it on.
@@ -70,13 +73,44 @@ ROBUST_RESTART_FIT_PERCENT = 90.0
 #: criterion in every case tried (docs/benchmarks.md, "Training speed and the coupled part").
 ROBUST_COUPLED_DELAYS = (9, 16)
 
+#: The neural state-space class (``model_class="ss"``, rig.ident.statespace) in either recipe:
+#: its encoder's delay lines, states, encoder and state-network units, the one-step LM stage
+#: of the encoder and output map, and the free-run window horizons (chosen on the training
+#: records' held-out segments; docs/benchmarks.md, "Neural state-space models").
+SS_DELAYS = (6, 5)
+SS_STATES = 4
+SS_ENCODER_HIDDEN = 8
+SS_HIDDEN = (8,)
+SS_ONE_STEP_ITER = 20
+SS_HORIZONS = (50, 200)
+SS_SIM_ITER = 30
+
+
+def ss_settings() -> dict:
+    """The :class:`TrainConfig` fields the ``ss`` class changes from a recipe's NARX settings."""
+    return {
+        "model_class": MODEL_CLASSES[1],
+        "na": SS_DELAYS[0],
+        "nb": SS_DELAYS[1],
+        "state_size": SS_STATES,
+        "encoder_hidden": SS_ENCODER_HIDDEN,
+        "hidden": SS_HIDDEN,
+        "max_iter": SS_ONE_STEP_ITER,
+        "horizons": SS_HORIZONS,
+        "sim_max_iter": SS_SIM_ITER,
+        "restarts": RESTARTS,
+        "mode": "simulation",
+    }
+
 
 def default_config(kind: str, recipe: str = DEFAULT_RECIPE, **overrides) -> TrainConfig:
     """The recipe's training settings for a model kind (``mpc``, ``apc``, ``combined``).
 
     ``overrides`` replace fields of the result. The coupled part (``combined``) has one start,
     the trained APC network, and its short one-step stage unless ``mode="one_step"``.
-    ``recipe`` is one of :data:`RECIPES`.
+    ``recipe`` is one of :data:`RECIPES`. ``model_class="ss"`` trains a neural state-space model
+    instead (:func:`ss_settings` over the recipe's training sets, checks and weights; the coupled
+    part then has its own random restarts, no warm start).
     """
     from rig.ident.train import TrainConfig
 
@@ -120,6 +154,8 @@ def default_config(kind: str, recipe: str = DEFAULT_RECIPE, **overrides) -> Trai
             unique_steady_state=True,
             training_sets=(PAPER_TRAINING[kind], ENVELOPE_TRAINING[kind]),
         )
+    if overrides.get("model_class") == MODEL_CLASSES[1]:
+        base = replace(base, **ss_settings())
     return replace(base, **overrides)
 
 

@@ -14,9 +14,11 @@ project's Levenberg-Marquardt engine:
 Training minimises the free-run error over windows of the training record (each window
 starts at the encoder on the measured lags before it, and runs ``horizon`` steps on the
 state recursion), horizons growing like the NARX recipe's, by :func:`rig.ident.lm.
-levenberg_marquardt` with the exact Jacobian of the windows (forward-mode ``torch.func.
-jacfwd``, float64). :func:`train_ss_segments` is :func:`rig.ident.train.train_narx_segments`
-for this class: the same segments, hold-outs, restarts, settle checks and selection.
+levenberg_marquardt` with the exact Jacobian of the windows, float64: forward sensitivities
+propagated through the recurrence by hand (``torch.func.jacfwd`` over the window batch gives
+the same Jacobian 9-18 times slower, measured; docs/benchmarks.md). :func:`train_ss_segments`
+is :func:`rig.ident.train.train_narx_segments` for this class: the same segments, hold-outs,
+restarts, settle checks and selection.
 """
 
 from __future__ import annotations
@@ -228,9 +230,10 @@ class StatePredictor(DelayPredictor):
             self._state = self._model.step(self._state, self._uhist[self.structure.nk - 1])
 
     def simulate_next(self) -> float:
-        """Free-run prediction of y[k+1]: the output of the free-run state."""
-        assert self._state is not None, "simulate_next needs a ready predictor (push n0 steps)"
-        y = self._out(float(self._model.output(self._state)))
+        """Free-run prediction of y[k+1]: the output of the free-run state (before the predictor
+        is ready, as a NARX's, of the encoder on the partly filled free-run delay line)."""
+        x = self._model.encode(self._x_sim) if self._state is None else self._state
+        y = self._out(float(self._model.output(x)))
         self._pending = (y - self._y_mean) / self._y_std
         return y
 
@@ -380,12 +383,6 @@ class _Windows:
         return out, J
 
 
-#: How :class:`SimulationWindows` computes its exact Jacobian: ``sensitivities`` (forward
-#: sensitivities propagated by hand, the default: measured several times faster) or
-#: ``jacfwd`` (``torch.func.jacfwd`` over the window batch, the reference).
-JACOBIANS = ("sensitivities", "jacfwd")
-
-
 class SimulationWindows:
     """LM problem (:class:`rig.ident.lm.Problem`): free-run residuals of windows of one segment.
 
@@ -402,13 +399,9 @@ class SimulationWindows:
         horizon: int,
         stride: int | None = None,
         limits: tuple[float, float] | None = None,
-        jacobian: str = "sensitivities",
     ) -> None:
         from rig.ident.lm import windows
 
-        if jacobian not in JACOBIANS:
-            raise ConfigError(f"Jacobian method must be one of {', '.join(JACOBIANS)}")
-        self.jacobian = jacobian
         n = len(y_n)
         horizon = min(horizon, n - structure.n0)
         self.starts = windows(n, structure.n0, horizon, stride)
@@ -423,17 +416,26 @@ class SimulationWindows:
         if not jac:
             with torch.no_grad():
                 return (w.run(theta) - w.t).reshape(-1), None
-        if self.jacobian == "sensitivities":
-            with torch.no_grad():
-                out, J = w.jacobian(theta)
-            return (out - w.t).reshape(-1), J.reshape(out.numel(), -1)
+        with torch.no_grad():
+            out, J = w.jacobian(theta)
+        return (out - w.t).reshape(-1), J.reshape(out.numel(), -1)
 
-        def batch(th):
-            r = (w.run(th) - w.t).reshape(-1)
-            return r, r
 
-        J, r = torch.func.jacfwd(batch, has_aux=True)(theta)
-        return r, J
+def segment_windows(
+    pairs: Sequence[tuple[np.ndarray, np.ndarray]],
+    structure: DelayStructure,
+    dims: tuple[int, int, int],
+    horizon: int,
+    limits: tuple[float, float] | None,
+) -> Problem:
+    """One LM problem over normalised segments ``(z, y_n)``: each segment's windows side by
+    side (:class:`rig.ident.lm.Segments`), no window across a border."""
+    from rig.ident.lm import Segments
+
+    parts: list[Problem] = [
+        SimulationWindows(z, yn, structure, dims, horizon, limits=limits) for z, yn in pairs
+    ]
+    return parts[0] if len(parts) == 1 else Segments(parts)
 
 
 class EncoderProblem:
@@ -530,7 +532,7 @@ def train_ss_segments(
     """
     import torch
 
-    from rig.ident.lm import DTYPE, Segments, Stacked, levenberg_marquardt
+    from rig.ident.lm import DTYPE, Stacked, levenberg_marquardt
     from rig.ident.train import _lm_info, _regularise, prepare_segments, settles_at_held_inputs
 
     data = prepare_segments(segments, cfg, validation)
@@ -543,21 +545,15 @@ def train_ss_segments(
     reference = data.val if data.val is not None else data.train
     spread = float(np.std(np.concatenate([yn[s.n0 :] for _, yn in reference]))) or 1.0
 
-    def joined(parts: list) -> Problem:
-        return parts[0] if len(parts) == 1 else Segments(parts)
-
     for hidden in cfg.hidden:
         dims = (int(cfg.state_size), int(cfg.encoder_hidden), int(hidden))
         x_t = np.vstack([regressors(z, yn, s) for z, yn in data.train])
         t_t = np.concatenate([yn[s.n0 :] for _, yn in data.train])
         one = EncoderProblem(x_t, t_t, s, dims, limits_n)
-        sims = [
-            joined([SimulationWindows(z, yn, s, dims, h, limits=limits_n) for z, yn in data.train])
-            for h in cfg.horizons
-        ]
-        crit_problem = joined(
-            [SimulationWindows(z, yn, s, dims, len(yn), limits=limits_n) for z, yn in reference]
-        )
+        sims = [segment_windows(data.train, s, dims, h, limits_n) for h in cfg.horizons]
+        # The criterion: the free run of each whole held-out (else training) segment.
+        longest = max(len(yn) for _, yn in reference)
+        crit_problem = segment_windows(reference, s, dims, longest, limits_n)
         v_sim = _rms(crit_problem) if data.val is not None else None
         for restart in range(cfg.restarts):
             theta = torch.as_tensor(init_theta(rng, s, dims), dtype=DTYPE)
@@ -630,7 +626,4 @@ def train_ss_segments(
         "config": {k: v for k, v in asdict(cfg).items() if k not in ("progress", "extra")},
         "n_params": n_params(s, *dims),
     }
-    return StateSpaceModel.from_theta(
-        theta.numpy(), s, norm, dt, dims, cfg.output_limits, meta
-    )
-
+    return StateSpaceModel.from_theta(theta.numpy(), s, norm, dt, dims, cfg.output_limits, meta)

@@ -30,6 +30,7 @@ from rig.ident.lm import (
     levenberg_marquardt,
 )
 from rig.ident.narx import NarxModel, n_params
+from rig.ident.recipe import MODEL_CLASSES
 from rig.vocab import STEP_S
 
 log = logging.getLogger(__name__)
@@ -37,8 +38,7 @@ log = logging.getLogger(__name__)
 MODES = ("one_step", "simulation")
 #: Model classes a TrainConfig can name: the paper's NARX, or a neural state-space model
 #: (rig.ident.statespace).
-NARX, SS = "narx", "ss"
-MODEL_CLASSES = (NARX, SS)
+NARX, SS = MODEL_CLASSES
 
 #: Starting parameters for a candidate: ``init(norm, structure, hidden, rng) -> theta``, the flat
 #: vector ``[W1 (hidden x d), b1, w2, b2]`` of :meth:`NarxModel.from_theta` in normalised units.
@@ -95,7 +95,9 @@ class TrainConfig:
                 f"model class must be one of {', '.join(MODEL_CLASSES)}, got {self.model_class!r}"
             )
         if self.model_class == SS and self.mode != "simulation":
-            raise ConfigError("the ss model class trains on simulation error only (mode simulation)")
+            raise ConfigError(
+                "the ss model class trains on simulation error only (mode simulation)"
+            )
         if self.state_size < 1 or self.encoder_hidden < 1:
             raise ConfigError(
                 f"state_size and encoder_hidden must be >= 1, got {self.state_size}, "
@@ -276,7 +278,9 @@ def _train(
     init: Initialiser | None,
 ) -> NarxModel:
     if cfg.model_class != NARX:
-        raise ConfigError(f"train_narx trains NARX networks; use train_segments for {cfg.model_class}")
+        raise ConfigError(
+            f"train_narx trains NARX networks; use train_segments for {cfg.model_class}"
+        )
     data = prepare_segments(segments, cfg, validation)
     structure, norm, limits_n = data.structure, data.norm, data.limits_n
     u_all, y_all = data.u_all, data.y_all

@@ -22,6 +22,7 @@ from rig.ident.recipe import (
     ACCEPT_FIT_PERCENT,
     DEFAULT_OIL_TEMP_C,
     DEFAULT_RECIPE,
+    MODEL_CLASSES,
     PAPER_DELAYS,
     RECIPES,
 )
@@ -128,6 +129,14 @@ def add_subparser(subparsers) -> None:
         f"docs/benchmarks.md)",
     )
     tr.add_argument(
+        "--model-class",
+        choices=MODEL_CLASSES,
+        default=MODEL_CLASSES[0],
+        help="narx: the paper's input-output RNN (default); ss: a neural state-space model "
+        "(an encoder for the initial state, a state network, a linear output), trained on "
+        "simulation error by the same LM engine (docs/benchmarks.md, 'Neural state-space models')",
+    )
+    tr.add_argument(
         "--mode",
         choices=("simulation", "one_step"),
         default="simulation",
@@ -177,7 +186,12 @@ def add_subparser(subparsers) -> None:
 
 
 def _overrides(args) -> dict:
-    out = {"seed": args.seed, "mode": args.mode, "progress": not args.no_progress}
+    out = {
+        "seed": args.seed,
+        "mode": args.mode,
+        "progress": not args.no_progress,
+        "model_class": args.model_class,
+    }
     if args.hidden:
         out["hidden"] = tuple(args.hidden)
     if args.restarts:
@@ -373,6 +387,7 @@ def _run_csv(args) -> int:
         hidden=tuple(args.hidden) if args.hidden else None,
         restarts=args.restarts,
         mode=args.mode,
+        model_class=args.model_class,
         output_limits=tuple(args.limits) if args.limits else None,
         seed=args.seed,
         progress=not args.no_progress,
