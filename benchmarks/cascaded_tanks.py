@@ -11,8 +11,9 @@ of Est, free-run the held-out quarter from its own first 50 samples).
 Printed side by side: the paper's recipe (NARX trained one-step-ahead), NARX
 trained on simulation error (LM on free-run windows of growing length, best of
 the restarts by free-run error on Est), our recipe (the median of the free runs
-of several such networks, each trained from its own seed), ARX and Hammerstein,
-all with the sensor's 10 V limit inside the recurrence.
+of several such networks, each trained from its own seed), the median of as many
+neural state-space models (rig.ident.statespace, the ``--ss-*`` settings),
+ARX and Hammerstein, all with the sensor's 10 V limit inside the recurrence.
 
     .venv/bin/python benchmarks/cascaded_tanks.py [--csv PATH] [--members 8] [--cv]
 """
@@ -34,7 +35,7 @@ from rig.ident import (
     fit_hammerstein,
     train_narx,
 )
-from rig.ident.train import train_narx_segments
+from rig.ident.train import train_narx_segments, train_segments
 
 DATA = (
     Path(__file__).resolve().parents[2]
@@ -98,11 +99,48 @@ def recipe_config(args, seed: int, lower: float) -> TrainConfig:
     )
 
 
-def train_ensemble(u: np.ndarray, y: np.ndarray, args, dt: float) -> MedianEnsemble:
+def add_ss_arguments(ap: argparse.ArgumentParser) -> None:
+    """The neural state-space settings (chosen by ``benchmarks/model_class.py --tanks --cv``)."""
+    ap.add_argument("--ss-na", type=int, default=4, help="ss encoder: output delays")
+    ap.add_argument("--ss-nb", type=int, default=4, help="ss encoder: input delays")
+    ap.add_argument("--ss-states", type=int, default=3)
+    ap.add_argument("--ss-encoder", type=int, default=8, help="ss encoder tanh units")
+    ap.add_argument("--ss-hidden", type=int, default=8, help="ss state network tanh units")
+    ap.add_argument("--ss-horizons", type=int, nargs="+", default=[50, 200, 1000])
+    ap.add_argument("--ss-iter", type=int, default=30, help="LM iterations per horizon")
+    ap.add_argument("--ss-one-step-weight", type=float, default=0.1)
+
+
+def ss_config(args, seed: int, lower: float) -> TrainConfig:
+    """One neural state-space model (rig.ident.statespace) of the ``--ss-*`` settings."""
+    return TrainConfig(
+        na=args.ss_na,
+        nb=args.ss_nb,
+        nk=1,
+        hidden=(args.ss_hidden,),
+        restarts=1,
+        mode="simulation",
+        model_class="ss",
+        state_size=args.ss_states,
+        encoder_hidden=args.ss_encoder,
+        horizons=tuple(args.ss_horizons),
+        max_iter=20,
+        sim_max_iter=args.ss_iter,
+        one_step_weight=args.ss_one_step_weight,
+        val_fraction=0.0,
+        output_limits=(lower, UPPER),
+        seed=seed,
+        progress=False,
+    )
+
+
+def train_ensemble(
+    u: np.ndarray, y: np.ndarray, args, dt: float, config=recipe_config
+) -> MedianEnsemble:
     lower = float(y.min()) - 1.0
     return MedianEnsemble(
         [
-            train_narx(u, y, recipe_config(args, args.seed + i, lower), dt=dt)
+            train_segments([(u, y)], config(args, args.seed + i, lower), dt=dt)
             for i in range(args.members)
         ]
     )
@@ -154,6 +192,7 @@ def main() -> None:
     ap.add_argument("--restarts", type=int, default=3, help="restarts of the single-network rows")
     ap.add_argument("--members", type=int, default=8, help="networks in the median ensemble")
     ap.add_argument("--seed", type=int, default=0)
+    add_ss_arguments(ap)
     ap.add_argument(
         "--cv",
         action="store_true",
@@ -202,6 +241,13 @@ def main() -> None:
     report(
         f"NARX, simulation-error LM, median of {args.members} (recipe)",
         ensemble,
+        time.perf_counter() - t,
+    )
+    t = time.perf_counter()
+    ss = train_ensemble(ue, ye, args, ts, ss_config)
+    report(
+        f"neural state space (ss), median of {args.members} (benchmarks/model_class.py)",
+        ss,
         time.perf_counter() - t,
     )
     for name, fit in (

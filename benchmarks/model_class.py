@@ -34,44 +34,29 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from cascaded_tanks import DATA, INIT, UPPER, MedianEnsemble, free_run, load
+from cascaded_tanks import (
+    DATA,
+    INIT,
+    MedianEnsemble,
+    add_ss_arguments,
+    free_run,
+    load,
+    ss_config,
+)
 from cascaded_tanks import recipe_config as narx_tanks_config
 from robust_ident import BARS, VALIDATIONS, _mark, campaign, suite_case
 
 from rig.ident import error_metrics
 from rig.ident.pipeline import identify
 from rig.ident.recipe import ROBUST, default_config
-from rig.ident.train import MODEL_CLASSES, NARX, SS, TrainConfig, train_segments
+from rig.ident.train import MODEL_CLASSES, NARX, TrainConfig, train_segments
 from rig.vocab import ModelKind
-
-
-def ss_tanks_config(args, seed: int, lower: float) -> TrainConfig:
-    """The ``ss`` settings on Cascaded Tanks (chosen by ``--cv``)."""
-    return TrainConfig(
-        na=args.ss_na,
-        nb=args.ss_nb,
-        nk=1,
-        hidden=(args.ss_hidden,),
-        restarts=1,
-        mode="simulation",
-        model_class=SS,
-        state_size=args.ss_states,
-        encoder_hidden=args.ss_encoder,
-        horizons=tuple(args.ss_horizons),
-        max_iter=20,
-        sim_max_iter=args.ss_iter,
-        one_step_weight=args.ss_one_step_weight,
-        val_fraction=0.0,
-        output_limits=(lower, UPPER),
-        seed=seed,
-        progress=False,
-    )
 
 
 def _tanks_config(model_class: str, args, seed: int, lower: float) -> TrainConfig:
     if model_class == NARX:
         return narx_tanks_config(args, seed, lower)
-    return ss_tanks_config(args, seed, lower)
+    return ss_config(args, seed, lower)
 
 
 def _ensemble(model_class: str, segments, args, seed: int, dt: float) -> MedianEnsemble:
@@ -235,15 +220,7 @@ def main() -> None:
     ap.add_argument("--nb", type=int, default=4)
     ap.add_argument("--hidden", type=int, default=3)
     ap.add_argument("--members", type=int, default=8, help="models in each median ensemble")
-    # Cascaded Tanks ss settings (chosen by --cv).
-    ap.add_argument("--ss-na", type=int, default=4)
-    ap.add_argument("--ss-nb", type=int, default=4)
-    ap.add_argument("--ss-states", type=int, default=3)
-    ap.add_argument("--ss-encoder", type=int, default=8)
-    ap.add_argument("--ss-hidden", type=int, default=8)
-    ap.add_argument("--ss-horizons", type=int, nargs="+", default=[50, 200, 1000])
-    ap.add_argument("--ss-iter", type=int, default=30)
-    ap.add_argument("--ss-one-step-weight", type=float, default=0.1)
+    add_ss_arguments(ap)  # the ss settings on Cascaded Tanks (chosen by --cv)
     ap.add_argument("--units", type=int, nargs="+", default=[0])
     ap.add_argument("--temps", type=float, nargs="+", default=[40.0])
     ap.add_argument("--cache", type=Path, help="directory keeping simulated campaigns (.npz)")

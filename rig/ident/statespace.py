@@ -55,6 +55,9 @@ KIND = "ss"
 #: States are held within this many units (normalised) of 0: a diverging state recursion then
 #: gives huge but finite outputs (clipped at the output limits), never overflow.
 STATE_BOUND = DIVERGENCE_BOUND
+#: Start spacing of the training windows of a horizon (default: the horizon itself, windows
+#: that tile the record; overridable per horizon for the measurements of docs/benchmarks.md).
+WINDOW_STRIDE: dict[int, int] = {}
 #: A free-run output fed back (``push(..., y_sim_k)``) that differs from the model's own last
 #: output by more than this (normalised) re-encodes the state.
 OVERRIDE_TOLERANCE = 1e-9
@@ -279,6 +282,26 @@ def _encoder_sensitivity(p: dict, phi, x, t) -> torch.Tensor:
     return S * inside
 
 
+def _output_encoder_jacobian(p: dict, phi, x, t, J) -> int:
+    """Writes ``d (C . x) / d theta_encoder`` of the encoder at regressors ``phi`` (M, d) into
+    the first columns of ``J`` (M, P); returns their count."""
+    M, d = phi.shape
+    nx, he = p["V2"].shape
+    C = p["C"] * (x.abs() < STATE_BOUND).to(phi.dtype)  # (M, nx): a clamped state is fixed
+    h = (C @ p["V2"]) * (1.0 - t * t)  # (M, he): d y / d (V1 phi + c1)
+    i = 0
+    for block in (
+        (C[:, :, None] * phi[:, None, :]).reshape(M, nx * d),
+        (h[:, :, None] * phi[:, None, :]).reshape(M, he * d),
+        h,
+        (C[:, :, None] * t[:, None, :]).reshape(M, nx * he),
+        C,
+    ):
+        J[:, i : i + block.shape[1]] = block
+        i += block.shape[1]
+    return i
+
+
 class _Windows:
     """Free-run outputs of windows, and their exact Jacobian by forward sensitivities.
 
@@ -427,13 +450,14 @@ def segment_windows(
     dims: tuple[int, int, int],
     horizon: int,
     limits: tuple[float, float] | None,
+    stride: int | None = None,
 ) -> Problem:
     """One LM problem over normalised segments ``(z, y_n)``: each segment's windows side by
     side (:class:`rig.ident.lm.Segments`), no window across a border."""
     from rig.ident.lm import Segments
 
     parts: list[Problem] = [
-        SimulationWindows(z, yn, structure, dims, horizon, limits=limits) for z, yn in pairs
+        SimulationWindows(z, yn, structure, dims, horizon, stride, limits) for z, yn in pairs
     ]
     return parts[0] if len(parts) == 1 else Segments(parts)
 
@@ -470,10 +494,8 @@ class EncoderProblem:
             r = y - self.t
             if not jac:
                 return r, None
-            Se = _encoder_sensitivity(p, self.phi, x, te)  # (M, nx, P_e)
-            Pe = Se.shape[-1]
             J = torch.zeros(len(r), self.n_params, dtype=r.dtype)
-            J[:, :Pe] = p["C"] @ Se
+            _output_encoder_jacobian(p, self.phi, x, te, J)
             nx = self.dims[0]
             J[:, -1 - nx : -1] = x
             J[:, -1] = 1.0
@@ -550,7 +572,10 @@ def train_ss_segments(
         x_t = np.vstack([regressors(z, yn, s) for z, yn in data.train])
         t_t = np.concatenate([yn[s.n0 :] for _, yn in data.train])
         one = EncoderProblem(x_t, t_t, s, dims, limits_n)
-        sims = [segment_windows(data.train, s, dims, h, limits_n) for h in cfg.horizons]
+        sims = [
+            segment_windows(data.train, s, dims, h, limits_n, WINDOW_STRIDE.get(h, h))
+            for h in cfg.horizons
+        ]
         # The criterion: the free run of each whole held-out (else training) segment.
         longest = max(len(yn) for _, yn in reference)
         crit_problem = segment_windows(reference, s, dims, longest, limits_n)
