@@ -49,7 +49,7 @@ from robust_ident import BARS, VALIDATIONS, _mark, campaign, suite_case
 from rig.ident import error_metrics
 from rig.ident.pipeline import identify
 from rig.ident.recipe import ROBUST, default_config
-from rig.ident.train import MODEL_CLASSES, NARX, TrainConfig, train_segments
+from rig.ident.train import MODEL_CLASSES, NARX, SS, TrainConfig, train_segments
 from rig.vocab import ModelKind
 
 
@@ -116,11 +116,28 @@ def tanks(args) -> None:
         )
 
 
-def run_class(records, model_class: str, seed: int) -> dict:
+def ss_rig_overrides(args) -> dict:
+    """The ``--ss-rig-*`` settings that replace the recipe's ``ss`` ones (none by default)."""
+    out: dict = {}
+    if args.ss_rig_delays:
+        out.update(na=args.ss_rig_delays[0], nb=args.ss_rig_delays[1])
+    if args.ss_rig_encoder:
+        out["encoder_hidden"] = args.ss_rig_encoder
+    if args.ss_rig_horizons:
+        out["horizons"] = tuple(args.ss_rig_horizons)
+    return out
+
+
+def run_class(records, model_class: str, seed: int, overrides: dict | None = None) -> dict:
     """:func:`robust_ident.run_case` for one model class of the robust recipe."""
     configs = {
         kind: default_config(
-            kind, recipe=ROBUST, seed=seed, progress=False, model_class=model_class
+            kind,
+            recipe=ROBUST,
+            seed=seed,
+            progress=False,
+            model_class=model_class,
+            **(overrides or {}),
         )
         for kind in ModelKind
     }
@@ -128,13 +145,19 @@ def run_class(records, model_class: str, seed: int) -> dict:
     out: dict = {
         "train_s": sum(result.seconds[k] for k in ModelKind if k in result.seconds),
         "train_cpu_s": sum(result.seconds.get(f"{k}_cpu", 0.0) for k in ModelKind),
+        "cpu_by_kind": {
+            k.value: result.seconds[f"{k}_cpu"] for k in ModelKind if f"{k}_cpu" in result.seconds
+        },
         "model": result.combined["rnn"],
         "gate": ", ".join(f"{k}: {r.check}" for k, r in result.rejected.items()) or "pass",
         "criteria": {
-            kind: result.models[kind]["rnn"].meta.get("criterion_rmse")
+            kind.value: result.models[kind]["rnn"].meta.get("criterion_rmse")
             for kind in (ModelKind.MPC, ModelKind.APC)
         },
     }
+    coupled = result.combined["rnn"].coupled
+    if coupled is not None:
+        out["criteria"]["coupled"] = coupled.meta.get("criterion_rmse")
     for name in VALIDATIONS:
         ev = result.metrics[name]["rnn"]
         out[name] = {
@@ -145,6 +168,11 @@ def run_class(records, model_class: str, seed: int) -> dict:
     return out
 
 
+#: The per-case entries that are not a validation's or suite family's figures.
+NOT_FIGURES = {"unit", "oil_c", "seed", "class", "train_s", "train_cpu_s", "cpu_by_kind", "gate"}
+NOT_FIGURES |= {"criteria", "passes", "experiments"}
+
+
 def rig(args) -> None:
     rows = []
     for unit in args.units:
@@ -153,16 +181,18 @@ def rig(args) -> None:
                 records = campaign(unit, temp, seed, args.cache)
                 for model_class in args.classes:
                     case = {"unit": unit, "oil_c": temp, "seed": seed, "class": model_class}
-                    case.update(run_class(records, model_class, seed))
+                    extra = ss_rig_overrides(args) if model_class == SS else {}
+                    case.update(run_class(records, model_class, seed, extra))
                     model = case.pop("model")
                     names = list(VALIDATIONS)
                     cells = " | ".join(
                         "/".join(_mark(k, case[v][k]) for k in BARS) for v in VALIDATIONS
                     )
                     held = ", ".join(f"{k} {v:.3f}" for k, v in case["criteria"].items())
+                    by_kind = ", ".join(f"{k} {v:.0f}" for k, v in case["cpu_by_kind"].items())
                     print(
                         f"unit {unit} oil {temp:g} C seed {seed} {model_class:>4}: {cells} | "
-                        f"gate {case['gate']} | train {case['train_cpu_s']:.1f} s CPU, "
+                        f"gate {case['gate']} | train {case['train_cpu_s']:.1f} s CPU ({by_kind}), "
                         f"{case['train_s']:.1f} s wall | held-out free-run RMSE {held} bar",
                         flush=True,
                     )
@@ -191,7 +221,7 @@ def rig(args) -> None:
             f"{sum(r['gate'] == 'pass' for r in mine)}; experiments meeting every bar: "
             f"{sum(r['passes'] for r in mine)} of {sum(r['experiments'] for r in mine)}"
         )
-        names = [k for k in mine[0] if isinstance(mine[0][k], dict) and k != "criteria"]
+        names = [k for k in mine[0] if k not in NOT_FIGURES]
         for v in names:
             parts = []
             for k in BARS:
@@ -221,6 +251,11 @@ def main() -> None:
     ap.add_argument("--hidden", type=int, default=3)
     ap.add_argument("--members", type=int, default=8, help="models in each median ensemble")
     add_ss_arguments(ap)  # the ss settings on Cascaded Tanks (chosen by --cv)
+    ap.add_argument(
+        "--ss-rig-delays", type=int, nargs=2, metavar=("NA", "NB"), help="rig ss encoder delays"
+    )
+    ap.add_argument("--ss-rig-encoder", type=int, help="rig ss encoder tanh units")
+    ap.add_argument("--ss-rig-horizons", type=int, nargs="+", help="rig ss window horizons")
     ap.add_argument("--units", type=int, nargs="+", default=[0])
     ap.add_argument("--temps", type=float, nargs="+", default=[40.0])
     ap.add_argument("--cache", type=Path, help="directory keeping simulated campaigns (.npz)")

@@ -307,3 +307,11 @@ def test_identify_bad_model_class_is_one_line(tmp_path, capsys):
     assert exc.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert "invalid choice: 'lstm'" in err[-1]
+
+
+def test_identify_ss_one_step_mode_is_one_line(tmp_path, logs, capsys):  # noqa: F811
+    args = ["identify", *map(str, logs.values()), "-o", str(tmp_path / "m"), "--no-progress"]
+    code = main([*args, "--model-class", "ss", "--mode", "one_step"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code != 0 and len(err) == 1 and "simulation error only" in err[0]
+    assert not (tmp_path / "m").exists()

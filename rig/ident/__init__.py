@@ -1,5 +1,6 @@
-"""System identification: the paper's NARX networks trained by Levenberg-Marquardt,
-ARX and Hammerstein baselines, the combined MPC-APC model, metrics and model files.
+"""System identification: the paper's NARX networks trained by Levenberg-Marquardt, neural
+state-space models trained by the same engine, ARX and Hammerstein baselines, the combined
+MPC-APC model, metrics and model files.
 
 Names are imported lazily: loading and running a model (the observer) needs numpy
 only, training loads torch and filtering scipy.signal when they are used.
@@ -25,9 +26,11 @@ _EXPORTS = {
     "load_model": "rig.ident.modelfile",
     "save_model": "rig.ident.modelfile",
     "NarxModel": "rig.ident.narx",
+    "StateSpaceModel": "rig.ident.statespace",
     "TrainConfig": "rig.ident.train",
     "train_narx": "rig.ident.train",
     "train_narx_segments": "rig.ident.train",
+    "train_segments": "rig.ident.train",
 }
 
 __all__ = list(_EXPORTS)

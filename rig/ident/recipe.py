@@ -77,12 +77,12 @@ ROBUST_COUPLED_DELAYS = (9, 16)
 #: its encoder's delay lines, states, encoder and state-network units, the one-step LM stage
 #: of the encoder and output map, and the free-run window horizons (chosen on the training
 #: records' held-out segments; docs/benchmarks.md, "Neural state-space models").
-SS_DELAYS = (6, 5)
+SS_DELAYS = (4, 3)
 SS_STATES = 4
-SS_ENCODER_HIDDEN = 8
+SS_ENCODER_HIDDEN = 4
 SS_HIDDEN = (8,)
 SS_ONE_STEP_ITER = 20
-SS_HORIZONS = (50, 200)
+SS_HORIZONS = (100,)
 SS_SIM_ITER = 30
 
 
