@@ -106,7 +106,7 @@ def add_ss_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--ss-states", type=int, default=3)
     ap.add_argument("--ss-encoder", type=int, default=8, help="ss encoder tanh units")
     ap.add_argument("--ss-hidden", type=int, default=8, help="ss state network tanh units")
-    ap.add_argument("--ss-horizons", type=int, nargs="+", default=[50, 200, 1000])
+    ap.add_argument("--ss-horizons", type=int, nargs="+", default=[50, 200])
     ap.add_argument("--ss-iter", type=int, default=30, help="LM iterations per horizon")
     ap.add_argument("--ss-one-step-weight", type=float, default=0.1)
 
