@@ -315,3 +315,20 @@ def test_identify_ss_one_step_mode_is_one_line(tmp_path, logs, capsys):  # noqa:
     err = capsys.readouterr().err.strip().splitlines()
     assert code != 0 and len(err) == 1 and "simulation error only" in err[0]
     assert not (tmp_path / "m").exists()
+
+
+def test_identify_csv_model_class_ss_keeps_its_one_step_predictions(tmp_path):
+    """On a table the ss model's encoder is fitted one step ahead at every sample, not only at
+    the free-run windows' starts: its one-step predictions stay as good as its free run."""
+    u = _levels(np.random.default_rng(8), 400, hold=10)
+    y = _plant(u)
+    csv = tmp_path / "t.csv"
+    np.savetxt(csv, np.column_stack([u, y]), delimiter=",", header="u,y", comments="")
+    out = tmp_path / "m"
+    args = ["identify", "--csv", str(csv), "--u", "u", "--y", "y", "--dt", "0.01"]
+    flags = ["--cutoff", "0", "--no-baselines", "--no-progress", "--restarts", "1"]
+    assert main([*args, *flags, "--model-class", "ss", "-o", str(out)]) == 0
+    model = load_model(out / "model.npz")
+    assert isinstance(model, StateSpaceModel)
+    one = ErrorMetrics.of(y, model.predict(u, y), model.n0)
+    assert one.fit_percent > 95.0, one

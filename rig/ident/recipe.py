@@ -84,6 +84,9 @@ SS_HIDDEN = (8,)
 SS_ONE_STEP_ITER = 20
 SS_HORIZONS = (100,)
 SS_SIM_ITER = 30
+#: ``rig identify --csv --model-class ss``: the weight of the encoder's one-step residuals
+#: stacked with the free-run windows (0.1, as chosen on Cascaded Tanks' Est folds).
+SS_TABLE_ONE_STEP_WEIGHT = 0.1
 
 
 def ss_settings() -> dict:
@@ -166,7 +169,8 @@ def table_config(
     restarts: int | None = None,
     **overrides,
 ) -> TrainConfig:
-    """Settings for one NARX on a plain table (``rig identify --csv``): 3 hidden units, 3 restarts.
+    """Settings for one network on a plain table (``rig identify --csv``): 3 hidden units,
+    3 restarts (with ``model_class="ss"``, its one-step weight :data:`SS_TABLE_ONE_STEP_WEIGHT`).
 
     Every sample trains (no held-out share): public benchmarks bring their own validation set.
     """
@@ -182,4 +186,8 @@ def table_config(
         sim_max_iter=100,
         val_fraction=0.0,
     )
+    if overrides.get("model_class") == MODEL_CLASSES[1]:
+        # The free-run windows constrain the encoder only at their starts: its one-step
+        # residuals at every sample keep it the state estimator one-step prediction uses.
+        base = replace(base, one_step_weight=SS_TABLE_ONE_STEP_WEIGHT)
     return replace(base, **overrides)
