@@ -109,6 +109,9 @@ class StateSpaceModel(DelayModel):
     sample k gives ``x[k]``, the output map ``y[k]`` (the state network is not used; a model
     trained on simulation error trains its encoder to give the state its windows start from).
     :meth:`simulate` starts at the encoder at ``n0`` on ``y_init`` and runs the state recursion.
+    Output limits clip every output, one step and free run; the state recursion does not read
+    the output, so a limited output enters it only where the state is re-encoded from outputs
+    fed back (:class:`StatePredictor`).
     """
 
     kind = KIND
