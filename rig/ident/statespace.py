@@ -47,6 +47,7 @@ if TYPE_CHECKING:  # training loads torch; loading and running a model needs num
     import torch
 
     from rig.ident.lm import Problem
+    from rig.ident.train import TrainConfig
 
 log = logging.getLogger(__name__)
 
@@ -55,9 +56,6 @@ KIND = "ss"
 #: States are held within this many units (normalised) of 0: a diverging state recursion then
 #: gives huge but finite outputs (clipped at the output limits), never overflow.
 STATE_BOUND = DIVERGENCE_BOUND
-#: Start spacing of the training windows of a horizon (default: the horizon itself, windows
-#: that tile the record; overridable per horizon for the measurements of docs/benchmarks.md).
-WINDOW_STRIDE: dict[int, int] = {}
 #: A free-run output fed back (``push(..., y_sim_k)``) that differs from the model's own last
 #: output by more than this (normalised) re-encodes the state.
 OVERRIDE_TOLERANCE = 1e-9
@@ -538,7 +536,7 @@ def _rms(problem: Problem):
 
 def train_ss_segments(
     segments: Sequence[tuple[np.ndarray, np.ndarray]],
-    cfg: Any,
+    cfg: TrainConfig,
     *,
     validation: Sequence[tuple[np.ndarray, np.ndarray]] | None = None,
     dt: float = STEP_S,
@@ -575,10 +573,9 @@ def train_ss_segments(
         x_t = np.vstack([regressors(z, yn, s) for z, yn in data.train])
         t_t = np.concatenate([yn[s.n0 :] for _, yn in data.train])
         one = EncoderProblem(x_t, t_t, s, dims, limits_n)
-        sims = [
-            segment_windows(data.train, s, dims, h, limits_n, WINDOW_STRIDE.get(h, h))
-            for h in cfg.horizons
-        ]
+        # Training windows tile each segment (stride = horizon): overlapping ones (stride
+        # horizon / 2) cost twice the Jacobian rows for the same held-out criterion, measured.
+        sims = [segment_windows(data.train, s, dims, h, limits_n, h) for h in cfg.horizons]
         # The criterion: the free run of each whole held-out (else training) segment.
         longest = max(len(yn) for _, yn in reference)
         crit_problem = segment_windows(reference, s, dims, longest, limits_n)
