@@ -26,9 +26,9 @@ from collections.abc import Sequence
 import numpy as np
 
 from rig.errors import RigError
+from rig.ident.delays import DelayModel
 from rig.ident.metrics import ErrorMetrics
 from rig.ident.modelfile import Rejection
-from rig.ident.narx import NarxModel
 from rig.ident.recipe import ACCEPT_FIT_PERCENT
 from rig.ident.train import settles_at_held_inputs
 from rig.vocab import ModelKind
@@ -49,7 +49,7 @@ def held_out_segment(n: int, val_fraction: float) -> slice:
 
 
 def check_network(
-    model: NarxModel,
+    model: DelayModel,
     u: np.ndarray,
     y: np.ndarray,
     val_fraction: float,
@@ -63,7 +63,7 @@ def check_network(
 
 
 def check_segments(
-    model: NarxModel,
+    model: DelayModel,
     segments: Sequence[tuple[np.ndarray, np.ndarray]],
     val_fraction: float,
     floor_percent: float = ACCEPT_FIT_PERCENT,

@@ -23,6 +23,7 @@ from rig.ident.acceptance import check_network, check_segments, gate_error
 from rig.ident.baselines import fit_arx, fit_hammerstein, refit_output_error
 from rig.ident.combined import CombinedModel
 from rig.ident.dataset import Record
+from rig.ident.delays import DelayModel
 from rig.ident.evaluation import FAMILIES, Identified, evaluate, evaluate_model, model_for
 from rig.ident.filtering import prefilter_header
 from rig.ident.metrics import MODES, Metrics
@@ -165,8 +166,7 @@ def identify(
             cfg.mode,
         )
         t0, c0 = time.perf_counter(), time.process_time()
-        # Any: acceptance's checks are annotated for NARX and run any DelayModel.
-        rnn: Any = train_segments(segments, cfg, dt=recs[0].dt)
+        rnn = train_segments(segments, cfg, dt=recs[0].dt)
         seconds[kind] = time.perf_counter() - t0
         seconds[f"{kind}_cpu"] = time.process_time() - c0
         # the low-pass the training data passed, on duties and pressures
@@ -180,7 +180,7 @@ def identify(
         for family, model in found.items():
             model.meta.update(trained_on(recs if family == "rnn" else recs[:1]))
         models[kind] = found
-    coupled: Any = None  # Any: as rnn above
+    coupled: DelayModel | None = None
     if RecordKind.COMBINED in train:
         recs = train[RecordKind.COMBINED]
         apc_cfg = configs[RecordKind.APC]
