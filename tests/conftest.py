@@ -2,7 +2,20 @@
 
 from __future__ import annotations
 
+import signal
+
 import pytest
+
+
+def pytest_configure(config):
+    """Ctrl-C as on a terminal, even when pytest runs as a background job of a script.
+
+    A non-interactive shell starts its background jobs with SIGINT ignored, and children
+    inherit that through exec; the tests that press Ctrl-C on a rig process (SIGINT) would
+    then see it ignored. A Python handler here is reset to the default in every child.
+    """
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 @pytest.fixture
