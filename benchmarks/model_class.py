@@ -44,7 +44,16 @@ from cascaded_tanks import (
     ss_config,
 )
 from cascaded_tanks import recipe_config as narx_tanks_config
-from robust_ident import BARS, VALIDATIONS, _mark, campaign, suite_case
+from robust_ident import (
+    BARS,
+    VALIDATIONS,
+    _mark,
+    campaign,
+    count_passes,
+    print_spread,
+    suite_case,
+    suite_line,
+)
 
 from rig.ident import error_metrics
 from rig.ident.pipeline import identify
@@ -200,17 +209,8 @@ def rig(args) -> None:
                         suite = suite_case(model, unit, temp)
                         case.update(suite)
                         names += list(suite)
-                        print(
-                            "    suite: "
-                            + " | ".join(
-                                f"{n} " + "/".join(_mark(k, case[n][k]) for k in BARS)
-                                for n in suite
-                            ),
-                            flush=True,
-                        )
-                    case["passes"] = sum(
-                        all(_mark(k, case[n][k])[-1] != "*" for k in BARS) for n in names
-                    )
+                        print(suite_line(case, suite), flush=True)
+                    case["passes"] = count_passes(case, names)
                     case["experiments"] = len(names)
                     rows.append(case)
     print("\none-step p99 / free-run fit % / free-run p99 per validation; * misses the bar")
@@ -222,19 +222,7 @@ def rig(args) -> None:
             f"{sum(r['passes'] for r in mine)} of {sum(r['experiments'] for r in mine)}"
         )
         names = [k for k in mine[0] if k not in NOT_FIGURES]
-        for v in names:
-            parts = []
-            for k in BARS:
-                vals = [r[v][k] for r in mine]
-                worst = min(vals) if k == "fit" else max(vals)
-                parts.append(f"{k} median {statistics.median(vals):.3f} worst {worst:.3f}")
-            print(f"  {v:>9}: " + "; ".join(parts))
-        for key, label in (("train_cpu_s", "CPU"), ("train_s", "wall")):
-            times = [r[key] for r in mine]
-            print(
-                f"  training ({label}): median {statistics.median(times):.1f} s, "
-                f"worst {max(times):.1f} s (bar 60 s)"
-            )
+        print_spread(mine, names, bar_s=60.0)
 
 
 def main() -> None:

@@ -132,6 +132,36 @@ def _mark(key: str, value: float) -> str:
     return f"{value:.3f}" if ok else f"{value:.3f}*"
 
 
+def suite_line(case: dict, names) -> str:
+    """The suite families' figures of one case, one line, ``*`` where a bar is missed."""
+    return "    suite: " + " | ".join(
+        f"{n} " + "/".join(_mark(k, case[n][k]) for k in BARS) for n in names
+    )
+
+
+def count_passes(case: dict, names) -> int:
+    """How many of the experiments ``names`` meet every bar in ``case``."""
+    return sum(all(_mark(k, case[n][k])[-1] != "*" for k in BARS) for n in names)
+
+
+def print_spread(rows: list[dict], names, bar_s: float | None = None) -> None:
+    """Median and worst of every figure of ``names`` over ``rows``, then training times."""
+    for v in names:
+        parts = []
+        for k in BARS:
+            vals = [r[v][k] for r in rows]
+            worst = min(vals) if k == "fit" else max(vals)
+            parts.append(f"{k} median {statistics.median(vals):.3f} worst {worst:.3f}")
+        print(f"  {v:>9}: " + "; ".join(parts))
+    for key, label in (("train_s", "wall"), ("train_cpu_s", "CPU")):
+        times = [r[key] for r in rows]
+        bar = "" if bar_s is None else f" (bar {bar_s:g} s)"
+        print(
+            f"  training ({label}): median {statistics.median(times):.1f} s, "
+            f"worst {max(times):.1f} s{bar}"
+        )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--units", type=int, nargs="+", default=[0, 1, 2])
@@ -172,17 +202,8 @@ def main() -> None:
                         flush=True,
                     )
                     if args.suite:
-                        print(
-                            "    suite: "
-                            + " | ".join(
-                                f"{n} " + "/".join(_mark(k, case[n][k]) for k in BARS)
-                                for n in suite
-                            ),
-                            flush=True,
-                        )
-                    case["passes"] = sum(
-                        all(_mark(k, case[n][k])[-1] != "*" for k in BARS) for n in names
-                    )
+                        print(suite_line(case, suite), flush=True)
+                    case["passes"] = count_passes(case, names)
                     case["experiments"] = len(names)
     print("\none-step p99 / free-run fit % / free-run p99 per validation; * misses the bar")
     for recipe in args.recipes:
@@ -197,19 +218,7 @@ def main() -> None:
         passes = sum(r["passes"] for r in mine)
         total = sum(r["experiments"] for r in mine)
         print(f"  experiments meeting every bar: {passes} of {total}")
-        for v in names:
-            parts = []
-            for k in BARS:
-                vals = [r[v][k] for r in mine]
-                worst = min(vals) if k == "fit" else max(vals)
-                parts.append(f"{k} median {statistics.median(vals):.3f} worst {worst:.3f}")
-            print(f"  {v:>9}: " + "; ".join(parts))
-        for key, label in (("train_s", "wall"), ("train_cpu_s", "CPU")):
-            times = [r[key] for r in mine]
-            print(
-                f"  training ({label}): median {statistics.median(times):.1f} s, "
-                f"worst {max(times):.1f} s"
-            )
+        print_spread(mine, names)
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1))
     sys.stdout.flush()

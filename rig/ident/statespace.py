@@ -555,8 +555,14 @@ def train_ss_segments(
     """
     import torch
 
-    from rig.ident.lm import DTYPE, Stacked, levenberg_marquardt
-    from rig.ident.train import _lm_info, _regularise, prepare_segments, settles_at_held_inputs
+    from rig.ident.lm import DTYPE, levenberg_marquardt
+    from rig.ident.train import (
+        _lm_info,
+        _regularise,
+        free_run_stages,
+        prepare_segments,
+        settles_at_held_inputs,
+    )
 
     data = prepare_segments(segments, cfg, validation)
     s, norm, limits_n = data.structure, data.norm, data.limits_n
@@ -593,21 +599,9 @@ def train_ss_segments(
                     desc=f"LM ss one-step H={hidden} #{restart + 1}",
                 )
                 theta, info["one_step"] = res.theta, _lm_info(res)
-            for h, problem in zip(cfg.horizons, sims, strict=True):
-                objective: Problem = problem
-                if cfg.one_step_weight > 0:
-                    objective = Stacked([(problem, 1.0), (one, cfg.one_step_weight)])
-                res = levenberg_marquardt(
-                    _regularise(objective, cfg.l2),
-                    theta,
-                    max_iter=cfg.sim_max_iter,
-                    validate=v_sim,
-                    patience=cfg.patience,
-                    progress=cfg.progress,
-                    desc=f"LM ss free-run L={h} H={hidden} #{restart + 1}",
-                )
-                theta = res.theta
-                info[f"simulation_{h}"] = _lm_info(res)
+            theta = free_run_stages(
+                theta, sims, one, cfg, v_sim, info, f"ss H={hidden} #{restart + 1}"
+            )
             crit = _rms(crit_problem)(theta)
             if not math.isfinite(crit):
                 crit = math.inf

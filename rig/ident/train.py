@@ -351,21 +351,9 @@ def _train(
             )
             theta, info = res.theta, {"one_step": _lm_info(res)}
             if cfg.mode == "simulation":
-                for h, problem in zip(cfg.horizons, sim_problems, strict=True):
-                    objective: Problem = problem
-                    if cfg.one_step_weight > 0:  # keep the one-step predictions good as well
-                        objective = Stacked([(problem, 1.0), (one_problem, cfg.one_step_weight)])
-                    res = levenberg_marquardt(
-                        _regularise(objective, cfg.l2),
-                        theta,
-                        max_iter=cfg.sim_max_iter,
-                        validate=v_sim,
-                        patience=cfg.patience,
-                        progress=cfg.progress,
-                        desc=f"LM free-run L={h} H={hidden} #{restart + 1}",
-                    )
-                    theta = res.theta
-                    info[f"simulation_{h}"] = _lm_info(res)
+                theta = free_run_stages(
+                    theta, sim_problems, one_problem, cfg, v_sim, info, f"H={hidden} #{restart + 1}"
+                )
                 crit_fn = v_sim or (
                     lambda th, p=full_sim: float(
                         p.residuals(th, jac=False)[0].square().mean().sqrt()
@@ -493,6 +481,38 @@ def settles_at_held_inputs(
         if unique and abs(ends[0] - ends[1]) > UNIQUE_TOLERANCE * span:
             return False
     return True
+
+
+def free_run_stages(
+    theta: torch.Tensor,
+    sims: Sequence[Problem],
+    one_step: Problem,
+    cfg: TrainConfig,
+    validate: Callable[[torch.Tensor], float] | None,
+    info: dict,
+    label: str,
+) -> torch.Tensor:
+    """LM on the free-run problems of ``cfg.horizons`` in turn, from ``theta``; the result.
+
+    Each stage stacks ``one_step`` at ``cfg.one_step_weight`` (keeping the one-step
+    predictions good as well) and records its LM summary in ``info`` as ``simulation_<h>``.
+    """
+    for h, problem in zip(cfg.horizons, sims, strict=True):
+        objective: Problem = problem
+        if cfg.one_step_weight > 0:
+            objective = Stacked([(problem, 1.0), (one_step, cfg.one_step_weight)])
+        res = levenberg_marquardt(
+            _regularise(objective, cfg.l2),
+            theta,
+            max_iter=cfg.sim_max_iter,
+            validate=validate,
+            patience=cfg.patience,
+            progress=cfg.progress,
+            desc=f"LM free-run L={h} {label}",
+        )
+        theta = res.theta
+        info[f"simulation_{h}"] = _lm_info(res)
+    return theta
 
 
 def _regularise(problem, l2: float):
