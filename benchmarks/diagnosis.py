@@ -1,6 +1,6 @@
 """The diagnosis bars of issue 13, measured: detection, false alarms, isolation, observer cost.
 
-Traffic is lockstep traffic made in-process by :func:`rig.diagnosis.lockstep_frames` (the
+Traffic is lockstep traffic made in-process by :func:`rig.diagnosis.experiment_frames` (the
 TCU core and the exciter's frames without a transport; see its docstring). Before the
 figures, a sample is run over a python-can virtual bus with the real
 :class:`rig.tcu.TcuRunner` (:func:`rig.excite.inprocess.lockstep_tcu`) and
@@ -15,9 +15,11 @@ figures, a sample is run over a python-can virtual bus with the real
    shipped model was validated in);
 2. false alarms over ``--healthy-hours`` of other healthy runs (other seeds), and the healthy
    residuals (rms, p99, bias) per family and oil temperature;
-3. every fault kind at ``--scales`` of its significant magnitude on each validation preset
-   and ``--fault-families`` at each ``--fault-temps``, onset at ``--onset`` s: detected
-   within 0.5 s, delay, isolated class, the peak statistic over its threshold;
+3. every fault kind (``--kinds``) at ``--scales`` of its significant magnitude on each
+   validation preset and ``--fault-families`` at each ``--fault-temps``, onset at ``--onset``
+   s: detected within 0.5 s, delay, isolated class, the peak statistic over its threshold.
+   The kinds that leave a step unanswered (``drop``, ``corrupt``, ``delay``: a fault plan
+   runs them in realtime only) run on realtime traffic, the others on lockstep traffic;
 4. the observer's per-frame cost with and without the bus monitor and detector, side by
    side over the same frames (best of ``--rounds``).
 
@@ -49,11 +51,12 @@ import numpy as np
 from tqdm import tqdm
 
 import rig
+from rig.campaign.faultplan import UNANSWERED
 from rig.codec import Codec
 from rig.diagnosis.detector import ACTIVITY_EDGES, DEFAULT_BASELINE, MARGIN
 from rig.diagnosis.evaluate import calibrate_frames, diagnose_frames
 from rig.diagnosis.report import DiagnosisReport, plot_trace, score
-from rig.diagnosis.traffic import lockstep_frames
+from rig.diagnosis.traffic import experiment_frames
 from rig.excite import Exciter
 from rig.excite.inprocess import lockstep_tcu
 from rig.faults import KINDS, FaultSpec
@@ -126,8 +129,8 @@ def experiment_profile(name: str, duration: float, run_seed: int):
 
 
 class FrameCache:
-    """Simulated lockstep traffic kept as ``.npz`` (arrays only, no pickle) under ``root``, so
-    that no experiment is simulated twice across runs; ``root`` ``None``: nothing is kept."""
+    """Simulated traffic kept as ``.npz`` (arrays only, no pickle) under ``root``, so that no
+    experiment is simulated twice across runs; ``root`` ``None``: nothing is kept."""
 
     def __init__(self, root: Path | None) -> None:
         self.root = root
@@ -135,11 +138,19 @@ class FrameCache:
             root.mkdir(parents=True, exist_ok=True)
 
     def frames(
-        self, key: str, profile, faults=(), oil_temp_c: float = 40.0, seed: int | None = None
+        self,
+        key: str,
+        profile,
+        faults=(),
+        oil_temp_c: float = 40.0,
+        seed: int | None = None,
+        clock: Clock = Clock.LOCKSTEP,
     ) -> tuple[list[can.Message], list[dict]]:
-        """:func:`lockstep_frames` of these arguments (``key`` names the profile)."""
+        """:func:`experiment_frames` of these arguments (``key`` names the profile)."""
         faults = list(faults)
         name = f"{key}|{oil_temp_c:g}|{seed}|{[dataclasses.astuple(f) for f in faults]}"
+        if clock != Clock.LOCKSTEP:
+            name += f"|{clock}"
         path = None
         if self.root is not None:
             path = self.root / f"{hashlib.sha256(name.encode()).hexdigest()[:24]}.npz"
@@ -161,7 +172,9 @@ class FrameCache:
                         )
                     ]
                     return frames, json.loads(str(data["records"]))
-        frames, records = lockstep_frames(profile, faults, oil_temp_c=oil_temp_c, seed=seed)
+        frames, records = experiment_frames(
+            profile, faults, oil_temp_c=oil_temp_c, seed=seed, clock=clock
+        )
         if path is not None:
             data = np.zeros((len(frames), 8), dtype=np.uint8)
             for row, msg in zip(data, frames, strict=True):
@@ -238,7 +251,7 @@ def bus_sample(model_codec: Codec, duration: float, seed: int) -> float:
             if msg.arbitration_id == pressure_id:
                 s = model_codec.decode(msg).signals
                 bus_p[int(s[tick])] = float(s["P_Eff"])
-    frames, _ = lockstep_frames(profile, seed=seed, codec=model_codec)
+    frames, _ = experiment_frames(profile, seed=seed, codec=model_codec)
     local = {}
     for msg in frames:
         if msg.arbitration_id == pressure_id:
@@ -305,6 +318,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--healthy-hours", type=float, default=5.0)
     parser.add_argument("--healthy-s", type=float, default=120.0, help="s per healthy family run")
     parser.add_argument("--scales", default="0.5,1,2,4", help="of the significant magnitude")
+    parser.add_argument(
+        "--kinds",
+        default=",".join(k.name for k in KINDS),
+        help="fault kinds to inject (comma-separated; default: every kind)",
+    )
     parser.add_argument("--onset", type=float, default=8.0, help="fault onset (s)")
     parser.add_argument(
         "--fault-families",
@@ -322,6 +340,11 @@ def main(argv: list[str] | None = None) -> int:
     fault_temps = [float(t) for t in args.fault_temps.split(",")]
     scales = [float(s) for s in args.scales.split(",")]
     fault_families = [f for f in args.fault_families.split(",") if f]
+    by_name = {k.name: k for k in KINDS}
+    unknown = sorted(set(args.kinds.split(",")) - set(by_name))
+    if unknown:
+        parser.error(f"--kinds: {', '.join(unknown)}: not a fault kind ({', '.join(by_name)})")
+    kinds = [by_name[k] for k in args.kinds.split(",")]
     for family in fault_families:
         if family not in FAMILIES:
             parser.error(
@@ -404,7 +427,7 @@ def main(argv: list[str] | None = None) -> int:
     experiments = [*VALIDATION, *fault_families]
     trials = [
         (k, m, e, t)
-        for k in KINDS
+        for k in kinds
         for m in magnitudes(k, scales)
         for e in experiments
         for t in fault_temps
@@ -415,11 +438,17 @@ def main(argv: list[str] | None = None) -> int:
         seed = (
             FAULT_SEED + zlib.crc32(f"{kind.name}|{magnitude:g}|{name}|{temp:g}".encode()) % 10**6
         )
+        clock = Clock.REALTIME if kind.name in UNANSWERED else Clock.LOCKSTEP
         frames, records = cache.frames(
-            f"fault:{name}:{args.fault_s:g}", profile, [spec], oil_temp_c=temp, seed=seed
+            f"fault:{name}:{args.fault_s:g}",
+            profile,
+            [spec],
+            oil_temp_c=temp,
+            seed=seed,
+            clock=clock,
         )
         diagnosis = diagnose_frames(frames, model, calibration, codec, name)
-        label = f"{name}@{temp:g}C"
+        label = f"{name}@{temp:g}C" + ("" if clock == Clock.LOCKSTEP else f" {clock}")
         report.trials.append(score(diagnosis, records[0], label))
         if name == "combined" and magnitude == kind.significant and temp == fault_temps[0]:
             plot_trace(
@@ -438,7 +467,8 @@ def main(argv: list[str] | None = None) -> int:
         f"Calibration: {calibration.training_hours:.2f} h of healthy training traffic, "
         f"h1 {calibration.h1:.3g}, h2 {calibration.h2:.3g} (largest; thresholds "
         f"{args.thresholds}), activity bins "
-        f"{calibration.activity_edges}, baseline window {calibration.w0} steps.\n\n"
+        f"{calibration.activity_edges}, baseline window {calibration.w0} steps, frozen "
+        f"measurement after {calibration.frozen_steps} identical values (0: off).\n\n"
         "Healthy residuals (bar) of the false-alarm traffic:\n\n"
         + residual_markdown(table)
         + "\n"

@@ -11,7 +11,7 @@ import pytest
 
 import rig
 from rig.bus.hub_process import HubProcess
-from rig.diagnosis import lockstep_frames
+from rig.diagnosis import experiment_frames
 from rig.diagnosis.calfile import CALIBRATION_FILE
 from rig.logio.sidecar import write_sidecar
 from rig.logio.writers import open_writer
@@ -32,7 +32,7 @@ def test_the_diagnosis_stage_calibrates_runs_three_faults_and_tabulates_them(tmp
     healthy = []
     for seed in range(3):
         path = tmp_path / f"healthy{seed}.log"
-        frames, _ = lockstep_frames(build_profile("combined", duration=12.0), seed=seed)
+        frames, _ = experiment_frames(build_profile("combined", duration=12.0), seed=seed)
         with open_writer(path) as writer:
             for msg in frames:
                 writer.on_message_received(msg)

@@ -18,7 +18,7 @@ from rig.diagnosis import (
     calibrate,
     diagnose_frames,
     evaluate_log,
-    lockstep_frames,
+    experiment_frames,
 )
 from rig.diagnosis.detector import ACTIVITY_EDGES, step_bins
 from rig.diagnosis.evaluate import calibrate_frames
@@ -55,7 +55,7 @@ def profile():
 
 @pytest.fixture(scope="module")
 def calibration(model, profile) -> Calibration:
-    healthy = [(f"seed{s}", lockstep_frames(profile, seed=s)[0]) for s in range(3)]
+    healthy = [(f"seed{s}", experiment_frames(profile, seed=s)[0]) for s in range(3)]
     return calibrate_frames(healthy, model)
 
 
@@ -110,7 +110,7 @@ def test_a_calibration_with_a_bad_field_is_refused_naming_the_file_and_field(
 
 
 def test_healthy_log_raises_no_alarm(model, profile, calibration, tmp_path):
-    frames, _ = lockstep_frames(profile, seed=11)
+    frames, _ = experiment_frames(profile, seed=11)
     log = write_log(tmp_path / "healthy.log", frames)
     diagnosis = evaluate_log(log, MODELS, calibration)
     assert diagnosis.alarms == []
@@ -120,7 +120,8 @@ def test_healthy_log_raises_no_alarm(model, profile, calibration, tmp_path):
 @pytest.mark.parametrize(
     ("spec", "expected"),
     [
-        (FaultSpec("dropout", onset=6.0), None),
+        (FaultSpec("dropout", onset=6.0), FaultClass.SENSOR),
+        (FaultSpec("stuck", onset=6.0), FaultClass.SENSOR),
         (FaultSpec("drop", onset=6.0, magnitude=0.3), FaultClass.BUS),
         (FaultSpec("corrupt", onset=6.0, magnitude=0.3), FaultClass.BUS),
         (FaultSpec("repeat", onset=6.0, magnitude=0.3), FaultClass.BUS),
@@ -130,7 +131,7 @@ def test_healthy_log_raises_no_alarm(model, profile, calibration, tmp_path):
 def test_faulty_log_alarms_within_half_a_second_and_the_log_gives_the_frames_alarms(
     model, profile, calibration, tmp_path, spec, expected
 ):
-    frames, records = lockstep_frames(profile, [spec], seed=4)
+    frames, records = experiment_frames(profile, [spec], seed=4)
     log = write_log(tmp_path / "faulty.log", frames, {"faults": records})
     from_log = evaluate_log(log, MODELS, calibration)
     from_frames = diagnose_frames(frames, model, calibration)
@@ -144,6 +145,38 @@ def test_faulty_log_alarms_within_half_a_second_and_the_log_gives_the_frames_ala
         assert {str(a.fault_class) for a in from_log.alarms} == {"bus"}
     else:
         assert trial.isolated in ("sensor", "actuator")
+
+
+def test_the_calibration_from_noisy_healthy_traffic_checks_for_a_frozen_measurement(calibration):
+    from rig.diagnosis.detector import FROZEN_MIN
+
+    assert calibration.frozen_steps == FROZEN_MIN
+
+
+def test_a_delayed_pressure_frame_is_a_late_bus_event_in_realtime(model, profile, calibration):
+    from rig.observer import observe_frames
+
+    healthy, _ = experiment_frames(profile, seed=11, clock=Clock.REALTIME)
+    run = observe_frames(healthy, model, calibration=calibration)
+    assert run.stats.late == 0 and run.alarms == [] and run.sim_valid.sum() > 1000
+    spec = FaultSpec("delay", onset=6.0, magnitude=3)
+    frames, records = experiment_frames(profile, [spec], seed=11, clock=Clock.REALTIME)
+    delayed = diagnose_frames(frames, model, calibration)
+    assert delayed.run.stats.late > 0 and delayed.run.stats.gaps == 0
+    trial = score(delayed, records[0], "apc-step realtime")
+    assert trial.detected and trial.delay_s is not None and trial.delay_s <= 0.5
+    assert {str(a.fault_class) for a in delayed.alarms} == {"bus"}
+    lockstep, _ = experiment_frames(profile, [spec], seed=11)
+    assert observe_frames(lockstep, model, calibration=calibration).stats.late == 0
+
+
+def test_a_dropped_frame_in_realtime_is_a_gap_not_a_late_frame(model, profile, calibration):
+    from rig.observer import observe_frames
+
+    spec = FaultSpec("drop", onset=6.0, magnitude=0.5)
+    frames, _ = experiment_frames(profile, [spec], seed=4, clock=Clock.REALTIME)
+    run = observe_frames(frames, model, calibration=calibration)
+    assert run.stats.gaps > 0 and run.stats.late == 0
 
 
 def test_detector_reports_bus_events_as_bus_faults_and_resets_on_invalid(calibration):
@@ -193,8 +226,8 @@ def test_a_restarted_tcu_is_a_new_run_for_the_detector_not_a_bus_fault(model, ca
     from rig.observer import observe_frames
 
     profile = build_profile("apc-step", duration=6.0)
-    first, _ = lockstep_frames(profile, seed=1)
-    second, _ = lockstep_frames(profile, [FaultSpec("dropout", onset=3.0)], seed=2)
+    first, _ = experiment_frames(profile, seed=1)
+    second, _ = experiment_frames(profile, [FaultSpec("dropout", onset=3.0)], seed=2)
     for msg in second:  # a second later on the bus
         msg.timestamp += first[-1].timestamp + 1.0
     alone = observe_frames(second, model, calibration=calibration)
@@ -228,7 +261,7 @@ def test_evaluate_log_with_a_calibration_file_checks_it_was_made_for_the_models(
 ):
     from rig.observer.models import load_observer
 
-    frames, _ = lockstep_frames(profile, seed=11)
+    frames, _ = experiment_frames(profile, seed=11)
     log = write_log(tmp_path / "healthy.log", frames)
     fingerprint = load_observer(MODELS, calibration=False).fingerprint
     good = dataclasses.replace(calibration, model_sha256=fingerprint).save(tmp_path / "good.npz")
@@ -322,15 +355,88 @@ def test_a_version_1_calibration_file_loads_with_global_thresholds(tmp_path, mon
     monkeypatch.undo()
     old = Calibration.load(path)
     assert old.w0 == 0 and old.h1_bin == [] and old.thresholds() == ([1e9] * 4, [4.0] * 4)
-    assert old.activity_edges == []
-    assert Calibration.load(cal.save(tmp_path / "v2.npz")) == cal
+    assert old.activity_edges == [] and old.frozen_steps == 0
+    assert Calibration.load(cal.save(tmp_path / "v3.npz")) == cal
+
+
+def test_a_version_2_calibration_file_loads_without_the_frozen_check(tmp_path, monkeypatch):
+    from rig.diagnosis import calfile
+
+    cal = flat_calibration(frozen_steps=12)
+    family = calfile.CalibrationFamily
+    header = family.header
+    monkeypatch.setattr(
+        family,
+        "header",
+        lambda self, m: {
+            **{k: v for k, v in header(self, m).items() if k != "frozen_steps"},
+            "version": 2,
+        },
+    )
+    path = cal.save(tmp_path / "v2.npz")
+    monkeypatch.undo()
+    assert Calibration.load(path) == dataclasses.replace(cal, frozen_steps=0)
+    assert Calibration.load(cal.save(tmp_path / "v3.npz")).frozen_steps == 12
+
+
+def measured_run(detector: Detector, measured) -> list:
+    """Healthy residuals, so only the measurement itself can raise an alarm."""
+    return [detector.update(0.0, 0.0, (3.0, 40.0), 0, float(m)) for m in measured]
+
+
+def test_a_frozen_measurement_is_a_sensor_fault_and_a_moving_one_is_not():
+    rng = np.random.default_rng(3)
+    noisy = np.round(3.0 + 0.02 * rng.standard_normal(300), 3)  # 1 mbar steps, as decoded
+    frozen = np.concatenate([noisy[:100], np.full(100, noisy[99]), noisy[200:]])
+    cal = flat_calibration(frozen_steps=12)
+    assert not any(measured_run(Detector(cal), noisy))
+    alarms = measured_run(Detector(cal), frozen)
+    raised = [i for i, a in enumerate(alarms) if a is not None]
+    # the held value starts at 99: the 12th identical value in a row is at step 110
+    assert raised[0] == 110 and raised[-1] == 199
+    first = alarms[110]
+    assert first.new and first.fault_class is FaultClass.SENSOR and first.onset_step == 99
+    assert not any(measured_run(Detector(flat_calibration()), frozen))  # frozen_steps 0: off
+
+
+def test_a_frozen_measurement_is_found_while_the_model_is_invalid_too():
+    detector = Detector(flat_calibration(frozen_steps=10))
+    alarms = [detector.update(None, None, (0.0, 40.0), 0, 0.0) for _ in range(12)]
+    assert alarms[8] is None and alarms[9] is not None
+    assert alarms[9].fault_class is FaultClass.SENSOR
+
+
+def test_a_bus_event_breaks_a_run_of_identical_values():
+    detector = Detector(flat_calibration(frozen_steps=10))
+    assert detector.update(0.0, 0.0, (3.0, 40.0), 0, 1.0) is None
+    assert detector.update(0.0, 0.0, (3.0, 40.0), 1, 1.0).fault_class is FaultClass.BUS
+
+
+def test_the_frozen_check_is_calibrated_on_the_healthy_measurements():
+    from rig.diagnosis.detector import FROZEN_MIN, frozen_limit, longest_repeat
+
+    assert longest_repeat(np.array([1.0, 1.0, 2.0, 2.0, 2.0, 1.0])) == 3
+    assert longest_repeat(np.array([np.nan, np.nan])) == 1 and longest_repeat(np.array([])) == 0
+    rng = np.random.default_rng(0)
+    noisy = np.round(2.0 + 0.02 * rng.standard_normal(100_000), 3)
+    assert frozen_limit([noisy]) == FROZEN_MIN  # longest healthy run: a few steps
+    held = np.concatenate([noisy, np.full(7, 2.5), noisy])
+    assert frozen_limit([held]) == 14  # twice the longest
+    assert frozen_limit([np.full(1000, 2.5)]) == 0  # noise-free: off
+    assert frozen_limit([]) == 0
+    n = 2000
+    runs = [(np.zeros(n), np.zeros(n), np.full(n, 3.0), np.full(n, 40.0), noisy[:n])]
+    assert calibrate(runs, activity=()).frozen_steps == FROZEN_MIN
+    assert calibrate([r[:4] for r in runs], activity=()).frozen_steps == 0  # no measurements
 
 
 @pytest.mark.parametrize(
     ("change", "field"),
     [
-        ({"version": 3}, "field version: must be in 1..2"),
+        ({"version": 4}, "field version: must be in 1..3"),
         ({"w0": -1}, "field w0: must be in 0.."),
+        ({"frozen_steps": -1}, "field frozen_steps: must be in 0.."),
+        ({"frozen_steps": 2.5}, "field frozen_steps: must be"),
         ({"per_bin": 1}, "field per_bin: must be true or false"),
         ({"activity_edges": [0.1, 0.1]}, "field activity_edges: must be strictly increasing"),
     ],

@@ -25,7 +25,7 @@ def _at(msg: can.Message, t: float) -> can.Message:
     return msg
 
 
-def lockstep_frames(codec: Codec, steps: int, answer_lag: int = 3):
+def experiment_frames(codec: Codec, steps: int, answer_lag: int = 3):
     """Commands sent ahead of their answers and observer answers lagging by ``answer_lag`` steps,
     as a windowed lockstep run with a live observer records them; the tick wraps at 2**16."""
     frames, t = [], 0.0
@@ -82,7 +82,7 @@ def lockstep_frames(codec: Codec, steps: int, answer_lag: int = 3):
 def test_lockstep_rows_commands_by_tick_answers_by_order_status_carried(tmp_path):
     codec = Codec()
     steps = 60
-    frames = lockstep_frames(codec, steps)
+    frames = experiment_frames(codec, steps)
     bad = codec.encode("TCU_Pressure", {"P_Eff": 1.0, "P_Line": 8.0, "Step_Tick": 5})
     bad.data[0] ^= 0xFF  # CRC broken: counted, not a row
     frames.insert(10, _at(bad, frames[9].timestamp))
@@ -135,7 +135,7 @@ def test_realtime_rows_take_the_latest_command(tmp_path):
 def test_cli_writes_the_table_and_errors_are_one_line(tmp_path):
     codec = Codec()
     path = tmp_path / "run.log"
-    _write(path, lockstep_frames(codec, 30))
+    _write(path, experiment_frames(codec, 30))
     out = tmp_path / "run.csv"
     done = subprocess.run(
         [sys.executable, "-m", "rig", "export", str(path), "-o", str(out)],
@@ -192,7 +192,7 @@ def test_two_runs_in_one_log_are_numbered_as_segments(tmp_path):
     """Two lockstep runs recorded by one ``rig log``: the second's steps count from 0 again
     (not from 65536), and the CSV gains a segment column; a one-run log has none."""
     codec = Codec()
-    first, second = lockstep_frames(codec, 40), lockstep_frames(codec, 30)
+    first, second = experiment_frames(codec, 40), experiment_frames(codec, 30)
     for msg in second:
         msg.timestamp += 10.0
     path = tmp_path / "twice.log"
@@ -245,7 +245,7 @@ def _killed_mid_write(path, frames, tail: bytes | None = None):
 def test_a_torn_last_record_is_dropped_with_a_warning(tmp_path, caplog, suffix, tail):
     """What a SIGKILL or a power cut leaves of a text log: the frames before it are exported."""
     codec = Codec()
-    frames = lockstep_frames(codec, 60)
+    frames = experiment_frames(codec, 60)
     path = tmp_path / f"torn{suffix}"
     record = _killed_mid_write(path, frames, tail)
     whole = tmp_path / f"whole{suffix}"
@@ -267,7 +267,7 @@ def test_a_torn_last_record_is_dropped_with_a_warning(tmp_path, caplog, suffix, 
 
 def test_cli_exports_a_torn_log_with_one_warning_line(tmp_path):
     path = tmp_path / "killed.asc"
-    _killed_mid_write(path, lockstep_frames(Codec(), 60))
+    _killed_mid_write(path, experiment_frames(Codec(), 60))
     out = tmp_path / "killed.csv"
     done = subprocess.run(
         [sys.executable, "-m", "rig", "export", str(path), "-o", str(out)],

@@ -19,7 +19,7 @@ import rig
 from rig.bus.hub_process import HubProcess
 from rig.campaign import Supervisor
 from rig.codec import Codec
-from rig.diagnosis import Calibration, lockstep_frames
+from rig.diagnosis import Calibration, experiment_frames
 from rig.diagnosis.calfile import CALIBRATION_FILE
 from rig.logio.sidecar import write_sidecar
 from rig.logio.writers import open_writer
@@ -50,7 +50,9 @@ def healthy_logs(tmp_path_factory) -> list[Path]:
     """Healthy lockstep traffic (in-process TCU core and exciter frames), three seeds."""
     out = tmp_path_factory.mktemp("healthy")
     profile = build_profile("apc-step", duration=12.0)
-    return [write_log(out / f"seed{s}.log", lockstep_frames(profile, seed=s)[0]) for s in range(4)]
+    return [
+        write_log(out / f"seed{s}.log", experiment_frames(profile, seed=s)[0]) for s in range(4)
+    ]
 
 
 @pytest.fixture(scope="module")
@@ -216,7 +218,7 @@ def test_without_a_calibration_there_is_no_obs_fault_and_one_stderr_line(
     daemon = None
     try:
         daemon = Daemon(hub.channel, models, tmp_path)
-        frames = lockstep_frames(build_profile("apc-step", duration=2.0))[0]
+        frames = experiment_frames(build_profile("apc-step", duration=2.0))[0]
         sender = can.Bus(interface="rig_hub", channel=hub.channel)
         try:
             for msg in frames:
@@ -280,7 +282,7 @@ def test_sighup_keeps_models_and_calibration_on_a_bad_calibration_and_drops_diag
     shutil.copytree(calibrated, models)
     codec = Codec()
     fault_id, pressure_id = codec.frame_id("OBS_Fault"), codec.frame_id("TCU_Pressure")
-    frames = lockstep_frames(build_profile("apc-step", duration=1.0))[0]
+    frames = experiment_frames(build_profile("apc-step", duration=1.0))[0]
     pressures = sum(m.arbitration_id == pressure_id for m in frames)
     listener = can.Bus(interface="rig_hub", channel=hub.channel)
     sender = can.Bus(interface="rig_hub", channel=hub.channel)

@@ -19,7 +19,7 @@ _EXPORTS = {
     "save_calibration": "rig.diagnosis.calfile",
     "diagnose_frames": "rig.diagnosis.evaluate",
     "evaluate_log": "rig.diagnosis.evaluate",
-    "lockstep_frames": "rig.diagnosis.traffic",
+    "experiment_frames": "rig.diagnosis.traffic",
     "residuals": "rig.diagnosis.evaluate",
 }
 

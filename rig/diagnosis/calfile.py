@@ -8,7 +8,8 @@ The header holds the format ``version``, the bin edges, the windows, the thresho
 training hours, the stated false-alarm rate, the sources and the fingerprint of the models;
 the arrays are the per-bin means and standard deviations and (version 2 with ``per_bin``)
 the per-bin thresholds. A file without ``version`` is version 1: global thresholds, no
-activity bins and no baseline window, as the detector ran before version 2. Every field is
+activity bins and no baseline window, as the detector ran before version 2; versions 1 and 2
+have no frozen-measurement check (``frozen_steps``, version 3). Every field is
 checked here, so a file that loads is one the detector can run; a bad one is one
 :class:`~rig.errors.ModelFileError` naming the file and the field.
 """
@@ -96,6 +97,7 @@ class CalibrationFamily:
             "w1": model.w1,
             "w2": model.w2,
             "w0": model.w0,
+            "frozen_steps": model.frozen_steps,
             "per_bin": bool(model.h1_bin or model.h2_bin),
             "training_hours": model.training_hours,
             "target_per_hour": model.target_per_hour,
@@ -139,6 +141,8 @@ class CalibrationFamily:
             thresholds[name] = values.tolist()
         w2 = checked_int(header.get("w2"), "w2", 1, MAX_WINDOW)
         w0 = checked_int(header.get("w0"), "w0", 0, MAX_WINDOW - w2) if version >= 2 else 0
+        frozen = header.get("frozen_steps")
+        frozen_steps = checked_int(frozen, "frozen_steps", 0, MAX_WINDOW) if version >= 3 else 0
         return Calibration(
             edges=_edges(header, "edges"),
             temp_edges=_edges(header, "temp_edges"),
@@ -152,6 +156,7 @@ class CalibrationFamily:
             w1=checked_int(header.get("w1"), "w1", 1, MAX_WINDOW),
             w2=w2,
             w0=w0,
+            frozen_steps=frozen_steps,
             **thresholds,
             training_hours=checked_real(
                 header.get("training_hours"), "training_hours", positive=True

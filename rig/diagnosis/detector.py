@@ -20,17 +20,28 @@ crossed within 0.5 s (docs/faults.md). With a baseline window ``w0`` > 0, ``g2``
 the free-run residual against its recent level, so that a slow model bias is not a fault.
 An alarm is raised when ``g1 > h1[b]`` or ``g2 > h2[b]``, ``b`` the step's operating-point
 bin; the thresholds come from healthy training data (:func:`calibrate`): by default one per
-test and activity level, or one per test, or per bin. Isolation: a bus fault when the E2E
-checks or the step ticks reported a bus event (bad CRC, lost, repeated or late frame) within
-the last :data:`BUS_WINDOW` steps (never a plant fault then); otherwise a sensor fault when the
-one-step statistic leads (``g1/h1 >= g2/h2``: the measurement itself jumped), else an
-actuator fault (the plant drifted from the model while the measurement stayed smooth).
+test and activity level, or one per test, or per bin.
+
+Beside the two model-based tests, a signal check needs no model: a frozen measurement. A
+healthy transducer's noise moves the received ``P_Eff`` by several of its 1 mbar steps from
+one frame to the next, so ``frozen_steps`` identical values in a row (calibrated on the
+healthy data: twice the longest run it holds, at least :data:`FROZEN_MIN`) are a stuck or
+lost sensor wherever the plant is, moving or not. A calibration whose healthy data repeats
+itself for longer than :data:`FROZEN_MAX` steps (a noise-free simulation, a coarse sensor)
+switches the check off (``frozen_steps`` 0).
+
+Isolation: a bus fault when the E2E checks or the step ticks reported a bus event (bad CRC,
+lost, repeated or late frame) within the last :data:`BUS_WINDOW` steps (never a plant fault
+then); otherwise a sensor fault when the measurement is frozen or the one-step statistic
+leads (``g1/h1 >= g2/h2``: the measurement itself jumped), else an actuator fault (the plant
+drifted from the model while the measurement stayed smooth).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import NamedTuple
@@ -60,10 +71,15 @@ MARGIN = 1.25
 DEFAULT_BASELINE = 0
 #: Healthy training steps a bin needs for thresholds of its own (else the global ones).
 MIN_BIN_STEPS = 6000
+#: Bounds of the frozen-measurement check's calibrated length (steps): at least 0.1 s, and
+#: off when the healthy data repeats a value for more than 0.5 s, the detection bar.
+FROZEN_MIN = 10
+FROZEN_MAX = 50
 #: The calibration file format: 1 (global thresholds, no baseline window: files without a
-#: ``version``) or 2 (activity bins, the baseline window ``w0`` and, optionally, per-bin
-#: thresholds ``h1_bin``/``h2_bin``).
-CALIBRATION_VERSION = 2
+#: ``version``), 2 (activity bins, the baseline window ``w0`` and, optionally, per-bin
+#: thresholds ``h1_bin``/``h2_bin``) or 3 (and the frozen-measurement check's
+#: ``frozen_steps``; 0 in files of versions 1 and 2).
+CALIBRATION_VERSION = 3
 #: ``OBS_Fault.Fault_Class`` codes.
 CLASS_CODES = {None: 0, FaultClass.ACTUATOR: 1, FaultClass.SENSOR: 2, FaultClass.BUS: 3}
 #: The ``kind`` of a calibration file in the model file format (:mod:`rig.diagnosis.calfile`).
@@ -79,7 +95,8 @@ class Calibration:
     (the same in each bin with :data:`MIN_BIN_STEPS` of data, else ``h1``/``h2``; empty: the
     global ones everywhere, as in a version 1 file): the false-alarm rate it states is
     ``target_per_hour`` = 1 / ``training_hours``. ``w0`` is the free-run test's baseline window
-    (0: none, the residual's mean itself is tested). ``model_sha256`` names the models whose
+    (0: none, the residual's mean itself is tested). ``frozen_steps`` identical measurements
+    in a row are a frozen sensor (0: the check is off). ``model_sha256`` names the models whose
     residuals it was fitted on (:func:`rig.observer.models.models_fingerprint`); the
     observer refuses it beside other models. It is stored as ``diagnosis.npz`` in the
     models directory, in the model file format (:mod:`rig.diagnosis.calfile`).
@@ -98,6 +115,7 @@ class Calibration:
     w1: int = W1
     w2: int = W2
     w0: int = 0
+    frozen_steps: int = 0
     activity_edges: list[float] = field(default_factory=list)
     h1_bin: list[float] = field(default_factory=list)
     h2_bin: list[float] = field(default_factory=list)
@@ -264,6 +282,8 @@ class Detector:
         self._state, self._layout = _pack(calibration)
         self._bus_until = -1
         self._active: Alarm | None = None
+        self._measured = math.nan
+        self._same = 0  # consecutive steps the measurement has held self._measured
         _glr_step(self._state.copy(), self._layout, 0.0, 0.0, 0.0, 0.0)  # compiled aside
 
     @property
@@ -299,22 +319,32 @@ class Detector:
         free_run_residual: float | None,
         operating_point: tuple[float, float],
         bus_events: int = 0,
+        measured: float = math.nan,
     ) -> Alarm | None:
         """Advance one step; returns the alarm in force, if any (``new`` on the step raised).
 
         ``operating_point`` is ``(P_Eff_Sim, oil temperature)``. Residuals are ``None``
         while the observer's estimates are invalid; ``bus_events``
-        counts the E2E rejects, tick gaps, repeated and late frames since the last call.
+        counts the E2E rejects, tick gaps, repeated and late frames since the last call;
+        ``measured`` is the step's received ``P_Eff`` (NaN: unknown).
         """
         step = self.step
         self.step += 1
+        if measured == self._measured:
+            self._same += 1
+        else:
+            self._measured, self._same = measured, 1
         if bus_events:
             self._bus_until = step + BUS_WINDOW
+            self._same = 1  # frames were lost or late: the run of values is broken
             self.reset()
         if step < self._bus_until:
             return self._raise(step, FaultClass.BUS, 1.0, step)
+        frozen = 0 < self.cal.frozen_steps <= self._same
         if one_step_residual is None or free_run_residual is None:
             self.reset()
+            if frozen:
+                return self._raise(step, FaultClass.SENSOR, 1.0, step - self._same + 1)
             return self._clear()
         confidence = _glr_step(
             self._state,
@@ -324,6 +354,8 @@ class Detector:
             operating_point[0],
             operating_point[1],
         )
+        if frozen:
+            return self._raise(step, FaultClass.SENSOR, 1.0, step - self._same + 1)
         if confidence > 0.0:
             return self._raise(step, FaultClass.SENSOR, confidence, step - self.cal.w1 + 1)
         if confidence < 0.0:
@@ -357,7 +389,7 @@ def step_bins(cal: Calibration, runs) -> list[np.ndarray]:
     """The operating-point bin of every step of ``runs`` (``(one_step, free_run, pressure,
     oil_temp)``), as the detector's kernel finds it; -1 where the residuals are invalid."""
     out = []
-    for r1, r2, pressure, oil_temp in runs:
+    for r1, r2, pressure, oil_temp, *_ in runs:
         detector = Detector(cal)
         bins = np.full(len(r1), -1, dtype=np.int64)
         for i, (a, b, c, d) in enumerate(zip(r1, r2, pressure, oil_temp, strict=True)):
@@ -388,8 +420,26 @@ def fit_statistics(
     return dataclasses.replace(layout, mean1=mean1, std1=std1, mean2=mean2, std2=std2)
 
 
+def longest_repeat(values: np.ndarray) -> int:
+    """The most consecutive identical values in ``values`` (NaN never repeats); 0 if empty."""
+    if not len(values):
+        return 0
+    change = np.flatnonzero(np.concatenate(([True], values[1:] != values[:-1], [True])))
+    return int(np.diff(change).max())
+
+
+def frozen_limit(runs_measured: list[np.ndarray]) -> int:
+    """The frozen-measurement check's length for healthy measurements ``runs_measured``:
+    twice their longest run of identical values, at least :data:`FROZEN_MIN`; 0 (off) when
+    that is above :data:`FROZEN_MAX` or there are none."""
+    if not runs_measured:
+        return 0
+    limit = max(FROZEN_MIN, 2 * max(longest_repeat(m) for m in runs_measured))
+    return limit if limit <= FROZEN_MAX else 0
+
+
 def calibrate(
-    runs: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]],
+    runs: Sequence[tuple[np.ndarray, ...]],
     sources: list[str] | None = None,
     baseline: int = DEFAULT_BASELINE,
     per_bin: bool = False,
@@ -399,7 +449,9 @@ def calibrate(
 ) -> Calibration:
     """Calibrate on healthy ``runs`` of ``(one_step, free_run, pressure, oil_temp)`` arrays
     (residuals NaN where invalid), with the free-run test's baseline window ``baseline`` and
-    the bin edges ``activity`` of the model's activity (empty: no activity bins).
+    the bin edges ``activity`` of the model's activity (empty: no activity bins). A run may
+    carry a fifth array, the received ``P_Eff``; the frozen-measurement check is calibrated
+    on those (:func:`frozen_limit`) when every run has it, else it is off.
 
     The statistics are fitted on every valid sample; each threshold is the largest test
     statistic any run reached, times ``margin``: over all steps (``h1``, ``h2``) and, with
@@ -424,7 +476,7 @@ def calibrate(
     )
     peak1, peak2, count = np.zeros(n), np.zeros(n), np.zeros(n, dtype=np.int64)
     steps = 0
-    for (r1, r2, pressure, oil_temp), ok in zip(runs, valid, strict=True):
+    for (r1, r2, pressure, oil_temp, *_), ok in zip(runs, valid, strict=True):
         detector = Detector(cal)
         g1, g2 = np.zeros(len(r1)), np.zeros(len(r1))
         at = np.zeros(len(r1), dtype=np.int64)
@@ -446,6 +498,8 @@ def calibrate(
         own = count >= MIN_BIN_STEPS
         cal.h1_bin = np.where(own, margin * np.maximum(peak1, 1e-6), cal.h1).tolist()
         cal.h2_bin = np.where(own, margin * np.maximum(peak2, 1e-6), cal.h2).tolist()
+    measured = [run[4] for run in runs if len(run) > 4]
+    cal.frozen_steps = frozen_limit(measured) if len(measured) == len(runs) else 0
     cal.training_hours = steps * STEP_S / 3600.0
     cal.target_per_hour = 1.0 / cal.training_hours if steps else math.inf
     cal.sources = list(sources or [])

@@ -89,7 +89,7 @@ def calibrate_frames(
         run = observe_frames(frames, model, codec, name)
         one_step, free_run, op = residuals(run)
         assert run.oil_temp is not None  # observe_frames always records it
-        runs.append((one_step, free_run, op, run.oil_temp))
+        runs.append((one_step, free_run, op, run.oil_temp, run.p_eff))
         names.append(name)
     calibration = calibrate(runs, names, **options)
     calibration.model_sha256 = model_sha256

@@ -30,7 +30,7 @@ models directory's ``diagnosis.npz``), every estimate also passes the
 :class:`~rig.diagnosis.detector.Detector`: its one-step residual, its free-run residual
 (``p_eff_model - p_eff_sim``), the operating point ``(p_eff_sim, oil temperature)`` and the
 bus events counted since the previous estimate (E2E rejects, counter skips, step gaps, stale
-command pairings: see below). A restarted TCU is a new run, not a bus event: its
+command pairings, late frames: see below). A restarted TCU is a new run, not a bus event: its
 ``TCU_Status.Plant_Time`` goes back, which restarts the sequence checks of its messages, and
 its ``Step_Tick`` starts at 0, where the observer starts afresh. The alarm in force is the
 estimate's ``alarm``, whose ``OBS_Fault`` signals :meth:`Estimate.fault_signals` gives; bus
@@ -46,6 +46,12 @@ until they are refilled. Stale commands are treated the same way: in realtime no
 valid command for ``stale_after`` seconds (frame timestamps), in lockstep no
 command for the step's tick, and in both a ``TCU_Pressure`` flagging command
 timeout or failsafe, since the plant then ran on inputs the observer does not know.
+
+Late frames (realtime): the TCU sends a step's ``TCU_Pressure`` before the ``TCU_Status``
+that follows that step, whose ``Plant_Time`` counts the steps run. A ``TCU_Pressure`` after a
+``TCU_Status`` whose tick is not past that status's last step was held back on the way
+(``stats.late``, a bus event): its intact content would be paired with a newer command. In
+lockstep the host keeps several commands in flight by design, so lateness is not checked.
 """
 
 from __future__ import annotations
@@ -66,7 +72,7 @@ from rig.ident.filtering import CausalLowpass
 from rig.observer.kernel import compiled_predictor
 from rig.observer.models import ScheduledModel, trained_oil_temps
 from rig.observer.stats import ObserverStats
-from rig.vocab import COMMAND, PRESSURE, STATUS, tick_modulus
+from rig.vocab import COMMAND, PRESSURE, STATUS, STEP_S, tick_modulus
 
 #: Seconds without a valid ``HIL_DutyCmd`` after which commands are stale.
 STALE_AFTER = 0.050
@@ -216,6 +222,9 @@ class Observer:
         self._stale = True
         self._last_tick: int | None = None
         self._plant_time: float | None = None  # of the last TCU_Status
+        #: Realtime: the tick of the TCU's last step before the last ``TCU_Status``, until
+        #: the next ``TCU_Pressure`` is checked against it.
+        self._status_tick: int | None = None
         self._pred: float | None = None  # prediction for the coming step
         self._sim: float | None = None  # free-run estimate for the coming step
         #: The diagnosis, ``None`` without a calibration.
@@ -271,6 +280,9 @@ class Observer:
                 self._reinitialise()  # the TCU restarted with the other clock
             self.lockstep = lockstep
             self._on_oil_temp(float(signals["Oil_Temp"]))
+            if not lockstep:
+                steps_run = round(float(signals["Plant_Time"]) / STEP_S)
+                self._status_tick = (steps_run - 1) % self._tick_modulus
             return None
         failsafe = bool(signals["Cmd_Timeout"]) or bool(signals["Failsafe_Active"])
         return self.on_pressure(
@@ -309,6 +321,12 @@ class Observer:
     ) -> Estimate:
         """Advance one step on a decoded, checked ``TCU_Pressure``."""
         self.stats.estimates += 1
+        if self._status_tick is not None:
+            behind = (self._status_tick - tick) % self._tick_modulus
+            self._status_tick = None
+            if behind < self._tick_modulus // 2:  # a step the status had already counted
+                self.stats.late += 1
+                self.bus_events += 1
         if self._last_tick is not None and tick != (self._last_tick + 1) % self._tick_modulus:
             self.stats.gaps += 1
             self._reinitialise()
@@ -324,7 +342,7 @@ class Observer:
                 self.bus_events += 1
                 self._reinitialise()
             self._stale = True
-            alarm = None if self.detector is None else self._diagnose(None, None, 0.0)
+            alarm = None if self.detector is None else self._diagnose(None, None, 0.0, p_eff)
             return Estimate(tick, timestamp, p_eff, p_eff, False, 0.0, False, 0.0, 0.0, alarm)
         self._stale = False
         sim, pred = self._sim, self._pred
@@ -336,6 +354,7 @@ class Observer:
                 None if pred is None else y - pred,
                 None if sim is None else y - sim,
                 0.0 if sim is None else sim,
+                p_eff,
             )
         return Estimate(
             step_tick=tick,
@@ -351,15 +370,16 @@ class Observer:
         )
 
     def _diagnose(
-        self, one_step: float | None, free_run: float | None, p_eff_sim: float
+        self, one_step: float | None, free_run: float | None, p_eff_sim: float, p_eff: float
     ) -> Alarm | None:
-        """One detector step on this estimate's residuals and the bus events since the last."""
+        """One detector step on this estimate's residuals, its received ``P_Eff`` and the bus
+        events since the last."""
         detector = self.detector
         assert detector is not None  # called only with a calibration
         events = self.bus_events - self._bus_events_seen
         self._bus_events_seen = self.bus_events
         oil = DEFAULT_OIL_TEMP_C if self.oil_temp_c is None else self.oil_temp_c
-        return detector.update(one_step, free_run, (p_eff_sim, oil), events)
+        return detector.update(one_step, free_run, (p_eff_sim, oil), events, p_eff)
 
     @property
     def active_model(self) -> StepModel:

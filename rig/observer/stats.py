@@ -49,13 +49,15 @@ class ObserverStats:
     ``processed`` counts accepted input frames (commands and pressures),
     ``rejected`` failed input frames by reason (``crc``, ``counter``, ``dlc``,
     ``range``, ``unknown``), ``gaps`` missing-step events, ``stale`` command
-    timeouts, ``errors`` exceptions caught while handling a frame.
+    timeouts, ``late`` pressure frames held back on the way (realtime), ``errors``
+    exceptions caught while handling a frame.
     """
 
     processed: int = 0
     rejected: Counter = field(default_factory=Counter)
     gaps: int = 0
     stale: int = 0
+    late: int = 0
     counter_skips: int = 0
     errors: int = 0
     estimates: int = 0
@@ -75,6 +77,7 @@ class ObserverStats:
             "estimates": self.estimates,
             "gaps": self.gaps,
             "stale": self.stale,
+            "late": self.late,
             "counter_skips": self.counter_skips,
             "errors": self.errors,
             "latency_count": self.latency.count,
@@ -89,7 +92,8 @@ class ObserverStats:
         text = (
             f"frames processed {self.processed}, rejected {self.rejected_total} ({reasons}), "
             f"estimates {self.estimates}, gaps {self.gaps}, stale commands {self.stale}, "
-            f"counter skips {self.counter_skips}, handler errors {self.errors}"
+            f"late frames {self.late}, counter skips {self.counter_skips}, "
+            f"handler errors {self.errors}"
         )
         if self.latency.count:
             text += (
