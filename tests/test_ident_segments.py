@@ -6,7 +6,7 @@ import pytest
 from rig.ident.delays import DelayStructure, Normalisation
 from rig.ident.narx import NarxModel
 from rig.ident.train import TrainConfig, train_narx, train_narx_segments
-from rig.vocab import STEP_S
+from rig.vocab import STEP_S, ModelKind
 
 S = DelayStructure(2, 1, 1, 1)
 HIDDEN = 3
@@ -189,3 +189,19 @@ def test_each_recipe_trains_on_its_own_sets_and_a_missing_one_is_a_clear_error()
     ):
         chosen("robust", without)
     assert chosen("paper", without)[RecordKind.APC] == ["apc-id"]
+
+
+def test_the_robust_coupled_part_restarts_only_until_a_warm_start_settles():
+    from rig.ident.recipe import (
+        ACCEPT_FIT_PERCENT,
+        ROBUST_COUPLED_RESTARTS,
+        ROBUST_RESTART_FIT_PERCENT,
+        default_config,
+    )
+
+    paper, robust = (default_config(ModelKind.COMBINED, recipe=r) for r in ("paper", "robust"))
+    assert paper.restarts == 1
+    assert robust.restarts == ROBUST_COUPLED_RESTARTS > 1
+    assert robust.accept_fit_percent == ACCEPT_FIT_PERCENT < ROBUST_RESTART_FIT_PERCENT
+    apc = default_config(ModelKind.APC, recipe="robust")
+    assert apc.accept_fit_percent == ROBUST_RESTART_FIT_PERCENT

@@ -72,6 +72,11 @@ ROBUST_RESTART_FIT_PERCENT = 90.0
 #: PCSV history alone; on the training records' held-out segments the longer taps lowered the
 #: criterion in every case tried (docs/benchmarks.md, "Training speed and the coupled part").
 ROBUST_COUPLED_DELAYS = (9, 16)
+#: Robust recipe, the coupled part: up to this many warm starts (the APC network, its added
+#: weights drawn anew each time), stopping at the first that settles and reaches
+#: ACCEPT_FIT_PERCENT; the first is the one start the paper recipe has, so a network that
+#: settles costs and gives what it did, and one that does not no longer fails the gate alone.
+ROBUST_COUPLED_RESTARTS = 3
 
 #: The neural state-space class (``model_class="ss"``, rig.ident.statespace) in either recipe:
 #: its encoder's delay lines, states, encoder and state-network units, the one-step LM stage
@@ -109,8 +114,9 @@ def ss_settings() -> dict:
 def default_config(kind: str, recipe: str = DEFAULT_RECIPE, **overrides) -> TrainConfig:
     """The recipe's training settings for a model kind (``mpc``, ``apc``, ``combined``).
 
-    ``overrides`` replace fields of the result. The coupled part (``combined``) has one start,
-    the trained APC network, and its short one-step stage unless ``mode="one_step"``.
+    ``overrides`` replace fields of the result. The coupled part (``combined``) starts from
+    the trained APC network (once in the paper recipe, up to :data:`ROBUST_COUPLED_RESTARTS`
+    times in the robust one), with its short one-step stage unless ``mode="one_step"``.
     ``recipe`` is one of :data:`RECIPES`. ``model_class="ss"`` trains a neural state-space model
     instead (:func:`ss_settings` over the recipe's training sets, checks and weights; the coupled
     part then has its own random restarts, no warm start).
@@ -153,7 +159,8 @@ def default_config(kind: str, recipe: str = DEFAULT_RECIPE, **overrides) -> Trai
             max_iter=base.max_iter if coupled or one_step_only else ROBUST_ONE_STEP_ITER,
             na=ROBUST_COUPLED_DELAYS[0] if coupled else base.na,
             nb=ROBUST_COUPLED_DELAYS[1] if coupled else base.nb,
-            accept_fit_percent=ROBUST_RESTART_FIT_PERCENT,
+            restarts=ROBUST_COUPLED_RESTARTS if coupled else base.restarts,
+            accept_fit_percent=ACCEPT_FIT_PERCENT if coupled else ROBUST_RESTART_FIT_PERCENT,
             unique_steady_state=True,
             training_sets=(PAPER_TRAINING[kind], ENVELOPE_TRAINING[kind]),
         )

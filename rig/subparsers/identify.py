@@ -123,7 +123,8 @@ def add_subparser(subparsers) -> None:
         choices=RECIPES,
         default=DEFAULT_RECIPE,
         help=f"robust: trains on the paper's sets and the APRBS envelope sets, short one-step "
-        f"stage, restarts until 90 %% held-out free-run fit, one steady state per held input; "
+        f"stage, restarts until 90 %% held-out free-run fit (the coupled part: until one settles), "
+        f"one steady state per held input; "
         f"paper: the paper's sets and the recipe its reproduction was tuned with on the "
         f"default unit at 40 C, the shipped models' (default: {DEFAULT_RECIPE}; "
         f"docs/benchmarks.md)",
