@@ -19,7 +19,10 @@ figures, a sample is run over a python-can virtual bus with the real
    validation preset and ``--fault-families`` at each ``--fault-temps``, onset at ``--onset``
    s: detected within 0.5 s, delay, isolated class, the peak statistic over its threshold.
    The kinds that leave a step unanswered (``drop``, ``corrupt``, ``delay``: a fault plan
-   runs them in realtime only) run on realtime traffic, the others on lockstep traffic;
+   runs them in realtime only) run on realtime traffic, the others on lockstep traffic.
+   With ``--observable`` each actuator fault's experiment also runs without the fault (same
+   plant seed): the share of trials in which the fault moved ``P_Eff`` or ``P_Line`` by more
+   than 0.1 bar within 0.5 s, whatever a detector makes of it;
 4. the observer's per-frame cost with and without the bus monitor and detector, side by
    side over the same frames (best of ``--rounds``).
 
@@ -55,11 +58,11 @@ from rig.campaign.faultplan import UNANSWERED
 from rig.codec import Codec
 from rig.diagnosis.detector import ACTIVITY_EDGES, DEFAULT_BASELINE, MARGIN
 from rig.diagnosis.evaluate import calibrate_frames, diagnose_frames
-from rig.diagnosis.report import DiagnosisReport, plot_trace, score
+from rig.diagnosis.report import DiagnosisReport, observable, plot_trace, score
 from rig.diagnosis.traffic import experiment_frames
 from rig.excite import Exciter
 from rig.excite.inprocess import lockstep_tcu
-from rig.faults import KINDS, FaultSpec
+from rig.faults import KINDS, FaultClass, FaultSpec
 from rig.observer.models import CALIBRATION_FILE, load_observer
 from rig.observer.offline import observe_frames
 from rig.plant import Plant
@@ -192,6 +195,20 @@ class FrameCache:
             )
             tmp.replace(path)
         return frames, records
+
+
+def pressures(frames, codec: Codec) -> dict[int, tuple[float, float]]:
+    """``Step_Tick`` -> ``(P_Eff, P_Line)`` of the ``TCU_Pressure`` frames among ``frames``."""
+    pressure_id = codec.frame_id(PRESSURE)
+    out = {}
+    for msg in frames:
+        if msg.arbitration_id == pressure_id:
+            signals = codec.decode(msg).signals
+            out[int(signals[TICK_SIGNALS[PRESSURE]])] = (
+                float(signals["P_Eff"]),
+                float(signals["P_Line"]),
+            )
+    return out
 
 
 def residual_stats(diagnosis) -> dict[str, np.ndarray]:
@@ -331,6 +348,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--fault-s", type=float, default=20.0, help="s per faulty family run")
     parser.add_argument("--fault-temps", default="40,90", help="oil temperatures of the faults")
+    parser.add_argument(
+        "--observable",
+        action="store_true",
+        help="also run each actuator fault's experiment without the fault and report how often "
+        "the fault moved P_Eff or P_Line by more than 0.1 bar within 0.5 s",
+    )
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--bus-sample-s", type=float, default=10.0)
     parser.add_argument("--cache", type=Path, help="keep simulated traffic here (.npz) for reuse")
@@ -449,7 +472,16 @@ def main(argv: list[str] | None = None) -> int:
         )
         diagnosis = diagnose_frames(frames, model, calibration, codec, name)
         label = f"{name}@{temp:g}C" + ("" if clock == Clock.LOCKSTEP else f" {clock}")
-        report.trials.append(score(diagnosis, records[0], label))
+        trial = score(diagnosis, records[0], label)
+        if args.observable and kind.fault_class is FaultClass.ACTUATOR:
+            healthy, _ = cache.frames(
+                f"fault:{name}:{args.fault_s:g}", profile, [], oil_temp_c=temp, seed=seed
+            )
+            seen = observable(
+                pressures(frames, codec), pressures(healthy, codec), records[0]["onset_tick"]
+            )
+            trial = dataclasses.replace(trial, observable=seen)
+        report.trials.append(trial)
         if name == "combined" and magnitude == kind.significant and temp == fault_temps[0]:
             plot_trace(
                 diagnosis,

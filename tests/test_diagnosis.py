@@ -521,3 +521,29 @@ def test_per_activity_thresholds_give_the_quiet_level_its_own():
     assert len(quiet) == 1 and quiet.pop() < 0.6 * cal.h2  # two pressure bins, one threshold
     assert cal.h2_bin[bins[transient][-1]] == pytest.approx(cal.h2)
     assert calibrate(runs, per_activity=False).h2_bin == []  # global thresholds
+
+
+def test_a_fault_is_observable_when_it_moves_a_pressure_by_more_than_the_bar():
+    from rig.diagnosis.report import OBSERVABLE_BAR, observable
+
+    healthy = {t: (3.0, 7.0) for t in range(100)}
+    small = {t: (3.0 + 0.5 * OBSERVABLE_BAR, 7.0) for t in range(100)}
+    late = {**healthy, 80: (3.0, 7.0 - 2 * OBSERVABLE_BAR)}  # 0.6 s after the onset at 20
+    line = {**healthy, 60: (3.0, 7.0 - 2 * OBSERVABLE_BAR)}
+    assert not observable(small, healthy, 20) and not observable(late, healthy, 20)
+    assert observable(line, healthy, 20)
+    report = DiagnosisReport(
+        trials=[
+            dataclasses.replace(t, observable=o)
+            for t, o in zip([score_stub("leak", 2.0)] * 4, (True, False, False, None), strict=True)
+        ]
+    )
+    (row,) = report.detection()
+    assert row["observable_rate"] == pytest.approx(1 / 3)
+    assert "| 33 % |" in report.markdown()
+
+
+def score_stub(kind: str, magnitude: float):
+    from rig.diagnosis.report import Trial
+
+    return Trial(kind, "actuator", magnitude, "apc-step", False, None, "none", 0, 0.2)

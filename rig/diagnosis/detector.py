@@ -284,6 +284,7 @@ class Detector:
         self._active: Alarm | None = None
         self._measured = math.nan
         self._same = 0  # consecutive steps the measurement has held self._measured
+        self._frozen_at = calibration.frozen_steps or math.inf  # 0: the check is off
         _glr_step(self._state.copy(), self._layout, 0.0, 0.0, 0.0, 0.0)  # compiled aside
 
     @property
@@ -340,7 +341,7 @@ class Detector:
             self.reset()
         if step < self._bus_until:
             return self._raise(step, FaultClass.BUS, 1.0, step)
-        frozen = 0 < self.cal.frozen_steps <= self._same
+        frozen = self._same >= self._frozen_at
         if one_step_residual is None or free_run_residual is None:
             self.reset()
             if frozen:

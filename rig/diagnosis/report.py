@@ -18,6 +18,11 @@ from rig.vocab import STEP_S
 HORIZON_S = 0.5
 #: Detection rate a magnitude needs to count as detectable.
 DETECTABLE = 0.95
+#: An actuator fault is observable within :data:`HORIZON_S` when it moved ``P_Eff`` or
+#: ``P_Line`` by more than this (bar; 5 times the transducers' noise rms) at some step,
+#: against the same experiment without it: how visible the fault is in ``TCU_Pressure``
+#: at all, whatever detector reads it.
+OBSERVABLE_BAR = 0.1
 CLASSES = ("actuator", "sensor", "bus", "none")
 
 
@@ -34,6 +39,9 @@ class Trial:
     isolated: str
     early_alarms: int  # alarms before the onset: false alarms of the healthy part
     peak_level: float  # the larger test statistic over its threshold, at most, within 0.5 s
+    #: Whether the (actuator) fault was observable within 0.5 s (:data:`OBSERVABLE_BAR`),
+    #: where it was measured.
+    observable: bool | None = None
 
 
 def score(diagnosis: Diagnosis, record: dict, experiment: str) -> Trial:
@@ -87,6 +95,7 @@ class DiagnosisReport:
                     "mean_delay_s": float(np.mean(delays)) if delays else None,
                     "max_delay_s": float(np.max(delays)) if delays else None,
                     "median_peak_level": float(np.median([t.peak_level for t in trials])),
+                    "observable_rate": _share([t.observable for t in trials]),
                 }
             )
         return rows
@@ -151,16 +160,19 @@ class DiagnosisReport:
             f"({self.false_alarms_per_hour:.2f} per hour)",
             "",
             "| fault | class | magnitude | trials | detected <= 0.5 s | mean delay (s) "
-            "| median peak / threshold |",
-            "| --- | --- | ---: | ---: | ---: | ---: | ---: |",
+            f"| median peak / threshold | observable <= 0.5 s (> {OBSERVABLE_BAR:g} bar) |",
+            "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |",
         ]
         for row in self.detection():
             delay = row["mean_delay_s"]
             mark = " (significant)" if row["significant"] else ""
+            seen = row["observable_rate"]
+            observable = "-" if seen is None else f"{100 * float(seen):.0f} %"  # type: ignore[arg-type]
             lines.append(
                 f"| {row['kind']} | {row['class']} | {row['magnitude']:g}{mark} | {row['trials']} "
                 f"| {100 * float(row['rate']):.0f} % | "  # type: ignore[arg-type]
-                f"{'-' if delay is None else f'{delay:.2f}'} | {row['median_peak_level']:.2f} |"
+                f"{'-' if delay is None else f'{delay:.2f}'} | {row['median_peak_level']:.2f} | "
+                f"{observable} |"
             )
         lines += ["", "Isolation (rows: true class, columns: isolated as):", ""]
         lines += ["| true \\ isolated | " + " | ".join(CLASSES) + " |"]
@@ -178,6 +190,26 @@ class DiagnosisReport:
             for kind, m in smallest.items()
         ]
         return "\n".join(lines) + "\n"
+
+
+def _share(flags: list[bool | None]) -> float | None:
+    """The share of true ``flags`` among the known ones; ``None`` when none is known."""
+    known = [f for f in flags if f is not None]
+    return sum(known) / len(known) if known else None
+
+
+def observable(
+    faulty: dict[int, tuple[float, float]], healthy: dict[int, tuple[float, float]], onset_tick: int
+) -> bool:
+    """Whether a fault moved ``P_Eff`` or ``P_Line`` by more than :data:`OBSERVABLE_BAR` at a
+    step within :data:`HORIZON_S` of ``onset_tick``; ``faulty`` and ``healthy`` map each
+    ``Step_Tick`` to ``(P_Eff, P_Line)`` of the experiment with and without the fault."""
+    for tick in range(onset_tick, onset_tick + round(HORIZON_S / STEP_S) + 1):
+        if tick in faulty and tick in healthy:
+            (e1, l1), (e0, l0) = faulty[tick], healthy[tick]
+            if max(abs(e1 - e0), abs(l1 - l0)) > OBSERVABLE_BAR:
+                return True
+    return False
 
 
 def _severity(kind: str, magnitude: float) -> float:
