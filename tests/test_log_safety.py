@@ -106,7 +106,16 @@ def test_a_full_disk_leaves_a_valid_blf_and_a_true_frame_count(
     output = tmp_path / "full.blf"
     loggers.append(logger := Logger(hub, output, preexec_fn=_file_size_limit))
     send(hub, 0, 1000)
-    wait_for(lambda: len(sequence(output)) == 1000, "the first frames flushed")
+    # The logger creates the file before its BLF header reaches the disk (on a loaded machine
+    # a poll can fall in between); from the header on, the file must always read.
+    wait_for(
+        lambda: (
+            output.exists()
+            and output.stat().st_size > can.io.blf.FILE_HEADER_SIZE
+            and len(sequence(output)) == 1000
+        ),
+        "the first frames flushed",
+    )
     send(hub, 1000, 40_000)  # far past the 100 kB limit, even compressed
     code, out, err = logger.finish(signum=None)
     assert code != 0 and "Traceback" not in err
