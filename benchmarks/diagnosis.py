@@ -21,8 +21,8 @@ figures, a sample is run over a python-can virtual bus with the real
    The kinds that leave a step unanswered (``drop``, ``corrupt``, ``delay``: a fault plan
    runs them in realtime only) run on realtime traffic, the others on lockstep traffic.
    With ``--observable`` each actuator fault's experiment also runs without the fault (same
-   plant seed): the share of trials in which the fault moved ``P_Eff`` or ``P_Line`` by more
-   than 0.1 bar within 0.5 s, whatever a detector makes of it;
+   plant seed): the share of trials in which the fault moved ``P_Eff`` or ``P_Line`` (and
+   each) by more than 0.1 bar within 0.5 s, whatever a detector makes of it;
 4. the observer's per-frame cost with and without the bus monitor and detector, side by
    side over the same frames (best of ``--rounds``).
 
@@ -477,10 +477,10 @@ def main(argv: list[str] | None = None) -> int:
             healthy, _ = cache.frames(
                 f"fault:{name}:{args.fault_s:g}", profile, [], oil_temp_c=temp, seed=seed
             )
-            seen = observable(
+            eff, line = observable(
                 pressures(frames, codec), pressures(healthy, codec), records[0]["onset_tick"]
             )
-            trial = dataclasses.replace(trial, observable=seen)
+            trial = dataclasses.replace(trial, observable_eff=eff, observable_line=line)
         report.trials.append(trial)
         if name == "combined" and magnitude == kind.significant and temp == fault_temps[0]:
             plot_trace(

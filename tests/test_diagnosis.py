@@ -530,17 +530,19 @@ def test_a_fault_is_observable_when_it_moves_a_pressure_by_more_than_the_bar():
     small = {t: (3.0 + 0.5 * OBSERVABLE_BAR, 7.0) for t in range(100)}
     late = {**healthy, 80: (3.0, 7.0 - 2 * OBSERVABLE_BAR)}  # 0.6 s after the onset at 20
     line = {**healthy, 60: (3.0, 7.0 - 2 * OBSERVABLE_BAR)}
-    assert not observable(small, healthy, 20) and not observable(late, healthy, 20)
-    assert observable(line, healthy, 20)
+    assert observable(small, healthy, 20) == observable(late, healthy, 20) == (False, False)
+    assert observable(line, healthy, 20) == (False, True)
+    flags = ((True, False), (False, True), (False, False), (None, None))
     report = DiagnosisReport(
         trials=[
-            dataclasses.replace(t, observable=o)
-            for t, o in zip([score_stub("leak", 2.0)] * 4, (True, False, False, None), strict=True)
+            dataclasses.replace(score_stub("leak", 2.0), observable_eff=e, observable_line=li)
+            for e, li in flags
         ]
     )
     (row,) = report.detection()
-    assert row["observable_rate"] == pytest.approx(1 / 3)
-    assert "| 33 % |" in report.markdown()
+    assert row["observable"] == pytest.approx(2 / 3)
+    assert row["observable_eff"] == row["observable_line"] == pytest.approx(1 / 3)
+    assert "| 67 % / 33 % / 33 % |" in report.markdown()
 
 
 def score_stub(kind: str, magnitude: float):

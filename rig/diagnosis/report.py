@@ -39,9 +39,10 @@ class Trial:
     isolated: str
     early_alarms: int  # alarms before the onset: false alarms of the healthy part
     peak_level: float  # the larger test statistic over its threshold, at most, within 0.5 s
-    #: Whether the (actuator) fault was observable within 0.5 s (:data:`OBSERVABLE_BAR`),
-    #: where it was measured.
-    observable: bool | None = None
+    #: Whether the (actuator) fault was observable within 0.5 s (:data:`OBSERVABLE_BAR`) in
+    #: ``P_Eff`` and in ``P_Line``, where it was measured.
+    observable_eff: bool | None = None
+    observable_line: bool | None = None
 
 
 def score(diagnosis: Diagnosis, record: dict, experiment: str) -> Trial:
@@ -95,7 +96,9 @@ class DiagnosisReport:
                     "mean_delay_s": float(np.mean(delays)) if delays else None,
                     "max_delay_s": float(np.max(delays)) if delays else None,
                     "median_peak_level": float(np.median([t.peak_level for t in trials])),
-                    "observable_rate": _share([t.observable for t in trials]),
+                    "observable": _share([_either(t) for t in trials]),
+                    "observable_eff": _share([t.observable_eff for t in trials]),
+                    "observable_line": _share([t.observable_line for t in trials]),
                 }
             )
         return rows
@@ -160,14 +163,17 @@ class DiagnosisReport:
             f"({self.false_alarms_per_hour:.2f} per hour)",
             "",
             "| fault | class | magnitude | trials | detected <= 0.5 s | mean delay (s) "
-            f"| median peak / threshold | observable <= 0.5 s (> {OBSERVABLE_BAR:g} bar) |",
+            f"| median peak / threshold | observable <= 0.5 s (> {OBSERVABLE_BAR:g} bar): "
+            "either / P_Eff / P_Line |",
             "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |",
         ]
         for row in self.detection():
             delay = row["mean_delay_s"]
             mark = " (significant)" if row["significant"] else ""
-            seen = row["observable_rate"]
-            observable = "-" if seen is None else f"{100 * float(seen):.0f} %"  # type: ignore[arg-type]
+            shares = [row[k] for k in ("observable", "observable_eff", "observable_line")]
+            observable = (
+                "-" if shares[0] is None else " / ".join(f"{100 * float(v):.0f} %" for v in shares)  # type: ignore[arg-type]
+            )
             lines.append(
                 f"| {row['kind']} | {row['class']} | {row['magnitude']:g}{mark} | {row['trials']} "
                 f"| {100 * float(row['rate']):.0f} % | "  # type: ignore[arg-type]
@@ -198,18 +204,25 @@ def _share(flags: list[bool | None]) -> float | None:
     return sum(known) / len(known) if known else None
 
 
+def _either(trial: Trial) -> bool | None:
+    """Whether ``trial``'s fault was observable in either pressure, where it was measured."""
+    if trial.observable_eff is None or trial.observable_line is None:
+        return None
+    return trial.observable_eff or trial.observable_line
+
+
 def observable(
     faulty: dict[int, tuple[float, float]], healthy: dict[int, tuple[float, float]], onset_tick: int
-) -> bool:
-    """Whether a fault moved ``P_Eff`` or ``P_Line`` by more than :data:`OBSERVABLE_BAR` at a
-    step within :data:`HORIZON_S` of ``onset_tick``; ``faulty`` and ``healthy`` map each
+) -> tuple[bool, bool]:
+    """Whether a fault moved ``P_Eff``, and ``P_Line``, by more than :data:`OBSERVABLE_BAR` at
+    a step within :data:`HORIZON_S` of ``onset_tick``; ``faulty`` and ``healthy`` map each
     ``Step_Tick`` to ``(P_Eff, P_Line)`` of the experiment with and without the fault."""
+    eff = line = 0.0
     for tick in range(onset_tick, onset_tick + round(HORIZON_S / STEP_S) + 1):
         if tick in faulty and tick in healthy:
             (e1, l1), (e0, l0) = faulty[tick], healthy[tick]
-            if max(abs(e1 - e0), abs(l1 - l0)) > OBSERVABLE_BAR:
-                return True
-    return False
+            eff, line = max(eff, abs(e1 - e0)), max(line, abs(l1 - l0))
+    return eff > OBSERVABLE_BAR, line > OBSERVABLE_BAR
 
 
 def _severity(kind: str, magnitude: float) -> float:
