@@ -22,6 +22,7 @@ from rig.ident import (
 from rig.ident.delays import regressors
 from rig.ident.lm import OneStepProblem, Regularised, SimulationProblem, levenberg_marquardt
 from rig.ident.narx import split_theta
+from rig.ident.train import settles_at_held_inputs
 from rig.vocab import STEP_S
 
 
@@ -291,6 +292,50 @@ def test_settling_check_rejects_a_network_that_oscillates_at_held_inputs():
     settling = np.array([0.1, 0.5, 0.0, 4.0, -2.0])
     assert not _settles(oscillating, 1, s, norm, u, y, STEP_S, None)
     assert _settles(settling, 1, s, norm, u, y, STEP_S, None)
+
+
+class _PairStub:
+    """A two-input model that settles everywhere but at high PCSV with low SOL duty."""
+
+    structure = DelayStructure(1, 1, 1, 2)
+    output_limits = None
+
+    def __init__(self, bad: bool) -> None:
+        self.bad = bad
+
+    def simulate(self, u, y0):
+        pcsv, sol = u[0]
+        if self.bad and pcsv > 25.0 and sol < 30.0:
+            return 5.0 + 0.5 * (-1.0) ** np.arange(len(u))  # a limit cycle
+        return np.full(len(u), 5.0)
+
+
+def test_the_settling_check_of_two_inputs_holds_every_pair_of_their_dwelled_levels():
+    """The duties rise together but for one dwell at (30 %, 20 %): off the diagonal of
+    equal quantiles, where a network can oscillate while it settles along the diagonal."""
+    pairs = [(10.0, 20.0, 300), (20.0, 60.0, 300), (30.0, 100.0, 300), (30.0, 20.0, 60)]
+    u = np.vstack([np.tile([p, s], (n, 1)) for p, s, n in pairs])
+    y = np.linspace(4.0, 6.0, len(u))
+    assert settles_at_held_inputs(_PairStub(bad=False), u, y)
+    assert not settles_at_held_inputs(_PairStub(bad=True), u, y)
+
+
+def test_dwelled_levels_leave_out_where_a_low_passed_step_rings():
+    from scipy.signal import butter, filtfilt
+
+    from rig.ident.train import STEADY_MIN_SAMPLES, steady_inputs
+
+    levels = np.repeat([10.0, 30.0, 10.0, 20.0, 30.0, 10.0], 200)
+    b, a = butter(2, 0.2)
+    filtered = filtfilt(b, a, levels)
+    assert filtered.min() < 9.9 and filtered.max() > 30.1  # the filter rings
+    sol = filtfilt(b, a, np.full(len(levels), 100.0))  # 100 % +- 1e-14
+    held = steady_inputs(np.column_stack([filtered, sol]))
+    assert STEADY_MIN_SAMPLES <= len(held) < len(levels)
+    assert held[:, 0].min() == pytest.approx(10.0, abs=0.05)
+    assert held[:, 0].max() == pytest.approx(30.0, abs=0.05)
+    sweep = np.linspace(10.0, 30.0, 1200)[:, None]
+    assert len(steady_inputs(sweep)) == len(sweep)  # never dwells: every sample
 
 
 def test_init_replaces_the_random_start(data):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import logging
 import math
 from collections.abc import Callable, Sequence
@@ -425,6 +426,14 @@ def _train(
 #: Held inputs the settling check tries per input (quantiles of the training inputs), and steps.
 SETTLE_LEVELS = 7
 SETTLE_STEPS = 400
+#: With several inputs the check also holds every combination of their levels over the
+#: samples where the inputs dwelled: within this share of each input's range over the
+#: STEADY_HALF_WINDOW samples either side (a low-passed step over- and undershoots, and a
+#: level the input only rang through is no duty the unit is held at). Fewer than
+#: STEADY_MIN_SAMPLES such samples: the levels of all samples.
+STEADY_TOLERANCE = 0.005
+STEADY_HALF_WINDOW = 10
+STEADY_MIN_SAMPLES = 100
 
 
 def _settles(
@@ -448,6 +457,21 @@ def _settles(
 UNIQUE_TOLERANCE = 0.02
 
 
+def steady_inputs(u: np.ndarray) -> np.ndarray:
+    """The rows of the inputs ``u`` (``(N, n_u)``) at which every input dwelled
+    (:data:`STEADY_TOLERANCE` over :data:`STEADY_HALF_WINDOW` samples either side); all rows
+    when fewer than :data:`STEADY_MIN_SAMPLES` did."""
+    w = STEADY_HALF_WINDOW
+    if len(u) <= 2 * w:
+        return u
+    windows = np.lib.stride_tricks.sliding_window_view(u, 2 * w + 1, axis=0)
+    spread = windows.max(axis=-1) - windows.min(axis=-1)
+    # a held input's float ripple from the zero-phase filter (1e-14) is steady too
+    limit = STEADY_TOLERANCE * np.ptp(u, axis=0) + 1e-9 * (1.0 + np.abs(u).max(axis=0))
+    rows = u[w : len(u) - w][np.all(spread <= limit, axis=1)]
+    return rows if len(rows) >= STEADY_MIN_SAMPLES else u
+
+
 def settles_at_held_inputs(
     model: DelayModel, u: np.ndarray, y: np.ndarray, unique: bool = False
 ) -> bool:
@@ -455,18 +479,27 @@ def settles_at_held_inputs(
 
     A network can fit its training record ``u``, ``y`` in free run and still run away, or
     oscillate, where the record only passed through: at steady duties. Each held input (every
-    input at the same quantile of its training values) is run from both ends of the output range;
-    the last 20 steps must move less than 1 % of that range and stay off the output limits.
-    With ``unique``, both runs must also end within :data:`UNIQUE_TOLERANCE` of the range of
-    each other: one steady state per held input, no spurious second fixed point.
+    input at the same quantile of its training values; with several inputs also every
+    combination of their quantiles over the samples where they dwelled, :func:`steady_inputs`:
+    a network can settle along that diagonal and oscillate at other duty pairs) is run from
+    both ends of the output range; the last 20 steps must move less than 1 % of that range
+    and stay off the output limits. With ``unique``, both runs must also end within
+    :data:`UNIQUE_TOLERANCE` of the range of each other: one steady state per held input, no
+    spurious second fixed point.
     """
     u = np.asarray(u, dtype=float)
     u = u[:, None] if u.ndim == 1 else u
     structure, limits = model.structure, model.output_limits
     lo, hi = float(np.min(y)), float(np.max(y))
     span = hi - lo or 1.0
-    for q in np.linspace(0.0, 1.0, SETTLE_LEVELS):
-        held = np.tile(np.quantile(u, q, axis=0), (SETTLE_STEPS, 1))
+    quantiles = np.linspace(0.0, 1.0, SETTLE_LEVELS)
+    levels = [np.quantile(u, q, axis=0) for q in quantiles]
+    if u.shape[1] > 1:
+        dwelled = steady_inputs(u)
+        per_input = [np.quantile(dwelled[:, j], quantiles) for j in range(u.shape[1])]
+        levels += [np.array(pair) for pair in itertools.product(*per_input)]
+    for level in levels:
+        held = np.tile(level, (SETTLE_STEPS, 1))
         ends = []
         for start in (lo, hi):
             run = model.simulate(held, np.full(structure.n0, start))
