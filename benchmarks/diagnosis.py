@@ -256,27 +256,20 @@ def residual_markdown(rows: list[dict]) -> str:
 def bus_sample(model_codec: Codec, duration: float, seed: int) -> float:
     """Largest |P_Eff| difference by tick between the virtual-bus run and the in-process one."""
     profile = build_profile("apc-step", duration=duration)
-    pressure_id, tick = model_codec.frame_id(PRESSURE), TICK_SIGNALS[PRESSURE]
     with (
         lockstep_tcu(Plant(seed=seed), "faults-bench") as (channel, _),
         can.Bus(interface="virtual", channel=channel) as host_bus,
         can.Bus(interface="virtual", channel=channel) as log_bus,
     ):
         Exciter(host_bus).run(profile, clock=Clock.LOCKSTEP, progress=False)
-        bus_p: dict[int, float] = {}
+        received = []
         while (msg := log_bus.recv(0.0)) is not None:
-            if msg.arbitration_id == pressure_id:
-                s = model_codec.decode(msg).signals
-                bus_p[int(s[tick])] = float(s["P_Eff"])
-    frames, _ = experiment_frames(profile, seed=seed, codec=model_codec)
-    local = {}
-    for msg in frames:
-        if msg.arbitration_id == pressure_id:
-            s = model_codec.decode(msg).signals
-            local[int(s[tick])] = float(s["P_Eff"])
+            received.append(msg)
+    bus_p = pressures(received, model_codec)
+    local = pressures(experiment_frames(profile, seed=seed, codec=model_codec)[0], model_codec)
     if set(bus_p) != set(local):
         raise SystemExit(f"bus sample: {len(bus_p)} ticks over the bus, {len(local)} in-process")
-    return max(abs(bus_p[k] - local[k]) for k in local)
+    return max(abs(bus_p[k][0] - local[k][0]) for k in local)
 
 
 def cost(frames, model, calibration, codec: Codec, rounds: int) -> dict[str, float]:

@@ -341,21 +341,19 @@ class Detector:
             self.reset()
         if step < self._bus_until:
             return self._raise(step, FaultClass.BUS, 1.0, step)
-        frozen = self._same >= self._frozen_at
         if one_step_residual is None or free_run_residual is None:
             self.reset()
-            if frozen:
-                return self._raise(step, FaultClass.SENSOR, 1.0, step - self._same + 1)
-            return self._clear()
-        confidence = _glr_step(
-            self._state,
-            self._layout,
-            one_step_residual,
-            free_run_residual,
-            operating_point[0],
-            operating_point[1],
-        )
-        if frozen:
+            confidence = 0.0
+        else:
+            confidence = _glr_step(
+                self._state,
+                self._layout,
+                one_step_residual,
+                free_run_residual,
+                operating_point[0],
+                operating_point[1],
+            )
+        if self._same >= self._frozen_at:
             return self._raise(step, FaultClass.SENSOR, 1.0, step - self._same + 1)
         if confidence > 0.0:
             return self._raise(step, FaultClass.SENSOR, confidence, step - self.cal.w1 + 1)
