@@ -21,7 +21,7 @@ from rig.profiles import build_profile
 pytestmark = pytest.mark.slow
 
 
-def test_the_diagnosis_stage_calibrates_runs_three_faults_and_tabulates_them(tmp_path):
+def test_the_diagnosis_stage_calibrates_runs_four_faults_and_tabulates_them(tmp_path):
     from rig.demo.diagnosis import FAULTS, run_diagnosis_stage
     from rig.demo.report import diagnosis_section
     from rig.demo.result import DemoResult
@@ -54,7 +54,7 @@ def test_the_diagnosis_stage_calibrates_runs_three_faults_and_tabulates_them(tmp
     assert stage.calibration_path == models / CALIBRATION_FILE
     assert stage.calibration.sources == [p.name for p in healthy]
     assert [row["kind"] for row in stage.rows] == [kind for kind, _ in FAULTS]
-    assert [row["class"] for row in stage.rows] == ["sensor", "actuator", "bus"]
+    assert [row["class"] for row in stage.rows] == ["sensor", "actuator", "actuator", "bus"]
     for row in stage.rows:
         if row["clock"] == "lockstep":
             assert row["live_equals_offline"]  # else the stage would have failed

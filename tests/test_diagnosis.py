@@ -126,6 +126,7 @@ def test_healthy_log_raises_no_alarm(model, profile, calibration, tmp_path):
         (FaultSpec("corrupt", onset=6.0, magnitude=0.3), FaultClass.BUS),
         (FaultSpec("repeat", onset=6.0, magnitude=0.3), FaultClass.BUS),
         (FaultSpec("sol_open", onset=6.0), None),
+        (FaultSpec("pump_wear", onset=6.0), FaultClass.ACTUATOR),
     ],
 )
 def test_faulty_log_alarms_within_half_a_second_and_the_log_gives_the_frames_alarms(
@@ -151,6 +152,7 @@ def test_the_calibration_from_noisy_healthy_traffic_checks_for_a_frozen_measurem
     from rig.diagnosis.detector import FROZEN_MIN
 
     assert calibration.frozen_steps == FROZEN_MIN
+    assert calibration.line_test and math.isfinite(calibration.h3)
 
 
 def test_a_delayed_pressure_frame_is_a_late_bus_event_in_realtime(model, profile, calibration):
@@ -359,6 +361,96 @@ def test_a_version_1_calibration_file_loads_with_global_thresholds(tmp_path, mon
     assert Calibration.load(cal.save(tmp_path / "v3.npz")) == cal
 
 
+def line_calibration(**change) -> Calibration:
+    """:func:`flat_calibration` with a line-pressure test: ``P_Line[k] = P_Line[k-1]``
+    (orders 1, 1), unit statistics, threshold 0.5 bar over a 5-step window."""
+    line = {
+        "line_na": 1,
+        "line_nb": 1,
+        "line_theta": [1.0, 0.0, 0.0, 0.0] * 2,
+        "mean3": [0.0] * 4,
+        "std3": [1.0] * 4,
+        "h3": 0.5,
+    }
+    return flat_calibration(**{**line, **change})
+
+
+def test_a_line_pressure_step_is_an_actuator_fault_and_a_p_eff_step_is_not():
+    detector = Detector(line_calibration())
+    line = [8.0] * 20 + [5.0] * 10
+    alarms = [
+        detector.update(0.0, 0.0, (3.0, 40.0), measured=3.0 + 0.01 * k, line=(p, 20.0, 50.0))
+        for k, p in enumerate(line)
+    ]
+    assert all(a is None for a in alarms[:20])
+    raised = [a for a in alarms if a is not None]
+    assert raised and raised[0].fault_class is FaultClass.ACTUATOR and raised[0].step == 20
+    assert raised[0].g3 == pytest.approx(3.0 / 5)
+    detector = Detector(line_calibration())
+    assert all(
+        detector.update(0.0, 0.0, (3.0, 40.0), line=(math.nan, 20.0, 50.0)) is None
+        for _ in range(30)
+    ), "without P_Line the line test stays quiet"
+
+
+def test_the_line_test_in_the_kernel_is_the_fitted_parity_equation():
+    """The detector's ``g3`` is the window mean of the residuals :func:`fit_line` computes."""
+    from rig.diagnosis.detector import LINE_ORDERS, W2, fit_line
+
+    rng = np.random.default_rng(3)
+    n = 3000
+    pcsv, sol = rng.uniform(10, 30, n), rng.uniform(20, 100, n)
+    p_line = np.zeros(n)
+    for k in range(1, n):
+        p_line[k] = 0.9 * p_line[k - 1] + 0.01 * (40 - pcsv[k]) + rng.normal(0, 0.02)
+    invalid = np.zeros(n, dtype=bool)
+    invalid[1500:1510] = True  # the history restarts after them
+    r = np.where(invalid, np.nan, 0.0)
+    runs = [(r, r, np.full(n, 3.0), np.full(n, 40.0), p_line, p_line, pcsv, sol)]
+    cal = calibrate(runs, activity=())
+    assert cal.line_test and len(cal.line_theta) == (len(cal.temp_edges) + 1) * (3 + 2 * 3 + 1)
+    residual = fit_line(runs, [~invalid], *LINE_ORDERS)[1][0]
+    detector = Detector(cal)
+    bins = step_bins(cal, runs)[0]
+    for k in range(n):
+        ok = not invalid[k]
+        detector.update(
+            0.0 if ok else None, 0.0 if ok else None, (3.0, 40.0), line=(p_line[k], pcsv[k], sol[k])
+        )
+        window = residual[k - W2 + 1 : k + 1]
+        if k >= W2 and np.isfinite(window).all():
+            b = bins[k]
+            z = (window - cal.mean3[b]) / cal.std3[b]
+            assert detector.g3 == pytest.approx(abs(z.mean()), rel=1e-9, abs=1e-12)
+    assert np.isnan(residual[1510 : 1510 + 3]).all() and np.isfinite(residual[1513])
+
+
+def test_a_version_3_calibration_file_loads_without_the_line_test(tmp_path, monkeypatch):
+    from rig.diagnosis import calfile
+
+    cal = line_calibration()
+    family = calfile.CalibrationFamily
+    header, arrays = family.header, family.arrays
+    monkeypatch.setattr(
+        family,
+        "header",
+        lambda self, m: {
+            **{k: v for k, v in header(self, m).items() if not k.startswith(("line_", "h3"))},
+            "version": 3,
+        },
+    )
+    monkeypatch.setattr(
+        family,
+        "arrays",
+        lambda self, m: {k: v for k, v in arrays(self, m).items() if k in calfile.ARRAYS},
+    )
+    path = cal.save(tmp_path / "v3.npz")
+    monkeypatch.undo()
+    old = Calibration.load(path)
+    assert not old.line_test and old == flat_calibration()
+    assert Calibration.load(cal.save(tmp_path / "v4.npz")) == cal
+
+
 def test_a_version_2_calibration_file_loads_without_the_frozen_check(tmp_path, monkeypatch):
     from rig.diagnosis import calfile
 
@@ -433,7 +525,8 @@ def test_the_frozen_check_is_calibrated_on_the_healthy_measurements():
 @pytest.mark.parametrize(
     ("change", "field"),
     [
-        ({"version": 4}, "field version: must be in 1..3"),
+        ({"version": 5}, "field version: must be in 1..4"),
+        ({"line_na": 99}, "field line_na: must be in 0..16"),
         ({"w0": -1}, "field w0: must be in 0.."),
         ({"frozen_steps": -1}, "field frozen_steps: must be in 0.."),
         ({"frozen_steps": 2.5}, "field frozen_steps: must be"),

@@ -4,8 +4,9 @@ score the live observer's ``OBS_Fault`` on a few faulty experiments.
 1. Calibration on the healthy logs the demo recorded already (the identification and
    validation experiments; never on the faulty runs it scores), written into the models
    directory as ``diagnosis.npz``, so ``rig observe --models DIR`` diagnoses from then on.
-2. ``rig observe`` runs with it on the bus while one sensor fault (``offset``) and one
-   actuator fault (``leak``) run in lockstep and one bus fault (``drop``) in realtime, each
+2. ``rig observe`` runs with it on the bus while one sensor fault (``offset``) and two
+   actuator faults (``leak`` on the clutch side, ``pump_wear`` on the line-pressure side)
+   run in lockstep and one bus fault (``drop``) in realtime, each
    at its documented "significant" magnitude, ``ONSET_S`` into a ``DURATION_S`` experiment
    of ``PRESET``. ``drop`` needs the realtime clock: in lockstep the sender stops at the
    first unanswered step (docs/faults.md).
@@ -38,10 +39,12 @@ from rig.vocab import OBS_FAULT, Clock, PresetName
 PRESET = PresetName.COMBINED
 DURATION_S = 10.0
 ONSET_S = 5.0
-#: ``(fault kind, clock)``: one sensor, one actuator and one bus fault.
+#: ``(fault kind, clock)``: a sensor fault, an actuator fault on each side of the cascade
+#: (the clutch's and the line pressure's), and a bus fault.
 FAULTS: tuple[tuple[str, Clock], ...] = (
     ("offset", Clock.LOCKSTEP),
     ("leak", Clock.LOCKSTEP),
+    ("pump_wear", Clock.LOCKSTEP),
     ("drop", Clock.REALTIME),
 )
 #: Longest wait for the observer's ready report (s): it loads and compiles the models.
@@ -122,7 +125,7 @@ def run_diagnosis_stage(
     calibration = calibrate_demo(models_dir, healthy_logs)
     say(
         f"      calibrated on {calibration.training_hours * 3600:.0f} s of healthy traffic: "
-        f"h1 {calibration.h1:.3g}, h2 {calibration.h2:.3g} "
+        f"h1 {calibration.h1:.3g}, h2 {calibration.h2:.3g}, h3 {calibration.h3:.3g} "
         f"(stated false-alarm rate {calibration.target_per_hour:.3g} per hour)"
     )
     stage = DiagnosisStage(calibration, models_dir / CALIBRATION_FILE)

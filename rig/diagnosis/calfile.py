@@ -9,13 +9,16 @@ training hours, the stated false-alarm rate, the sources and the fingerprint of 
 the arrays are the per-bin means and standard deviations and (version 2 with ``per_bin``)
 the per-bin thresholds. A file without ``version`` is version 1: global thresholds, no
 activity bins and no baseline window, as the detector ran before version 2; versions 1 and 2
-have no frozen-measurement check (``frozen_steps``, version 3). Every field is
+have no frozen-measurement check (``frozen_steps``, version 3), versions 1-3 no line-pressure
+test (``line_na``, ``line_nb``, ``h3`` and the arrays ``line_theta``, ``mean3``, ``std3`` and,
+with ``per_bin``, ``h3_bin``: version 4, ``line_na`` > 0). Every field is
 checked here, so a file that loads is one the detector can run; a bad one is one
 :class:`~rig.errors.ModelFileError` naming the file and the field.
 """
 
 from __future__ import annotations
 
+import math
 import re
 from collections.abc import Mapping
 from itertools import pairwise
@@ -45,6 +48,9 @@ MAX_SOURCES = 10_000
 ARRAYS = ("mean1", "std1", "mean2", "std2")
 #: The per-bin thresholds, from version 2 on.
 THRESHOLD_ARRAYS = ("h1_bin", "h2_bin")
+#: The line-pressure test's arrays (version 4 with ``line_na`` > 0) and its orders' bound.
+LINE_ARRAYS = ("line_theta", "mean3", "std3")
+MAX_LINE_ORDER = 16
 SHA256 = re.compile(r"^[0-9a-f]{64}$")
 
 
@@ -75,6 +81,15 @@ def _per_bin(header: Mapping[str, Any]) -> bool:
     return value
 
 
+def _line_orders(header: Mapping[str, Any]) -> tuple[int, int]:
+    """The line-pressure test's ``(line_na, line_nb)``: ``(0, 0)`` (off) before version 4."""
+    if _version(header) < 4:
+        return 0, 0
+    na = checked_int(header.get("line_na"), "line_na", 0, MAX_LINE_ORDER)
+    nb = checked_int(header.get("line_nb"), "line_nb", 1 if na else 0, MAX_LINE_ORDER)
+    return na, nb
+
+
 def _activity_edges(header: Mapping[str, Any]) -> list[float]:
     """The activity bin edges: none in version 1, a list (maybe empty) from version 2 on."""
     return _edges(header, "activity_edges", least=0) if _version(header) >= 2 else []
@@ -98,6 +113,9 @@ class CalibrationFamily:
             "w2": model.w2,
             "w0": model.w0,
             "frozen_steps": model.frozen_steps,
+            "line_na": model.line_na,
+            "line_nb": model.line_nb,
+            "h3": model.h3 if model.line_test else None,
             "per_bin": bool(model.h1_bin or model.h2_bin),
             "training_hours": model.training_hours,
             "target_per_hour": model.target_per_hour,
@@ -110,13 +128,27 @@ class CalibrationFamily:
         if model.h1_bin or model.h2_bin:
             for name, values in zip(THRESHOLD_ARRAYS, model.thresholds(), strict=True):
                 arrays[name] = np.asarray(values, dtype=np.float64)
+        if model.line_test:
+            for name in LINE_ARRAYS:
+                arrays[name] = np.asarray(getattr(model, name), dtype=np.float64)
+            if model.h1_bin or model.h2_bin:
+                arrays["h3_bin"] = np.asarray(model.line_thresholds(), dtype=np.float64)
         return arrays
 
     def shapes(self, header: Mapping[str, Any]) -> dict[str, tuple[int | str, ...]]:
         bins = (len(_edges(header, "edges")) + 1) * (len(_edges(header, "temp_edges")) + 1)
         bins *= len(_activity_edges(header)) + 1
         names = ARRAYS + (THRESHOLD_ARRAYS if _per_bin(header) else ())
-        return dict.fromkeys(names, (bins,))
+        shapes: dict[str, tuple[int | str, ...]] = dict.fromkeys(names, (bins,))
+        na, nb = _line_orders(header)
+        if na:
+            shapes.update(
+                dict.fromkeys(
+                    ("mean3", "std3") + (("h3_bin",) if _per_bin(header) else ()), (bins,)
+                )
+            )
+            shapes["line_theta"] = ((len(_edges(header, "temp_edges")) + 1) * (na + 2 * nb + 1),)
+        return shapes
 
     def build(self, header: Mapping[str, Any], arrays: dict[str, np.ndarray]) -> Calibration:
         sources = header.get("sources")
@@ -129,12 +161,13 @@ class CalibrationFamily:
         fingerprint = header.get("model_sha256")
         if not isinstance(fingerprint, str) or not SHA256.match(fingerprint):
             raise field_error("model_sha256", "must be the sha256 (64 hex digits) of the models")
-        for name in ("std1", "std2"):
+        na, nb = _line_orders(header)
+        for name in ("std1", "std2") + (("std3",) if na else ()):
             if not np.all(arrays[name] > 0):
                 raise field_error(f"array {name}", "standard deviations must be positive")
         version = _version(header)
         thresholds: dict[str, list[float]] = {}
-        for name in THRESHOLD_ARRAYS if _per_bin(header) else ():
+        for name in (THRESHOLD_ARRAYS + (("h3_bin",) if na else ())) if _per_bin(header) else ():
             values = arrays[name]
             if not np.all(np.isfinite(values) & (values > 0)):
                 raise field_error(f"array {name}", "thresholds must be positive and finite")
@@ -143,6 +176,11 @@ class CalibrationFamily:
         w0 = checked_int(header.get("w0"), "w0", 0, MAX_WINDOW - w2) if version >= 2 else 0
         frozen = header.get("frozen_steps")
         frozen_steps = checked_int(frozen, "frozen_steps", 0, MAX_WINDOW) if version >= 3 else 0
+        line: dict[str, list[float]] = {}
+        h3 = math.inf
+        if na:
+            line = {name: arrays[name].tolist() for name in LINE_ARRAYS}
+            h3 = checked_real(header.get("h3"), "h3", positive=True)
         return Calibration(
             edges=_edges(header, "edges"),
             temp_edges=_edges(header, "temp_edges"),
@@ -158,6 +196,10 @@ class CalibrationFamily:
             w0=w0,
             frozen_steps=frozen_steps,
             **thresholds,
+            **line,
+            line_na=na,
+            line_nb=nb,
+            h3=h3,
             training_hours=checked_real(
                 header.get("training_hours"), "training_hours", positive=True
             ),

@@ -30,11 +30,18 @@ lost sensor wherever the plant is, moving or not. A calibration whose healthy da
 itself for longer than :data:`FROZEN_MAX` steps (a noise-free simulation, a coarse sensor)
 switches the check off (``frozen_steps`` 0).
 
+A third test watches the line pressure, which the observer's model does not predict: a
+parity equation fitted on the healthy data, linear in the last ``P_Line`` values and duties
+(per oil-temperature bin), predicts each step's ``P_Line``; ``g3`` = ``|mean of z3|`` over the
+last ``w2`` steps of its normalised residual. The MPC side's faults (pump wear, a sticking
+regulator) show there first, and no ``P_Eff`` sensor fault moves it.
+
 Isolation: a bus fault when the E2E checks or the step ticks reported a bus event (bad CRC,
 lost, repeated or late frame) within the last :data:`BUS_WINDOW` steps (never a plant fault
-then); otherwise a sensor fault when the measurement is frozen or the one-step statistic
-leads (``g1/h1 >= g2/h2``: the measurement itself jumped), else an actuator fault (the plant
-drifted from the model while the measurement stayed smooth).
+then); otherwise a sensor fault when the measurement is frozen; an actuator fault when the
+line-pressure test raised; a sensor fault when the one-step statistic leads (``g1/h1 >=
+g2/h2``: the measurement itself jumped), else an actuator fault (the plant drifted from the
+model while the measurement stayed smooth).
 """
 
 from __future__ import annotations
@@ -75,11 +82,14 @@ MIN_BIN_STEPS = 6000
 #: off when the healthy data repeats a value for more than 0.5 s, the detection bar.
 FROZEN_MIN = 10
 FROZEN_MAX = 50
+#: The line-pressure test's orders :func:`calibrate` fits by default: ``P_Line`` lags, duty lags.
+LINE_ORDERS = (3, 3)
 #: The calibration file format: 1 (global thresholds, no baseline window: files without a
 #: ``version``), 2 (activity bins, the baseline window ``w0`` and, optionally, per-bin
 #: thresholds ``h1_bin``/``h2_bin``) or 3 (and the frozen-measurement check's
-#: ``frozen_steps``; 0 in files of versions 1 and 2).
-CALIBRATION_VERSION = 3
+#: ``frozen_steps``; 0 in files of versions 1 and 2) or 4 (and the line-pressure test; off in
+#: files of versions 1-3).
+CALIBRATION_VERSION = 4
 #: ``OBS_Fault.Fault_Class`` codes.
 CLASS_CODES = {None: 0, FaultClass.ACTUATOR: 1, FaultClass.SENSOR: 2, FaultClass.BUS: 3}
 #: The ``kind`` of a calibration file in the model file format (:mod:`rig.diagnosis.calfile`).
@@ -96,7 +106,11 @@ class Calibration:
     global ones everywhere, as in a version 1 file): the false-alarm rate it states is
     ``target_per_hour`` = 1 / ``training_hours``. ``w0`` is the free-run test's baseline window
     (0: none, the residual's mean itself is tested). ``frozen_steps`` identical measurements
-    in a row are a frozen sensor (0: the check is off). ``model_sha256`` names the models whose
+    in a row are a frozen sensor (0: the check is off). The line-pressure test (``line_na``
+    > 0) predicts ``P_Line`` one step ahead from its last ``line_na`` values and the last
+    ``line_nb`` duties (:func:`line_regressors`), with coefficients ``line_theta`` per oil
+    temperature bin; its residual is normalised by ``mean3``/``std3`` per bin and held to
+    ``h3`` (per bin: ``h3_bin``). ``model_sha256`` names the models whose
     residuals it was fitted on (:func:`rig.observer.models.models_fingerprint`); the
     observer refuses it beside other models. It is stored as ``diagnosis.npz`` in the
     models directory, in the model file format (:mod:`rig.diagnosis.calfile`).
@@ -119,6 +133,13 @@ class Calibration:
     activity_edges: list[float] = field(default_factory=list)
     h1_bin: list[float] = field(default_factory=list)
     h2_bin: list[float] = field(default_factory=list)
+    line_na: int = 0
+    line_nb: int = 0
+    line_theta: list[float] = field(default_factory=list)
+    mean3: list[float] = field(default_factory=list)
+    std3: list[float] = field(default_factory=list)
+    h3: float = math.inf
+    h3_bin: list[float] = field(default_factory=list)
     training_hours: float = 0.0
     target_per_hour: float = math.inf
     sources: list[str] = field(default_factory=list)
@@ -149,6 +170,15 @@ class Calibration:
         n = self.bins
         return (self.h1_bin or [self.h1] * n, self.h2_bin or [self.h2] * n)
 
+    @property
+    def line_test(self) -> bool:
+        """Whether the calibration has the line-pressure test (``line_na`` > 0)."""
+        return self.line_na > 0
+
+    def line_thresholds(self) -> list[float]:
+        """The threshold ``g3`` is held to in each bin (none without the line test)."""
+        return (self.h3_bin or [self.h3] * self.bins) if self.line_test else []
+
 
 class Alarm(NamedTuple):
     """An alarm in force at step ``step``: class, confidence (0-1), onset estimate, statistics.
@@ -164,6 +194,7 @@ class Alarm(NamedTuple):
     g1: float
     g2: float
     new: bool
+    g3: float = 0.0
 
     @property
     def time_since_onset(self) -> float:
@@ -184,17 +215,21 @@ class Alarm(NamedTuple):
 # free-run one holds the test window's w2 steps and the baseline's w0 before them).
 (S_W1, S_W2, S_NE, S_NT, S_NA, S_W0, S_SUM1, S_SUM2, S_SUM0, S_COUNT) = range(10)
 (S_G1, S_G2, S_E1, S_E2, S_PREV, S_ACT, S_BIN) = range(10, 17)
-N_SCALARS = 17
-# Offsets into the state (the layout array).
+(S_NLA, S_NLB, S_LCOUNT, S_SUM3, S_G3, S_E3) = range(17, 23)
+N_SCALARS = 23
+# Offsets into the state (the layout array). The line history holds the last ``na`` P_Line
+# values, then the last ``nb`` PCSV and ``nb`` SOL duties (as fractions), newest first.
 (L_EDGES, L_TEMPS, L_ACTS, L_MEAN1, L_STD1, L_MEAN2, L_STD2, L_H1, L_H2, L_BUF1, L_BUF2) = range(11)
+(L_THETA, L_MEAN3, L_STD3, L_H3, L_LHIST, L_BUF3) = range(11, 17)
 
 
 @njit(cache=True)
-def _glr_step(S, L, r1, r2, pressure, oil_temp):
-    """One step of both windowed tests on the packed state ``S``; see :class:`Detector`.
+def _glr_step(S, L, r1, r2, pressure, oil_temp, p_line, pcsv, sol):
+    """One step of the windowed tests on the packed state ``S``; see :class:`Detector`.
 
     Returns 0 without alarm (or while the windows fill), else the confidence (0.5-1): positive
-    when the one-step test leads (a sensor fault), negative when the free-run test does.
+    when the one-step test leads (a sensor fault), negative when the free-run test does or the
+    line-pressure test raised (an actuator fault).
     """
     ne, nt, na = int(S[S_NE]), int(S[S_NT]), int(S[S_NA])
     ip = 0
@@ -212,10 +247,11 @@ def _glr_step(S, L, r1, r2, pressure, oil_temp):
         ia += 1
     b = (ia * (nt + 1) + it) * (ne + 1) + ip
     S[S_BIN] = b
+    w1, w2, w0 = int(S[S_W1]), int(S[S_W2]), int(S[S_W0])
+    e3 = _line_step(S, L, p_line, pcsv, sol, it, b, w2)
     z1 = (r1 - S[L[L_MEAN1] + b]) / S[L[L_STD1] + b]
     z2 = (r2 - S[L[L_MEAN2] + b]) / S[L[L_STD2] + b]
     z1 *= z1
-    w1, w2, w0 = int(S[S_W1]), int(S[S_W2]), int(S[S_W0])
     n = int(S[S_COUNT])
     n2 = w2 + w0  # the free-run ring: test window, then baseline
     i1, i2 = L[L_BUF1] + n % w1, L[L_BUF2] + n % n2
@@ -235,15 +271,62 @@ def _glr_step(S, L, r1, r2, pressure, oil_temp):
     S[S_SUM2] += z2
     n += 1
     S[S_COUNT] = n
-    if n < max(n2, w1):  # windows still filling after a (re)start
-        return 0.0
-    g1 = S[S_SUM1] / w1
-    g2 = abs(S[S_SUM2] / w2 - (S[S_SUM0] / w0 if w0 > 0 else 0.0))
-    e1, e2 = g1 / S[L[L_H1] + b], g2 / S[L[L_H2] + b]
-    S[S_G1], S[S_G2], S[S_E1], S[S_E2] = g1, g2, e1, e2
+    e1 = e2 = 0.0
+    if n >= max(n2, w1):  # else the windows are still filling after a (re)start
+        g1 = S[S_SUM1] / w1
+        g2 = abs(S[S_SUM2] / w2 - (S[S_SUM0] / w0 if w0 > 0 else 0.0))
+        e1, e2 = g1 / S[L[L_H1] + b], g2 / S[L[L_H2] + b]
+        S[S_G1], S[S_G2], S[S_E1], S[S_E2] = g1, g2, e1, e2
+    if e3 > 1.0:  # the line pressure left its parity equation: no P_Eff sensor fault does that
+        return -max(e3 / (e1 + e3), 0.5)
     if max(e1, e2) <= 1.0:
         return 0.0
     return e1 / (e1 + e2) if e1 >= e2 else -e2 / (e1 + e2)
+
+
+@njit(cache=True)
+def _line_step(S, L, p_line, pcsv, sol, it, b, w2):
+    """The line-pressure test's step (temperature bin ``it``, operating-point bin ``b``):
+    ``P_Line`` against its parity equation's one-step prediction; returns ``g3`` over its
+    threshold (0 while the history or the window fills, or with the test off)."""
+    na, nb = int(S[S_NLA]), int(S[S_NLB])
+    if na == 0:
+        return 0.0
+    if p_line != p_line:  # no line measurement: the history starts afresh
+        S[S_LCOUNT] = S[S_SUM3] = S[S_E3] = 0.0
+        return 0.0
+    h = L[L_LHIST]
+    for j in range(nb - 1, 0, -1):  # this step's duties enter at lag 0
+        S[h + na + j] = S[h + na + j - 1]
+        S[h + na + nb + j] = S[h + na + nb + j - 1]
+    S[h + na] = pcsv * 0.01
+    S[h + na + nb] = sol * 0.01
+    m = int(S[S_LCOUNT])
+    pre = max(na, nb - 1)
+    e3 = 0.0
+    if m >= pre:
+        nth = na + 2 * nb + 1
+        th = L[L_THETA] + it * nth
+        predicted = S[th + nth - 1]
+        for j in range(nth - 1):
+            predicted += S[th + j] * S[h + j]
+        z3 = (p_line - predicted - S[L[L_MEAN3] + b]) / S[L[L_STD3] + b]
+        k = m - pre
+        i3 = L[L_BUF3] + k % w2
+        if k >= w2:
+            S[S_SUM3] -= S[i3]
+        S[i3] = z3
+        S[S_SUM3] += z3
+        if k + 1 >= w2:
+            g3 = abs(S[S_SUM3]) / w2
+            e3 = g3 / S[L[L_H3] + b]
+            S[S_G3] = g3
+    for j in range(na - 1, 0, -1):
+        S[h + j] = S[h + j - 1]
+    S[h] = p_line
+    S[S_LCOUNT] = m + 1
+    S[S_E3] = e3
+    return e3
 
 
 def _pack(cal: Calibration) -> tuple[np.ndarray, np.ndarray]:
@@ -251,17 +334,21 @@ def _pack(cal: Calibration) -> tuple[np.ndarray, np.ndarray]:
     parts = [cal.edges, cal.temp_edges, cal.activity_edges]
     parts += [cal.mean1, cal.std1, cal.mean2, cal.std2]
     parts += [*cal.thresholds(), [0.0] * cal.w1, [0.0] * (cal.w2 + cal.w0)]
+    parts += [cal.line_theta, cal.mean3, cal.std3, cal.line_thresholds()]
+    parts += [[0.0] * (cal.line_na + 2 * cal.line_nb), [0.0] * cal.w2]
     layout = np.cumsum([N_SCALARS] + [len(p) for p in parts[:-1]]).astype(np.int64)
     state = np.zeros(N_SCALARS + sum(len(p) for p in parts))
     for offset, values in zip(layout, parts, strict=True):
         state[offset : offset + len(values)] = values
-    state[[S_W1, S_W2, S_NE, S_NT, S_NA, S_W0]] = (
+    state[[S_W1, S_W2, S_NE, S_NT, S_NA, S_W0, S_NLA, S_NLB]] = (
         cal.w1,
         cal.w2,
         len(cal.edges),
         len(cal.temp_edges),
         len(cal.activity_edges),
         cal.w0,
+        cal.line_na,
+        cal.line_nb,
     )
     state[S_PREV] = math.nan
     return state, layout
@@ -285,7 +372,9 @@ class Detector:
         self._measured = math.nan
         self._same = 0  # consecutive steps the measurement has held self._measured
         self._frozen_at = calibration.frozen_steps or math.inf  # 0: the check is off
-        _glr_step(self._state.copy(), self._layout, 0.0, 0.0, 0.0, 0.0)  # compiled aside
+        _glr_step(
+            self._state.copy(), self._layout, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+        )  # compiled aside
 
     @property
     def g1(self) -> float:
@@ -298,20 +387,27 @@ class Detector:
         return float(self._state[S_G2])
 
     @property
+    def g3(self) -> float:
+        """The line-pressure test statistic (0 while its window fills, or without the test)."""
+        return float(self._state[S_G3])
+
+    @property
     def bin(self) -> int:
         """The operating-point bin of the last step the tests ran on."""
         return int(self._state[S_BIN])
 
     @property
-    def levels(self) -> tuple[float, float]:
-        """``(g1, g2)`` over their thresholds in the step's bin (an alarm above 1)."""
-        return float(self._state[S_E1]), float(self._state[S_E2])
+    def levels(self) -> tuple[float, float, float]:
+        """``(g1, g2, g3)`` over their thresholds in the step's bin (an alarm above 1)."""
+        state = self._state
+        return float(state[S_E1]), float(state[S_E2]), float(state[S_E3])
 
     def reset(self) -> None:
         """Forget the statistics (after a gap: the observer re-initialised its model)."""
         state = self._state
         state[S_SUM1] = state[S_SUM2] = state[S_SUM0] = state[S_COUNT] = 0.0
         state[S_G1] = state[S_G2] = state[S_E1] = state[S_E2] = state[S_ACT] = 0.0
+        state[S_LCOUNT] = state[S_SUM3] = state[S_G3] = state[S_E3] = 0.0
         state[S_PREV] = math.nan
 
     def update(
@@ -321,13 +417,15 @@ class Detector:
         operating_point: tuple[float, float],
         bus_events: int = 0,
         measured: float = math.nan,
+        line: tuple[float, float, float] = (math.nan, math.nan, math.nan),
     ) -> Alarm | None:
         """Advance one step; returns the alarm in force, if any (``new`` on the step raised).
 
         ``operating_point`` is ``(P_Eff_Sim, oil temperature)``. Residuals are ``None``
         while the observer's estimates are invalid; ``bus_events``
         counts the E2E rejects, tick gaps, repeated and late frames since the last call;
-        ``measured`` is the step's received ``P_Eff`` (NaN: unknown).
+        ``measured`` is the step's received ``P_Eff`` (NaN: unknown) and ``line`` its
+        ``(P_Line, PCSV duty, SOL duty)`` (a NaN ``P_Line``: unknown, the line test restarts).
         """
         step = self.step
         self.step += 1
@@ -352,6 +450,9 @@ class Detector:
                 free_run_residual,
                 operating_point[0],
                 operating_point[1],
+                line[0],
+                line[1],
+                line[2],
             )
         if self._same >= self._frozen_at:
             return self._raise(step, FaultClass.SENSOR, 1.0, step - self._same + 1)
@@ -372,6 +473,7 @@ class Detector:
             self.g1,
             self.g2,
             new,
+            self.g3,
         )
         if new:
             self.alarms.append(alarm)
@@ -400,23 +502,80 @@ def step_bins(cal: Calibration, runs) -> list[np.ndarray]:
     return out
 
 
+def line_regressors(
+    p_line: np.ndarray, pcsv: np.ndarray, sol: np.ndarray, valid: np.ndarray, na: int, nb: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(steps, X, y)`` of the line-pressure parity equation over one run: at step ``k``,
+    ``[P_Line[k-1..k-na], PCSV[k..k-nb+1] / 100, SOL[k..k-nb+1] / 100, 1]`` predicts
+    ``P_Line[k]``. A step has a row where the detector's history is full: it and the
+    ``max(na, nb - 1)`` steps before it have valid residuals and a ``P_Line``."""
+    ok = valid & np.isfinite(p_line)
+    index = np.arange(len(ok))
+    last_bad = np.maximum.accumulate(np.where(ok, -1, index))
+    steps = np.flatnonzero(ok & (index - 1 - last_bad >= max(na, nb - 1)))
+    columns = [p_line[steps - j] for j in range(1, na + 1)]
+    columns += [pcsv[steps - j] * 0.01 for j in range(nb)]
+    columns += [sol[steps - j] * 0.01 for j in range(nb)]
+    columns.append(np.ones(len(steps)))
+    return steps, np.column_stack(columns), p_line[steps]
+
+
+def fit_line(
+    runs: Sequence[tuple[np.ndarray, ...]], valid: list[np.ndarray], na: int, nb: int
+) -> tuple[list[float], list[np.ndarray]]:
+    """The parity equation's coefficients per oil-temperature bin of :data:`TEMP_EDGES`
+    (least squares on that bin's healthy steps, or on all of them where a bin has fewer
+    than :data:`MIN_BIN_STEPS`), flattened, and each run's residual (NaN without a row)."""
+    rows = [
+        line_regressors(run[5], run[6], run[7], ok, na, nb)
+        for run, ok in zip(runs, valid, strict=True)
+    ]
+    temp_bin = [
+        np.searchsorted(TEMP_EDGES, run[3][steps])
+        for run, (steps, _, _) in zip(runs, rows, strict=True)
+    ]
+    X = np.concatenate([x for _, x, _ in rows])
+    y = np.concatenate([t for _, _, t in rows])
+    where = np.concatenate(temp_bin)
+    overall = np.linalg.lstsq(X, y, rcond=None)[0]
+    theta = [
+        np.linalg.lstsq(X[where == it], y[where == it], rcond=None)[0]
+        if np.count_nonzero(where == it) >= MIN_BIN_STEPS
+        else overall
+        for it in range(len(TEMP_EDGES) + 1)
+    ]
+    residuals = []
+    for run, (steps, x, target), it in zip(runs, rows, temp_bin, strict=True):
+        r3 = np.full(len(run[0]), np.nan)
+        r3[steps] = target - np.einsum("ij,ij->i", x, np.asarray(theta)[it])
+        residuals.append(r3)
+    return np.concatenate(theta).tolist(), residuals
+
+
 def fit_statistics(
-    one_step: np.ndarray, free_run: np.ndarray, bins: np.ndarray, layout: Calibration
+    one_step: np.ndarray,
+    free_run: np.ndarray,
+    bins: np.ndarray,
+    layout: Calibration,
+    line: np.ndarray | None = None,
 ) -> Calibration:
     """Per-bin mean and standard deviation of valid healthy residuals in the bins of ``layout``
-    (thresholds still infinite)."""
-    mean1: list[float] = []
-    std1: list[float] = []
-    mean2: list[float] = []
-    std2: list[float] = []
+    (thresholds still infinite); with ``line``, of the line residuals too (NaN: none)."""
+    series = [one_step, free_run] + ([] if line is None else [line])
+    stats: list[tuple[list[float], list[float]]] = [([], []) for _ in series]
     for b in range(layout.bins):
-        mask = bins == b
-        if mask.sum() < 100:  # too few samples: fall back to all of them
-            mask = np.ones_like(mask)
-        for means, stds, values in ((mean1, std1, one_step[mask]), (mean2, std2, free_run[mask])):
-            means.append(float(values.mean()))
-            stds.append(max(float(values.std()), 1e-6))
-    return dataclasses.replace(layout, mean1=mean1, std1=std1, mean2=mean2, std2=std2)
+        for (means, stds), values in zip(stats, series, strict=True):
+            finite = np.isfinite(values)
+            mask = (bins == b) & finite
+            if mask.sum() < 100:  # too few samples: fall back to all of them
+                mask = finite
+            means.append(float(values[mask].mean()))
+            stds.append(max(float(values[mask].std()), 1e-6))
+    (mean1, std1), (mean2, std2) = stats[:2]
+    cal = dataclasses.replace(layout, mean1=mean1, std1=std1, mean2=mean2, std2=std2)
+    if line is not None:
+        cal.mean3, cal.std3 = stats[2]
+    return cal
 
 
 def longest_repeat(values: np.ndarray) -> int:
@@ -445,19 +604,23 @@ def calibrate(
     activity: tuple[float, ...] = ACTIVITY_EDGES,
     margin: float = MARGIN,
     per_activity: bool = True,
+    line_orders: tuple[int, int] = LINE_ORDERS,
 ) -> Calibration:
     """Calibrate on healthy ``runs`` of ``(one_step, free_run, pressure, oil_temp)`` arrays
     (residuals NaN where invalid), with the free-run test's baseline window ``baseline`` and
     the bin edges ``activity`` of the model's activity (empty: no activity bins). A run may
     carry a fifth array, the received ``P_Eff``; the frozen-measurement check is calibrated
-    on those (:func:`frozen_limit`) when every run has it, else it is off.
+    on those (:func:`frozen_limit`) when every run has it, else it is off. A run may carry
+    three more, ``P_Line`` and the PCSV and SOL duties; when every run has them, the
+    line-pressure test is fitted with the orders ``line_orders`` (``(na, nb)``; ``na`` 0: off),
+    else it is off.
 
     The statistics are fitted on every valid sample; each threshold is the largest test
-    statistic any run reached, times ``margin``: over all steps (``h1``, ``h2``) and, with
-    ``per_activity`` (the default), over the steps of each activity level (all its pressure
-    and oil bins together) that had :data:`MIN_BIN_STEPS` of them, or with ``per_bin``, over
-    the steps of each bin that had as many (the global ones elsewhere). With neither, or
-    without activity bins, the global thresholds hold everywhere.
+    statistic any run reached, times ``margin``: over all steps (``h1``, ``h2``, ``h3``) and,
+    with ``per_activity`` (the default), over the steps of each activity level (all its
+    pressure and oil bins together) that had :data:`MIN_BIN_STEPS` of them, or with
+    ``per_bin``, over the steps of each bin that had as many (the global ones elsewhere). With
+    neither, or without activity bins, the global thresholds hold everywhere.
     """
     acts = [float(a) for a in activity]
     n = (len(OP_EDGES) + 1) * (len(TEMP_EDGES) + 1) * (len(acts) + 1)
@@ -467,36 +630,58 @@ def calibrate(
     layout.activity_edges = acts
     bins = step_bins(layout, runs)
     valid = [b >= 0 for b in bins]
+    na, nb = line_orders
+    lines = na > 0 and all(len(run) > 7 for run in runs)
+    line_residuals: list[np.ndarray] = []
+    if lines:
+        layout.line_na, layout.line_nb = na, nb
+        layout.line_theta, line_residuals = fit_line(runs, valid, na, nb)
     cal = fit_statistics(
         np.concatenate([run[0][v] for run, v in zip(runs, valid, strict=True)]),
         np.concatenate([run[1][v] for run, v in zip(runs, valid, strict=True)]),
         np.concatenate([b[v] for b, v in zip(bins, valid, strict=True)]),
         layout,
+        np.concatenate([r[v] for r, v in zip(line_residuals, valid, strict=True)])
+        if lines
+        else None,
     )
-    peak1, peak2, count = np.zeros(n), np.zeros(n), np.zeros(n, dtype=np.int64)
+    peaks = np.zeros((3, n))
+    count = np.zeros(n, dtype=np.int64)
     steps = 0
-    for (r1, r2, pressure, oil_temp, *_), ok in zip(runs, valid, strict=True):
+    for run, ok in zip(runs, valid, strict=True):
+        r1, r2, pressure, oil_temp = run[:4]
+        line = run[5:8] if lines else (np.full(len(r1), np.nan),) * 3
         detector = Detector(cal)
-        g1, g2 = np.zeros(len(r1)), np.zeros(len(r1))
+        g = np.zeros((3, len(r1)))
         at = np.zeros(len(r1), dtype=np.int64)
-        for i, (a, b, c, d) in enumerate(zip(r1, r2, pressure, oil_temp, strict=True)):
-            detector.update(a if ok[i] else None, b if ok[i] else None, (c, d))
-            g1[i], g2[i], at[i] = detector.g1, detector.g2, detector.bin
-        np.maximum.at(peak1, at[ok], g1[ok])
-        np.maximum.at(peak2, at[ok], g2[ok])
+        for i in range(len(r1)):
+            detector.update(
+                r1[i] if ok[i] else None,
+                r2[i] if ok[i] else None,
+                (pressure[i], oil_temp[i]),
+                line=(line[0][i], line[1][i], line[2][i]),
+            )
+            g[0, i], g[1, i], g[2, i], at[i] = detector.g1, detector.g2, detector.g3, detector.bin
+        for peak, stat in zip(peaks, g, strict=True):
+            np.maximum.at(peak, at[ok], stat[ok])
         np.add.at(count, at[ok], 1)
         steps += len(r1)
-    cal.h1, cal.h2 = margin * max(peak1.max(), 1e-6), margin * max(peak2.max(), 1e-6)
+    globals_ = margin * np.maximum(peaks.max(axis=1), 1e-6)
+    cal.h1, cal.h2 = float(globals_[0]), float(globals_[1])
+    if lines:
+        cal.h3 = float(globals_[2])
     if per_activity and not per_bin:  # each bin: the largest statistic of its activity level
         levels = np.arange(n) // ((len(OP_EDGES) + 1) * (len(TEMP_EDGES) + 1))
         for level in np.unique(levels):
             mask = levels == level
-            peak1[mask], peak2[mask] = peak1[mask].max(), peak2[mask].max()
+            peaks[:, mask] = peaks[:, mask].max(axis=1, keepdims=True)
             count[mask] = count[mask].sum()
     if per_bin or (per_activity and acts):
         own = count >= MIN_BIN_STEPS
-        cal.h1_bin = np.where(own, margin * np.maximum(peak1, 1e-6), cal.h1).tolist()
-        cal.h2_bin = np.where(own, margin * np.maximum(peak2, 1e-6), cal.h2).tolist()
+        per = np.where(own, margin * np.maximum(peaks, 1e-6), globals_[:, None])
+        cal.h1_bin, cal.h2_bin = per[0].tolist(), per[1].tolist()
+        if lines:
+            cal.h3_bin = per[2].tolist()
     measured = [run[4] for run in runs if len(run) > 4]
     cal.frozen_steps = frozen_limit(measured) if len(measured) == len(runs) else 0
     cal.training_hours = steps * STEP_S / 3600.0

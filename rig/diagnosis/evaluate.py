@@ -55,8 +55,10 @@ class Diagnosis:
         """The larger test statistic over its threshold, at most, over estimates
         ``start:stop`` (above 1: an alarm; 0 while the windows filled)."""
         run = self.run
-        assert run.level1 is not None and run.level2 is not None  # a run with a calibration
-        window = np.maximum(run.level1[start:stop], run.level2[start:stop])
+        assert run.level1 is not None and run.level2 is not None and run.level3 is not None
+        window = np.maximum.reduce(
+            [run.level1[start:stop], run.level2[start:stop], run.level3[start:stop]]
+        )
         return float(window.max()) if len(window) else 0.0
 
     def index_of_tick(self, tick: int) -> int:
@@ -89,7 +91,9 @@ def calibrate_frames(
         run = observe_frames(frames, model, codec, name)
         one_step, free_run, op = residuals(run)
         assert run.oil_temp is not None  # observe_frames always records it
-        runs.append((one_step, free_run, op, run.oil_temp, run.p_eff))
+        runs.append(
+            (one_step, free_run, op, run.oil_temp, run.p_eff, run.p_line, run.pcsv, run.sol)
+        )
         names.append(name)
     calibration = calibrate(runs, names, **options)
     calibration.model_sha256 = model_sha256

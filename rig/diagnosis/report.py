@@ -234,7 +234,7 @@ def _severity(kind: str, magnitude: float) -> float:
 
 
 def plot_trace(diagnosis: Diagnosis, path: str | Path, title: str, onset_tick: int | None) -> Path:
-    """A PNG of residuals, both test statistics over their thresholds, and the alarm."""
+    """A PNG of residuals, the test statistics over their thresholds, and the alarm."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -248,6 +248,8 @@ def plot_trace(diagnosis: Diagnosis, path: str | Path, title: str, onset_tick: i
     level1, level2 = diagnosis.run.level1, diagnosis.run.level2
     axes[1].plot(t, level1, lw=0.8, label="g1 / h1 (one-step)")
     axes[1].plot(t, level2, lw=0.8, label="g2 / h2 (free-run)")
+    if diagnosis.calibration.line_test:
+        axes[1].plot(t, diagnosis.run.level3, lw=0.8, label="g3 / h3 (line pressure)")
     axes[1].axhline(1.0, color="k", ls="--", lw=0.8, label="threshold")
     axes[1].set_ylabel("statistic / threshold")
     axes[2].step(t, diagnosis.fault_class, where="post", lw=0.8)

@@ -139,7 +139,9 @@ class Estimate:
     ``p_eff_model`` minus the prediction made for it one step earlier; each is
     ``0.0`` when its flag is cleared (``residual`` is valid exactly when
     ``sim_valid`` is). ``alarm`` is the diagnosis' alarm in force at this step (``None``
-    without one, and always without a calibration).
+    without one, and always without a calibration). ``p_line`` is the received ``P_Line``
+    (NaN: unknown) and ``duties`` the ``(PCSV, SOL)`` duties the step ran on (``None``:
+    unknown).
     """
 
     step_tick: int
@@ -152,6 +154,8 @@ class Estimate:
     p_eff_sim: float
     residual: float
     alarm: Alarm | None = None
+    p_line: float = math.nan
+    duties: tuple[float, float] | None = None
 
     def signals(self) -> dict[str, float | int]:
         """The ``OBS_Pressure`` signal values (pressures clamped to the DBC range)."""
@@ -286,7 +290,11 @@ class Observer:
             return None
         failsafe = bool(signals["Cmd_Timeout"]) or bool(signals["Failsafe_Active"])
         return self.on_pressure(
-            int(signals["Step_Tick"]), float(signals["P_Eff"]), msg.timestamp, failsafe
+            int(signals["Step_Tick"]),
+            float(signals["P_Eff"]),
+            msg.timestamp,
+            failsafe,
+            float(signals["P_Line"]),
         )
 
     def _on_plant_time(self, plant_time: float) -> None:
@@ -317,9 +325,14 @@ class Observer:
         return self._command
 
     def on_pressure(
-        self, tick: int, p_eff: float, timestamp: float, failsafe: bool = False
+        self,
+        tick: int,
+        p_eff: float,
+        timestamp: float,
+        failsafe: bool = False,
+        p_line: float = math.nan,
     ) -> Estimate:
-        """Advance one step on a decoded, checked ``TCU_Pressure``."""
+        """Advance one step on a decoded, checked ``TCU_Pressure`` (``p_line`` NaN: unknown)."""
         self.stats.estimates += 1
         if self._status_tick is not None:
             behind = (self._status_tick - tick) % self._tick_modulus
@@ -342,8 +355,12 @@ class Observer:
                 self.bus_events += 1
                 self._reinitialise()
             self._stale = True
-            alarm = None if self.detector is None else self._diagnose(None, None, 0.0, p_eff)
-            return Estimate(tick, timestamp, p_eff, p_eff, False, 0.0, False, 0.0, 0.0, alarm)
+            alarm = None
+            if self.detector is not None:
+                alarm = self._diagnose(None, None, 0.0, p_eff, (p_line, math.nan, math.nan))
+            return Estimate(
+                tick, timestamp, p_eff, p_eff, False, 0.0, False, 0.0, 0.0, alarm, p_line
+            )
         self._stale = False
         sim, pred = self._sim, self._pred
         self._history.append((u, p_eff))
@@ -355,6 +372,7 @@ class Observer:
                 None if sim is None else y - sim,
                 0.0 if sim is None else sim,
                 p_eff,
+                (p_line, u[0], u[1]),
             )
         return Estimate(
             step_tick=tick,
@@ -367,19 +385,26 @@ class Observer:
             p_eff_sim=sim if sim is not None else 0.0,
             residual=y - pred if pred is not None else 0.0,
             alarm=alarm,
+            p_line=p_line,
+            duties=u,
         )
 
     def _diagnose(
-        self, one_step: float | None, free_run: float | None, p_eff_sim: float, p_eff: float
+        self,
+        one_step: float | None,
+        free_run: float | None,
+        p_eff_sim: float,
+        p_eff: float,
+        line: tuple[float, float, float],
     ) -> Alarm | None:
-        """One detector step on this estimate's residuals, its received ``P_Eff`` and the bus
-        events since the last."""
+        """One detector step on this estimate's residuals, its received ``P_Eff``, its
+        ``(P_Line, PCSV, SOL)`` and the bus events since the last."""
         detector = self.detector
         assert detector is not None  # called only with a calibration
         events = self.bus_events - self._bus_events_seen
         self._bus_events_seen = self.bus_events
         oil = DEFAULT_OIL_TEMP_C if self.oil_temp_c is None else self.oil_temp_c
-        return detector.update(one_step, free_run, (p_eff_sim, oil), events, p_eff)
+        return detector.update(one_step, free_run, (p_eff_sim, oil), events, p_eff, line)
 
     @property
     def active_model(self) -> StepModel:

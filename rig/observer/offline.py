@@ -31,11 +31,13 @@ MODEL_NAME = "rnn"
 class OfflineRun:
     """Every estimate of one run over a log, as arrays (one row per ``TCU_Pressure``).
 
-    ``oil_temp`` is the oil temperature the observer knew at each step. With a
+    ``oil_temp`` is the oil temperature the observer knew at each step, ``p_line`` the received
+    ``P_Line`` and ``pcsv``/``sol`` the duties the step ran on (NaN: unknown). With a
     ``calibration``: ``fault_class`` (the ``OBS_Fault.Fault_Class`` code per step, 0 without
-    alarm), ``g1`` and ``g2`` (the detector's statistics), ``level1`` and ``level2`` (each over
-    its threshold in the step's bin: an alarm above 1) and ``alarms`` (each alarm once, on the
-    step it was raised); without one, those arrays are ``None`` and no alarm.
+    alarm), ``g1``, ``g2`` and ``g3`` (the detector's statistics), ``level1``, ``level2`` and
+    ``level3`` (each over its threshold in the step's bin: an alarm above 1) and ``alarms``
+    (each alarm once, on the step it was raised); without one, those arrays are ``None`` and
+    no alarm.
     """
 
     source: str
@@ -51,13 +53,18 @@ class OfflineRun:
     stats: ObserverStats
     frames: int
     seconds: float
+    p_line: np.ndarray
+    pcsv: np.ndarray
+    sol: np.ndarray
     oil_temp: np.ndarray | None = None
     calibration: Calibration | None = None
     fault_class: np.ndarray | None = None
     g1: np.ndarray | None = None
     g2: np.ndarray | None = None
+    g3: np.ndarray | None = None
     level1: np.ndarray | None = None
     level2: np.ndarray | None = None
+    level3: np.ndarray | None = None
     alarms: list[Alarm] = field(default_factory=list)
 
     @classmethod
@@ -73,13 +80,19 @@ class OfflineRun:
         alarms: list[Alarm] | None = None,
     ) -> OfflineRun:
         """The run's arrays from its estimates; ``trace`` holds the per-step ``oil_temp``
-        and, with a ``calibration``, ``g1``, ``g2``, ``level1`` and ``level2``."""
+        and, with a ``calibration``, ``g1``-``g3`` and ``level1``-``level3``."""
 
         def column(name: str, dtype=float) -> np.ndarray:
             return np.array([getattr(e, name) for e in estimates], dtype=dtype)
 
         trace = trace or {}
         diagnosed = calibration is not None
+        duties = np.array(
+            [e.duties if e.duties is not None else (np.nan, np.nan) for e in estimates], dtype=float
+        ).reshape(-1, 2)
+
+        def traced(name: str) -> np.ndarray | None:
+            return np.array(trace[name]) if diagnosed else None
 
         return cls(
             source=source,
@@ -95,6 +108,9 @@ class OfflineRun:
             stats=stats,
             frames=frames,
             seconds=seconds,
+            p_line=column("p_line"),
+            pcsv=duties[:, 0],
+            sol=duties[:, 1],
             oil_temp=np.array(trace["oil_temp"]) if "oil_temp" in trace else None,
             calibration=calibration,
             fault_class=np.array(
@@ -103,10 +119,12 @@ class OfflineRun:
             )
             if diagnosed
             else None,
-            g1=np.array(trace["g1"]) if diagnosed else None,
-            g2=np.array(trace["g2"]) if diagnosed else None,
-            level1=np.array(trace["level1"]) if diagnosed else None,
-            level2=np.array(trace["level2"]) if diagnosed else None,
+            g1=traced("g1"),
+            g2=traced("g2"),
+            g3=traced("g3"),
+            level1=traced("level1"),
+            level2=traced("level2"),
+            level3=traced("level3"),
             alarms=list(alarms or []),
         )
 
@@ -163,9 +181,10 @@ def observe_frames(
     observer = Observer(model, codec, calibration=calibration)
     detector = observer.detector
     estimates: list[Estimate] = []
-    trace: dict[str, list] = {"oil_temp": [], "g1": [], "g2": [], "level1": [], "level2": []}
-    oil_temp, g1, g2 = trace["oil_temp"].append, trace["g1"].append, trace["g2"].append
-    level1, level2 = trace["level1"].append, trace["level2"].append
+    names = ("oil_temp", "g1", "g2", "g3", "level1", "level2", "level3")
+    trace: dict[str, list] = {name: [] for name in names}
+    oil_temp = trace["oil_temp"].append
+    statistics = [trace[name].append for name in names[1:]]
     frames = 0
     started = time.perf_counter()
     for msg in messages:
@@ -175,11 +194,9 @@ def observe_frames(
             estimates.append(estimate)
             oil_temp(DEFAULT_OIL_TEMP_C if observer.oil_temp_c is None else observer.oil_temp_c)
             if detector is not None:
-                g1(detector.g1)
-                g2(detector.g2)
-                e1, e2 = detector.levels
-                level1(e1)
-                level2(e2)
+                values = (detector.g1, detector.g2, detector.g3, *detector.levels)
+                for append, value in zip(statistics, values, strict=True):
+                    append(value)
     seconds = time.perf_counter() - started
     if not estimates:
         raise LogFormatError(f"{source}: no valid TCU_Pressure frames to observe")
