@@ -20,7 +20,8 @@ signals (the daemon before its ``OBS_Fault`` template), and "as published", by
 :class:`rig.observer.Answers` as the daemon sends them now. Each without the detector, with
 it calibrated on the sequence itself (healthy: no alarm), and with thresholds so low that an
 alarm is in force at every step (the most a step can cost). The growth is against the
-same level without the detector.
+same level without the detector. The sequence's ``P_Line`` moves with the duties, so the
+detector's line-pressure test runs on every step.
 
     .venv/bin/python benchmarks/observer_step.py
     .venv/bin/python benchmarks/observer_step.py --models models --steps 4000 --rounds 5
@@ -46,15 +47,17 @@ from rig.observer.kernel import compiled_predictor
 from rig.vocab import COMMAND, OBS_FAULT, OBSERVED, PRESSURE, STATUS, STEP_S
 
 
-def sequence(steps: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Duties and pressure on the DBC's resolution; SOL held at 100 % over the middle third."""
+def sequence(steps: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Duties, pressure and line pressure on the DBC's resolution; SOL held at 100 % over the
+    middle third."""
     rng = np.random.default_rng(seed)
     k = np.arange(steps)
     pcsv = np.round(np.clip(20 + 8 * np.sin(k / 37) + rng.normal(0, 1, steps), 10, 30), 2)
     sol = np.round(np.clip(60 + 35 * np.sin(k / 23), 0, 100), 2)
     sol[steps // 3 : 2 * steps // 3] = 100.0
     y = np.round(3 + 2.5 * np.sin(k / 29) + rng.normal(0, 0.05, steps), 3)
-    return pcsv, sol, y
+    line = np.round(9.3 - 0.08 * pcsv - 0.3 * sol / 100 + rng.normal(0, 0.02, steps), 3)
+    return pcsv, sol, y, line
 
 
 def model_step(make: Callable[[], StepPredictor], pcsv, sol, y) -> tuple[float, np.ndarray]:
@@ -122,14 +125,14 @@ def feed_step(model, make, codec, frames, calibration=None, answer=None) -> floa
     return (time.perf_counter() - t) / ((len(frames) - 1) / 2)
 
 
-def frames_of(codec: Codec, pcsv, sol, y) -> list:
+def frames_of(codec: Codec, pcsv, sol, y, line) -> list:
     out = [codec.encode(STATUS, {"Clock_Mode": 1})]
     for k in range(len(y)):
         tick = k % 65536
         out.append(
             codec.encode(COMMAND, {"PCSV_Duty": pcsv[k], "SOL_Duty": sol[k], "Cmd_Tick": tick})
         )
-        out.append(codec.encode(PRESSURE, {"P_Eff": y[k], "P_Line": 6.0, "Step_Tick": tick}))
+        out.append(codec.encode(PRESSURE, {"P_Eff": y[k], "P_Line": line[k], "Step_Tick": tick}))
     for i, msg in enumerate(out):
         msg.timestamp = i * STEP_S / 2
     return out
@@ -143,8 +146,8 @@ def main() -> int:
     args = parser.parse_args()
     model = load_observer_model(args.models)
     codec = Codec()
-    pcsv, sol, y = sequence(args.steps)
-    frames = frames_of(codec, pcsv, sol, y)
+    pcsv, sol, y, line = sequence(args.steps)
+    frames = frames_of(codec, pcsv, sol, y, line)
 
     def compiled() -> StepPredictor:
         predictor = compiled_predictor(model)
@@ -185,7 +188,10 @@ def main() -> int:
 def diagnosis_cost(model, compiled, codec: Codec, frames: list, rounds: int) -> None:
     """The per-step cost without and with the detector, interleaved over ``rounds``."""
     healthy = calibrate_frames([("sequence", frames)], model, codec)
-    alarmed = dataclasses.replace(healthy, h1=1e-12, h2=1e-12, h1_bin=[], h2_bin=[])
+    alarmed = dataclasses.replace(
+        healthy, h1=1e-12, h2=1e-12, h3=1e-12, h1_bin=[], h2_bin=[], h3_bin=[]
+    )
+    print(f"line-pressure test: {'on' if healthy.line_test else 'off'}")
     for name, cal in (("healthy", healthy), ("alarm", alarmed)):
         run = observe_frames(frames, model, codec, name, cal)
         print(

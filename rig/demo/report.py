@@ -80,6 +80,7 @@ def diagnosis_section(result: DemoResult, out: Path) -> list[str]:
                     "path": str(stage.calibration_path),
                     "h1": cal.h1,
                     "h2": cal.h2,
+                    "h3": cal.h3 if cal.line_test else None,
                     "training_hours": cal.training_hours,
                     "target_per_hour": cal.target_per_hour,
                     "sources": cal.sources,
@@ -97,9 +98,10 @@ def diagnosis_section(result: DemoResult, out: Path) -> list[str]:
         "",
         f"The detector (docs/faults.md) was calibrated on the {len(cal.sources)} healthy logs "
         f"above ({cal.training_hours * 3600:.0f} s of traffic; thresholds h1 {cal.h1:.3g}, "
-        f"h2 {cal.h2:.3g}, which that traffic never crossed: a stated false-alarm rate of "
-        f"{cal.target_per_hour:.3g} per hour) and stored beside the models as `{shown}`. "
-        "`rig observe` then ran with it on the bus through one sensor, one actuator and one bus "
+        f"h2 {cal.h2:.3g}, h3 {cal.h3:.3g} (line pressure), which that traffic never crossed: "
+        f"a stated false-alarm rate of {cal.target_per_hour:.3g} per hour) and stored beside "
+        f"the models as `{shown}`. "
+        "`rig observe` then ran with it on the bus through one sensor, two actuator and one bus "
         "fault at their significant magnitudes and published `OBS_Fault` every step. "
         "Detection and delay are scored from `rig observe --log` on each log; the live alarms "
         "are the `OBS_Fault` frames recorded in it (in lockstep they must be the same, or the "

@@ -55,6 +55,7 @@ def diagnosis_summary(run: OfflineRun) -> dict[str, object]:
         "calibration": {
             "h1": cal.h1,
             "h2": cal.h2,
+            "h3": cal.h3 if cal.line_test else None,
             "training_hours": cal.training_hours,
             "target_per_hour": cal.target_per_hour,
         },
