@@ -232,6 +232,22 @@ def test_daemon_publishes_offline_predictions_counts_rejects_and_reports_status(
     assert status["Latency_P99"] > 0
 
 
+def test_status_gaps_count_tick_gaps_and_stale_commands(daemon, rig_client, models_dir):
+    pcsv, sol, y = plant_like(60)
+    for k in range(40):
+        rig_client.step(k, pcsv[k], sol[k], y[k])
+    rig_client.bus.send(  # step 40 without its command: stale
+        rig_client.codec.encode("TCU_Pressure", {"P_Eff": y[40], "P_Line": 6.0, "Step_Tick": 40})
+    )
+    rig_client.wait_for(rig_client.obs_id, 5.0)
+    for k in range(42, 60):  # step 41 never comes: a gap
+        rig_client.step(k, pcsv[k], sol[k], y[k])
+    offline = observe_frames(rig_client.inputs(), load_observer_model(models_dir))
+    assert (offline.stats.gaps, offline.stats.stale) == (1, 1)
+    status = rig_client.codec.decode(rig_client.wait_for(rig_client.status_id, timeout=3.0)).signals
+    assert status["Gaps"] == offline.stats.out_of_order == 2
+
+
 def test_sighup_reloads_good_models_keeps_old_ones_on_a_bad_file_and_sigterm_stops(
     daemon, rig_client, models_dir
 ):

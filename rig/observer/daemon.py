@@ -219,7 +219,7 @@ class ObserverDaemon:
                     # The DBC wraps the counts and saturates the latencies (Overflow attribute).
                     "Frames_Processed": s.processed,
                     "Frames_Rejected": s.rejected_total,
-                    "Gaps": s.gaps,
+                    "Gaps": s.out_of_order,
                     "Latency_P50": p50 * 1e3,
                     "Latency_P99": p99 * 1e3,
                 },

@@ -67,6 +67,12 @@ class ObserverStats:
     def rejected_total(self) -> int:
         return sum(self.rejected.values())
 
+    @property
+    def out_of_order(self) -> int:
+        """``TCU_Pressure`` steps not paired in order: gaps, stale commands and late frames
+        (``OBS_Status.Gaps``)."""
+        return self.gaps + self.stale + self.late
+
     def as_dict(self) -> dict[str, object]:
         """The counts and latency figures (microseconds) as a JSON-serialisable dict."""
         p50, p99 = self.latency.percentiles()
