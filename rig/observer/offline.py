@@ -183,8 +183,7 @@ def observe_frames(
     estimates: list[Estimate] = []
     names = ("oil_temp", "g1", "g2", "g3", "level1", "level2", "level3")
     trace: dict[str, list] = {name: [] for name in names}
-    oil_temp = trace["oil_temp"].append
-    statistics = [trace[name].append for name in names[1:]]
+    oil_temp, g1, g2, g3, level1, level2, level3 = (trace[name].append for name in names)
     frames = 0
     started = time.perf_counter()
     for msg in messages:
@@ -194,9 +193,13 @@ def observe_frames(
             estimates.append(estimate)
             oil_temp(DEFAULT_OIL_TEMP_C if observer.oil_temp_c is None else observer.oil_temp_c)
             if detector is not None:
-                values = (detector.g1, detector.g2, detector.g3, *detector.levels)
-                for append, value in zip(statistics, values, strict=True):
-                    append(value)
+                g1(detector.g1)
+                g2(detector.g2)
+                g3(detector.g3)
+                e1, e2, e3 = detector.levels
+                level1(e1)
+                level2(e2)
+                level3(e3)
     seconds = time.perf_counter() - started
     if not estimates:
         raise LogFormatError(f"{source}: no valid TCU_Pressure frames to observe")
