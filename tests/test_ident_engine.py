@@ -280,6 +280,15 @@ def test_composite_problems_give_the_normal_equations_of_their_stacked_jacobian(
     assert torch.allclose(g, J.T @ r_ref, rtol=1e-12, atol=1e-12)
 
 
+def test_the_gram_matrix_is_symmetric_and_equals_the_full_product():
+    rng = np.random.default_rng(7)
+    J = torch.tensor(rng.normal(size=(400, 23)))
+    for jacobian in (J, J[::2], J[:, 3:]):  # row-major, strided rows, a column slice
+        A = lm.gram_matrix(jacobian)
+        assert torch.equal(A, A.T)
+        assert torch.allclose(A, jacobian.T @ jacobian, rtol=1e-12, atol=1e-10)
+
+
 def test_settling_check_rejects_a_network_that_oscillates_at_held_inputs():
     from rig.ident.delays import Normalisation
     from rig.ident.train import _settles

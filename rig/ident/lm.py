@@ -18,6 +18,7 @@ from typing import Protocol
 
 import numpy as np
 import torch
+from scipy.linalg import blas
 from tqdm.auto import tqdm
 
 from rig.ident.delays import DelayStructure, input_taps, output_lags
@@ -240,7 +241,15 @@ def normal_equations(problem: Problem, theta: torch.Tensor) -> Gram:
         return problem.gram(theta)
     r, J = problem.residuals(theta)
     assert J is not None, "a problem asked for its Jacobian returns one"
-    return r, J.T @ J, J.T @ r
+    return r, gram_matrix(J), J.T @ r
+
+
+def gram_matrix(J: torch.Tensor) -> torch.Tensor:
+    """``J^T J`` by BLAS ``dsyrk``: one triangle (half the products of ``J.T @ J``; it was
+    most of the training time), mirrored. A row-major ``J`` is its transpose in column-major
+    order, so BLAS reads it in place."""
+    upper = blas.dsyrk(1.0, J.numpy().T, trans=0)
+    return torch.from_numpy(upper + np.triu(upper, 1).T)
 
 
 def levenberg_marquardt(

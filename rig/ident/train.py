@@ -5,11 +5,13 @@ from __future__ import annotations
 import itertools
 import logging
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
 import torch
+from threadpoolctl import threadpool_limits
 
 from rig.errors import ConfigError
 from rig.ident.delays import (
@@ -148,6 +150,20 @@ def train_narx(
     return train_narx_segments([(u, y)], config, validation=validation, dt=dt, init=init)
 
 
+@contextmanager
+def one_thread() -> Iterator[None]:
+    """Torch and the BLAS libraries on one thread while training: the problems are small and
+    dense, one thread is faster on them, and never spin-waits on a busy machine (a fleet's
+    workers train side by side)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        with threadpool_limits(limits=1, user_api="blas"):
+            yield
+    finally:
+        torch.set_num_threads(threads)
+
+
 def train_narx_segments(
     segments: Sequence[Segment],
     config: TrainConfig | None = None,
@@ -167,13 +183,8 @@ def train_narx_segments(
     if not segments:
         raise ConfigError("training needs at least one segment")
     cfg = config or TrainConfig()
-    threads = torch.get_num_threads()
-    # Small dense problems: one thread is faster, and never spin-waits on a busy machine.
-    torch.set_num_threads(1)
-    try:
+    with one_thread():
         return _train(segments, cfg, validation, dt, init)
-    finally:
-        torch.set_num_threads(threads)
 
 
 def _joined(parts: list) -> Problem:
@@ -263,12 +274,8 @@ def train_segments(
         raise ConfigError("a warm start (init) is a NARX network's; the ss class has none")
     from rig.ident.statespace import train_ss_segments
 
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
+    with one_thread():
         return train_ss_segments(segments, cfg, validation=validation, dt=dt)
-    finally:
-        torch.set_num_threads(threads)
 
 
 def _train(
