@@ -407,8 +407,7 @@ def main(argv: list[str] | None = None) -> int:
     del training
     calibration.save(args.out / CALIBRATION_FILE)
     print(
-        f"calibration: h1 {calibration.h1:.3g}, h2 {calibration.h2:.3g} over "
-        f"{calibration.training_hours:.2f} h",
+        f"calibration: {calibration.threshold_text()} over {calibration.training_hours:.2f} h",
         file=sys.stderr,
     )
 
@@ -490,7 +489,7 @@ def main(argv: list[str] | None = None) -> int:
         f"Bus sample: max |dP_Eff| {deviation:.4f} bar between the virtual bus and in-process "
         f"traffic over {args.bus_sample_s:g} s.\n\n"
         f"Calibration: {calibration.training_hours:.2f} h of healthy training traffic, "
-        f"h1 {calibration.h1:.3g}, h2 {calibration.h2:.3g} (largest; thresholds "
+        f"{calibration.threshold_text()} (largest; thresholds "
         f"{args.thresholds}), activity bins "
         f"{calibration.activity_edges}, baseline window {calibration.w0} steps, frozen "
         f"measurement after {calibration.frozen_steps} identical values (0: off).\n\n"

@@ -393,6 +393,45 @@ def test_a_line_pressure_step_is_an_actuator_fault_and_a_p_eff_step_is_not():
     ), "without P_Line the line test stays quiet"
 
 
+def test_the_line_test_restarts_quietly_without_p_line_and_after_an_overflow():
+    detector = Detector(line_calibration())
+    for k in range(22):
+        detector.update(0.0, 0.0, (3.0, 40.0), line=(8.0 if k < 20 else 5.0, 20.0, 50.0))
+    assert detector.g3 > 0
+    detector.update(0.0, 0.0, (3.0, 40.0), line=(math.nan, 20.0, 50.0))
+    assert detector.g3 == 0 and detector.levels[2] == 0
+    extreme = Detector(line_calibration(std3=[1e-320] * 4))
+    alarms = [extreme.update(0.0, 0.0, (3.0, 40.0), line=(8.0 + k, 20.0, 50.0)) for k in range(30)]
+    assert alarms == [None] * 30 and extreme.levels == (0.0, 0.0, 0.0)
+
+
+def test_line_orders_and_arrays_that_do_not_fit_are_refused():
+    n = 500
+    r = np.zeros(n)
+    line = np.linspace(6, 8, n)
+    runs = [(r, r, np.full(n, 3.0), np.full(n, 40.0), r, line, np.full(n, 20.0), line)]
+    for orders in ((3, 0), (17, 3), (-1, 2)):
+        with pytest.raises(ConfigError, match=r"line-pressure test orders"):
+            calibrate(runs, activity=(), line_orders=orders)
+    with pytest.raises(ConfigError, match=r"line_theta has 8 values, orders \(4, 4\) need 26"):
+        Detector(line_calibration(line_na=4, line_nb=4))
+    unmeasured = [(*run[:5], np.full(n, np.nan), *run[6:]) for run in runs]
+    assert not calibrate(unmeasured, activity=()).line_test  # no P_Line to fit: off
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        ({"std3": [1e-12] * 4}, "field array std3: standard deviations must be at least"),
+        ({"line_theta": [1e7, 0.0, 0.0, 0.0] * 2}, "field array line_theta: values must be"),
+    ],
+)
+def test_a_line_test_with_extreme_values_is_refused(tmp_path, change, message):
+    path = line_calibration(**change).save(tmp_path / "x.npz")
+    with pytest.raises(ModelFileError, match=rf"x\.npz: {message}"):
+        Calibration.load(path)
+
+
 def test_the_line_test_in_the_kernel_is_the_fitted_parity_equation():
     """The detector's ``g3`` is the window mean of the residuals :func:`fit_line` computes."""
     from rig.diagnosis.detector import LINE_ORDERS, W2, fit_line

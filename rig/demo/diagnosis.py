@@ -125,7 +125,7 @@ def run_diagnosis_stage(
     calibration = calibrate_demo(models_dir, healthy_logs)
     say(
         f"      calibrated on {calibration.training_hours * 3600:.0f} s of healthy traffic: "
-        f"h1 {calibration.h1:.3g}, h2 {calibration.h2:.3g}, h3 {calibration.h3:.3g} "
+        f"{calibration.threshold_text()} "
         f"(stated false-alarm rate {calibration.target_per_hour:.3g} per hour)"
     )
     stage = DiagnosisStage(calibration, models_dir / CALIBRATION_FILE)

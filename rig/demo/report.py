@@ -97,8 +97,8 @@ def diagnosis_section(result: DemoResult, out: Path) -> list[str]:
         "## Diagnosis",
         "",
         f"The detector (docs/faults.md) was calibrated on the {len(cal.sources)} healthy logs "
-        f"above ({cal.training_hours * 3600:.0f} s of traffic; thresholds h1 {cal.h1:.3g}, "
-        f"h2 {cal.h2:.3g}, h3 {cal.h3:.3g} (line pressure), which that traffic never crossed: "
+        f"above ({cal.training_hours * 3600:.0f} s of traffic; thresholds "
+        f"{cal.threshold_text()}, which that traffic never crossed: "
         f"a stated false-alarm rate of {cal.target_per_hour:.3g} per hour) and stored beside "
         f"the models as `{shown}`. "
         "`rig observe` then ran with it on the bus through one sensor, two actuator and one bus "

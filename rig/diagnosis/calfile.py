@@ -27,7 +27,12 @@ from typing import Any
 
 import numpy as np
 
-from rig.diagnosis.detector import CALIBRATION_KIND, CALIBRATION_VERSION, Calibration
+from rig.diagnosis.detector import (
+    CALIBRATION_KIND,
+    CALIBRATION_VERSION,
+    MAX_LINE_ORDER,
+    Calibration,
+)
 from rig.errors import ModelFileError
 from rig.ident.modelfile import (
     checked_int,
@@ -48,9 +53,12 @@ MAX_SOURCES = 10_000
 ARRAYS = ("mean1", "std1", "mean2", "std2")
 #: The per-bin thresholds, from version 2 on.
 THRESHOLD_ARRAYS = ("h1_bin", "h2_bin")
-#: The line-pressure test's arrays (version 4 with ``line_na`` > 0) and its orders' bound.
+#: The line-pressure test's arrays (version 4 with ``line_na`` > 0), the bound of their values
+#: (bar, and coefficients on bar and duty fractions) and the least standard deviation (bar;
+#: :func:`~rig.diagnosis.detector.calibrate` floors it at 1e-6).
 LINE_ARRAYS = ("line_theta", "mean3", "std3")
-MAX_LINE_ORDER = 16
+MAX_LINE_VALUE = 1e6
+MIN_LINE_STD = 1e-9
 SHA256 = re.compile(r"^[0-9a-f]{64}$")
 
 
@@ -116,7 +124,7 @@ class CalibrationFamily:
             "line_na": model.line_na,
             "line_nb": model.line_nb,
             "h3": model.h3 if model.line_test else None,
-            "per_bin": bool(model.h1_bin or model.h2_bin),
+            "per_bin": bool(model.h1_bin or model.h2_bin or model.h3_bin),
             "training_hours": model.training_hours,
             "target_per_hour": model.target_per_hour,
             "sources": list(model.sources),
@@ -125,13 +133,13 @@ class CalibrationFamily:
 
     def arrays(self, model: Calibration) -> dict[str, np.ndarray]:
         arrays = {name: np.asarray(getattr(model, name), dtype=np.float64) for name in ARRAYS}
-        if model.h1_bin or model.h2_bin:
+        if model.h1_bin or model.h2_bin or model.h3_bin:
             for name, values in zip(THRESHOLD_ARRAYS, model.thresholds(), strict=True):
                 arrays[name] = np.asarray(values, dtype=np.float64)
         if model.line_test:
             for name in LINE_ARRAYS:
                 arrays[name] = np.asarray(getattr(model, name), dtype=np.float64)
-            if model.h1_bin or model.h2_bin:
+            if model.h1_bin or model.h2_bin or model.h3_bin:
                 arrays["h3_bin"] = np.asarray(model.line_thresholds(), dtype=np.float64)
         return arrays
 
@@ -165,6 +173,13 @@ class CalibrationFamily:
         for name in ("std1", "std2") + (("std3",) if na else ()):
             if not np.all(arrays[name] > 0):
                 raise field_error(f"array {name}", "standard deviations must be positive")
+        for name in LINE_ARRAYS if na else ():
+            if not np.all(np.abs(arrays[name]) <= MAX_LINE_VALUE):
+                raise field_error(f"array {name}", f"values must be within +-{MAX_LINE_VALUE:g}")
+        if na and not np.all(arrays["std3"] >= MIN_LINE_STD):
+            raise field_error(
+                "array std3", f"standard deviations must be at least {MIN_LINE_STD:g}"
+            )
         version = _version(header)
         thresholds: dict[str, list[float]] = {}
         for name in (THRESHOLD_ARRAYS + (("h3_bin",) if na else ())) if _per_bin(header) else ():

@@ -56,6 +56,7 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
+from rig.errors import ConfigError
 from rig.faults.spec import FaultClass
 from rig.vocab import STEP_S
 
@@ -82,8 +83,11 @@ MIN_BIN_STEPS = 6000
 #: off when the healthy data repeats a value for more than 0.5 s, the detection bar.
 FROZEN_MIN = 10
 FROZEN_MAX = 50
-#: The line-pressure test's orders :func:`calibrate` fits by default: ``P_Line`` lags, duty lags.
+#: The line-pressure test's orders :func:`calibrate` fits by default: ``P_Line`` lags, duty lags;
+#: their bound; and the healthy steps its fit needs (fewer: the test is off).
 LINE_ORDERS = (3, 3)
+MAX_LINE_ORDER = 16
+MIN_LINE_ROWS = 100
 #: The calibration file format: 1 (global thresholds, no baseline window: files without a
 #: ``version``), 2 (activity bins, the baseline window ``w0`` and, optionally, per-bin
 #: thresholds ``h1_bin``/``h2_bin``) or 3 (and the frozen-measurement check's
@@ -174,6 +178,11 @@ class Calibration:
     def line_test(self) -> bool:
         """Whether the calibration has the line-pressure test (``line_na`` > 0)."""
         return self.line_na > 0
+
+    def threshold_text(self) -> str:
+        """The global thresholds for a person: ``h1 74.2, h2 10.1, h3 1.81 (line pressure)``."""
+        text = f"h1 {self.h1:.3g}, h2 {self.h2:.3g}"
+        return text + (f", h3 {self.h3:.3g} (line pressure)" if self.line_test else "")
 
     def line_thresholds(self) -> list[float]:
         """The threshold ``g3`` is held to in each bin (none without the line test)."""
@@ -278,7 +287,8 @@ def _glr_step(S, L, r1, r2, pressure, oil_temp, p_line, pcsv, sol):
         e1, e2 = g1 / S[L[L_H1] + b], g2 / S[L[L_H2] + b]
         S[S_G1], S[S_G2], S[S_E1], S[S_E2] = g1, g2, e1, e2
     if e3 > 1.0:  # the line pressure left its parity equation: no P_Eff sensor fault does that
-        return -max(e3 / (e1 + e3), 0.5)
+        share = e3 / (e1 + e3)  # against the one-step test's evidence, at least 0.5 (NaN: 0.5)
+        return -share if share >= 0.5 else -0.5
     if max(e1, e2) <= 1.0:
         return 0.0
     return e1 / (e1 + e2) if e1 >= e2 else -e2 / (e1 + e2)
@@ -293,7 +303,7 @@ def _line_step(S, L, p_line, pcsv, sol, it, b, w2):
     if na == 0:
         return 0.0
     if p_line != p_line:  # no line measurement: the history starts afresh
-        S[S_LCOUNT] = S[S_SUM3] = S[S_E3] = 0.0
+        S[S_LCOUNT] = S[S_SUM3] = S[S_E3] = S[S_G3] = 0.0
         return 0.0
     h = L[L_LHIST]
     for j in range(nb - 1, 0, -1):  # this step's duties enter at lag 0
@@ -311,6 +321,9 @@ def _line_step(S, L, p_line, pcsv, sol, it, b, w2):
         for j in range(nth - 1):
             predicted += S[th + j] * S[h + j]
         z3 = (p_line - predicted - S[L[L_MEAN3] + b]) / S[L[L_STD3] + b]
+        if not abs(z3) < 1e300:  # NaN or overflow (extreme coefficients): start afresh
+            S[S_LCOUNT] = S[S_SUM3] = S[S_E3] = S[S_G3] = 0.0
+            return 0.0
         k = m - pre
         i3 = L[L_BUF3] + k % w2
         if k >= w2:
@@ -330,7 +343,24 @@ def _line_step(S, L, p_line, pcsv, sol, it, b, w2):
 
 
 def _pack(cal: Calibration) -> tuple[np.ndarray, np.ndarray]:
-    """The detector state for ``cal``: the float64 state and its int64 layout."""
+    """The detector state for ``cal``: the float64 state and its int64 layout.
+
+    Raises :class:`~rig.errors.ConfigError` for line-test arrays that do not fit its orders
+    (the compiled kernel does not check its indices)."""
+    check_line_orders(cal.line_na, cal.line_nb)
+    if cal.line_test:
+        sizes = {
+            "line_theta": (len(cal.temp_edges) + 1) * (cal.line_na + 2 * cal.line_nb + 1),
+            "mean3": cal.bins,
+            "std3": cal.bins,
+            "h3_bin": len(cal.h3_bin) and cal.bins,
+        }
+        for name, size in sizes.items():
+            if len(getattr(cal, name)) != size:
+                raise ConfigError(
+                    f"calibration: {name} has {len(getattr(cal, name))} values, "
+                    f"orders ({cal.line_na}, {cal.line_nb}) need {size}"
+                )
     parts = [cal.edges, cal.temp_edges, cal.activity_edges]
     parts += [cal.mean1, cal.std1, cal.mean2, cal.std2]
     parts += [*cal.thresholds(), [0.0] * cal.w1, [0.0] * (cal.w2 + cal.w0)]
@@ -502,6 +532,15 @@ def step_bins(cal: Calibration, runs) -> list[np.ndarray]:
     return out
 
 
+def check_line_orders(na: int, nb: int) -> None:
+    """Refuse line-test orders out of ``0..MAX_LINE_ORDER`` (``nb`` at least 1 with ``na``)."""
+    if not (0 <= na <= MAX_LINE_ORDER and (1 if na else 0) <= nb <= MAX_LINE_ORDER):
+        raise ConfigError(
+            f"line-pressure test orders ({na}, {nb}): need 0 <= na <= {MAX_LINE_ORDER} and, with "
+            f"na > 0, 1 <= nb <= {MAX_LINE_ORDER}"
+        )
+
+
 def line_regressors(
     p_line: np.ndarray, pcsv: np.ndarray, sol: np.ndarray, valid: np.ndarray, na: int, nb: int
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -631,11 +670,14 @@ def calibrate(
     bins = step_bins(layout, runs)
     valid = [b >= 0 for b in bins]
     na, nb = line_orders
+    check_line_orders(na, nb)
     lines = na > 0 and all(len(run) > 7 for run in runs)
     line_residuals: list[np.ndarray] = []
     if lines:
-        layout.line_na, layout.line_nb = na, nb
-        layout.line_theta, line_residuals = fit_line(runs, valid, na, nb)
+        theta, line_residuals = fit_line(runs, valid, na, nb)
+        lines = sum(int(np.isfinite(r).sum()) for r in line_residuals) >= MIN_LINE_ROWS
+        if lines:
+            layout.line_na, layout.line_nb, layout.line_theta = na, nb, theta
     cal = fit_statistics(
         np.concatenate([run[0][v] for run, v in zip(runs, valid, strict=True)]),
         np.concatenate([run[1][v] for run, v in zip(runs, valid, strict=True)]),

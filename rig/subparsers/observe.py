@@ -109,12 +109,9 @@ def run_calibrate(args: argparse.Namespace) -> int:
     )
     calibration.save(target)
     log.info(
-        "%s: h1 %.4g, h2 %.4g, h3 %.4g over %.3f h of healthy traffic (stated false-alarm rate "
-        "%.3g per hour)",
+        "%s: %s over %.3f h of healthy traffic (stated false-alarm rate %.3g per hour)",
         target,
-        calibration.h1,
-        calibration.h2,
-        calibration.h3,
+        calibration.threshold_text(),
         calibration.training_hours,
         calibration.target_per_hour,
     )
