@@ -60,8 +60,7 @@ import logging
 import math
 from collections import deque
 from collections.abc import Sequence
-from dataclasses import dataclass
-from typing import Protocol
+from typing import NamedTuple, Protocol
 
 import can
 
@@ -128,9 +127,11 @@ class StepModel(Protocol):
         """The low-pass its training data went through (a model header's ``prefilter``), if any."""
 
 
-@dataclass(frozen=True)
-class Estimate:
+class Estimate(NamedTuple):
     """The observer's answer to one ``TCU_Pressure`` frame (step ``step_tick``).
+
+    A named tuple: one is made per frame, and a tuple is the cheapest immutable record to
+    make (less than half a frozen dataclass's time with these twelve fields).
 
     ``p_eff`` is the measurement and ``p_eff_model`` the same low-passed as the
     model's training data (equal when it had no prefilter). ``p_eff_pred`` is the
