@@ -192,26 +192,46 @@ def test_table_crc_equals_cantools_autosar(data, data_id):
 
 @st.composite
 def templates(draw):
-    """A message, its fixed signals, its varying signal and a value for it, and a counter."""
+    """A message, its fixed signals, one to three varying signals (one as a bare name, as
+    the single-signal template is made) with a value each, and a counter."""
     name = draw(st.sampled_from(NAMES))
     message = DB.get_message_by_name(name)
     payload = [s for s in message.signals if not s.name.endswith(("_CRC", "_Counter"))]
-    varying = draw(st.sampled_from(payload))
-    others = [s for s in payload if s.name != varying.name]
+    varying = draw(
+        st.lists(
+            st.sampled_from(payload),
+            min_size=1,
+            max_size=min(3, len(payload)),
+            unique_by=lambda s: s.name,
+        )
+    )
+    names = {s.name for s in varying}
+    others = [s for s in payload if s.name not in names]
     chosen = draw(st.lists(st.sampled_from(others), unique_by=lambda s: s.name)) if others else []
     fixed = {s.name: draw(value_strategy(s)) for s in chosen}
-    lo, hi = _field(varying)
-    edges = st.sampled_from([int(lo), int(hi), int(lo) - 1, int(hi) + 1, 0, 1, True, False])
-    value = draw(st.one_of(value_strategy(varying), edges))
-    return name, fixed, varying.name, value, draw(st.integers(0, 15))
+    values = []
+    for signal in varying:
+        lo, hi = _field(signal)
+        edges = st.sampled_from(
+            [int(lo), int(hi), int(lo) - 1, int(hi) + 1, 0, 1, True, False, float(lo), float(hi)]
+        )
+        values.append(draw(st.one_of(value_strategy(signal), edges)))
+    spec = (
+        varying[0].name
+        if len(varying) == 1 and draw(st.booleans())
+        else tuple(s.name for s in varying)
+    )
+    return name, fixed, spec, tuple(values), draw(st.integers(0, 15))
 
 
 @settings(max_examples=3000, deadline=None)
 @given(templates())
 def test_template_frames_equal_cantools_and_encode(case):
     """A FrameTemplate's frame is the frame cantools (and the codec's encode) makes of the
-    same signals, for any value of the varying signal, edges and rejections included."""
-    name, fixed, varying, value, counter = case
+    same signals, for any values of the varying signals, edges and rejections included."""
+    name, fixed, varying, values, counter = case
+    names = (varying,) if isinstance(varying, str) else varying
+    signals = {**fixed, **dict(zip(names, values, strict=True))}
     try:
         template = CODEC.template(name, fixed, varying)
     except E2EError as exc:
@@ -220,17 +240,15 @@ def test_template_frames_equal_cantools_and_encode(case):
             oracle_encode(name, fixed, counter, True)
         return
     try:
-        expected = oracle_encode(name, {**fixed, varying: value}, counter, True)
+        expected = oracle_encode(name, signals, counter, True)
     except Rejected:
         with pytest.raises(E2EError) as info:
-            template.encode(value, counter=counter)
+            template.encode(*values, counter=counter)
         assert info.value.reason == "range"
         return
-    msg = template.encode(value, counter=counter)
+    msg = template.encode(*values, counter=counter)
     assert bytes(msg.data) == expected
-    assert bytes(msg.data) == bytes(
-        CODEC.encode(name, {**fixed, varying: value}, counter=counter).data
-    )
+    assert bytes(msg.data) == bytes(CODEC.encode(name, signals, counter=counter).data)
     assert msg.arbitration_id == DB.get_message_by_name(name).frame_id
     assert not msg.is_extended_id and msg.dlc == 8
 
@@ -266,6 +284,10 @@ def test_template_refuses_unknown_overlapping_and_bad_signals():
         CODEC.template("OBS_Fault", {}, "OBS_Fault_Counter")
     with pytest.raises(ValueError, match="both fixed and varying"):
         CODEC.template("OBS_Fault", {"Step_Tick": 1}, "Step_Tick")
+    with pytest.raises(ValueError, match="named twice"):
+        CODEC.template("OBS_Fault", {}, ("Step_Tick", "Step_Tick"))
+    with pytest.raises(TypeError, match="2 varying value"):
+        CODEC.template("OBS_Fault", {}, ("Step_Tick", "Fault_Confidence")).encode(5)
     with pytest.raises(E2EError, match="Fault_Class 9"):
         CODEC.template("OBS_Fault", {"Fault_Class": 9}, "Step_Tick")
     template = CODEC.template("HIL_DutyCmd", {"SOL_Duty": 50.0}, "PCSV_Duty")

@@ -18,11 +18,11 @@ Signals whose DBC attribute ``Overflow`` is ``Wrap`` are encoded modulo their
 bit range, ``Saturate`` ones are clamped, all others are range-checked
 against the DBC minimum and maximum on encode and on decode.
 
-A message sent again and again with the same content but for one signal (the observer's
-no-fault ``OBS_Fault``, whose ``Step_Tick`` follows the steps) is encoded cheaper from a
-:class:`FrameTemplate` (:meth:`Codec.template`): the other signals are packed once, as an
-AUTOSAR COM I-PDU buffer holds them, and each frame only packs the varying signal, the
-counter and the CRC; the frames are those :meth:`Codec.encode` makes.
+A message sent again and again with the same content but for a few signals (the observer's
+``OBS_Fault``: its ``Step_Tick`` follows the steps, an alarm's confidence and age change) is
+encoded cheaper from a :class:`FrameTemplate` (:meth:`Codec.template`): the other signals
+are packed once, as an AUTOSAR COM I-PDU buffer holds them, and each frame only packs the
+varying signals, the counter and the CRC; the frames are those :meth:`Codec.encode` makes.
 """
 
 from __future__ import annotations
@@ -238,9 +238,11 @@ class Codec:
             raise KeyError(f"{name}: no signal(s) {', '.join(unknown)}")
         return self._protect(spec, _pack(name, spec.fields, signals, check_range), counter)
 
-    def template(self, name: str, signals: dict[str, float | int], varying: str) -> FrameTemplate:
+    def template(
+        self, name: str, signals: dict[str, float | int], varying: str | tuple[str, ...]
+    ) -> FrameTemplate:
         """A :class:`FrameTemplate` of message ``name``: ``signals`` packed once, the
-        ``varying`` signal given per frame."""
+        ``varying`` signal (or signals) given per frame."""
         return FrameTemplate(self, name, signals, varying)
 
     def _protect(self, spec: _Spec, word: int, counter: int | None) -> can.Message:
@@ -407,51 +409,88 @@ class Codec:
 
 
 class FrameTemplate:
-    """A message whose content mostly stays: its other signals packed once, one ``varying``
-    signal (a tick) packed per frame.
+    """A message whose content mostly stays: its other signals packed once, the ``varying``
+    ones (a tick; an alarm's confidence and age) packed per frame.
 
     As an AUTOSAR COM I-PDU buffer keeps the signals between transmissions and the E2E
-    protection only writes counter and CRC into it, :meth:`encode` ORs the varying signal
+    protection only writes counter and CRC into it, :meth:`encode` ORs the varying signals
     into the payload packed at construction and protects it. It gives the bytes
-    ``codec.encode(name, {**signals, varying: value})`` gives, with the same checks and
-    errors, and draws its counter from the codec's own sequence of the message, so frames
-    of a template and of :meth:`Codec.encode` interleave as one sequence. An ``int``
-    value the field holds as it is is shifted in directly; any other goes through the
-    codec's own packing.
+    ``codec.encode(name, {**signals, **dict(zip(varying, values))})`` gives, with the same
+    checks and errors, and draws its counter from the codec's own sequence of the message, so
+    frames of a template and of :meth:`Codec.encode` interleave as one sequence. An ``int``
+    an unscaled field holds as it is is shifted in directly, a ``float`` within its limits is
+    scaled and rounded as :meth:`Codec.encode` does; any other value goes through the codec's
+    own packing (wrapping, saturation and the range errors).
 
     Raises :class:`KeyError` for a signal ``name`` does not carry in its payload,
-    :class:`ValueError` for ``varying`` among ``signals``, and :class:`E2EError` for a
-    fixed value out of its range.
+    :class:`ValueError` for a varying signal among ``signals`` or named twice, and
+    :class:`E2EError` for a fixed value out of its range.
     """
 
-    __slots__ = ("_base", "_codec", "_direct", "_field", "_spec")
+    __slots__ = ("_base", "_codec", "_fast", "_spec")
 
     def __init__(
-        self, codec: Codec, name: str, signals: dict[str, float | int], varying: str
+        self,
+        codec: Codec,
+        name: str,
+        signals: dict[str, float | int],
+        varying: str | tuple[str, ...],
     ) -> None:
         spec = codec._spec(name)
-        unknown = sorted((set(signals) | {varying}) - set(spec.payload))
+        names = (varying,) if isinstance(varying, str) else tuple(varying)
+        unknown = sorted((set(signals) | set(names)) - set(spec.payload))
         if unknown:
             raise KeyError(f"{name}: no payload signal(s) {', '.join(unknown)}")
-        if varying in signals:
-            raise ValueError(f"{name}: signal {varying} both fixed and varying")
+        both = sorted(set(signals) & set(names))
+        if both:
+            raise ValueError(f"{name}: signal {', '.join(both)} both fixed and varying")
+        if len(set(names)) != len(names):
+            raise ValueError(f"{name}: a varying signal is named twice in {names}")
         self._codec = codec
         self._spec = spec
-        base = _pack(name, tuple(f for f in spec.fields if f.name != varying), signals, True)
-        (field,) = (f for f in spec.fields if f.name == varying)
-        self._base, self._field = base, field
-        self._direct = _direct_raws(field)
+        self._base = _pack(
+            name, tuple(f for f in spec.fields if f.name not in names), signals, True
+        )
+        by_name = {f.name: f for f in spec.fields}
+        self._fast = tuple(_fast_field(by_name[n]) for n in names)
 
-    def encode(self, value: float | int, counter: int | None = None) -> can.Message:
-        """The frame with the varying signal at ``value``; ``counter`` as for
-        :meth:`Codec.encode`."""
+    def encode(self, *values: float | int, counter: int | None = None) -> can.Message:
+        """The frame with the varying signals at ``values`` (in the order they were named);
+        ``counter`` as for :meth:`Codec.encode`."""
         spec = self._spec
-        field = self._field
-        if type(value) is int and value in self._direct:  # the raw value is the value itself
-            bits = value << field.start
-        else:
-            bits = _pack(spec.name, (field,), {field.name: value}, True)
-        return self._codec._protect(spec, self._base | bits, counter)
+        if len(values) != len(self._fast):
+            raise TypeError(f"{spec.name}: {len(self._fast)} varying value(s), got {len(values)}")
+        word = self._base
+        for (field, start, mask, direct, lo, hi, offset, scale, raw_lo, raw_hi), value in zip(
+            self._fast, values, strict=True
+        ):
+            if type(value) is int and value in direct:  # the raw value is the value itself
+                word |= value << start
+                continue
+            if type(value) is float and lo <= value <= hi:
+                raw = round((value - offset) / scale)
+                if raw_lo <= raw <= raw_hi:
+                    word |= (raw & mask) << start
+                    continue
+            word |= _pack(spec.name, (field,), {field.name: value}, True)
+        return self._codec._protect(spec, word, counter)
+
+
+#: What :meth:`FrameTemplate.encode` needs of a varying field, flat (a tuple unpacks faster
+#: than attributes read): the field, its start bit and mask, the ``int`` values it shifts in
+#: as they are, the ``float`` range it packs without the codec's clamps (empty for a wrapping
+#: signal), its offset and scale, and its raw range.
+_FastField = tuple[_Field, int, int, range, float, float, float, float, int, int]
+
+
+def _fast_field(f: _Field) -> _FastField:
+    if f.policy == _CHECK:
+        lo, hi = f.lo, f.hi
+    elif f.policy == _SATURATE:  # within both the limits and the field, nothing is clamped
+        lo, hi = max(f.lo, f.field_lo), min(f.hi, f.field_hi)
+    else:
+        lo, hi = math.inf, -math.inf
+    return (f, f.start, f.mask, _direct_raws(f), lo, hi, f.offset, f.scale, f.raw_lo, f.raw_hi)
 
 
 def _direct_raws(f: _Field) -> range:
