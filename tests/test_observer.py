@@ -403,16 +403,18 @@ def test_a_models_directory_of_temperature_bands_loads_as_a_schedule(tmp_path):
 
 
 def test_answers_are_the_frames_of_the_estimate_signals():
-    """The daemon's frames (the no-fault OBS_Fault from its template) are those Codec.encode
-    makes of the estimate's signals, counters included, through alarms and back."""
+    """The daemon's frames (OBS_Fault from its templates) are those Codec.encode makes of the
+    estimate's signals, counters included, through alarms (one past 655.35 s) and back."""
     answers, codec = Answers(Codec()), Codec()
     rng = np.random.default_rng(5)
     for k in range(300):
         tick = (65530 + k) % 65536  # across the wrap
         alarm = None
-        if 100 <= k < 180 or k == 250:
+        if 100 <= k < 180 or 250 <= k < 260:
             cls = (FaultClass.SENSOR, FaultClass.ACTUATOR, FaultClass.BUS)[k % 3]
-            alarm = Alarm(k, cls, float(rng.uniform(0.5, 1.0)), 100, 1.0, 2.0, k == 100)
+            confidence = 1.0 if k == 101 else float(rng.uniform(0.5, 1.0))
+            onset = 100 if k < 180 else -70000  # Time_Since_Onset saturates at 655.35 s
+            alarm = Alarm(k, cls, confidence, onset, 1.0, 2.0, k in (100, 250))
         estimate = Estimate(
             tick, k * STEP_S, 3.0, 3.0, True, 3.1, True, float(rng.normal(3, 1)), 0.01, alarm
         )

@@ -96,6 +96,9 @@ MIN_LINE_ROWS = 100
 CALIBRATION_VERSION = 4
 #: ``OBS_Fault.Fault_Class`` codes.
 CLASS_CODES = {None: 0, FaultClass.ACTUATOR: 1, FaultClass.SENSOR: 2, FaultClass.BUS: 3}
+#: The ``OBS_Fault`` signals that change from step to step while an alarm is in force; the
+#: others follow from its class.
+ALARM_VARYING = ("Fault_Confidence", "Time_Since_Onset", "Step_Tick")
 #: The ``kind`` of a calibration file in the model file format (:mod:`rig.diagnosis.calfile`).
 CALIBRATION_KIND = "diagnosis"
 
@@ -205,18 +208,17 @@ class Alarm(NamedTuple):
     new: bool
     g3: float = 0.0
 
-    @property
-    def time_since_onset(self) -> float:
-        return (self.step - self.onset_step) * STEP_S
+    def varying(self, step_tick: int) -> tuple[float, float, int]:
+        """The values of the :data:`ALARM_VARYING` signals at this step: confidence (%),
+        time since onset (s), ``step_tick``."""
+        return 100.0 * self.confidence, (self.step - self.onset_step) * STEP_S, step_tick
 
     def signals(self, step_tick: int) -> dict[str, float | int]:
         """The ``OBS_Fault`` signals for this alarm."""
         return {
             "Fault_Detected": 1,
             "Fault_Class": CLASS_CODES[self.fault_class],
-            "Fault_Confidence": 100.0 * self.confidence,
-            "Time_Since_Onset": self.time_since_onset,
-            "Step_Tick": step_tick,
+            **dict(zip(ALARM_VARYING, self.varying(step_tick), strict=True)),
         }
 
 

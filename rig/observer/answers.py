@@ -5,7 +5,8 @@ same code. ``OBS_Fault`` mostly says "no fault": its content then only changes b
 ``Step_Tick``, so that frame comes from a :class:`rig.codec.FrameTemplate` (the no-fault
 signals packed once; per frame the tick, the E2E counter and the CRC), the bytes
 :meth:`Codec.encode` of :meth:`Estimate.fault_signals` gives. While an alarm is in force
-its confidence and time since onset change every step and the frame is encoded in full.
+only its confidence and time since onset change besides the tick: one template per fault
+class packs those three.
 """
 
 from __future__ import annotations
@@ -13,6 +14,8 @@ from __future__ import annotations
 import can
 
 from rig.codec import Codec
+from rig.diagnosis.detector import ALARM_VARYING, CLASS_CODES
+from rig.faults import FaultClass
 from rig.observer.core import NO_FAULT, Estimate
 from rig.vocab import OBS_FAULT, OBSERVED
 
@@ -24,6 +27,14 @@ class Answers:
     def __init__(self, codec: Codec) -> None:
         self.codec = codec
         self._no_fault = codec.template(OBS_FAULT, NO_FAULT, "Step_Tick")
+        self._alarm = {
+            fault_class: codec.template(
+                OBS_FAULT,
+                {"Fault_Detected": 1, "Fault_Class": CLASS_CODES[fault_class]},
+                ALARM_VARYING,
+            )
+            for fault_class in FaultClass
+        }
 
     def pressure(self, estimate: Estimate) -> can.Message:
         """The ``OBS_Pressure`` frame of ``estimate``."""
@@ -34,4 +45,4 @@ class Answers:
         alarm = estimate.alarm
         if alarm is None:
             return self._no_fault.encode(estimate.step_tick)
-        return self.codec.encode(OBS_FAULT, alarm.signals(estimate.step_tick))
+        return self._alarm[alarm.fault_class].encode(*alarm.varying(estimate.step_tick))
