@@ -7,9 +7,10 @@ Prints microseconds per frame, best of 5 runs, for every message of the matrix:
 (DLC and CRC check, unpack, range checks, ``Frame``), beside the same work done by
 ``cantools`` (``Message.encode``/``decode``) with
 :func:`cantools.autosar.compute_profile2_crc`, measured in the same run. Bar: encode
-and decode each <= 5 us per frame. Last, the observer's no-fault ``OBS_Fault`` from its
-:class:`rig.codec.FrameTemplate` (only ``Step_Tick`` packed per frame) beside
-``Codec.encode`` of the same signals, in the same run.
+and decode each <= 5 us per frame. Last, the observer's ``OBS_Fault`` from its
+:class:`rig.codec.FrameTemplate`, no fault (only ``Step_Tick`` packed per frame) and an
+alarm (confidence, time since onset and tick packed), each beside ``Codec.encode`` of the
+same signals, in the same run.
 """
 
 from __future__ import annotations
@@ -109,6 +110,15 @@ def main() -> None:
     full = best_us(lambda: codec.encode("OBS_Fault", {**no_fault, "Step_Tick": 123}), n)
     templated = best_us(lambda: template.encode(123), n)
     print(f"OBS_Fault, no fault: encode {full:.1f} us, template {templated:.1f} us")
+    alarm = {"Fault_Detected": 1, "Fault_Class": 2}
+    varying = ("Fault_Confidence", "Time_Since_Onset", "Step_Tick")
+    values = (73.6, 1.23, 123)
+    template = codec.template("OBS_Fault", alarm, varying)
+    full = best_us(
+        lambda: codec.encode("OBS_Fault", {**alarm, **dict(zip(varying, values, strict=True))}), n
+    )
+    templated = best_us(lambda: template.encode(*values), n)
+    print(f"OBS_Fault, alarm:    encode {full:.1f} us, template {templated:.1f} us")
 
 
 if __name__ == "__main__":

@@ -458,11 +458,16 @@ class FrameTemplate:
         """The frame with the varying signals at ``values`` (in the order they were named);
         ``counter`` as for :meth:`Codec.encode`."""
         spec = self._spec
-        if len(values) != len(self._fast):
-            raise TypeError(f"{spec.name}: {len(self._fast)} varying value(s), got {len(values)}")
+        fast = self._fast
+        if len(values) == 1 == len(fast):  # the common case, a tick: shifted in as it is
+            value = values[0]
+            if type(value) is int and value in fast[0][3]:
+                return self._codec._protect(spec, self._base | value << fast[0][1], counter)
+        if len(values) != len(fast):
+            raise TypeError(f"{spec.name}: {len(fast)} varying value(s), got {len(values)}")
         word = self._base
         for (field, start, mask, direct, lo, hi, offset, scale, raw_lo, raw_hi), value in zip(
-            self._fast, values, strict=True
+            fast, values, strict=True
         ):
             if type(value) is int and value in direct:  # the raw value is the value itself
                 word |= value << start
