@@ -12,6 +12,7 @@ import math
 
 import can
 import cantools
+import numpy as np
 import pytest
 from cantools.autosar import compute_profile2_crc
 from hypothesis import given, settings
@@ -212,8 +213,15 @@ def templates(draw):
     values = []
     for signal in varying:
         lo, hi = _field(signal)
+        low, high = _limits(signal)  # the fast float path's bounds, with half a step
+        half = signal.scale / 2
+        raw_mid = round(((low + high) / 2 - signal.offset) / signal.scale)
         edges = st.sampled_from(
-            [int(lo), int(hi), int(lo) - 1, int(hi) + 1, 0, 1, True, False, float(lo), float(hi)]
+            [
+                *(int(lo), int(hi), int(lo) - 1, int(hi) + 1, 0, 1, True, False),
+                *(float(lo), float(hi), low - half, low + half, high - half, high + half, -0.0),
+                (raw_mid + 0.5) * signal.scale + signal.offset,  # rounds half to even
+            ]
         )
         values.append(draw(st.one_of(value_strategy(signal), edges)))
     spec = (
@@ -253,6 +261,31 @@ def test_template_frames_equal_cantools_and_encode(case):
     assert not msg.is_extended_id and msg.dlc == 8
 
 
+@pytest.mark.parametrize(
+    ("name", "varying", "values"),
+    [
+        ("OBS_Fault", ("Fault_Confidence", "Time_Since_Onset", "Step_Tick"), (73.6, 1.23, 7)),
+        ("OBS_Fault", ("Step_Tick",), (65535,)),
+        ("HIL_DutyCmd", ("PCSV_Duty", "SOL_Duty"), (12.34, 100.0)),
+        ("OBS_Pressure", ("P_Eff_Pred", "Residual"), (-0.5, 0.25)),
+    ],
+)
+@pytest.mark.parametrize("kind", [np.float64, np.float32, np.int64])
+def test_template_numpy_scalars_equal_encode(name, varying, values, kind):
+    """Numpy scalars take the codec's own packing and give Codec.encode's frame (cantools,
+    the other tests' oracle, refuses some of them)."""
+    scalars = tuple(kind(v) for v in values)
+    template, codec = Codec().template(name, {}, varying), Codec()
+    try:
+        expected = bytes(codec.encode(name, dict(zip(varying, scalars, strict=True))).data)
+    except E2EError as exc:
+        with pytest.raises(E2EError) as info:
+            template.encode(*scalars)
+        assert info.value.reason == exc.reason
+        return
+    assert bytes(template.encode(*scalars).data) == expected
+
+
 def test_template_every_tick_equals_encode():
     """Every Step_Tick of the no-fault OBS_Fault, over its whole counter sequence."""
     from rig.observer.core import NO_FAULT
@@ -286,6 +319,11 @@ def test_template_refuses_unknown_overlapping_and_bad_signals():
         CODEC.template("OBS_Fault", {"Step_Tick": 1}, "Step_Tick")
     with pytest.raises(ValueError, match="named twice"):
         CODEC.template("OBS_Fault", {}, ("Step_Tick", "Step_Tick"))
+    # with two bad values, the error is the one Codec.encode raises: the matrix's order
+    with pytest.raises(E2EError, match="Fault_Confidence 1000"):
+        CODEC.template("OBS_Fault", {}, ("Step_Tick", "Fault_Confidence")).encode("x", 1000.0)
+    with pytest.raises(E2EError, match="Fault_Detected -2"):
+        CODEC.template("OBS_Fault", {}, ("Fault_Class", "Fault_Detected")).encode(39, -2)
     with pytest.raises(TypeError, match="2 varying value"):
         CODEC.template("OBS_Fault", {}, ("Step_Tick", "Fault_Confidence")).encode(5)
     with pytest.raises(E2EError, match="Fault_Class 9"):

@@ -417,17 +417,20 @@ class FrameTemplate:
     into the payload packed at construction and protects it. It gives the bytes
     ``codec.encode(name, {**signals, **dict(zip(varying, values))})`` gives, with the same
     checks and errors, and draws its counter from the codec's own sequence of the message, so
-    frames of a template and of :meth:`Codec.encode` interleave as one sequence. An ``int``
-    an unscaled field holds as it is is shifted in directly, a ``float`` within its limits is
-    scaled and rounded as :meth:`Codec.encode` does; any other value goes through the codec's
-    own packing (wrapping, saturation and the range errors).
+    frames of a template and of :meth:`Codec.encode` interleave as one sequence. Per field, an
+    ``int`` that is its own raw value (an unscaled field, within its limits) is shifted in,
+    and a ``float`` that needs no clamp (within the DBC limits and the bit field) is scaled
+    and rounded as :meth:`Codec.encode` does. When any value is neither, all of them go
+    through the codec's own packing in the matrix's signal order, so wrapping, saturation
+    and the first error raised are :meth:`Codec.encode`'s.
 
     Raises :class:`KeyError` for a signal ``name`` does not carry in its payload,
     :class:`ValueError` for a varying signal among ``signals`` or named twice, and
-    :class:`E2EError` for a fixed value out of its range.
+    :class:`E2EError` for a fixed value out of its range; :meth:`encode` raises
+    :class:`TypeError` for a number of values other than the varying signals'.
     """
 
-    __slots__ = ("_base", "_codec", "_fast", "_spec")
+    __slots__ = ("_base", "_codec", "_fast", "_fields", "_names", "_spec")
 
     def __init__(
         self,
@@ -453,6 +456,8 @@ class FrameTemplate:
         )
         by_name = {f.name: f for f in spec.fields}
         self._fast = tuple(_fast_field(by_name[n]) for n in names)
+        self._names = names
+        self._fields = tuple(f for f in spec.fields if f.name in names)  # the matrix's order
 
     def encode(self, *values: float | int, counter: int | None = None) -> can.Message:
         """The frame with the varying signals at ``values`` (in the order they were named);
@@ -461,12 +466,12 @@ class FrameTemplate:
         fast = self._fast
         if len(values) == 1 == len(fast):  # the common case, a tick: shifted in as it is
             value = values[0]
-            if type(value) is int and value in fast[0][3]:
-                return self._codec._protect(spec, self._base | value << fast[0][1], counter)
+            if type(value) is int and value in fast[0][2]:
+                return self._codec._protect(spec, self._base | value << fast[0][0], counter)
         if len(values) != len(fast):
             raise TypeError(f"{spec.name}: {len(fast)} varying value(s), got {len(values)}")
         word = self._base
-        for (field, start, mask, direct, lo, hi, offset, scale, raw_lo, raw_hi), value in zip(
+        for (start, mask, direct, lo, hi, offset, scale, raw_lo, raw_hi), value in zip(
             fast, values, strict=True
         ):
             if type(value) is int and value in direct:  # the raw value is the value itself
@@ -477,15 +482,17 @@ class FrameTemplate:
                 if raw_lo <= raw <= raw_hi:
                     word |= (raw & mask) << start
                     continue
-            word |= _pack(spec.name, (field,), {field.name: value}, True)
+            signals = dict(zip(self._names, values, strict=True))
+            word = self._base | _pack(spec.name, self._fields, signals, True)
+            break
         return self._codec._protect(spec, word, counter)
 
 
 #: What :meth:`FrameTemplate.encode` needs of a varying field, flat (a tuple unpacks faster
-#: than attributes read): the field, its start bit and mask, the ``int`` values it shifts in
-#: as they are, the ``float`` range it packs without the codec's clamps (empty for a wrapping
+#: than attributes read): its start bit and mask, the ``int`` values it shifts in as they
+#: are, the ``float`` range it packs without the codec's clamps (empty for a wrapping
 #: signal), its offset and scale, and its raw range.
-_FastField = tuple[_Field, int, int, range, float, float, float, float, int, int]
+_FastField = tuple[int, int, range, float, float, float, float, int, int]
 
 
 def _fast_field(f: _Field) -> _FastField:
@@ -495,7 +502,7 @@ def _fast_field(f: _Field) -> _FastField:
         lo, hi = max(f.lo, f.field_lo), min(f.hi, f.field_hi)
     else:
         lo, hi = math.inf, -math.inf
-    return (f, f.start, f.mask, _direct_raws(f), lo, hi, f.offset, f.scale, f.raw_lo, f.raw_hi)
+    return (f.start, f.mask, _direct_raws(f), lo, hi, f.offset, f.scale, f.raw_lo, f.raw_hi)
 
 
 def _direct_raws(f: _Field) -> range:
