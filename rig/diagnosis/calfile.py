@@ -124,7 +124,7 @@ class CalibrationFamily:
             "line_na": model.line_na,
             "line_nb": model.line_nb,
             "h3": model.h3 if model.line_test else None,
-            "per_bin": bool(model.h1_bin or model.h2_bin or model.h3_bin),
+            "per_bin": model.per_bin,
             "training_hours": model.training_hours,
             "target_per_hour": model.target_per_hour,
             "sources": list(model.sources),
@@ -133,13 +133,13 @@ class CalibrationFamily:
 
     def arrays(self, model: Calibration) -> dict[str, np.ndarray]:
         arrays = {name: np.asarray(getattr(model, name), dtype=np.float64) for name in ARRAYS}
-        if model.h1_bin or model.h2_bin or model.h3_bin:
+        if model.per_bin:
             for name, values in zip(THRESHOLD_ARRAYS, model.thresholds(), strict=True):
                 arrays[name] = np.asarray(values, dtype=np.float64)
         if model.line_test:
             for name in LINE_ARRAYS:
                 arrays[name] = np.asarray(getattr(model, name), dtype=np.float64)
-            if model.h1_bin or model.h2_bin or model.h3_bin:
+            if model.per_bin:
                 arrays["h3_bin"] = np.asarray(model.line_thresholds(), dtype=np.float64)
         return arrays
 

@@ -172,6 +172,11 @@ class Calibration:
         (len(activity_edges) + 1)``."""
         return (len(self.edges) + 1) * (len(self.temp_edges) + 1) * (len(self.activity_edges) + 1)
 
+    @property
+    def per_bin(self) -> bool:
+        """Whether any test holds per-bin thresholds (``h1_bin``, ``h2_bin`` or ``h3_bin``)."""
+        return bool(self.h1_bin or self.h2_bin or self.h3_bin)
+
     def thresholds(self) -> tuple[list[float], list[float]]:
         """The thresholds ``g1`` and ``g2`` are held to in each bin."""
         n = self.bins
