@@ -8,6 +8,8 @@
   :class:`rig.excite.Exciter`, one checked log per experiment.
 - :func:`private_bus_if_needed`: a bus of its own for a campaign or demo that has to
   start one.
+- :func:`handle_signals`, :func:`sigterm_as_interrupt`: how a rig command stops on a
+  signal, burst-proof.
 
 Names are imported lazily: the supervisor needs neither python-can nor the plant.
 """
@@ -28,6 +30,7 @@ _EXPORTS = {
     "private_bus_if_needed": "rig.campaign.privatebus",
     "ChildProcess": "rig.campaign.supervisor",
     "Supervisor": "rig.campaign.supervisor",
+    "handle_signals": "rig.campaign.supervisor",
     "sigterm_as_interrupt": "rig.campaign.supervisor",
 }
 

@@ -22,6 +22,7 @@ import contextlib
 import ctypes
 import logging
 import os
+import queue
 import shutil
 import signal
 import subprocess
@@ -29,7 +30,7 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from types import FrameType
 from typing import IO, Any
@@ -300,10 +301,44 @@ class Supervisor:
 
 
 @contextlib.contextmanager
+def handle_signals(action: Callable[[int], None], *signums: int) -> Iterator[None]:
+    """Within the block, ``action(signum)`` runs for each of ``signums`` received, in a thread.
+
+    The handler only queues the number: a Python handler runs in the main thread between any
+    two bytecodes, so one that sets a :class:`threading.Event` deadlocks when the main thread
+    was interrupted holding that event's lock (in its ``wait`` or ``clear``), or inside the same
+    handler. Bursts are real: a dying supervisor's child gets ``SIGTERM`` once per exiting
+    thread, as the kernel reparents it from thread to thread. :class:`queue.SimpleQueue`'s
+    ``put`` is reentrant; ``action`` runs in a watcher thread, where taking a lock is safe.
+    """
+    received: queue.SimpleQueue[int | None] = queue.SimpleQueue()
+
+    def watch() -> None:
+        while (signum := received.get()) is not None:
+            action(signum)
+
+    watcher = threading.Thread(target=watch, name="rig-signals", daemon=True)
+    watcher.start()
+    previous = {sig: signal.signal(sig, lambda signum, _: received.put(signum)) for sig in signums}
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        received.put(None)  # after what was queued: every signal received is acted on
+        watcher.join()
+
+
+@contextlib.contextmanager
 def sigterm_as_interrupt() -> Iterator[None]:
-    """SIGTERM as :class:`KeyboardInterrupt` in the main thread, so ``finally`` blocks run."""
+    """SIGTERM as :class:`KeyboardInterrupt` in the main thread, so ``finally`` blocks run.
+
+    Later ones in the block are ignored: one landing in a ``finally`` would cut its clean-up
+    short (a dying supervisor sends a burst, see :func:`handle_signals`).
+    """
 
     def interrupt(signum: int, frame: FrameType | None) -> None:
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
         raise KeyboardInterrupt
 
     previous = signal.signal(signal.SIGTERM, interrupt)

@@ -18,6 +18,7 @@ import can
 import rig
 from rig import status
 from rig.bus import add_bus_arguments, describe_bus, open_bus, supervise
+from rig.campaign import handle_signals
 from rig.errors import BusError, ConfigError, LogFormatError
 from rig.logio import WRITE_SUFFIXES, Recorder, read_sidecar, write_sidecar
 from rig.logio.e2e import E2EGapCounter
@@ -129,8 +130,20 @@ def run(args: argparse.Namespace) -> int:
     gaps = E2EGapCounter.for_dbc(args.dbc)
     gc.freeze()  # the loaded modules live until exit: never walk them again (pauses, slow exit)
     stop = threading.Event()
-    for signum in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(signum, lambda *_: stop.set())
+    # Held until the sidecar is written: a stop signal on the way out must not kill us.
+    with handle_signals(lambda _: stop.set(), signal.SIGTERM, signal.SIGINT):
+        return _record(args, meta, replaced, gaps, stop)
+
+
+def _record(
+    args: argparse.Namespace,
+    meta: dict[str, Any],
+    replaced: ReplacedLog,
+    gaps: E2EGapCounter | None,
+    stop: threading.Event,
+) -> int:
+    """Record until ``stop`` is set or the bus is lost, then write the sidecar and report."""
+    output: Path = args.output
     bus_description = "?"
     started = time.time()
     recorder: Recorder | None = None

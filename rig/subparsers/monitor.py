@@ -88,6 +88,7 @@ def _can_encode(text: str) -> bool:
 
 def run(args: argparse.Namespace) -> int:
     from rig.bus import describe_bus, open_bus
+    from rig.campaign import handle_signals
     from rig.monitor import BusView, monitor, screen_lines
     from rig.monitor.live import run_screen
     from rig.monitor.view import BLOCKS
@@ -96,35 +97,27 @@ def run(args: argparse.Namespace) -> int:
     view = BusView()
     stop = threading.Event()
 
-    def on_signal(_signum: int, _frame: Any) -> None:
-        stop.set()
-
     plain = args.plain or not (sys.stdout.isatty() and sys.stdin.isatty())
-    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     start = {"cpu": time.process_time(), "wall": time.monotonic()}
-    try:
-        with open_bus(args) as bus:
-            name = describe_bus(bus)
+    with handle_signals(lambda _: stop.set(), signal.SIGINT, signal.SIGTERM), open_bus(args) as bus:
+        name = describe_bus(bus)
 
-            def ready() -> None:
-                start.update(cpu=time.process_time(), wall=time.monotonic())
-                if plain:  # on the live screen a log line would tear the display
-                    log.info("monitoring %s", name)
-                report_ready(bus=name)
+        def ready() -> None:
+            start.update(cpu=time.process_time(), wall=time.monotonic())
+            if plain:  # on the live screen a log line would tear the display
+                log.info("monitoring %s", name)
+            report_ready(bus=name)
 
-            options: dict[str, Any] = dict(
-                duration=args.duration, rate=args.rate, stop=stop, on_ready=ready
-            )
-            if plain:
-                receiver = monitor(bus, view, lambda *_: True, **options)
-                elapsed = time.monotonic() - start["wall"]
-                unicode = _can_encode(BLOCKS)
-                print("\n".join(screen_lines(view, receiver, elapsed, name, PLAIN_WIDTH, unicode)))
-            else:
-                receiver = run_screen(bus, view, name, **options)
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+        options: dict[str, Any] = dict(
+            duration=args.duration, rate=args.rate, stop=stop, on_ready=ready
+        )
+        if plain:
+            receiver = monitor(bus, view, lambda *_: True, **options)
+            elapsed = time.monotonic() - start["wall"]
+            unicode = _can_encode(BLOCKS)
+            print("\n".join(screen_lines(view, receiver, elapsed, name, PLAIN_WIDTH, unicode)))
+        else:
+            receiver = run_screen(bus, view, name, **options)
     report_result(
         **view.summary(),
         received=receiver.received,

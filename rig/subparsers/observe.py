@@ -6,9 +6,11 @@ from __future__ import annotations
 import argparse
 import logging
 import signal
+import threading
 from pathlib import Path
 
 import rig
+from rig.campaign import handle_signals
 
 log = logging.getLogger("rig.observer")
 #: ``rig observe --log`` logs at most this many alarms, one line each.
@@ -171,26 +173,26 @@ def run_live(args: argparse.Namespace) -> int:
     # cache): a signal meanwhile is remembered, never the default action that kills us.
     pending: list[int] = []
     daemon: ObserverDaemon | None = None
+    loaded = threading.Lock()  # the signal watcher thread against the hand-over below
 
-    def on_signal(signum: int, frame: object) -> None:
-        if daemon is None:
-            pending.append(signum)
-        elif signum == signal.SIGHUP:
+    def on_signal(signum: int) -> None:
+        with loaded:
+            if daemon is None:
+                pending.append(signum)
+                return
+        if signum == signal.SIGHUP:
             daemon.request_reload()
         else:
             daemon.stop()
 
-    previous = {
-        sig: signal.signal(sig, on_signal) for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)
-    }
-    try:
-        daemon = ObserverDaemon(lambda: open_bus(args), load_observer, args.models)
-        if any(sig != signal.SIGHUP for sig in pending):
+    with handle_signals(on_signal, signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
+        built = ObserverDaemon(lambda: open_bus(args), load_observer, args.models)
+        with loaded:
+            daemon = built
+            asked = list(pending)
+        if any(sig != signal.SIGHUP for sig in asked):
             return 0  # asked to stop while loading
-        if pending:
-            daemon.request_reload()  # the files may have changed while they loaded
-        daemon.run()
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+        if asked:
+            built.request_reload()  # the files may have changed while they loaded
+        built.run()
     return 0

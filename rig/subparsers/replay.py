@@ -9,6 +9,7 @@ import signal
 import threading
 from pathlib import Path
 
+from rig.campaign import handle_signals
 from rig.errors import BusError, ConfigError, LogFormatError
 
 log = logging.getLogger("rig.replay")
@@ -141,18 +142,13 @@ def run(args: argparse.Namespace) -> int:
     stop = threading.Event()
     stopped_by: list[int] = []
 
-    def on_signal(signum: int, _frame) -> None:
+    def on_signal(signum: int) -> None:
         stopped_by.append(signum)
         stop.set()
 
-    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        with open_bus(args) as bus:
-            log.info("replaying %s onto %s at %gx", path, bus.channel_info, args.speed)
-            report = Replayer(bus, stop=stop).play(itertools.chain([first], frames))
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+    with handle_signals(on_signal, signal.SIGINT, signal.SIGTERM), open_bus(args) as bus:
+        log.info("replaying %s onto %s at %gx", path, bus.channel_info, args.speed)
+        report = Replayer(bus, stop=stop).play(itertools.chain([first], frames))
     log.info("%s", report.summary())
     report_result(**report.as_dict())
     if stopped_by:

@@ -12,6 +12,7 @@ import sys
 from typing import Any
 
 from rig.bus import add_bus_arguments
+from rig.campaign import handle_signals
 from rig.errors import ConfigError
 from rig.vocab import CLOCKS, Clock
 
@@ -157,30 +158,26 @@ def run(args: argparse.Namespace) -> int:
             log.warning("%s; running with normal scheduling", problem)
     with open_bus(args) as bus:
         runner = TcuRunner(bus, core)
-        previous = {
-            sig: signal.signal(sig, lambda *_: runner.stop())
-            for sig in (signal.SIGTERM, signal.SIGINT)
-        }
-        try:
-            runner.announce()
-            where = describe_bus(bus)
-            status.report_ready(
-                bus=where, clock=args.clock, faults=[str(spec) for spec in specs]
-            )  # before the line some still read
-            print(f"rig tcu: ready on {where} (clock {args.clock})", flush=True)
-            runner.run()
-        finally:
-            for sig, handler in previous.items():
-                signal.signal(sig, handler)
-            summary = runner.summary()
-            print(summary, file=sys.stderr, flush=True)
-            status.report_result(
-                steps=summary.steps,
-                failsafe_steps=summary.failsafe_steps,
-                clamped_steps=summary.clamped_steps,
-                commands=dataclasses.asdict(summary.stats),
-                jitter=None if summary.jitter is None else dataclasses.asdict(summary.jitter),
-                summary=str(summary.stats),
-                **faults.summary(),
-            )
+        # Held through the summary too: a second stop signal must not cut the report short.
+        with handle_signals(lambda _: runner.stop(), signal.SIGTERM, signal.SIGINT):
+            try:
+                runner.announce()
+                where = describe_bus(bus)
+                status.report_ready(
+                    bus=where, clock=args.clock, faults=[str(spec) for spec in specs]
+                )  # before the line some still read
+                print(f"rig tcu: ready on {where} (clock {args.clock})", flush=True)
+                runner.run()
+            finally:
+                summary = runner.summary()
+                print(summary, file=sys.stderr, flush=True)
+                status.report_result(
+                    steps=summary.steps,
+                    failsafe_steps=summary.failsafe_steps,
+                    clamped_steps=summary.clamped_steps,
+                    commands=dataclasses.asdict(summary.stats),
+                    jitter=None if summary.jitter is None else dataclasses.asdict(summary.jitter),
+                    summary=str(summary.stats),
+                    **faults.summary(),
+                )
     return 0
