@@ -146,7 +146,7 @@ def test_run_tests_checks_style_then_runs_pytest(tmp_path):
         "-m ruff check .",
         "-m ruff format --check .",
         "-m mypy",
-        "-m pytest -q tests/test_cli.py",
+        "-m pytest -n auto --maxprocesses 4 --dist worksteal -q tests/test_cli.py",
     ]
 
 
@@ -159,7 +159,10 @@ def test_run_tests_fails_on_a_style_finding_before_any_test(tmp_path, tool):
 
 def test_run_tests_fails_when_no_test_ran(tmp_path):
     code, calls, stderr = run_tests_with(tmp_path, {"pytest": 5}, "-k", "no_such_test")
-    assert code != 0 and calls[-1] == "-m pytest -k no_such_test"
+    assert (
+        code != 0
+        and calls[-1] == "-m pytest -n auto --maxprocesses 4 --dist worksteal -k no_such_test"
+    )
     assert "pytest collected no tests" in stderr
 
 
