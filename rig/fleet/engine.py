@@ -58,10 +58,11 @@ def local_cluster(workers: int):
         # a worker heartbeat racing the scheduler's close logs a traceback: tasks report their own
         silence_logs=logging.CRITICAL,
         env={
-            # numba and torch run one thread per worker: the workers are the parallelism
+            # numba, torch and BLAS run one thread per worker: the workers are the parallelism
             "OMP_NUM_THREADS": "1",
             "NUMBA_NUM_THREADS": "1",
             "MKL_NUM_THREADS": "1",
+            "OPENBLAS_NUM_THREADS": "1",
             # the worker's statistical profiler samples every thread every 10 ms: CPU for a
             # dashboard nobody watches here
             "DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED": "False",

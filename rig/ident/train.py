@@ -11,7 +11,6 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 import torch
-from threadpoolctl import threadpool_limits
 
 from rig.errors import ConfigError
 from rig.ident.delays import (
@@ -152,14 +151,13 @@ def train_narx(
 
 @contextmanager
 def one_thread() -> Iterator[None]:
-    """Torch and the BLAS libraries on one thread while training: the problems are small and
-    dense, one thread is faster on them, and never spin-waits on a busy machine (a fleet's
-    workers train side by side)."""
+    """Torch on one thread while training: its problems are small and dense, and one thread
+    is faster on them. The BLAS libraries keep their own thread count, for the Gram matrix
+    (:func:`rig.ident.lm.gram_matrix`)."""
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        with threadpool_limits(limits=1, user_api="blas"):
-            yield
+        yield
     finally:
         torch.set_num_threads(threads)
 
