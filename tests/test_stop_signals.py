@@ -69,3 +69,23 @@ def test_a_signal_received_in_the_block_is_acted_on_before_it_ends():
     with handle_signals(seen.append, signal.SIGUSR1):
         os.kill(os.getpid(), signal.SIGUSR1)
     assert seen == [signal.SIGUSR1]
+
+
+def test_an_action_that_fails_leaves_the_next_signals_handled(caplog):
+    from rig.campaign import handle_signals
+
+    seen: list[int] = []
+
+    def action(signum: int) -> None:
+        seen.append(signum)
+        if len(seen) == 1:
+            raise RuntimeError("first")
+
+    with handle_signals(action, signal.SIGUSR1):
+        os.kill(os.getpid(), signal.SIGUSR1)
+        deadline = time.monotonic() + 10
+        while not seen and time.monotonic() < deadline:
+            time.sleep(0.01)
+        os.kill(os.getpid(), signal.SIGUSR1)
+    assert seen == [signal.SIGUSR1, signal.SIGUSR1]
+    assert "acting on signal" in caplog.text

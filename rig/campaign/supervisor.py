@@ -315,7 +315,10 @@ def handle_signals(action: Callable[[int], None], *signums: int) -> Iterator[Non
 
     def watch() -> None:
         while (signum := received.get()) is not None:
-            action(signum)
+            try:
+                action(signum)
+            except Exception:  # the signals after it must still be acted on
+                log.exception("acting on signal %d", signum)
 
     watcher = threading.Thread(target=watch, name="rig-signals", daemon=True)
     watcher.start()
